@@ -1,0 +1,44 @@
+"""Envelope v1: the sans-IO crypto core of skyseal.
+
+Bytes in, objects out. Nothing here touches the network, the file system or
+the clock: time and randomness are injected. The format is specified in
+``docs/envelope-v1.md``.
+"""
+
+from skyseal.crypto._keys import (
+    DecryptionKey,
+    EncryptionKey,
+    Random,
+    SigningKey,
+    VerifyKey,
+    recipient_id,
+    sender_id,
+)
+from skyseal.crypto._peer import Authorizer, Peer, StaticTrust, TrustStore, allow_all
+from skyseal.crypto._suites import DEFAULT_SUITE, SUITES, Family, Suite, suite_by_id, suite_by_name
+from skyseal.crypto.errors import EnvelopeValueError, KeyFormatError, Reason, Rejected
+
+__all__ = [
+    "DEFAULT_SUITE",
+    "SUITES",
+    "Authorizer",
+    "DecryptionKey",
+    "EncryptionKey",
+    "EnvelopeValueError",
+    "Family",
+    "KeyFormatError",
+    "Peer",
+    "Random",
+    "Reason",
+    "Rejected",
+    "SigningKey",
+    "StaticTrust",
+    "Suite",
+    "TrustStore",
+    "VerifyKey",
+    "allow_all",
+    "recipient_id",
+    "sender_id",
+    "suite_by_id",
+    "suite_by_name",
+]
