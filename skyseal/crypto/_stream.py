@@ -1,0 +1,606 @@
+"""Sender and receiver state of envelope v1 streams.
+
+:class:`Sender` owns one stream: its epoch, sequence numbers, the current
+content key and when to rotate it and repeat its key block. :class:`Receiver`
+owns the unwrapped-key cache, the replay windows and the suite policy, and
+runs the receive procedure of docs/envelope-v1.md §8 in its order.
+
+Both are plain objects with injected clocks (``clock()`` returns µs since the
+Unix epoch) and randomness; neither does I/O. Neither is thread-safe: give
+each thread its own, or lock around calls.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Final
+
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
+
+from skyseal.crypto._codec import (
+    FLAG_KEYBLOCK,
+    KIND_DATA,
+    KIND_KEY,
+    MAX_CTYPE,
+    MAX_RECIPIENTS,
+    SIG_LABEL,
+    Parsed,
+    ZERO_NONCE,
+    ctype_is_valid,
+    keyexpr_is_valid,
+    nonce_for,
+    pack_header,
+    parse,
+)
+from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey
+from skyseal.crypto._peer import Authorizer, Peer, TrustStore
+from skyseal.crypto._replay import ReplayGuard
+from skyseal.crypto._suites import DEFAULT_SUITE, Suite, suite_by_name
+from skyseal.crypto.errors import EnvelopeValueError, Reason, Rejected
+
+__all__ = ["Clock", "Opened", "Receiver", "Sender"]
+
+Clock = Callable[[], int]
+"""Injected clock: microseconds since the Unix epoch (UTC)."""
+
+DEFAULT_MAX_PAYLOAD: Final = 16 * 1024 * 1024
+HEADER_ALLOWANCE: Final = 64 * 1024 + MAX_RECIPIENTS * 1168
+_KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
+_U64_MAX: Final = 2**64 - 1
+_U32_MAX: Final = 2**32 - 1
+_US: Final = 1_000_000
+
+
+def _wrap_info(suite: Suite, sender_id: bytes, epoch: int, key_id: int, rcpt_id: bytes) -> bytes:
+    return b"".join(
+        (
+            _KEY_LABEL,
+            bytes((suite.id,)),
+            sender_id,
+            epoch.to_bytes(8, "big"),
+            key_id.to_bytes(4, "big"),
+            rcpt_id,
+        )
+    )
+
+
+def _suite(value: Suite | str) -> Suite:
+    if isinstance(value, Suite):
+        return value
+    if isinstance(value, str):
+        return suite_by_name(value)
+    raise EnvelopeValueError(f"suite must be a Suite or a suite name, not {type(value).__name__}")
+
+
+def _as_bytes(value: object, what: str) -> bytes:
+    if isinstance(value, bytes):
+        return value
+    if isinstance(value, bytearray | memoryview):
+        return bytes(value)
+    raise EnvelopeValueError(f"{what} must be bytes-like, not {type(value).__name__}")
+
+
+def _encoded_keyexpr(keyexpr: object) -> bytes:
+    if not isinstance(keyexpr, str):
+        raise EnvelopeValueError(f"keyexpr must be a str, not {type(keyexpr).__name__}")
+    raw = keyexpr.encode("utf-8")
+    if not keyexpr_is_valid(raw):
+        raise EnvelopeValueError(
+            "keyexpr must be a concrete Zenoh key expression of 1..1024 bytes without wildcards"
+        )
+    return raw
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Opened:
+    """A verified, fresh, authorized and decrypted envelope.
+
+    Attributes:
+        payload: the plaintext (empty for a KEY envelope).
+        sender: the peer that signed it.
+        keyexpr: the key expression it was published on.
+        content_type: its bound content type.
+        suite: its suite.
+        epoch: the sender's stream epoch.
+        seq: its sequence number in the epoch.
+        timestamp_us: the sender's timestamp, µs since the Unix epoch.
+        is_key: it was a stream-key announcement (KEY kind), not data.
+    """
+
+    payload: bytes
+    sender: Peer
+    keyexpr: str
+    content_type: str
+    suite: Suite
+    epoch: int
+    seq: int
+    timestamp_us: int
+    is_key: bool = False
+
+
+class Sender:
+    """One outgoing stream of envelopes, signed by ``signing_key``.
+
+    Args:
+        signing_key: the node's private signing key; its family must match the suite.
+        clock: µs since the Unix epoch.
+        suite: a :class:`Suite` or suite name; default ``ed25519``.
+        recipients: HPKE public keys the content key is wrapped for (encrypting suites).
+        rng: randomness for epochs and content keys.
+        rotate_after_messages: new content key after this many messages.
+        rotate_after_seconds: new content key after this long.
+        key_repeat_seconds: repeat the key block in a DATA envelope this often.
+        max_payload: largest payload accepted by :meth:`seal`.
+
+    Raises:
+        EnvelopeValueError: inconsistent arguments (wrong key family, no recipients
+            for an encrypting suite, too many recipients).
+    """
+
+    __slots__ = (
+        "_aead",
+        "_clock",
+        "_key_id",
+        "_key_sent_at",
+        "_key_started_at",
+        "_keyblock",
+        "_max_payload",
+        "_messages_on_key",
+        "_rcpt_bytes",
+        "_recipients",
+        "_repeat_us",
+        "_rng",
+        "_rotate_messages",
+        "_rotate_us",
+        "_sender_id",
+        "_seq",
+        "_signing_key",
+        "epoch",
+        "suite",
+    )
+
+    def __init__(
+        self,
+        signing_key: SigningKey,
+        *,
+        clock: Clock,
+        suite: Suite | str = DEFAULT_SUITE,
+        recipients: Iterable[EncryptionKey] = (),
+        rng: Random = os.urandom,
+        rotate_after_messages: int = 100_000,
+        rotate_after_seconds: float = 600.0,
+        key_repeat_seconds: float = 0.25,
+        max_payload: int = DEFAULT_MAX_PAYLOAD,
+    ) -> None:
+        if not isinstance(signing_key, SigningKey):
+            raise EnvelopeValueError("signing_key must be a SigningKey")
+        self.suite = _suite(suite)
+        if signing_key.family is not self.suite.family:
+            raise EnvelopeValueError(
+                f"a {signing_key.family.value} key cannot sign suite {self.suite.name}"
+            )
+        if rotate_after_messages < 1 or rotate_after_seconds <= 0 or key_repeat_seconds <= 0:
+            raise EnvelopeValueError("rotation and repeat intervals must be positive")
+        self._signing_key = signing_key
+        self._sender_id = signing_key.public().sender_id
+        self._clock = clock
+        self._rng = rng
+        self._rotate_messages = rotate_after_messages
+        self._rotate_us = int(rotate_after_seconds * _US)
+        self._repeat_us = int(key_repeat_seconds * _US)
+        self._max_payload = max_payload
+        self._recipients: tuple[EncryptionKey, ...] = ()
+        self._rcpt_bytes = b""
+        self._keyblock = b""
+        self._aead: AESGCM | None = None
+        self._key_id = 0
+        self._key_started_at = 0
+        self._key_sent_at = 0
+        self._messages_on_key = 0
+        self.epoch = 0
+        self._seq = 0
+        self._new_epoch()
+        self.set_recipients(recipients)
+
+    @property
+    def seq(self) -> int:
+        """The sequence number of the last envelope produced (0 before the first)."""
+        return self._seq
+
+    @property
+    def key_id(self) -> int:
+        """The current content-key generation (0 for signed-only suites)."""
+        return self._key_id
+
+    @property
+    def recipients(self) -> tuple[EncryptionKey, ...]:
+        """The current recipients, in wire order."""
+        return self._recipients
+
+    def _new_epoch(self) -> None:
+        epoch = 0
+        while epoch == 0:
+            epoch = int.from_bytes(self._rng(8), "big")
+        self.epoch = epoch
+        self._seq = 0
+        self._key_id = 0
+
+    def set_recipients(self, recipients: Iterable[EncryptionKey]) -> None:
+        """Replace the recipient set; an encrypting stream rotates its key at once."""
+        by_id: dict[bytes, EncryptionKey] = {}
+        for key in recipients:
+            if not isinstance(key, EncryptionKey):
+                raise EnvelopeValueError("recipients must be EncryptionKey objects")
+            if key.family is not self.suite.family:
+                raise EnvelopeValueError(
+                    f"a {key.family.value} recipient cannot receive suite {self.suite.name}"
+                )
+            other = by_id.setdefault(key.rcpt_id, key)
+            if other != key:
+                raise EnvelopeValueError("two recipients share one recipient id")
+        if not self.suite.encrypted:
+            if by_id:
+                raise EnvelopeValueError(f"suite {self.suite.name} has no recipients")
+            return
+        if not by_id:
+            raise EnvelopeValueError(f"suite {self.suite.name} needs at least one recipient")
+        if len(by_id) > MAX_RECIPIENTS:
+            raise EnvelopeValueError(f"at most {MAX_RECIPIENTS} recipients")
+        self._recipients = tuple(by_id[k] for k in sorted(by_id))
+        self._rcpt_bytes = b"".join(k.rcpt_id for k in self._recipients)
+        self.rotate()
+
+    def rotate(self) -> None:
+        """Start a new content key now (no-op for signed-only suites)."""
+        if not self.suite.encrypted:
+            return
+        if self._key_id >= _U32_MAX:
+            self._new_epoch()
+        self._key_id += 1
+        content_key = self._rng(32)
+        if len(content_key) != 32:
+            raise EnvelopeValueError("rng returned the wrong number of bytes")
+        self._aead = AESGCM(content_key)
+        self._keyblock = b"".join(
+            k.wrap(content_key, _wrap_info(self.suite, self._sender_id, self.epoch,
+                                           self._key_id, k.rcpt_id))
+            for k in self._recipients
+        )
+        self._key_started_at = self._clock()
+        self._key_sent_at = -(2**62)  # send the key block with the next envelope
+        self._messages_on_key = 0
+
+    def _next(self, now: int) -> int:
+        if self.suite.encrypted and (
+            self._messages_on_key >= self._rotate_messages
+            or now - self._key_started_at >= self._rotate_us
+        ):
+            self.rotate()
+        if self._seq >= _U64_MAX:
+            self._new_epoch()
+            self.rotate()
+        self._seq += 1
+        return self._seq
+
+    def seal(
+        self,
+        payload: bytes,
+        *,
+        keyexpr: str,
+        content_type: str = "",
+        include_key: bool | None = None,
+    ) -> bytes:
+        """Encrypt (encrypting suites) and sign ``payload`` for ``keyexpr``.
+
+        Args:
+            payload: the plaintext, up to ``max_payload`` bytes.
+            keyexpr: the exact Zenoh key expression the envelope will be published on.
+            content_type: printable ASCII, e.g. ``ros2:px4_msgs/msg/TrajectorySetpoint``.
+            include_key: force (``True``) or suppress (``False``) the key block;
+                ``None`` follows the rotation and repeat schedule.
+
+        Returns:
+            The envelope bytes.
+
+        Raises:
+            EnvelopeValueError: bad argument types or sizes.
+        """
+        data = _as_bytes(payload, "payload")
+        if len(data) > self._max_payload:
+            raise EnvelopeValueError(f"payload of {len(data)} bytes is over {self._max_payload}")
+        raw_key = _encoded_keyexpr(keyexpr)
+        raw_ctype = self._encoded_ctype(content_type)
+        now = self._clock()
+        seq = self._next(now)
+        if not self.suite.encrypted:
+            header = pack_header(
+                suite=self.suite, kind=KIND_DATA, flags=0, sender_id=self._sender_id,
+                epoch=self.epoch, seq=seq, timestamp=now, key_id=0, nonce=ZERO_NONCE,
+                keyexpr=raw_key, ctype=raw_ctype, recipients=b"", rcpt_count=0, keyblock=b"",
+                body_len=len(data),
+            )
+            return self._finish(header, data)
+        with_key = include_key if include_key is not None else (
+            now - self._key_sent_at >= self._repeat_us
+        )
+        if with_key:
+            self._key_sent_at = now
+        nonce = nonce_for(self._key_id, seq)
+        header = pack_header(
+            suite=self.suite, kind=KIND_DATA, flags=FLAG_KEYBLOCK if with_key else 0,
+            sender_id=self._sender_id, epoch=self.epoch, seq=seq, timestamp=now,
+            key_id=self._key_id, nonce=nonce, keyexpr=raw_key, ctype=raw_ctype,
+            recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
+            keyblock=self._keyblock if with_key else b"", body_len=len(data) + 16,
+        )
+        assert self._aead is not None
+        self._messages_on_key += 1
+        return self._finish(header, self._aead.encrypt(nonce, data, header))
+
+    def key_envelope(self, *, keyexpr: str, content_type: str = "") -> bytes:
+        """A KEY envelope announcing the current content key on ``keyexpr``.
+
+        Raises:
+            EnvelopeValueError: the suite does not encrypt, or bad arguments.
+        """
+        if not self.suite.encrypted:
+            raise EnvelopeValueError(f"suite {self.suite.name} has no content key")
+        raw_key = _encoded_keyexpr(keyexpr)
+        raw_ctype = self._encoded_ctype(content_type)
+        now = self._clock()
+        seq = self._next(now)
+        header = pack_header(
+            suite=self.suite, kind=KIND_KEY, flags=FLAG_KEYBLOCK, sender_id=self._sender_id,
+            epoch=self.epoch, seq=seq, timestamp=now, key_id=self._key_id,
+            nonce=nonce_for(self._key_id, seq), keyexpr=raw_key, ctype=raw_ctype,
+            recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
+            keyblock=self._keyblock, body_len=0,
+        )
+        return self._finish(header, b"")
+
+    @staticmethod
+    def _encoded_ctype(content_type: object) -> bytes:
+        if not isinstance(content_type, str):
+            raise EnvelopeValueError("content_type must be a str")
+        raw = content_type.encode("ascii", "replace")
+        if len(raw) > MAX_CTYPE or not ctype_is_valid(raw):
+            raise EnvelopeValueError("content_type must be printable ASCII of at most 255 bytes")
+        return raw
+
+    def _finish(self, header: bytes, body: bytes) -> bytes:
+        digest = hashlib.sha256(header)
+        digest.update(body)
+        signature = self._signing_key.sign(SIG_LABEL + digest.digest())
+        return b"".join((header, body, signature))
+
+
+class Receiver:
+    """Opens envelopes for one node (one decryption key), across all its routes.
+
+    Args:
+        trust: who the senders are (``TrustStore``).
+        authorize: may a peer publish on a key expression (``Authorizer``).
+        clock: µs since the Unix epoch.
+        decryption_key: this node's HPKE private key; ``None`` accepts only
+            signed-only suites.
+        suites: the suites accepted; default only ``ed25519``. Pass a route's
+            list per :meth:`open` call with ``suites=`` to narrow it further.
+        started_at_us: this receiver's start; default ``clock()`` now.
+        max_age_seconds: oldest timestamp accepted, relative to now.
+        max_skew_seconds: furthest future timestamp accepted.
+        max_payload: largest payload accepted.
+        key_cache_size: unwrapped content keys kept (LRU).
+        replay_window: sequence numbers remembered below the highest.
+    """
+
+    __slots__ = (
+        "_authorize",
+        "_clock",
+        "_dkey",
+        "_key_cache",
+        "_key_cache_size",
+        "_max_age",
+        "_max_skew",
+        "_max_total",
+        "_rcpt_id",
+        "_replay",
+        "_suites",
+        "_trust",
+        "started_at_us",
+        "unwraps",
+    )
+
+    def __init__(
+        self,
+        *,
+        trust: TrustStore,
+        authorize: Authorizer,
+        clock: Clock,
+        decryption_key: DecryptionKey | None = None,
+        suites: Iterable[Suite | str] = (DEFAULT_SUITE,),
+        started_at_us: int | None = None,
+        max_age_seconds: float = 2.0,
+        max_skew_seconds: float = 0.5,
+        max_payload: int = DEFAULT_MAX_PAYLOAD,
+        key_cache_size: int = 256,
+        replay_window: int = 1024,
+    ) -> None:
+        self._trust = trust
+        self._authorize = authorize
+        self._clock = clock
+        self._dkey = decryption_key
+        self._rcpt_id = decryption_key.public().rcpt_id if decryption_key else b""
+        self._suites = self._suite_map(suites)
+        for s in self._suites.values():
+            if s.encrypted and decryption_key is None:
+                raise EnvelopeValueError(f"suite {s.name} needs a decryption key")
+            if s.encrypted and decryption_key is not None and decryption_key.family != s.family:
+                raise EnvelopeValueError(
+                    f"a {decryption_key.family.value} decryption key cannot open suite {s.name}"
+                )
+        self.started_at_us = clock() if started_at_us is None else started_at_us
+        self._max_age = int(max_age_seconds * _US)
+        self._max_skew = int(max_skew_seconds * _US)
+        self._max_total = max_payload + 16 + HEADER_ALLOWANCE + 3309
+        self._key_cache: OrderedDict[tuple[bytes, int, int], AESGCM] = OrderedDict()
+        self._key_cache_size = key_cache_size
+        self._replay = ReplayGuard(window=replay_window)
+        self.unwraps = 0
+        """HPKE unwraps performed so far (at most one per sender key rotation)."""
+
+    @staticmethod
+    def _suite_map(suites: Iterable[Suite | str]) -> dict[int, Suite]:
+        out = {s.id: s for s in (_suite(x) for x in suites)}
+        if not out:
+            raise EnvelopeValueError("a receiver must accept at least one suite")
+        return out
+
+    def open(
+        self,
+        data: bytes | bytearray | memoryview,
+        *,
+        keyexpr: str,
+        content_type: str | None = None,
+        suites: Iterable[Suite | str] | None = None,
+    ) -> Opened:
+        """Run the receive procedure (spec §8) on ``data``.
+
+        Args:
+            data: the envelope as received.
+            keyexpr: the key expression the sample actually arrived on.
+            content_type: the content type this route expects, or ``None`` for any.
+            suites: narrow the accepted suites for this route (a subset of the
+                receiver's; others are ``UNSUPPORTED_SUITE``).
+
+        Returns:
+            The verified envelope.
+
+        Raises:
+            Rejected: for anything a peer can cause, with the spec's reason.
+            EnvelopeValueError: the caller's own arguments are wrong.
+        """
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
+        if not isinstance(keyexpr, str):
+            raise EnvelopeValueError("keyexpr must be a str")
+        view = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+        # 1. size, before anything else
+        if len(view) > self._max_total:
+            raise Rejected(Reason.TOO_LARGE)
+        accepted = self._suites
+        if suites is not None:
+            narrowed = self._suite_map(suites)
+            accepted = {k: v for k, v in narrowed.items() if k in self._suites}
+        # 2-4. version, suite, structure
+        p = parse(view, accepted)
+        suite = p.suite
+        if p.body_len > self._max_total - HEADER_ALLOWANCE:
+            raise Rejected(Reason.TOO_LARGE)
+        # 5. bound key expression
+        if p.keyexpr != keyexpr.encode("utf-8"):
+            raise Rejected(
+                Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
+            )
+        # 6. content type
+        if content_type is not None and p.ctype != content_type.encode("ascii", "replace"):
+            raise Rejected(
+                Reason.WRONG_CONTENT_TYPE if ctype_is_valid(p.ctype) else Reason.MALFORMED
+            )
+        if content_type is None and not ctype_is_valid(p.ctype):
+            raise Rejected(Reason.MALFORMED)
+        # 7. sender
+        peer = self._trust.peer(p.sender_id)
+        if peer is None:
+            raise Rejected(Reason.UNKNOWN_SENDER)
+        if peer.revoked:
+            raise Rejected(Reason.REVOKED)
+        now = self._clock()
+        if not peer.not_before_us <= now <= peer.not_after_us:
+            raise Rejected(Reason.EXPIRED)
+        if peer.family is not suite.family:
+            raise Rejected(Reason.UNSUPPORTED_SUITE)
+        # 8. recipient
+        my_index = -1
+        if suite.encrypted:
+            start, rid = p.rcpt_start, self._rcpt_id
+            for i in range(p.rcpt_count):
+                if view[start + 8 * i : start + 8 * i + 8] == rid:
+                    my_index = i
+                    break
+            else:
+                raise Rejected(Reason.WRONG_RECIPIENT)
+        # 9. freshness
+        ts = p.timestamp
+        if ts < self.started_at_us or ts < now - self._max_age or ts > now + self._max_skew:
+            raise Rejected(Reason.STALE)
+        # 10. replay window (read only)
+        if self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts):
+            raise Rejected(Reason.REPLAYED)
+        keyexpr_str = p.keyexpr.decode("utf-8")
+        # 11. authorization
+        if not self._authorize(peer, keyexpr_str):
+            raise Rejected(Reason.NOT_AUTHORIZED)
+        # 12. signature over the whole envelope
+        digest = hashlib.sha256(view[: p.sig_start]).digest()
+        if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
+            raise Rejected(Reason.BAD_SIGNATURE)
+        payload = b""
+        if suite.encrypted:
+            # 13. content key
+            cache_key = (p.sender_id, p.epoch, p.key_id)
+            aead = self._key_cache.get(cache_key)
+            if aead is None and p.keyblock_start >= 0:
+                aead = self._unwrap(view, p, my_index, cache_key)
+            if aead is None:
+                raise Rejected(Reason.UNKNOWN_KEY)
+            self._key_cache.move_to_end(cache_key)
+            # 14. body
+            if p.kind == KIND_DATA:
+                try:
+                    payload = aead.decrypt(
+                        p.nonce, view[p.aad_end : p.sig_start], view[: p.aad_end]
+                    )
+                except InvalidTag:
+                    raise Rejected(Reason.DECRYPT_FAILED) from None
+        else:
+            payload = bytes(view[p.aad_end : p.sig_start])
+        # 15. accept
+        self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
+        return Opened(
+            payload=payload,
+            sender=peer,
+            keyexpr=keyexpr_str,
+            content_type=p.ctype.decode("ascii"),
+            suite=suite,
+            epoch=p.epoch,
+            seq=p.seq,
+            timestamp_us=ts,
+            is_key=p.kind == KIND_KEY,
+        )
+
+    def _unwrap(
+        self,
+        view: bytes | memoryview,
+        p: Parsed,
+        index: int,
+        cache_key: tuple[bytes, int, int],
+    ) -> AESGCM:
+        assert self._dkey is not None
+        w = p.suite.wrap_len
+        start = p.keyblock_start + index * w
+        info = _wrap_info(p.suite, p.sender_id, p.epoch, p.key_id, self._rcpt_id)
+        self.unwraps += 1
+        key = self._dkey.unwrap(bytes(view[start : start + w]), info)
+        if key is None:
+            raise Rejected(Reason.DECRYPT_FAILED)
+        aead = AESGCM(key)
+        self._key_cache[cache_key] = aead
+        while len(self._key_cache) > self._key_cache_size:
+            self._key_cache.popitem(last=False)
+        return aead
+
