@@ -367,7 +367,7 @@ class Sender:
     def _encoded_ctype(content_type: object) -> bytes:
         if not isinstance(content_type, str):
             raise EnvelopeValueError("content_type must be a str")
-        raw = content_type.encode("ascii", "replace")
+        raw = content_type.encode("utf-8")
         if len(raw) > MAX_CTYPE or not ctype_is_valid(raw):
             raise EnvelopeValueError("content_type must be printable ASCII of at most 255 bytes")
         return raw
@@ -405,6 +405,7 @@ class Receiver:
         "_key_cache",
         "_key_cache_size",
         "_max_age",
+        "_max_payload",
         "_max_skew",
         "_max_total",
         "_rcpt_id",
@@ -446,6 +447,7 @@ class Receiver:
         self.started_at_us = clock() if started_at_us is None else started_at_us
         self._max_age = int(max_age_seconds * _US)
         self._max_skew = int(max_skew_seconds * _US)
+        self._max_payload = max_payload
         self._max_total = max_payload + 16 + HEADER_ALLOWANCE + 3309
         self._key_cache: OrderedDict[tuple[bytes, int, int], AESGCM] = OrderedDict()
         self._key_cache_size = key_cache_size
@@ -499,7 +501,7 @@ class Receiver:
         # 2-4. version, suite, structure
         p = parse(view, accepted)
         suite = p.suite
-        if p.body_len > self._max_total - HEADER_ALLOWANCE:
+        if p.body_len > self._max_payload + (16 if suite.encrypted else 0):
             raise Rejected(Reason.TOO_LARGE)
         # 5. bound key expression
         if p.keyexpr != keyexpr.encode("utf-8"):
@@ -507,7 +509,7 @@ class Receiver:
                 Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
             )
         # 6. content type
-        if content_type is not None and p.ctype != content_type.encode("ascii", "replace"):
+        if content_type is not None and p.ctype != content_type.encode("utf-8"):
             raise Rejected(
                 Reason.WRONG_CONTENT_TYPE if ctype_is_valid(p.ctype) else Reason.MALFORMED
             )

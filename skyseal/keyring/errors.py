@@ -1,0 +1,105 @@
+"""Errors of :mod:`skyseal.keyring`.
+
+Every message is one line that names the file or object at fault and, where
+there is one, the fix. No message contains key material::
+
+    SkysealError
+    └── KeyringError                   anything the keyring refuses
+        ├── KeystoreError              an on-disk keystore problem
+        │   ├── KeystoreNotFoundError  a keystore directory or file is missing
+        │   ├── KeystoreExistsError    refusing to overwrite an existing file
+        │   ├── KeyPermissionError     a private key file is group/world accessible
+        │   ├── PassphraseError        passphrase missing or wrong
+        │   ├── CorruptFileError       a file cannot be parsed
+        │   └── ForeignFileError       a valid file that does not belong here
+        │                              (wrong key family, another authority, ...)
+        ├── CertificateError           a certificate or request failed verification
+        ├── PolicyError                a grants file or signed policy was refused
+        ├── RevocationError            a revocation list was refused
+        ├── RollbackError              an older (or conflicting) policy/CRL was offered
+        ├── EnrollmentError            an enrollment token is unknown, used or expired
+        └── KeyringValueError          caller misuse (also ValueError)
+            └── KeyExprError           not a valid Zenoh key expression (also ValueError)
+"""
+
+from __future__ import annotations
+
+from skyseal.errors import SkysealError
+
+__all__ = [
+    "CertificateError",
+    "CorruptFileError",
+    "EnrollmentError",
+    "ForeignFileError",
+    "KeyExprError",
+    "KeyPermissionError",
+    "KeyringError",
+    "KeyringValueError",
+    "KeystoreError",
+    "KeystoreExistsError",
+    "KeystoreNotFoundError",
+    "PassphraseError",
+    "PolicyError",
+    "RevocationError",
+    "RollbackError",
+]
+
+
+class KeyringError(SkysealError):
+    """Base class of every error :mod:`skyseal.keyring` raises."""
+
+
+class KeystoreError(KeyringError):
+    """An on-disk keystore problem."""
+
+
+class KeystoreNotFoundError(KeystoreError):
+    """A keystore directory or file does not exist."""
+
+
+class KeystoreExistsError(KeystoreError):
+    """A file that would be created already exists; nothing is overwritten."""
+
+
+class KeyPermissionError(KeystoreError):
+    """A private key (or passphrase) file is readable or writable by group or others."""
+
+
+class PassphraseError(KeystoreError):
+    """A private key needs a passphrase that was not given, or the passphrase is wrong."""
+
+
+class CorruptFileError(KeystoreError):
+    """A keystore file cannot be parsed as what it should be."""
+
+
+class ForeignFileError(KeystoreError):
+    """A well-formed file that does not belong: another key family, another authority."""
+
+
+class CertificateError(KeyringError):
+    """A certificate or certificate request failed verification."""
+
+
+class PolicyError(KeyringError):
+    """A grants file or a signed policy document was refused."""
+
+
+class RevocationError(KeyringError):
+    """A certificate revocation list was refused."""
+
+
+class RollbackError(KeyringError):
+    """An update older than (or conflicting with) the current one was offered."""
+
+
+class EnrollmentError(KeyringError):
+    """An enrollment token is malformed, unknown, already used or expired."""
+
+
+class KeyringValueError(ValueError, KeyringError):
+    """The caller passed an invalid argument (bad name, role, validity, ...)."""
+
+
+class KeyExprError(KeyringValueError):
+    """A string is not a valid (canonical) Zenoh key expression."""

@@ -1,0 +1,381 @@
+"""Envelope v1 round trips and every MUST-reject rule of docs/envelope-v1.md §9."""
+
+from __future__ import annotations
+
+import struct
+
+import pytest
+
+from skyseal.crypto import (
+    DecryptionKey,
+    EnvelopeValueError,
+    Family,
+    Peer,
+    Reason,
+    Receiver,
+    Rejected,
+    Sender,
+    StaticTrust,
+    allow_all,
+)
+from skyseal.crypto._codec import FIXED_LEN
+from tests.conftest import FakeClock, Pair, make_node, make_pair
+
+KE = "fleet/uav1/cmd/setpoint"
+CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
+
+
+def reason_of(pair: Pair, data: bytes, *, keyexpr: str = KE, **kw: object) -> Reason:
+    with pytest.raises(Rejected) as info:
+        pair.receiver.open(data, keyexpr=keyexpr, **kw)  # type: ignore[arg-type]
+    return info.value.reason
+
+
+def test_round_trip_each_suite(clock: FakeClock, family: Family) -> None:
+    for signed in (False, True):
+        p = make_pair(clock, family, signed=signed)
+        env = p.sender.seal(b"hello drone", keyexpr=KE, content_type=CT)
+        opened = p.receiver.open(env, keyexpr=KE, content_type=CT)
+        assert opened.payload == b"hello drone"
+        assert opened.sender.name == "gcs1"
+        assert (opened.seq, opened.epoch) == (1, p.sender.epoch)
+        assert opened.timestamp_us == clock.now
+        assert opened.content_type == CT
+        assert opened.suite.encrypted is not signed
+        if not signed:
+            assert b"hello drone" not in env
+
+
+def test_bytearray_and_memoryview_inputs(pair: Pair) -> None:
+    env = pair.sender.seal(bytearray(b"abc"), keyexpr=KE)
+    assert pair.receiver.open(memoryview(env), keyexpr=KE).payload == b"abc"
+    env = pair.sender.seal(memoryview(b"xyz"), keyexpr=KE)
+    assert pair.receiver.open(bytearray(env), keyexpr=KE).payload == b"xyz"
+
+
+def test_empty_payload(pair: Pair) -> None:
+    env = pair.sender.seal(b"", keyexpr=KE)
+    assert pair.receiver.open(env, keyexpr=KE).payload == b""
+
+
+@pytest.mark.parametrize("bad", [object(), "text", 3, None])
+def test_wrong_types_are_caller_errors(pair: Pair, bad: object) -> None:
+    with pytest.raises(EnvelopeValueError):
+        pair.sender.seal(bad, keyexpr=KE)  # type: ignore[arg-type]
+    with pytest.raises(EnvelopeValueError):
+        pair.receiver.open(bad, keyexpr=KE)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("keyexpr", ["", "fleet/*/cmd", "fleet/**", "a$b", "x" * 1025])
+def test_sender_refuses_bad_keyexpr(pair: Pair, keyexpr: str) -> None:
+    with pytest.raises(EnvelopeValueError):
+        pair.sender.seal(b"x", keyexpr=keyexpr)
+
+
+def test_sender_refuses_bad_content_type_and_size(clock: FakeClock) -> None:
+    p = make_pair(clock)
+    with pytest.raises(EnvelopeValueError):
+        p.sender.seal(b"x", keyexpr=KE, content_type="caf\u00e9")
+    with pytest.raises(EnvelopeValueError):
+        p.sender.seal(b"x", keyexpr=KE, content_type="a\nb")
+    small = Sender(p.gcs.signing, clock=clock, recipients=[p.uav.decryption.public()],
+                   max_payload=10)
+    with pytest.raises(EnvelopeValueError):
+        small.seal(b"x" * 11, keyexpr=KE)
+
+
+def test_sender_argument_checks(clock: FakeClock) -> None:
+    ed, p256 = make_node("a", "gcs"), make_node("b", "uav", Family.P256)
+    with pytest.raises(EnvelopeValueError, match="cannot sign"):
+        Sender(ed.signing, clock=clock, suite="p256", recipients=[p256.decryption.public()])
+    with pytest.raises(EnvelopeValueError, match="cannot receive"):
+        Sender(ed.signing, clock=clock, recipients=[p256.decryption.public()])
+    with pytest.raises(EnvelopeValueError, match="at least one"):
+        Sender(ed.signing, clock=clock)
+    with pytest.raises(EnvelopeValueError, match="no recipients"):
+        Sender(ed.signing, clock=clock, suite="ed25519-signed",
+               recipients=[ed.decryption.public()])
+    with pytest.raises(EnvelopeValueError, match="unknown suite"):
+        Sender(ed.signing, clock=clock, suite="rsa")
+
+
+# --- structural rejections -------------------------------------------------
+
+
+def test_malformed_inputs(pair: Pair) -> None:
+    env = pair.sender.seal(b"payload", keyexpr=KE)
+    assert reason_of(pair, b"") is Reason.MALFORMED
+    assert reason_of(pair, env[:FIXED_LEN - 1]) is Reason.MALFORMED
+    assert reason_of(pair, env[:-1]) is Reason.MALFORMED
+    assert reason_of(pair, env + b"\x00") is Reason.MALFORMED
+    assert reason_of(pair, b"XXXX" + env[4:]) is Reason.MALFORMED
+
+
+def test_unknown_version_rejected_first(pair: Pair) -> None:
+    env = pair.sender.seal(b"p", keyexpr=KE)
+    bad = env[:4] + b"\x02" + b"\xff" + env[6:]  # unknown suite too: version wins
+    assert reason_of(pair, bad) is Reason.UNSUPPORTED_VERSION
+
+
+def _patch(env: bytes, offset: int, value: bytes) -> bytes:
+    return env[:offset] + value + env[offset + len(value):]
+
+
+@pytest.mark.parametrize(
+    ("offset", "value"),
+    [
+        (6, b"\x03"),  # unknown kind
+        (7, b"\x02"),  # reserved flag bit
+        (68, b"\x00\x01"),  # reserved bytes
+        (32, struct.pack(">Q", 0)),  # seq 0
+        (52, bytes(12)),  # nonce not key_id || seq
+        (64, b"\x00\x00"),  # keyexpr length 0
+        (67, b"\x00"),  # encrypting suite without recipients
+        (67, b"\x41"),  # more than 64 recipients
+    ],
+)
+def test_structural_rules(pair: Pair, offset: int, value: bytes) -> None:
+    env = pair.sender.seal(b"p", keyexpr=KE)
+    assert reason_of(pair, _patch(env, offset, value)) is Reason.MALFORMED
+
+
+def test_recipients_must_ascend(clock: FakeClock) -> None:
+    gcs, a, b = make_node("g", "gcs"), make_node("a", "uav"), make_node("b", "uav")
+    sender = Sender(gcs.signing, clock=clock,
+                    recipients=[a.decryption.public(), b.decryption.public()])
+    env = sender.seal(b"p", keyexpr=KE, include_key=False)
+    start = FIXED_LEN + len(KE)
+    ids = env[start:start + 16]
+    swapped = env[:start] + ids[8:] + ids[:8] + env[start + 16:]
+    rcv = Receiver(trust=StaticTrust([gcs.peer()]), authorize=allow_all, clock=clock,
+                   decryption_key=a.decryption)
+    with pytest.raises(Rejected) as info:
+        rcv.open(swapped, keyexpr=KE)
+    assert info.value.reason is Reason.MALFORMED
+
+
+def test_too_large(clock: FakeClock) -> None:
+    p = make_pair(clock, max_payload=1000)
+    big = Sender(p.gcs.signing, clock=clock, recipients=[p.uav.decryption.public()])
+    env = big.seal(b"x" * 200_000, keyexpr=KE)
+    assert reason_of(p, env) is Reason.TOO_LARGE
+
+
+def test_too_large_exact_limit(clock: FakeClock) -> None:
+    p = make_pair(clock, max_payload=1000)
+    env = p.sender.seal(b"x" * 1000, keyexpr=KE)
+    assert p.receiver.open(env, keyexpr=KE).payload == b"x" * 1000
+    env = p.sender.seal(b"x" * 1001, keyexpr=KE)
+    assert reason_of(p, env) is Reason.TOO_LARGE
+
+
+# --- policy and identity rejections ----------------------------------------
+
+
+def test_suite_not_accepted_is_no_downgrade(clock: FakeClock) -> None:
+    p = make_pair(clock)
+    signed = Sender(p.gcs.signing, clock=clock, suite="ed25519-signed")
+    env = signed.seal(b"arm", keyexpr=KE)
+    assert reason_of(p, env) is Reason.UNSUPPORTED_SUITE
+    # a route may narrow further
+    env = p.sender.seal(b"arm", keyexpr=KE)
+    assert reason_of(p, env, suites=["ed25519-signed"]) is Reason.UNSUPPORTED_SUITE
+
+
+def test_key_expression_swap(pair: Pair) -> None:
+    env = pair.sender.seal(b"land", keyexpr="fleet/uav1/cmd/land")
+    assert reason_of(pair, env, keyexpr="fleet/uav1/cmd/arm") is Reason.WRONG_KEYEXPR
+
+
+def test_content_type_bound(pair: Pair) -> None:
+    env = pair.sender.seal(b"x", keyexpr=KE, content_type="ros2:px4_msgs/msg/VehicleCommand")
+    assert reason_of(pair, env, content_type=CT) is Reason.WRONG_CONTENT_TYPE
+
+
+def test_unknown_sender(clock: FakeClock, pair: Pair) -> None:
+    outsider = make_node("evil", "gcs")
+    sender = Sender(outsider.signing, clock=clock, recipients=[pair.uav.decryption.public()])
+    assert reason_of(pair, sender.seal(b"x", keyexpr=KE)) is Reason.UNKNOWN_SENDER
+
+
+def test_revoked_sender(pair: Pair) -> None:
+    env = pair.sender.seal(b"x", keyexpr=KE)
+    pair.trust.add(pair.gcs.peer(revoked=True))
+    assert reason_of(pair, env) is Reason.REVOKED
+
+
+def test_expired_and_not_yet_valid(clock: FakeClock, pair: Pair) -> None:
+    env = pair.sender.seal(b"x", keyexpr=KE)
+    pair.trust.add(pair.gcs.peer(not_after_us=clock.now - 1))
+    assert reason_of(pair, env) is Reason.EXPIRED
+    pair.trust.add(pair.gcs.peer(not_before_us=clock.now + 1))
+    assert reason_of(pair, env) is Reason.EXPIRED
+
+
+def test_wrong_recipient_costs_no_unwrap(clock: FakeClock, pair: Pair) -> None:
+    other = make_node("uav2", "uav")
+    sender = Sender(pair.gcs.signing, clock=clock, recipients=[other.decryption.public()])
+    assert reason_of(pair, sender.seal(b"x", keyexpr=KE)) is Reason.WRONG_RECIPIENT
+    assert pair.receiver.unwraps == 0
+
+
+def test_not_authorized_checked_before_signature(clock: FakeClock) -> None:
+    def only_telemetry(peer: Peer, keyexpr: str) -> bool:
+        return keyexpr.startswith("fleet/uav1/telemetry/")
+
+    p = make_pair(clock, authorize=only_telemetry)
+    env = p.sender.seal(b"x", keyexpr=KE)
+    assert reason_of(p, env) is Reason.NOT_AUTHORIZED
+    forged = env[:-1] + bytes([env[-1] ^ 0xFF])
+    assert reason_of(p, forged) is Reason.NOT_AUTHORIZED
+    tel = p.sender.seal(b"x", keyexpr="fleet/uav1/telemetry/odom", include_key=True)
+    assert p.receiver.open(tel, keyexpr="fleet/uav1/telemetry/odom").payload == b"x"
+
+
+def test_different_family_for_known_sender(clock: FakeClock) -> None:
+    """A trust store that maps a sender id to a peer of another family is not trusted blindly."""
+    ed = make_node("g", "gcs")
+    p256 = make_node("g", "gcs", Family.P256)
+    confused = StaticTrust()
+    confused._by_id[p256.signing.public().sender_id] = ed.peer()  # deliberately wrong entry
+    me = DecryptionKey.generate(Family.P256)
+    sender = Sender(p256.signing, clock=clock, suite="p256", recipients=[me.public()])
+    rcv = Receiver(trust=confused, authorize=allow_all, clock=clock, decryption_key=me,
+                   suites=["p256"])
+    with pytest.raises(Rejected) as info:
+        rcv.open(sender.seal(b"x", keyexpr=KE), keyexpr=KE)
+    assert info.value.reason is Reason.UNSUPPORTED_SUITE
+
+
+# --- signatures, keys, decryption -------------------------------------------
+
+
+def test_signature_cannot_move_to_other_ciphertext(clock: FakeClock, pair: Pair) -> None:
+    """The earlier scheme's flaw: here the signature covers the ciphertext."""
+    env1 = pair.sender.seal(b"goto 1", keyexpr=KE, include_key=True)
+    env2 = pair.sender.seal(b"goto 2", keyexpr=KE, include_key=True)
+    sig_len = pair.sender.suite.sig_len
+    spliced = env2[:-sig_len] + env1[-sig_len:]
+    assert reason_of(pair, spliced) is Reason.BAD_SIGNATURE
+    assert pair.receiver.open(env2, keyexpr=KE).payload == b"goto 2"
+
+
+def test_every_signed_byte_is_covered(clock: FakeClock, pair: Pair) -> None:
+    env = pair.sender.seal(b"body!", keyexpr=KE, include_key=True)
+    # bytes whose change leaves a structurally valid, fresh, addressed envelope
+    # must fail the signature; others fail earlier with their own reason
+    reasons = set()
+    for i in range(len(env)):
+        bad = env[:i] + bytes([env[i] ^ 0x01]) + env[i + 1:]
+        with pytest.raises(Rejected) as info:
+            pair.receiver.open(bad, keyexpr=KE)
+        reasons.add(info.value.reason)
+    assert Reason.BAD_SIGNATURE in reasons
+    assert pair.receiver.open(env, keyexpr=KE).payload == b"body!"
+
+
+def test_late_joiner_recovers_from_repeated_key_block(clock: FakeClock, pair: Pair) -> None:
+    first = pair.sender.seal(b"1", keyexpr=KE)  # carries the key block; "lost"
+    del first
+    clock.advance(0.01)
+    env = pair.sender.seal(b"2", keyexpr=KE)
+    assert reason_of(pair, env) is Reason.UNKNOWN_KEY
+    clock.advance(0.25)
+    env = pair.sender.seal(b"3", keyexpr=KE)  # repeat interval passed: key block again
+    assert pair.receiver.open(env, keyexpr=KE).payload == b"3"
+    clock.advance(0.01)
+    assert pair.receiver.open(pair.sender.seal(b"4", keyexpr=KE), keyexpr=KE).payload == b"4"
+    assert pair.receiver.unwraps == 1
+
+
+def test_key_envelope_recovers_at_once(clock: FakeClock, pair: Pair) -> None:
+    pair.sender.seal(b"lost", keyexpr=KE)
+    env = pair.sender.seal(b"x", keyexpr=KE)
+    assert reason_of(pair, env) is Reason.UNKNOWN_KEY
+    key_env = pair.sender.key_envelope(keyexpr=KE)
+    opened = pair.receiver.open(key_env, keyexpr=KE)
+    assert opened.is_key and opened.payload == b""
+    assert pair.receiver.open(pair.sender.seal(b"y", keyexpr=KE), keyexpr=KE).payload == b"y"
+
+
+def test_one_unwrap_per_rotation(clock: FakeClock) -> None:
+    p = make_pair(clock)
+    s = Sender(p.gcs.signing, clock=clock, recipients=[p.uav.decryption.public()],
+               rotate_after_messages=10, key_repeat_seconds=0.001)
+    for i in range(35):
+        clock.advance(0.002)  # every envelope carries the key block
+        assert p.receiver.open(s.seal(b"%d" % i, keyexpr=KE), keyexpr=KE).payload == b"%d" % i
+    assert s.key_id == 4
+    assert p.receiver.unwraps == 4
+
+
+def test_rotation_by_time(clock: FakeClock, pair: Pair) -> None:
+    s = Sender(pair.gcs.signing, clock=clock, recipients=[pair.uav.decryption.public()],
+               rotate_after_seconds=1.0)
+    pair.receiver.open(s.seal(b"a", keyexpr=KE), keyexpr=KE)
+    clock.advance(1.0)
+    pair.receiver.open(s.seal(b"b", keyexpr=KE), keyexpr=KE)
+    assert s.key_id == 2
+    assert pair.receiver.unwraps == 2
+
+
+def test_recipient_change_rotates(clock: FakeClock, pair: Pair) -> None:
+    other = make_node("uav2", "uav")
+    pair.receiver.open(pair.sender.seal(b"a", keyexpr=KE), keyexpr=KE)
+    pair.sender.set_recipients([pair.uav.decryption.public(), other.decryption.public()])
+    assert pair.sender.key_id == 2
+    rcv2 = Receiver(trust=pair.trust, authorize=allow_all, clock=clock,
+                    decryption_key=other.decryption)
+    env = pair.sender.seal(b"both", keyexpr=KE)
+    assert pair.receiver.open(env, keyexpr=KE).payload == b"both"
+    assert rcv2.open(env, keyexpr=KE).payload == b"both"
+
+
+def test_malicious_sender_bad_wrap_is_decrypt_failed(clock: FakeClock, pair: Pair) -> None:
+    """A validly signed envelope whose key block is not for us: DECRYPT_FAILED."""
+    env = bytearray(pair.sender.seal(b"x", keyexpr=KE))
+    kb = FIXED_LEN + len(KE) + 8
+    env[kb + 40] ^= 0xFF  # damage the wrapped key ...
+    sig_len = pair.sender.suite.sig_len
+    import hashlib  # noqa: PLC0415
+
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+
+    digest = hashlib.sha256(bytes(env[:-sig_len])).digest()
+    env[-sig_len:] = pair.gcs.signing.sign(SIG_LABEL + digest)  # ... and re-sign it
+    assert reason_of(pair, bytes(env)) is Reason.DECRYPT_FAILED
+
+
+def test_malicious_sender_bad_ciphertext_is_decrypt_failed(clock: FakeClock, pair: Pair) -> None:
+    import hashlib  # noqa: PLC0415
+
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+
+    pair.receiver.open(pair.sender.seal(b"warm up the key", keyexpr=KE), keyexpr=KE)
+    env = bytearray(pair.sender.seal(b"xxxx", keyexpr=KE))
+    sig_len = pair.sender.suite.sig_len
+    env[-sig_len - 1] ^= 0x01  # last tag byte
+    digest = hashlib.sha256(bytes(env[:-sig_len])).digest()
+    env[-sig_len:] = pair.gcs.signing.sign(SIG_LABEL + digest)
+    assert reason_of(pair, bytes(env)) is Reason.DECRYPT_FAILED
+
+
+def test_rejected_carries_only_the_reason(pair: Pair) -> None:
+    env = pair.sender.seal(b"SECRET-PAYLOAD", keyexpr=KE)
+    with pytest.raises(Rejected) as info:
+        pair.receiver.open(env, keyexpr="fleet/uav9/cmd")
+    text = str(info.value) + repr(info.value)
+    assert "SECRET" not in text
+    assert text.count("wrong_keyexpr") >= 1
+    assert info.value.__cause__ is None
+
+
+def test_family_mismatch_receiver_config(clock: FakeClock) -> None:
+    with pytest.raises(EnvelopeValueError):
+        Receiver(trust=StaticTrust(), authorize=allow_all, clock=clock,
+                 decryption_key=DecryptionKey.generate(Family.P256))
+    with pytest.raises(EnvelopeValueError):
+        Receiver(trust=StaticTrust(), authorize=allow_all, clock=clock)
+    signed_only = Receiver(trust=StaticTrust(), authorize=allow_all, clock=clock,
+                           suites=["pq-signed"])
+    assert signed_only.unwraps == 0

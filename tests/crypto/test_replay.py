@@ -1,0 +1,116 @@
+"""Freshness and replay rules (docs/envelope-v1.md §6)."""
+
+from __future__ import annotations
+
+import pytest
+
+from skyseal.crypto import Reason, Receiver, Rejected, Sender, allow_all
+from skyseal.crypto._replay import ReplayGuard
+from tests.conftest import FakeClock, Pair, make_pair
+
+KE = "fleet/uav1/cmd/setpoint"
+
+
+def reason(receiver: Receiver, data: bytes) -> Reason:
+    with pytest.raises(Rejected) as info:
+        receiver.open(data, keyexpr=KE)
+    return info.value.reason
+
+
+def test_immediate_replay(pair: Pair) -> None:
+    env = pair.sender.seal(b"arm", keyexpr=KE)
+    pair.receiver.open(env, keyexpr=KE)
+    assert reason(pair.receiver, env) is Reason.REPLAYED
+
+
+def test_delayed_replay_is_stale(clock: FakeClock, pair: Pair) -> None:
+    env = pair.sender.seal(b"arm", keyexpr=KE)
+    clock.advance(2.001)
+    assert reason(pair.receiver, env) is Reason.STALE
+
+
+def test_future_timestamp_is_stale(clock: FakeClock, pair: Pair) -> None:
+    clock.advance(0.6)
+    env = pair.sender.seal(b"x", keyexpr=KE)
+    clock.advance(-0.6)
+    assert reason(pair.receiver, env) is Reason.STALE
+    clock.advance(0.2)  # now within max_skew (0.5 s)
+    assert pair.receiver.open(env, keyexpr=KE).payload == b"x"
+
+
+def test_replay_after_receiver_restart_is_rejected(clock: FakeClock, pair: Pair) -> None:
+    env = pair.sender.seal(b"takeoff", keyexpr=KE)
+    pair.receiver.open(env, keyexpr=KE)
+    clock.advance(0.1)
+    restarted = Receiver(trust=pair.trust, authorize=allow_all, clock=clock,
+                         decryption_key=pair.uav.decryption)
+    # its replay windows are empty, but the envelope predates its start
+    assert reason(restarted, env) is Reason.STALE
+    fresh = pair.sender.seal(b"next", keyexpr=KE, include_key=True)
+    assert restarted.open(fresh, keyexpr=KE).payload == b"next"
+
+
+def test_reordering_inside_the_window_is_accepted(clock: FakeClock, pair: Pair) -> None:
+    envs = [pair.sender.seal(b"%d" % i, keyexpr=KE, include_key=True) for i in range(5)]
+    for i in (4, 0, 2, 1, 3):
+        assert pair.receiver.open(envs[i], keyexpr=KE).seq == i + 1
+    for env in envs:
+        assert reason(pair.receiver, env) is Reason.REPLAYED
+
+
+def test_below_the_window_is_replayed(clock: FakeClock) -> None:
+    p = make_pair(clock, replay_window=8)
+    old = p.sender.seal(b"old", keyexpr=KE, include_key=True)
+    for _ in range(8):
+        p.receiver.open(p.sender.seal(b"n", keyexpr=KE, include_key=True), keyexpr=KE)
+    assert reason(p.receiver, old) is Reason.REPLAYED  # never seen, but fell out of the window
+
+
+def test_new_epoch_of_known_sender_is_accepted(clock: FakeClock, pair: Pair) -> None:
+    pair.receiver.open(pair.sender.seal(b"a", keyexpr=KE), keyexpr=KE)
+    restarted_sender = Sender(pair.gcs.signing, clock=clock,
+                              recipients=[pair.uav.decryption.public()])
+    assert restarted_sender.epoch != pair.sender.epoch
+    env = restarted_sender.seal(b"b", keyexpr=KE)
+    assert pair.receiver.open(env, keyexpr=KE).seq == 1
+    assert reason(pair.receiver, env) is Reason.REPLAYED
+
+
+def test_forgery_does_not_advance_the_window(clock: FakeClock, pair: Pair) -> None:
+    envs = [pair.sender.seal(b"%d" % i, keyexpr=KE, include_key=True) for i in range(3)]
+    forged = envs[2][:-1] + bytes([envs[2][-1] ^ 1])
+    assert reason(pair.receiver, forged) is Reason.BAD_SIGNATURE
+    assert pair.receiver.open(envs[2], keyexpr=KE).seq == 3
+    assert pair.receiver.open(envs[0], keyexpr=KE).seq == 1
+
+
+def test_guard_window_unit() -> None:
+    g = ReplayGuard(window=4)
+    s = b"s" * 16
+    for seq in (1, 2, 3):
+        assert not g.is_replay(s, 7, seq, 100 + seq)
+        g.commit(s, 7, seq, 100 + seq)
+    assert g.is_replay(s, 7, 2, 500)
+    assert not g.is_replay(s, 7, 10, 500)
+    g.commit(s, 7, 10, 110)
+    assert g.is_replay(s, 7, 6, 500)  # 10 - 6 == 4 == window: out
+    assert not g.is_replay(s, 7, 7, 500)
+
+
+def test_guard_epoch_eviction_sets_a_floor() -> None:
+    g = ReplayGuard(window=4, epochs_per_sender=2)
+    s = b"s" * 16
+    g.commit(s, 1, 1, 1000)
+    g.commit(s, 2, 1, 2000)
+    g.commit(s, 3, 1, 3000)  # evicts epoch 1, floor becomes 1000
+    assert g.is_replay(s, 1, 1, 1000)  # the evicted epoch's replay
+    assert g.is_replay(s, 1, 2, 999)
+    assert not g.is_replay(s, 1, 2, 1001)  # a later, unseen message of it
+    g.commit(s, 1, 2, 1001)  # re-tracked, keeps the floor ...
+    assert g.is_replay(s, 1, 1, 1000)  # ... so the old one is still refused
+    assert not g.is_replay(b"t" * 16, 1, 1, 5)  # other senders unaffected
+
+
+def test_guard_rejects_bad_sizes() -> None:
+    with pytest.raises(ValueError, match="positive"):
+        ReplayGuard(window=0)
