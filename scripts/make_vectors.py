@@ -1,0 +1,214 @@
+#!/usr/bin/env python3
+"""Write tests/vectors/envelope-v1.json: envelope v1 test vectors.
+
+Every key, epoch, content key and clock reading comes from a labelled,
+deterministic generator, so the file holds no private key: a reader re-derives
+a key from its label (``derive(label)`` below; the test does the same). HPKE
+draws its ephemeral key inside OpenSSL and ML-DSA signs hedged, so re-running
+this script changes the bytes of key blocks and of pq signatures, never the
+outcome of a vector. Each invalid vector names the reason it must get.
+
+Usage: python scripts/make_vectors.py [OUT.json]
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from skyseal.crypto import (
+    DecryptionKey,
+    Family,
+    Peer,
+    Sender,
+    SigningKey,
+)
+from skyseal.crypto._codec import FIXED_LEN, SIG_LABEL
+
+T0 = 1_800_000_000_000_000  # the vectors' clock, µs since the Unix epoch
+KE = "fleet/uav1/cmd/setpoint"
+CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
+GRANTS = {"gcs1": ["fleet/uav1/cmd/setpoint", "fleet/uav1/cmd/land"]}
+
+
+def derive(label: str) -> Callable[[int], bytes]:
+    """A deterministic byte source: SHA-256 in counter mode over ``label``."""
+    counter = 0
+
+    def rng(n: int) -> bytes:
+        nonlocal counter
+        out = b""
+        while len(out) < n:
+            out += hashlib.sha256(f"skyseal/test-vector/{label}/{counter}".encode()).digest()
+            counter += 1
+        return out[:n]
+
+    return rng
+
+
+def node_keys(name: str, family: Family) -> tuple[SigningKey, DecryptionKey]:
+    return (SigningKey.generate(family, rng=derive(f"{name}/{family.value}/signing")),
+            DecryptionKey.generate(family, rng=derive(f"{name}/{family.value}/encryption")))
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = T0
+
+    def __call__(self) -> int:
+        return self.now
+
+
+def resign(env: bytes, key: SigningKey, sig_len: int) -> bytes:
+    """Re-sign a modified envelope (models a malicious but valid sender)."""
+    body = env[:-sig_len]
+    return body + key.sign(SIG_LABEL + hashlib.sha256(body).digest())
+
+
+def build() -> dict[str, object]:
+    clock = Clock()
+    keys: dict[str, dict[str, object]] = {}
+    vectors: list[dict[str, object]] = []
+
+    def register(name: str, role: str, family: Family, **extra: object) -> tuple[SigningKey,
+                                                                                DecryptionKey]:
+        sk, dk = node_keys(name, family)
+        keys[f"{name}/{family.value}"] = {
+            "name": name, "role": role, "family": family.value,
+            "signing_label": f"{name}/{family.value}/signing",
+            "encryption_label": f"{name}/{family.value}/encryption",
+            "signing_spki": sk.public().spki_der.hex(),
+            "encryption_public": dk.public().raw.hex(),
+            **extra,
+        }
+        # the Peer this entry describes must be constructible
+        Peer(name=name, role=role, verify_key=sk.public(), encryption_key=dk.public())
+        return sk, dk
+
+    def add(name: str, env: bytes, *, expect: str, receiver: str = "uav1/ed25519",
+            payload: bytes | None = None, keyexpr: str = KE, content_type: str | None = None,
+            suites: list[str] | None = None, before: list[str] | None = None,
+            max_payload: int | None = None, note: str = "") -> None:
+        v: dict[str, object] = {"name": name, "receiver": receiver, "keyexpr": keyexpr,
+                                "envelope": env.hex(), "expect": expect, "note": note}
+        if payload is not None:
+            v["payload"] = payload.hex()
+        if content_type is not None:
+            v["content_type"] = content_type
+        if suites is not None:
+            v["suites"] = suites
+        if before:
+            v["before"] = before
+        if max_payload is not None:
+            v["max_payload"] = max_payload
+        vectors.append(v)
+
+    fams = {f: (register("gcs1", "gcs", f), register("uav1", "uav", f)) for f in Family}
+    (gsk, _), (_, udk) = fams[Family.ED25519]
+    _, u2dk = register("uav2", "uav", Family.ED25519)
+    osk, _ = node_keys("outsider", Family.ED25519)  # not registered: unknown sender
+    rsk, _ = register("gcs9", "gcs", Family.ED25519, revoked=True)
+    xsk, _ = register("gcs8", "gcs", Family.ED25519, not_after_us=T0 - 1)
+    isk, _ = register("insider", "gcs", Family.ED25519)  # valid identity, no grants
+
+    def sender(sk: SigningKey, suite: str = "ed25519", label: str = "s",
+               recipients: list[DecryptionKey] | None = None) -> Sender:
+        rc = [] if suite.endswith("-signed") else [k.public() for k in (recipients or [udk])]
+        return Sender(sk, clock=clock, suite=suite, recipients=rc, rng=derive(label))
+
+    # valid vectors, one per suite
+    for fam in Family:
+        (sk, _), (_, dk) = fams[fam]
+        for suite in (fam.value, f"{fam.value}-signed"):
+            s = sender(sk, suite, f"valid/{suite}", [dk])
+            payload = f"setpoint via {suite}".encode()
+            add(f"valid-{suite}", s.seal(payload, keyexpr=KE, content_type=CT), expect="ok",
+                receiver=f"uav1/{fam.value}", payload=payload, content_type=CT, suites=[suite])
+
+    s = sender(gsk, label="main")
+    first = s.seal(b"first", keyexpr=KE, content_type=CT)
+    add("valid-first", first, expect="ok", payload=b"first", content_type=CT)
+    add("replayed", first, expect="replayed", before=["valid-first"],
+        note="the same envelope a second time")
+    clock.now += 1000
+    no_key = s.seal(b"second", keyexpr=KE, content_type=CT)
+    add("valid-after-key", no_key, expect="ok", payload=b"second", before=["valid-first"],
+        note="no key block: uses the key cached from valid-first")
+    add("unknown-key", no_key, expect="unknown_key",
+        note="no key block and the receiver never saw the key")
+    add("key-announcement", s.key_envelope(keyexpr=KE), expect="ok", payload=b"")
+    tagged = s.seal(b"tamper me", keyexpr=KE, include_key=True)
+    add("bad-signature-flipped-ciphertext", tagged[:-70] + bytes([tagged[-70] ^ 1]) + tagged[-69:],
+        expect="bad_signature")
+    other = s.seal(b"other body", keyexpr=KE, include_key=True)
+    add("bad-signature-moved", other[:-64] + tagged[-64:], expect="bad_signature",
+        note="signature of one envelope attached to another")
+    add("wrong-keyexpr", tagged, expect="wrong_keyexpr", keyexpr="fleet/uav1/cmd/land",
+        note="captured on .../setpoint, replayed on .../land")
+    add("wrong-content-type", s.seal(b"x", keyexpr=KE, content_type="ros2:std_msgs/msg/String",
+                                     include_key=True),
+        expect="wrong_content_type", content_type=CT)
+    add("unsupported-suite-not-accepted", sender(gsk, "ed25519-signed").seal(b"x", keyexpr=KE),
+        expect="unsupported_suite", note="signed-only where the route demands encryption")
+    add("unsupported-suite-unknown-id", tagged[:5] + b"\x7f" + tagged[6:],
+        expect="unsupported_suite")
+    add("unsupported-version", tagged[:4] + b"\x02" + tagged[5:], expect="unsupported_version")
+    add("malformed-empty", b"", expect="malformed")
+    add("malformed-truncated", tagged[:FIXED_LEN + 3], expect="malformed")
+    add("malformed-trailing", tagged + b"\x00", expect="malformed")
+    add("malformed-magic", b"SKSX" + tagged[4:], expect="malformed")
+    add("malformed-nonce", tagged[:52] + bytes(12) + tagged[64:], expect="malformed")
+    add("too-large", s.seal(b"x" * 2048, keyexpr=KE, include_key=True), expect="too_large",
+        max_payload=1024)
+    add("unknown-sender", sender(osk, label="o").seal(b"x", keyexpr=KE), expect="unknown_sender")
+    add("revoked", sender(rsk, label="r").seal(b"x", keyexpr=KE), expect="revoked")
+    add("expired", sender(xsk, label="x").seal(b"x", keyexpr=KE), expect="expired")
+    add("wrong-recipient", sender(gsk, label="w", recipients=[u2dk]).seal(b"x", keyexpr=KE),
+        expect="wrong_recipient")
+    add("not-authorized-insider", sender(isk, label="i").seal(b"x", keyexpr=KE),
+        expect="not_authorized", note="valid identity, no publish grant")
+    add("not-authorized-other-keyexpr", s.seal(b"x", keyexpr="fleet/uav1/cmd/arm",
+                                               include_key=True),
+        expect="not_authorized", keyexpr="fleet/uav1/cmd/arm")
+    clock.now = T0 - 3_000_000
+    add("stale-old", sender(gsk, label="old").seal(b"x", keyexpr=KE), expect="stale",
+        note="3 s old; max_age is 2 s")
+    clock.now = T0 + 1_000_000
+    add("stale-future", sender(gsk, label="fut").seal(b"x", keyexpr=KE), expect="stale",
+        note="1 s ahead; max_skew is 0.5 s")
+    clock.now = T0 - 1
+    add("stale-before-receiver-start", sender(gsk, label="pre").seal(b"x", keyexpr=KE),
+        expect="stale", note="1 µs before the receiver started (replay after a restart)")
+    clock.now = T0
+    bad = bytearray(sender(gsk, label="mal").seal(b"x", keyexpr=KE))
+    bad[FIXED_LEN + len(KE) + 8 + 40] ^= 0xFF
+    add("decrypt-failed-wrap", resign(bytes(bad), gsk, 64), expect="decrypt_failed",
+        note="validly signed by a member, but its wrapped key is damaged")
+    return {
+        "spec": "docs/envelope-v1.md",
+        "clock_us": T0,
+        "receiver_started_at_us": T0,
+        "max_age_seconds": 2.0,
+        "max_skew_seconds": 0.5,
+        "default_suites": ["ed25519"],
+        "grants": GRANTS,
+        "keys": keys,
+        "vectors": vectors,
+    }
+
+
+def main() -> int:
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else (
+        Path(__file__).resolve().parent.parent / "tests" / "vectors" / "envelope-v1.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    doc = build()
+    out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    print(f"wrote {len(doc['vectors'])} vectors to {out}")  # type: ignore[arg-type]
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
