@@ -14,8 +14,8 @@ from skyseal.crypto._keys import (
     recipient_id,
     sender_id,
 )
-from skyseal.crypto._stream import Clock, Opened, Receiver, Sender
 from skyseal.crypto._peer import Authorizer, Peer, StaticTrust, TrustStore, allow_all
+from skyseal.crypto._stream import Clock, Opened, Receiver, Sender
 from skyseal.crypto._suites import DEFAULT_SUITE, SUITES, Family, Suite, suite_by_id, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, KeyFormatError, Reason, Rejected
 

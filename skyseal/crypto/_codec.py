@@ -56,9 +56,13 @@ def nonce_for(key_id: int, seq: int) -> bytes:
     return _NONCE.pack(key_id, seq)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Parsed:
-    """A structurally valid envelope; nothing in it has been authenticated yet."""
+    """A structurally valid envelope; nothing in it has been authenticated yet.
+
+    Not frozen: a frozen dataclass costs several µs per envelope to build, and
+    this object never leaves the receive path.
+    """
 
     suite: Suite
     kind: int

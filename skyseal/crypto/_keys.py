@@ -100,7 +100,9 @@ def _load_pem_blocks(data: bytes, passphrase: bytes | None) -> list[object]:
                 serialization.load_pem_private_key(block, passphrase if encrypted else None)
             )
         except (ValueError, TypeError, UnsupportedAlgorithm) as exc:
-            raise KeyFormatError("private key cannot be loaded (wrong passphrase or corrupt)") from exc
+            raise KeyFormatError(
+                "private key cannot be loaded (wrong passphrase or corrupt)"
+            ) from exc
     return keys
 
 

@@ -69,7 +69,7 @@ Authorizer = Callable[[Peer, str], bool]
 """``authorize(peer, keyexpr)``: may ``peer`` publish on the exact ``keyexpr``?"""
 
 
-def allow_all(peer: Peer, keyexpr: str) -> bool:  # noqa: ARG001 - signature fixed by Authorizer
+def allow_all(peer: Peer, keyexpr: str) -> bool:
     """An :data:`Authorizer` that grants everything (tests and the signed-only demo path)."""
     return True
 

@@ -29,8 +29,8 @@ from skyseal.crypto._codec import (
     MAX_CTYPE,
     MAX_RECIPIENTS,
     SIG_LABEL,
-    Parsed,
     ZERO_NONCE,
+    Parsed,
     ctype_is_valid,
     keyexpr_is_valid,
     nonce_for,
@@ -490,7 +490,11 @@ class Receiver:
             raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
         if not isinstance(keyexpr, str):
             raise EnvelopeValueError("keyexpr must be a str")
-        view = memoryview(data).cast("B") if not isinstance(data, bytes) else data
+        # Small bytes are sliced directly (cheapest); anything else through a
+        # memoryview, so hashing and decrypting a 16 MiB envelope copy nothing.
+        view: bytes | memoryview = (
+            data if isinstance(data, bytes) and len(data) <= 4096 else memoryview(data).cast("B")
+        )
         # 1. size, before anything else
         if len(view) > self._max_total:
             raise Rejected(Reason.TOO_LARGE)

@@ -294,7 +294,8 @@ def test_key_envelope_recovers_at_once(clock: FakeClock, pair: Pair) -> None:
     assert reason_of(pair, env) is Reason.UNKNOWN_KEY
     key_env = pair.sender.key_envelope(keyexpr=KE)
     opened = pair.receiver.open(key_env, keyexpr=KE)
-    assert opened.is_key and opened.payload == b""
+    assert opened.is_key
+    assert opened.payload == b""
     assert pair.receiver.open(pair.sender.seal(b"y", keyexpr=KE), keyexpr=KE).payload == b"y"
 
 

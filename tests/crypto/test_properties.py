@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -33,12 +34,9 @@ def test_flipping_any_byte_is_rejected(payload: bytes, data: st.DataObject) -> N
         i = data.draw(st.integers(0, len(env) - 1))
         bit = data.draw(st.integers(0, 7))
         bad = env[:i] + bytes([env[i] ^ (1 << bit)]) + env[i + 1:]
-        try:
+        with pytest.raises(Rejected) as info:
             p.receiver.open(bad, keyexpr=KE)
-        except Rejected as exc:
-            assert isinstance(exc.reason, Reason)
-        else:
-            raise AssertionError(f"tampered byte {i} accepted")
+        assert isinstance(info.value.reason, Reason)
         # the untouched envelope still opens: the tamper did not poison state
         assert p.receiver.open(env, keyexpr=KE).payload == payload
 

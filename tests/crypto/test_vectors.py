@@ -27,7 +27,8 @@ DOC: dict[str, Any] = json.loads((ROOT / "tests/vectors/envelope-v1.json").read_
 BY_NAME = {v["name"]: v for v in DOC["vectors"]}
 
 _spec = importlib.util.spec_from_file_location("make_vectors", ROOT / "scripts/make_vectors.py")
-assert _spec and _spec.loader
+assert _spec is not None
+assert _spec.loader is not None
 make_vectors = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(make_vectors)
 
