@@ -11,8 +11,8 @@ bash scripts/setup.sh
 
 lint_failed=()
 
-echo "skyseal test: ruff check skyseal tests scripts"
-.venv/bin/ruff check skyseal tests scripts || lint_failed+=(ruff)
+echo "skyseal test: ruff check skyseal tests scripts examples"
+.venv/bin/ruff check skyseal tests scripts examples || lint_failed+=(ruff)
 
 echo "skyseal test: mypy skyseal"
 .venv/bin/mypy skyseal || lint_failed+=(mypy)
