@@ -1,0 +1,200 @@
+"""A Zenoh session with skyseal's vocabulary: bytes in, bytes out, errors translated.
+
+This is a thin adapter. Secure publishing and subscribing live in
+:mod:`skyseal.transport._secure`; this module only moves bytes. Callbacks given
+to :meth:`Session.subscribe` and :meth:`Session.serve` run on Zenoh's callback
+threads: they must hand work off and return, and never call Zenoh back.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+from skyseal.transport._config import SessionConfig
+from skyseal.transport._zenoh import translating, zenoh
+from skyseal.transport.errors import ClosedError, TransportError
+
+__all__ = ["Query", "Reply", "Session"]
+
+_LOG_ONCE = threading.Lock()
+_log_initialised = False
+
+
+def _init_log() -> None:
+    global _log_initialised  # noqa: PLW0603 - Zenoh's logger is process-wide, set it once
+    with _LOG_ONCE:
+        if not _log_initialised:
+            zenoh.init_log_from_env_or("error")
+            _log_initialised = True
+
+
+@dataclass(frozen=True, slots=True)
+class Reply:
+    """One successful reply to :meth:`Session.query`."""
+
+    keyexpr: str
+    payload: bytes
+
+
+class Query:
+    """A query handed to a :meth:`Session.serve` handler; reply at most a few times."""
+
+    __slots__ = ("_q", "keyexpr", "parameters", "payload")
+
+    def __init__(self, q: Any) -> None:  # noqa: ANN401 - zenoh.Query
+        self._q = q
+        self.keyexpr = str(q.key_expr)
+        self.parameters = str(q.parameters)
+        self.payload = q.payload.to_bytes() if q.payload is not None else b""
+
+    def reply(self, payload: bytes, *, keyexpr: str | None = None) -> None:
+        """Send ``payload`` back on ``keyexpr`` (default: the queried key expression)."""
+        with translating():
+            self._q.reply(keyexpr or self.keyexpr, bytes(payload))
+
+    def reply_err(self, payload: bytes) -> None:
+        """Send an error reply."""
+        with translating():
+            self._q.reply_err(bytes(payload))
+
+
+class _Handle:
+    """Something declared on the session; ``close()`` undeclares it."""
+
+    __slots__ = ("_obj",)
+
+    def __init__(self, obj: Any) -> None:  # noqa: ANN401 - zenoh entity
+        self._obj = obj
+
+    def close(self) -> None:
+        obj, self._obj = self._obj, None
+        if obj is not None:
+            try:
+                with translating():
+                    obj.undeclare()
+            except ClosedError:
+                pass  # the session closed first: nothing left to undeclare
+
+
+class Publisher(_Handle):
+    """A declared Zenoh publisher of raw bytes."""
+
+    __slots__ = ()
+
+    def put(self, payload: bytes) -> None:
+        """Publish ``payload``.
+
+        Raises:
+            ClosedError: the publisher or session is closed.
+        """
+        if self._obj is None:
+            raise ClosedError("publisher is closed")
+        with translating():
+            self._obj.put(payload)
+
+
+class Session:
+    """One Zenoh session (peer, client or router). A context manager.
+
+    Raises:
+        TransportConfigError: bad configuration.
+        ConnectError: a client could not reach any endpoint.
+    """
+
+    __slots__ = ("_closed", "_z", "config")
+
+    def __init__(self, config: SessionConfig) -> None:
+        _init_log()
+        self.config = config
+        with translating():
+            self._z = zenoh.open(config.to_zenoh())
+        self._closed = False
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id."""
+        with translating():
+            return str(self._z.zid())
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` ran."""
+        return self._closed
+
+    def _check(self) -> None:
+        if self._closed:
+            raise ClosedError("session is closed")
+
+    def put(self, keyexpr: str, payload: bytes) -> None:
+        """One-shot publish."""
+        self._check()
+        with translating():
+            self._z.put(keyexpr, payload)
+
+    def publisher(self, keyexpr: str, *, express: bool = True, block: bool = False) -> Publisher:
+        """Declare a publisher; ``block`` trades drops for back-pressure when congested."""
+        self._check()
+        with translating():
+            cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+            return Publisher(self._z.declare_publisher(keyexpr, express=express,
+                                                       congestion_control=cc))
+
+    def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None]) -> _Handle:
+        """Call ``callback(keyexpr, payload)`` for each sample on a Zenoh thread.
+
+        The callback must not block: decode, hand off, return.
+        """
+        self._check()
+
+        def on_sample(sample: Any) -> None:  # noqa: ANN401 - zenoh.Sample
+            callback(str(sample.key_expr), sample.payload.to_bytes())
+
+        with translating():
+            return _Handle(self._z.declare_subscriber(keyexpr, on_sample))
+
+    def serve(self, keyexpr: str, handler: Callable[[Query], None]) -> _Handle:
+        """Declare a queryable; ``handler(query)`` runs on a Zenoh thread."""
+        self._check()
+
+        def on_query(q: Any) -> None:  # noqa: ANN401 - zenoh.Query
+            handler(Query(q))
+
+        with translating():
+            return _Handle(self._z.declare_queryable(keyexpr, on_query))
+
+    def query(self, selector: str, *, payload: bytes | None = None,
+              timeout: float = 1.0) -> list[Reply]:
+        """Ask every matching queryable; returns the successful replies (may be empty).
+
+        Blocks up to ``timeout`` seconds: never call it from a Zenoh callback.
+        """
+        self._check()
+        out: list[Reply] = []
+        with translating():
+            replies = self._z.get(selector, payload=payload, timeout=timeout)
+            for r in replies:
+                if r.ok is not None:
+                    out.append(Reply(str(r.ok.key_expr), r.ok.payload.to_bytes()))
+        return out
+
+    def close(self) -> None:
+        """Close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            with translating():
+                self._z.close()
+        except TransportError:
+            pass  # closing twice from Zenoh's side is not an error for the caller
