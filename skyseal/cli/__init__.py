@@ -21,7 +21,7 @@ class CliError(SkysealError):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from skyseal.cli import _bench, _demo, _keys  # noqa: PLC0415 - keep start-up light
+    from . import _bench, _demo, _keys  # noqa: PLC0415 - keep start-up light
 
     parser = argparse.ArgumentParser(
         prog="skyseal",

@@ -1,0 +1,784 @@
+"""The on-disk keystore (layout and rules in docs/keystore.md).
+
+::
+
+    <root>/                       0700
+      authority/                  0700, only where the authority lives
+        authority.crt             root certificate (PEM)
+        authority.key             authority signing key (PKCS#8 PEM, 0600, optional passphrase)
+        policy.bin                current signed policy
+        crl.pem                   current revocation list
+        issued/<name>-<serial>.crt  every certificate this authority issued
+        tokens/<id>.json          enrollment token records (0600; no secrets)
+        tokens/<id>.used          marker created (O_EXCL) when a token is consumed
+        .lock                     flock held while bumping policy/CRL serials
+      nodes/<name>/               0700, one per node identity kept here
+        signing.key               node signing key (0600)
+        encryption.key            node HPKE key (0600)
+        request.csr               the node's certificate request
+        node.crt                  the node's certificate, once issued
+      peers/
+        authority.crt             the pinned authority (on nodes without the authority)
+        <name>-<serial>.crt       other nodes' certificates
+        policy.bin, crl.pem       the fleet's policy and CRL, as last imported
+
+Private files are created ``O_WRONLY|O_CREAT|O_EXCL`` with mode 0600 and refused
+on load when group or others have any permission, or when they are symlinks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import os
+import re
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+from typing import Final
+
+from cryptography.exceptions import UnsupportedAlgorithm
+from cryptography.hazmat.primitives import serialization
+
+from skyseal.crypto import DecryptionKey, Family, KeyFormatError, SigningKey, VerifyKey
+from skyseal.keyring._authority import (
+    DEFAULT_CRL_INTERVAL,
+    DEFAULT_NODE_VALIDITY,
+    Authority,
+    NodeIdentity,
+)
+from skyseal.keyring._certs import AuthorityCertificate, NodeCertificate, NodeRequest
+from skyseal.keyring._common import resolve_now, validate_name
+from skyseal.keyring._enroll import (
+    DEFAULT_TOKEN_TTL,
+    EnrollmentToken,
+    ProofCheck,
+    TokenRecord,
+    _check,
+    new_token,
+)
+from skyseal.keyring._files import (
+    PRIVATE_MODE,
+    ensure_dir,
+    locked,
+    read_file,
+    read_private,
+    replace_file,
+    write_new,
+)
+from skyseal.keyring._policy import Grant, Policy, PolicyStore
+from skyseal.keyring._revocation import (
+    Revocation,
+    RevocationList,
+    RevocationReason,
+    RevocationStore,
+)
+from skyseal.keyring._trust import FleetTrust, PolicyAuthorizer
+from skyseal.keyring.errors import (
+    CertificateError,
+    CorruptFileError,
+    EnrollmentError,
+    ForeignFileError,
+    KeyringValueError,
+    KeystoreExistsError,
+    KeystoreNotFoundError,
+    PassphraseError,
+    PolicyError,
+    RevocationError,
+)
+
+__all__ = ["DiskTokenBook", "Keystore", "default_root"]
+
+_PEM_BLOCK: Final = re.compile(rb"-----BEGIN ([A-Z ]+)-----.+?-----END \1-----", re.DOTALL)
+
+
+def default_root(environ: Mapping[str, str] | None = None) -> Path:
+    """The keystore directory when none is given.
+
+    ``$SKYSEAL_KEYSTORE`` if set and non-empty; else ``$XDG_DATA_HOME/skyseal``
+    if ``XDG_DATA_HOME`` is an absolute path; else ``~/.local/share/skyseal``.
+    Only called when a command runs, never at import time.
+    """
+    env = os.environ if environ is None else environ
+    if env.get("SKYSEAL_KEYSTORE"):
+        return Path(env["SKYSEAL_KEYSTORE"]).expanduser()
+    xdg = env.get("XDG_DATA_HOME", "")
+    if xdg and Path(xdg).is_absolute():
+        return Path(xdg) / "skyseal"
+    return Path.home() / ".local" / "share" / "skyseal"
+
+
+# --- private keys ------------------------------------------------------------------
+
+
+def _a(family: Family) -> str:
+    return {Family.ED25519: "an ed25519", Family.P256: "a p256", Family.PQ: "a pq"}[family]
+
+
+def _precheck_pem(path: Path, data: bytes, passphrase: bytes | None) -> list[object]:
+    """Classify failures before the crypto classes see the data."""
+    blocks = [m.group(0) for m in _PEM_BLOCK.finditer(data)]
+    if not blocks:
+        raise CorruptFileError(f"{path}: not a PEM private key (corrupt file?)")
+    keys: list[object] = []
+    for block in blocks:
+        label = block.split(b"\n", 1)[0]
+        if b"PRIVATE KEY" not in label:
+            raise ForeignFileError(f"{path}: holds a {label.decode(errors='replace').strip('- ')}"
+                                   ", not a private key")
+        encrypted = b"ENCRYPTED" in label
+        if encrypted and not passphrase:
+            raise PassphraseError(f"{path} is passphrase-protected and no passphrase was given")
+        try:
+            key = serialization.load_pem_private_key(block, passphrase if encrypted else None)
+        except (ValueError, TypeError):
+            if encrypted:
+                raise PassphraseError(f"{path}: wrong passphrase (or corrupt file)") from None
+            raise CorruptFileError(f"{path}: corrupt private key") from None
+        except UnsupportedAlgorithm:
+            raise ForeignFileError(f"{path}: unsupported private key type") from None
+        keys.append(key)
+    return keys
+
+
+def _load_signing(path: Path, passphrase: bytes | None, expected: VerifyKey | None,
+                  owner: str) -> SigningKey:
+    data = read_private(path)
+    _precheck_pem(path, data, passphrase)
+    try:
+        key = SigningKey.from_pem(data, passphrase)
+    except KeyFormatError:
+        raise ForeignFileError(
+            f"{path}: not a signing key (expected Ed25519, ECDSA P-256 or ML-DSA-65)"
+        ) from None
+    if expected is not None and key.public() != expected:
+        if key.family is not expected.family:
+            raise ForeignFileError(f"{path}: holds {_a(key.family)} key, but {owner} has "
+                                   f"{_a(expected.family)} key")
+        raise ForeignFileError(f"{path}: key does not belong to {owner}")
+    return key
+
+
+def _load_decryption(path: Path, passphrase: bytes | None, expected_family: Family,
+                     expected_raw: bytes, owner: str) -> DecryptionKey:
+    data = read_private(path)
+    _precheck_pem(path, data, passphrase)
+    try:
+        key = DecryptionKey.from_pem(data, passphrase)
+    except KeyFormatError:
+        raise ForeignFileError(
+            f"{path}: not an encryption key (expected X25519, P-256 or ML-KEM-768+X25519)"
+        ) from None
+    if key.family is not expected_family:
+        raise ForeignFileError(f"{path}: holds {_a(key.family)} key, but {owner} has "
+                               f"{_a(expected_family)} key")
+    if key.public().raw != expected_raw:
+        raise ForeignFileError(f"{path}: key does not belong to {owner}")
+    return key
+
+
+# --- public files -------------------------------------------------------------------
+
+
+def _read_authority(path: Path) -> AuthorityCertificate:
+    data = read_file(path, what="authority certificate")
+    try:
+        return AuthorityCertificate.from_pem(data)
+    except CertificateError as exc:
+        raise CorruptFileError(f"{path}: {exc}") from None
+
+
+def _read_node_cert(path: Path) -> NodeCertificate:
+    data = read_file(path, what="certificate")
+    try:
+        return NodeCertificate.from_pem(data)
+    except CertificateError as exc:
+        raise CorruptFileError(f"{path}: {exc}") from None
+
+
+def _read_request(path: Path) -> NodeRequest:
+    data = read_file(path, what="certificate request")
+    try:
+        return NodeRequest.from_pem(data)
+    except CertificateError as exc:
+        raise CorruptFileError(f"{path}: {exc}") from None
+
+
+def _cert_file_name(cert: NodeCertificate) -> str:
+    return f"{cert.name}-{cert.serial_hex}.crt"
+
+
+class DiskTokenBook:
+    """Enrollment token records in ``authority/tokens`` (a :class:`TokenBook`).
+
+    ``<id>.json`` (0600) holds the record; consuming creates ``<id>.used`` with
+    O_EXCL, which is atomic across processes: only one consumer can succeed.
+    """
+
+    __slots__ = ("directory",)
+
+    def __init__(self, directory: Path) -> None:
+        """Records under ``directory``."""
+        self.directory = directory
+
+    def _path(self, token_id: bytes, suffix: str) -> Path:
+        if not isinstance(token_id, bytes) or len(token_id) != 16:
+            raise EnrollmentError("unknown enrollment token")
+        return self.directory / f"{token_id.hex()}{suffix}"
+
+    def add(self, record: TokenRecord) -> None:
+        """Store a new record (0600, never overwriting).
+
+        Raises:
+            KeystoreError: it cannot be written, or the id exists.
+        """
+        ensure_dir(self.directory)
+        write_new(self._path(record.token_id, ".json"), record.to_json(), mode=PRIVATE_MODE)
+
+    def get(self, token_id: bytes) -> TokenRecord | None:
+        """The record with this id (``used`` from its marker), or ``None``.
+
+        Raises:
+            EnrollmentError: the record is corrupt.
+        """
+        path = self._path(token_id, ".json")
+        try:
+            data = read_private(path, what="token record")
+        except KeystoreNotFoundError:
+            return None
+        record = TokenRecord.from_json(data)
+        if record.token_id != token_id:
+            raise EnrollmentError(f"{path}: token record does not match its file name")
+        if self._path(token_id, ".used").exists():
+            record = dataclasses.replace(record, used=True)
+        return record
+
+    def records(self) -> Iterator[TokenRecord]:
+        """All records, oldest first."""
+        if not self.directory.is_dir():
+            return iter(())
+        out = []
+        for path in self.directory.glob("*.json"):
+            try:
+                token_id = bytes.fromhex(path.stem)
+            except ValueError:
+                continue
+            record = self.get(token_id)
+            if record is not None:
+                out.append(record)
+        return iter(sorted(out, key=lambda r: (r.created_at, r.name, r.token_id)))
+
+    def consume(self, token_id: bytes, proof_check: ProofCheck, *,
+                now: dt.datetime | None = None) -> TokenRecord:
+        """Verify-and-consume (see :meth:`MemoryTokenBook.consume`).
+
+        Raises:
+            EnrollmentError: unknown, used, expired, or the proof fails.
+        """
+        when = resolve_now(now)
+        record = _check(self.get(token_id), proof_check, when)
+        stamp = f"used {when.isoformat()}\n".encode()
+        try:
+            write_new(self._path(token_id, ".used"), stamp, mode=PRIVATE_MODE)
+        except KeystoreExistsError:
+            raise EnrollmentError(f"enrollment token {record.id_hex} was already used") from None
+        return dataclasses.replace(record, used=True)
+
+
+class Keystore:
+    """A keystore directory: authority, node identities, peers (see the module docstring).
+
+    Constructing one does no I/O; each method reads or writes what it needs, so
+    the files are the state and several processes can share a keystore
+    (serial bumps are serialised by a lock file).
+    """
+
+    __slots__ = ("root",)
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        """A keystore rooted at ``root`` (need not exist yet)."""
+        self.root = Path(root).expanduser()
+
+    # --- paths --------------------------------------------------------------------
+
+    @property
+    def authority_dir(self) -> Path:
+        """``<root>/authority``."""
+        return self.root / "authority"
+
+    @property
+    def nodes_dir(self) -> Path:
+        """``<root>/nodes``."""
+        return self.root / "nodes"
+
+    @property
+    def peers_dir(self) -> Path:
+        """``<root>/peers``."""
+        return self.root / "peers"
+
+    def node_dir(self, name: str) -> Path:
+        """``<root>/nodes/<name>``.
+
+        Raises:
+            KeyringValueError: not a valid node name.
+        """
+        return self.nodes_dir / validate_name(name)
+
+    def _require_root(self) -> None:
+        if not self.root.is_dir():
+            raise KeystoreNotFoundError(f"no keystore at {self.root}")
+
+    # --- authority ----------------------------------------------------------------
+
+    def has_authority(self) -> bool:
+        """Whether this keystore holds a fleet authority."""
+        return (self.authority_dir / "authority.crt").is_file()
+
+    def create_authority(self, authority: Authority, *, passphrase: bytes | None = None,
+                         now: dt.datetime | None = None) -> Path:
+        """Store a new authority: key (0600), certificate and an empty CRL (number 1).
+
+        Returns:
+            The authority directory.
+
+        Raises:
+            KeystoreExistsError: an authority exists here already.
+            KeystoreError: files cannot be written.
+        """
+        d = self.authority_dir
+        for name in ("authority.key", "authority.crt"):
+            if (d / name).exists():
+                raise KeystoreExistsError(f"{d / name} already exists; refusing to overwrite it")
+        ensure_dir(self.root)
+        ensure_dir(d)
+        write_new(d / "authority.key", authority.signing_key.to_pem(passphrase or None),
+                  mode=PRIVATE_MODE)
+        write_new(d / "authority.crt", authority.certificate.to_pem())
+        crl = authority.revocation_list((), number=1, now=now)
+        write_new(d / "crl.pem", crl.to_pem())
+        ensure_dir(d / "issued")
+        ensure_dir(d / "tokens")
+        return d
+
+    def authority_certificate(self) -> AuthorityCertificate:
+        """This keystore's own authority certificate.
+
+        Raises:
+            KeystoreNotFoundError: no authority here.
+            CorruptFileError: the certificate cannot be read.
+        """
+        self._require_root()
+        path = self.authority_dir / "authority.crt"
+        if not path.exists():
+            raise KeystoreNotFoundError(f"no fleet authority in {self.root} (no {path})")
+        return _read_authority(path)
+
+    def load_authority(self, *, passphrase: bytes | None = None) -> Authority:
+        """The authority with its private key.
+
+        Raises:
+            KeystoreNotFoundError: no authority here.
+            KeyPermissionError: the key file is group/world accessible.
+            PassphraseError: passphrase needed or wrong.
+            CorruptFileError, ForeignFileError: the key is unreadable or not this
+                certificate's key.
+        """
+        cert = self.authority_certificate()
+        path = self.authority_dir / "authority.key"
+        key = _load_signing(path, passphrase, cert.verify_key, f"authority {cert.name!r}")
+        return Authority(key, cert)
+
+    def trusted_authority(self) -> AuthorityCertificate:
+        """The authority this keystore trusts: its own, else the pinned ``peers/authority.crt``.
+
+        Raises:
+            KeystoreNotFoundError: neither exists.
+            ForeignFileError: both exist and differ.
+        """
+        self._require_root()
+        own = self.authority_dir / "authority.crt"
+        pinned = self.peers_dir / "authority.crt"
+        if own.exists():
+            cert = _read_authority(own)
+            if pinned.exists() and _read_authority(pinned) != cert:
+                raise ForeignFileError(f"{pinned} is another authority than {own}")
+            return cert
+        if pinned.exists():
+            return _read_authority(pinned)
+        raise KeystoreNotFoundError(
+            f"no authority certificate in {self.root}: create one (init-authority) or import "
+            "the fleet's authority certificate"
+        )
+
+    def pin_authority(self, cert: AuthorityCertificate) -> Path:
+        """Trust ``cert`` as the fleet authority (``peers/authority.crt``).
+
+        Pinning the same certificate again is a no-op.
+
+        Raises:
+            ForeignFileError: another authority is already trusted here.
+        """
+        try:
+            current = self.trusted_authority()
+        except KeystoreNotFoundError:
+            current = None
+        if current is not None:
+            if current != cert:
+                raise ForeignFileError(
+                    f"{self.root} already trusts authority {current.name!r} "
+                    f"(pin {current.pin}); refusing {cert.name!r} (pin {cert.pin})"
+                )
+            return self.peers_dir / "authority.crt"
+        ensure_dir(self.root)
+        ensure_dir(self.peers_dir)
+        return write_new(self.peers_dir / "authority.crt", cert.to_pem())
+
+    def _verify(self, authority: AuthorityCertificate, cert: NodeCertificate, path: Path
+                ) -> None:
+        try:
+            authority.verify(cert, check_time=False)
+        except CertificateError as exc:
+            raise ForeignFileError(f"{path}: {exc}") from None
+
+    def save_issued(self, cert: NodeCertificate) -> Path:
+        """Record an issued certificate under ``authority/issued``.
+
+        Raises:
+            ForeignFileError: not issued by this keystore's authority.
+        """
+        authority = self.authority_certificate()
+        path = self.authority_dir / "issued" / _cert_file_name(cert)
+        self._verify(authority, cert, path)
+        ensure_dir(path.parent)
+        return write_new(path, cert.to_pem())
+
+    def issue(self, authority: Authority, request: NodeRequest, *,
+              validity: dt.timedelta = DEFAULT_NODE_VALIDITY,
+              now: dt.datetime | None = None) -> tuple[NodeCertificate, Path]:
+        """Issue a certificate for ``request`` and record it.
+
+        Returns:
+            The certificate and the file it was recorded in.
+
+        Raises:
+            CertificateError: the request is refused.
+            KeystoreError: it cannot be recorded.
+        """
+        cert = authority.issue(request, validity=validity, now=now)
+        return cert, self.save_issued(cert)
+
+    def issued(self) -> list[NodeCertificate]:
+        """Every certificate this authority issued, by name then issue time.
+
+        Raises:
+            CorruptFileError: a file cannot be read.
+        """
+        d = self.authority_dir / "issued"
+        if not d.is_dir():
+            return []
+        certs = [_read_node_cert(p) for p in sorted(d.glob("*.crt"))]
+        return sorted(certs, key=lambda c: (c.name, c.not_before, c.serial))
+
+    # --- policy and revocation ---------------------------------------------------
+
+    def _fleet_file(self, name: str) -> Path:
+        return (self.authority_dir if self.has_authority() else self.peers_dir) / name
+
+    def policy(self) -> Policy | None:
+        """The current policy (the authority's, else the imported one), or ``None``.
+
+        Raises:
+            CorruptFileError: the file is not a valid policy of the trusted authority.
+        """
+        path = self._fleet_file("policy.bin")
+        if not path.exists():
+            return None
+        authority = self.trusted_authority()
+        try:
+            return Policy.load(read_file(path, what="policy"), authority=authority)
+        except PolicyError as exc:
+            raise CorruptFileError(f"{path}: {exc}") from None
+
+    def revocations(self) -> RevocationList | None:
+        """The current revocation list (the authority's, else the imported one), or ``None``.
+
+        Raises:
+            CorruptFileError: the file is not a valid CRL of the trusted authority.
+        """
+        path = self._fleet_file("crl.pem")
+        if not path.exists():
+            return None
+        authority = self.trusted_authority()
+        try:
+            return RevocationList.load(read_file(path, what="revocation list"),
+                                       authority=authority)
+        except RevocationError as exc:
+            raise CorruptFileError(f"{path}: {exc}") from None
+
+    def publish_policy(self, authority: Authority, grants: Iterable[Grant], *,
+                       now: dt.datetime | None = None) -> Policy:
+        """Sign ``grants`` with the next serial and make it the current policy.
+
+        Raises:
+            KeystoreError: files cannot be read or written.
+        """
+        self.authority_certificate()
+        with locked(self.authority_dir / ".lock"):
+            current = self.policy()
+            serial = 1 if current is None else current.serial + 1
+            policy = authority.sign_policy(grants, serial=serial, now=now)
+            replace_file(self.authority_dir / "policy.bin", policy.to_bytes())
+        return policy
+
+    def revoke(self, authority: Authority, serials: Iterable[int], *,
+               reason: RevocationReason = RevocationReason.UNSPECIFIED,
+               now: dt.datetime | None = None,
+               next_update: dt.timedelta = DEFAULT_CRL_INTERVAL) -> RevocationList:
+        """Add ``serials`` to the revocation list under the next CRL number.
+
+        Serials already revoked keep their original entry.
+
+        Raises:
+            KeystoreError: files cannot be read or written.
+        """
+        self.authority_certificate()
+        when = resolve_now(now)
+        with locked(self.authority_dir / ".lock"):
+            current = self.revocations()
+            entries = {e.serial: e for e in (current.entries if current else ())}
+            for serial in serials:
+                entries.setdefault(serial, Revocation(serial=serial, revoked_at=when,
+                                                      reason=reason))
+            number = 1 if current is None else current.number + 1
+            crl = authority.revocation_list(entries.values(), number=number, now=when,
+                                            next_update=next_update)
+            replace_file(self.authority_dir / "crl.pem", crl.to_pem())
+        return crl
+
+    def import_policy(self, policy: Policy) -> bool:
+        """Store a fleet policy received from the authority (on a node).
+
+        Returns:
+            ``True`` if it became current, ``False`` if it already was.
+
+        Raises:
+            RollbackError: older than (or conflicting with) the stored one.
+            PolicyError: not from the trusted authority.
+        """
+        store = PolicyStore(self.trusted_authority(), self.policy())
+        if not store.update(policy):
+            return False
+        ensure_dir(self.peers_dir)
+        replace_file(self.peers_dir / "policy.bin", policy.to_bytes())
+        return True
+
+    def import_revocations(self, crl: RevocationList) -> bool:
+        """Store a revocation list received from the authority (on a node).
+
+        Returns:
+            ``True`` if it became current, ``False`` if it already was.
+
+        Raises:
+            RollbackError: older than (or conflicting with) the stored one.
+            RevocationError: not from the trusted authority.
+        """
+        store = RevocationStore(self.trusted_authority(), self.revocations())
+        if not store.update(crl):
+            return False
+        ensure_dir(self.peers_dir)
+        replace_file(self.peers_dir / "crl.pem", crl.to_pem())
+        return True
+
+    # --- enrollment tokens -------------------------------------------------------
+
+    def tokens(self) -> DiskTokenBook:
+        """The authority's token records."""
+        return DiskTokenBook(self.authority_dir / "tokens")
+
+    def new_token(self, *, name: str, role: str, ttl: dt.timedelta = DEFAULT_TOKEN_TTL,
+                  now: dt.datetime | None = None) -> tuple[EnrollmentToken, TokenRecord]:
+        """Make and record a one-time enrollment token; returns token and record.
+
+        Raises:
+            KeystoreNotFoundError: no authority here.
+        """
+        token, record = new_token(name=name, role=role, authority=self.authority_certificate(),
+                                  ttl=ttl, now=now)
+        self.tokens().add(record)
+        return token, record
+
+    # --- node identities ---------------------------------------------------------
+
+    def node_names(self) -> list[str]:
+        """Names of the node identities kept here."""
+        if not self.nodes_dir.is_dir():
+            return []
+        return sorted(p.name for p in self.nodes_dir.iterdir() if (p / "signing.key").exists())
+
+    def create_node(self, identity: NodeIdentity, *, passphrase: bytes | None = None) -> Path:
+        """Store a node identity: keys (0600), request, and certificate if it has one.
+
+        Returns:
+            The node directory.
+
+        Raises:
+            KeystoreExistsError: a node of that name exists here already.
+        """
+        d = self.node_dir(identity.name)
+        for name in ("signing.key", "encryption.key"):
+            if (d / name).exists():
+                raise KeystoreExistsError(
+                    f"node {identity.name!r} already exists in {d}; refusing to overwrite it"
+                )
+        ensure_dir(self.root)
+        ensure_dir(self.nodes_dir)
+        ensure_dir(d)
+        write_new(d / "signing.key", identity.signing_key.to_pem(passphrase or None),
+                  mode=PRIVATE_MODE)
+        write_new(d / "encryption.key", identity.decryption_key.to_pem(passphrase or None),
+                  mode=PRIVATE_MODE)
+        replace_file(d / "request.csr", identity.request().to_pem())
+        if identity.certificate is not None:
+            replace_file(d / "node.crt", identity.certificate.to_pem())
+        return d
+
+    def node_request(self, name: str) -> NodeRequest:
+        """The stored request of node ``name``.
+
+        Raises:
+            KeystoreNotFoundError: no such node here.
+        """
+        d = self.node_dir(name)
+        if not d.is_dir():
+            raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
+        return _read_request(d / "request.csr")
+
+    def node_certificate(self, name: str) -> NodeCertificate | None:
+        """The installed certificate of node ``name``, or ``None`` before it is issued.
+
+        Raises:
+            KeystoreNotFoundError: no such node here.
+        """
+        d = self.node_dir(name)
+        if not d.is_dir():
+            raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
+        path = d / "node.crt"
+        return _read_node_cert(path) if path.exists() else None
+
+    def load_node(self, name: str, *, passphrase: bytes | None = None) -> NodeIdentity:
+        """A node identity with its private keys (and certificate once installed).
+
+        Raises:
+            KeystoreNotFoundError: no such node here.
+            KeyPermissionError: a key file is group/world accessible.
+            PassphraseError: passphrase needed or wrong.
+            CorruptFileError, ForeignFileError: unreadable files, keys of another
+                family or node, a certificate from another authority.
+        """
+        request = self.node_request(name)
+        cert = self.node_certificate(name)
+        d = self.node_dir(name)
+        owner = f"node {name!r}"
+        ref_key = cert.verify_key if cert is not None else request.verify_key
+        ref_enc = cert.encryption_key if cert is not None else request.encryption_key
+        if request.name != name or (cert is not None and cert.name != name):
+            raise ForeignFileError(f"{d}: request or certificate is for another node")
+        signing = _load_signing(d / "signing.key", passphrase, ref_key, owner)
+        decryption = _load_decryption(d / "encryption.key", passphrase, ref_enc.family,
+                                      ref_enc.raw, owner)
+        if cert is not None:
+            try:
+                authority = self.trusted_authority()
+            except KeystoreNotFoundError:
+                authority = None
+            if authority is not None:
+                self._verify(authority, cert, d / "node.crt")
+        role = cert.role if cert is not None else request.role
+        try:
+            return NodeIdentity(name=name, role=role, signing_key=signing,
+                                decryption_key=decryption, certificate=cert)
+        except (CertificateError, KeyringValueError) as exc:
+            raise ForeignFileError(f"{d}: {exc}") from None
+
+    def install_certificate(self, cert: NodeCertificate) -> Path:
+        """Install an issued certificate for a node kept here (``nodes/<name>/node.crt``).
+
+        The certificate must be from the trusted authority and for the node's keys.
+
+        Raises:
+            KeystoreNotFoundError: no such node here, or no trusted authority.
+            ForeignFileError: another authority's, or for other keys.
+        """
+        request = self.node_request(cert.name)
+        path = self.node_dir(cert.name) / "node.crt"
+        self._verify(self.trusted_authority(), cert, path)
+        if cert.verify_key != request.verify_key or cert.encryption_key != request.encryption_key:
+            raise ForeignFileError(
+                f"certificate of {cert.name!r} (serial {cert.serial_hex}) is for other keys "
+                f"than the node in {path.parent}"
+            )
+        return replace_file(path, cert.to_pem())
+
+    # --- peers ---------------------------------------------------------------------
+
+    def add_peer(self, cert: NodeCertificate) -> Path:
+        """Keep another node's certificate under ``peers/`` (verified first).
+
+        Raises:
+            ForeignFileError: not from the trusted authority.
+        """
+        path = self.peers_dir / _cert_file_name(cert)
+        self._verify(self.trusted_authority(), cert, path)
+        if path.exists() and _read_node_cert(path) == cert:
+            return path
+        ensure_dir(self.peers_dir)
+        return write_new(path, cert.to_pem())
+
+    def peer_certificates(self) -> list[NodeCertificate]:
+        """Certificates under ``peers/`` (other than the authority's)."""
+        if not self.peers_dir.is_dir():
+            return []
+        return [_read_node_cert(p) for p in sorted(self.peers_dir.glob("*.crt"))
+                if p.name != "authority.crt"]
+
+    def certificate_files(self) -> list[tuple[Path, NodeCertificate]]:
+        """Every node certificate in the keystore with its file: issued, nodes, peers."""
+        paths: list[Path] = []
+        issued = self.authority_dir / "issued"
+        if issued.is_dir():
+            paths += sorted(issued.glob("*.crt"))
+        if self.nodes_dir.is_dir():
+            paths += sorted(p for p in self.nodes_dir.glob("*/node.crt"))
+        if self.peers_dir.is_dir():
+            paths += sorted(p for p in self.peers_dir.glob("*.crt") if p.name != "authority.crt")
+        return [(p, _read_node_cert(p)) for p in paths]
+
+    # --- receiver hooks ----------------------------------------------------------
+
+    def trust(self) -> FleetTrust:
+        """A trust store over every certificate here and the current CRL.
+
+        Raises:
+            KeystoreNotFoundError: no trusted authority.
+            ForeignFileError: a certificate here is not from the trusted authority.
+        """
+        authority = self.trusted_authority()
+        trust = FleetTrust(authority, revocations=self.revocations())
+        seen: set[str] = set()
+        for path, cert in self.certificate_files():
+            if cert.fingerprint in seen:
+                continue
+            seen.add(cert.fingerprint)
+            self._verify(authority, cert, path)
+            trust.add(cert)
+        return trust
+
+    def policies(self) -> PolicyStore:
+        """A policy store holding the current policy."""
+        return PolicyStore(self.trusted_authority(), self.policy())
+
+    def authorizer(self) -> PolicyAuthorizer:
+        """An authorizer over :meth:`policies`."""
+        return PolicyAuthorizer(self.policies())
+
+    def __repr__(self) -> str:
+        return f"Keystore({str(self.root)!r})"

@@ -1,0 +1,255 @@
+"""``skyseal keys``: every subcommand, its help, and one-line errors, through a real process."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SUBCOMMANDS = ["init-authority", "new-node", "issue", "policy", "revoke", "list", "show",
+               "export-public", "enroll-token", "import"]
+
+GRANTS = """\
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**"]
+subscribe = ["fleet/*/telemetry/**"]
+
+[[grant]]
+role = "uav"
+publish = ["fleet/${name}/telemetry/**"]
+subscribe = ["fleet/${name}/cmd/**"]
+"""
+
+
+class Cli:
+    """Runs ``python -m skyseal keys ...`` with a clean environment and a private HOME."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.home = tmp_path / "home"
+        self.home.mkdir(parents=True)
+        self.ks = tmp_path / "ks"
+        self.env = {k: v for k, v in os.environ.items()
+                    if not k.startswith("SKYSEAL_") and k != "XDG_DATA_HOME"}
+        self.env["HOME"] = str(self.home)
+        self.outputs: list[str] = []
+
+    def __call__(self, *args: str, ok: bool = True, keystore: bool = True,
+                 env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+        argv = [sys.executable, "-m", "skyseal", "keys", *args]
+        if keystore:
+            argv += ["--keystore", str(self.ks)]
+        result = subprocess.run(argv, capture_output=True, text=True, timeout=60, check=False,
+                                env={**self.env, **(env or {})})
+        self.outputs += [result.stdout, result.stderr]
+        if ok:
+            assert result.returncode == 0, result.stderr
+        return result
+
+    def fails(self, *args: str, match: str, **kw: object) -> str:
+        result = self(*args, ok=False, **kw)  # type: ignore[arg-type]
+        assert result.returncode == 2, (result.stdout, result.stderr)
+        err = result.stderr.strip()
+        assert err.startswith("skyseal: "), err
+        assert "\n" not in err, err  # one line, no traceback
+        assert re.search(match, err), err
+        return err
+
+
+@pytest.fixture
+def cli(tmp_path: Path) -> Cli:
+    return Cli(tmp_path)
+
+
+@pytest.fixture
+def fleet(cli: Cli, tmp_path: Path) -> Cli:
+    cli("init-authority", "--name", "test-ca")
+    cli("new-node", "gcs1", "--role", "gcs")
+    cli("new-node", "uav1", "--role", "uav")
+    cli("issue", str(cli.ks / "nodes/gcs1/request.csr"))
+    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "-o", str(tmp_path / "uav1.crt"))
+    (tmp_path / "grants.toml").write_text(GRANTS)
+    cli("policy", str(tmp_path / "grants.toml"))
+    return cli
+
+
+def test_help(cli: Cli) -> None:
+    top = subprocess.run([sys.executable, "-m", "skyseal", "--help"], capture_output=True,
+                         text=True, check=True, timeout=30)
+    assert "keys" in top.stdout
+    group = cli("--help", keystore=False)
+    for name in SUBCOMMANDS:
+        assert name in group.stdout
+    assert "SKYSEAL_KEYSTORE" in group.stdout
+    for name in SUBCOMMANDS:
+        out = cli(name, "--help", keystore=False).stdout
+        assert f"skyseal keys {name}" in out
+        assert "example" in out
+        assert "--keystore" in out
+
+
+def test_full_flow(fleet: Cli, tmp_path: Path) -> None:
+    cli = fleet
+    ks = cli.ks
+    assert (ks / "nodes/uav1/node.crt").is_file()  # issued and installed in one keystore
+    assert (tmp_path / "uav1.crt").read_bytes() == (ks / "nodes/uav1/node.crt").read_bytes()
+    assert len(list((ks / "authority/issued").glob("*.crt"))) == 2
+
+    listing = cli("list").stdout
+    assert "authority: test-ca (ed25519, kept here)" in listing
+    assert "policy: serial 1, 2 grant(s)" in listing
+    assert "revocation list: number 1, 0 revoked" in listing
+    assert re.search(r"uav1\s+role uav\s+ed25519\s+serial [0-9a-f]+\s+valid", listing)
+
+    show = cli("show", "uav1").stdout
+    assert "name          uav1" in show
+    assert "status        valid" in show
+    assert "sender id" in show
+    assert "recipient id" in show
+    assert "pin" in cli("show", "authority").stdout
+    assert "grant role=uav" in cli("show", str(ks / "authority/policy.bin")).stdout
+    assert "number        1" in cli("show", str(ks / "authority/crl.pem")).stdout
+    assert "certificate request" in cli("show", str(ks / "nodes/gcs1/request.csr")).stdout
+    assert "node certificate" in cli("show", str(tmp_path / "uav1.crt")).stdout
+
+    cli("policy", str(tmp_path / "grants.toml"))
+    assert "policy: serial 2" in cli("list").stdout
+
+    token = cli("enroll-token", "uav7", "--role", "uav", "--ttl", "15m")
+    assert re.fullmatch(r"sks1-[a-z2-7]{77}-[0-9a-f]{32}\n", token.stdout)
+    assert "shown only now" in token.stderr
+    assert re.search(r"uav7\s+role uav\s+unused", cli("list").stdout)
+
+    bundle = cli("export-public").stdout
+    assert bundle.count("BEGIN CERTIFICATE") == 3
+    cli("export-public", "uav1", "-o", str(tmp_path / "uav1-bundle.pem"))
+    assert (tmp_path / "uav1-bundle.pem").read_text().count("BEGIN CERTIFICATE") == 2
+
+    out = cli("revoke", "uav1", "--reason", "key-compromise").stdout
+    assert "revocation list number 2" in out
+    assert re.search(r"uav1 .*revoked", cli("list").stdout)
+    assert "status        revoked" in cli("show", "uav1").stdout
+    assert cli("export-public").stdout.count("BEGIN CERTIFICATE") == 2  # revoked left out
+    gcs_serial = re.search(r"gcs1 .*serial ([0-9a-f]+)", cli("list").stdout)
+    assert gcs_serial is not None
+    cli("revoke", gcs_serial.group(1))
+    assert "revocation list: number 3, 2 revoked" in cli("list").stdout
+
+    if shutil.which("openssl"):
+        crl = subprocess.run(["openssl", "crl", "-text", "-noout", "-in",
+                              str(ks / "authority/crl.pem")], capture_output=True, text=True,
+                             check=False)
+        assert crl.returncode == 0
+        assert "Key Compromise" in crl.stdout
+    assert not any("PRIVATE KEY" in text for text in cli.outputs)
+
+
+def test_import_on_a_separate_node(fleet: Cli, tmp_path: Path) -> None:
+    """A node with its own keystore: new-node there, issue on the authority, import back."""
+    node = Cli(tmp_path / "n")
+    node.ks = tmp_path / "n/ks"
+    node("new-node", "uav2", "--role", "uav", "--family", "ed25519")
+    fleet("issue", str(node.ks / "nodes/uav2/request.csr"), "-o", str(tmp_path / "uav2.crt"))
+    fleet("export-public", "-o", str(tmp_path / "fleet.pem"))
+    pin = re.search(r"pin\s+(\w+)", fleet("show", "authority").stdout)
+    assert pin is not None
+    node.fails("import", str(tmp_path / "fleet.pem"), match="without a matching --pin")
+    node.fails("import", str(tmp_path / "fleet.pem"), "--pin", "00" * 16,
+               match="without a matching --pin")
+    out = node("import", str(tmp_path / "fleet.pem"), "--pin", pin.group(1)).stdout
+    assert "trusted authority 'test-ca'" in out
+    assert out.count("added peer") == 2
+    assert out.count("installed") == 1
+    out = node("import", str(tmp_path / "uav2.crt"), str(fleet.ks / "authority/crl.pem"),
+               str(fleet.ks / "authority/policy.bin")).stdout
+    assert "installed" in out
+    assert "policy serial 1" in out
+    listing = node("list").stdout
+    assert "authority: test-ca (ed25519, pinned)" in listing
+    assert re.search(r"uav2\s+role uav\s+ed25519\s+serial [0-9a-f]+\s+valid", listing)
+    # an older policy is refused on the node
+    fleet("policy", str(tmp_path / "grants.toml"))
+    node("import", str(fleet.ks / "authority/policy.bin"))
+    older = tmp_path / "old-policy.bin"
+    shutil.copy(node.ks / "peers/policy.bin", older)
+    fleet("policy", str(tmp_path / "grants.toml"))
+    node("import", str(fleet.ks / "authority/policy.bin"))
+    node.fails("import", str(older), match="older than the current")
+
+
+def test_errors_are_one_line(fleet: Cli, tmp_path: Path) -> None:
+    cli = fleet
+    missing = tmp_path / "nowhere"
+    cli.fails("list", "--keystore", str(missing), match="no keystore at", keystore=False)
+    cli.fails("show", "uav1", "--keystore", str(missing), match="no keystore at",
+              keystore=False)
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[grant]\nrole = 'x'\n")
+    cli.fails("policy", str(bad), match=r"bad\.toml: invalid TOML")
+    bad.write_text("[[grant]]\nrole = 'uav'\npublish = ['fleet/**/x*']\n")
+    cli.fails("policy", str(bad), match="whole chunks")
+    cli.fails("policy", str(tmp_path / "none.toml"), match="cannot read grants file")
+    cli.fails("show", "ghost", match="unknown node 'ghost'")
+    cli.fails("revoke", "ghost", match="unknown node or serial 'ghost'")
+    cli.fails("export-public", "ghost", match="unknown node 'ghost'")
+    cli.fails("issue", str(tmp_path / "none.csr"), match="no such certificate request")
+    cli.fails("init-authority", match="already exists; refusing to overwrite")
+    cli.fails("new-node", "uav1", "--role", "uav", match="already exists")
+    cli.fails("new-node", "bad/name", "--role", "uav", match="invalid node name")
+    cli.fails("show", str(cli.ks / "nodes/uav1/signing.key"), match="never prints private keys")
+    csr = (cli.ks / "nodes/uav1/request.csr").read_bytes()
+    tampered = tmp_path / "tampered.csr"
+    tampered.write_bytes(csr.replace(b"MIIB", b"MIIC", 1) if b"MIIB" in csr else csr[:40])
+    cli.fails("issue", str(tampered), match="request")
+    key = cli.ks / "authority/authority.key"
+    key.chmod(0o644)
+    cli.fails("issue", str(cli.ks / "nodes/uav1/request.csr"), match=r"chmod 600 .*authority\.key")
+    key.chmod(0o600)
+    cli.fails("enroll-token", "uav9", "--role", "uav", "--keystore", str(missing),
+              match="no keystore", keystore=False)
+    cli("revoke", "uav1")
+    cli.fails("revoke", "uav1", match="already revoked")
+
+
+def test_passphrase_and_environment(cli: Cli, tmp_path: Path) -> None:
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret passphrase\n")
+    pw.chmod(0o600)
+    cli("init-authority", "--family", "p256", "--passphrase-file", str(pw))
+    assert b"ENCRYPTED" in (cli.ks / "authority/authority.key").read_bytes()
+    cli("new-node", "gcs1", "--role", "gcs")  # family follows the authority: p256
+    assert "p256" in cli("show", str(cli.ks / "nodes/gcs1/request.csr")).stdout
+    csr = str(cli.ks / "nodes/gcs1/request.csr")
+    cli.fails("issue", csr, match="passphrase-protected.*--passphrase-file FILE")
+    wrong = tmp_path / "wrong"
+    wrong.write_text("nope")
+    wrong.chmod(0o600)
+    cli.fails("issue", csr, "--passphrase-file", str(wrong), match="wrong passphrase")
+    pw.chmod(0o644)
+    cli.fails("issue", csr, "--passphrase-file", str(pw), match="chmod 600")
+    pw.chmod(0o600)
+    cli("issue", csr, env={"SKYSEAL_PASSPHRASE": "s3cret passphrase"})
+    # the keystore directory from the environment, then the XDG/HOME default
+    out = cli("list", keystore=False, env={"SKYSEAL_KEYSTORE": str(cli.ks)}).stdout
+    assert f"keystore {cli.ks}" in out
+    cli("new-node", "uav1", "--role", "uav", "--family", "pq", keystore=False)
+    assert (cli.home / ".local/share/skyseal/nodes/uav1/signing.key").is_file()
+    assert not any("PRIVATE KEY" in text for text in cli.outputs)
+
+
+def test_pq_fleet(cli: Cli) -> None:
+    cli("init-authority", "--family", "pq", "--validity-days", "30")
+    cli("new-node", "uav1", "--role", "uav")
+    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--validity-days", "7")
+    assert re.search(r"uav1\s+role uav\s+pq", cli("list").stdout)
+    bad = cli("init-authority", "--validity-days", "0", ok=False)
+    assert bad.returncode == 2
+    assert "validity must be 1 to 36500 days" in bad.stderr
+    bad = cli("enroll-token", "x", "--role", "uav", "--ttl", "30d", ok=False)
+    assert bad.returncode == 2
+    assert "at most 7 days" in bad.stderr
