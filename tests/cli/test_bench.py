@@ -28,7 +28,9 @@ def test_bench_crypto_json_has_every_comparison() -> None:
     setpoint = next(r for r in rows if r["payload"] == "setpoint")
     assert setpoint["size"] == 68  # 4-byte CDR header + uint64 + 14 float32
     assert setpoint["raw_openssl_receiver_us"] > 0
-    assert {t["target"] for t in report["targets"]} >= {"sender ≥5× faster than legacy"}
+    targets = [t["target"] for t in report["targets"]]
+    assert len(targets) == 4
+    assert any(t.startswith("receiver") and "legacy" in t for t in targets)
 
 
 def test_bench_rejects_unknown_names() -> None:
