@@ -195,28 +195,13 @@ def parse(data: bytes | memoryview, suites: dict[int, Suite]) -> Parsed:
         raise _malformed()
     if kind == KIND_KEY and body_len:
         raise _malformed()
-    prev = b""
-    for i in range(rcount):
-        rid = bytes(data[rcpt_start + 8 * i : rcpt_start + 8 * i + 8])
-        if rid <= prev:
-            raise _malformed()
-        prev = rid
-    return Parsed(
-        suite=suite,
-        kind=kind,
-        flags=flags,
-        sender_id=sid,
-        epoch=epoch,
-        seq=seq,
-        timestamp=ts,
-        key_id=key_id,
-        nonce=nonce,
-        keyexpr=keyexpr,
-        ctype=ctype,
-        rcpt_start=rcpt_start,
-        rcpt_count=rcount,
-        keyblock_start=keyblock_start,
-        aad_end=aad_end,
-        body_len=body_len,
-        sig_start=aad_end + body_len,
-    )
+    if rcount > 1:
+        prev = b""
+        for i in range(rcount):
+            rid = bytes(data[rcpt_start + 8 * i : rcpt_start + 8 * i + 8])
+            if rid <= prev:
+                raise _malformed()
+            prev = rid
+    # positional: this runs once per envelope and keyword passing costs measurably
+    return Parsed(suite, kind, flags, sid, epoch, seq, ts, key_id, nonce, keyexpr, ctype,
+                  rcpt_start, rcount, keyblock_start, aad_end, body_len, aad_end + body_len)
