@@ -79,8 +79,9 @@ class TlsConfig:
 
         root = path("root_ca")
         assert root is not None
-        return cls(root_ca=root, certificate=path("certificate"), private_key=path("private_key"),
-                   mtls=bool(data.get("mtls", True)), verify_name=bool(data.get("verify_name", True)))
+        return cls(root_ca=root, certificate=path("certificate"),
+                   private_key=path("private_key"), mtls=bool(data.get("mtls", True)),
+                   verify_name=bool(data.get("verify_name", True)))
 
     def zenoh_dict(self) -> dict[str, object]:
         """The ``transport/link/tls`` subtree Zenoh 1.x expects."""
@@ -121,7 +122,8 @@ class SessionConfig:
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
-            raise TransportConfigError(f"mode must be one of {', '.join(_MODES)}, not {self.mode!r}")
+            raise TransportConfigError(
+                f"mode must be one of {', '.join(_MODES)}, not {self.mode!r}")
         for ep in (*self.listen, *self.connect):
             if not isinstance(ep, str) or "/" not in ep:
                 raise TransportConfigError(f"endpoint {ep!r} is not of the form proto/address")
@@ -176,7 +178,7 @@ class SessionConfig:
         except TransportConfigError as exc:
             raise TransportConfigError(f"{p}: {exc}") from exc
 
-    def to_zenoh(self) -> Any:  # noqa: ANN401 - zenoh.Config stays inside the adapter
+    def to_zenoh(self) -> Any:
         """The equivalent ``zenoh.Config``.
 
         Raises:

@@ -45,7 +45,7 @@ class Query:
 
     __slots__ = ("_q", "keyexpr", "parameters", "payload")
 
-    def __init__(self, q: Any) -> None:  # noqa: ANN401 - zenoh.Query
+    def __init__(self, q: Any) -> None:
         self._q = q
         self.keyexpr = str(q.key_expr)
         self.parameters = str(q.parameters)
@@ -67,7 +67,7 @@ class _Handle:
 
     __slots__ = ("_obj",)
 
-    def __init__(self, obj: Any) -> None:  # noqa: ANN401 - zenoh entity
+    def __init__(self, obj: Any) -> None:
         self._obj = obj
 
     def close(self) -> None:
@@ -157,7 +157,7 @@ class Session:
         """
         self._check()
 
-        def on_sample(sample: Any) -> None:  # noqa: ANN401 - zenoh.Sample
+        def on_sample(sample: Any) -> None:
             callback(str(sample.key_expr), sample.payload.to_bytes())
 
         with translating():
@@ -167,7 +167,7 @@ class Session:
         """Declare a queryable; ``handler(query)`` runs on a Zenoh thread."""
         self._check()
 
-        def on_query(q: Any) -> None:  # noqa: ANN401 - zenoh.Query
+        def on_query(q: Any) -> None:
             handler(Query(q))
 
         with translating():
@@ -183,9 +183,8 @@ class Session:
         out: list[Reply] = []
         with translating():
             replies = self._z.get(selector, payload=payload, timeout=timeout)
-            for r in replies:
-                if r.ok is not None:
-                    out.append(Reply(str(r.ok.key_expr), r.ok.payload.to_bytes()))
+            out.extend(Reply(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                       for r in replies if r.ok is not None)
         return out
 
     def close(self) -> None:
