@@ -111,7 +111,7 @@ class Session:
         _init_log()
         self.config = config
         with translating():
-            self._z = zenoh.open(config.to_zenoh())
+            self._z: Any = zenoh.open(config.to_zenoh())
         self._closed = False
 
     def __enter__(self) -> Session:
