@@ -21,7 +21,7 @@ class CliError(SkysealError):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import _bench, _demo, _keys  # noqa: PLC0415 - keep start-up light
+    from . import _bench, _demo, _keys, _router  # noqa: PLC0415 - keep start-up light
 
     parser = argparse.ArgumentParser(
         prog="skyseal",
@@ -29,6 +29,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _keys.register(sub)
+    _router.register(sub)
     _demo.register(sub)
     _bench.register(sub)
     return parser

@@ -780,3 +780,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("files", metavar="FILE", nargs="+", help="PEM bundle, crl.pem or policy.bin")
     p.add_argument("--pin", metavar="HEX",
                    help="expected authority fingerprint prefix (at least 32 hex digits)")
+
+    from skyseal.cli._zenoh_config import register_keys  # noqa: PLC0415 - avoids a cycle
+
+    register_keys(cmds)

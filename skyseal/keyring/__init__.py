@@ -74,6 +74,12 @@ from skyseal.keyring._revocation import (
     RevocationStore,
 )
 from skyseal.keyring._trust import FleetTrust, PolicyAuthorizer
+from skyseal.keyring._zenohcfg import (
+    LinkNode,
+    LinkRequest,
+    ZenohConfigSet,
+    write_zenoh_configs,
+)
 from skyseal.keyring.errors import (
     CertificateError,
     CorruptFileError,
@@ -120,6 +126,8 @@ __all__ = [
     "KeystoreError",
     "KeystoreExistsError",
     "KeystoreNotFoundError",
+    "LinkNode",
+    "LinkRequest",
     "MemoryTokenBook",
     "NodeCertificate",
     "NodeIdentity",
@@ -139,6 +147,7 @@ __all__ = [
     "Subscribers",
     "TokenBook",
     "TokenRecord",
+    "ZenohConfigSet",
     "canonize",
     "default_root",
     "includes",
@@ -153,4 +162,5 @@ __all__ = [
     "validate_keyexpr",
     "validate_name",
     "validate_role",
+    "write_zenoh_configs",
 ]

@@ -5,6 +5,7 @@ exception is translated into :mod:`skyseal.transport.errors`.
 """
 
 from skyseal.transport._config import Mode, SessionConfig, TlsConfig
+from skyseal.transport._router import Router
 from skyseal.transport._session import Publisher, Query, Reply, Session
 from skyseal.transport.errors import ClosedError, ConnectError, TransportConfigError, TransportError
 
@@ -15,6 +16,7 @@ __all__ = [
     "Publisher",
     "Query",
     "Reply",
+    "Router",
     "Session",
     "SessionConfig",
     "TlsConfig",
