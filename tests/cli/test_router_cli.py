@@ -1,14 +1,11 @@
-"""``skyseal keys zenoh-config`` and ``skyseal router`` through a locally wired parser.
+"""``skyseal keys zenoh-config`` and ``skyseal router`` through the real CLI.
 
-Until the lead wires :func:`register` and :func:`register_keys` into
-``skyseal.cli``, these tests build the ``skyseal`` parser themselves (the real
-``keys`` group plus the two registrations) and run it through the real
-:func:`skyseal.cli.main`, so exit statuses and one-line errors are the CLI's.
+Commands run in-process through :func:`skyseal.cli.main` (so exit statuses and
+one-line errors are the CLI's), with output captured.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import re
@@ -28,8 +25,6 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 import skyseal.cli
-from skyseal.cli import _keys, _router
-from skyseal.cli._zenoh_config import register_keys
 from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants
 
 GRANTS = """\
@@ -46,23 +41,11 @@ subscribe = ["fleet/${name}/cmd/**"]
 NODES = (("gcs1", "gcs"), ("uav1", "uav"), ("insider", "uav"))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="skyseal")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    _keys.register(sub)
-    _router.register(sub)
-    keys = sub.choices["keys"]
-    (cmds,) = [a for a in keys._actions if isinstance(a, argparse._SubParsersAction)]
-    register_keys(cmds)
-    return parser
-
-
 Run = Callable[..., tuple[int, str, str]]
 
 
 @pytest.fixture
 def run(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> Run:
-    monkeypatch.setattr(skyseal.cli, "_parser", build_parser)
     for var in ("SKYSEAL_KEYSTORE", "SKYSEAL_PASSPHRASE"):
         monkeypatch.delenv(var, raising=False)
 
