@@ -21,7 +21,7 @@ class CliError(SkysealError):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import _bench, _demo, _keys, _router  # noqa: PLC0415 - keep start-up light
+    from . import _bench, _demo, _keys, _keyservice, _pubsub, _router  # noqa: PLC0415 - lazy
 
     parser = argparse.ArgumentParser(
         prog="skyseal",
@@ -30,6 +30,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _keys.register(sub)
     _router.register(sub)
+    _keyservice.register(sub)
+    _pubsub.register(sub)
     _demo.register(sub)
     _bench.register(sub)
     return parser

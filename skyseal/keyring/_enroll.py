@@ -12,6 +12,17 @@ itself. The authority stores only a :class:`TokenRecord`: the id, a verifier
 creation and expiry time and a used flag, never the secret. A secret of 256
 random bits needs no slow hash.
 
+Both sides can derive the token's MAC key (:attr:`EnrollmentToken.mac_key`,
+:attr:`TokenRecord.mac_key`)::
+
+    K = HMAC-SHA256(key = verifier, msg = "skyseal/v1/enroll-mac" ‖ 0x00 ‖ id)
+
+The enrollment protocol (docs/keyservice.md) proves possession of the token
+with ``K`` without sending the secret. ``K`` is derived one way from the
+verifier, and the verifier one way from the secret: a leaked record does not
+reveal the secret, but it does let its reader produce proofs for that token
+until it is used or expires (records are 0600 next to the authority key).
+
 :meth:`TokenBook.consume` checks the record is unused and unexpired, runs the
 caller's proof check (the enrollment protocol decides what the proof is;
 :meth:`TokenRecord.check_secret` compares a presented secret in constant time),
@@ -54,6 +65,7 @@ _ID_LEN: Final = 16
 _SECRET_LEN: Final = 32
 _PIN_HEX: Final = 32
 _VERIFIER_LABEL: Final = b"skyseal/v1/enroll-verifier\x00"
+_MAC_LABEL: Final = b"skyseal/v1/enroll-mac\x00"
 
 ProofCheck = Callable[["TokenRecord"], bool]
 """``proof_check(record)``: does the enrolling node's proof hold for this record?"""
@@ -61,6 +73,10 @@ ProofCheck = Callable[["TokenRecord"], bool]
 
 def _verifier(token_id: bytes, secret: bytes) -> bytes:
     return hashlib.sha256(_VERIFIER_LABEL + token_id + secret).digest()
+
+
+def _mac_key(token_id: bytes, verifier: bytes) -> bytes:
+    return hmac.new(verifier, _MAC_LABEL + token_id, hashlib.sha256).digest()
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -119,6 +135,11 @@ class EnrollmentToken:
         """Whether this token was made by (and so pins) ``authority``."""
         return hmac.compare_digest(self.authority_pin, authority.pin)
 
+    @property
+    def mac_key(self) -> bytes:
+        """The token's 32-byte enrollment MAC key (a secret; see the module docstring)."""
+        return _mac_key(self.token_id, _verifier(self.token_id, self.secret))
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TokenRecord:
@@ -154,6 +175,11 @@ class TokenRecord:
     def id_hex(self) -> str:
         """The token id, hex."""
         return self.token_id.hex()
+
+    @property
+    def mac_key(self) -> bytes:
+        """The token's 32-byte enrollment MAC key, derived from the verifier (a secret)."""
+        return _mac_key(self.token_id, self.verifier)
 
     def check_secret(self, secret: bytes) -> bool:
         """Whether ``secret`` is this token's secret (constant-time comparison)."""

@@ -1,25 +1,87 @@
-"""Zenoh transport of envelopes: sessions, secure publishers and subscribers.
+"""Zenoh transport of envelopes: sessions, secure publish/subscribe, key service.
 
-The only subpackage besides the CLI that imports :mod:`zenoh`; every Zenoh
-exception is translated into :mod:`skyseal.transport.errors`.
+- :class:`Session` / :class:`SessionConfig`: a Zenoh session (peer, client or
+  router), errors translated (:mod:`skyseal.transport.errors`).
+- :class:`SecureNode`: seals every sample it publishes and verifies every one it
+  receives (docs/transport.md); stream keys recovered without human action.
+- :class:`KeyService` / :class:`TrustSync`: certificates, policy and revocation
+  served and kept current over Zenoh; :func:`enroll` onboards a new node with a
+  one-time token (docs/keyservice.md).
+- :class:`Router`: a Zenoh router with mTLS and access control (docs/zenoh-hardening.md).
+
+The only subpackage besides the CLI that imports :mod:`zenoh`.
 """
 
 from skyseal.transport._config import Mode, SessionConfig, TlsConfig
+from skyseal.transport._enrollment import Enrollment, enroll
+from skyseal.transport._keyservice import KeyService, KeyServiceEvent
+from skyseal.transport._ksproto import KE_PREFIX, EnrollmentRefusedError, EnrollStatus
+from skyseal.transport._metrics import COUNTERS, Metrics
 from skyseal.transport._router import Router
+from skyseal.transport._secure import (
+    ALERTS_PREFIX,
+    KEY_PREFIX,
+    METRICS_PREFIX,
+    Message,
+    NodeOptions,
+    SecureNode,
+    SecurePublisher,
+    SecureSubscriber,
+    alerts_keyexpr,
+    key_keyexpr,
+    metrics_keyexpr,
+)
 from skyseal.transport._session import Publisher, Query, Reply, Session
-from skyseal.transport.errors import ClosedError, ConnectError, TransportConfigError, TransportError
+from skyseal.transport._trustsync import TrustSync
+from skyseal.transport.errors import (
+    BadReplyError,
+    ClosedError,
+    ConnectError,
+    KeyServiceError,
+    NoRecipientsError,
+    NoReplyError,
+    PinMismatchError,
+    TransportConfigError,
+    TransportError,
+)
 
 __all__ = [
+    "ALERTS_PREFIX",
+    "COUNTERS",
+    "KEY_PREFIX",
+    "KE_PREFIX",
+    "METRICS_PREFIX",
+    "BadReplyError",
     "ClosedError",
     "ConnectError",
+    "EnrollStatus",
+    "Enrollment",
+    "EnrollmentRefusedError",
+    "KeyService",
+    "KeyServiceError",
+    "KeyServiceEvent",
+    "Message",
+    "Metrics",
     "Mode",
+    "NoRecipientsError",
+    "NoReplyError",
+    "NodeOptions",
+    "PinMismatchError",
     "Publisher",
     "Query",
     "Reply",
     "Router",
+    "SecureNode",
+    "SecurePublisher",
+    "SecureSubscriber",
     "Session",
     "SessionConfig",
     "TlsConfig",
     "TransportConfigError",
     "TransportError",
+    "TrustSync",
+    "alerts_keyexpr",
+    "enroll",
+    "key_keyexpr",
+    "metrics_keyexpr",
 ]

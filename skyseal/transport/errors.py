@@ -6,7 +6,14 @@
     └── TransportError             anything Zenoh refused, translated in one place
         ├── TransportConfigError   bad configuration or key expression (also ValueError)
         ├── ConnectError           no link could be opened (endpoint down, TLS refused)
-        └── ClosedError            the session or entity was already closed
+        ├── ClosedError            the session or entity was already closed
+        ├── NoRecipientsError      the policy leaves a publisher nobody to encrypt for
+        └── KeyServiceError        a key-service exchange failed
+            ├── NoReplyError             no key service answered in time
+            ├── PinMismatchError         the answering authority is not the pinned one
+            ├── BadReplyError            a reply failed verification
+            └── EnrollmentRefusedError   the service refused (defined with its status enum
+                                         in ``_ksproto``)
 
 Zenoh raises one exception type (``zenoh.ZError``) for nearly everything; the
 adapter (:func:`translate`) maps it by message, and nothing from Zenoh leaves
@@ -17,7 +24,17 @@ from __future__ import annotations
 
 from skyseal.errors import SkysealError
 
-__all__ = ["ClosedError", "ConnectError", "TransportConfigError", "TransportError"]
+__all__ = [
+    "BadReplyError",
+    "ClosedError",
+    "ConnectError",
+    "KeyServiceError",
+    "NoRecipientsError",
+    "NoReplyError",
+    "PinMismatchError",
+    "TransportConfigError",
+    "TransportError",
+]
 
 
 class TransportError(SkysealError):
@@ -34,3 +51,23 @@ class ConnectError(TransportError):
 
 class ClosedError(TransportError):
     """The session, publisher or subscriber is closed."""
+
+
+class NoRecipientsError(TransportError):
+    """The policy names no trusted, valid subscriber with an encryption key for this key."""
+
+
+class KeyServiceError(TransportError):
+    """A key-service exchange failed (enrollment, certificate fetch)."""
+
+
+class NoReplyError(KeyServiceError):
+    """No key service answered in time."""
+
+
+class PinMismatchError(KeyServiceError):
+    """The answering authority is not the one the enrollment token pins."""
+
+
+class BadReplyError(KeyServiceError):
+    """A reply failed verification (bad MAC, bad certificate, not for this node)."""

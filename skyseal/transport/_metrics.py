@@ -1,0 +1,160 @@
+"""Counters and alert aggregation of a :class:`~skyseal.transport.SecureNode`.
+
+Both classes are thread-safe and do no I/O: the node's threads count into a
+:class:`Metrics`, record rejections into an :class:`AlertBuffer`, and its
+ticker thread publishes what :meth:`AlertBuffer.take` releases (see
+docs/transport.md, "Alerts" and "Metrics"). Nothing here ever sees a payload
+or key material: only reason names, key expressions and counts.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Final
+
+from skyseal.crypto import Reason
+
+__all__ = ["COUNTERS", "Alert", "AlertBuffer", "Metrics"]
+
+COUNTERS: Final = (
+    "accepted",        # messages delivered to a subscriber (one per subscriber)
+    "overflow",        # samples dropped: a subscriber's queue or channel was full
+    "handler_error",   # a subscriber's handler raised
+    "held",            # samples held while a key or a sender certificate was fetched
+    "key_queries",     # key-recovery queries sent
+    "key_replies",     # key-recovery queries answered by this node's publishers
+    "unwraps",         # HPKE unwraps (at most one per sender key rotation)
+    "hook_calls",      # on_unknown_sender calls
+    "hook_errors",     # on_unknown_sender raised
+    "published",       # envelopes put by this node's publishers
+    "alerts",          # alert envelopes published
+    "internal_error",  # an unexpected error in the node's own threads (a bug)
+)
+"""The counter names of :meth:`Metrics.snapshot`, besides ``rejected``."""
+
+
+class Metrics:
+    """Counters of one node: one per name in :data:`COUNTERS` plus one per reject reason."""
+
+    __slots__ = ("_counts", "_lock", "_rejected")
+
+    def __init__(self) -> None:
+        """All counters at zero."""
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
+        self._rejected: dict[Reason, int] = dict.fromkeys(Reason, 0)
+
+    def add(self, name: str, n: int = 1) -> None:
+        """Add ``n`` to the counter ``name``.
+
+        Raises:
+            KeyError: ``name`` is not one of :data:`COUNTERS`.
+        """
+        with self._lock:
+            if name not in self._counts:
+                raise KeyError(name)
+            self._counts[name] += n
+
+    def reject(self, reason: Reason, n: int = 1) -> None:
+        """Count ``n`` envelopes rejected for ``reason``."""
+        with self._lock:
+            self._rejected[reason] += n
+
+    def get(self, name: str) -> int:
+        """The current value of the counter ``name``."""
+        with self._lock:
+            return self._counts[name]
+
+    def rejected(self, reason: Reason) -> int:
+        """How many envelopes were rejected for ``reason``."""
+        with self._lock:
+            return self._rejected[reason]
+
+    def snapshot(self) -> dict[str, Any]:
+        """A consistent copy of every counter.
+
+        Returns:
+            ``{"accepted": n, ..., "rejected": {"malformed": n, ...}}``: each
+            name of :data:`COUNTERS`, and under ``rejected`` every
+            :class:`~skyseal.crypto.Reason` value. JSON-serialisable.
+        """
+        with self._lock:
+            out: dict[str, Any] = dict(self._counts)
+            out["rejected"] = {r.value: n for r, n in self._rejected.items()}
+        return out
+
+
+@dataclass(frozen=True, slots=True)
+class Alert:
+    """One alert to publish: ``count`` events of ``reason`` on ``keyexpr``."""
+
+    reason: str
+    keyexpr: str
+    count: int
+
+    def to_json_dict(self) -> dict[str, object]:
+        """The alert body (docs/transport.md, "Alerts")."""
+        return {"reason": self.reason, "keyexpr": self.keyexpr, "count": self.count}
+
+
+class AlertBuffer:
+    """Aggregates events per ``(reason, keyexpr)`` and releases them at a bounded rate.
+
+    A token bucket (``rate`` per second, at most ``burst`` at once) limits how
+    many alerts :meth:`take` releases; events that arrive meanwhile add to the
+    count of their pending alert. At most ``max_keys`` distinct key
+    expressions are kept apart; beyond that an event folds into its ``fold``
+    expression (the subscription's), so a flood on many keys cannot grow the
+    buffer.
+
+    Args:
+        rate: alerts released per second, on average.
+        burst: alerts released at most at once.
+        max_keys: distinct ``(reason, keyexpr)`` entries before folding.
+        clock: monotonic seconds (injected for tests).
+    """
+
+    __slots__ = ("_burst", "_clock", "_last", "_lock", "_max_keys", "_pending", "_rate",
+                 "_tokens")
+
+    def __init__(self, *, rate: float = 5.0, burst: int = 5, max_keys: int = 64,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if rate <= 0 or burst < 1 or max_keys < 1:
+            raise ValueError("alert rate, burst and max_keys must be positive")
+        self._lock = threading.Lock()
+        self._rate = rate
+        self._burst = float(burst)
+        self._max_keys = max_keys
+        self._clock = clock
+        self._tokens = float(burst)
+        self._last = clock()
+        self._pending: OrderedDict[tuple[str, str], int] = OrderedDict()
+
+    def add(self, reason: str, keyexpr: str, *, fold: str, n: int = 1) -> None:
+        """Record ``n`` events of ``reason`` on ``keyexpr`` (``fold`` when full)."""
+        with self._lock:
+            key = (reason, keyexpr)
+            if key not in self._pending and len(self._pending) >= self._max_keys:
+                key = (reason, fold)  # bounded: one per (reason, subscription)
+            self._pending[key] = self._pending.get(key, 0) + n
+
+    def take(self) -> list[Alert]:
+        """The alerts due now (oldest first), as many as the rate allows."""
+        with self._lock:
+            now = self._clock()
+            self._tokens = min(self._burst, self._tokens + (now - self._last) * self._rate)
+            self._last = now
+            out: list[Alert] = []
+            while self._pending and self._tokens >= 1.0:
+                (reason, keyexpr), count = self._pending.popitem(last=False)
+                out.append(Alert(reason, keyexpr, count))
+                self._tokens -= 1.0
+            return out
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._pending)

@@ -1,0 +1,148 @@
+"""Fixtures for transport tests: real Zenoh sessions on 127.0.0.1, a fleet, secure nodes.
+
+Every session listens or connects on ``tcp/127.0.0.1:<free port>`` with
+multicast scouting off; every session and node is closed by its fixture.
+The helpers tests call at run time (``wait_for``, ``prime``) live in the test
+modules: ``import conftest`` would be ambiguous next to ``tests/conftest.py``.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import pytest
+
+from skyseal.keyring import Fleet, NodeIdentity
+from skyseal.transport import ConnectError, SecureNode, Session, SessionConfig
+
+GRANTS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**", "@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
+subscribe = ["fleet/*/telemetry/**", "@skyseal/alerts/*", "@skyseal/metrics/*"]
+
+[[grant]]
+role = "uav"
+publish = ["fleet/${name}/telemetry/**", "@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
+subscribe = ["fleet/${name}/cmd/**"]
+
+[[grant]]
+role = "rogue"
+subscribe = ["fleet/${name}/**"]
+"""
+"""gcs commands UAVs and reads telemetry and alerts; a UAV takes only its own commands;
+a rogue is a valid fleet member with no publish grant at all."""
+
+NODE_THREADS = ("skyseal-rx-", "skyseal-recovery-", "skyseal-ticker-")
+"""Name prefixes of a SecureNode's threads."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Net:
+    """Opens sessions and closes them at teardown."""
+
+    sessions: list[Session] = field(default_factory=list)
+
+    def open(self, config: SessionConfig) -> Session:
+        session = Session(config)
+        self.sessions.append(session)
+        return session
+
+    def listener(self, mode: str = "peer") -> tuple[Session, str]:
+        """A session listening on a free port; returns it and its endpoint."""
+        for _ in range(5):
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            try:
+                return self.open(SessionConfig(mode=mode, listen=(endpoint,),  # type: ignore[arg-type]
+                                               zenoh={"scouting/delay": 0})), endpoint
+            except ConnectError:  # the port was taken in between: try another
+                continue
+        raise AssertionError("no free port")
+
+    def connector(self, endpoint: str, mode: str = "peer") -> Session:
+        return self.open(SessionConfig(mode=mode, connect=(endpoint,),  # type: ignore[arg-type]
+                                       zenoh={"scouting/delay": 0}))
+
+    def pair(self) -> tuple[Session, Session]:
+        """Two peers, the second connected to the first."""
+        a, endpoint = self.listener()
+        return a, self.connector(endpoint)
+
+    def close(self) -> None:
+        for s in reversed(self.sessions):
+            s.close()
+
+
+@pytest.fixture
+def net() -> Iterator[Net]:
+    n = Net()
+    try:
+        yield n
+    finally:
+        n.close()
+
+
+@dataclass
+class Nodes:
+    """Creates secure nodes and closes them (before their sessions) at teardown."""
+
+    fleet: Fleet
+    nodes: list[SecureNode] = field(default_factory=list)
+
+    def node(self, session: Session, identity: NodeIdentity, **kw: object) -> SecureNode:
+        kw.setdefault("policies", self.fleet.policies)
+        trust = kw.pop("trust", self.fleet.trust)
+        authorize = kw.pop("authorize", self.fleet.authorizer)
+        node = SecureNode(session, identity, trust, authorize, **kw)  # type: ignore[arg-type]
+        self.nodes.append(node)
+        return node
+
+    def close(self) -> None:
+        for n in reversed(self.nodes):
+            n.close()
+
+
+@dataclass
+class Members:
+    fleet: Fleet
+    gcs: NodeIdentity
+    gcs2: NodeIdentity
+    uav: NodeIdentity
+    rogue: NodeIdentity
+
+
+@pytest.fixture
+def members() -> Members:
+    fleet = Fleet.create(name="transport-test")
+    m = Members(
+        fleet=fleet,
+        gcs=fleet.enroll("gcs1", role="gcs"),
+        gcs2=fleet.enroll("gcs2", role="gcs"),
+        uav=fleet.enroll("uav1", role="uav"),
+        rogue=fleet.enroll("rogue1", role="rogue"),
+    )
+    fleet.set_policy(GRANTS)
+    return m
+
+
+@pytest.fixture
+def nodes(members: Members, net: Net) -> Iterator[Nodes]:
+    # depends on ``net`` so that nodes close before the sessions under them
+    n = Nodes(members.fleet)
+    try:
+        yield n
+    finally:
+        n.close()
+    left = [t.name for t in threading.enumerate() if t.name.startswith(NODE_THREADS)]
+    assert not left, f"node threads still running after close(): {left}"
+

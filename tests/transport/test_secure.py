@@ -1,0 +1,709 @@
+"""Secure publish/subscribe over real Zenoh sessions on 127.0.0.1 (multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from collections.abc import Callable, Iterator
+from typing import TYPE_CHECKING
+
+import pytest
+
+from skyseal.crypto import Reason, Receiver, Rejected, Sender
+from skyseal.keyring import Fleet, FleetTrust, NodeIdentity
+from skyseal.transport import (
+    ClosedError,
+    Message,
+    NodeOptions,
+    NoRecipientsError,
+    Publisher,
+    SecureNode,
+    SecurePublisher,
+    SecureSubscriber,
+    Session,
+    TransportConfigError,
+    TransportError,
+    alerts_keyexpr,
+    key_keyexpr,
+    metrics_keyexpr,
+)
+from skyseal.transport._ksproto import iter_replies
+
+if TYPE_CHECKING:
+    from conftest import Members, Net, Nodes
+
+GRANTS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**"]
+[[grant]]
+role = "uav"
+publish = ["@skyseal/alerts/${name}"]
+subscribe = ["fleet/${name}/cmd/**"]
+"""
+
+CMD = "fleet/uav1/cmd/land"
+TELEMETRY = "fleet/uav1/telemetry/battery"
+WARMUP = b"warmup"
+
+
+def wait_for(predicate: Callable[[], object], timeout: float = 3.0,
+             interval: float = 0.005) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout`` seconds pass; returns its last truth."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return bool(predicate())
+        time.sleep(interval)
+
+
+def prime(pub: SecurePublisher, sub: SecureSubscriber, timeout: float = 3.0) -> None:
+    """Put ``WARMUP`` until the channel subscription ``sub`` receives one, then drain it.
+
+    Zenoh drops what is published before a subscription reaches the
+    publisher's session; this waits for that on a deadline.
+    """
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        pub.put(WARMUP)
+        try:
+            if sub.recv(timeout=0.02).payload == WARMUP:
+                break
+        except TimeoutError:
+            continue
+    else:
+        raise AssertionError(f"{sub.keyexpr!r} never received from {pub.keyexpr!r}")
+    time.sleep(0.02)  # let in-flight warm-ups land, then throw them away
+    while sub.try_recv() is not None:
+        pass
+
+
+def recv_payloads(sub: SecureSubscriber, n: int, timeout: float = 3.0) -> list[bytes]:
+    """The next ``n`` non-warm-up payloads."""
+    out: list[bytes] = []
+    deadline = time.monotonic() + timeout
+    while len(out) < n:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            break
+        try:
+            m = sub.recv(timeout=left)
+        except TimeoutError:
+            break
+        if m.payload != WARMUP:
+            out.append(m.payload)
+    return out
+
+
+def inject(session: Session, keyexpr: str, data: bytes) -> None:
+    """What an attacker on the link sends: raw bytes, no envelope logic.
+
+    Through a publisher that blocks under congestion, so that CPU contention
+    cannot make Zenoh drop the attack on the sending side.
+    """
+    pubs: dict[str, Publisher] = _INJECTORS.setdefault(id(session), {})
+    pub = pubs.get(keyexpr)
+    if pub is None:
+        pub = pubs[keyexpr] = session.publisher(keyexpr, block=True)
+    pub.put(data)
+
+
+_INJECTORS: dict[int, dict[str, Publisher]] = {}
+
+
+@pytest.fixture(autouse=True)
+def _forget_injectors() -> Iterator[None]:
+    yield
+    for pubs in _INJECTORS.values():
+        for pub in pubs.values():
+            pub.close()
+    _INJECTORS.clear()
+
+
+def rejected(node: object, reason: Reason) -> int:
+    return node.metrics.rejected(reason)  # type: ignore[attr-defined,no-any-return]
+
+
+# --- round trips ------------------------------------------------------------------
+
+
+def test_peer_to_peer_round_trip_of_bytes(members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber("fleet/uav1/cmd/**", content_type="raw")
+    pub = gcs.publisher(CMD, content_type="raw", block=True)  # no loss under CPU contention
+    prime(pub, sub)
+    payloads = [b"", b"\x00\xff" * 100, bytes(range(256)), b"x" * 70_000]
+    seqs = [pub.put(p) for p in payloads]
+    got = [sub.recv(timeout=2.0) for _ in payloads]
+    assert [m.payload for m in got] == payloads
+    first = got[0]
+    assert isinstance(first, Message)
+    assert (first.sender, first.role, first.keyexpr) == ("gcs1", "gcs", CMD)
+    assert first.sender_id == members.gcs.sender_id
+    assert (first.suite, first.content_type) == ("ed25519", "raw")
+    assert [m.seq for m in got] == seqs
+    assert "payload" not in repr(first)
+    assert uav.metrics.snapshot()["accepted"] >= len(payloads)
+    assert sum(uav.metrics.snapshot()["rejected"].values()) == 0
+
+
+def test_signed_only_round_trip_and_no_downgrade(members: Members, net: Net,
+                                                 nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    signed = gcs.subscriber("fleet/*/telemetry/**", suites=["ed25519-signed"])
+    default = gcs.subscriber(TELEMETRY)  # encrypting suites only: signed data is refused
+    pub = uav.publisher(TELEMETRY, suite="ed25519-signed", content_type="json")
+    assert pub.recipients == ()
+    prime(pub, signed)
+    pub.put(b'{"v": 15.9}')
+    m = signed.recv(timeout=2.0)
+    assert (m.payload, m.suite, m.sender) == (b'{"v": 15.9}', "ed25519-signed", "uav1")
+    assert wait_for(lambda: rejected(gcs, Reason.UNSUPPORTED_SUITE) >= 1)
+    assert default.try_recv() is None
+
+
+@pytest.mark.parametrize("family", ["p256", "pq"])
+def test_round_trip_in_other_families(family: str, net: Net) -> None:
+    fleet = Fleet.create(name=f"{family}-fleet", family=family)
+    gcs_id = fleet.enroll("gcs1", role="gcs")
+    uav_id = fleet.enroll("uav1", role="uav")
+    fleet.set_policy(GRANTS)
+    a, b = net.pair()
+    made = []
+    try:
+        gcs = SecureNode(a, gcs_id, fleet.trust, fleet.authorizer, policies=fleet.policies)
+        made.append(gcs)
+        uav = SecureNode(b, uav_id, fleet.trust, fleet.authorizer, policies=fleet.policies)
+        made.append(uav)
+        sub = uav.subscriber(CMD)
+        alerts = gcs.subscriber(alerts_keyexpr("uav1"), suites=[f"{family}-signed"])
+        pub = gcs.publisher(CMD, block=True)
+        prime(pub, sub)
+        pub.put(b"family " + family.encode())
+        m = sub.recv(timeout=2.0)
+        assert (m.payload, m.suite) == (b"family " + family.encode(), family)
+        inject(a, CMD, b"junk")
+        alert = alerts.recv(timeout=2.0)
+        assert alert.suite == f"{family}-signed"
+        assert json.loads(alert.payload)["reason"] == "malformed"
+    finally:
+        for n in reversed(made):
+            n.close()
+
+
+def test_through_a_router(members: Members, net: Net, nodes: Nodes) -> None:
+    _router, endpoint = net.listener(mode="router")
+    a = net.connector(endpoint, mode="client")
+    b = net.connector(endpoint, mode="client")
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber(CMD)
+    pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
+    prime(pub, sub)
+    for i in range(5):
+        pub.put(b"via router %d" % i)
+    assert recv_payloads(sub, 5) == [b"via router %d" % i for i in range(5)]
+
+
+# --- keys: late joiners, lost announcements, rotation --------------------------
+
+
+def test_late_joiner_receives_within_one_second(members: Members, net: Net,
+                                                nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    pub = gcs.publisher(CMD)
+    stop = threading.Event()
+
+    def publish() -> None:
+        while not stop.is_set():
+            pub.put(b"setpoint")
+            stop.wait(0.01)
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        assert wait_for(lambda: pub.seq >= 20)
+        joined = time.monotonic()
+        sub = uav.subscriber(CMD)
+        m = sub.recv(timeout=1.0)
+        assert time.monotonic() - joined < 1.0
+        assert m.payload == b"setpoint"
+    finally:
+        stop.set()
+        t.join(2.0)
+
+
+def test_lost_announcement_recovered_by_query(members: Members, net: Net,
+                                              nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    # the in-band repeat is off (30 s): only a key query can recover the key
+    pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
+    pub.put(b"announcement")  # carries the key block; nobody subscribes yet: lost
+    sub = uav.subscriber(CMD)
+    joined = time.monotonic()
+    got = None
+    while got is None and time.monotonic() - joined < 1.0:
+        pub.put(b"after")  # no key block in any of these
+        try:
+            got = sub.recv(timeout=0.02)
+        except TimeoutError:
+            continue
+    assert got is not None, "no recovery within 1 s"
+    assert got.payload == b"after"
+    assert time.monotonic() - joined < 1.0
+    snap = uav.metrics.snapshot()
+    assert snap["key_queries"] >= 1
+    assert snap["unwraps"] == 1
+    assert gcs.metrics.get("key_replies") >= 1
+    for i in range(20):
+        pub.put(b"more %d" % i)
+    assert recv_payloads(sub, 20)[-1] == b"more 19"
+    assert uav.metrics.get("unwraps") == 1  # one rotation, one unwrap
+    assert rejected(uav, Reason.UNKNOWN_KEY) == 0
+
+
+def test_rogue_key_responder_cannot_hide_the_real_key(members: Members, net: Net,
+                                                      nodes: Nodes) -> None:
+    """Through a router, Zenoh's default get would return only one of two replies."""
+    _router, endpoint = net.listener(mode="router")
+    a = net.connector(endpoint, mode="client")
+    b = net.connector(endpoint, mode="client")
+    evil = net.connector(endpoint, mode="client")
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
+    pub.put(b"announcement")  # lost: nobody subscribes yet
+    key = key_keyexpr(members.gcs.sender_id, CMD)
+    junk = b"SKSL\x01\x01\x02\x01" + members.gcs.sender_id + bytes(100)
+    rogue = evil.serve(key, lambda q: q.reply(junk))
+    try:
+        assert wait_for(lambda: len(list(iter_replies(b, key, timeout=0.5))) == 2)
+        sub = uav.subscriber(CMD)
+        joined = time.monotonic()
+        got = None
+        while got is None and time.monotonic() - joined < 1.0:
+            pub.put(b"after")
+            try:
+                got = sub.recv(timeout=0.02)
+            except TimeoutError:
+                continue
+        assert got is not None, "no recovery within 1 s"
+        # the rogue's reply was heard too, and refused
+        assert wait_for(lambda: rejected(uav, Reason.MALFORMED) >= 1)
+        assert uav.metrics.get("unwraps") == 1
+    finally:
+        rogue.close()
+
+
+def test_rotation_under_traffic_loses_nothing(members: Members, net: Net,
+                                              nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber(CMD, queue_size=1024)
+    pub = gcs.publisher(CMD, rotate_after_messages=5, block=True)
+    prime(pub, sub)
+    sent = [b"n:%d" % i for i in range(300)]
+    for p in sent:
+        pub.put(p)
+    assert recv_payloads(sub, len(sent), timeout=10.0) == sent
+    snap = uav.metrics.snapshot()
+    assert sum(snap["rejected"].values()) == 0
+    assert snap["overflow"] == 0
+    assert len(sent) // 5 <= snap["unwraps"] <= math.ceil(pub.seq / 5)
+
+
+# --- what must be refused --------------------------------------------------------
+
+
+def test_valid_identity_without_publish_grant_is_not_authorized(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    rogue = nodes.node(a, members.rogue)
+    gcs = nodes.node(a, members.gcs, options=NodeOptions(alerts=False))
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber("fleet/uav1/cmd/**")
+    prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
+    accepted = uav.metrics.get("accepted")
+    pub = rogue.publisher(CMD)  # recipients from the policy: uav1
+    assert len(pub.recipients) == 0  # resolved lazily, at the first put
+    pub.put(b"land now")
+    assert len(pub.recipients) == 1
+    assert wait_for(lambda: rejected(uav, Reason.NOT_AUTHORIZED) >= 1)
+    pub.put(b"land now!")
+    assert wait_for(lambda: rejected(uav, Reason.NOT_AUTHORIZED) >= 2)
+    assert sub.try_recv() is None
+    assert uav.metrics.get("accepted") == accepted
+    assert uav.metrics.get("unwraps") == 1  # the prime stream's only: rogue's never unwrapped
+
+
+def test_replay_of_captured_bytes_is_rejected(members: Members, net: Net,
+                                              nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    captured: list[bytes] = []
+    tap = b.subscribe(CMD, lambda _k, data: captured.append(data))
+    try:
+        sub = uav.subscriber(CMD)
+        pub = gcs.publisher(CMD, block=True)
+        prime(pub, sub)
+        pub.put(b"arm")
+        assert sub.recv(timeout=2.0).payload == b"arm"
+        assert wait_for(lambda: len(captured) >= 2)
+        for envelope in (captured[0], captured[-1]):
+            inject(a, CMD, envelope)  # the attacker re-sends what it recorded
+        assert wait_for(lambda: rejected(uav, Reason.REPLAYED) >= 2)
+        assert sub.try_recv() is None
+    finally:
+        tap.close()
+
+
+def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber("fleet/uav1/cmd/**")
+    pub = gcs.publisher(CMD, block=True)
+    prime(pub, sub)
+    junk = {
+        Reason.MALFORMED: [b"", b"junk", b"SKSL", bytes(70), b"\xff" * 5000,
+                           b"SKSL\x01\x01\x07" + bytes(200)],  # unknown kind
+        Reason.UNSUPPORTED_VERSION: [b"SKSL\x02" + bytes(200)],
+        Reason.UNSUPPORTED_SUITE: [b"SKSL\x01\x00" + bytes(200)],
+    }
+    for samples in junk.values():
+        for data in samples:
+            inject(a, CMD, data)
+    expected = {reason: len(samples) for reason, samples in junk.items()}
+    assert wait_for(lambda: all(rejected(uav, r) == n for r, n in expected.items())), (
+        {r.value: rejected(uav, r) for r in expected})
+    pub.put(b"still alive")
+    assert recv_payloads(sub, 1) == [b"still alive"]
+    assert uav.metrics.get("internal_error") == 0
+
+
+def test_overlapping_subscriptions_each_get_one_copy_and_replays_none(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    wide = uav.subscriber("fleet/uav1/cmd/**")
+    exact = uav.subscriber(CMD)
+    captured: list[bytes] = []
+    tap = b.subscribe(CMD, lambda _k, data: captured.append(data))
+    try:
+        pub = gcs.publisher(CMD, block=True)
+        prime(pub, exact)
+        prime(pub, wide)
+        pub.put(b"one")
+        assert recv_payloads(wide, 1) == [b"one"]
+        assert recv_payloads(exact, 1) == [b"one"]
+        assert wait_for(lambda: captured and captured[-1] is not None)
+        inject(a, CMD, captured[-1])
+        assert wait_for(lambda: rejected(uav, Reason.REPLAYED) >= 2)  # one per copy
+        assert wide.try_recv() is None
+        assert exact.try_recv() is None
+    finally:
+        tap.close()
+
+
+# --- unknown senders -------------------------------------------------------------
+
+
+def test_unknown_sender_is_fetched_by_the_hook_and_the_held_sample_delivered(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    fleet = members.fleet
+    known = [c for c in (members.uav.certificate, members.gcs2.certificate) if c is not None]
+    local = FleetTrust(fleet.authority.certificate, certificates=known)  # gcs1 is missing
+    calls: list[bytes] = []
+
+    def fetch_certificate(sender_id: bytes) -> bool:
+        calls.append(sender_id)
+        cert = fleet.trust.certificate(sender_id)  # stands in for the key service
+        if cert is None:
+            return False
+        local.add(cert)
+        return True
+
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    gcs2 = nodes.node(a, members.gcs2, options=NodeOptions(alerts=False, metrics_period=0))
+    uav = nodes.node(b, members.uav, trust=local, on_unknown_sender=fetch_certificate)
+    sub = uav.subscriber("fleet/uav1/cmd/**")
+    prime(gcs2.publisher("fleet/uav1/cmd/prime", block=True), sub)  # the route is live
+    held_before = uav.metrics.get("held")  # priming may have held a warm-up for its key
+    pub = gcs.publisher(CMD, block=True)
+    seq = pub.put(b"from an unknown sender")  # exactly one envelope: it must be held
+    got = sub.recv(timeout=1.0)
+    assert (got.payload, got.seq, got.sender) == (b"from an unknown sender", seq, "gcs1")
+    assert calls == [members.gcs.sender_id]
+    snap = uav.metrics.snapshot()
+    assert snap["held"] - held_before == 1
+    assert snap["hook_calls"] == 1
+    assert snap["rejected"]["unknown_sender"] == 0
+    pub.put(b"next")
+    assert recv_payloads(sub, 1) == [b"next"]
+    assert uav.metrics.get("hook_calls") == 1
+
+
+def test_unknown_sender_look_ups_are_bounded(members: Members, net: Net,
+                                             nodes: Nodes) -> None:
+    calls: list[bytes] = []
+
+    def nobody(sender_id: bytes) -> bool:
+        calls.append(sender_id)
+        return False
+
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, on_unknown_sender=nobody)
+    sub = uav.subscriber("fleet/uav1/cmd/**")
+    prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
+    uav_key = members.uav.decryption_key.public()
+
+    def forged(identity: NodeIdentity, n: int) -> list[bytes]:
+        s = Sender(identity.signing_key, clock=uav.clock, recipients=[uav_key])
+        return [s.seal(b"x", keyexpr=CMD) for _ in range(n)]
+
+    stranger = NodeIdentity.generate("stranger", role="uav")  # valid keys, no certificate
+    for envelope in forged(stranger, 20):
+        inject(a, CMD, envelope)
+    assert wait_for(lambda: rejected(uav, Reason.UNKNOWN_SENDER) >= 20)
+    assert calls == [stranger.sender_id]  # once per id, however many envelopes
+    for i in range(30):  # thirty ids, as junk with random sender ids would have
+        inject(a, CMD, forged(NodeIdentity.generate(f"s{i}", role="uav"), 1)[0])
+    assert wait_for(lambda: rejected(uav, Reason.UNKNOWN_SENDER) >= 50)
+    assert len(calls) <= 16  # the global look-up budget (10/s) and the pending bound
+    assert sub.try_recv() is None
+
+
+def test_unknown_key_that_never_comes_expires(members: Members, net: Net,
+                                              nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, options=NodeOptions(hold_seconds=0.3))
+    sub = uav.subscriber("fleet/uav1/cmd/**")
+    prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
+    # a genuine gcs1 stream whose key nobody serves: no block, no queryable
+    s = Sender(members.gcs.signing_key, clock=gcs.clock,
+               recipients=[members.uav.decryption_key.public()])
+    inject(a, CMD, s.seal(b"orphan", keyexpr=CMD, include_key=False))
+    assert wait_for(lambda: uav.metrics.get("held") >= 1)
+    assert wait_for(lambda: rejected(uav, Reason.UNKNOWN_KEY) == 1, timeout=2.0)
+    assert uav.metrics.get("key_queries") >= 1
+    assert sub.try_recv() is None
+
+
+# --- recipients follow the policy and the CRL -------------------------------------
+
+
+def test_recipients_follow_policy_and_revocation(members: Members, net: Net,
+                                                 nodes: Nodes) -> None:
+    a, _b = net.pair()
+    uav = nodes.node(a, members.uav)
+    pub = uav.publisher(TELEMETRY)
+    pub.put(b"1")
+    ids = {k.rcpt_id for k in pub.recipients}
+    gcs_keys = {m.decryption_key.public().rcpt_id for m in (members.gcs, members.gcs2)}
+    assert ids == gcs_keys  # both ground stations, not uav1 itself, not the rogue
+    members.fleet.revoke("gcs2")
+    pub.put(b"2")
+    assert {k.rcpt_id for k in pub.recipients} == {members.gcs.decryption_key.public().rcpt_id}
+    members.fleet.set_policy(
+        '[[grant]]\nname = "uav1"\nsubscribe = ["fleet/uav1/**"]\n'
+        'publish = ["fleet/uav1/telemetry/**"]\n')
+    pub.put(b"3")
+    assert {k.rcpt_id for k in pub.recipients} == {members.uav.decryption_key.public().rcpt_id}
+    nowhere = uav.publisher("fleet/uav1/telemetry/nobody/cares")
+    members.fleet.set_policy('[[grant]]\nrole = "gcs"\npublish = ["fleet/*/cmd/**"]\n')
+    with pytest.raises(NoRecipientsError):
+        nowhere.put(b"4")
+    with pytest.raises(NoRecipientsError):
+        pub.put(b"5")  # nobody may read it any more: do not encrypt for the old set
+
+
+# --- alerts and metrics -----------------------------------------------------------
+
+
+def test_alerts_are_signed_rate_limited_and_carry_no_payload(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    fleet = members.fleet
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    key = alerts_keyexpr("uav1")
+    alerts = gcs.subscriber(key, suites=["ed25519-signed"], content_type="application/json")
+    raw: list[bytes] = []
+    tap = a.subscribe(key, lambda _k, data: raw.append(data))
+    try:
+        independent = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=gcs.clock,
+                               suites=["ed25519-signed"])
+        sub = uav.subscriber("fleet/uav1/cmd/**")
+        prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
+        secret = b"SECRET-PAYLOAD-BYTES"
+        inject(a, CMD, secret)
+        first = alerts.recv(timeout=2.0)
+        body = json.loads(first.payload)
+        assert body == {"reason": "malformed", "keyexpr": CMD, "count": 1}
+        assert (first.sender, first.suite) == ("uav1", "ed25519-signed")
+        assert wait_for(lambda: raw)
+        opened = independent.open(raw[0], keyexpr=key, content_type="application/json")
+        assert opened.sender.name == "uav1"
+        assert json.loads(opened.payload) == body
+        tampered = bytearray(raw[0])
+        tampered[-1] ^= 1
+        with pytest.raises(Rejected):
+            independent.open(bytes(tampered), keyexpr=key)
+        # a flood on 40 keys: at most 5 alerts a second (plus the burst), counts aggregated
+        before = uav.metrics.get("alerts")
+        for i in range(40):
+            for _ in range(3):
+                inject(a, f"fleet/uav1/cmd/k{i}", secret)
+        assert wait_for(lambda: rejected(uav, Reason.MALFORMED) >= 121)
+        window = time.monotonic()
+        bodies = []
+        while time.monotonic() - window < 1.0:
+            try:
+                bodies.append(json.loads(alerts.recv(timeout=0.05).payload))
+            except TimeoutError:
+                continue
+        assert 1 <= uav.metrics.get("alerts") - before <= 11
+        assert all(set(x) == {"reason", "keyexpr", "count"} for x in bodies)
+        per_key: dict[str, int] = {}
+        for x in bodies:
+            per_key[x["keyexpr"]] = per_key.get(x["keyexpr"], 0) + x["count"]
+        assert all(n <= 3 for n in per_key.values())  # aggregated, never over-counted
+        assert all(secret not in envelope for envelope in raw)
+    finally:
+        tap.close()
+
+
+def test_metrics_are_published_signed(members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, options=NodeOptions(metrics_period=0.2))
+    metrics = gcs.subscriber(metrics_keyexpr("uav1"), suites=["ed25519-signed"],
+                             content_type="application/json")
+    m = metrics.recv(timeout=2.0)
+    body = json.loads(m.payload)
+    assert m.sender == "uav1"
+    assert set(body) == set(uav.metrics.snapshot())
+    assert set(body["rejected"]) == {r.value for r in Reason}
+
+
+# --- the API's own contract ------------------------------------------------------------
+
+
+def test_no_zenoh_exception_leaks(members: Members, net: Net, nodes: Nodes) -> None:
+    a, _b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    for bad in ("a//b", "fleet/*/cmd", "fleet/**", "fleet/$*", "", "a/b/", "a?b"):
+        with pytest.raises(TransportConfigError):
+            gcs.publisher(bad)
+    for bad in ("a//b", "", "fleet/$*/x", "a#b"):
+        with pytest.raises(TransportConfigError):
+            gcs.subscriber(bad)
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD, suite="rsa")
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD, suite="p256")  # not this node's family
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD, content_type="é")
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD, suite="ed25519-signed",
+                      recipients=[members.uav.decryption_key.public()])
+    with pytest.raises(TransportConfigError):
+        gcs.subscriber(CMD, suites=["pq"])
+    with pytest.raises(TransportConfigError):
+        gcs.subscriber(CMD, queue_size=0)
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD, rotate_after_messages=0)
+    pub = gcs.publisher(CMD)
+    pub.put(b"ok")
+    with pytest.raises(TransportConfigError):
+        gcs.publisher(CMD)  # one stream per key and node
+    with_handler = gcs.subscriber(CMD, lambda m: None)
+    with pytest.raises(TransportConfigError):
+        with_handler.recv(timeout=0.01)
+    a.close()  # the session goes away under the node
+    with pytest.raises(ClosedError):
+        pub.put(b"after close")
+    with pytest.raises(ClosedError):
+        gcs.subscriber(CMD)
+    with pytest.raises(ClosedError):
+        gcs.publisher("fleet/uav1/cmd/other")
+    gcs.close()
+    gcs.close()
+    with pytest.raises(ClosedError):
+        gcs.publisher(CMD)
+
+
+def test_a_closed_publisher_frees_its_key(members: Members, net: Net, nodes: Nodes) -> None:
+    a, _b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    with gcs.publisher(CMD) as pub:
+        pub.put(b"1")
+    with pytest.raises(ClosedError):
+        pub.put(b"2")
+    again = gcs.publisher(CMD)
+    assert again.put(b"3") == 1  # a new stream: a new epoch, seq from 1
+
+
+def test_closed_node_refuses_and_wakes_readers(members: Members, net: Net,
+                                               nodes: Nodes) -> None:
+    a, _b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    pub = gcs.publisher(CMD)
+    sub = gcs.subscriber("fleet/**")
+    woke: list[BaseException] = []
+
+    def read() -> None:
+        try:
+            sub.recv(timeout=5.0)
+        except (ClosedError, TimeoutError) as exc:
+            woke.append(exc)
+
+    t = threading.Thread(target=read)
+    t.start()
+    gcs.close()
+    t.join(3.0)
+    assert len(woke) == 1
+    assert isinstance(woke[0], ClosedError)
+    assert list(sub) == []
+    with pytest.raises(ClosedError):
+        pub.put(b"x")
+    with pytest.raises(TransportError):
+        gcs.subscriber(CMD)
+
+
+def test_handler_raising_does_not_stop_delivery(members: Members, net: Net,
+                                                nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    seen: list[bytes] = []
+
+    def handler(m: Message) -> None:
+        seen.append(m.payload)
+        if m.payload == b"boom":
+            raise RuntimeError("handler bug, with " + m.payload.decode())
+
+    uav.subscriber(CMD, handler)
+    pub = gcs.publisher(CMD)
+    assert wait_for(lambda: pub.put(b"boom") and b"boom" in seen, interval=0.02)
+    assert wait_for(lambda: pub.put(b"after") and b"after" in seen, interval=0.02)
+    assert uav.metrics.get("handler_error") >= 1
+    assert uav.metrics.get("internal_error") == 0
