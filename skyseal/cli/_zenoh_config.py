@@ -41,11 +41,12 @@ production make each node's key on the node and pass its CSR with --csr, e.g.
   openssl req -new -newkey ec -pkeyopt ec_paramgen_curve:P-256 -nodes \\
       -keyout uav1.key -subj /CN=uav1 -out uav1-link.csr
 The authority must be ed25519 or p256 (TLS cannot use a pq authority).
---default-deny is recommended: without it a wildcard put (fleet/**) passes the
-router's deny rules (docs/zenoh-hardening.md).
+Access control is default-deny (a whitelist of the grants). --default-allow
+keeps Zenoh's permissive default plus deny rules, which cannot stop a wildcard
+put such as fleet/** (docs/zenoh-hardening.md).
 
 examples:
-  skyseal keys zenoh-config --out zenoh --router-listen tls/127.0.0.1:7447 --default-deny
+  skyseal keys zenoh-config --out zenoh --router-listen tls/127.0.0.1:7447
   skyseal keys zenoh-config --out zenoh --router-listen tls/0.0.0.0:7447 \\
       --router-connect tls/10.0.0.1:7447 --nodes gcs1,uav1 --csr uav1-link.csr
   skyseal router --config zenoh/router.json5
@@ -157,7 +158,7 @@ def _cmd_zenoh_config(args: argparse.Namespace) -> int:
               "on the node and certify it with --csr", file=sys.stderr)
     if not args.default_deny:
         print("note: default-allow access control cannot stop wildcard puts (fleet/**); "
-              "use --default-deny", file=sys.stderr)
+              "drop --default-allow for the default-deny whitelist", file=sys.stderr)
     return 0
 
 
@@ -192,8 +193,12 @@ def register_keys(keys_sub: argparse._SubParsersAction[argparse.ArgumentParser])
                    help="nodes to configure (default: every node with a valid certificate)")
     p.add_argument("--grants", metavar="GRANTS.toml",
                    help="grants file to mirror (default: the keystore's signed policy)")
-    p.add_argument("--default-deny", action="store_true",
-                   help="whitelist only what the grants allow (recommended)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--default-deny", dest="default_deny", action="store_true", default=True,
+                      help="whitelist only what the grants allow (the default)")
+    mode.add_argument("--default-allow", dest="default_deny", action="store_false",
+                      help="Zenoh's allow-by-default plus deny rules (weaker: wildcard puts "
+                           "pass)")
     p.add_argument("--csr", action="append", default=[], metavar="FILE",
                    help="certify this node-made TLS request (CN = node name) instead of "
                         "generating the node's key (repeatable)")

@@ -563,7 +563,7 @@ def write_zenoh_configs(
     grants: Sequence[Grant],
     router_name: str = "router1",
     router_connect: Sequence[str] = (),
-    default_deny: bool = False,
+    default_deny: bool = True,
     requests: Sequence[LinkRequest] = (),
     key_type: LinkKeyType = "p256",
     validity: dt.timedelta = DEFAULT_LINK_VALIDITY,
@@ -581,7 +581,9 @@ def write_zenoh_configs(
         router_name: the router's certificate CN.
         router_connect: the endpoints nodes connect to (default: ``router_listen``);
             their hosts go into the router certificate's subjectAltName.
-        default_deny: whitelist only what the grants allow (recommended).
+        default_deny: whitelist only what the grants allow (the default; ``False``
+            allows by default and denies ungranted publish expressions, which cannot
+            stop wildcard puts).
         requests: link CSRs made on nodes (or the router) with their own keys;
             those get a certificate and no generated key.
         key_type: the type of generated link keys.

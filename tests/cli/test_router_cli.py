@@ -145,9 +145,14 @@ def test_nodes_selection_and_revoked_nodes(run: Run, tmp_path: Path) -> None:
     ks, authority = make_keystore(tmp_path / "ks")
     base = ("keys", "zenoh-config", "--keystore", str(ks.root), "--router-listen",
             "tls/127.0.0.1:7447")
-    status, _, err = run(*base, "--out", str(tmp_path / "a"), "--nodes", "gcs1,uav1")
+    status, out, err = run(*base, "--out", str(tmp_path / "a"), "--nodes", "gcs1,uav1")
     assert status == 0, err
     assert not (tmp_path / "a" / "insider.json5").exists()
+    assert "access control: default deny" in out  # the secure mode needs no flag
+    assert "cannot stop wildcard puts" not in err
+    status, out, err = run(*base, "--out", str(tmp_path / "a2"), "--nodes", "gcs1,uav1",
+                           "--default-allow")
+    assert status == 0, err
     assert "default-allow access control cannot stop wildcard puts" in err
     status, _, err = run(*base, "--out", str(tmp_path / "b"), "--nodes", "gcs1,ghost")
     one_line_error(status, err, "no valid, unrevoked certificate issued to 'ghost'")
