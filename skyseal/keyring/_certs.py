@@ -62,6 +62,8 @@ SKYSEAL_ARC: Final = "2.25.161134681306247004054399487406293613080"
 """skyseal's private OID arc (UUID-derived, unregistered)."""
 
 NODE_INFO_OID: Final = x509.ObjectIdentifier(f"{SKYSEAL_ARC}.1")
+ENVELOPE_EKU_OID: Final = x509.ObjectIdentifier(f"{SKYSEAL_ARC}.2")
+"""Extended key usage of node certificates: signing skyseal envelopes, nothing else."""
 """The ``SkysealNode`` extension: role, family, encryption public key."""
 
 _BACKDATE: Final = dt.timedelta(minutes=5)  # tolerate a little clock skew between nodes
@@ -620,5 +622,8 @@ def build_node_certificate(
             critical=False,
         )
         .add_extension(x509.UnrecognizedExtension(NODE_INFO_OID, info), critical=False)
+        # An explicit purpose that is neither TLS client nor server: an envelope
+        # identity certificate can then never serve as a Zenoh link certificate.
+        .add_extension(x509.ExtendedKeyUsage([ENVELOPE_EKU_OID]), critical=False)
         .sign(key.crypto_key, hash_for(key.family))
     )

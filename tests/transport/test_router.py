@@ -352,6 +352,26 @@ def test_client_with_foreign_certificate_is_refused(deny_pki: Pki, tmp_path: Pat
                               tls=foreign.config("gcs1").tls))
 
 
+def test_envelope_identity_certificate_is_no_link_certificate(
+        deny_pki: Pki, tmp_path: Path, sessions: contextlib.ExitStack) -> None:
+    """A node's envelope certificate (same authority, same CN) cannot open a TLS link."""
+    from skyseal.keyring import NodeIdentity  # noqa: PLC0415
+
+    sessions.enter_context(deny_pki.router())
+    ident = NodeIdentity.generate("gcs1", role="gcs")
+    cert = deny_pki.authority.issue(ident.request())
+    (tmp_path / "gcs1-envelope.pem").write_bytes(cert.to_pem())
+    key = tmp_path / "gcs1-envelope.key"
+    key.write_bytes(ident.signing_key.to_pem())
+    key.chmod(0o600)
+    tls = TlsConfig(root_ca=deny_pki.out / "authority.pem",
+                    certificate=tmp_path / "gcs1-envelope.pem", private_key=key)
+    with pytest.raises(ConnectError):
+        Session(SessionConfig(mode="client", connect=(deny_pki.endpoint,), tls=tls))
+    # the generated link certificate of the same node does connect
+    open_session(sessions, deny_pki.config("gcs1"))
+
+
 def test_plain_tcp_to_the_tls_port_is_refused(deny_pki: Pki,
                                               sessions: contextlib.ExitStack) -> None:
     sessions.enter_context(deny_pki.router())
