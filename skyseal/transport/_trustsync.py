@@ -113,7 +113,7 @@ class TrustSync:
         policies: PolicyStore,
         *,
         refresh_interval: float = 5.0,
-        query_timeout: float = 1.0,
+        query_timeout: float = 0.5,
         fetch_interval: float = 1.0,
         max_failed_ids: int = 16,
         failed_ttl: float = 5.0,
@@ -127,7 +127,8 @@ class TrustSync:
             trust: the node's trust store (bound to the pinned authority).
             policies: the node's policy store (same authority).
             refresh_interval: seconds between fallback queries for policy and CRL.
-            query_timeout: how long one query may take.
+            query_timeout: how long one query may take (default 0.5 s: below the secure
+                node's 1 s hold time, so a held sample outlives the fetch that frees it).
             fetch_interval: :meth:`fetch_sender` queries one sender id at most this often.
             max_failed_ids: at most this many distinct sender ids whose fetch failed are
                 remembered; while that many are, other unknown ids are not queried.
