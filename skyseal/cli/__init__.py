@@ -21,7 +21,7 @@ class CliError(SkysealError):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import _bench, _demo, _keys, _keyservice, _pubsub, _router  # noqa: PLC0415 - lazy
+    from . import _bench, _demo, _keys, _keyservice, _pubsub, _router, _sim  # noqa: PLC0415
 
     parser = argparse.ArgumentParser(
         prog="skyseal",
@@ -32,6 +32,7 @@ def _parser() -> argparse.ArgumentParser:
     _router.register(sub)
     _keyservice.register(sub)
     _pubsub.register(sub)
+    _sim.register(sub)
     _demo.register(sub)
     _bench.register(sub)
     return parser
