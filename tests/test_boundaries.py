@@ -7,17 +7,22 @@ import sys
 
 import pytest
 
-FORBIDDEN = ("zenoh", "rclpy", "pymavlink")
-
-
-@pytest.mark.parametrize("package", ["skyseal.crypto", "skyseal.keyring"])
-def test_core_packages_import_no_middleware(package: str) -> None:
+@pytest.mark.parametrize(
+    ("package", "forbidden"),
+    [
+        ("skyseal.crypto", ("zenoh", "rclpy", "pymavlink")),
+        ("skyseal.keyring", ("zenoh", "rclpy", "pymavlink")),
+        ("skyseal.transport", ("rclpy", "pymavlink")),
+        ("skyseal.bridge_ros2", ("pymavlink",)),  # the MAVLink sink comes from flight, lazily
+    ],
+)
+def test_packages_import_only_their_middleware(package: str, forbidden: tuple[str, ...]) -> None:
     code = (
         "import sys, importlib, pkgutil\n"
         f"pkg = importlib.import_module({package!r})\n"
         "for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
         "    importlib.import_module(m.name)\n"
-        f"bad = sorted(n for n in sys.modules if n.split('.')[0] in {FORBIDDEN!r})\n"
+        f"bad = sorted(n for n in sys.modules if n.split('.')[0] in {forbidden!r})\n"
         "print(','.join(bad))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -3,7 +3,10 @@
 :class:`Multirotor` (pure Python, injected time, no I/O) is the vehicle model and
 PX4-like mode logic that every face drives. :class:`SimVehicle` puts it on PX4's
 ROS 2 px4_msgs topics; it and :class:`Px4Topics` are imported on first use, so
-``import skyseal.flight`` alone does not load rclpy. See ``docs/flight.md``.
+``import skyseal.flight`` alone does not load rclpy. :class:`MavlinkVehicle` is the
+same vehicle's MAVLink face and :class:`MavlinkSetpointSink` a signed MAVLink 2
+link for autopilots reached over MAVLink (docs/mavlink.md); pymavlink also loads
+on first use. See ``docs/flight.md``.
 """
 
 from __future__ import annotations
@@ -25,15 +28,31 @@ from skyseal.flight._model import (
 )
 
 if TYPE_CHECKING:
+    from skyseal.flight._mavlink_common import (
+        MavlinkConfigError,
+        MavlinkError,
+        MavResult,
+        NoAckError,
+    )
+    from skyseal.flight._mavlink_face import FACE_COUNTERS, MavlinkVehicle
+    from skyseal.flight._mavlink_sink import SINK_COUNTERS, MavlinkSetpointSink
     from skyseal.flight._ros_vehicle import Px4Topics, SimVehicle
 
 __all__ = [
+    "FACE_COUNTERS",
+    "SINK_COUNTERS",
     "Ack",
     "ArmingState",
     "CommandResult",
     "DisarmReason",
+    "MavResult",
+    "MavlinkConfigError",
+    "MavlinkError",
+    "MavlinkSetpointSink",
+    "MavlinkVehicle",
     "Multirotor",
     "NavState",
+    "NoAckError",
     "OffboardLossAction",
     "Px4Topics",
     "SimVehicle",
@@ -43,12 +62,24 @@ __all__ = [
     "px4_custom_mode",
 ]
 
-_ROS_NAMES = frozenset({"Px4Topics", "SimVehicle"})
+_LAZY = {
+    "Px4Topics": "_ros_vehicle",
+    "SimVehicle": "_ros_vehicle",
+    "MavlinkVehicle": "_mavlink_face",
+    "FACE_COUNTERS": "_mavlink_face",
+    "MavlinkSetpointSink": "_mavlink_sink",
+    "SINK_COUNTERS": "_mavlink_sink",
+    "MavResult": "_mavlink_common",
+    "MavlinkError": "_mavlink_common",
+    "MavlinkConfigError": "_mavlink_common",
+    "NoAckError": "_mavlink_common",
+}
 
 
 def __getattr__(name: str) -> Any:
-    if name in _ROS_NAMES:
-        from skyseal.flight import _ros_vehicle  # noqa: PLC0415 - rclpy only when asked
+    module = _LAZY.get(name)
+    if module is not None:  # rclpy / pymavlink load only when asked
+        import importlib  # noqa: PLC0415
 
-        return getattr(_ros_vehicle, name)
+        return getattr(importlib.import_module(f"skyseal.flight.{module}"), name)
     raise AttributeError(f"module 'skyseal.flight' has no attribute {name!r}")
