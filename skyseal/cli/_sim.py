@@ -140,6 +140,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     on_change: Callable[[VehicleState], None] = lambda s: out(  # noqa: E731
         _status_line(s, as_json=args.json_status)
     )
+    if args.mavlink:
+        return _run_mavlink(args, params, out, on_change)
     with _stop_on_signals() as stop:
         try:
             vehicle = SimVehicle.open(
@@ -157,6 +159,52 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             )
             while not stop.wait(0.2):
                 pass
+    out("skyseal sim: stopped")
+    return 0
+
+
+def _mavlink_key(path: str | None) -> bytes | None:
+    """A MAVLink 2 signing key file: 32 raw bytes or 64 hex digits."""
+    if path is None:
+        return None
+    try:
+        data = open(path, "rb").read()  # noqa: SIM115 - tiny file, read once
+    except OSError as exc:
+        raise CliError(f"{path}: {exc.strerror}") from None
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(data) == 32:
+        return data
+    raise CliError(f"{path}: a MAVLink signing key is 32 bytes or 64 hex digits")
+
+
+def _run_mavlink(args: argparse.Namespace, params: object,
+                 out: Callable[[str], None], on_change: Callable[[VehicleState], None]) -> int:
+    """The same vehicle behind its MAVLink face instead of ROS 2."""
+    from skyseal.flight import MavlinkError, MavlinkVehicle, Multirotor, VehicleParams  # noqa: PLC0415
+
+    assert isinstance(params, VehicleParams)
+    key = _mavlink_key(args.mavlink_key_file)
+    with _stop_on_signals() as stop:
+        try:
+            face = MavlinkVehicle(Multirotor(params), args.mavlink, signing_key=key)
+        except (MavlinkError, OSError, ValueError) as exc:
+            raise CliError(f"cannot start the MAVLink face: {exc}") from None
+        with face:
+            out(f"skyseal sim: running MAVLink face on {args.mavlink} (system 1, signing "
+                f"{'required' if key else 'off'}; COM_OF_LOSS_T "
+                f"{params.offboard_loss_timeout:g} s)")
+            last = None
+            while not stop.wait(0.1):
+                st = face.state()
+                now = (st.armed, st.nav_state, st.failsafe)
+                if now != last:
+                    last = now
+                    on_change(st)
     out("skyseal sim: stopped")
     return 0
 
@@ -187,6 +235,12 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                    help="topic namespace, e.g. px4_1 for /px4_1/fmu/... (default none)")
     p.add_argument("--json-status", action="store_true",
                    help="status lines as JSON objects")
+    p.add_argument("--mavlink", metavar="URL",
+                   help="fly the vehicle's MAVLink face instead of ROS 2, e.g. "
+                        "udpin:127.0.0.1:14580")
+    p.add_argument("--mavlink-key-file", metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes or 64 hex digits): unsigned or "
+                        "badly signed commands are refused")
     p.set_defaults(func=_cmd_sim)
 
 
