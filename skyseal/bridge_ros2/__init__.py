@@ -1,10 +1,23 @@
 """The drone gateway between Zenoh envelopes and ROS 2 topics (PX4's among them).
 
-So far: ROS 2 message types by name, their content types and CDR
-(:mod:`skyseal.bridge_ros2._messages`). The gateway itself comes with the
-gateway issue.
+- ROS 2 message types by name, their content types and CDR
+  (:mod:`skyseal.bridge_ros2._messages`).
+- :class:`Gateway`: verified commands and setpoints from Zenoh into ROS 2 (PX4
+  QoS) or a MAVLink link, through a safety filter and a command allowlist;
+  the offboard heartbeat while setpoints arrive; ROS telemetry sealed back to
+  the ground. Configured by :class:`GatewayConfig` (TOML, docs/gateway.md).
 """
 
+from skyseal.bridge_ros2._gateway import (
+    Gateway,
+    GatewayError,
+    SetpointSink,
+    SinkFactory,
+    confine_discovery,
+    gateway_alerts_keyexpr,
+    gateway_metrics_keyexpr,
+    mavlink_sink,
+)
 from skyseal.bridge_ros2._messages import (
     MessageError,
     MessageType,
@@ -12,5 +25,39 @@ from skyseal.bridge_ros2._messages import (
     message_type,
     to_data,
 )
+from skyseal.bridge_ros2._routes import (
+    QOS_PROFILES,
+    GatewayConfig,
+    GatewayConfigError,
+    HeartbeatConfig,
+    NodeConfig,
+    RosConfig,
+    Route,
+    SafetyConfig,
+)
+from skyseal.bridge_ros2._safety import DECISIONS
 
-__all__ = ["MessageError", "MessageType", "from_data", "message_type", "to_data"]
+__all__ = [
+    "DECISIONS",
+    "QOS_PROFILES",
+    "Gateway",
+    "GatewayConfig",
+    "GatewayConfigError",
+    "GatewayError",
+    "HeartbeatConfig",
+    "MessageError",
+    "MessageType",
+    "NodeConfig",
+    "RosConfig",
+    "Route",
+    "SafetyConfig",
+    "SetpointSink",
+    "SinkFactory",
+    "confine_discovery",
+    "from_data",
+    "gateway_alerts_keyexpr",
+    "gateway_metrics_keyexpr",
+    "mavlink_sink",
+    "message_type",
+    "to_data",
+]

@@ -21,7 +21,16 @@ class CliError(SkysealError):
 
 
 def _parser() -> argparse.ArgumentParser:
-    from . import _bench, _demo, _keys, _keyservice, _pubsub, _router, _sim  # noqa: PLC0415
+    from . import (  # noqa: PLC0415 - lazy: keep start-up light
+        _bench,
+        _demo,
+        _gateway,
+        _keys,
+        _keyservice,
+        _pubsub,
+        _router,
+        _sim,
+    )
 
     parser = argparse.ArgumentParser(
         prog="skyseal",
@@ -33,6 +42,7 @@ def _parser() -> argparse.ArgumentParser:
     _keyservice.register(sub)
     _pubsub.register(sub)
     _sim.register(sub)
+    _gateway.register(sub)
     _demo.register(sub)
     _bench.register(sub)
     return parser

@@ -1,4 +1,4 @@
-"""``skyseal demo``: the local round trip, attacked.
+"""``skyseal demo --local``: the in-process round trip, attacked (and the command).
 
 A temporary fleet is provisioned in memory — an authority, a ground station
 (``gcs1``), two drones (``uav1``, and ``uav2`` to address envelopes to the
@@ -7,8 +7,8 @@ The ground station seals one real PX4 ``TrajectorySetpoint`` (ROS 2 CDR from
 rclpy) for ``uav1``; the drone opens it. Then captured and crafted envelopes
 are thrown at the drone, each of which must be rejected with its reason.
 
-The full demo (Zenoh router, gateway, simulated vehicle as separate processes)
-replaces this once the transport and gateway exist; the cases here stay.
+The full flight demo (router, gateway and simulated vehicle as separate
+processes) is :mod:`skyseal.cli._demo_flight`; it is what ``skyseal demo`` runs.
 """
 
 from __future__ import annotations
@@ -174,6 +174,8 @@ def _table(cases: list[Case]) -> str:
 
 
 def _main(args: argparse.Namespace) -> int:
+    if not args.local:
+        return _flight(args)
     cases = run()
     attacks_accepted = sum(1 for c in cases if c.outcome == "delivered" and
                            c.expected != "delivered")
@@ -186,7 +188,7 @@ def _main(args: argparse.Namespace) -> int:
                           "legit_rejected": legit_rejected,
                           "unexpected_outcomes": wrong_reason}, indent=1))
     else:
-        print("skyseal demo: one fleet, one setpoint, a radio link full of attackers\n")
+        print("skyseal demo --local: one fleet, one setpoint, a radio link full of attackers\n")
         delivered = [c for c in cases if c.outcome == "delivered"]
         for c in delivered:
             print(f"uav1 received from gcs1: {c.detail}")
@@ -200,12 +202,51 @@ def _main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _flight(args: argparse.Namespace) -> int:
+    from pathlib import Path  # noqa: PLC0415
+
+    from skyseal.cli._demo_flight import FlightDemo, format_report, run_flight_demo  # noqa: PLC0415
+
+    if args.duration < 10:
+        raise CliError("--duration must be at least 10 s (climb, then the square)")
+    quiet = args.json
+    opts = FlightDemo(duration=args.duration, out=Path(args.out) if args.out else None,
+                      mavlink=args.mavlink,
+                      progress=(lambda m: None) if quiet else (lambda m: print(m, flush=True)))
+    report = run_flight_demo(opts)
+    if args.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(format_report(report))
+    failed = report["attacks_accepted"] or report["legit_rejected"]
+    if failed:
+        print("skyseal demo: FAILED", file=sys.stderr)
+        return 1
+    return 0
+
+
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
-        "demo", help="seal a PX4 setpoint and watch attacks on it fail",
-        description="Provision a temporary fleet, send one TrajectorySetpoint from the ground "
-                    "station to the drone, then replay, tamper, forge, swap and misaddress "
-                    "envelopes; print what the drone accepted and why it refused the rest. "
-                    "Exits 1 if any attack got through or the legitimate command was refused.")
+        "demo", help="fly a sealed PX4 mission through a gateway while attackers inject",
+        description="Provision a temporary fleet; start a Zenoh router, the drone's gateway "
+                    "and the simulated PX4 vehicle as separate processes; fly a square with "
+                    "50 Hz TrajectorySetpoints from the ground station while attackers inject "
+                    "forged, replayed, tampered, re-addressed, unauthorized and malformed "
+                    "samples. Prints progress, then a table; writes report.json and flight.png "
+                    "to --out. Exits 1 if any attack reached /fmu/in or a legitimate command "
+                    "did not. --local runs the quick in-process round trip instead.",
+        epilog="examples:\n  skyseal demo\n  skyseal demo --duration 15 --out /tmp/demo\n"
+               "  skyseal demo --local --json\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="seconds of flight (default 30)")
+    p.add_argument("--out", metavar="DIR", help="where to write report.json, flight.png, logs "
+                                                "and the temporary keystore (default: a new "
+                                                "temporary directory)")
+    p.add_argument("--mavlink", action="store_true",
+                   help="fly the vehicle's MAVLink face through the gateway's signed MAVLink "
+                        "route instead of ROS 2")
+    p.add_argument("--local", action="store_true",
+                   help="only the in-process envelope round trip with eleven attacks (seconds)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_main)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -12,7 +13,7 @@ pytestmark = pytest.mark.ros  # seals a real px4_msgs TrajectorySetpoint
 
 
 def test_demo_json_report() -> None:
-    out = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--json"],
+    out = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--local", "--json"],
                          capture_output=True, text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
@@ -30,7 +31,7 @@ def test_demo_json_report() -> None:
 
 
 def test_demo_table_for_people() -> None:
-    out = subprocess.run([sys.executable, "-m", "skyseal", "demo"], capture_output=True,
+    out = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--local"], capture_output=True,
                          text=True, timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     assert "uav1 received from gcs1: TrajectorySetpoint" in out.stdout
@@ -42,3 +43,30 @@ def test_demo_help() -> None:
     out = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--help"],
                          capture_output=True, text=True, timeout=60, check=True)
     assert "TrajectorySetpoint" in out.stdout
+    assert "--duration" in out.stdout
+
+
+def test_flight_demo_shortened(tmp_path: Path) -> None:
+    """The main job, shortened: separate processes, attacks, report and plot."""
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--duration", "12", "--out",
+                        str(out), "--json"], capture_output=True, text=True, timeout=240,
+                       check=False)
+    report = json.loads(r.stdout)
+    assert r.returncode == 0, (report.get("legit_missing_at_s"), r.stderr[-2000:])
+    assert report == json.loads((out / "report.json").read_text())
+    assert report["attacks_accepted"] == 0
+    assert report["legit_rejected"] == 0
+    assert report["legit_sent"] >= 12 * 50 * 0.9
+    assert report["rejections_beyond_attacks"] == {}
+    attempts = report["attack_attempts"]
+    assert all(n > 0 for n in attempts.values()), attempts
+    rejected = report["rejected_at_gateway"]
+    for reason in ("replayed", "stale", "bad_signature", "wrong_keyexpr", "wrong_recipient",
+                   "not_authorized", "unknown_sender", "malformed"):
+        assert rejected.get(reason, 0) > 0, rejected
+    assert report["failsafe"]["offboard_from_s"] is not None
+    assert report["failsafe"]["left_offboard_after_stop_s"] is not None
+    assert report["tracking_error_m"]["samples"] > 0
+    assert (out / "flight.png").stat().st_size > 10_000
+    assert (out / "logs" / "gateway.log").exists()

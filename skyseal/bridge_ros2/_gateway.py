@@ -1,0 +1,779 @@
+"""The drone gateway: verified Zenoh envelopes → ROS 2 (PX4) or MAVLink; ROS telemetry → Zenoh.
+
+Threads (besides the secure node's own, docs/transport.md §2):
+
+* the node's **worker** runs the inbound handlers: sender/role check, staleness,
+  rate limit, CDR decode, safety filter or command allowlist, PX4 timestamp,
+  ROS ``publish`` (or the MAVLink sink), heartbeat feed. Short, never waits on
+  the network.
+* ``skyseal-gw-heartbeat-<name>``: ``OffboardControlMode`` while setpoints arrive
+  (:mod:`skyseal.bridge_ros2._heartbeat`).
+* ``skyseal-gw-ros-<name>``: spins the gateway's ROS node for the outbound
+  subscriptions (raw CDR), seals and puts each sample (rate-limited).
+* ``skyseal-gw-ticker-<name>``: the gateway's metrics document and alerts.
+
+Everything rclpy hands back is ``Any`` and stays in this module; rclpy and
+px4_msgs are imported when a gateway is built, not when the package is.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import importlib
+import json
+import logging
+import os
+import stat
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, MutableMapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Final, Protocol
+
+from skyseal.bridge_ros2._heartbeat import ControlFlags, OffboardHeartbeat
+from skyseal.bridge_ros2._messages import MessageError, MessageType, message_type
+from skyseal.bridge_ros2._routes import (
+    COMMAND_TYPE,
+    SETPOINT_TYPE,
+    GatewayConfig,
+    GatewayConfigError,
+    Route,
+    Vec3,
+)
+from skyseal.bridge_ros2._safety import (
+    ACCEPTED,
+    CLAMPED,
+    DECISIONS,
+    ERROR,
+    NO_RECIPIENTS,
+    NOT_SENT,
+    RATE_LIMITED,
+    REJECTED_MALFORMED,
+    REJECTED_STALE,
+    SENT,
+    WRONG_SENDER,
+    CommandFilter,
+    Setpoint,
+    SetpointFilter,
+    TokenBucket,
+    is_stale,
+)
+from skyseal.errors import SkysealError
+from skyseal.transport import (
+    ClosedError,
+    Message,
+    NoRecipientsError,
+    SecureNode,
+    SecurePublisher,
+    SecureSubscriber,
+    TransportError,
+    alerts_keyexpr,
+    metrics_keyexpr,
+)
+
+__all__ = [
+    "GATEWAY_SUFFIX",
+    "Gateway",
+    "GatewayError",
+    "SetpointSink",
+    "SinkFactory",
+    "confine_discovery",
+    "gateway_alerts_keyexpr",
+    "gateway_metrics_keyexpr",
+    "mavlink_sink",
+]
+
+_log = logging.getLogger("skyseal.bridge_ros2")
+
+GATEWAY_SUFFIX: Final = "gateway"
+_JSON: Final = "application/json"
+_TICK_S: Final = 0.2
+_JOIN_S: Final = 2.0
+_SPIN_S: Final = 0.5
+_INBOUND_COUNTERS: Final = tuple(d for d in DECISIONS if d not in (SENT, NO_RECIPIENTS))
+_OUTBOUND_COUNTERS: Final = (SENT, RATE_LIMITED, NO_RECIPIENTS, ERROR)
+_ALERTED: Final = frozenset(d for d in DECISIONS if d.startswith("rejected_")) | {
+    WRONG_SENDER, RATE_LIMITED}
+_MAX_PENDING_ALERTS: Final = 256
+
+
+class GatewayError(SkysealError):
+    """The gateway could not start: ROS 2 refused, a sink is unavailable, a secret is unsafe."""
+
+
+def gateway_alerts_keyexpr(name: str) -> str:
+    """Where the gateway of node ``name`` publishes its alerts (signed JSON)."""
+    return f"{alerts_keyexpr(name)}/{GATEWAY_SUFFIX}"
+
+
+def gateway_metrics_keyexpr(name: str) -> str:
+    """Where the gateway of node ``name`` publishes its metrics document (signed JSON)."""
+    return f"{metrics_keyexpr(name)}/{GATEWAY_SUFFIX}"
+
+
+def confine_discovery(environ: MutableMapping[str, str]) -> None:
+    """Make the next ``rclpy`` context discover DDS peers on this host only.
+
+    Jazzy's rclpy has no discovery option on ``Context.init``; rcl reads
+    ``ROS_AUTOMATIC_DISCOVERY_RANGE`` from the environment when a context is
+    initialised. Sets it to ``LOCALHOST`` and drops ``ROS_STATIC_PEERS`` (which
+    would add peers off the host) and the deprecated ``ROS_LOCALHOST_ONLY``.
+    Call it with ``os.environ`` before ``Context.init``; it changes the
+    process environment.
+    """
+    environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    environ.pop("ROS_STATIC_PEERS", None)
+    environ.pop("ROS_LOCALHOST_ONLY", None)
+
+
+# --- MAVLink sinks -------------------------------------------------------------------
+
+
+class SetpointSink(Protocol):
+    """Where a ``kind = "mavlink"`` route sends the setpoints it lets through.
+
+    ``skyseal.flight``'s ``MavlinkSetpointSink`` is one (SET_POSITION_TARGET_LOCAL_NED,
+    MAVLink 2 signing).
+    """
+
+    def send_setpoint(self, *, position: Vec3, velocity: Vec3, acceleration: Vec3,
+                      yaw: float, yawspeed: float, timestamp_us: int | None) -> bool:
+        """Send one setpoint (NED, NaN: not controlled; ``timestamp_us`` ``None``: the
+        sink's own clock); ``False`` if it could not be sent."""
+
+    def close(self) -> None:
+        """Release the link."""
+
+
+SinkFactory = Callable[[Route], SetpointSink]
+"""Makes the sink of a MAVLink route (default :func:`mavlink_sink`)."""
+
+
+def _read_secret(path: Path, what: str) -> bytes:
+    """A small secret file's bytes; refused if group or world may read it."""
+    try:
+        st = path.stat()
+        if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise GatewayError(f"{path}: {what} is group/world accessible (chmod 600 it)")
+        return path.read_bytes()
+    except OSError as exc:
+        raise GatewayError(f"{path}: cannot read {what}: {exc.strerror}") from None
+
+
+def _signing_key(path: Path) -> bytes:
+    """A MAVLink 2 signing key: 32 raw bytes, or 64 hex digits."""
+    data = _read_secret(path, "the MAVLink signing key")
+    text = data.strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    if len(data) == 32:
+        return data
+    raise GatewayError(f"{path}: a MAVLink signing key is 32 bytes or 64 hex digits")
+
+
+def mavlink_sink(route: Route) -> SetpointSink:
+    """The MAVLink sink of ``route``: ``skyseal.flight``'s ``MavlinkSetpointSink``.
+
+    Raises:
+        GatewayError: the sink is not available, or the signing key file is unusable.
+    """
+    assert route.url is not None
+    assert route.signing_key_file is not None
+    key = _signing_key(route.signing_key_file)
+    cls = None
+    for module in ("skyseal.flight", "skyseal.flight._mavlink_sink"):
+        try:
+            cls = getattr(importlib.import_module(module), "MavlinkSetpointSink", None)
+        except ImportError:
+            continue
+        if cls is not None:
+            break
+    if cls is None:
+        raise GatewayError(f"route {route.name!r}: no MAVLink sink "
+                           "(skyseal.flight.MavlinkSetpointSink is not installed)")
+    sink: SetpointSink = cls(route.url, signing_key=key)
+    return sink
+
+
+# --- ROS adapters ---------------------------------------------------------------------
+
+
+def _qos(name: str) -> Any:
+    from rclpy.qos import (  # noqa: PLC0415 - rclpy is imported when a gateway is built
+        DurabilityPolicy,
+        HistoryPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
+
+    best, reliable = ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE
+    volatile, latched = DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL
+    reliability, durability, depth = {
+        "px4_in": (best, volatile, 1),        # PX4's /fmu/in readers: best effort, volatile
+        "px4_out": (best, latched, 1),        # PX4's /fmu/out writers: best effort, transient local
+        "sensor_data": (best, volatile, 5),   # matches any writer
+        "default": (reliable, volatile, 10),
+    }[name]
+    make: Any = QoSProfile
+    return make(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=reliability,
+                durability=durability)
+
+
+@contextlib.contextmanager
+def _ros_errors(what: str) -> Iterator[None]:
+    """rclpy's exceptions (RCLError is a RuntimeError) → :class:`GatewayError`."""
+    try:
+        yield
+    except (RuntimeError, ValueError, TypeError) as exc:
+        raise GatewayError(f"ROS 2: {what} failed ({type(exc).__name__}: {exc})") from exc
+
+
+def _nothing() -> None:
+    """The guard condition's callback: waking the executor is all it is for."""
+
+
+def _vec(values: Any) -> Vec3:
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
+
+
+def _setpoint_of(msg: Any) -> Setpoint:
+    return Setpoint(position=_vec(msg.position), velocity=_vec(msg.velocity),
+                    acceleration=_vec(msg.acceleration), jerk=_vec(msg.jerk),
+                    yaw=float(msg.yaw), yawspeed=float(msg.yawspeed))
+
+
+def _store_setpoint(msg: Any, sp: Setpoint) -> None:
+    msg.position = list(sp.position)
+    msg.velocity = list(sp.velocity)
+    msg.acceleration = list(sp.acceleration)
+
+
+# --- counters and alerts --------------------------------------------------------------
+
+
+class _Counters:
+    """Decision counts of every route and in total; thread-safe."""
+
+    def __init__(self, routes: tuple[Route, ...]) -> None:
+        self._lock = threading.Lock()
+        self._routes = {r.name: dict.fromkeys(_INBOUND_COUNTERS if r.direction == "inbound"
+                                              else _OUTBOUND_COUNTERS, 0) for r in routes}
+        self._totals = dict.fromkeys(DECISIONS, 0)
+
+    def add(self, route: str, decision: str) -> None:
+        with self._lock:
+            self._routes[route][decision] += 1
+            self._totals[decision] += 1
+
+    def get(self, route: str, decision: str) -> int:
+        with self._lock:
+            return self._routes[route].get(decision, 0)
+
+    def snapshot(self) -> tuple[dict[str, dict[str, int]], dict[str, int]]:
+        with self._lock:
+            return {k: dict(v) for k, v in self._routes.items()}, dict(self._totals)
+
+
+class _Alerts:
+    """Gateway decisions worth an alert, aggregated per (decision, key); bounded."""
+
+    def __init__(self, rate: float) -> None:
+        self._lock = threading.Lock()
+        self._pending: OrderedDict[tuple[str, str], int] = OrderedDict()
+        self._bucket = TokenBucket(rate, max(1, int(rate)))
+
+    def add(self, decision: str, keyexpr: str) -> None:
+        with self._lock:
+            key = (decision, keyexpr)
+            if key in self._pending or len(self._pending) < _MAX_PENDING_ALERTS:
+                self._pending[key] = self._pending.get(key, 0) + 1
+
+    def take(self) -> list[dict[str, object]]:
+        out: list[dict[str, object]] = []
+        with self._lock:
+            while self._pending and self._bucket.allow():
+                (decision, keyexpr), count = self._pending.popitem(last=False)
+                out.append({"count": count, "keyexpr": keyexpr, "reason": decision})
+        return out
+
+
+def _canonical(doc: object) -> bytes:
+    return json.dumps(doc, sort_keys=True, separators=(",", ":")).encode("ascii")
+
+
+# --- routes at run time ---------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class _Inbound:
+    route: Route
+    mtype: MessageType
+    stamp: bool                          # a px4_msgs type with a µs ``timestamp`` field
+    bucket: TokenBucket | None
+    setpoints: SetpointFilter | None
+    commands: CommandFilter | None
+    publisher: Any = None                # rclpy publisher (kind ros)
+    sink: SetpointSink | None = None     # kind mavlink
+    subscriber: SecureSubscriber | None = None
+
+    def admits(self, m: Message) -> bool:
+        r = self.route
+        return (not r.senders or m.sender in r.senders) and (not r.roles or m.role in r.roles)
+
+
+@dataclass(slots=True)
+class _Outbound:
+    route: Route
+    bucket: TokenBucket | None
+    publisher: SecurePublisher
+    subscription: Any = None
+
+
+class Gateway:
+    """Routes between a secure node and ROS 2 (and MAVLink), per a :class:`GatewayConfig`.
+
+    Use :meth:`open` to run one from a configuration file's keystore and session;
+    the constructor takes a node and an rclpy context the caller owns (tests,
+    embedding). A context manager; :meth:`close` stops the heartbeat at once.
+
+    Args:
+        node: the gateway's secure node (its session and threads belong to the caller).
+        config: routes, heartbeat, ROS and metrics settings (``node``/``session``
+            are not used here).
+        context: an initialised ``rclpy.context.Context``, whose DDS discovery
+            the caller confined (:func:`confine_discovery`).
+        sink_factory: makes the sink of each MAVLink route (default :func:`mavlink_sink`).
+
+    Raises:
+        GatewayError: ROS 2 refused a node, publisher or subscription; a sink failed.
+        TransportConfigError: a route's suites are not the node's.
+        TransportError: Zenoh refused a subscription or publisher.
+    """
+
+    def __init__(self, node: SecureNode, config: GatewayConfig, *, context: Any,
+                 sink_factory: SinkFactory | None = None) -> None:
+        self._node = node
+        self._config = config
+        self._context = context
+        self._sink_factory = sink_factory or mavlink_sink
+        self._clock = node.clock
+        self._routes = tuple(r.bind(node.name) for r in config.routes)
+        self._counters = _Counters(self._routes)
+        self._alerts = _Alerts(config.alert_rate) if config.alerts else None
+        self._lock = threading.Lock()
+        self._closing = False
+        self._closed = False
+        self._started = time.monotonic()
+        self._stop = threading.Event()
+        self._inbound: list[_Inbound] = []
+        self._outbound: list[_Outbound] = []
+        self._ros_node: Any = None
+        self._executor: Any = None
+        self._wake: Any = None
+        self._heartbeat: OffboardHeartbeat | None = None
+        self._hb_publisher: Any = None
+        self._hb_type: Any = None
+        self._threads: list[threading.Thread] = []
+        self._gw_pubs: dict[str, SecurePublisher] = {}
+        self._owned: contextlib.ExitStack | None = None
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+
+    # --- construction -------------------------------------------------------------
+
+    @classmethod
+    def open(cls, config: GatewayConfig, *, passphrase: bytes | None = None,
+             sink_factory: SinkFactory | None = None) -> Gateway:
+        """Run a gateway from its configuration: keystore identity, session, ROS context.
+
+        Everything opened here is closed by :meth:`close`. The node's trust
+        store, policy and revocations stay current through
+        :class:`~skyseal.transport.TrustSync`; unknown senders' certificates
+        are fetched from the key service on demand.
+
+        Args:
+            config: with ``node`` and ``session``.
+            passphrase: the node keys' passphrase when ``node.passphrase_file`` is not set.
+            sink_factory: see the constructor.
+
+        Raises:
+            GatewayConfigError: no ``[node]`` or ``[session]``.
+            GatewayError: unusable passphrase file, no certificate, ROS 2 refused.
+            KeyringError: keystore problems (``skyseal.keyring.errors``).
+            TransportError: Zenoh refused the session.
+        """
+        from skyseal.keyring import Keystore, PolicyAuthorizer  # noqa: PLC0415
+        from skyseal.transport import Session, TrustSync  # noqa: PLC0415
+
+        if config.node is None or config.session is None:
+            raise GatewayConfigError("the gateway configuration needs [node] and [session]")
+        nc = config.node
+        if nc.passphrase_file is not None:
+            passphrase = _read_secret(nc.passphrase_file, "the passphrase file").rstrip(b"\r\n")
+        with contextlib.ExitStack() as stack:
+            ks = Keystore(nc.keystore)
+            identity = ks.load_node(nc.name, passphrase=passphrase)
+            if identity.certificate is None:
+                raise GatewayError(f"node {nc.name!r} has no certificate yet "
+                                   "(skyseal keys issue, or enroll)")
+            trust, policies = ks.trust(), ks.policies()
+            session = stack.enter_context(Session(config.session))
+            sync = stack.enter_context(TrustSync(session, trust, policies, keystore=ks))
+            node = stack.enter_context(SecureNode(
+                session, identity, trust, PolicyAuthorizer(policies), policies=policies,
+                on_unknown_sender=sync.fetch_sender, options=nc.options))
+            context = _ros_context(config.ros.domain_id)
+            stack.callback(context.try_shutdown)
+            gateway = cls(node, config, context=context, sink_factory=sink_factory)
+            gateway._owned = stack.pop_all()
+            return gateway
+
+    def _start(self) -> None:
+        from rclpy.node import Node  # noqa: PLC0415
+
+        config = self._config
+        with _ros_errors("creating the gateway node"):
+            self._ros_node = Node(config.ros.node_name, context=self._context,
+                                  use_global_arguments=False, start_parameter_services=False,
+                                  enable_rosout=False)
+        inbound = [r for r in self._routes if r.direction == "inbound"]
+        outbound = [r for r in self._routes if r.direction == "outbound"]
+        if config.heartbeat.enabled and any(r.kind == "ros" and r.type == SETPOINT_TYPE
+                                            for r in inbound):
+            self._start_heartbeat()
+        ros_pubs: dict[str, Any] = {}
+        for r in inbound:
+            self._inbound.append(self._make_inbound(r, ros_pubs))
+        for r in outbound:
+            self._outbound.append(self._make_outbound(r))
+        family = self._node.identity.family.value
+        keys = []
+        if config.alerts:
+            keys.append(gateway_alerts_keyexpr(self._node.name))
+        if config.metrics_period_s > 0:
+            keys.append(gateway_metrics_keyexpr(self._node.name))
+        for key in keys:
+            self._gw_pubs[key] = self._node.publisher(key, content_type=_JSON,
+                                                      suite=f"{family}-signed", block=True)
+        name = self._node.name
+        if self._outbound:
+            self._start_spinner(name)
+        if keys:
+            t = threading.Thread(target=self._tick, name=f"skyseal-gw-ticker-{name}",
+                                 daemon=True)
+            self._threads.append(t)
+            t.start()
+        # subscribe last: nothing is delivered before every route is ready
+        for ib in self._inbound:
+            ib.subscriber = self._node.subscriber(
+                ib.route.keyexpr, functools.partial(self._on_message, ib),
+                content_type=ib.mtype.content_type, suites=ib.route.suites)
+
+    def _start_heartbeat(self) -> None:
+        hb = self._config.heartbeat
+        self._hb_type = message_type("px4_msgs/msg/OffboardControlMode").cls
+        with _ros_errors(f"creating the publisher of {hb.topic}"):
+            self._hb_publisher = self._ros_node.create_publisher(self._hb_type, hb.topic,
+                                                                 _qos("px4_in"))
+        self._heartbeat = OffboardHeartbeat(self._publish_heartbeat, rate_hz=hb.rate_hz,
+                                            timeout_s=hb.timeout_ms / 1000.0,
+                                            name=self._node.name)
+
+    def _make_inbound(self, r: Route, ros_pubs: dict[str, Any]) -> _Inbound:
+        try:
+            mtype = message_type(r.type)
+        except MessageError as exc:
+            raise GatewayConfigError(f"route {r.name!r}: {exc}") from None
+        fields = mtype.cls.get_fields_and_field_types()
+        ib = _Inbound(
+            route=r, mtype=mtype,
+            stamp=r.type.startswith("px4_msgs/") and fields.get("timestamp") == "uint64",
+            bucket=TokenBucket(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None,
+            setpoints=(SetpointFilter(r.safety)
+                       if r.type == SETPOINT_TYPE and r.safety is not None else None),
+            commands=CommandFilter(r.allowed_commands) if r.type == COMMAND_TYPE else None)
+        if r.kind == "mavlink":
+            ib.sink = self._sink_factory(r)
+        else:
+            assert r.topic is not None
+            pub = ros_pubs.get(r.topic)
+            if pub is None:
+                with _ros_errors(f"creating the publisher of {r.topic}"):
+                    pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
+                        mtype.cls, r.topic, _qos(r.qos))
+            ib.publisher = pub
+        return ib
+
+    def _make_outbound(self, r: Route) -> _Outbound:
+        mtype = message_type(r.type)
+        pub = self._node.publisher(r.keyexpr, content_type=mtype.content_type, suite=r.suite)
+        ob = _Outbound(route=r, publisher=pub,
+                       bucket=TokenBucket(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None)
+        assert r.topic is not None
+        with _ros_errors(f"subscribing to {r.topic}"):
+            ob.subscription = self._ros_node.create_subscription(
+                mtype.cls, r.topic, functools.partial(self._on_ros, ob), _qos(r.qos),
+                raw=True)
+        return ob
+
+    def _start_spinner(self, name: str) -> None:
+        from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+
+        with _ros_errors("creating the executor"):
+            self._executor = SingleThreadedExecutor(context=self._context)
+            self._executor.add_node(self._ros_node)
+            self._wake = self._ros_node.create_guard_condition(_nothing)
+        t = threading.Thread(target=self._spin, name=f"skyseal-gw-ros-{name}", daemon=True)
+        self._threads.append(t)
+        t.start()
+
+    # --- properties -----------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        """The gateway node's name."""
+        return self._node.name
+
+    @property
+    def node(self) -> SecureNode:
+        """The gateway's secure node."""
+        return self._node
+
+    @property
+    def routes(self) -> tuple[Route, ...]:
+        """The routes, ``${name}`` bound to the node's name."""
+        return self._routes
+
+    @property
+    def heartbeat_active(self) -> bool:
+        """Whether the offboard heartbeat is being published."""
+        return self._heartbeat is not None and self._heartbeat.active
+
+    def count(self, route: str, decision: str) -> int:
+        """How many messages of route ``route`` ended in ``decision``."""
+        return self._counters.get(route, decision)
+
+    def snapshot(self) -> dict[str, Any]:
+        """The gateway metrics document (docs/gateway.md, "Metrics")."""
+        routes, totals = self._counters.snapshot()
+        described: dict[str, Any] = {}
+        for r in self._routes:
+            described[r.name] = {"direction": r.direction, "kind": r.kind,
+                                 "keyexpr": r.keyexpr, "topic": r.topic or r.url, "type": r.type,
+                                 **routes[r.name]}
+        hb = self._heartbeat
+        return {
+            "node": self.name,
+            "uptime_s": round(time.monotonic() - self._started, 3),
+            "routes": described,
+            "totals": totals,
+            "heartbeat": {"enabled": hb is not None, "active": bool(hb and hb.active),
+                          "sent": hb.sent if hb else 0, "errors": hb.errors if hb else 0},
+            "transport": self._node.metrics.snapshot(),
+        }
+
+    # --- inbound --------------------------------------------------------------------
+
+    def _on_message(self, ib: _Inbound, m: Message) -> None:
+        """The node's handler for one verified message of an inbound route (worker thread)."""
+        try:
+            decision = self._inbound_decision(ib, m)
+        except Exception as exc:  # noqa: BLE001 - outermost boundary of the handler
+            decision = ERROR
+            _log.error("route %r: %s while forwarding", ib.route.name, type(exc).__name__)
+        if decision is None:
+            return
+        self._counters.add(ib.route.name, decision)
+        if decision in _ALERTED:
+            _log.debug("route %r: %s from %s", ib.route.name, decision, m.sender)
+            if self._alerts is not None:
+                self._alerts.add(decision, m.keyexpr)
+
+    def _inbound_decision(  # noqa: PLR0911 - one return per decision, in check order
+            self, ib: _Inbound, m: Message) -> str | None:
+        r = ib.route
+        if not ib.admits(m):
+            return WRONG_SENDER
+        if r.safety is not None and is_stale(m.timestamp_us, self._clock(),
+                                             r.safety.max_age_ms):
+            return REJECTED_STALE
+        if ib.bucket is not None and not ib.bucket.allow():
+            return RATE_LIMITED
+        try:
+            msg = ib.mtype.deserialize(m.payload)
+        except MessageError:
+            return REJECTED_MALFORMED
+        decision = ACCEPTED
+        flags: ControlFlags | None = None
+        out: Any = m.payload  # unchanged CDR, unless a field is filled in below
+        if ib.setpoints is not None:
+            verdict = ib.setpoints.check(_setpoint_of(msg), sent_us=m.timestamp_us)
+            if verdict.setpoint is None:
+                return verdict.decision
+            decision = verdict.decision
+            sp = verdict.setpoint
+            if decision == CLAMPED:
+                _store_setpoint(msg, sp)
+            flags = ControlFlags(position=sp.controls_position, velocity=sp.controls_velocity,
+                                 acceleration=sp.controls_acceleration)
+            out = msg
+        elif ib.commands is not None:
+            verdict_c = ib.commands.check(int(msg.command), m.role)
+            if verdict_c != ACCEPTED:
+                return verdict_c
+            msg.from_external = True  # it came from off the vehicle, whatever it claims
+            out = msg
+        if ib.stamp and ib.sink is None and int(msg.timestamp) == 0:
+            msg.timestamp = self._ros_now_us()
+            out = msg
+        with self._lock:
+            if self._closing:
+                return None
+            if ib.sink is not None:
+                sp = _setpoint_of(msg)
+                stamp = int(msg.timestamp)
+                if not ib.sink.send_setpoint(position=sp.position, velocity=sp.velocity,
+                                             acceleration=sp.acceleration, yaw=sp.yaw,
+                                             yawspeed=sp.yawspeed,
+                                             timestamp_us=stamp or None):
+                    return NOT_SENT
+            else:
+                ib.publisher.publish(out)
+        if flags is not None and ib.sink is None and self._heartbeat is not None:
+            self._heartbeat.feed(flags)
+        return decision
+
+    def _ros_now_us(self) -> int:
+        return int(self._ros_node.get_clock().now().nanoseconds) // 1000
+
+    def _publish_heartbeat(self, flags: ControlFlags) -> None:
+        msg = self._hb_type(timestamp=self._ros_now_us(), position=flags.position,
+                            velocity=flags.velocity, acceleration=flags.acceleration)
+        self._hb_publisher.publish(msg)
+
+    # --- outbound -------------------------------------------------------------------
+
+    def _on_ros(self, ob: _Outbound, data: bytes) -> None:
+        """A raw CDR sample of an outbound route's topic (ROS spinner thread)."""
+        try:
+            if ob.bucket is not None and not ob.bucket.allow():
+                decision = RATE_LIMITED
+            else:
+                ob.publisher.put(bytes(data))
+                decision = SENT
+        except NoRecipientsError:
+            decision = NO_RECIPIENTS
+        except ClosedError:
+            return
+        except Exception as exc:  # noqa: BLE001 - outermost boundary of an rclpy callback
+            decision = ERROR
+            _log.error("route %r: %s while publishing", ob.route.name, type(exc).__name__)
+        self._counters.add(ob.route.name, decision)
+
+    def _spin(self) -> None:
+        while not self._stop.is_set():
+            try:
+                self._executor.spin_once(timeout_sec=_SPIN_S)
+            except Exception as exc:  # noqa: BLE001 - the context was shut down under us
+                if not self._stop.is_set():
+                    _log.error("ROS spinner stopped: %s", type(exc).__name__)
+                return
+
+    # --- metrics and alerts ----------------------------------------------------------
+
+    def _tick(self) -> None:
+        period = self._config.metrics_period_s
+        next_metrics = time.monotonic() + period
+        alerts_pub = self._gw_pubs.get(gateway_alerts_keyexpr(self.name))
+        metrics_pub = self._gw_pubs.get(gateway_metrics_keyexpr(self.name))
+        while not self._stop.wait(_TICK_S):
+            try:
+                if alerts_pub is not None and self._alerts is not None:
+                    for alert in self._alerts.take():
+                        alerts_pub.put(_canonical(alert))
+                if metrics_pub is not None and time.monotonic() >= next_metrics:
+                    next_metrics = time.monotonic() + period
+                    metrics_pub.put(_canonical(self.snapshot()))
+            except ClosedError:
+                return
+            except TransportError as exc:
+                _log.warning("gateway metrics/alerts publish failed: %s", type(exc).__name__)
+            except Exception as exc:  # noqa: BLE001 - outermost boundary of the ticker
+                _log.error("gateway ticker error: %s", type(exc).__name__)
+
+    # --- closing ----------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop forwarding and heartbeating, release ROS and sinks (idempotent).
+
+        What :meth:`open` opened (node, session, ROS context) is closed too.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = self._closing = True
+        for ib in self._inbound:
+            if ib.subscriber is not None:
+                ib.subscriber.close()
+        if self._heartbeat is not None:
+            self._heartbeat.close()
+        self._stop.set()
+        if self._wake is not None:
+            with contextlib.suppress(Exception):
+                self._wake.trigger()
+        for t in self._threads:
+            t.join(_JOIN_S)
+            if t.is_alive():
+                _log.warning("gateway thread %s did not stop in %.0f s", t.name, _JOIN_S)
+        if self._executor is not None:
+            with contextlib.suppress(Exception):
+                self._executor.shutdown(timeout_sec=_JOIN_S)
+        for ob in self._outbound:
+            ob.publisher.close()
+        for pub in self._gw_pubs.values():
+            pub.close()
+        for ib in self._inbound:
+            if ib.sink is not None:
+                try:
+                    ib.sink.close()
+                except Exception as exc:  # noqa: BLE001 - a sink's failure must not stop close
+                    _log.warning("route %r: sink close failed: %s", ib.route.name,
+                                 type(exc).__name__)
+        if self._ros_node is not None:
+            with contextlib.suppress(Exception):
+                self._ros_node.destroy_node()
+        if self._owned is not None:
+            self._owned.close()
+
+    def __enter__(self) -> Gateway:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"Gateway({self.name!r}, routes={len(self._routes)})"
+
+
+def _ros_context(domain_id: int) -> Any:
+    """An rclpy context on ``domain_id`` with DDS discovery confined to this host."""
+    from rclpy.context import Context  # noqa: PLC0415
+
+    confine_discovery(os.environ)
+    context = Context()
+    with _ros_errors("initialising the context"):
+        context.init(args=[], initialize_logging=False, domain_id=domain_id)
+    return context
+

@@ -1,0 +1,258 @@
+"""The gateway's decisions on verified messages: safety filter, command allowlist, rate limit.
+
+Pure: numbers in, a decision out, no ROS, no clock reads (time is passed in).
+A setpoint arrives here only after the secure node verified, decrypted and
+authorized its envelope; these checks bound what even a legitimate (or
+captured) ground station can make the vehicle do. Coordinates are PX4's
+local NED frame (x north, y east, z down, metres); NaN means "not controlled"
+as in ``px4_msgs/msg/TrajectorySetpoint``.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, replace
+from typing import Final
+
+from skyseal.bridge_ros2._routes import SafetyConfig, Vec3
+
+__all__ = [
+    "ACCEPTED",
+    "CLAMPED",
+    "DECISIONS",
+    "ERROR",
+    "NOT_SENT",
+    "NO_RECIPIENTS",
+    "RATE_LIMITED",
+    "REJECTED_ACCELERATION",
+    "REJECTED_COMMAND",
+    "REJECTED_GEOFENCE",
+    "REJECTED_IMPLIED_SPEED",
+    "REJECTED_MALFORMED",
+    "REJECTED_SPEED",
+    "REJECTED_STALE",
+    "SENT",
+    "WRONG_SENDER",
+    "CommandFilter",
+    "Setpoint",
+    "SetpointFilter",
+    "TokenBucket",
+    "Verdict",
+    "is_stale",
+]
+
+ACCEPTED: Final = "accepted"                            # forwarded unchanged
+CLAMPED: Final = "clamped"                              # forwarded, pulled into the limits
+RATE_LIMITED: Final = "rate_limited"                    # over the route's rate
+WRONG_SENDER: Final = "wrong_sender"                    # verified, not a sender/role of the route
+REJECTED_MALFORMED: Final = "rejected_malformed"        # not the type, inf, or controls nothing
+REJECTED_STALE: Final = "rejected_stale"                # envelope older than max_age_ms
+REJECTED_GEOFENCE: Final = "rejected_geofence"          # position outside the box
+REJECTED_SPEED: Final = "rejected_speed"                # velocity norm over max_speed
+REJECTED_ACCELERATION: Final = "rejected_acceleration"  # acceleration norm over the limit
+REJECTED_IMPLIED_SPEED: Final = "rejected_implied_speed"  # position jump faster than the limit
+REJECTED_COMMAND: Final = "rejected_command"            # VehicleCommand id not allowed for the role
+ERROR: Final = "error"                                  # could not publish / send (logged by type)
+SENT: Final = "sent"                                    # outbound: sealed and put
+NO_RECIPIENTS: Final = "no_recipients"                  # outbound: the policy names no reader
+NOT_SENT: Final = "not_sent"                            # MAVLink: the sink had nobody to send to
+
+DECISIONS: Final = (ACCEPTED, CLAMPED, RATE_LIMITED, WRONG_SENDER, REJECTED_MALFORMED,
+                    REJECTED_STALE, REJECTED_GEOFENCE, REJECTED_SPEED, REJECTED_ACCELERATION,
+                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, ERROR, NOT_SENT, SENT, NO_RECIPIENTS)
+"""Every decision the gateway counts, per route and in total."""
+
+_MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed
+
+
+def is_stale(sent_us: int, now_us: int, max_age_ms: float | None) -> bool:
+    """Whether an envelope stamped ``sent_us`` is older than ``max_age_ms`` at ``now_us``."""
+    return max_age_ms is not None and now_us - sent_us > max_age_ms * 1000.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Setpoint:
+    """The fields of a TrajectorySetpoint the filter reads (NaN: not controlled)."""
+
+    position: Vec3
+    velocity: Vec3
+    acceleration: Vec3
+    jerk: Vec3
+    yaw: float
+    yawspeed: float
+
+    @property
+    def controls_position(self) -> bool:
+        """Any position component controlled."""
+        return any(math.isfinite(v) for v in self.position)
+
+    @property
+    def controls_velocity(self) -> bool:
+        """Any velocity component controlled."""
+        return any(math.isfinite(v) for v in self.velocity)
+
+    @property
+    def controls_acceleration(self) -> bool:
+        """Any acceleration component controlled."""
+        return any(math.isfinite(v) for v in self.acceleration)
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    """A decision, and the setpoint to forward (``None`` when rejected)."""
+
+    decision: str
+    setpoint: Setpoint | None = None
+
+
+def _finite_or_nan(values: Iterable[float]) -> bool:
+    return all(math.isfinite(v) or math.isnan(v) for v in values)
+
+
+def _norm(v: Vec3) -> float:
+    return math.sqrt(sum(c * c for c in v if math.isfinite(c)))
+
+
+def _scaled(v: Vec3, limit: float) -> Vec3:
+    n = _norm(v)
+    if n <= limit:
+        return v
+    k = limit / n
+    x, y, z = (c * k if math.isfinite(c) else c for c in v)
+    return (x, y, z)
+
+
+class SetpointFilter:
+    """Geofence, speed, acceleration and implied-speed limits on setpoints of one route.
+
+    Checks, in order: malformed (an infinity anywhere; nothing of position,
+    velocity, acceleration controlled), geofence on the controlled position
+    components, the norm of the controlled velocity components, the norm of the
+    controlled acceleration components, and the implied speed between this
+    and the last forwarded position (over the envelopes' timestamps). With
+    ``action = "reject"`` the first limit broken rejects; with ``"clamp"``
+    each is pulled into its limit (positions into the box, vectors scaled
+    down to the limit, a position jump shortened).
+
+    Not thread-safe: one route's messages are decided on one thread.
+    """
+
+    __slots__ = ("_last", "_safety")
+
+    def __init__(self, safety: SafetyConfig) -> None:
+        self._safety = safety
+        self._last: tuple[Vec3, int] | None = None  # last forwarded position, its envelope time
+
+    def check(self, sp: Setpoint, *, sent_us: int) -> Verdict:  # noqa: PLR0911 - per check
+        """Decide on ``sp``, sealed at ``sent_us`` (µs since the Unix epoch).
+
+        Returns:
+            ``Verdict(ACCEPTED, sp)``, ``Verdict(CLAMPED, clamped)`` or
+            ``Verdict(REJECTED_..., None)``.
+        """
+        s = self._safety
+        if not _finite_or_nan((*sp.position, *sp.velocity, *sp.acceleration, *sp.jerk,
+                               sp.yaw, sp.yawspeed)):
+            return Verdict(REJECTED_MALFORMED)
+        if not (sp.controls_position or sp.controls_velocity or sp.controls_acceleration):
+            return Verdict(REJECTED_MALFORMED)
+        clamp = s.action == "clamp"
+        out = sp
+        changed = False
+        if s.geofence_min is not None and s.geofence_max is not None:
+            box = tuple(zip(s.geofence_min, s.geofence_max, strict=True))
+            inside = all(not math.isfinite(p) or lo <= p <= hi
+                         for p, (lo, hi) in zip(sp.position, box, strict=True))
+            if not inside:
+                if not clamp:
+                    return Verdict(REJECTED_GEOFENCE)
+                x, y, z = (min(max(p, lo), hi) if math.isfinite(p) else p
+                           for p, (lo, hi) in zip(sp.position, box, strict=True))
+                out, changed = replace(out, position=(x, y, z)), True
+        if s.max_speed is not None and _norm(out.velocity) > s.max_speed:
+            if not clamp:
+                return Verdict(REJECTED_SPEED)
+            out, changed = replace(out, velocity=_scaled(out.velocity, s.max_speed)), True
+        if s.max_acceleration is not None and _norm(out.acceleration) > s.max_acceleration:
+            if not clamp:
+                return Verdict(REJECTED_ACCELERATION)
+            out = replace(out, acceleration=_scaled(out.acceleration, s.max_acceleration))
+            changed = True
+        if s.max_implied_speed is not None and self._last is not None:
+            jumped = self._limit_jump(out, sent_us, s.max_implied_speed)
+            if jumped is not out:
+                if not clamp:
+                    return Verdict(REJECTED_IMPLIED_SPEED)
+                out, changed = jumped, True
+        if out.controls_position:
+            self._last = (out.position, sent_us)
+        return Verdict(CLAMPED if changed else ACCEPTED, out)
+
+    def _limit_jump(self, sp: Setpoint, sent_us: int, limit: float) -> Setpoint:
+        """``sp`` itself if its position is within ``limit`` m/s of the last, else shortened."""
+        assert self._last is not None
+        last, last_us = self._last
+        axes = [i for i in range(3) if math.isfinite(sp.position[i]) and math.isfinite(last[i])]
+        if not axes:
+            return sp
+        diff = [sp.position[i] - last[i] for i in axes]
+        dist = math.sqrt(sum(d * d for d in diff))
+        dt = max((sent_us - last_us) / 1e6, _MIN_DT_S)
+        step = limit * dt
+        if dist <= step:
+            return sp
+        k = step / dist
+        pos = list(sp.position)
+        for i, d in zip(axes, diff, strict=True):
+            pos[i] = last[i] + d * k
+        return replace(sp, position=(pos[0], pos[1], pos[2]))
+
+
+class CommandFilter:
+    """VehicleCommand allowlist: command ids per sender role (default deny)."""
+
+    __slots__ = ("_allowed",)
+
+    def __init__(self, allowed: Mapping[str, Iterable[int]]) -> None:
+        self._allowed = {role: frozenset(ids) for role, ids in allowed.items()}
+
+    def check(self, command: int, role: str) -> str:
+        """``ACCEPTED`` if ``role`` may send ``command``, else ``REJECTED_COMMAND``."""
+        return ACCEPTED if command in self._allowed.get(role, frozenset()) else REJECTED_COMMAND
+
+
+class TokenBucket:
+    """``rate`` events per second on average, at most ``burst`` at once; thread-safe.
+
+    Args:
+        rate: tokens added per second.
+        burst: bucket size (and the initial fill).
+        clock: monotonic seconds (injected in tests).
+    """
+
+    __slots__ = ("_burst", "_clock", "_last", "_lock", "_rate", "_tokens")
+
+    def __init__(self, rate: float, burst: int = 1, *,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if not rate > 0 or burst < 1:
+            raise ValueError("rate must be positive and burst at least 1")
+        self._rate = float(rate)
+        self._burst = float(burst)
+        self._clock = clock
+        self._tokens = float(burst)
+        self._last = clock()
+        self._lock = threading.Lock()
+
+    def allow(self) -> bool:
+        """Take a token if one is there."""
+        with self._lock:
+            now = self._clock()
+            self._tokens = min(self._burst, self._tokens + (now - self._last) * self._rate)
+            self._last = now
+            if self._tokens >= 1.0:
+                self._tokens -= 1.0
+                return True
+            return False

@@ -1,0 +1,841 @@
+"""The full ``skyseal demo``: a sealed flight under attack, in separate processes.
+
+Provisioned in a temporary keystore: an authority; the ground station
+``gcs1``; the drone ``uav1`` (and ``uav2``, to whom a mis-addressed capture
+belongs); an ``insider`` with a valid certificate but no grant on the command
+key expressions; and an outsider whose keys nobody certified.
+
+Processes: a Zenoh router (``skyseal router``), the drone's gateway
+(``skyseal gateway``) and the simulated PX4 vehicle (``skyseal sim``), each its
+own OS process; the ground station, the attackers and a ROS 2 monitor of the
+drone's ``/fmu/in`` topics run in this one. The ground station arms the
+vehicle, switches it to offboard and flies a square at 50 Hz while the
+attackers inject forged, replayed (at once and 3 s late), tampered,
+re-addressed, mis-addressed, unauthorized and malformed samples. Every
+setpoint the ground station sends carries a unique timestamp, so the monitor
+can tell each message that reached ``/fmu/in`` as legitimate or not: an
+attack *accepted* is any message there that the ground station did not send.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import random
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["FlightDemo", "run_flight_demo"]
+
+UAV = "uav1"
+CMD = f"fleet/{UAV}/cmd"
+TEL = f"fleet/{UAV}/telemetry"
+SETPOINT_KE = f"{CMD}/trajectory_setpoint"
+COMMAND_KE = f"{CMD}/vehicle_command"
+ODOM_KE = f"{TEL}/vehicle_odometry"
+STATUS_KE = f"{TEL}/vehicle_status"
+MARKER_X = 666.0  # attackers' setpoints fly here; legit ones never do
+
+GRANTS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**", "@skyseal/alerts/${name}/**", "@skyseal/metrics/${name}/**"]
+subscribe = ["fleet/*/telemetry/**", "@skyseal/alerts/**", "@skyseal/metrics/**"]
+
+[[grant]]
+role = "uav"
+subscribe = ["fleet/${name}/cmd/**"]
+publish = ["fleet/${name}/telemetry/**", "@skyseal/alerts/${name}/**",
+           "@skyseal/metrics/${name}/**"]
+
+[[grant]]
+role = "observer"
+subscribe = ["fleet/*/telemetry/**"]
+"""
+
+ATTACKS: dict[str, str] = {
+    # kind -> the rejection reason the gateway must give it
+    "replay_immediate": "replayed",
+    "replay_delayed": "stale",
+    "tampered": "bad_signature",
+    "forged_signature": "bad_signature",
+    "keyexpr_swap": "wrong_keyexpr",
+    "wrong_recipient": "wrong_recipient",
+    "insider_unauthorized": "not_authorized",
+    "outsider": "unknown_sender",
+    "junk": "malformed",
+}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _now_us() -> int:
+    return time.time_ns() // 1000
+
+
+@dataclass
+class _Proc:
+    name: str
+    popen: subprocess.Popen[str]
+    log: Path
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGTERM)
+            try:
+                self.popen.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.popen.kill()
+                self.popen.wait()
+        return self.popen.returncode
+
+
+def _start(name: str, argv: list[str], ready: str, log: Path, env: dict[str, str], *,
+           timeout: float = 60.0) -> _Proc:
+    """Start a process, wait for a stdout line matching ``ready``."""
+    logf = log.open("w", encoding="utf-8")
+    # argv is this interpreter running skyseal itself, built here: no untrusted input
+    popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=logf, text=True,  # noqa: S603
+                             env=env)
+    proc = _Proc(name, popen, log)
+    assert popen.stdout is not None
+    deadline = time.monotonic() + timeout
+    pattern = re.compile(ready)
+    lines: list[str] = []
+    ready_event = threading.Event()
+
+    def pump() -> None:
+        assert popen.stdout is not None
+        for line in popen.stdout:
+            logf.write(line)
+            logf.flush()
+            if not ready_event.is_set():
+                lines.append(line)
+                if pattern.search(line):
+                    ready_event.set()
+        logf.close()
+
+    threading.Thread(target=pump, name=f"demo-log-{name}", daemon=True).start()
+    while not ready_event.wait(0.1):
+        if popen.poll() is not None or time.monotonic() > deadline:
+            proc.stop()
+            tail = log.read_text(encoding="utf-8", errors="replace")[-800:]
+            raise RuntimeError(f"{name} did not start (see {log}):\n{tail}")
+    return proc
+
+
+def commanded(t: float) -> tuple[float, float, float]:
+    """The mission: climb to 5 m, then fly an 8 m square at 2 m/s, NED metres."""
+    alt = -5.0
+    if t < 4.0:
+        return (0.0, 0.0, alt)
+    side, speed = 8.0, 2.0
+    leg = side / speed
+    s = (t - 4.0) % (4 * leg)
+    i, f = int(s // leg), (s % leg) / leg
+    corners = [(0.0, 0.0), (side, 0.0), (side, side), (0.0, side), (0.0, 0.0)]
+    (x0, y0), (x1, y1) = corners[i], corners[i + 1]
+    return (x0 + (x1 - x0) * f, y0 + (y1 - y0) * f, alt)
+
+
+@dataclass
+class FlightDemo:
+    """Options of one flight demo."""
+
+    duration: float = 30.0
+    out: Path | None = None
+    mavlink: bool = False
+    rate_hz: float = 50.0
+    progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
+
+
+@contextlib.contextmanager
+def _processes(procs: list[_Proc]) -> Iterator[list[_Proc]]:
+    try:
+        yield procs
+    finally:
+        for p in reversed(procs):
+            p.stop()
+
+
+def run_flight_demo(opts: FlightDemo) -> dict[str, Any]:
+    """Run the demo; returns the JSON report (also written to ``out/report.json``)."""
+    out = opts.out or Path(tempfile.mkdtemp(prefix="skyseal-demo-"))
+    out.mkdir(parents=True, exist_ok=True)
+    return _Flight(opts, out).run()
+
+
+class _Flight:
+    """One run of the flight demo (state shared by the ground, attackers and monitor)."""
+
+    def __init__(self, opts: FlightDemo, out: Path) -> None:
+        self.opts = opts
+        self.out = out
+        self.say = opts.progress
+        self.domain = 40 + random.randrange(150)  # noqa: S311 - an isolation id, not a secret
+        self.zport = _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+        self.lock = threading.Lock()
+        self.legit_sent: dict[int, float] = {}  # setpoint timestamp -> sent at (wall s)
+        self.legit_cmds: set[int] = set()
+        self.arrived: dict[int, float] = {}  # legit timestamp -> arrival at /fmu/in (wall s)
+        self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
+        self.captures: list[tuple[float, str, bytes]] = []  # (time, keyexpr, bytes)
+        self.attempts: dict[str, int] = dict.fromkeys(ATTACKS, 0)
+        self.attack_times: list[tuple[float, str]] = []
+        self.flown: list[tuple[float, float, float, float]] = []  # wall time, x, y, z
+        self.cmd_path: list[tuple[float, float, float, float]] = []
+        self.status: list[tuple[float, int, int]] = []  # wall time, nav_state, arming_state
+        self.gateway_metrics: dict[str, Any] = {}
+        self.stop_attacks = threading.Event()
+        self.t0 = 0.0
+        self.warmup = 0
+
+    # --- provisioning -------------------------------------------------------------
+
+    def provision(self) -> None:
+        from skyseal.keyring import (  # noqa: PLC0415
+            Authority,
+            Keystore,
+            NodeIdentity,
+            parse_grants,
+        )
+
+        self.ks_dir = self.out / "keys"
+        ks = Keystore(self.ks_dir)
+        authority = Authority.create()
+        ks.create_authority(authority)
+        self.identities = {}
+        for name, role in (("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"),
+                           ("insider", "observer")):
+            ident = NodeIdentity.generate(name, role=role)
+            ks.create_node(ident)
+            cert, _ = ks.issue(authority, ident.request())
+            ks.install_certificate(cert)
+            self.identities[name] = ident.with_certificate(cert)
+        ks.publish_policy(authority, parse_grants(GRANTS))
+        self.outsider = NodeIdentity.generate("mallory", role="gcs")  # certified by nobody
+        self.keystore = ks
+        self.say(f"demo: fleet provisioned in {self.ks_dir} (authority, gcs1, uav1, uav2, "
+                 "insider; outsider uncertified)")
+
+    def gateway_toml(self) -> Path:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+        del message_type
+        path = self.out / "gateway.toml"
+        path.write_text(_GATEWAY_TOML.format(
+            keystore=self.ks_dir, node=UAV, endpoint=self.endpoint, domain=self.domain,
+            setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE,
+        ), encoding="utf-8")
+        return path
+
+    # --- run ----------------------------------------------------------------------
+
+    def run(self) -> dict[str, Any]:
+        self.provision()
+        env = dict(os.environ)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        env["PYTHONUNBUFFERED"] = "1"
+        py = [sys.executable, "-m", "skyseal"]
+        logs = self.out / "logs"
+        logs.mkdir(exist_ok=True)
+        procs: list[_Proc] = []
+        with _processes(procs):
+            procs.append(_start("router", [*py, "router", "--listen", self.endpoint],
+                                r"listening on", logs / "router.log", env))
+            self.say(f"demo: router on {self.endpoint}")
+            procs.append(_start("sim", [*py, "sim", *_SIM_ARGS(self.domain)],
+                                _SIM_READY, logs / "sim.log", env))
+            self.say(f"demo: simulated PX4 vehicle on ROS 2 domain {self.domain}")
+            procs.append(_start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
+                                r"ready", logs / "gateway.log", env))
+            self.say("demo: gateway up (Zenoh -> verify -> ROS 2 /fmu/in)")
+            self.fly()
+        return self.report()
+
+    def fly(self) -> None:
+        from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
+
+        monitor = _Monitor(self)
+        with monitor, Session(SessionConfig(mode="client", connect=(self.endpoint,))) as sess:
+            trust, policies = self.keystore.trust(), self.keystore.policies()
+            from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
+
+            with SecureNode(sess, self.identities["gcs1"], trust, PolicyAuthorizer(policies),
+                            policies=policies) as ground:
+                self.ground_loop(ground, sess)
+
+    def ground_loop(self, ground: Any, sess: Any) -> None:
+        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415
+
+        sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
+        cmd_type = message_type("px4_msgs/msg/VehicleCommand")
+        sp_pub = ground.publisher(SETPOINT_KE, content_type=sp_type.content_type, block=True)
+        cmd_pub = ground.publisher(COMMAND_KE, content_type=cmd_type.content_type, block=True)
+        ground.subscriber(ODOM_KE, self.on_odometry)
+        ground.subscriber(STATUS_KE, self.on_status)
+        ground.subscriber("@skyseal/metrics/uav1/**", self.on_metrics,
+                          suites=("ed25519-signed",))
+        spy = sess.subscribe(f"{CMD}/**", self.on_capture)  # the attacker's radio receiver
+        attackers = _Attackers(self)
+        period = 1.0 / self.opts.rate_hz
+        last_ts = self.link_check(sp_pub, sp_type, from_data)
+        self.t0 = time.time()
+        next_at = time.monotonic()
+        last_cmd = -10.0
+        end = self.opts.duration
+        self.say(f"demo: flying {end:.0f} s at {self.opts.rate_hz:.0f} Hz, attackers active")
+        last_progress = -10.0
+        with attackers:
+            while (t := time.time() - self.t0) < end:
+                x, y, z = commanded(t)
+                ts = max(_now_us(), last_ts + 1)
+                last_ts = ts
+                msg = from_data(sp_type, {"timestamp": ts, "position": [x, y, z],
+                                          "velocity": [math.nan] * 3,
+                                          "acceleration": [math.nan] * 3,
+                                          "jerk": [math.nan] * 3, "yaw": 0.0,
+                                          "yawspeed": math.nan})
+                with self.lock:
+                    self.legit_sent[ts] = time.time()
+                    self.cmd_path.append((t, x, y, z))
+                sp_pub.put(sp_type.serialize(msg))
+                # a setpoint stream first, then offboard + arm, re-sent each second (like a
+                # ground station waiting for its acknowledgement) until the vehicle reports both
+                if t > 1.0 and t - last_cmd >= 1.0 and not self.flying():
+                    last_cmd = t
+                    for command, p1, p2 in ((176, 1.0, 6.0), (400, 1.0, 0.0)):
+                        cts = max(_now_us(), last_ts + 1)
+                        last_ts = cts
+                        vc = from_data(cmd_type, {
+                            "timestamp": cts, "command": command, "param1": p1, "param2": p2,
+                            "target_system": 1, "target_component": 1, "source_system": 255,
+                            "source_component": 190, "from_external": True})
+                        with self.lock:
+                            self.legit_cmds.add(cts)
+                            self.legit_sent[cts] = time.time()
+                        cmd_pub.put(cmd_type.serialize(vc))
+                if t - last_progress >= 5.0:
+                    last_progress = t
+                    self.say(self.progress_line(t))
+                next_at += period
+                time.sleep(max(0.0, next_at - time.monotonic()))
+        self.say("demo: setpoints stopped; the vehicle's offboard-loss failsafe takes over")
+        time.sleep(2.5)  # let in-flight samples land, the failsafe show and metrics arrive
+        spy.close()
+
+    def link_check(self, sp_pub: Any, sp_type: Any, from_data: Any) -> int:
+        """Send ground-level setpoints until one reaches /fmu/in (routes and DDS discovery
+        formed), as a ground station checks its link before a mission. Not counted."""
+        deadline = time.monotonic() + 30.0
+        ts = 0
+        probes: set[int] = set()
+        while time.monotonic() < deadline:
+            ts = max(_now_us(), ts + 1)
+            msg = from_data(sp_type, {"timestamp": ts, "position": [0.0, 0.0, 0.0],
+                                      "velocity": [math.nan] * 3, "yaw": 0.0})
+            probes.add(ts)
+            with self.lock:
+                self.legit_sent[ts] = time.time()
+            sp_pub.put(sp_type.serialize(msg))
+            time.sleep(0.1)
+            with self.lock:
+                if probes & self.arrived.keys():
+                    break
+        else:
+            raise RuntimeError("no setpoint reached the vehicle's /fmu/in within 30 s")
+        time.sleep(0.3)  # stragglers of the check land before counting starts
+        with self.lock:
+            self.warmup = len(probes)
+            for p in probes:
+                self.legit_sent.pop(p, None)
+                self.arrived.pop(p, None)
+        self.say(f"demo: link up after {len(probes)} probe setpoint(s)")
+        return ts
+
+    def mission_time(self, rows: list[Any]) -> list[Any]:
+        """Rows with wall time turned into seconds since the mission started."""
+        return [(r[0] - self.t0, *r[1:]) for r in rows]
+
+    def flying(self) -> bool:
+        """The vehicle reported itself armed (arming_state 2) in offboard (nav_state 14)."""
+        with self.lock:
+            return bool(self.status) and self.status[-1][1] == 14 and self.status[-1][2] == 2
+
+    def progress_line(self, t: float) -> str:
+        with self.lock:
+            sent = len(self.legit_sent)
+            got = len(self.arrived)
+            attacks = sum(self.attempts.values())
+            bad = len(self.foreign)
+            pos = self.flown[-1][1:] if self.flown else (math.nan, math.nan, math.nan)
+        return (f"demo: t={t:5.1f}s legit {got}/{sent} delivered, attacks {attacks} "
+                f"(accepted {bad}), vehicle at ({pos[0]:.1f}, {pos[1]:.1f}, {pos[2]:.1f})")
+
+    # --- callbacks (SecureNode worker / Zenoh threads: short, no blocking) ---------
+
+    def on_capture(self, keyexpr: str, data: bytes) -> None:
+        with self.lock:
+            self.captures.append((time.time(), keyexpr, data))
+            del self.captures[:-400]
+
+    def on_odometry(self, m: Any) -> None:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+        odo = message_type("px4_msgs/msg/VehicleOdometry").deserialize(m.payload)
+        with self.lock:
+            self.flown.append((time.time(), float(odo.position[0]),
+                               float(odo.position[1]), float(odo.position[2])))
+
+    def on_status(self, m: Any) -> None:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+        st = message_type("px4_msgs/msg/VehicleStatus").deserialize(m.payload)
+        with self.lock:
+            self.status.append((time.time(), int(st.nav_state), int(st.arming_state)))
+
+    def on_metrics(self, m: Any) -> None:
+        try:
+            doc = json.loads(m.payload)
+        except ValueError:
+            return
+        with self.lock:
+            self.gateway_metrics[m.keyexpr] = doc
+
+    # --- report -------------------------------------------------------------------
+
+    def report(self) -> dict[str, Any]:
+        with self.lock:
+            sent = len(self.legit_sent)
+            delivered = len(self.arrived)
+            lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000 for ts in self.arrived)
+            rejected = _rejections(self.gateway_metrics.get(f"@skyseal/metrics/{UAV}", {}))
+            gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
+            flown = self.mission_time(self.flown)
+            status = self.mission_time(self.status)
+            errors = _tracking(self.cmd_path, flown)
+        def pct(q: float) -> float:
+            return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else math.nan
+
+        with self.lock:
+            missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
+                             if ts not in self.arrived)
+            attempts = dict(self.attempts)
+        expected: dict[str, int] = {}
+        for kind, n in attempts.items():
+            expected[ATTACKS[kind]] = expected.get(ATTACKS[kind], 0) + n
+        unexpected = {r: n - expected.get(r, 0) for r, n in rejected.items()
+                      if n > expected.get(r, 0)}
+        report: dict[str, Any] = {
+            "duration_s": self.opts.duration,
+            "link_check_setpoints": self.warmup,
+            "legit_sent": sent,
+            "legit_delivered": delivered,
+            "legit_rejected": sent - delivered,
+            "legit_missing_at_s": missing[:20],
+            "rejections_beyond_attacks": unexpected,
+            "attack_attempts": dict(self.attempts),
+            "attacks_total": sum(self.attempts.values()),
+            "attacks_accepted": len(self.foreign),
+            "accepted_attack_samples": self.foreign[:10],
+            "rejected_at_gateway": rejected,
+            "gateway_decisions": gateway_doc,
+            "latency_ms": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] if lat else None},
+            "tracking_error_m": errors,
+            "failsafe": _failsafe(status, self.opts.duration),
+            "out": str(self.out),
+        }
+        _plot(self, self.out / "flight.png")
+        report["plot"] = str(self.out / "flight.png")
+        (self.out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
+        return report
+
+
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()[:12]
+
+
+
+# --- the monitor: what reaches the vehicle's /fmu/in topics --------------------------
+
+
+class _Monitor:
+    """A ROS 2 node on the drone's domain watching /fmu/in; classifies every message."""
+
+    def __init__(self, flight: _Flight) -> None:
+        self.f = flight
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+
+    def __enter__(self) -> _Monitor:
+        self._thread = threading.Thread(target=self._spin, name="demo-monitor", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(30):
+            raise RuntimeError("the ROS 2 monitor did not start")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(10)
+
+    def _spin(self) -> None:
+        import importlib  # noqa: PLC0415
+
+        from px4_msgs.msg import TrajectorySetpoint, VehicleCommand  # noqa: PLC0415
+
+        # rclpy's stubs are partial: keep it Any-typed inside this adapter
+        rclpy: Any = importlib.import_module("rclpy")
+        qos_mod: Any = importlib.import_module("rclpy.qos")
+        executors: Any = importlib.import_module("rclpy.executors")
+        DurabilityPolicy, HistoryPolicy = qos_mod.DurabilityPolicy, qos_mod.HistoryPolicy  # noqa: N806
+        QoSProfile, ReliabilityPolicy = qos_mod.QoSProfile, qos_mod.ReliabilityPolicy  # noqa: N806
+        SingleThreadedExecutor = executors.SingleThreadedExecutor  # noqa: N806
+
+        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, domain_id=self.f.domain)
+        node = rclpy.create_node("skyseal_demo_monitor", context=ctx)
+        try:
+            qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
+                             durability=DurabilityPolicy.VOLATILE,
+                             history=HistoryPolicy.KEEP_LAST, depth=50)
+            node.create_subscription(TrajectorySetpoint, "/fmu/in/trajectory_setpoint",
+                                     lambda m: self._seen("setpoint", m), qos)
+            node.create_subscription(VehicleCommand, "/fmu/in/vehicle_command",
+                                     lambda m: self._seen("command", m), qos)
+            ex = SingleThreadedExecutor(context=ctx)
+            ex.add_node(node)
+            self._ready.set()
+            while not self._stop.is_set():
+                ex.spin_once(timeout_sec=0.05)
+        finally:
+            node.destroy_node()
+            rclpy.shutdown(context=ctx)
+
+    def _seen(self, kind: str, msg: Any) -> None:
+        ts = int(msg.timestamp)
+        now = time.time()
+        with self.f.lock:
+            if ts in self.f.legit_sent:
+                self.f.arrived.setdefault(ts, now)
+            else:
+                x = float(msg.position[0]) if kind == "setpoint" else math.nan
+                self.f.foreign.append({"kind": kind, "timestamp": ts, "x": x,
+                                       "t": round(now - self.f.t0, 3)})
+
+
+# --- the attackers --------------------------------------------------------------------
+
+
+class _Attackers:
+    """Radio-link attackers, an insider and an outsider, cycling through every attack."""
+
+    def __init__(self, flight: _Flight) -> None:
+        self.f = flight
+        self._thread = threading.Thread(target=self._run, name="demo-attackers", daemon=True)
+
+    def __enter__(self) -> _Attackers:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.f.stop_attacks.set()
+        self._thread.join(10)
+
+    def _run(self) -> None:
+        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415
+        from skyseal.crypto import Sender  # noqa: PLC0415
+        from skyseal.transport import Session, SessionConfig  # noqa: PLC0415
+
+        f = self.f
+        sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
+        uav1_key = f.identities[UAV].peer().encryption_key
+        uav2_key = f.identities["uav2"].peer().encryption_key
+        assert uav1_key is not None
+        assert uav2_key is not None
+        self.ct = sp_type.content_type
+
+        def evil() -> bytes:
+            msg = from_data(sp_type, {"timestamp": _now_us() + 7, "position":
+                                      [MARKER_X, MARKER_X, -50.0], "yaw": 0.0})
+            return sp_type.serialize(msg)
+
+        self.evil = evil
+        clock = _now_us
+        self.senders = {
+            "insider_unauthorized": Sender(f.identities["insider"].signing_key, clock=clock,
+                                           recipients=[uav1_key]),
+            "outsider": Sender(f.outsider.signing_key, clock=clock, recipients=[uav1_key]),
+            # gcs1's genuine envelope, but sealed for uav2: a capture from another drone's link
+            "wrong_recipient": Sender(f.identities["gcs1"].signing_key, clock=clock,
+                                      recipients=[uav2_key]),
+        }
+        # Genuine gcs1 envelopes for uav1 that the attacker intercepted on the radio link
+        # before they arrived (a man in the middle): the drone has not seen them, so a
+        # modified copy meets the signature check rather than the replay window.
+        self.intercepted = Sender(f.identities["gcs1"].signing_key, clock=clock,
+                                  recipients=[uav1_key])
+        with Session(SessionConfig(mode="client", connect=(f.endpoint,))) as radio:
+            pubs = {"sp": radio.publisher(SETPOINT_KE, block=True),
+                    "cmd": radio.publisher(COMMAND_KE, block=True)}
+            kinds = list(ATTACKS)
+            i = 0
+            f.stop_attacks.wait(2.0)  # let the legit stream start
+            while not f.stop_attacks.wait(0.12):
+                kind = kinds[i % len(kinds)]
+                i += 1
+                data, target = self._craft(kind)
+                if data is None:
+                    continue
+                pubs[target].put(data)
+                with f.lock:
+                    f.attempts[kind] += 1
+                    f.attack_times.append((time.time() - f.t0, kind))
+
+    def intercept(self) -> bytes:
+        """A genuine gcs1 setpoint envelope that never reached the drone."""
+        return bytes(self.intercepted.seal(self.evil(), keyexpr=SETPOINT_KE,
+                                           content_type=self.ct))
+
+    def _craft(self, kind: str) -> tuple[bytes | None, str]:
+        """The bytes of one attack of ``kind`` and which key expression they go to."""
+        from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+
+        f = self.f
+        now = time.time()
+        with f.lock:
+            caps = [c for c in f.captures if c[1] == SETPOINT_KE]
+        fresh = caps[-1][2] if caps else None
+        data: bytes | None = None
+        target = "sp"
+        if kind in self.senders:
+            data = self.senders[kind].seal(self.evil(), keyexpr=SETPOINT_KE, content_type=self.ct)
+        elif kind == "junk":
+            data = os.urandom(random.randrange(1, 400))  # noqa: S311 - junk, not a secret
+        elif fresh is None:
+            data = None
+        elif kind == "replay_immediate":
+            data = fresh
+        elif kind == "replay_delayed":
+            old = [c for c in caps if now - c[0] > 3.0]
+            data = old[-1][2] if old else None
+        elif kind == "tampered":
+            caught = self.intercept()
+            i = len(caught) - 64 - 20
+            data = caught[:i] + bytes([caught[i] ^ 0x10]) + caught[i + 1:]
+        elif kind == "forged_signature":
+            body = self.intercept()[:-64]
+            data = body + f.outsider.signing_key.sign(SIG_LABEL + hashlib.sha256(body).digest())
+        elif kind == "keyexpr_swap":
+            data, target = fresh, "cmd"  # a setpoint capture replayed as a vehicle command
+        return data, target
+
+
+# --- evaluation -------------------------------------------------------------------------
+
+
+def _rejections(metrics: dict[str, Any]) -> dict[str, int]:
+    rejected = metrics.get("rejected") or metrics.get("node", {}).get("rejected") or {}
+    return {str(k): int(v) for k, v in rejected.items() if int(v)}
+
+
+def _tracking(cmd: list[tuple[float, float, float, float]],
+              flown: list[tuple[float, float, float, float]]) -> dict[str, float | None]:
+    """Distance between flown and commanded position after the climb (t > 8 s)."""
+    if not cmd or not flown:
+        return {"mean": None, "max": None, "samples": 0}
+    errs = []
+    j = 0
+    for t, x, y, z in flown:
+        if t < 8.0 or t > cmd[-1][0]:
+            continue
+        while j + 1 < len(cmd) and cmd[j + 1][0] <= t:
+            j += 1
+        _, cx, cy, cz = cmd[j]
+        errs.append(math.dist((x, y, z), (cx, cy, cz)))
+    if not errs:
+        return {"mean": None, "max": None, "samples": 0}
+    return {"mean": sum(errs) / len(errs), "max": max(errs), "samples": len(errs)}
+
+
+def _failsafe(status: list[tuple[float, int, int]], end: float) -> dict[str, Any]:
+    offboard = [t for t, nav, _ in status if nav == 14 and t >= 0]
+    after = [(t, nav) for t, nav, _ in status if t > end and nav != 14]
+    return {"offboard_from_s": offboard[0] if offboard else None,
+            "left_offboard_after_stop_s": (after[0][0] - end) if after else None,
+            "nav_state_after_stop": after[0][1] if after else None}
+
+
+def _plot(flight: _Flight, path: Path) -> None:
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    with flight.lock:
+        cmd = list(flight.cmd_path)
+        flown = [f for f in flight.mission_time(flight.flown) if f[0] >= 0]
+        attacks = list(flight.attack_times)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
+    if cmd:
+        ax1.plot([c[2] for c in cmd], [c[1] for c in cmd], "--", label="commanded")
+    if flown:
+        ax1.plot([p[2] for p in flown], [p[1] for p in flown], label="flown")
+    ax1.set_xlabel("east (m)")
+    ax1.set_ylabel("north (m)")
+    ax1.set_title("path (attacker setpoints aimed at (666, 666): never flown)")
+    ax1.axis("equal")
+    ax1.legend()
+    if flown:
+        ax2.plot([p[0] for p in flown], [-p[3] for p in flown], label="altitude flown (m)")
+    if cmd:
+        ax2.plot([c[0] for c in cmd], [-c[3] for c in cmd], "--", label="altitude commanded")
+    kinds = sorted({k for _, k in attacks})
+    for n, kind in enumerate(kinds):
+        ts = [t for t, k in attacks if k == kind]
+        ax2.plot(ts, [-1.0 - 0.4 * n] * len(ts), "x", markersize=3, label=f"attack: {kind}")
+    ax2.set_xlabel("time (s)")
+    ax2.set_ylabel("altitude (m); attack attempts plotted below 0")
+    ax2.set_title("altitude and attack attempts (all rejected)")
+    ax2.legend(fontsize=6, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _SIM_ARGS(domain: int) -> list[str]:  # noqa: N802 - a constant-like argv builder
+    return ["--domain-id", str(domain)]
+
+
+_SIM_READY = r"ready|running"
+
+_GATEWAY_TOML = """\
+# written by skyseal demo (format: docs/gateway.md)
+[node]
+keystore = "{keystore}"
+name = "{node}"
+
+[session]
+mode = "client"
+connect = ["{endpoint}"]
+
+[ros]
+domain_id = {domain}
+
+[heartbeat]
+rate_hz = 20
+timeout_ms = 100
+
+[gateway]
+metrics_period_s = 1.0
+alerts = true
+
+[[route]]
+name = "setpoint"
+direction = "inbound"
+keyexpr = "{setpoint}"
+topic = "/fmu/in/trajectory_setpoint"
+type = "px4_msgs/msg/TrajectorySetpoint"
+roles = ["gcs"]
+suites = ["ed25519"]
+qos = "px4_in"
+# A burst allowance and a 1 s age bound: the demo runs router, gateway, vehicle,
+# ground station and attackers on one small machine, where a stalled process
+# delivers a burst of late samples; a drone's gateway would use tighter values.
+rate_limit_hz = 100
+rate_limit_burst = 50
+
+[route.safety]
+geofence_min = [-50.0, -50.0, -30.0]
+geofence_max = [50.0, 50.0, 0.5]
+max_speed = 8.0
+max_age_ms = 1000
+action = "reject"
+
+[[route]]
+name = "command"
+direction = "inbound"
+keyexpr = "{command}"
+topic = "/fmu/in/vehicle_command"
+type = "px4_msgs/msg/VehicleCommand"
+roles = ["gcs"]
+rate_limit_hz = 10
+
+[route.allowed_commands]
+gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
+
+[[route]]
+name = "odometry"
+direction = "outbound"
+topic = "/fmu/out/vehicle_odometry"
+keyexpr = "{odom}"
+type = "px4_msgs/msg/VehicleOdometry"
+qos = "px4_out"
+rate_limit_hz = 20
+
+[[route]]
+name = "status"
+direction = "outbound"
+topic = "/fmu/out/vehicle_status_v1"
+keyexpr = "{status}"
+type = "px4_msgs/msg/VehicleStatus"
+qos = "px4_out"
+rate_limit_hz = 5
+"""
+
+
+def format_report(r: dict[str, Any]) -> str:
+    """The table printed at the end of the demo."""
+    lat, trk, fs = r["latency_ms"], r["tracking_error_m"], r["failsafe"]
+
+    def num(v: object, fmt: str) -> str:
+        return format(v, fmt) if isinstance(v, int | float) else "n/a"
+
+    lines = [
+        "",
+        "skyseal demo: a sealed flight under attack",
+        "",
+        f"  legitimate commands sent        {r['legit_sent']}",
+        f"  delivered to /fmu/in            {r['legit_delivered']}",
+        f"  not delivered                   {r['legit_rejected']}",
+        f"  attack attempts                 {r['attacks_total']}",
+        f"  attacks that reached /fmu/in    {r['attacks_accepted']}",
+        f"  end-to-end latency (ground -> /fmu/in)   p50 {num(lat['p50'], '.2f')} ms   "
+        f"p99 {num(lat['p99'], '.2f')} ms",
+        f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
+        f"max {num(trk['max'], '.2f')} m",
+        f"  offboard from t = {num(fs['offboard_from_s'], '.1f')} s; after the setpoints "
+        f"stopped, left offboard in {num(fs['left_offboard_after_stop_s'], '.2f')} s",
+        "",
+        f"  {'attack':<22}{'attempts':>9}   expected reason",
+    ]
+    for kind, n in r["attack_attempts"].items():
+        lines.append(f"  {kind:<22}{n:>9}   {ATTACKS[kind]}")
+    lines.append("")
+    lines.append("  rejected at the gateway, by reason:")
+    for reason, n in sorted(r["rejected_at_gateway"].items()):
+        lines.append(f"    {reason:<20}{n:>7}")
+    lines.append("")
+    lines.append(f"  report {r['out']}/report.json" + (f", plot {r['plot']}" if r.get("plot")
+                                                         else ""))
+    return "\n".join(lines)

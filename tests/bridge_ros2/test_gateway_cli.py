@@ -1,0 +1,226 @@
+"""``skyseal gateway --config FILE`` as a process: keystore, Zenoh, ROS 2, signals.
+
+Run as ``python -m skyseal.cli._gateway`` (the ``skyseal`` parser gets the same
+``register``). The process is started without ``ROS_AUTOMATIC_DISCOVERY_RANGE``
+in its environment: it confines DDS discovery itself.
+"""
+
+from __future__ import annotations
+
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from test_gateway_support import (
+    GRANTS,
+    OFFBOARD,
+    SETPOINT,
+    Px4Side,
+    connector,
+    domain_id,
+    free_port,
+    keep_sending,
+    ros_context,
+    ros_env,
+    setpoint_cdr,
+    wait_for,
+)
+
+from skyseal.bridge_ros2 import confine_discovery, message_type
+from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants
+from skyseal.transport import NodeOptions, SecureNode, Session
+
+pytestmark = pytest.mark.ros
+
+PASSPHRASE = b"correct horse battery staple"
+READY_S = 60.0
+
+
+@dataclass
+class Setup:
+    keystore: Path
+    config: Path
+    port: int
+    domain: int
+
+
+def write_config(path: Path, *, keystore: Path, port: int, domain: int, extra: str = "") -> None:
+    path.write_text(f"""\
+[node]
+keystore = "{keystore}"
+name = "uav1"
+passphrase_file = "uav1.pass"
+
+[node.options]
+metrics_period = 0
+
+[session]
+mode = "peer"
+listen = ["tcp/127.0.0.1:{port}"]
+
+[ros]
+domain_id = {domain}
+node_name = "skyseal_gateway_cli_test"
+
+[gateway]
+metrics_period_s = 0
+{extra}
+[[route]]
+name = "setpoint"
+direction = "inbound"
+keyexpr = "fleet/${{name}}/cmd/trajectory_setpoint"
+topic = "/fmu/in/trajectory_setpoint"
+type = "{SETPOINT}"
+senders = ["gcs1"]
+
+[route.safety]
+geofence_min = [-10, -10, -20]
+geofence_max = [10, 10, 0]
+max_speed = 5
+""", encoding="utf-8")
+
+
+@pytest.fixture
+def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Setup:
+    ros_env(monkeypatch, str(tmp_path / "ros_log"))
+    ks = Keystore(tmp_path / "fleet")
+    authority = Authority.create()
+    ks.create_authority(authority)
+    for name, role, passphrase in (("gcs1", "gcs", None), ("uav1", "uav", PASSPHRASE)):
+        ident = NodeIdentity.generate(name, role=role)
+        ks.create_node(ident, passphrase=passphrase)
+        cert, _ = ks.issue(authority, ident.request())
+        ks.install_certificate(cert)
+    ks.publish_policy(authority, parse_grants(GRANTS))
+    secret = tmp_path / "uav1.pass"
+    secret.write_bytes(PASSPHRASE + b"\n")
+    secret.chmod(0o600)
+    s = Setup(keystore=tmp_path / "fleet", config=tmp_path / "gateway.toml", port=free_port(),
+              domain=domain_id())
+    write_config(s.config, keystore=s.keystore, port=s.port, domain=s.domain)
+    return s
+
+
+def gateway_env() -> dict[str, str]:
+    env = dict(os.environ)
+    for name in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "SKYSEAL_PASSPHRASE", "SKYSEAL_KEYSTORE"):
+        env.pop(name, None)
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def run_gateway(config: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                             str(config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=gateway_env(), cwd=config.parent)
+
+
+def ready_line(proc: subprocess.Popen[str], timeout: float = READY_S) -> str:
+    """The first stdout line, within ``timeout``; the process's stderr if it died."""
+    assert proc.stdout is not None
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        if not sel.select(timeout):
+            proc.kill()
+            raise AssertionError(f"no ready line in {timeout} s: {proc.communicate()[1]}")
+    line = proc.stdout.readline()
+    if not line:
+        raise AssertionError(f"gateway exited ({proc.wait()}): {proc.communicate()[1]}")
+    return line.rstrip("\n")
+
+
+@pytest.fixture
+def gateway(setup: Setup) -> Iterator[subprocess.Popen[str]]:
+    proc = run_gateway(setup.config)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def test_gateway_process_forwards_and_stops_on_sigterm(setup: Setup,
+                                                       gateway: subprocess.Popen[str]) -> None:
+    assert ready_line(gateway) == "skyseal gateway: uav1 ready, 1 routes"
+    ks = Keystore(setup.keystore)
+    px4_ctx = ros_context(setup.domain)
+    sessions: list[Session] = []
+    px4 = Px4Side(px4_ctx)
+    try:
+        px4.listen("/fmu/in/trajectory_setpoint", SETPOINT)
+        px4.listen("/fmu/in/offboard_control_mode", OFFBOARD)
+        px4.start()
+        ground = connector(sessions, f"tcp/127.0.0.1:{setup.port}")
+        with SecureNode(ground, ks.load_node("gcs1"), ks.trust(), ks.authorizer(),
+                        policies=ks.policies(),
+                        options=NodeOptions(alerts=False, metrics_period=0)) as gcs:
+            pub = gcs.publisher("fleet/uav1/cmd/trajectory_setpoint",
+                                content_type=message_type(SETPOINT).content_type, block=True)
+            sent = setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=0.625)
+            assert keep_sending(lambda: pub.put(sent),
+                                lambda: px4.with_yaw("/fmu/in/trajectory_setpoint", 0.625))
+            assert wait_for(lambda: px4.messages("/fmu/in/offboard_control_mode"))
+            got = px4.with_yaw("/fmu/in/trajectory_setpoint", 0.625)[0]
+            assert list(got.position) == [1.0, -1.0, -2.0]
+            stopped = time.monotonic()
+            gateway.send_signal(signal.SIGTERM)
+            out, err = gateway.communicate(timeout=30)
+            took = time.monotonic() - stopped
+    finally:
+        px4.close()
+        for s in sessions:
+            s.close()
+        px4_ctx.try_shutdown()
+    assert gateway.returncode == 0, err
+    assert took < 10
+    assert out == ""
+    assert "skyseal gateway: stopped (accepted " in err
+    assert "Traceback" not in err
+
+
+def test_sigint_is_a_clean_stop(setup: Setup, gateway: subprocess.Popen[str]) -> None:
+    assert ready_line(gateway).endswith("ready, 1 routes")
+    gateway.send_signal(signal.SIGINT)
+    _, err = gateway.communicate(timeout=30)
+    assert gateway.returncode == 0, err
+    assert "skyseal gateway: stopped (nothing)" in err
+
+
+def test_config_error_is_one_line_with_the_line_number(setup: Setup) -> None:
+    text = setup.config.read_text(encoding="utf-8").replace("max_speed = 5",
+                                                            "max_speed = 5\nmax_sped = 3")
+    setup.config.write_text(text, encoding="utf-8")
+    line = text.splitlines().index("max_sped = 3") + 1
+    r = subprocess.run([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                        str(setup.config)], capture_output=True, text=True, env=gateway_env(),
+                       timeout=120, check=False)
+    assert r.returncode == 2
+    assert r.stderr.startswith(f"skyseal: {setup.config}:{line}: unknown key 'max_sped' in "
+                               "route #1 safety")
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert r.stdout == ""
+
+
+def test_unsafe_passphrase_file_is_refused(setup: Setup) -> None:
+    (setup.config.parent / "uav1.pass").chmod(0o644)
+    r = subprocess.run([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                        str(setup.config)], capture_output=True, text=True, env=gateway_env(),
+                       timeout=120, check=False)
+    assert r.returncode == 2
+    assert "group/world accessible" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_confine_discovery() -> None:
+    env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_STATIC_PEERS": "10.0.0.9",
+           "ROS_LOCALHOST_ONLY": "0", "OTHER": "x"}
+    confine_discovery(env)
+    assert env == {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "OTHER": "x"}

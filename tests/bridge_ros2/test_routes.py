@@ -1,0 +1,319 @@
+"""Gateway configuration from TOML: strict keys with line numbers, one-line errors."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from skyseal.bridge_ros2 import (
+    GatewayConfig,
+    GatewayConfigError,
+    HeartbeatConfig,
+    Route,
+    SafetyConfig,
+    message_type,
+)
+from skyseal.transport import NodeOptions, SessionConfig
+
+pytestmark = pytest.mark.ros  # message types are resolved from the installed px4_msgs
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "gateway.toml"
+
+SETPOINT_ROUTE = """
+[[route]]
+direction = "inbound"
+keyexpr = "fleet/${name}/cmd/trajectory_setpoint"
+topic = "/fmu/in/trajectory_setpoint"
+type = "px4_msgs/msg/TrajectorySetpoint"
+roles = ["gcs"]
+[route.safety]
+geofence_min = [-10, -10, -20]
+geofence_max = [10, 10, 0]
+max_speed = 5
+"""
+
+BASE = """\
+[node]
+keystore = "keys"
+name = "uav1"
+
+[session]
+mode = "peer"
+listen = ["tcp/127.0.0.1:7447"]
+""" + SETPOINT_ROUTE
+
+
+def parse(text: str) -> GatewayConfig:
+    return GatewayConfig.from_text(textwrap.dedent(text), source="gw.toml",
+                                   base=Path("/etc/skyseal"))
+
+
+def error(text: str) -> str:
+    with pytest.raises(GatewayConfigError) as info:
+        parse(text)
+    message = str(info.value)
+    assert "\n" not in message
+    return message
+
+
+def test_example_file_parses() -> None:
+    config = GatewayConfig.from_file(EXAMPLE)
+    names = [r.name for r in config.routes]
+    assert names == ["setpoint", "command", "odometry", "status"]
+    assert config.node is not None
+    assert config.node.name == "uav1"
+    assert config.node.keystore == EXAMPLE.parent / "../keys/uav1"
+    assert config.node.options.max_age_seconds == 1.0
+    assert config.session == SessionConfig(mode="peer", listen=("tcp/0.0.0.0:7447",))
+    command = config.routes[1]
+    cmd_cls = message_type("px4_msgs/msg/VehicleCommand").cls
+    assert command.allowed_commands["gcs"] == {
+        cmd_cls.VEHICLE_CMD_COMPONENT_ARM_DISARM, cmd_cls.VEHICLE_CMD_DO_SET_MODE,
+        cmd_cls.VEHICLE_CMD_NAV_LAND, cmd_cls.VEHICLE_CMD_NAV_RETURN_TO_LAUNCH}
+    status = config.routes[3]
+    assert (status.topic, status.qos, status.rate_limit_hz) == (
+        "/fmu/out/vehicle_status_v1", "px4_out", 2.0)
+
+
+def test_defaults() -> None:
+    config = parse(BASE)
+    (route,) = config.routes
+    assert route.name == "fleet/${name}/cmd/trajectory_setpoint"
+    assert route.qos == "px4_in"  # from the /fmu/in/ topic
+    assert route.kind == "ros"
+    assert route.suites is None
+    assert route.safety == SafetyConfig(geofence_min=(-10.0, -10.0, -20.0),
+                                        geofence_max=(10.0, 10.0, 0.0), max_speed=5.0)
+    assert config.heartbeat == HeartbeatConfig(enabled=True,
+                                               topic="/fmu/in/offboard_control_mode",
+                                               rate_hz=20.0, timeout_ms=100.0)
+    assert config.ros.domain_id == 0
+    assert config.metrics_period_s == 5.0
+    assert config.node is not None
+    assert config.node.keystore == Path("/etc/skyseal/keys")
+    assert config.node.options == NodeOptions()
+
+
+def test_name_placeholder_is_bound_to_the_node() -> None:
+    (route,) = parse(BASE).routes
+    bound = route.bind("uav7")
+    assert bound.keyexpr == "fleet/uav7/cmd/trajectory_setpoint"
+    assert bound.name == "fleet/uav7/cmd/trajectory_setpoint"
+    assert bound.safety == route.safety
+
+
+def test_outbound_and_command_defaults() -> None:
+    config = parse(BASE + """
+        [[route]]
+        direction = "outbound"
+        topic = "/fmu/out/vehicle_odometry"
+        keyexpr = "fleet/${name}/telemetry/odom"
+        type = "px4_msgs/msg/VehicleOdometry"
+        rate_limit_hz = 10
+
+        [[route]]
+        direction = "inbound"
+        keyexpr = "fleet/${name}/cmd/vehicle_command"
+        topic = "/fmu/in/vehicle_command"
+        type = "px4_msgs/msg/VehicleCommand"
+        senders = ["gcs1"]
+        rate_limit_hz = 8
+        [route.allowed_commands]
+        gcs = [400, "DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
+    """)
+    out, cmd = config.routes[1:]
+    assert out.qos == "px4_out"
+    assert out.burst == 1
+    assert cmd.burst == 2  # a quarter second's worth
+    assert cmd.allowed_commands == {"gcs": frozenset({400, 176, 21})}
+
+
+# --- unknown keys name the key and its line ---------------------------------------------
+
+
+DOTTED_SAFETY = BASE.replace("[route.safety]\ngeofence_min", "safety.geofence_min").replace(
+    "\ngeofence_max", "\nsafety.geofence_max").replace("\nmax_speed", "\nsafety.max_speed")
+INLINE_SAFETY = BASE.split("[route.safety]")[0] + (
+    "safety = { geofence_min = [-10, -10, -20], geofence_max = [10, 10, 0], max_speed = 5, "
+    "oops = 2 }\n")
+
+
+@pytest.mark.parametrize(("text", "line", "key", "where"), [
+    ("bogus = 1\n" + BASE, 1, "bogus", "top level"),
+    (BASE.replace('name = "uav1"', 'name = "uav1"\nnmae = "x"'), 4, "nmae", "node"),
+    (BASE.replace("[session]", "[session]\nconect = []"), 6, "conect", "session"),
+    (BASE + "\n[session.tls]\nroot_ca = 'ca.pem'\nmtsl = false\n", 22, "mtsl", "session tls"),
+    (BASE + "\n[node.options]\nmax_age = 1\n", 21, "max_age", "node options"),
+    (BASE + "\n[heartbeat]\nrate = 20\n", 21, "rate", "heartbeat"),
+    (BASE + "\n[ros]\ndomain = 3\n", 21, "domain", "ros"),
+    (BASE + "\n[gateway]\nmetrics_period = 1\n", 21, "metrics_period", "gateway"),
+    (BASE + "bogus = 3\n", 19, "bogus", "route #1 safety"),
+    (BASE + SETPOINT_ROUTE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nsender = ["a"]'),
+     26, "sender", "route #2"),
+    (BASE + SETPOINT_ROUTE.replace("max_speed = 5", "max_speed = 5\nmax_sped = 1"),
+     30, "max_sped", "route #2 safety"),
+    (DOTTED_SAFETY + "safety.bogus = 1\n", 18, "bogus", "route #1 safety"),
+    (INLINE_SAFETY, 15, "oops", "route #1 safety"),
+])
+def test_unknown_key_names_key_and_line(text: str, line: int, key: str, where: str) -> None:
+    message = error(text)
+    assert message.startswith(f"gw.toml:{line}: unknown key {key!r} in {where} (known: ")
+
+
+def test_unknown_key_after_multiline_values_and_strings() -> None:
+    text = BASE.replace("geofence_min = [-10, -10, -20]", "geofence_min = [\n  -10,\n  -10, -20]")
+    text += '\n[session.zenoh]\n"metadata/note" = """\n[route]\ncolour = 1\n"""\n'
+    text += "[heartbeat]\nenabled = true\ncolour = 2\n"
+    assert error(text).startswith("gw.toml:29: unknown key 'colour' in heartbeat")
+
+
+# --- bad values -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("change", "line", "message"), [
+    (('direction = "inbound"', 'direction = "sideways"'), 10, "route #1 direction: must be"),
+    (('type = "px4_msgs/msg/TrajectorySetpoint"', 'type = "px4_msgs/msg/Nope"'), 13,
+     "route #1 type: package 'px4_msgs' has no message 'Nope'"),
+    (('type = "px4_msgs/msg/TrajectorySetpoint"', 'type = "nopkg/msg/X"'), 13,
+     "not installed"),
+    (("max_speed = 5", "max_speed = -1"), 18, "route #1 safety max_speed: must be a positive"),
+    (("max_speed = 5", "max_speed = true"), 18, "must be a number"),
+    (("geofence_max = [10, 10, 0]", "geofence_max = [10, 10]"), 17, "list of 3 numbers"),
+    (("geofence_max = [10, 10, 0]", "geofence_max = [10, -20, 0]"), 16,
+     "route #1 safety: geofence_min must be below geofence_max"),
+    (("geofence_max = [10, 10, 0]\n", ""), 16, "geofence_min and geofence_max go together"),
+    (("max_speed = 5\n", ""), 9, "needs [route.safety] with geofence_min"),
+    (('roles = ["gcs"]\n', ""), 9, "names its senders and/or roles"),
+    (('roles = ["gcs"]', 'roles = "gcs"'), 14, "must be a list of non-empty strings"),
+    (('topic = "/fmu/in/trajectory_setpoint"', 'topic = "fmu/in/x"'), 12,
+     "route #1: topic must be an absolute ROS topic"),
+    (('keyexpr = "fleet/${name}/cmd/trajectory_setpoint"', 'keyexpr = "fleet//x"'), 11,
+     "route #1: keyexpr:"),
+    (('roles = ["gcs"]', 'roles = ["gcs"]\nqos = "fast"'), 15, "route #1 qos: must be one of"),
+    (('roles = ["gcs"]', 'roles = ["gcs"]\nsuite = "ed25519"'), 15, "suite is for outbound"),
+    (('roles = ["gcs"]', 'roles = ["gcs"]\nrate_limit_burst = 3'), 15,
+     "rate_limit_burst needs rate_limit_hz"),
+    (('listen = ["tcp/127.0.0.1:7447"]', 'listen = ["nowhere"]'), 5,
+     "session: endpoint 'nowhere' is not of the form"),
+    (('name = "uav1"', 'name = 7'), 3, "node name: must be a non-empty string"),
+])
+def test_bad_values_name_their_line(change: tuple[str, str], line: int, message: str) -> None:
+    old, new = change
+    assert old in BASE
+    got = error(BASE.replace(old, new, 1))
+    assert got.startswith(f"gw.toml:{line}: "), got
+    assert message in got
+
+
+def test_node_option_values_are_checked_where_they_are() -> None:
+    got = error(BASE + "\n[node.options]\nalerts = true\nqueue_size = 0\n")
+    assert got.startswith("gw.toml:22: node options queue_size: node option queue_size")
+
+
+def test_heartbeat_limits() -> None:
+    assert "rate_hz must be between 10" in error(BASE + "\n[heartbeat]\nrate_hz = 5\n")
+    assert "at least one heartbeat period" in error(
+        BASE + "\n[heartbeat]\nrate_hz = 10\ntimeout_ms = 50\n")
+
+
+def test_route_sets_are_checked() -> None:
+    twice = BASE + SETPOINT_ROUTE
+    assert "two routes are named" in error(twice)
+    named = BASE + SETPOINT_ROUTE.replace("[[route]]", '[[route]]\nname = "b"')
+    assert len(parse(named).routes) == 2
+    loop = BASE + """
+        [[route]]
+        direction = "outbound"
+        topic = "/fmu/in/trajectory_setpoint"
+        keyexpr = "fleet/uav1/telemetry/echo"
+        type = "px4_msgs/msg/TrajectorySetpoint"
+    """
+    assert error(loop).startswith("gw.toml:20: route #2: topic /fmu/in/trajectory_setpoint is "
+                                  "both inbound and outbound")
+    heartbeat = BASE.replace("/fmu/in/trajectory_setpoint", "/fmu/in/offboard_control_mode")
+    assert "belongs to the heartbeat" in error(heartbeat)
+    assert "no [[route]]" in error("[ros]\ndomain_id = 1\n")
+
+
+def test_type_specific_rules() -> None:
+    cmd = """
+        [[route]]
+        direction = "inbound"
+        keyexpr = "fleet/uav1/cmd/vehicle_command"
+        topic = "/fmu/in/vehicle_command"
+        type = "px4_msgs/msg/VehicleCommand"
+        roles = ["gcs"]
+    """
+    assert "needs [route.allowed_commands]" in error(cmd)
+    assert "not a command id" in error(cmd + "[route.allowed_commands]\ngcs = ['FLY']\n")
+    assert "which the route's roles do not accept" in error(
+        cmd + "[route.allowed_commands]\nuav = [400]\n")
+    string = """
+        [[route]]
+        direction = "inbound"
+        keyexpr = "fleet/uav1/cmd/text"
+        topic = "/text"
+        type = "std_msgs/msg/String"
+        senders = ["gcs1"]
+    """
+    assert parse(string).routes[0].qos == "default"
+    assert "apply to px4_msgs/msg/TrajectorySetpoint routes only" in error(
+        string + "[route.safety]\nmax_speed = 1\n")
+    assert parse(string + "[route.safety]\nmax_age_ms = 100\n").routes[0].safety == \
+        SafetyConfig(max_age_ms=100.0)
+    assert "allowed_commands apply to" in error(string + "[route.allowed_commands]\ngcs = [1]\n")
+    outbound = """
+        [[route]]
+        direction = "outbound"
+        keyexpr = "fleet/uav1/telemetry/**"
+        topic = "/fmu/out/vehicle_odometry"
+        type = "px4_msgs/msg/VehicleOdometry"
+    """
+    assert "contains the wildcard" in error(outbound)
+    assert "roles is for inbound routes" in error(
+        outbound.replace("/**", "/odom") + 'roles = ["gcs"]\n')
+
+
+def test_mavlink_routes() -> None:
+    mav = """
+        [[route]]
+        kind = "mavlink"
+        direction = "inbound"
+        keyexpr = "fleet/uav1/cmd/mavlink"
+        type = "px4_msgs/msg/TrajectorySetpoint"
+        url = "udpout:127.0.0.1:14540"
+        signing_key_file = "mav.key"
+        roles = ["gcs"]
+        [route.safety]
+        geofence_min = [-1, -1, -1]
+        geofence_max = [1, 1, 1]
+        max_speed = 1
+    """
+    route = parse(mav).routes[0]
+    assert route.signing_key_file == Path("/etc/skyseal/mav.key")
+    assert route.topic is None
+    assert "needs url and signing_key_file" in error(mav.replace('url = "udpout:127.0.0.1:14540"',
+                                                                 ""))
+    assert "has no topic" in error(mav.replace("[route.safety]", 'topic = "/x"\n[route.safety]'))
+    assert "carries px4_msgs/msg/TrajectorySetpoint" in error(
+        mav.replace("TrajectorySetpoint", "VehicleCommand"))
+
+
+def test_toml_syntax_and_io_errors_are_one_line(tmp_path: Path) -> None:
+    message = error("[route\nx = 1\n")
+    assert message.startswith("gw.toml: ")
+    assert "line 1" in message
+    with pytest.raises(GatewayConfigError, match="cannot read"):
+        GatewayConfig.from_file(tmp_path / "missing.toml")
+
+
+def test_programmatic_routes_are_validated() -> None:
+    with pytest.raises(GatewayConfigError, match="inbound route names its senders"):
+        Route(name="x", direction="inbound", keyexpr="a/b", type="std_msgs/msg/String",
+              topic="/a")
+    with pytest.raises(GatewayConfigError, match="geofence_min must be below"):
+        SafetyConfig(geofence_min=(0.0, 0.0, 0.0), geofence_max=(1.0, 1.0, float("nan")))
+    with pytest.raises(GatewayConfigError, match="no \\[\\[route\\]\\]"):
+        GatewayConfig()

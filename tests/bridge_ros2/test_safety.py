@@ -1,0 +1,216 @@
+"""The safety filter, the command allowlist and the rate limiter, as pure functions."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from skyseal.bridge_ros2 import SafetyConfig
+from skyseal.bridge_ros2._safety import (
+    ACCEPTED,
+    CLAMPED,
+    REJECTED_ACCELERATION,
+    REJECTED_COMMAND,
+    REJECTED_GEOFENCE,
+    REJECTED_IMPLIED_SPEED,
+    REJECTED_MALFORMED,
+    REJECTED_SPEED,
+    CommandFilter,
+    Setpoint,
+    SetpointFilter,
+    TokenBucket,
+    is_stale,
+)
+
+NAN = math.nan
+NONE3 = (NAN, NAN, NAN)
+BOX = {"geofence_min": (-10.0, -10.0, -20.0), "geofence_max": (10.0, 10.0, 0.0)}
+
+
+def sp(position: tuple[float, float, float] = NONE3,
+       velocity: tuple[float, float, float] = NONE3,
+       acceleration: tuple[float, float, float] = NONE3, yaw: float = NAN) -> Setpoint:
+    return Setpoint(position=position, velocity=velocity, acceleration=acceleration,
+                    jerk=NONE3, yaw=yaw, yawspeed=NAN)
+
+
+def flt(action: str = "reject", **limits: object) -> SetpointFilter:
+    return SetpointFilter(SafetyConfig(**{**BOX, "max_speed": 5.0, "action": action,  # type: ignore[arg-type]
+                                          **limits}))
+
+
+def same(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    return all((math.isnan(x) and math.isnan(y)) or x == pytest.approx(y) for x, y in
+               zip(a, b, strict=True))
+
+
+T = 1_800_000_000_000_000
+
+
+# --- reject -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("setpoint", "decision"), [
+    (sp(position=(1.0, 2.0, -3.0)), ACCEPTED),
+    (sp(position=(10.0, -10.0, 0.0)), ACCEPTED),            # on the fence is inside
+    (sp(position=(NAN, NAN, -19.0)), ACCEPTED),             # altitude only
+    (sp(position=(10.5, 0.0, -3.0)), REJECTED_GEOFENCE),
+    (sp(position=(NAN, NAN, -25.0)), REJECTED_GEOFENCE),    # too high (NED: z down)
+    (sp(position=(0.0, 0.0, 1.0)), REJECTED_GEOFENCE),      # below ground
+    (sp(velocity=(3.0, 4.0, 0.0)), ACCEPTED),               # norm 5: at the limit
+    (sp(velocity=(3.0, 4.0, 0.1)), REJECTED_SPEED),
+    (sp(velocity=(NAN, 5.5, NAN)), REJECTED_SPEED),         # norm over controlled parts
+    (sp(position=(0.0, 0.0, -1.0), velocity=(6.0, 0.0, 0.0)), REJECTED_SPEED),
+    (sp(acceleration=(0.0, 0.0, 1.0)), ACCEPTED),
+    (sp(position=(0.0, math.inf, -1.0)), REJECTED_MALFORMED),
+    (sp(position=(0.0, 0.0, -1.0), yaw=-math.inf), REJECTED_MALFORMED),
+    (sp(yaw=1.0), REJECTED_MALFORMED),                      # controls nothing
+])
+def test_reject(setpoint: Setpoint, decision: str) -> None:
+    verdict = flt().check(setpoint, sent_us=T)
+    assert verdict.decision == decision
+    assert (verdict.setpoint is None) == decision.startswith("rejected_")
+    if decision == ACCEPTED:
+        assert verdict.setpoint is setpoint
+
+
+def test_acceleration_limit() -> None:
+    f = flt(max_acceleration=2.0)
+    assert f.check(sp(acceleration=(2.0, 0.0, 0.0)), sent_us=T).decision == ACCEPTED
+    assert f.check(sp(acceleration=(0.0, 2.0, 1.0)), sent_us=T).decision == REJECTED_ACCELERATION
+    clamped = flt("clamp", max_acceleration=2.0).check(sp(acceleration=(0.0, 3.0, 4.0)),
+                                                      sent_us=T)
+    assert clamped.decision == CLAMPED
+    assert clamped.setpoint is not None
+    assert same(clamped.setpoint.acceleration, (0.0, 1.2, 1.6))
+
+
+# --- clamp ----------------------------------------------------------------------------------
+
+
+def test_clamp_pulls_position_into_the_box_and_scales_velocity() -> None:
+    v = flt("clamp").check(sp(position=(50.0, -50.0, NAN), velocity=(6.0, 8.0, NAN), yaw=1.0),
+                           sent_us=T)
+    assert v.decision == CLAMPED
+    assert v.setpoint is not None
+    assert same(v.setpoint.position, (10.0, -10.0, NAN))
+    assert same(v.setpoint.velocity, (3.0, 4.0, NAN))
+    assert v.setpoint.yaw == 1.0
+
+
+def test_clamp_still_rejects_malformed() -> None:
+    assert flt("clamp").check(sp(velocity=(NAN, math.inf, 0.0)), sent_us=T).decision == \
+        REJECTED_MALFORMED
+
+
+def test_clamp_leaves_good_setpoints_alone() -> None:
+    s = sp(position=(1.0, 1.0, -1.0))
+    v = flt("clamp").check(s, sent_us=T)
+    assert v.decision == ACCEPTED
+    assert v.setpoint is s
+
+
+# --- implied speed --------------------------------------------------------------------------
+
+
+def test_implied_speed_between_consecutive_positions() -> None:
+    f = flt(max_implied_speed=2.0)
+    assert f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T).decision == ACCEPTED
+    # 1 m in 0.5 s: 2 m/s, at the limit
+    assert f.check(sp(position=(1.0, 0.0, -5.0)), sent_us=T + 500_000).decision == ACCEPTED
+    # 3 m in 0.5 s: 6 m/s
+    assert f.check(sp(position=(4.0, 0.0, -5.0)), sent_us=T + 1_000_000).decision == \
+        REJECTED_IMPLIED_SPEED
+    # the rejected one did not move the reference: 3 m in 1.5 s from (1, 0)
+    assert f.check(sp(position=(4.0, 0.0, -5.0)), sent_us=T + 2_000_000).decision == ACCEPTED
+    # same timestamp: a floor of 1 ms, so any real jump is too fast
+    assert f.check(sp(position=(4.1, 0.0, -5.0)), sent_us=T + 2_000_000).decision == \
+        REJECTED_IMPLIED_SPEED
+
+
+def test_implied_speed_clamp_shortens_the_jump() -> None:
+    f = flt("clamp", max_implied_speed=2.0)
+    f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T)
+    v = f.check(sp(position=(6.0, 8.0, -5.0)), sent_us=T + 1_000_000)  # 10 m in 1 s
+    assert v.decision == CLAMPED
+    assert v.setpoint is not None
+    assert same(v.setpoint.position, (1.2, 1.6, -5.0))
+    v = f.check(sp(position=(6.0, 8.0, -5.0)), sent_us=T + 2_000_000)  # from the clamped one
+    assert v.setpoint is not None
+    assert same(v.setpoint.position, (2.4, 3.2, -5.0))
+
+
+def test_implied_speed_ignores_uncontrolled_axes() -> None:
+    f = flt(max_implied_speed=1.0)
+    f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T)
+    assert f.check(sp(position=(NAN, NAN, -5.5)), sent_us=T + 1_000_000).decision == ACCEPTED
+    assert f.check(sp(velocity=(1.0, 0.0, 0.0)), sent_us=T + 1_000_001).decision == ACCEPTED
+
+
+# --- properties -----------------------------------------------------------------------------
+
+component = st.one_of(st.just(NAN), st.floats(-1e6, 1e6))
+vec = st.tuples(component, component, component)
+
+
+@given(vec, vec, vec)
+def test_clamped_setpoints_are_within_every_limit(p: tuple[float, float, float],
+                                                  v: tuple[float, float, float],
+                                                  a: tuple[float, float, float]) -> None:
+    verdict = flt("clamp", max_acceleration=3.0).check(sp(p, v, a), sent_us=T)
+    if verdict.setpoint is None:
+        assert verdict.decision == REJECTED_MALFORMED
+        return
+    out = verdict.setpoint
+    for x, (lo, hi) in zip(out.position, zip(BOX["geofence_min"], BOX["geofence_max"],
+                                             strict=True), strict=True):
+        assert math.isnan(x) or lo <= x <= hi
+    for vector, limit in ((out.velocity, 5.0), (out.acceleration, 3.0)):
+        norm = math.sqrt(sum(c * c for c in vector if not math.isnan(c)))
+        assert norm <= limit * (1 + 1e-9)
+    # uncontrolled stays uncontrolled
+    for before, after in ((p, out.position), (v, out.velocity), (a, out.acceleration)):
+        assert [math.isnan(c) for c in before] == [math.isnan(c) for c in after]
+
+
+@given(vec, vec, vec)
+def test_reject_forwards_only_what_is_within_every_limit(
+        p: tuple[float, float, float], v: tuple[float, float, float],
+        a: tuple[float, float, float]) -> None:
+    s = sp(p, v, a)
+    verdict = flt().check(s, sent_us=T)
+    assert verdict.setpoint in (None, s)
+    if verdict.setpoint is not None:
+        assert all(math.isnan(x) or -20.0 <= x <= 10.0 for x in p)
+
+
+# --- commands, staleness, rate ----------------------------------------------------------------
+
+
+def test_command_allowlist_per_role() -> None:
+    f = CommandFilter({"gcs": [400, 176], "observer": []})
+    assert f.check(400, "gcs") == ACCEPTED
+    assert f.check(185, "gcs") == REJECTED_COMMAND
+    assert f.check(400, "observer") == REJECTED_COMMAND
+    assert f.check(400, "uav") == REJECTED_COMMAND  # roles not named: nothing allowed
+
+
+def test_staleness() -> None:
+    assert not is_stale(T, T + 300_000, 300)
+    assert is_stale(T, T + 300_001, 300)
+    assert not is_stale(T, T + 10**9, None)
+
+
+def test_token_bucket() -> None:
+    now = [0.0]
+    bucket = TokenBucket(10.0, 2, clock=lambda: now[0])
+    assert [bucket.allow() for _ in range(3)] == [True, True, False]
+    now[0] += 0.1
+    assert [bucket.allow() for _ in range(2)] == [True, False]
+    now[0] += 10.0  # refills to the burst, not beyond
+    assert [bucket.allow() for _ in range(3)] == [True, True, False]
+    with pytest.raises(ValueError, match="rate"):
+        TokenBucket(0.0)
