@@ -28,7 +28,7 @@ import stat
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, MutableMapping
+from collections.abc import Callable, Iterator, MutableMapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -144,6 +144,9 @@ class SetpointSink(Protocol):
                       yaw: float, yawspeed: float, timestamp_us: int | None) -> bool:
         """Send one setpoint (NED, NaN: not controlled; ``timestamp_us`` ``None``: the
         sink's own clock); ``False`` if it could not be sent."""
+
+    def send_command(self, command: int, params: Sequence[float] = ()) -> object:
+        """Send a COMMAND_LONG and wait for its acknowledgement (VehicleCommand routes)."""
 
     def close(self) -> None:
         """Release the link."""
@@ -364,6 +367,7 @@ class Gateway:
         self._config = config
         self._context = context
         self._sink_factory = sink_factory or mavlink_sink
+        self._sinks: dict[tuple[str | None, str], SetpointSink] = {}
         self._clock = node.clock
         self._routes = tuple(r.bind(node.name) for r in config.routes)
         self._counters = _Counters(self._routes)
@@ -504,7 +508,13 @@ class Gateway:
                        if r.type == SETPOINT_TYPE and r.safety is not None else None),
             commands=CommandFilter(r.allowed_commands) if r.type == COMMAND_TYPE else None)
         if r.kind == "mavlink":
-            ib.sink = self._sink_factory(r)
+            # One sink per link: two sinks with one key and one link id would look like
+            # replays of each other to a signing autopilot.
+            link = (r.url, str(r.signing_key_file))
+            sink = self._sinks.get(link)
+            if sink is None:
+                sink = self._sinks[link] = self._sink_factory(r)
+            ib.sink = sink
         else:
             assert r.topic is not None
             pub = ros_pubs.get(r.topic)
@@ -640,7 +650,9 @@ class Gateway:
         with self._lock:
             if self._closing:
                 return None
-            if ib.sink is not None:
+            if ib.sink is not None and ib.commands is not None:
+                self._send_command(ib, msg)
+            elif ib.sink is not None:
                 sp = _setpoint_of(msg)
                 stamp = int(msg.timestamp)
                 if not ib.sink.send_setpoint(position=sp.position, velocity=sp.velocity,
@@ -653,6 +665,26 @@ class Gateway:
         if flags is not None and ib.sink is None and self._heartbeat is not None:
             self._heartbeat.feed(flags)
         return decision
+
+    def _send_command(self, ib: _Inbound, msg: Any) -> None:
+        """Hand a verified, allowed command to the MAVLink link on its own thread: the
+        command protocol waits for an acknowledgement, the receive worker must not."""
+        sink = ib.sink
+        assert sink is not None
+        params = [float(getattr(msg, f"param{i}")) for i in range(1, 8)]
+        command = int(msg.command)
+
+        def run() -> None:
+            try:
+                result = sink.send_command(command, params)
+            except Exception as exc:  # noqa: BLE001 - outermost boundary of this thread
+                self._counters.add(ib.route.name, NOT_SENT)
+                _log.warning("route %r: command %d not acknowledged: %s", ib.route.name,
+                             command, type(exc).__name__)
+                return
+            _log.info("route %r: command %d acknowledged: %s", ib.route.name, command, result)
+
+        threading.Thread(target=run, name=f"skyseal-gw-cmd-{command}", daemon=True).start()
 
     def _ros_now_us(self) -> int:
         return int(self._ros_node.get_clock().now().nanoseconds) // 1000
@@ -743,13 +775,12 @@ class Gateway:
             ob.publisher.close()
         for pub in self._gw_pubs.values():
             pub.close()
-        for ib in self._inbound:
-            if ib.sink is not None:
-                try:
-                    ib.sink.close()
-                except Exception as exc:  # noqa: BLE001 - a sink's failure must not stop close
-                    _log.warning("route %r: sink close failed: %s", ib.route.name,
-                                 type(exc).__name__)
+        for link, sink in self._sinks.items():
+            try:
+                sink.close()
+            except Exception as exc:  # noqa: BLE001 - a sink's failure must not stop close
+                _log.warning("MAVLink link %s: sink close failed: %s", link[0],
+                             type(exc).__name__)
         if self._ros_node is not None:
             with contextlib.suppress(Exception):
                 self._ros_node.destroy_node()

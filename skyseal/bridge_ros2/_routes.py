@@ -125,7 +125,7 @@ class Route:
         name: unique label in metrics and alerts (default: the key expression).
         direction: ``inbound`` (Zenoh command → ROS / MAVLink) or ``outbound``
             (ROS telemetry → Zenoh).
-        kind: ``ros``, or ``mavlink`` (inbound setpoints to a MAVLink link).
+        kind: ``ros``, or ``mavlink`` (inbound setpoints or commands to a MAVLink link).
         keyexpr: the key expression; ``${name}`` is the gateway node's name.
             Outbound keys are exact (no wildcards).
         type: the ROS message type, ``pkg/msg/Type``.
@@ -192,8 +192,9 @@ class Route:
                 raise GatewayConfigError("kind = 'mavlink' routes are inbound")
             if self.topic is not None:
                 raise GatewayConfigError("a MAVLink route has no topic")
-            if self.type != SETPOINT_TYPE:
-                raise GatewayConfigError(f"a MAVLink route carries {SETPOINT_TYPE}")
+            if self.type not in (SETPOINT_TYPE, COMMAND_TYPE):
+                raise GatewayConfigError(
+                    f"a MAVLink route carries {SETPOINT_TYPE} or {COMMAND_TYPE}")
             if not self.url or self.signing_key_file is None:
                 raise GatewayConfigError("a MAVLink route needs url and signing_key_file")
         if self.direction == "outbound":

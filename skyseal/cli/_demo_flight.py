@@ -86,6 +86,12 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def _now_us() -> int:
     return time.time_ns() // 1000
 
@@ -241,9 +247,12 @@ class _Flight:
 
         del message_type
         path = self.out / "gateway.toml"
-        path.write_text(_GATEWAY_TOML.format(
+        template = _GATEWAY_MAVLINK_TOML if self.opts.mavlink else _GATEWAY_TOML
+        path.write_text(template.format(
             keystore=self.ks_dir, node=UAV, endpoint=self.endpoint, domain=self.domain,
             setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE,
+            url=f"udpout:127.0.0.1:{getattr(self, 'mav_port', 0)}",
+            key=getattr(self, "mav_key", ""),
         ), encoding="utf-8")
         return path
 
@@ -262,19 +271,32 @@ class _Flight:
             procs.append(_start("router", [*py, "router", "--listen", self.endpoint],
                                 r"listening on", logs / "router.log", env))
             self.say(f"demo: router on {self.endpoint}")
-            procs.append(_start("sim", [*py, "sim", *_SIM_ARGS(self.domain)],
-                                _SIM_READY, logs / "sim.log", env))
-            self.say(f"demo: simulated PX4 vehicle on ROS 2 domain {self.domain}")
+            if self.opts.mavlink:
+                self.mav_port = _free_udp_port()
+                self.mav_key = self.out / "mavlink.key"
+                fd = os.open(self.mav_key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+                with os.fdopen(fd, "w") as fh:
+                    fh.write(os.urandom(32).hex())
+                sim_argv = ["--mavlink", f"udpin:127.0.0.1:{self.mav_port}",
+                            "--mavlink-key-file", str(self.mav_key)]
+                where = f"MAVLink face on udp 127.0.0.1:{self.mav_port}, signing required"
+            else:
+                sim_argv = _SIM_ARGS(self.domain)
+                where = f"ROS 2 domain {self.domain}"
+            self.sim_log = logs / "sim.log"
+            procs.append(_start("sim", [*py, "sim", *sim_argv], _SIM_READY, self.sim_log, env))
+            self.say(f"demo: simulated PX4 vehicle ({where})")
             procs.append(_start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
                                 r"ready", logs / "gateway.log", env))
-            self.say("demo: gateway up (Zenoh -> verify -> ROS 2 /fmu/in)")
+            self.say("demo: gateway up (Zenoh -> verify -> "
+                     + ("signed MAVLink 2)" if self.opts.mavlink else "ROS 2 /fmu/in)"))
             self.fly()
         return self.report()
 
     def fly(self) -> None:
         from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
 
-        monitor = _Monitor(self)
+        monitor: Any = contextlib.nullcontext() if self.opts.mavlink else _Monitor(self)
         with monitor, Session(SessionConfig(mode="client", connect=(self.endpoint,))) as sess:
             trust, policies = self.keystore.trust(), self.keystore.policies()
             from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
@@ -358,18 +380,25 @@ class _Flight:
             sp_pub.put(sp_type.serialize(msg))
             time.sleep(0.1)
             with self.lock:
-                if probes & self.arrived.keys():
+                if probes & self.arrived.keys() or (self.opts.mavlink and self.gateway_sent()):
                     break
         else:
             raise RuntimeError("no setpoint reached the vehicle's /fmu/in within 30 s")
         time.sleep(0.3)  # stragglers of the check land before counting starts
         with self.lock:
             self.warmup = len(probes)
-            for p in probes:
-                self.legit_sent.pop(p, None)
-                self.arrived.pop(p, None)
+            if not self.opts.mavlink:  # over MAVLink the gateway's counters include them
+                for p in probes:
+                    self.legit_sent.pop(p, None)
+                    self.arrived.pop(p, None)
         self.say(f"demo: link up after {len(probes)} probe setpoint(s)")
         return ts
+
+    def gateway_sent(self) -> int:
+        """Setpoints the gateway accepted and handed on (from its signed metrics). Lock held."""
+        doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
+        route = doc.get("routes", {}).get("setpoint", {})
+        return int(route.get("accepted", 0)) + int(route.get("clamped", 0))
 
     def mission_time(self, rows: list[Any]) -> list[Any]:
         """Rows with wall time turned into seconds since the mission started."""
@@ -377,6 +406,9 @@ class _Flight:
 
     def flying(self) -> bool:
         """The vehicle reported itself armed (arming_state 2) in offboard (nav_state 14)."""
+        if self.opts.mavlink:  # no ROS telemetry: the vehicle's status lines say it
+            text = self.sim_log.read_text(encoding="utf-8", errors="replace")
+            return " armed OFFBOARD" in text
         with self.lock:
             return bool(self.status) and self.status[-1][1] == 14 and self.status[-1][2] == 2
 
@@ -432,8 +464,9 @@ class _Flight:
             flown = self.mission_time(self.flown)
             status = self.mission_time(self.status)
             errors = _tracking(self.cmd_path, flown)
-        def pct(q: float) -> float:
-            return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else math.nan
+
+        def pct(q: float) -> float | None:
+            return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else None
 
         with self.lock:
             missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
@@ -444,7 +477,26 @@ class _Flight:
             expected[ATTACKS[kind]] = expected.get(ATTACKS[kind], 0) + n
         unexpected = {r: n - expected.get(r, 0) for r, n in rejected.items()
                       if n > expected.get(r, 0)}
+        face = "ros2"
+        accepted_attacks = len(self.foreign)
+        flew: bool | None = None
+        if self.opts.mavlink:
+            face = "mavlink"
+            with self.lock:
+                routes = gateway_doc.get("routes", {})
+                handed = sum(int(routes.get(n, {}).get(k, 0)) for n in ("setpoint", "command")
+                             for k in ("accepted", "clamped"))
+                # every envelope the gateway let through to MAVLink; more than we sent
+                # would be an attack that got through
+                delivered = min(handed, sent)
+                accepted_attacks = max(0, handed - sent)
+                missing = []
+            text = self.sim_log.read_text(encoding="utf-8", errors="replace")
+            flew = " armed OFFBOARD" in text
+            errors = {"mean": None, "max": None, "samples": 0}
+            status = []
         report: dict[str, Any] = {
+            "face": face,
             "duration_s": self.opts.duration,
             "link_check_setpoints": self.warmup,
             "legit_sent": sent,
@@ -454,13 +506,15 @@ class _Flight:
             "rejections_beyond_attacks": unexpected,
             "attack_attempts": dict(self.attempts),
             "attacks_total": sum(self.attempts.values()),
-            "attacks_accepted": len(self.foreign),
+            "attacks_accepted": accepted_attacks,
+            "vehicle_flew_offboard": flew,
             "accepted_attack_samples": self.foreign[:10],
             "rejected_at_gateway": rejected,
             "gateway_decisions": gateway_doc,
             "latency_ms": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] if lat else None},
             "tracking_error_m": errors,
             "failsafe": _failsafe(status, self.opts.duration),
+            "vehicle_log": str(getattr(self, "sim_log", "")),
             "out": str(self.out),
         }
         _plot(self, self.out / "flight.png")
@@ -729,6 +783,61 @@ def _SIM_ARGS(domain: int) -> list[str]:  # noqa: N802 - a constant-like argv bu
 
 _SIM_READY = r"ready|running"
 
+_GATEWAY_MAVLINK_TOML = """\
+# written by skyseal demo --mavlink (format: docs/gateway.md)
+[node]
+keystore = "{keystore}"
+name = "{node}"
+
+[session]
+mode = "client"
+connect = ["{endpoint}"]
+
+[ros]
+domain_id = {domain}
+
+[heartbeat]
+enabled = false          # over MAVLink the setpoint stream itself is PX4's proof of life
+
+[gateway]
+metrics_period_s = 1.0
+alerts = true
+
+[[route]]
+name = "setpoint"
+kind = "mavlink"
+direction = "inbound"
+keyexpr = "{setpoint}"
+type = "px4_msgs/msg/TrajectorySetpoint"
+url = "{url}"
+signing_key_file = "{key}"
+roles = ["gcs"]
+suites = ["ed25519"]
+rate_limit_hz = 100
+rate_limit_burst = 50
+
+[route.safety]
+geofence_min = [-50.0, -50.0, -30.0]
+geofence_max = [50.0, 50.0, 0.5]
+max_speed = 8.0
+max_age_ms = 1000
+action = "reject"
+
+[[route]]
+name = "command"
+kind = "mavlink"
+direction = "inbound"
+keyexpr = "{command}"
+type = "px4_msgs/msg/VehicleCommand"
+url = "{url}"
+signing_key_file = "{key}"
+roles = ["gcs"]
+rate_limit_hz = 10
+
+[route.allowed_commands]
+gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
+"""
+
 _GATEWAY_TOML = """\
 # written by skyseal demo (format: docs/gateway.md)
 [node]
@@ -811,21 +920,26 @@ def format_report(r: dict[str, Any]) -> str:
     def num(v: object, fmt: str) -> str:
         return format(v, fmt) if isinstance(v, int | float) else "n/a"
 
+    to = "/fmu/in" if r.get("face") != "mavlink" else "MAVLink"
     lines = [
         "",
-        "skyseal demo: a sealed flight under attack",
+        "skyseal demo: a sealed flight under attack"
+        + (" (MAVLink face, signed MAVLink 2)" if to == "MAVLink" else " (ROS 2 / px4_msgs)"),
         "",
         f"  legitimate commands sent        {r['legit_sent']}",
-        f"  delivered to /fmu/in            {r['legit_delivered']}",
+        f"  delivered to {to:<19}{r['legit_delivered']}",
         f"  not delivered                   {r['legit_rejected']}",
         f"  attack attempts                 {r['attacks_total']}",
-        f"  attacks that reached /fmu/in    {r['attacks_accepted']}",
-        f"  end-to-end latency (ground -> /fmu/in)   p50 {num(lat['p50'], '.2f')} ms   "
+        f"  attacks that reached {to:<11}{r['attacks_accepted']}",
+        f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
         f"p99 {num(lat['p99'], '.2f')} ms",
         f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
         f"max {num(trk['max'], '.2f')} m",
         f"  offboard from t = {num(fs['offboard_from_s'], '.1f')} s; after the setpoints "
-        f"stopped, left offboard in {num(fs['left_offboard_after_stop_s'], '.2f')} s",
+        f"stopped, left offboard in {num(fs['left_offboard_after_stop_s'], '.2f')} s"
+        if to != "MAVLink" else
+        f"  vehicle flew offboard: {'yes' if r.get('vehicle_flew_offboard') else 'NO'} "
+        f"(its status lines: {r.get('vehicle_log')})",
         "",
         f"  {'attack':<22}{'attempts':>9}   expected reason",
     ]

@@ -297,8 +297,15 @@ def test_mavlink_routes() -> None:
     assert "needs url and signing_key_file" in error(mav.replace('url = "udpout:127.0.0.1:14540"',
                                                                  ""))
     assert "has no topic" in error(mav.replace("[route.safety]", 'topic = "/x"\n[route.safety]'))
-    assert "carries px4_msgs/msg/TrajectorySetpoint" in error(
-        mav.replace("TrajectorySetpoint", "VehicleCommand"))
+    assert "carries px4_msgs/msg/TrajectorySetpoint or px4_msgs/msg/VehicleCommand" in error(
+        mav.replace("TrajectorySetpoint", "VehicleOdometry"))
+    cmd = mav.replace("TrajectorySetpoint", "VehicleCommand").replace(
+        "[route.safety]\n        geofence_min = [-1, -1, -1]\n        geofence_max = [1, 1, 1]\n"
+        "        max_speed = 1\n",
+        "[route.allowed_commands]\n        gcs = [\"VEHICLE_CMD_COMPONENT_ARM_DISARM\"]\n")
+    command_route = parse(cmd).routes[0]
+    assert command_route.kind == "mavlink"
+    assert command_route.allowed_commands == {"gcs": frozenset({400})}
 
 
 def test_toml_syntax_and_io_errors_are_one_line(tmp_path: Path) -> None:

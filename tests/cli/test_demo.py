@@ -70,3 +70,22 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     assert report["tracking_error_m"]["samples"] > 0
     assert (out / "flight.png").stat().st_size > 10_000
     assert (out / "logs" / "gateway.log").exists()
+
+
+def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
+    """--mavlink: the gateway's signed MAVLink 2 routes fly the vehicle's MAVLink face."""
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--mavlink", "--duration",
+                        "10", "--out", str(out), "--json"], capture_output=True, text=True,
+                       timeout=240, check=False)
+    report = json.loads(r.stdout)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert report["face"] == "mavlink"
+    assert report["vehicle_flew_offboard"] is True
+    assert report["attacks_accepted"] == 0
+    assert report["legit_rejected"] == 0
+    assert report["rejections_beyond_attacks"] == {}
+    assert report["rejected_at_gateway"].get("bad_signature", 0) > 0
+    log = (out / "logs" / "sim.log").read_text()
+    assert "signing required" in log
+    assert "FAILSAFE" in log  # the setpoints stopped: offboard loss took over
