@@ -16,6 +16,20 @@ examples:
   skyseal bench crypto --suites ed25519 --payloads setpoint --check
 """
 
+_EPILOG_TRANSPORT = """\
+examples:
+  skyseal bench transport                   full run (about 2.5 minutes on 2 cores)
+  skyseal bench transport --quick --json    fewer pings and shorter rounds (about 30 s)
+  skyseal bench transport --candidates zenoh,ed25519 --payloads setpoint --check
+"""
+
+_EPILOG_GATEWAY = """\
+examples:
+  skyseal bench gateway                     full run (about 1.5 minutes on 2 cores)
+  skyseal bench gateway --quick --json      shorter rounds (about 30 s)
+  skyseal bench gateway --rates 50,500 --check
+"""
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bench = sub.add_parser("bench", help="run benchmarks",
@@ -38,6 +52,51 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--check", action="store_true",
                    help="exit 1 when a target of the foundation issue is missed")
     c.set_defaults(func=_crypto)
+    t = bsub.add_parser(
+        "transport", help="latency and throughput of SecureNode vs plain Zenoh, two processes",
+        description="Latency at 50 Hz (round trip to an echo in a second process), sustained "
+                    "throughput without loss, and receiver cost vs recipients, for plain "
+                    "Zenoh, Zenoh with mutual TLS and SecureNode per suite, side by side over "
+                    "loopback TCP (shared memory off).", epilog=_EPILOG_TRANSPORT,
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    t.add_argument("--candidates", default="zenoh,zenoh-mtls,ed25519,p256,pq,ed25519-signed",
+                   help="comma-separated: zenoh (always run: the baseline), zenoh-mtls, "
+                        "suite names (default: %(default)s)")
+    t.add_argument("--payloads", default="setpoint,text-3888B,64KiB,1MiB",
+                   help="comma-separated payload names (default: %(default)s)")
+    t.add_argument("--pings", type=int, default=None,
+                   help="pings at 50 Hz per candidate and payload (default: 300 for the "
+                        "setpoint, 100 otherwise; --quick: 50 and 20)")
+    t.add_argument("--seconds", type=float, default=None,
+                   help="length of one throughput round (default 0.5; --quick 0.2)")
+    t.add_argument("--rounds", type=int, default=None,
+                   help="throughput rounds (default 4; --quick 2); the recipients series "
+                        "runs three times as many, half as long")
+    t.add_argument("--quick", action="store_true", help="fewer pings, shorter and fewer rounds")
+    t.add_argument("--json", action="store_true", help="print JSON instead of the tables")
+    t.add_argument("--check", action="store_true",
+                   help="exit 1 when a target of the transport issue is missed")
+    t.set_defaults(func=_transport)
+    g = bsub.add_parser(
+        "gateway", help="Zenoh → gateway → ROS 2 latency and zero-loss rate vs plain rclpy",
+        description="One-way latency at 50 Hz and the highest rate with zero loss of a "
+                    "TrajectorySetpoint sealed on Zenoh, verified and filtered by "
+                    "'skyseal gateway' and published on /fmu/in, side by side with a plain "
+                    "rclpy publisher of the same message and QoS; three processes, loopback.",
+        epilog=_EPILOG_GATEWAY, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g.add_argument("--rounds", type=int, default=None,
+                   help="interleaved latency rounds (default 10; --quick 5)")
+    g.add_argument("--seconds", type=float, default=None,
+                   help="length of one latency round per candidate (default 2; --quick 1)")
+    g.add_argument("--rates", default=None,
+                   help="comma-separated rate steps in Hz (default: 50,100,200,500,1000,"
+                        "2000,5000,10000)")
+    g.add_argument("--quick", action="store_true",
+                   help="shorter latency rounds, one 0.5 s round per rate step")
+    g.add_argument("--json", action="store_true", help="print JSON instead of the tables")
+    g.add_argument("--check", action="store_true",
+                   help="exit 1 when the gateway issue's latency target is missed")
+    g.set_defaults(func=_gateway)
 
 
 def _crypto(args: argparse.Namespace) -> int:
@@ -77,6 +136,120 @@ def _crypto(args: argparse.Namespace) -> int:
         print(bc.format_table(rows))
         if checks:
             print("\ntargets (TrajectorySetpoint, default suite):")
+            for t, ok, v in checks:
+                print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
+    if args.check and not all(ok for _, ok, _ in checks):
+        return 1
+    return 0
+
+
+def _transport(args: argparse.Namespace) -> int:
+    from skyseal.cli import _bench_transport as bt  # noqa: PLC0415 - loads zenoh, rclpy
+
+    candidates = [c for c in args.candidates.split(",") if c]
+    payloads = [p for p in args.payloads.split(",") if p]
+    for c in candidates:
+        if c not in bt.CANDIDATES:
+            raise CliError(f"unknown candidate {c!r}; known: {', '.join(bt.CANDIDATES)}")
+    for p in payloads:
+        if p not in bt.PAYLOADS:
+            raise CliError(f"unknown payload {p!r}; known: {', '.join(bt.PAYLOADS)}")
+    if not payloads:
+        raise CliError("--payloads names no payload")
+    if "setpoint" in payloads:
+        from skyseal.cli._bench_crypto import trajectory_setpoint_cdr  # noqa: PLC0415
+
+        try:
+            trajectory_setpoint_cdr()
+        except ImportError as exc:
+            raise CliError(
+                "the setpoint payload needs rclpy and px4_msgs: run scripts/setup.sh") from exc
+    pings = None
+    if args.pings is not None:
+        if args.pings < 1:
+            raise CliError("--pings must be at least 1")
+        pings = dict.fromkeys(payloads, args.pings)
+    elif args.quick:
+        pings = {p: 50 if p == "setpoint" else 20 for p in payloads}
+    seconds = args.seconds if args.seconds is not None else (0.2 if args.quick else 0.5)
+    rounds = args.rounds if args.rounds is not None else (2 if args.quick else 4)
+    if not seconds > 0:
+        raise CliError("--seconds must be positive")
+    if rounds < 1:
+        raise CliError("--rounds must be at least 1")
+    try:
+        rep = bt.run(candidates=candidates, payloads=payloads, pings=pings,
+                     seconds=seconds, rounds=rounds,
+                     recipient_rounds=3 * rounds,
+                     progress=lambda m: print(m, file=sys.stderr))
+    except RuntimeError as exc:
+        raise CliError(f"bench transport: {exc}") from exc
+    checks = bt.targets(rep)
+    if args.json:
+        doc = rep.as_dict()
+        doc["unit"] = "µs (latency, CPU per sample), samples/s, MB/s (10^6 bytes)"
+        doc["targets"] = [{"target": t, "met": ok, "value": v} for t, ok, v in checks]
+        print(json.dumps(doc, indent=1))
+    else:
+        cfg = rep.config
+        print(f"load average (1 min) {cfg['load_before'][0]:.2f} before the run, "
+              f"{cfg['load_after'][0]:.2f} after it (its own two processes included); "
+              f"{cfg['cpus']} CPUs; {cfg['elapsed_s']:.0f} s\n")
+        print(bt.format_report(rep))
+        if checks:
+            print("\ntargets (default suite):")
+            for t, ok, v in checks:
+                print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
+    if args.check and not all(ok for _, ok, _ in checks):
+        return 1
+    return 0
+
+
+def _gateway(args: argparse.Namespace) -> int:
+    from skyseal.cli import _bench_gateway as bg  # noqa: PLC0415 - loads zenoh, rclpy
+
+    try:
+        rates = sorted({int(r) for r in (args.rates or "").split(",") if r.strip()}) \
+            if args.rates is not None else list(bg.RATES)
+    except ValueError:
+        raise CliError(f"--rates: not a list of integers: {args.rates!r}") from None
+    if not rates or rates[0] < 1:
+        raise CliError("--rates must name rates of at least 1 Hz")
+    rounds = args.rounds if args.rounds is not None else (5 if args.quick else 10)
+    seconds = args.seconds if args.seconds is not None else (1.0 if args.quick else 2.0)
+    if rounds < 1:
+        raise CliError("--rounds must be at least 1")
+    if not seconds > 0:
+        raise CliError("--seconds must be positive")
+    try:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+        message_type(bg.SETPOINT)
+    except (ImportError, ValueError) as exc:  # MessageError is a ValueError
+        raise CliError("bench gateway needs rclpy and px4_msgs: run scripts/setup.sh") from exc
+    try:
+        rep = bg.run(latency_seconds=seconds, latency_rounds=rounds,
+                     rate_seconds=0.5 if args.quick else 1.0,
+                     rate_rounds=1 if args.quick else 2, rates=rates,
+                     drain_s=0.2 if args.quick else 0.3,
+                     pacing_samples=50 if args.quick else 150,
+                     progress=lambda m: print(m, file=sys.stderr))
+    except RuntimeError as exc:
+        raise CliError(f"bench gateway: {exc}") from exc
+    checks = bg.targets(rep)
+    if args.json:
+        doc = rep.as_dict()
+        doc["unit"] = "µs (one-way latency), messages/s, % of one core"
+        doc["targets"] = [{"target": t, "met": ok, "value": v} for t, ok, v in checks]
+        print(json.dumps(doc, indent=1))
+    else:
+        cfg = rep.config
+        print(f"load average (1 min) {cfg['load_before'][0]:.2f} before the run, "
+              f"{cfg['load_after'][0]:.2f} after it (its own three processes included); "
+              f"{cfg['cpus']} CPUs; {cfg['elapsed_s']:.0f} s\n")
+        print(bg.format_report(rep))
+        if checks:
+            print("\ntarget (gateway issue):")
             for t, ok, v in checks:
                 print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
     if args.check and not all(ok for _, ok, _ in checks):

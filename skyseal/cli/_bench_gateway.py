@@ -1,0 +1,1108 @@
+"""``skyseal bench gateway``: Zenoh in → ROS 2 out through the gateway vs plain rclpy, side by side.
+
+Three processes on this host; the bench ends both children by pid (SIGTERM to
+the gateway, B's stdin closed; SIGKILL by pid for either still running 10 s later):
+
+- **A**, the bench process itself (the *driver*): both senders. An rclpy
+  publisher on ``/skyseal_bench/baseline/trajectory_setpoint``, and a ground
+  :class:`~skyseal.transport.SecureNode` (``gcs1``) sealing onto
+  ``fleet/uav1/cmd/trajectory_setpoint`` over a Zenoh peer session
+  (``tcp/127.0.0.1`` on a free port, multicast scouting and gossip off,
+  **shared memory off**).
+- **C**, the drone gateway exactly as deployed: ``skyseal gateway --config``
+  on a temporary keystore and TOML (one inbound setpoint route with its safety
+  filter, the offboard heartbeat on, metrics every 0.5 s); it verifies, filters
+  and publishes on ``/fmu/in/trajectory_setpoint``.
+- **B**, the PX4 stand-in (``python -m skyseal.cli._bench_gateway``): one
+  rclpy node, one ``SingleThreadedExecutor``, one subscription per path, PX4's
+  ``/fmu/in`` reader QoS (best effort, volatile, depth 1). It records, first
+  thing in each callback, ``time.monotonic_ns()``.
+
+Both paths carry the same message, a ``px4_msgs/TrajectorySetpoint``
+published with the same QoS (best effort, volatile, depth 1): ``timestamp`` is
+the sender's ``time.monotonic_ns()`` taken just before it serialises
+(``CLOCK_MONOTONIC`` is one clock for every process of a Linux host, so
+arrival minus timestamp is a valid one-way latency), ``yaw`` the sequence number
+and ``yawspeed`` a per-run marker (B ignores anything else on the topics).
+The gateway keeps a non-zero ``timestamp`` as sent. DDS is whatever rmw the
+environment selects (Jazzy: Fast DDS), discovery confined to localhost, on a
+random domain id; both paths end with the same DDS hop.
+
+Measurements, both candidates in every round, the order alternating:
+
+- **latency**: 50 Hz for ``latency_seconds`` per candidate in
+  ``latency_rounds`` rounds; p50/p90/p99/max pooled over the rounds; added =
+  skyseal minus baseline at p50 and at p99 (same run).
+- **sustained rate**: steps of ``rates``; at each, every candidate sends for
+  ``rate_seconds`` at the step's rate (absolute schedule, catching up in
+  bursts when late), ``rate_rounds`` times; after a ``drain_s`` drain B's
+  count of distinct sequence numbers is compared with what was sent. A
+  candidate passes a step when no round lost anything and the sender reached
+  95 % of the rate; its zero-loss rate is the highest step passed with every
+  lower one passed. It keeps stepping up while it loses at most 1 % (to show
+  the trend) and the sender keeps up. For skyseal the gateway's
+  metrics document tells where the missing ones went (node rejections and
+  queue overflow, the route's decisions), and each process's CPU is read
+  from ``/proc/<pid>/stat``.
+- **per-step CPU** (after the children are stopped, in process A, no
+  network): thread CPU of each per-message step of both paths, back to back
+  and one call every 20 ms, to tell how much of the added latency is the
+  extra work on a CPU that idled between setpoints (:func:`_pacing`).
+
+The gateway's route has ``rate_limit_hz`` = 100000 and ``rate_limit_burst`` =
+25000, so that its token bucket never decides at any step.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import json
+import math
+import os
+import platform
+import queue
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import IO, Any, Final
+
+__all__ = [
+    "CANDIDATES",
+    "RATES",
+    "LatencyRow",
+    "RateStep",
+    "Report",
+    "format_report",
+    "run",
+    "targets",
+]
+
+CANDIDATES: Final = ("baseline", "skyseal")
+RATES: Final = (50, 100, 200, 500, 1000, 2000, 5000, 10000)
+TARGET_P99_ADDED_US: Final = 1000.0
+STOP_LOSS: Final = 0.01
+"""A candidate keeps stepping up while it loses at most this fraction (or nothing)."""
+
+UAV: Final = "uav1"
+GCS: Final = "gcs1"
+SETPOINT: Final = "px4_msgs/msg/TrajectorySetpoint"
+SETPOINT_KE: Final = f"fleet/{UAV}/cmd/trajectory_setpoint"
+GATEWAY_TOPIC: Final = "/fmu/in/trajectory_setpoint"
+BASELINE_TOPIC: Final = "/skyseal_bench/baseline/trajectory_setpoint"
+TOPICS: Final = {"baseline": BASELINE_TOPIC, "skyseal": GATEWAY_TOPIC}
+ROUTE_RATE_HZ: Final = 100_000
+ROUTE_BURST: Final = 25_000
+METRICS_PERIOD_S: Final = 0.5
+
+_TAG: Final = "@@skyseal-bench-gateway "
+_READY_S: Final = 60.0
+_REPLY_S: Final = 20.0
+_WARM_S: Final = 30.0
+_ZENOH: Final = {"transport/shared_memory/enabled": False, "scouting/delay": 0}
+
+_GRANTS: Final = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**"]
+subscribe = ["@skyseal/metrics/**", "@skyseal/alerts/**"]
+
+[[grant]]
+role = "uav"
+subscribe = ["fleet/${name}/cmd/**"]
+publish = ["@skyseal/alerts/${name}/**", "@skyseal/metrics/${name}/**",
+           "@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
+"""
+
+_GATEWAY_TOML: Final = """\
+# written by skyseal bench gateway (format: docs/gateway.md)
+[node]
+keystore = "{keystore}"
+name = "{uav}"
+
+[session]
+mode = "peer"
+listen = ["{endpoint}"]
+gossip = false
+
+[session.zenoh]
+"transport/shared_memory/enabled" = false
+"scouting/delay" = 0
+
+[ros]
+domain_id = {domain}
+node_name = "skyseal_bench_gateway"
+
+[heartbeat]
+rate_hz = 20
+timeout_ms = 100
+
+[gateway]
+metrics_period_s = {metrics_period}
+
+[[route]]
+name = "setpoint"
+direction = "inbound"
+keyexpr = "fleet/${{name}}/cmd/trajectory_setpoint"
+topic = "{topic}"
+type = "{setpoint}"
+senders = ["{gcs}"]
+roles = ["gcs"]
+suites = ["ed25519"]
+qos = "px4_in"
+# far above every step of the bench, so that the token bucket never decides
+rate_limit_hz = {rate}
+rate_limit_burst = {burst}
+
+[route.safety]
+geofence_min = [-50.0, -50.0, -30.0]
+geofence_max = [50.0, 50.0, 0.5]
+max_speed = 8.0
+max_age_ms = 500
+action = "reject"
+"""
+
+
+# --- helpers ------------------------------------------------------------------------------
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _pct(values: Sequence[float], p: float) -> float:
+    """The ``p``-th percentile (linear interpolation between closest ranks)."""
+    if not values:
+        return math.nan
+    xs = sorted(values)
+    k = (len(xs) - 1) * p / 100.0
+    lo = math.floor(k)
+    hi = min(lo + 1, len(xs) - 1)
+    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
+
+
+def _num(v: Any) -> Any:
+    """``v``, with NaN as ``None`` (strict JSON)."""
+    return None if isinstance(v, float) and math.isnan(v) else v
+
+
+def _qos() -> Any:
+    """PX4's ``/fmu/in`` QoS: best effort, volatile, keep last 1 (readers and our writers)."""
+    from rclpy.qos import (  # noqa: PLC0415 - rclpy is imported when the bench runs
+        DurabilityPolicy,
+        HistoryPolicy,
+        QoSProfile,
+        ReliabilityPolicy,
+    )
+
+    make: Any = QoSProfile
+    return make(history=HistoryPolicy.KEEP_LAST, depth=1,
+                reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+
+def _ros_env(environ: dict[str, str] | os._Environ[str], log_dir: Path) -> None:
+    """DDS discovery on this host only; ROS logs (if any) in the bench's temp dir."""
+    from skyseal.bridge_ros2 import confine_discovery  # noqa: PLC0415
+
+    confine_discovery(environ)
+    environ.pop("ROS_DOMAIN_ID", None)
+    environ["ROS_LOG_DIR"] = str(log_dir)
+
+
+def _ros_context(domain: int) -> Any:
+    from rclpy.context import Context  # noqa: PLC0415
+
+    ctx = Context()
+    ctx.init(args=[], initialize_logging=False, domain_id=domain)
+    return ctx
+
+
+def _ros_node(name: str, ctx: Any) -> Any:
+    from rclpy.node import Node  # noqa: PLC0415
+
+    return Node(name, context=ctx, use_global_arguments=False, start_parameter_services=False,
+                enable_rosout=False)
+
+
+_CLK_TCK: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK  # utime, stime (fields 14, 15)
+
+
+# --- process B: the PX4 stand-in ------------------------------------------------------------
+
+
+def _receiver() -> int:
+    """``python -m skyseal.cli._bench_gateway``: set up from stdin, answer until stdin closes.
+
+    Commands, one a line: ``count`` → ``{candidate: n}``; ``take <candidate>`` →
+    ``[[recv_ns, sent_ns, seq], ...]`` recorded since the last take (then dropped).
+    """
+    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
+
+    from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+    doc = json.loads(sys.stdin.readline())
+    marker = float(doc["marker"])
+    cls = message_type(SETPOINT).cls
+    ctx = _ros_context(int(doc["domain"]))
+    node = _ros_node("skyseal_bench_px4", ctx)
+    records: dict[str, list[tuple[int, int, int]]] = {c: [] for c in CANDIDATES}
+    counts = dict.fromkeys(CANDIDATES, 0)
+
+    def callback(cand: str) -> Callable[[Any], None]:
+        append = records[cand].append
+
+        def on_msg(msg: Any) -> None:
+            now = time.monotonic_ns()
+            if msg.yawspeed == marker:
+                append((now, int(msg.timestamp), int(msg.yaw)))
+                counts[cand] += 1
+        return on_msg
+
+    for cand, topic in TOPICS.items():
+        node.create_subscription(cls, topic, callback(cand), _qos())
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.1)
+
+    spinner = threading.Thread(target=spin, name="bench-px4-spin", daemon=True)
+    spinner.start()
+    out = sys.stdout
+
+    def reply(obj: object) -> None:
+        out.write(_TAG + json.dumps(obj, separators=(",", ":")) + "\n")
+        out.flush()
+
+    try:
+        reply("ready")
+        for line in sys.stdin:
+            cmd = line.split()
+            if not cmd:
+                continue
+            if cmd[0] == "count":
+                reply(dict(counts))
+            elif cmd[0] == "take" and len(cmd) == 2 and cmd[1] in records:
+                lst = records[cmd[1]]
+                got = lst[:]          # the spinner only appends: both steps are atomic
+                del lst[:len(got)]
+                reply(got)
+            else:
+                reply({"error": f"unknown command {line.strip()!r}"})
+    finally:
+        stop.set()
+        spinner.join(5)
+        executor.shutdown()
+        node.destroy_node()
+        ctx.try_shutdown()
+    return 0
+
+
+# --- child processes --------------------------------------------------------------------------
+
+
+class _Child:
+    """One child process; its stdout lines (tagged ones to a queue) pumped by a thread."""
+
+    def __init__(self, name: str, argv: list[str], *, env: dict[str, str], log: Path,
+                 stdin: bool) -> None:
+        self.name = name
+        self.log = log
+        self._logf: IO[str] = log.open("w", encoding="utf-8")
+        # argv is this interpreter running skyseal itself, built here: no untrusted input
+        self.proc = subprocess.Popen(  # noqa: S603
+            argv, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
+            stdout=subprocess.PIPE, stderr=self._logf, env=env, text=True, bufsize=1)
+        self.lines: queue.Queue[tuple[bool, str] | None] = queue.Queue()  # (tagged, text)
+        self._pump = threading.Thread(target=self._read, name=f"bench-{name}-out", daemon=True)
+        self._pump.start()
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            if line.startswith(_TAG):
+                self.lines.put((True, line[len(_TAG):].rstrip("\n")))
+            else:  # the gateway's ready line; anything a library prints
+                self.lines.put((False, line.rstrip("\n")))
+                self._logf.write(line)
+                self._logf.flush()
+        self.lines.put(None)
+
+    def tail(self) -> str:
+        with contextlib.suppress(OSError):
+            self._logf.flush()
+            return self.log.read_text(encoding="utf-8", errors="replace")[-1200:]
+        return ""
+
+    def wait_line(self, accept: Callable[[bool, str], bool], timeout: float, what: str
+                  ) -> str:
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                item = self.lines.get(timeout=max(0.01, left))
+            except queue.Empty:
+                if time.monotonic() >= deadline:
+                    raise RuntimeError(f"{self.name}: no {what} within {timeout:.0f} s "
+                                       f"(log {self.log}):\n{self.tail()}") from None
+                continue
+            if item is None:
+                raise RuntimeError(f"{self.name} exited (status {self.proc.wait()}) before "
+                                   f"{what} (log {self.log}):\n{self.tail()}")
+            if accept(*item):
+                return item[1]
+
+    def ask(self, cmd: str) -> Any:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(cmd + "\n")
+        self.proc.stdin.flush()
+        line = self.wait_line(lambda tagged, _s: tagged, _REPLY_S, f"reply to {cmd!r}")
+        return json.loads(line)
+
+    def stop(self, *, signum: int | None) -> None:
+        """Ask it to end (close stdin, or ``signum``), then SIGKILL it by pid."""
+        if self.proc.stdin is not None:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        if signum is not None and self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.proc.pid, signum)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=10)
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(timeout=10)
+        self._pump.join(timeout=5)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        self._logf.close()
+
+
+# --- results ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LatencyRow:
+    """One candidate's one-way latency at 50 Hz (µs), pooled over the rounds."""
+
+    candidate: str
+    sent: int
+    received: int
+    p50_us: float
+    p90_us: float
+    p99_us: float
+    max_us: float
+    round_p50_us: tuple[float, ...]
+
+    @property
+    def lost(self) -> int:
+        return self.sent - self.received
+
+    def as_dict(self) -> dict[str, Any]:
+        d = {k: _num(v) for k, v in asdict(self).items()}
+        d["lost"] = self.lost
+        d["round_p50_us"] = [_num(v) for v in self.round_p50_us]
+        return d
+
+
+@dataclass(slots=True, kw_only=True)
+class RateStep:
+    """One candidate at one rate step, summed over its rounds."""
+
+    candidate: str
+    rate_hz: int
+    rounds: int = 0
+    sent: int = 0
+    received: int = 0
+    seconds: float = 0.0
+    cpu_wall_s: float = 0.0
+    lost_per_round: list[int] = field(default_factory=list)
+    latencies_us: list[float] = field(default_factory=list)
+    cpu_s: dict[str, float] = field(default_factory=dict)
+    gateway: dict[str, int] | None = None
+
+    @property
+    def lost(self) -> int:
+        return self.sent - self.received
+
+    @property
+    def achieved_hz(self) -> float:
+        return self.sent / self.seconds if self.seconds > 0 else 0.0
+
+    @property
+    def sender_limited(self) -> bool:
+        return self.achieved_hz < 0.95 * self.rate_hz
+
+    @property
+    def passed(self) -> bool:
+        return self.rounds > 0 and self.lost == 0 and not self.sender_limited
+
+    def cpu_pct(self, who: str) -> float:
+        """CPU of process ``who`` (A, B, C) over the rounds and their drains, % of one core."""
+        if not self.cpu_wall_s:
+            return math.nan
+        return 100.0 * self.cpu_s.get(who, math.nan) / self.cpu_wall_s
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "candidate": self.candidate, "rate_hz": self.rate_hz, "rounds": self.rounds,
+            "sent": self.sent, "received": self.received, "lost": self.lost,
+            "lost_per_round": self.lost_per_round, "seconds": round(self.seconds, 4),
+            "achieved_hz": round(self.achieved_hz, 1), "sender_limited": self.sender_limited,
+            "passed": self.passed,
+            "p50_us": _num(_pct(self.latencies_us, 50)),
+            "p99_us": _num(_pct(self.latencies_us, 99)),
+            "cpu_pct_of_one_core": {k: _num(round(self.cpu_pct(k), 1)) for k in self.cpu_s},
+            "gateway": self.gateway,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PacingRow:
+    """One step of a path in process A, no network: thread CPU µs per call (median)."""
+
+    item: str
+    warm_us: float
+    paced_us: float
+
+    @property
+    def factor(self) -> float:
+        return self.paced_us / self.warm_us if self.warm_us > 0 else math.nan
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"item": self.item, "warm_us": _num(self.warm_us),
+                "paced_us": _num(self.paced_us), "factor": _num(self.factor)}
+
+
+@dataclass(slots=True, kw_only=True)
+class Report:
+    """Everything one run measured."""
+
+    config: dict[str, Any]
+    latency: list[LatencyRow]
+    steps: list[RateStep]
+    pacing: list[PacingRow] = field(default_factory=list)
+
+    def row(self, cand: str) -> LatencyRow | None:
+        return next((r for r in self.latency if r.candidate == cand), None)
+
+    def added_us(self) -> tuple[float, float]:
+        """skyseal minus baseline at (p50, p99), µs."""
+        b, s = self.row("baseline"), self.row("skyseal")
+        if b is None or s is None:
+            return math.nan, math.nan
+        return s.p50_us - b.p50_us, s.p99_us - b.p99_us
+
+    def sustained_hz(self, cand: str) -> tuple[int | None, RateStep | None]:
+        """(highest step passed with every lower step passed, the first failed step)."""
+        best: int | None = None
+        for st in sorted((s for s in self.steps if s.candidate == cand),
+                         key=lambda s: s.rate_hz):
+            if not st.passed:
+                return best, st
+            best = st.rate_hz
+        return best, None
+
+    def as_dict(self) -> dict[str, Any]:
+        p50, p99 = self.added_us()
+        sustained = {}
+        for c in CANDIDATES:
+            hz, fail = self.sustained_hz(c)
+            sustained[c] = {"rate_hz": hz, "first_failed_hz": fail.rate_hz if fail else None,
+                            "untested_above": fail is None}
+        return {"config": self.config, "latency": [r.as_dict() for r in self.latency],
+                "added_us": {"p50": _num(p50), "p99": _num(p99)},
+                "steps": [s.as_dict() for s in self.steps], "sustained": sustained,
+                "pacing": [p.as_dict() for p in self.pacing]}
+
+
+# --- the driver -----------------------------------------------------------------------------
+
+
+class _Metrics:
+    """The gateway's metrics documents as they arrive (Zenoh thread → driver)."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.doc: dict[str, Any] | None = None
+        self.at = 0.0
+
+    def __call__(self, m: Any) -> None:
+        try:
+            doc = json.loads(m.payload)
+        except ValueError:
+            return
+        with self.cond:
+            self.doc, self.at = doc, time.monotonic()
+            self.cond.notify_all()
+
+    def after(self, t: float, timeout: float) -> dict[str, Any] | None:
+        """The first document that arrived after monotonic time ``t``."""
+        with self.cond:
+            self.cond.wait_for(lambda: self.at > t, timeout=timeout)
+            return self.doc if self.at > t else None
+
+
+def _gateway_counters(doc: dict[str, Any] | None) -> dict[str, int]:
+    if doc is None:
+        return {}
+    route = doc.get("routes", {}).get("setpoint", {})
+    tr = doc.get("transport", {})
+    return {
+        "node_delivered": int(tr.get("accepted", 0)),
+        "node_overflow": int(tr.get("overflow", 0)),
+        "node_rejected": sum(int(v) for v in tr.get("rejected", {}).values()),
+        "node_held": int(tr.get("held", 0)),
+        "published": int(route.get("accepted", 0)) + int(route.get("clamped", 0)),
+        "rate_limited": int(route.get("rate_limited", 0)),
+        "filtered": sum(int(v) for k, v in route.items()
+                        if k.startswith("rejected_") or k in ("wrong_sender", "error")),
+    }
+
+
+class _Driver:
+    """Process A: both senders, the two children, the measurements."""
+
+    def __init__(self, tmp: Path, say: Callable[[str], None]) -> None:
+        self.tmp = tmp
+        self.say = say
+        self.domain = random.SystemRandom().randint(1, 232)
+        self.port = _free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.marker = float(random.SystemRandom().randint(1, 2**23))
+        self.seq = 0
+        self.stack = contextlib.ExitStack()
+        self.children: dict[str, _Child] = {}
+        self.metrics = _Metrics()
+        self.msg: Any = None
+        self.mtype: Any = None
+        self.ros_pub: Any = None
+        self.zpub: Any = None
+
+    # --- set-up ---------------------------------------------------------------------
+
+    def provision(self) -> Path:
+        from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants  # noqa: PLC0415
+
+        ks_dir = self.tmp / "keys"
+        ks = Keystore(ks_dir)
+        authority = Authority.create()
+        ks.create_authority(authority)
+        self.identities = {}
+        for name, role in ((GCS, "gcs"), (UAV, "uav")):
+            ident = NodeIdentity.generate(name, role=role)
+            ks.create_node(ident)
+            cert, _ = ks.issue(authority, ident.request())
+            ks.install_certificate(cert)
+            self.identities[name] = ident.with_certificate(cert)
+        ks.publish_policy(authority, parse_grants(_GRANTS))
+        self.keystore = ks
+        toml = self.tmp / "gateway.toml"
+        toml.write_text(_GATEWAY_TOML.format(
+            keystore=ks_dir, uav=UAV, endpoint=self.endpoint, domain=self.domain,
+            metrics_period=METRICS_PERIOD_S, topic=GATEWAY_TOPIC, setpoint=SETPOINT, gcs=GCS,
+            rate=ROUTE_RATE_HZ, burst=ROUTE_BURST), encoding="utf-8")
+        return toml
+
+    def start(self) -> None:
+        toml = self.provision()
+        log_dir = self.tmp / "logs"
+        log_dir.mkdir()
+        _ros_env(os.environ, log_dir)  # for this process's own rclpy context too
+        env = dict(os.environ)
+        env.setdefault("RUST_LOG", "error")
+        env["PYTHONUNBUFFERED"] = "1"
+        py = [sys.executable, "-m"]
+        self.say(f"bench gateway: ROS 2 domain {self.domain}, Zenoh {self.endpoint}; "
+                 "starting the gateway (C) and the PX4 stand-in (B)")
+        c = _Child("gateway", [*py, "skyseal", "gateway", "--config", str(toml)], env=env,
+                   log=log_dir / "gateway.log", stdin=False)
+        self.children["gateway"] = c
+        self.stack.callback(c.stop, signum=signal.SIGTERM)
+        b = _Child("px4-standin", [*py, "skyseal.cli._bench_gateway"], env=env,
+                   log=log_dir / "px4-standin.log", stdin=True)
+        self.children["px4"] = b
+        self.stack.callback(b.stop, signum=None)
+        assert b.proc.stdin is not None
+        b.proc.stdin.write(json.dumps({"domain": self.domain, "marker": self.marker}) + "\n")
+        b.proc.stdin.flush()
+        self._open_senders()
+        c.wait_line(lambda _t, s: s.startswith("skyseal gateway:") and "ready" in s, _READY_S,
+                    "ready line")
+        b.wait_line(lambda t, s: t and s == '"ready"', _READY_S, "ready line")
+        self._open_ground()
+
+    def _open_senders(self) -> None:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
+
+        self.mtype = message_type(SETPOINT)
+        msg = self.mtype.cls()
+        nan = math.nan
+        msg.position = [1.0, 2.0, -5.0]
+        msg.velocity = [nan] * 3
+        msg.acceleration = [nan] * 3
+        msg.jerk = [nan] * 3
+        msg.yaw = 0.0
+        msg.yawspeed = self.marker
+        self.msg = msg
+        ctx = _ros_context(self.domain)
+        self.stack.callback(ctx.try_shutdown)
+        node = _ros_node("skyseal_bench_baseline", ctx)
+        self.stack.callback(node.destroy_node)
+        self.ros_pub = node.create_publisher(self.mtype.cls, BASELINE_TOPIC, _qos())
+
+    def _open_ground(self) -> None:
+        from skyseal.bridge_ros2 import gateway_metrics_keyexpr  # noqa: PLC0415
+        from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
+        from skyseal.transport import (  # noqa: PLC0415
+            NodeOptions,
+            SecureNode,
+            Session,
+            SessionConfig,
+        )
+
+        sess = self.stack.enter_context(Session(SessionConfig(
+            mode="peer", connect=(self.endpoint,), gossip=False, zenoh=dict(_ZENOH))))
+        trust, policies = self.keystore.trust(), self.keystore.policies()
+        ground = self.stack.enter_context(SecureNode(
+            sess, self.identities[GCS], trust, PolicyAuthorizer(policies), policies=policies,
+            options=NodeOptions(alerts=False, metrics_period=0)))
+        ground.subscriber(gateway_metrics_keyexpr(UAV), self.metrics,
+                          suites=("ed25519-signed",))
+        # the default publisher (congestion: drop), as a ground station streams setpoints
+        self.zpub = ground.publisher(SETPOINT_KE, content_type=self.mtype.content_type)
+
+    # --- sending --------------------------------------------------------------------
+
+    def _sender(self, cand: str) -> Callable[[], None]:
+        msg, mono = self.msg, time.monotonic_ns
+        if cand == "baseline":
+            publish = self.ros_pub.publish
+
+            def send_ros() -> None:
+                msg.timestamp = mono()
+                publish(msg)
+            return send_ros
+        put, serialize = self.zpub.put, self.mtype.serialize
+
+        def send_sealed() -> None:
+            msg.timestamp = mono()
+            put(serialize(msg))
+        return send_sealed
+
+    def stream(self, cand: str, rate: float, seconds: float) -> tuple[int, int, float]:
+        """Send at ``rate`` for ``seconds``: (first seq, count, seconds from first to last)."""
+        send = self._sender(cand)
+        msg = self.msg
+        n = max(1, round(rate * seconds))
+        period = 1.0 / rate
+        first = self.seq
+        t0 = time.monotonic()
+        i = 0
+        while i < n:
+            due = t0 + i * period
+            now = time.monotonic()
+            if due > now:
+                time.sleep(due - now)
+            msg.yaw = float(self.seq)
+            send()
+            self.seq += 1
+            i += 1
+        elapsed = time.monotonic() - t0
+        return first, n, elapsed + period  # n periods: the last one's interval included
+
+    def take(self, cand: str, first: int, n: int) -> list[tuple[int, int, int]]:
+        for child in self.children.values():
+            if child.proc.poll() is not None:
+                raise RuntimeError(f"{child.name} exited (status {child.proc.returncode}; "
+                                   f"log {child.log}):\n{child.tail()}")
+        got = self.children["px4"].ask(f"take {cand}")
+        return [(r, s, q) for r, s, q in got if first <= q < first + n]
+
+    def cpu(self) -> dict[str, float]:
+        return {"A": time.process_time(),
+                "B": _cpu_s(self.children["px4"].pid),
+                "C": _cpu_s(self.children["gateway"].pid)}
+
+    def warm_up(self) -> None:
+        """Stream at 50 Hz until B has heard both paths (DDS matching, Zenoh routes, keys)."""
+        b = self.children["px4"]
+        deadline = time.monotonic() + _WARM_S
+        for cand in CANDIDATES:
+            while b.ask("count")[cand] < 10:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"{cand}: nothing reached the PX4 stand-in within "
+                                       f"{_WARM_S:.0f} s (logs in {self.tmp / 'logs'})")
+                self.stream(cand, 50, 0.2)
+            self.stream(cand, 50, 1.0)   # settle, discarded
+            time.sleep(0.2)
+            b.ask(f"take {cand}")
+
+    def close(self) -> None:
+        self.stack.close()
+
+
+def _latency_us(records: Sequence[tuple[int, int, int]]) -> list[float]:
+    return [(r - s) / 1000.0 for r, s, _ in records]
+
+
+def _turn(r: int) -> tuple[str, ...]:
+    return CANDIDATES if r % 2 == 0 else CANDIDATES[::-1]
+
+
+def run(
+    *,
+    latency_seconds: float = 2.0,
+    latency_rounds: int = 10,
+    rate_seconds: float = 1.0,
+    rate_rounds: int = 2,
+    rates: Sequence[int] = RATES,
+    drain_s: float = 0.3,
+    pacing_samples: int = 150,
+    progress: Callable[[str], None] | None = None,
+) -> Report:
+    """Run the whole bench; every child process is killed by pid before returning.
+
+    Args:
+        latency_seconds: length of one 50 Hz latency round of one candidate.
+        latency_rounds: latency rounds (the order of the candidates alternates).
+        rate_seconds: length of one round of one candidate at one rate step.
+        rate_rounds: rounds per rate step.
+        rates: the rate steps, ascending (Hz).
+        drain_s: wait after the last message of a round before counting.
+        pacing_samples: paced calls per step of the per-step CPU table (0: skip it).
+
+    Raises:
+        RuntimeError: a child process failed to start or answer; nothing got through.
+    """
+    say = progress or (lambda _m: None)
+    started = time.monotonic()
+    load_before = os.getloadavg()
+    tmp = Path(tempfile.mkdtemp(prefix="skyseal-bench-gw-"))
+    driver = _Driver(tmp, say)
+    ok = False
+    try:
+        try:
+            driver.start()
+            say("bench gateway: all up; warming up both paths")
+            driver.warm_up()
+            latency = _latency(driver, seconds=latency_seconds, rounds=latency_rounds,
+                               drain_s=drain_s, say=say)
+            steps = _rate_steps(driver, rates=rates, seconds=rate_seconds, rounds=rate_rounds,
+                                drain_s=drain_s, say=say)
+        finally:
+            driver.close()  # the children first: the per-step table runs on a quiet host
+        pacing = (_pacing(driver.keystore, driver.identities, driver.domain,
+                          samples=pacing_samples, say=say) if pacing_samples > 0 else [])
+        ok = True
+    finally:
+        if ok:
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:
+            say(f"bench gateway: logs kept in {tmp / 'logs'}")
+    config = {
+        "cpus": os.cpu_count(), "python": platform.python_version(),
+        "machine": platform.machine(), "rmw": os.environ.get("RMW_IMPLEMENTATION",
+                                                             "rmw_fastrtps_cpp (default)"),
+        "load_before": list(load_before), "load_after": list(os.getloadavg()),
+        "elapsed_s": round(time.monotonic() - started, 1),
+        "latency_rate_hz": 50, "latency_seconds": latency_seconds,
+        "latency_rounds": latency_rounds, "rate_seconds": rate_seconds,
+        "rate_rounds": rate_rounds, "rates_hz": list(rates), "drain_s": drain_s,
+        "pacing_samples": pacing_samples,
+        "route_rate_limit_hz": ROUTE_RATE_HZ, "route_rate_limit_burst": ROUTE_BURST,
+        "qos": "best effort, volatile, keep last 1 (writers and readers)",
+        "zenoh": "tcp/127.0.0.1, peer, scouting and gossip off, shared memory off",
+        "suite": "ed25519", "processes": "A: senders (this process); B: PX4 stand-in "
+                                         "(rclpy subscriber); C: skyseal gateway",
+    }
+    return Report(config=config, latency=latency, steps=steps, pacing=pacing)
+
+
+def _latency(driver: _Driver, *, seconds: float, rounds: int, drain_s: float,
+             say: Callable[[str], None]) -> list[LatencyRow]:
+    lat: dict[str, list[float]] = {c: [] for c in CANDIDATES}
+    sent = dict.fromkeys(CANDIDATES, 0)
+    round_p50: dict[str, list[float]] = {c: [] for c in CANDIDATES}
+    say(f"bench gateway: latency, 50 Hz, {rounds} rounds × {seconds:g} s per candidate")
+    for r in range(rounds):
+        for cand in _turn(r):
+            first, n, _ = driver.stream(cand, 50, seconds)
+            time.sleep(drain_s)
+            got = _latency_us(driver.take(cand, first, n))
+            lat[cand].extend(got)
+            sent[cand] += n
+            round_p50[cand].append(_pct(got, 50))
+    return [LatencyRow(candidate=c, sent=sent[c], received=len(lat[c]),
+                       p50_us=_pct(lat[c], 50), p90_us=_pct(lat[c], 90),
+                       p99_us=_pct(lat[c], 99), max_us=max(lat[c], default=math.nan),
+                       round_p50_us=tuple(round_p50[c])) for c in CANDIDATES]
+
+
+def _rate_steps(driver: _Driver, *, rates: Sequence[int], seconds: float, rounds: int,
+                drain_s: float, say: Callable[[str], None]) -> list[RateStep]:
+    steps: list[RateStep] = []
+    active = list(CANDIDATES)
+    before = _gateway_counters(driver.metrics.after(time.monotonic(),
+                                                    timeout=2 * METRICS_PERIOD_S + 1))
+    for rate in rates:
+        if not active:
+            break
+        say(f"bench gateway: {rate} Hz, {rounds} × {seconds:g} s per candidate "
+            f"({', '.join(active)})")
+        now = {c: RateStep(candidate=c, rate_hz=rate) for c in active}
+        for r in range(rounds):
+            for cand in _turn(r):
+                if cand not in now:
+                    continue
+                st = now[cand]
+                cpu0, w0 = driver.cpu(), time.monotonic()
+                first, n, elapsed = driver.stream(cand, rate, seconds)
+                time.sleep(drain_s)
+                cpu1 = driver.cpu()
+                st.cpu_wall_s += time.monotonic() - w0
+                got = driver.take(cand, first, n)
+                received = len({q for _, _, q in got})
+                st.rounds += 1
+                st.sent += n
+                st.received += received
+                st.seconds += elapsed
+                st.lost_per_round.append(n - received)
+                st.latencies_us.extend(_latency_us(got))
+                for k in cpu1:
+                    st.cpu_s[k] = st.cpu_s.get(k, 0.0) + cpu1[k] - cpu0[k]
+        if "skyseal" in now:
+            after = _gateway_counters(driver.metrics.after(time.monotonic(),
+                                                           timeout=2 * METRICS_PERIOD_S + 1))
+            if before and after:
+                now["skyseal"].gateway = {k: after[k] - before.get(k, 0) for k in after}
+            before = after or before
+        for cand, st in now.items():
+            steps.append(st)
+            if st.sender_limited or st.lost > STOP_LOSS * st.sent:
+                active.remove(cand)  # beyond this, a higher rate tells nothing more
+    return steps
+
+
+# --- pacing: each step's CPU, warm vs one every 20 ms ---------------------------------------
+
+
+PACING_ITEMS: Final = ("baseline publish", "skyseal seal", "skyseal open", "skyseal gateway")
+
+
+def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: int,
+            say: Callable[[str], None]) -> list[PacingRow]:
+    """Each per-message step of both paths, in this process, without network.
+
+    ``baseline publish`` is the rclpy publish of process A (no reader matched);
+    ``skyseal seal`` the CDR serialisation and seal of process A; ``skyseal open``
+    what the gateway's node does to an envelope (:class:`~skyseal.crypto.Receiver`);
+    ``skyseal gateway`` the gateway's handler on the verified message (route
+    checks, CDR decode, safety filter, rclpy publish, heartbeat feed) in a
+    :class:`~skyseal.bridge_ros2.Gateway` built on the same TOML route. Warm:
+    back to back; paced: one call every 20 ms (the 50 Hz stream), the items
+    taking turns so that none warms the caches for another.
+    """
+    from skyseal.bridge_ros2 import Gateway, GatewayConfig, message_type  # noqa: PLC0415
+    from skyseal.crypto import (  # noqa: PLC0415
+        Peer,
+        Receiver,
+        Sender,
+        StaticTrust,
+        allow_all,
+        suite_by_name,
+    )
+    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
+    from skyseal.transport import (  # noqa: PLC0415
+        Message,
+        NodeOptions,
+        SecureNode,
+        Session,
+        SessionConfig,
+    )
+
+    say(f"bench gateway: per-step CPU in this process, warm vs every 20 ms ({samples} each)")
+    gcs, uav = identities[GCS], identities[UAV]
+    mtype = message_type(SETPOINT)
+    nan = math.nan
+    msg = mtype.cls(position=[1.0, 2.0, -5.0], velocity=[nan] * 3, acceleration=[nan] * 3,
+                    jerk=[nan] * 3, yaw=0.0, yawspeed=1.0, timestamp=1)
+    payload = mtype.serialize(msg)
+    suite = suite_by_name("ed25519")
+
+    def clock() -> int:
+        return time.time_ns() // 1000
+
+    sender = Sender(gcs.signing_key, clock=clock, suite=suite,
+                    recipients=[uav.decryption_key.public()])
+    feed = Sender(gcs.signing_key, clock=clock, suite=suite,
+                  recipients=[uav.decryption_key.public()])
+    receiver = Receiver(trust=StaticTrust([Peer(name=GCS, role="gcs",
+                                                verify_key=gcs.signing_key.public())]),
+                        authorize=allow_all, clock=clock, decryption_key=uav.decryption_key,
+                        suites=[suite], max_age_seconds=600)
+    receiver.open(feed.seal(payload, keyexpr=SETPOINT_KE), keyexpr=SETPOINT_KE)  # key unwrap
+    text = _GATEWAY_TOML.format(keystore="unused", uav=UAV, endpoint="tcp/127.0.0.1:1",
+                                domain=domain, metrics_period=0, topic=GATEWAY_TOPIC,
+                                setpoint=SETPOINT, gcs=GCS, rate=ROUTE_RATE_HZ,
+                                burst=ROUTE_BURST)
+    config = GatewayConfig.from_text(text, source="bench")
+    with contextlib.ExitStack() as stack:
+        ctx = _ros_context(domain)
+        stack.callback(ctx.try_shutdown)
+        node = _ros_node("skyseal_bench_pacing", ctx)
+        stack.callback(node.destroy_node)
+        ros_pub = node.create_publisher(mtype.cls, "/skyseal_bench/pacing/trajectory_setpoint",
+                                        _qos())
+        sess = stack.enter_context(Session(SessionConfig(mode="peer", zenoh=dict(_ZENOH))))
+        policies = keystore.policies()
+        gw_node = stack.enter_context(SecureNode(
+            sess, uav, keystore.trust(), PolicyAuthorizer(policies), policies=policies,
+            options=NodeOptions(alerts=False, metrics_period=0)))
+        gw = stack.enter_context(Gateway(gw_node, config, context=ctx))
+        # the handler the gateway's node calls with each verified message (private API:
+        # this is the gateway's own per-message work, without the network around it)
+        route = gw._inbound[0]
+        handle = gw._on_message
+
+        def verified() -> Any:
+            return Message(payload=payload, keyexpr=SETPOINT_KE, sender=GCS, role="gcs",
+                           sender_id=b"\0" * 16, seq=1, epoch=1, timestamp_us=clock(),
+                           content_type=mtype.content_type, suite="ed25519")
+
+        envelopes: collections.deque[bytes] = collections.deque()
+        calls: dict[str, Callable[[], object]] = {
+            "baseline publish": lambda: ros_pub.publish(msg),
+            "skyseal seal": lambda: sender.seal(mtype.serialize(msg), keyexpr=SETPOINT_KE),
+            "skyseal open": lambda: receiver.open(envelopes.popleft(), keyexpr=SETPOINT_KE),
+            "skyseal gateway": lambda: handle(route, verified()),
+        }
+        warm: dict[str, list[float]] = {k: [] for k in calls}
+        paced: dict[str, list[float]] = {k: [] for k in calls}
+        batch = 200
+        for _ in range(3):
+            for item, fn in calls.items():
+                envelopes.extend(feed.seal(payload, keyexpr=SETPOINT_KE) for _ in range(batch))
+                t = time.thread_time_ns()
+                for _ in range(batch):
+                    fn()
+                warm[item].append((time.thread_time_ns() - t) / batch / 1000)
+        envelopes.extend(feed.seal(payload, keyexpr=SETPOINT_KE) for _ in range(samples))
+        next_at = time.monotonic()
+        for i in range(samples * len(calls)):
+            item = PACING_ITEMS[i % len(calls)]
+            next_at += 0.02
+            time.sleep(max(0.0, next_at - time.monotonic()))
+            t = time.thread_time_ns()
+            calls[item]()
+            paced[item].append((time.thread_time_ns() - t) / 1000)
+    return [PacingRow(item=k, warm_us=_pct(warm[k], 50), paced_us=_pct(paced[k], 50))
+            for k in PACING_ITEMS]
+
+
+# --- report -------------------------------------------------------------------------------------
+
+
+def _f(v: float, spec: str = ".0f") -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def format_report(rep: Report) -> str:
+    """The human tables printed by ``skyseal bench gateway``."""
+    cfg = rep.config
+    lines = [f"latency at 50 Hz, one-way publish → PX4 stand-in callback, µs "
+             f"({cfg['latency_rounds']} interleaved rounds × {cfg['latency_seconds']:g} s "
+             "per candidate)"]
+    head = (f"{'candidate':<10}{'sent':>7}{'recv':>7}{'lost':>6}{'p50':>9}{'p90':>9}"
+            f"{'p99':>9}{'max':>9}")
+    lines += [head, "-" * len(head)]
+    lines += [f"{r.candidate:<10}{r.sent:>7}{r.received:>7}{r.lost:>6}{_f(r.p50_us):>9}"
+              f"{_f(r.p90_us):>9}{_f(r.p99_us):>9}{_f(r.max_us):>9}" for r in rep.latency]
+    p50, p99 = rep.added_us()
+    lines.append(f"{'added':<10}{'':>20}{_f(p50):>9}{'':>9}{_f(p99):>9}   "
+                 "(skyseal − baseline, same run)")
+    lines.append("")
+    lines.append(f"sustained rate: {cfg['rate_rounds']} rounds × {cfg['rate_seconds']:g} s per "
+                 f"candidate and step, counted after a {cfg['drain_s']:g} s drain; a candidate "
+                 f"steps up while it loses ≤ {STOP_LOSS:.0%}; CPU in % of one core (A senders, "
+                 "B PX4 stand-in, C gateway)")
+    head = (f"{'rate Hz':>8} {'candidate':<10}{'sent/s':>9}{'lost':>7}{'p50 µs':>9}"
+            f"{'p99 µs':>9}{'A %':>6}{'B %':>6}{'C %':>6}  result")
+    lines += [head, "-" * (len(head) + 20)]
+    for st in rep.steps:
+        why = "ok" if st.passed else ("sender short of the rate" if st.sender_limited
+                                      and st.lost == 0 else
+                                      f"LOSS {100 * st.lost / max(1, st.sent):.2f} %")
+        if st.gateway and (st.lost or not st.passed):
+            g = st.gateway
+            why += (f" (gateway: {g['node_delivered']} verified, {g['node_overflow']} queue "
+                    f"overflow, {g['node_rejected']} rejected, {g['published']} published)")
+        lines.append(f"{st.rate_hz:>8} {st.candidate:<10}{st.achieved_hz:>9.0f}{st.lost:>7}"
+                     f"{_f(_pct(st.latencies_us, 50)):>9}{_f(_pct(st.latencies_us, 99)):>9}"
+                     f"{_f(st.cpu_pct('A')):>6}{_f(st.cpu_pct('B')):>6}"
+                     f"{_f(st.cpu_pct('C')):>6}  {why}")
+    lines.append("")
+    for c in CANDIDATES:
+        hz, fail = rep.sustained_hz(c)
+        top = "none" if hz is None else f"{hz} Hz"
+        tail = (f" (first loss at {fail.rate_hz} Hz)" if fail is not None and not
+                fail.sender_limited else f" (the sender fell short at {fail.rate_hz} Hz)"
+                if fail is not None else " (the highest step tried)")
+        lines.append(f"highest rate with zero loss, {c}: {top}{tail}")
+    lines.append(f"gateway route rate_limit_hz = {cfg['route_rate_limit_hz']}, rate_limit_burst "
+                 f"= {cfg['route_rate_limit_burst']} (never the limit here)")
+    if rep.pacing:
+        lines.append("")
+        lines.append("per-message CPU of each step, in one process without network (µs of "
+                     "thread CPU, median): back to back vs one every 20 ms")
+        head = f"{'step':<18}{'warm':>9}{'50 Hz':>9}{'×':>7}"
+        lines += [head, "-" * len(head)]
+        lines += [f"{p.item:<18}{p.warm_us:>9.1f}{p.paced_us:>9.1f}{p.factor:>7.1f}"
+                  for p in rep.pacing]
+        sky = [p for p in rep.pacing if p.item.startswith("skyseal")]
+        base = [p for p in rep.pacing if p.item.startswith("baseline")]
+        lines.append(f"{'skyseal − baseline':<18}"
+                     f"{sum(p.warm_us for p in sky) - sum(p.warm_us for p in base):>9.1f}"
+                     f"{sum(p.paced_us for p in sky) - sum(p.paced_us for p in base):>9.1f}")
+    return "\n".join(lines)
+
+
+def targets(rep: Report) -> list[tuple[str, bool, str]]:
+    """The issue's target, evaluated on this run."""
+    _, p99 = rep.added_us()
+    if math.isnan(p99):
+        return []
+    return [(f"p99 added latency ≤ {TARGET_P99_ADDED_US / 1000:g} ms at 50 Hz",
+             p99 <= TARGET_P99_ADDED_US, f"{p99 / 1000:.3f} ms")]
+
+
+if __name__ == "__main__":
+    sys.exit(_receiver())

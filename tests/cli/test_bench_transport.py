@@ -1,0 +1,103 @@
+"""``skyseal bench transport`` runs every comparison and reports it (no timing asserted)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from skyseal.cli import _bench_transport as bt
+
+
+def _children_running_the_responder() -> list[int]:
+    me = os.getpid()
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if int(fields[1]) == me and b"skyseal.cli._bench_transport" in cmdline:
+            found.append(int(stat.parent.name))
+    return found
+
+
+@pytest.mark.ros
+def test_bench_transport_json_has_every_comparison() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "skyseal", "bench", "transport", "--json",
+         "--candidates", "zenoh-mtls,ed25519,ed25519-signed", "--payloads", "setpoint,64KiB",
+         "--pings", "4", "--seconds", "0.05", "--rounds", "1"],
+        capture_output=True, text=True, timeout=240, check=False)
+    assert out.returncode == 0, out.stderr
+    assert "bench transport: latency setpoint" in out.stderr  # progress goes to stderr
+    report = json.loads(out.stdout)
+    cands = ("zenoh", "zenoh-mtls", "ed25519", "ed25519-signed")  # zenoh: always, the baseline
+    pairs = {(p, c) for p in ("setpoint", "64KiB") for c in cands}
+    assert {(r["payload"], r["candidate"]) for r in report["latency"]} == pairs
+    assert {(r["payload"], r["candidate"]) for r in report["throughput"]} == pairs
+    for r in report["latency"]:
+        assert r["samples"] + r["lost"] >= 4
+        for key in ("rtt_p50_us", "rtt_p99_us", "oneway_p50_us", "oneway_b2b_p50_us"):
+            assert r[key] > 0
+        assert r["oneway_p50_us"] == pytest.approx(r["rtt_p50_us"] / 2)
+        if r["candidate"] == "zenoh":
+            assert r["added_p50_us"] == 0
+            assert r["added_p99_us"] == 0
+    for r in report["throughput"]:
+        assert r["sent"] > 0
+        assert r["delivered"] == r["sent"]  # flow control and BLOCK: nothing dropped
+        assert r["lost"] == r["stalled"] == r["rejected"] == 0
+        assert r["samples_per_s"] > 0
+        assert r["rx_cpu_us"] > 0
+        assert r["tx_cpu_us"] > 0
+    by = {(r["payload"], r["candidate"]): r for r in report["throughput"]}
+    assert by["setpoint", "zenoh"]["ratio"] == pytest.approx(1.0)
+    assert by["setpoint", "ed25519"]["recipients"] == 1
+    assert by["setpoint", "ed25519-signed"]["recipients"] == 0
+    assert [r["recipients"] for r in report["recipients"]] == [1, 4, 16]
+    assert report["recipients"][0]["ratio"] == pytest.approx(1.0)
+    assert all(r["delivered"] == r["sent"] > 0 for r in report["recipients"])
+    (pacing,) = report["pacing"]
+    assert pacing["seal_p50_us"] > 0
+    assert pacing["open_b2b_p50_us"] > 0
+    assert len(report["config"]["load_before"]) == 3
+    targets = [t["target"] for t in report["targets"]]
+    assert len(targets) == 3  # no 1 MiB payload: that target is not evaluated
+    assert any("latency" in t for t in targets)
+    assert any("recipients" in t for t in targets)
+    assert all(isinstance(t["met"], bool) for t in report["targets"])
+
+
+def test_bench_transport_table_and_cleanup() -> None:
+    """In process, without the setpoint (no ROS): tables print, the responder is gone."""
+    lines: list[str] = []
+    rep = bt.run(candidates=["zenoh"], payloads=["text-3888B"], pings={"text-3888B": 3},
+                 ping_block=3, seconds=0.05, rounds=1, progress=lines.append)
+    assert _children_running_the_responder() == []
+    assert lines
+    assert [(r.payload, r.candidate) for r in rep.latency] == [("text-3888B", "zenoh")]
+    assert rep.throughput[0].delivered == rep.throughput[0].sent > 0
+    assert rep.recipients == ()  # needs the default suite and the setpoint
+    assert bt.targets(rep) == []
+    table = bt.format_report(rep)
+    assert "text-3888B" in table
+    assert "throughput without loss" in table
+
+
+def test_bench_transport_rejects_unknown_names() -> None:
+    out = subprocess.run([sys.executable, "-m", "skyseal", "bench", "transport",
+                          "--candidates", "quic"], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert out.returncode == 2
+    assert "unknown candidate 'quic'" in out.stderr
+    out = subprocess.run([sys.executable, "-m", "skyseal", "bench", "transport",
+                          "--payloads", "text-27B"], capture_output=True, text=True, timeout=60,
+                         check=False)
+    assert out.returncode == 2
+    assert "unknown payload 'text-27B'" in out.stderr
