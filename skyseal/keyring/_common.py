@@ -7,7 +7,7 @@ import hashlib
 import re
 from typing import Final
 
-from skyseal.keyring.errors import KeyringValueError
+from skyseal.keyring.errors import KeyringValueError, RollbackError
 
 __all__ = [
     "UTC",
@@ -102,3 +102,33 @@ def parse_duration(text: str) -> dt.timedelta:
 def fingerprint(der: bytes) -> str:
     """SHA-256 of DER bytes, lower-case hex (what ``openssl x509 -fingerprint -sha256`` shows)."""
     return hashlib.sha256(der).hexdigest()
+
+
+def moves_forward(what: str, serial: int, digest: bytes,
+                  current: tuple[int, bytes] | None) -> bool:
+    """The one rule of every signed, serial-numbered document: never backwards.
+
+    Args:
+        what: the document's name and its serial's, for errors
+            (``"policy serial"``, ``"revocation list number"``).
+        serial: the offered document's serial.
+        digest: the offered document's content digest.
+        current: the current document's ``(serial, digest)``, or ``None``.
+
+    Returns:
+        ``True`` when the offer replaces the current one, ``False`` when it is it.
+
+    Raises:
+        RollbackError: an older serial, or the same serial with other content.
+    """
+    if current is None:
+        return True
+    cur_serial, cur_digest = current
+    if serial < cur_serial:
+        raise RollbackError(f"{what} {serial} is older than the current {cur_serial}")
+    if serial == cur_serial:
+        if digest == cur_digest:
+            return False
+        raise RollbackError(f"{what} {serial} conflicts with the current one "
+                            "(same serial, different content)")
+    return True

@@ -47,13 +47,19 @@ from typing import Final
 
 from skyseal.crypto import Peer, SigningKey, suite_by_name
 from skyseal.keyring._certs import AuthorityCertificate
-from skyseal.keyring._common import from_us, resolve_now, to_us, validate_name, validate_role
+from skyseal.keyring._common import (
+    from_us,
+    moves_forward,
+    resolve_now,
+    to_us,
+    validate_name,
+    validate_role,
+)
 from skyseal.keyring._keyexpr import Chunks, _includes, _intersects, _split
 from skyseal.keyring.errors import (
     KeyExprError,
     KeyringValueError,
     PolicyError,
-    RollbackError,
 )
 
 __all__ = [
@@ -544,18 +550,8 @@ class PolicyStore:
             raise PolicyError("policy belongs to another authority")
         with self._lock:
             current = self._current
-            if current is not None:
-                if policy.serial < current.serial:
-                    raise RollbackError(
-                        f"policy serial {policy.serial} is older than the current "
-                        f"{current.serial}"
-                    )
-                if policy.serial == current.serial:
-                    if policy.digest == current.digest:
-                        return False
-                    raise RollbackError(
-                        f"policy serial {policy.serial} conflicts with the current one "
-                        "(same serial, different content)"
-                    )
+            if not moves_forward("policy serial", policy.serial, policy.digest,
+                                 None if current is None else (current.serial, current.digest)):
+                return False
             self._current = policy
             return True

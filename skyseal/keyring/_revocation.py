@@ -24,7 +24,8 @@ from cryptography.hazmat.primitives import serialization
 
 from skyseal.crypto import SigningKey
 from skyseal.keyring._certs import AuthorityCertificate, hash_for
-from skyseal.keyring.errors import KeyringValueError, RevocationError, RollbackError
+from skyseal.keyring._common import moves_forward
+from skyseal.keyring.errors import KeyringValueError, RevocationError
 
 __all__ = ["Revocation", "RevocationList", "RevocationReason", "RevocationStore"]
 
@@ -286,18 +287,8 @@ class RevocationStore:
             raise RevocationError("revocation list belongs to another authority")
         with self._lock:
             current = self._current
-            if current is not None:
-                if crl.number < current.number:
-                    raise RollbackError(
-                        f"revocation list number {crl.number} is older than the current "
-                        f"{current.number}"
-                    )
-                if crl.number == current.number:
-                    if crl.digest == current.digest:
-                        return False
-                    raise RollbackError(
-                        f"revocation list number {crl.number} conflicts with the current one "
-                        "(same number, different content)"
-                    )
+            if not moves_forward("revocation list number", crl.number, crl.digest,
+                                 None if current is None else (current.number, current.digest)):
+                return False
             self._current = crl
             return True
