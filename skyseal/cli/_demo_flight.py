@@ -781,10 +781,8 @@ def _SIM_ARGS(domain: int) -> list[str]:  # noqa: N802 - a constant-like argv bu
     return ["--domain-id", str(domain)]
 
 
-_SIM_READY = r"ready|running"
-
-_GATEWAY_MAVLINK_TOML = """\
-# written by skyseal demo --mavlink (format: docs/gateway.md)
+_GATEWAY_HEAD = """\
+# written by skyseal demo (format: docs/gateway.md)
 [node]
 keystore = "{keystore}"
 name = "{node}"
@@ -796,12 +794,16 @@ connect = ["{endpoint}"]
 [ros]
 domain_id = {domain}
 
-[heartbeat]
-enabled = false          # over MAVLink the setpoint stream itself is PX4's proof of life
-
 [gateway]
 metrics_period_s = 1.0
 alerts = true
+"""
+
+_SIM_READY = r"ready|running"
+
+_GATEWAY_MAVLINK_TOML = _GATEWAY_HEAD + """
+[heartbeat]
+enabled = false          # over MAVLink the setpoint stream itself is PX4's proof of life
 
 [[route]]
 name = "setpoint"
@@ -838,26 +840,10 @@ rate_limit_hz = 10
 gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
 """
 
-_GATEWAY_TOML = """\
-# written by skyseal demo (format: docs/gateway.md)
-[node]
-keystore = "{keystore}"
-name = "{node}"
-
-[session]
-mode = "client"
-connect = ["{endpoint}"]
-
-[ros]
-domain_id = {domain}
-
+_GATEWAY_TOML = _GATEWAY_HEAD + """
 [heartbeat]
 rate_hz = 20
 timeout_ms = 100
-
-[gateway]
-metrics_period_s = 1.0
-alerts = true
 
 [[route]]
 name = "setpoint"
