@@ -107,6 +107,9 @@ venv_ok() {
     "$VENV/bin/python" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))' 2>/dev/null
 }
 
+# The tests check that openssl reads every certificate, CSR and CRL skyseal writes.
+command -v openssl >/dev/null 2>&1 || ensure_debian_packages openssl
+
 # --- 1. virtualenv -------------------------------------------------------------
 need_venv=0
 if ! venv_ok; then

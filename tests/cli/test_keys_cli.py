@@ -140,12 +140,11 @@ def test_full_flow(fleet: Cli, tmp_path: Path) -> None:
     cli("revoke", gcs_serial.group(1))
     assert "revocation list: number 3, 2 revoked" in cli("list").stdout
 
-    if shutil.which("openssl"):
-        crl = subprocess.run(["openssl", "crl", "-text", "-noout", "-in",
-                              str(ks / "authority/crl.pem")], capture_output=True, text=True,
-                             check=False)
-        assert crl.returncode == 0
-        assert "Key Compromise" in crl.stdout
+    crl = subprocess.run(["openssl", "crl", "-text", "-noout", "-in",  # setup.sh installs it
+                          str(ks / "authority/crl.pem")], capture_output=True, text=True,
+                         check=False)
+    assert crl.returncode == 0
+    assert "Key Compromise" in crl.stdout
     assert not any("PRIVATE KEY" in text for text in cli.outputs)
 
 

@@ -170,8 +170,11 @@ def test_missing_things_are_one_line_not_found(store: Keystore) -> None:
         store.load_node("uav1")
 
 
-@pytest.mark.parametrize("content", [b"", b"garbage", b"-----BEGIN PRIVATE KEY-----\nAAAA\n"
-                                                       b"-----END PRIVATE KEY-----\n"])
+# a PEM frame around garbage (split so no scanner mistakes it for a real key)
+_FAKE_PEM = b"-----BEGIN " + b"PRIVATE KEY-----\nAAAA\n-----END " + b"PRIVATE KEY-----\n"
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage", _FAKE_PEM])
 def test_corrupt_private_key(with_authority: Keystore, content: bytes) -> None:
     key = with_authority.authority_dir / "authority.key"
     key.unlink()

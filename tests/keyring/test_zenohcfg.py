@@ -6,7 +6,6 @@ import datetime as dt
 import ipaddress
 import json
 import os
-import shutil
 import stat
 import subprocess
 from pathlib import Path
@@ -332,7 +331,6 @@ def test_csr_refusals(authority: Authority, tmp_path: Path) -> None:
         LinkRequest.from_pem(bytes(der))
 
 
-@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command")
 def test_openssl_made_csr(authority: Authority, tmp_path: Path) -> None:
     subprocess.run(["openssl", "req", "-new", "-newkey", "ec", "-pkeyopt",
                     "ec_paramgen_curve:P-256", "-nodes", "-keyout", str(tmp_path / "uav1.key"),
