@@ -206,7 +206,7 @@ def main() -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     doc = build()
     out.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    print(f"wrote {len(doc['vectors'])} vectors to {out}")  # type: ignore[arg-type]
+    print(f"wrote {len(doc['vectors'])} vectors to {out}")  # type: ignore[arg-type]  # the document is built above, its vectors a list
     return 0
 
 

@@ -81,9 +81,9 @@ def make_pair(clock: FakeClock, family: Family = Family.ED25519, *, signed: bool
     suite = f"{family.value}-signed" if signed else family.value
     sender = Sender(gcs.signing, clock=clock, suite=suite,
                     recipients=() if signed else [uav.decryption.public()])
-    receiver = Receiver(trust=trust, authorize=receiver_kw.pop("authorize", allow_all),  # type: ignore[arg-type]
+    receiver = Receiver(trust=trust, authorize=receiver_kw.pop("authorize", allow_all),  # type: ignore[arg-type]  # test-only keyword pass-through
                         clock=clock, decryption_key=uav.decryption, suites=[suite],
-                        **receiver_kw)  # type: ignore[arg-type]
+                        **receiver_kw)  # type: ignore[arg-type]  # test-only keyword pass-through
     return Pair(gcs, uav, trust, sender, receiver, clock)
 
 

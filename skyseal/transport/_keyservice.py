@@ -294,7 +294,7 @@ class KeyService:
         return cls(
             session, issuer.certificate, certificates=keystore.issued(),
             policy=keystore.policy(), revocations=keystore.revocations(), issuer=issuer,
-            tokens=keystore.tokens(), keystore=keystore, **options,  # type: ignore[arg-type]
+            tokens=keystore.tokens(), keystore=keystore, **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
         )
 
     @classmethod
@@ -305,7 +305,7 @@ class KeyService:
         return cls(
             session, fleet.authority.certificate, certificates=certs,
             policy=fleet.policies.current, revocations=fleet.trust.revocations.current,
-            issuer=fleet.authority, tokens=fleet.tokens, **options,  # type: ignore[arg-type]
+            issuer=fleet.authority, tokens=fleet.tokens, **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
         )
 
     # --- life cycle ----------------------------------------------------------------------

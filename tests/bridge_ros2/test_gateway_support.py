@@ -59,7 +59,7 @@ PX4_IN_READER_QOS = QoSProfile(  # type: ignore[no-untyped-call]  # rclpy's __in
     history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.VOLATILE)
 """What PX4 v1.16's uXRCE-DDS client reads /fmu/in/* with."""
-PX4_OUT_WRITER_QOS = QoSProfile(  # type: ignore[no-untyped-call]
+PX4_OUT_WRITER_QOS = QoSProfile(  # type: ignore[no-untyped-call]  # rclpy is untyped
     history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.BEST_EFFORT,
     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 """What PX4 v1.16's uXRCE-DDS client writes /fmu/out/* with."""
@@ -218,7 +218,7 @@ class Px4Side:
             self._thread.join(5)
         if self._executor is not None:
             self._executor.shutdown()
-        self.node.destroy_node()  # type: ignore[no-untyped-call]
+        self.node.destroy_node()  # type: ignore[no-untyped-call]  # rclpy is untyped
 
 
 class Markers:

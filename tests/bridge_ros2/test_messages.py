@@ -26,7 +26,7 @@ def test_round_trip_with_nan() -> None:
     assert len(cdr) == 68
     back = to_data(t.deserialize(cdr))
     assert back["position"] == [1.0, 2.0, -3.0]
-    assert all(math.isnan(v) for v in back["velocity"])  # type: ignore[attr-defined]
+    assert all(math.isnan(v) for v in back["velocity"])  # type: ignore[attr-defined]  # to_data gives a list for arrays
     assert back["yaw"] == pytest.approx(0.5)
 
 

@@ -38,7 +38,7 @@ def sp(position: tuple[float, float, float] = NONE3,
 
 
 def flt(action: str = "reject", **limits: object) -> SetpointFilter:
-    return SetpointFilter(SafetyConfig(**{**BOX, "max_speed": 5.0, "action": action,  # type: ignore[arg-type]
+    return SetpointFilter(SafetyConfig(**{**BOX, "max_speed": 5.0, "action": action,  # type: ignore[arg-type]  # test-only keyword pass-through
                                           **limits}))
 
 

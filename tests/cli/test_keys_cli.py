@@ -52,7 +52,7 @@ class Cli:
         return result
 
     def fails(self, *args: str, match: str, **kw: object) -> str:
-        result = self(*args, ok=False, **kw)  # type: ignore[arg-type]
+        result = self(*args, ok=False, **kw)  # type: ignore[arg-type]  # test-only keyword pass-through
         assert result.returncode == 2, (result.stdout, result.stderr)
         err = result.stderr.strip()
         assert err.startswith("skyseal: "), err

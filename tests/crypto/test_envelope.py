@@ -27,7 +27,7 @@ CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
 
 def reason_of(pair: Pair, data: bytes, *, keyexpr: str = KE, **kw: object) -> Reason:
     with pytest.raises(Rejected) as info:
-        pair.receiver.open(data, keyexpr=keyexpr, **kw)  # type: ignore[arg-type]
+        pair.receiver.open(data, keyexpr=keyexpr, **kw)  # type: ignore[arg-type]  # test-only keyword pass-through
     return info.value.reason
 
 
@@ -61,9 +61,9 @@ def test_empty_payload(pair: Pair) -> None:
 @pytest.mark.parametrize("bad", [object(), "text", 3, None])
 def test_wrong_types_are_caller_errors(pair: Pair, bad: object) -> None:
     with pytest.raises(EnvelopeValueError):
-        pair.sender.seal(bad, keyexpr=KE)  # type: ignore[arg-type]
+        pair.sender.seal(bad, keyexpr=KE)  # type: ignore[arg-type]  # a wrong type on purpose
     with pytest.raises(EnvelopeValueError):
-        pair.receiver.open(bad, keyexpr=KE)  # type: ignore[arg-type]
+        pair.receiver.open(bad, keyexpr=KE)  # type: ignore[arg-type]  # a wrong type on purpose
 
 
 @pytest.mark.parametrize("keyexpr", ["", "fleet/*/cmd", "fleet/**", "a$b", "x" * 1025])

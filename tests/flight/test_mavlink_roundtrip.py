@@ -568,7 +568,7 @@ def test_sink_setpoint_errors(sink: MavlinkSetpointSink, face: MavlinkVehicle) -
     with pytest.raises(MavlinkConfigError):
         sink.send_setpoint(position=(0.0, 0.0))
     with pytest.raises(MavlinkConfigError):
-        sink.send_setpoint(position=(0.0, 0.0, -1.0), yaw="north")  # type: ignore[arg-type]
+        sink.send_setpoint(position=(0.0, 0.0, -1.0), yaw="north")  # type: ignore[arg-type]  # a wrong type on purpose
     with pytest.raises(MavlinkConfigError):
         sink.send_setpoint(position=(0.0, 0.0, -1.0), timestamp_us=-5)
     with pytest.raises(MavlinkConfigError):

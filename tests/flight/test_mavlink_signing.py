@@ -152,7 +152,7 @@ class TestKeys:
     @pytest.mark.parametrize("key", [b"", bytes(31), bytes(33), "x" * 32, None, 32])
     def test_bad_keys_are_refused(self, key: object) -> None:
         with pytest.raises(MavlinkConfigError):
-            LinkSigning(key)  # type: ignore[arg-type]
+            LinkSigning(key)  # type: ignore[arg-type]  # a wrong type on purpose
 
     def test_all_zero_key_is_refused(self) -> None:
         """MAVLink reads an all-zero key as "signing off"; skyseal never signs with it."""
@@ -162,7 +162,7 @@ class TestKeys:
     @pytest.mark.parametrize("link_id", [-1, 256, 1.0])
     def test_bad_link_ids_are_refused(self, link_id: object) -> None:
         with pytest.raises(MavlinkConfigError):
-            LinkSigning(KEY, link_id=link_id)  # type: ignore[arg-type]
+            LinkSigning(KEY, link_id=link_id)  # type: ignore[arg-type]  # a wrong type on purpose
 
     def test_error_tree(self) -> None:
         assert issubclass(MavlinkConfigError, ValueError)
@@ -299,7 +299,7 @@ class TestTypeMask:
                                    "acceleration": (NAN,) * 3, "yaw": NAN, "yawspeed": NAN}
         args.update(kwargs)
         with pytest.raises(MavlinkConfigError):
-            type_mask_for(**args)  # type: ignore[arg-type]
+            type_mask_for(**args)  # type: ignore[arg-type]  # test-only keyword pass-through
 
     def test_infinite_counts_as_uncontrolled_and_nothing_is_all_bits(self) -> None:
         mask, pos, *_ = type_mask_for((math.inf, 1, -math.inf), (NAN,) * 3, (NAN,) * 3,

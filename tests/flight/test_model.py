@@ -44,7 +44,7 @@ def _fly(
             uav.offboard_heartbeat(**heartbeat)
             next_hb += hb_period
             if setpoint is not None:
-                uav.set_setpoint(**setpoint)  # type: ignore[arg-type]
+                uav.set_setpoint(**setpoint)  # type: ignore[arg-type]  # test-only keyword pass-through
         states.append(uav.step(DT))
     return states
 
@@ -96,7 +96,7 @@ def test_defaults_are_px4_defaults() -> None:
 )
 def test_bad_params_are_rejected(name: str, value: object) -> None:
     with pytest.raises(ValueError, match=name):
-        VehicleParams(**{name: value})  # type: ignore[arg-type]
+        VehicleParams(**{name: value})  # type: ignore[arg-type]  # test-only keyword pass-through
 
 
 def test_initial_state_is_on_the_ground_disarmed_in_hold() -> None:
@@ -469,7 +469,7 @@ def test_offboard_loss_hold_then_land_then_disarm_timeline() -> None:
     states = _fly(uav, 20.0)
 
     def first(pred: object) -> VehicleState:
-        return next(s for s in states if pred(s))  # type: ignore[operator]
+        return next(s for s in states if pred(s))  # type: ignore[operator]  # the predicate returns a bool-like value
 
     hold = first(lambda s: s.failsafe)
     assert hold.nav_state is NavState.AUTO_LOITER

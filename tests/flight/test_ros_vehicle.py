@@ -221,7 +221,7 @@ def test_offboard_flight_then_heartbeat_loss_failsafe(
         # The heartbeat stops: failsafe within COM_OF_LOSS_T (+ margin), hold, land, disarm.
         client.streaming = False
         stopped = client.last_hb
-        ok = client.spin_until(lambda: bool(client.latest_status().failsafe))  # type: ignore[union-attr]
+        ok = client.spin_until(lambda: bool(client.latest_status().failsafe))  # type: ignore[union-attr]  # a None here fails the test anyway
         assert ok, "no failsafe"
         seen_at, failsafe = next((t, s) for t, s in client.status if s.failsafe)
         assert seen_at - stopped < FAST.offboard_loss_timeout + 0.6
@@ -229,11 +229,11 @@ def test_offboard_flight_then_heartbeat_loss_failsafe(
         assert failsafe.nav_state == VehicleStatus.NAVIGATION_STATE_AUTO_LOITER
         assert failsafe.nav_state_user_intention == VehicleStatus.NAVIGATION_STATE_OFFBOARD
         assert client.spin_until(
-            lambda: client.latest_status().nav_state  # type: ignore[union-attr]
+            lambda: client.latest_status().nav_state  # type: ignore[union-attr]  # a None here fails the test anyway
             == VehicleStatus.NAVIGATION_STATE_AUTO_LAND
         )
         assert client.spin_until(
-            lambda: client.latest_status().arming_state  # type: ignore[union-attr]
+            lambda: client.latest_status().arming_state  # type: ignore[union-attr]  # a None here fails the test anyway
             == VehicleStatus.ARMING_STATE_DISARMED
         ), "did not land and disarm"
         final = client.latest_status()

@@ -109,7 +109,7 @@ def test_disk_book(tmp_path: Path, authority: Authority) -> None:
         assert path.stat().st_mode & 0o077 == 0
     # a second process's view of the same directory sees the used flag
     token_ids = [r.token_id for r in DiskTokenBook(tmp_path / "tokens").records()]
-    assert DiskTokenBook(tmp_path / "tokens").get(token_ids[0]).used  # type: ignore[union-attr]
+    assert DiskTokenBook(tmp_path / "tokens").get(token_ids[0]).used  # type: ignore[union-attr]  # a None here fails the test anyway
 
 
 @pytest.mark.parametrize("kind", ["memory", "disk"])

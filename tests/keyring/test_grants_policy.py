@@ -159,7 +159,7 @@ def test_may_publish_and_subscribe(policy: Policy) -> None:
     with pytest.raises(KeyExprError):
         policy.may_publish(gcs, "fleet//x")
     with pytest.raises(KeyringValueError):
-        policy.may_publish(object(), "fleet/x")  # type: ignore[arg-type]
+        policy.may_publish(object(), "fleet/x")  # type: ignore[arg-type]  # a wrong type on purpose
 
 
 def test_placeholder_cannot_be_widened(policy: Policy, uav: NodeIdentity) -> None:

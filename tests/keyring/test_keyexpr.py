@@ -103,9 +103,9 @@ def test_invalid_expressions(bad: str) -> None:
 
 def test_non_str_refused() -> None:
     with pytest.raises(KeyExprError):
-        validate_keyexpr(object())  # type: ignore[arg-type]
+        validate_keyexpr(object())  # type: ignore[arg-type]  # a wrong type on purpose
     with pytest.raises(KeyExprError):
-        includes(b"a", "a")  # type: ignore[arg-type]
+        includes(b"a", "a")  # type: ignore[arg-type]  # a wrong type on purpose
 
 
 def test_dollar_hint() -> None:

@@ -275,7 +275,7 @@ def test_node_side_import_never_goes_back(tmp_path: Path, authority: Authority) 
     with pytest.raises(RollbackError):
         node_store.import_revocations(authority.revocation_list([], number=2, now=NOW))
     assert node_store.policies().current is not None
-    assert node_store.policies().current.serial == 2  # type: ignore[union-attr]
+    assert node_store.policies().current.serial == 2  # type: ignore[union-attr]  # a None here fails the test anyway
 
 
 def test_read_private_checks_the_open_file(tmp_path: Path) -> None:

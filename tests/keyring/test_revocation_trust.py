@@ -163,7 +163,7 @@ def test_envelopes_through_fleet_trust_and_policy(any_family: Family) -> None:
     uav = fleet.enroll("uav1", role="uav", now=NOW)
     clock = Clock(NOW + dt.timedelta(hours=1))
     suite = any_family.value
-    recipients = fleet.policies.current.recipients(  # type: ignore[union-attr]
+    recipients = fleet.policies.current.recipients(  # type: ignore[union-attr]  # a None here fails the test anyway
         "fleet/uav1/cmd/setpoint", fleet.trust.peers())
     assert [p.name for p in recipients] == ["uav1"]
     sender = Sender(gcs.signing_key, clock=clock, suite=suite,

@@ -63,14 +63,14 @@ class Net:
         for _ in range(5):
             endpoint = f"tcp/127.0.0.1:{free_port()}"
             try:
-                return self.open(SessionConfig(mode=mode, listen=(endpoint,),  # type: ignore[arg-type]
+                return self.open(SessionConfig(mode=mode, listen=(endpoint,),  # type: ignore[arg-type]  # a wrong type on purpose
                                                zenoh={"scouting/delay": 0})), endpoint
             except ConnectError:  # the port was taken in between: try another
                 continue
         raise AssertionError("no free port")
 
     def connector(self, endpoint: str, mode: str = "peer") -> Session:
-        return self.open(SessionConfig(mode=mode, connect=(endpoint,),  # type: ignore[arg-type]
+        return self.open(SessionConfig(mode=mode, connect=(endpoint,),  # type: ignore[arg-type]  # a wrong type on purpose
                                        zenoh={"scouting/delay": 0}))
 
     def pair(self) -> tuple[Session, Session]:
@@ -103,7 +103,7 @@ class Nodes:
         kw.setdefault("policies", self.fleet.policies)
         trust = kw.pop("trust", self.fleet.trust)
         authorize = kw.pop("authorize", self.fleet.authorizer)
-        node = SecureNode(session, identity, trust, authorize, **kw)  # type: ignore[arg-type]
+        node = SecureNode(session, identity, trust, authorize, **kw)  # type: ignore[arg-type]  # test-only keyword pass-through
         self.nodes.append(node)
         return node
 

@@ -168,7 +168,7 @@ def test_junk_sender_ids_cause_bounded_queries(members: Members,
         assert not sync.fetch_sender(junk[0])  # remembered: no query
         assert spy.count == 4
         for bad in (b"", b"\x00" * 15, b"\x00" * 17, "not bytes"):
-            assert not sync.fetch_sender(bad)  # type: ignore[arg-type]
+            assert not sync.fetch_sender(bad)  # type: ignore[arg-type]  # a wrong type on purpose
         assert spy.count == 4
         # after the expiry, an id may be tried again, once per fetch interval
         time.sleep(0.55)
@@ -232,7 +232,7 @@ def test_revocation_reaches_a_node_within_two_seconds(
         wait_for(lambda: sync.counters().get("crl_unchanged", 0) >= 1)  # updates flow
         started = time.monotonic()
         service.revoke("uav1", reason=RevocationReason.KEY_COMPROMISE)
-        elapsed = wait_for(lambda: trust.peer(members.uav.sender_id).revoked,  # type: ignore[union-attr]
+        elapsed = wait_for(lambda: trust.peer(members.uav.sender_id).revoked,  # type: ignore[union-attr]  # a None here fails the test anyway
                            timeout=2.0)
         assert elapsed < 2.0
         assert time.monotonic() - started < 2.0
@@ -266,7 +266,7 @@ def test_periodic_query_recovers_a_missed_update(
     with TrustSync(wired[1], trust, policies, refresh_interval=0.2) as sync:
         wait_for(lambda: trust.revocations.current is not None)
         served[0] = fleet.revoke("uav1").to_der()  # missed: nothing is published
-        wait_for(lambda: trust.revocations.current.number == 2,  # type: ignore[union-attr]
+        wait_for(lambda: trust.revocations.current.number == 2,  # type: ignore[union-attr]  # a None here fails the test anyway
                  timeout=2.0)
         assert sync.counters()["crl_accepted"] == 2
 
@@ -284,8 +284,8 @@ def test_policy_update_applies_and_older_serials_replayed_change_nothing(
         wait_for(lambda: policies.current is not None and trust.revocations.current is not None)
         new_policy = service.set_policy(MORE_GRANTS)
         service.revoke("uav1")
-        wait_for(lambda: policies.current.serial == new_policy.serial  # type: ignore[union-attr]
-                 and trust.revocations.current.number == 2, timeout=2.0)  # type: ignore[union-attr]
+        wait_for(lambda: policies.current.serial == new_policy.serial  # type: ignore[union-attr]  # a None here fails the test anyway
+                 and trust.revocations.current.number == 2, timeout=2.0)  # type: ignore[union-attr]  # a None here fails the test anyway
         assert policies.current is not None
         assert len(policies.current.grants) == 1
         # an attacker replays the older documents on the update keys
@@ -306,7 +306,7 @@ def test_policy_update_applies_and_older_serials_replayed_change_nothing(
         else:
             raise AssertionError(f"replays not seen: {sync.counters()}")
         assert policies.current.serial == new_policy.serial
-        assert trust.revocations.current.number == 2  # type: ignore[union-attr]
+        assert trust.revocations.current.number == 2  # type: ignore[union-attr]  # a None here fails the test anyway
         peer = trust.peer(members.uav.sender_id)
         assert peer is None or peer.revoked
 
@@ -344,7 +344,7 @@ def test_keystore_service_publishes_a_revocation_made_by_another_process(
         wait_for(lambda: sync.synced)
         # `skyseal keys revoke uav1` in another terminal: another Keystore object, same files
         Keystore(ks.root).revoke(ks.load_authority(), [cert.serial])
-        elapsed = wait_for(lambda: trust.peer(uav.sender_id).revoked,  # type: ignore[union-attr]
+        elapsed = wait_for(lambda: trust.peer(uav.sender_id).revoked,  # type: ignore[union-attr]  # a None here fails the test anyway
                            timeout=2.0)
         assert elapsed < 2.0
         # and a revocation through the service lands in the keystore
