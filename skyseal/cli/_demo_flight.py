@@ -459,8 +459,11 @@ class _Flight:
             sent = len(self.legit_sent)
             delivered = len(self.arrived)
             lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000 for ts in self.arrived)
-            rejected = _rejections(self.gateway_metrics.get(f"@skyseal/metrics/{UAV}", {}))
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
+            # the gateway's document (every second) carries its node's counters too; the
+            # node's own metrics document comes only every 5 s
+            rejected = _rejections(gateway_doc.get("transport")
+                                   or self.gateway_metrics.get(f"@skyseal/metrics/{UAV}", {}))
             flown = self.mission_time(self.flown)
             status = self.mission_time(self.status)
             errors = _tracking(self.cmd_path, flown)

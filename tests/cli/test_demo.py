@@ -65,6 +65,16 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     for reason in ("replayed", "stale", "bad_signature", "wrong_keyexpr", "wrong_recipient",
                    "not_authorized", "unknown_sender", "malformed"):
         assert rejected.get(reason, 0) > 0, rejected
+    # every attempt was rejected with the reason its kind must get, and nothing else was
+    expected: dict[str, int] = {}
+    for kind, n in attempts.items():
+        reason = {"replay_immediate": "replayed", "replay_delayed": "stale",
+                  "tampered": "bad_signature", "forged_signature": "bad_signature",
+                  "keyexpr_swap": "wrong_keyexpr", "wrong_recipient": "wrong_recipient",
+                  "insider_unauthorized": "not_authorized", "outsider": "unknown_sender",
+                  "junk": "malformed"}[kind]
+        expected[reason] = expected.get(reason, 0) + n
+    assert rejected == expected
     assert report["failsafe"]["offboard_from_s"] is not None
     assert report["failsafe"]["left_offboard_after_stop_s"] is not None
     assert report["tracking_error_m"]["samples"] > 0
