@@ -6,6 +6,8 @@ import argparse
 import json
 import platform
 import sys
+from collections.abc import Callable
+from typing import Any
 
 from skyseal.cli import CliError
 
@@ -123,24 +125,12 @@ def _crypto(args: argparse.Namespace) -> int:
     rows = bc.run(suites=suites, payloads=payloads, rounds=rounds,
                   batch_scale=0.3 if args.quick else 1.0,
                   progress=None if args.json else lambda m: print(m, file=sys.stderr))
-    checks = bc.targets(rows)
-    if args.json:
-        print(json.dumps({
-            "machine": {"python": platform.python_version(), "cpu": platform.processor(),
-                        "machine": platform.machine()},
-            "unit": "µs CPU per message (median of rounds)",
-            "rows": [r.as_dict() for r in rows],
-            "targets": [{"target": t, "met": ok, "value": v} for t, ok, v in checks],
-        }, indent=1))
-    else:
-        print(bc.format_table(rows))
-        if checks:
-            print("\ntargets (TrajectorySetpoint, default suite):")
-            for t, ok, v in checks:
-                print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
-    if args.check and not all(ok for _, ok, _ in checks):
-        return 1
-    return 0
+    doc = {"machine": {"python": platform.python_version(), "cpu": platform.processor(),
+                       "machine": platform.machine()},
+           "rows": [r.as_dict() for r in rows]}
+    return _finish(args, doc, bc.targets(rows), unit="µs CPU per message (median of rounds)",
+                   text=lambda: bc.format_table(rows),
+                   heading="targets (TrajectorySetpoint, default suite)")
 
 
 def _transport(args: argparse.Namespace) -> int:
@@ -184,25 +174,10 @@ def _transport(args: argparse.Namespace) -> int:
                      progress=lambda m: print(m, file=sys.stderr))
     except RuntimeError as exc:
         raise CliError(f"bench transport: {exc}") from exc
-    checks = bt.targets(rep)
-    if args.json:
-        doc = rep.as_dict()
-        doc["unit"] = "µs (latency, CPU per sample), samples/s, MB/s (10^6 bytes)"
-        doc["targets"] = [{"target": t, "met": ok, "value": v} for t, ok, v in checks]
-        print(json.dumps(doc, indent=1))
-    else:
-        cfg = rep.config
-        print(f"load average (1 min) {cfg['load_before'][0]:.2f} before the run, "
-              f"{cfg['load_after'][0]:.2f} after it (its own two processes included); "
-              f"{cfg['cpus']} CPUs; {cfg['elapsed_s']:.0f} s\n")
-        print(bt.format_report(rep))
-        if checks:
-            print("\ntargets (default suite):")
-            for t, ok, v in checks:
-                print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
-    if args.check and not all(ok for _, ok, _ in checks):
-        return 1
-    return 0
+    return _finish(args, rep.as_dict(), bt.targets(rep),
+                   unit="µs (latency, CPU per sample), samples/s, MB/s (10^6 bytes)",
+                   text=lambda: _load_line(rep.config, "two") + bt.format_report(rep),
+                   heading="targets (default suite)")
 
 
 def _gateway(args: argparse.Namespace) -> int:
@@ -236,20 +211,33 @@ def _gateway(args: argparse.Namespace) -> int:
                      progress=lambda m: print(m, file=sys.stderr))
     except RuntimeError as exc:
         raise CliError(f"bench gateway: {exc}") from exc
-    checks = bg.targets(rep)
+    return _finish(args, rep.as_dict(), bg.targets(rep),
+                   unit="µs (one-way latency), messages/s, % of one core",
+                   text=lambda: _load_line(rep.config, "three") + bg.format_report(rep),
+                   heading="target (gateway issue)")
+
+
+Check = tuple[str, bool, str]
+
+
+def _load_line(cfg: dict[str, Any], processes: str) -> str:
+    return (f"load average (1 min) {cfg['load_before'][0]:.2f} before the run, "
+            f"{cfg['load_after'][0]:.2f} after it (its own {processes} processes included); "
+            f"{cfg['cpus']} CPUs; {cfg['elapsed_s']:.0f} s\n\n")
+
+
+def _finish(args: argparse.Namespace, doc: dict[str, Any], checks: list[Check], *, unit: str,
+            text: Callable[[], str], heading: str) -> int:
+    """Print the report (JSON with ``--json``, else the table and the targets); with
+    ``--check``, exit 1 when a target is missed."""
     if args.json:
-        doc = rep.as_dict()
-        doc["unit"] = "µs (one-way latency), messages/s, % of one core"
+        doc["unit"] = unit
         doc["targets"] = [{"target": t, "met": ok, "value": v} for t, ok, v in checks]
         print(json.dumps(doc, indent=1))
     else:
-        cfg = rep.config
-        print(f"load average (1 min) {cfg['load_before'][0]:.2f} before the run, "
-              f"{cfg['load_after'][0]:.2f} after it (its own three processes included); "
-              f"{cfg['cpus']} CPUs; {cfg['elapsed_s']:.0f} s\n")
-        print(bg.format_report(rep))
+        print(text())
         if checks:
-            print("\ntarget (gateway issue):")
+            print(f"\n{heading}:")
             for t, ok, v in checks:
                 print(f"  {'met ' if ok else 'MISS'}  {t}: {v}")
     if args.check and not all(ok for _, ok, _ in checks):
