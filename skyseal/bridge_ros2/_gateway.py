@@ -34,6 +34,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any, Final, Protocol
 
+from skyseal.bridge_ros2 import _setpoint_cdr as setpoint_cdr
 from skyseal.bridge_ros2._heartbeat import ControlFlags, OffboardHeartbeat
 from skyseal.bridge_ros2._messages import MessageError, MessageType, message_type
 from skyseal.bridge_ros2._routes import (
@@ -480,9 +481,13 @@ class Gateway:
             t.start()
         # subscribe last: nothing is delivered before every route is ready
         for ib in self._inbound:
+            # A ROS route's handler never blocks (best-effort or keep-last publish), so
+            # its verified samples go to ROS from the Zenoh thread they came on; a
+            # MAVLink route writes to a link that may, so it keeps the worker.
             ib.subscriber = self._node.subscriber(
                 ib.route.keyexpr, functools.partial(self._on_message, ib),
-                content_type=ib.mtype.content_type, suites=ib.route.suites)
+                content_type=ib.mtype.content_type, suites=ib.route.suites,
+                inline=ib.sink is None)
 
     def _start_heartbeat(self) -> None:
         hb = self._config.heartbeat
@@ -620,6 +625,10 @@ class Gateway:
             return REJECTED_STALE
         if ib.bucket is not None and not ib.bucket.allow():
             return RATE_LIMITED
+        if ib.setpoints is not None and ib.sink is None:
+            fast = setpoint_cdr.decode(m.payload)
+            if fast is not None:
+                return self._forward_setpoint(ib, m, *fast)
         try:
             msg = ib.mtype.deserialize(m.payload)
         except MessageError:
@@ -665,6 +674,29 @@ class Gateway:
         if flags is not None and ib.sink is None and self._heartbeat is not None:
             self._heartbeat.feed(flags)
         return decision
+
+    def _forward_setpoint(self, ib: _Inbound, m: Message, stamp: int,
+                          sp: Setpoint) -> str | None:
+        """A setpoint in rclpy's own CDR layout, to ROS: checked without rclpy's decoder,
+        and published as the verified bytes themselves unless the filter changed a
+        field or the timestamp has to be filled in."""
+        assert ib.setpoints is not None
+        verdict = ib.setpoints.check(sp, sent_us=m.timestamp_us)
+        out = verdict.setpoint
+        if out is None:
+            return verdict.decision
+        data = m.payload
+        if verdict.decision == CLAMPED or (ib.stamp and stamp == 0):
+            data = setpoint_cdr.encode(stamp or self._ros_now_us(), out)
+        with self._lock:
+            if self._closing:
+                return None
+            ib.publisher.publish(data)
+        if self._heartbeat is not None:
+            self._heartbeat.feed(ControlFlags(position=out.controls_position,
+                                              velocity=out.controls_velocity,
+                                              acceleration=out.controls_acceleration))
+        return verdict.decision
 
     def _send_command(self, ib: _Inbound, msg: Any) -> None:
         """Hand a verified, allowed command to the MAVLink link on its own thread: the

@@ -100,11 +100,12 @@ class OffboardHeartbeat:
         """A verified setpoint controlling ``flags`` was forwarded just now."""
         with self._cond:
             now = self._clock()
-            if not self._fresh(now) or flags != self._flags:
-                self._immediate = True
+            wake = not self._fresh(now) or flags != self._flags
             self._flags = flags
             self._last_feed = now
-            self._cond.notify()
+            if wake:  # otherwise the thread is already beating on its schedule
+                self._immediate = True
+                self._cond.notify()
 
     def _run(self) -> None:
         next_at = 0.0

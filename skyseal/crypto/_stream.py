@@ -310,6 +310,65 @@ class Sender:
         Raises:
             EnvelopeValueError: bad argument types or sizes.
         """
+        header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
+        if nonce is None:
+            return self._finish(header, data)
+        assert self._aead is not None
+        return self._finish(header, self._aead.encrypt(nonce, data, header))
+
+    def seal_into(
+        self,
+        out: bytearray,
+        payload: bytes | bytearray | memoryview,
+        *,
+        keyexpr: str,
+        content_type: str = "",
+        include_key: bool | None = None,
+    ) -> bytearray:
+        """:meth:`seal`, written into ``out`` (resized to the envelope) instead of new bytes.
+
+        For large payloads: the envelope is built in place (the cipher writes
+        into ``out``, the signature goes at its end), so no intermediate copy
+        is made, and a caller that reuses ``out`` for a stream of same-sized
+        payloads touches no newly allocated memory. Same arguments, same
+        result as :meth:`seal` (the same bytes for the same state).
+
+        Returns:
+            ``out``, now holding exactly the envelope.
+
+        Raises:
+            EnvelopeValueError: bad argument types or sizes.
+        """
+        if not isinstance(out, bytearray):
+            raise EnvelopeValueError("out must be a bytearray")
+        header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
+        start = len(header)
+        end = start + len(data) + (0 if nonce is None else 16)
+        if len(out) < end:
+            out.extend(bytes(end - len(out)))
+        del out[end:]
+        with memoryview(out) as view:
+            view[:start] = header
+            if nonce is None:
+                view[start:end] = data
+            else:
+                assert self._aead is not None
+                self._aead.encrypt_into(nonce, data, header, view[start:end])
+            digest = hashlib.sha256(view).digest()  # hashlib lets go of the GIL for large data
+        out += self._signing_key.sign(SIG_LABEL + digest)
+        return out
+
+    def _data_header(
+        self,
+        payload: object,
+        keyexpr: str,
+        content_type: str,
+        include_key: bool | None,
+    ) -> tuple[bytes, bytes, bytes | None]:
+        """Take the next sequence number and build a DATA header: (header, plaintext, nonce).
+
+        ``nonce`` is ``None`` for signed-only suites (the plaintext is the body).
+        """
         data = _as_bytes(payload, "payload")
         if len(data) > self._max_payload:
             raise EnvelopeValueError(f"payload of {len(data)} bytes is over {self._max_payload}")
@@ -324,7 +383,7 @@ class Sender:
                 keyexpr=raw_key, ctype=raw_ctype, recipients=b"", rcpt_count=0, keyblock=b"",
                 body_len=len(data),
             )
-            return self._finish(header, data)
+            return header, data, None
         with_key = include_key if include_key is not None else (
             now - self._key_sent_at >= self._repeat_us
         )
@@ -338,9 +397,8 @@ class Sender:
             recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
             keyblock=self._keyblock if with_key else b"", body_len=len(data) + 16,
         )
-        assert self._aead is not None
         self._messages_on_key += 1
-        return self._finish(header, self._aead.encrypt(nonce, data, header))
+        return header, data, nonce
 
     def key_envelope(self, *, keyexpr: str, content_type: str = "") -> bytes:
         """A KEY envelope announcing the current content key on ``keyexpr``.

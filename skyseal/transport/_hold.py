@@ -215,6 +215,10 @@ class HoldBook:
         times += [h.since + self.ttl for s in self._senders.values() for h in s.items[:1]]
         return min(times) if times else None
 
+    def empty(self) -> bool:
+        """Nothing held and no look-up pending."""
+        return not self._keys and not self._senders
+
     def __len__(self) -> int:
         return sum(len(s.items) for s in self._keys.values()) + sum(
             len(s.items) for s in self._senders.values()

@@ -107,6 +107,7 @@ _RECOVERY_BACKLOG: Final = 64       # pending key queries and look-ups
 _TICK_S: Final = 0.1
 _JOIN_S: Final = 2.0
 _MATCH_CACHE: Final = 1024
+_IN_PLACE: Final = 16 * 1024  # payloads from this size are sealed into a reused buffer
 
 UnknownSenderHook = Callable[[bytes], bool]
 """``on_unknown_sender(sender_id) -> bool``: make the trust store know ``sender_id``
@@ -269,6 +270,7 @@ class _Sub:
     overflow_reported: int = 0
     closed: bool = False
     handle: Any = None  # the session's subscription handle (has close())
+    inline: bool = False  # opened and delivered on Zenoh's callback thread
 
 
 @dataclass(frozen=True, slots=True)
@@ -335,8 +337,8 @@ class SecurePublisher:
     publisher and the key-recovery queryable.
     """
 
-    __slots__ = ("_closed", "_content_type", "_empty", "_fingerprint", "_fixed", "_key_cache",
-                 "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
+    __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
+                 "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
                  "_sender_options", "_wire", "keyexpr", "suite")
 
     def __init__(self, node: SecureNode, keyexpr: str, *, content_type: str, suite: Suite,
@@ -360,6 +362,7 @@ class SecurePublisher:
         self._fingerprint: tuple[int, int, int] | None = None
         self._refresh_at = 0.0
         self._key_cache: tuple[int, int, float, bytes] | None = None
+        self._buffer = bytearray()  # large envelopes are built here, under _wire
         if not suite.encrypted or recipients is not None:
             self._sender = self._new_sender(recipients or ())  # fails early on bad options
         self._pub: Publisher = node.session.publisher(keyexpr, block=block)
@@ -440,8 +443,17 @@ class SecurePublisher:
                     raise ClosedError("publisher is closed")
                 self._node._check_open()
                 sender = self._current_sender()
-                envelope = sender.seal(payload, keyexpr=self.keyexpr,
-                                       content_type=self._content_type)
+                envelope: bytes | bytearray
+                if isinstance(payload, bytes | bytearray | memoryview) \
+                        and len(payload) >= _IN_PLACE:
+                    # Built in this publisher's buffer: no intermediate copies, and no
+                    # fresh pages to fault in for every frame of a large stream. Zenoh
+                    # copies a bytearray before put() returns, so it can be reused.
+                    envelope = sender.seal_into(self._buffer, payload, keyexpr=self.keyexpr,
+                                                content_type=self._content_type)
+                else:
+                    envelope = sender.seal(payload, keyexpr=self.keyexpr,
+                                           content_type=self._content_type)
                 seq = sender.seq
             self._pub.put(envelope)
         self._node.metrics.add("published")
@@ -669,6 +681,8 @@ class SecureNode:
         encrypting = tuple(s for s in self.suites if s.encrypted)
         self._route_default = encrypting or self.suites
         self._unwraps_seen = 0
+        self._rx_lock = threading.Lock()  # the receiver: the worker and inline callbacks
+        self._holds_idle = True  # nothing held: set by the worker, read by inline callbacks
         self._cond = threading.Condition()
         self._closed = False
         self._stopping = False
@@ -877,19 +891,28 @@ class SecureNode:
         content_type: str | None = None,
         suites: Iterable[Suite | str] | None = None,
         queue_size: int | None = None,
+        inline: bool = False,
     ) -> SecureSubscriber:
         """Subscribe to ``keyexpr`` (wildcards allowed).
 
         Args:
             keyexpr: a key expression.
             handler: called with each :class:`Message` on the node's worker
-                thread (keep it short); ``None``: read with ``recv()``.
+                thread (keep it short), or on Zenoh's thread with ``inline``;
+                ``None``: read with ``recv()``.
             content_type: required content type, or ``None`` for any.
             suites: suites accepted here (a subset of the node's); default the
                 node's encrypting suites, so signed-only data is accepted only
                 where a route asks for it (no downgrade).
             queue_size: bound of the sample queue and of the message channel;
                 default :attr:`NodeOptions.queue_size`.
+            inline: open each sample and run ``handler`` on the Zenoh callback
+                thread that delivered it, with no hand-off to the worker: less
+                latency and CPU per sample, for handlers that return at once
+                and never block (a blocked handler holds up that Zenoh link).
+                Samples that must wait (unknown key or sender, or while any
+                sample is held) and key expressions with overlapping
+                subscriptions still go through the worker (docs/transport.md §2).
 
         Raises:
             TransportConfigError: invalid key expression, content type, suites or size.
@@ -918,13 +941,15 @@ class SecureNode:
             self._check_open()
             st = _Sub(id=self._next_sub, keyexpr=keyexpr, content_type=content_type,
                       suites=route, handler=handler, queue_size=size,
-                      channel=None if handler is not None else queue.Queue())
+                      channel=None if handler is not None else queue.Queue(),
+                      inline=bool(inline))
             self._next_sub += 1
             self._subs[st.id] = st
             self._order.append(st.id)
             self._match_cache.clear()
         try:
-            st.handle = self.session.subscribe(keyexpr, functools.partial(self._enqueue, st))
+            callback = self._inline if st.inline else self._enqueue
+            st.handle = self.session.subscribe(keyexpr, functools.partial(callback, st))
         except BaseException:
             self._unregister(st)
             raise
@@ -944,6 +969,30 @@ class SecureNode:
                 dropped = False
         if dropped:
             self.metrics.add("overflow")
+
+    def _inline(self, st: _Sub, keyexpr: str, data: bytes) -> None:
+        """Zenoh callback of an inline subscription: open and deliver right here.
+
+        Only the common case is done here: one matching subscription and nothing
+        held anywhere in the node. Everything else, and a sample that must wait
+        for its key or sender, goes to the worker as for other subscriptions, so
+        the hold book, fan-out and release order stay the worker's alone.
+        """
+        if st.closed or not self._holds_idle or len(self._matching(keyexpr)) != 1:
+            self._enqueue(st, keyexpr, data)
+            return
+        try:
+            result = self._open(st, keyexpr, data)
+            if isinstance(result, Reason):
+                if result is Reason.UNKNOWN_KEY or result is Reason.UNKNOWN_SENDER:
+                    self._enqueue(st, keyexpr, data)  # nothing committed: the worker holds it
+                else:
+                    self._reject(st, keyexpr, result)
+            elif not result.is_key:
+                self._deliver(st, result)
+        except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
+            self.metrics.add("internal_error")
+            _log.error("node %r: inline receive error %s", self.name, type(exc).__name__)
 
     def _unregister(self, st: _Sub) -> bool:
         with self._cond:
@@ -1022,6 +1071,7 @@ class SecureNode:
                     st, keyexpr, data, since = item
                     self._open_and_dispatch(st, keyexpr, data, since)
                 self._housekeeping()
+                self._holds_idle = self._holds.empty()
             except Exception as exc:  # noqa: BLE001 - outermost boundary of the worker
                 self.metrics.add("internal_error")
                 _log.error("node %r: worker error %s", self.name, type(exc).__name__)
@@ -1042,13 +1092,14 @@ class SecureNode:
             self._unwraps_seen = now
 
     def _open(self, st: _Sub, keyexpr: str, data: bytes) -> Opened | Reason:
-        try:
-            return self._receiver.open(data, keyexpr=keyexpr, content_type=st.content_type,
-                                       suites=st.suites)
-        except Rejected as exc:
-            return exc.reason
-        finally:
-            self._count_unwraps()
+        with self._rx_lock:
+            try:
+                return self._receiver.open(data, keyexpr=keyexpr,
+                                           content_type=st.content_type, suites=st.suites)
+            except Rejected as exc:
+                return exc.reason
+            finally:
+                self._count_unwraps()
 
     def _open_and_dispatch(self, st: _Sub, keyexpr: str, data: bytes, since: float,
                            *, releasing: bool = False) -> None:
@@ -1137,15 +1188,17 @@ class SecureNode:
         opened_any = False
         for envelope in reply.envelopes:
             try:
-                opened = self._receiver.open(envelope, keyexpr=reply.keyexpr)
+                with self._rx_lock:
+                    try:
+                        opened = self._receiver.open(envelope, keyexpr=reply.keyexpr)
+                    finally:
+                        self._count_unwraps()
             except Rejected as exc:
                 self._reject(None, reply.keyexpr, exc.reason)  # e.g. a rogue responder's junk
             else:
                 opened_any = True
                 if not opened.is_key:
                     _log.debug("key query on %r answered with data", reply.keyexpr)
-            finally:
-                self._count_unwraps()
         if opened_any:
             self._release_key(reply.sender_id, reply.keyexpr)
 
@@ -1178,7 +1231,7 @@ class SecureNode:
                              type(exc).__name__)
             return
         assert st.channel is not None
-        if st.channel.qsize() >= st.queue_size:  # the worker is the only producer
+        if st.channel.qsize() >= st.queue_size:  # one producer per link: at most a few over
             with self._cond:
                 st.overflow += 1
             self.metrics.add("overflow")

@@ -85,8 +85,8 @@ class Publisher(_Handle):
 
     __slots__ = ()
 
-    def put(self, payload: bytes) -> None:
-        """Publish ``payload``.
+    def put(self, payload: bytes | bytearray) -> None:
+        """Publish ``payload`` (Zenoh copies it before this returns: a bytearray may be reused).
 
         Raises:
             ClosedError: the publisher or session is closed.

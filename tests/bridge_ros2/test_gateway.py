@@ -333,6 +333,19 @@ def test_a_setpoint_with_a_timestamp_keeps_it(rig: Rig) -> None:
     assert rig.px4.with_yaw(SP_TOPIC, yaw)[0].timestamp == 123_456
 
 
+def test_setpoints_in_other_cdr_layouts_go_through_rclpy(rig: Rig) -> None:
+    """The gateway reads rclpy's 68-byte layout itself; anything else is rclpy's to judge."""
+    yaw = rig.marker()
+    pub = rig.pub("gcs1", SP_KEY)
+    padded = setpoint_cdr(position=[2.0, 3.0, -4.0], yaw=yaw) + b"\x00" * 4  # rclpy takes it
+    assert keep_sending(lambda: pub.put(padded), lambda: rig.px4.with_yaw(SP_TOPIC, yaw))
+    assert list(rig.px4.with_yaw(SP_TOPIC, yaw)[0].position) == [2.0, 3.0, -4.0]
+    before = rig.gateway.count("setpoint", "rejected_malformed")
+    short = setpoint_cdr(position=[2.0, 3.0, -4.0], yaw=rig.marker())[:60]
+    pub.put(short)
+    assert wait_for(lambda: rig.gateway.count("setpoint", "rejected_malformed") == before + 1)
+
+
 def test_allowed_command_is_forwarded_as_external(rig: Rig) -> None:
     marker = rig.marker()
     pub = rig.pub("gcs1", CMD_KEY, COMMAND)

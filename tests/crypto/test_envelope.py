@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import struct
+from collections.abc import Callable
 
 import pytest
 
@@ -51,6 +53,43 @@ def test_bytearray_and_memoryview_inputs(pair: Pair) -> None:
     assert pair.receiver.open(memoryview(env), keyexpr=KE).payload == b"abc"
     env = pair.sender.seal(memoryview(b"xyz"), keyexpr=KE)
     assert pair.receiver.open(bytearray(env), keyexpr=KE).payload == b"xyz"
+
+
+def _counter_rng() -> Callable[[int], bytes]:
+    state = [0]
+
+    def rng(n: int) -> bytes:
+        state[0] += 1
+        return hashlib.sha256(b"rng%d" % state[0]).digest()[:n].ljust(n, b"\x01")
+    return rng
+
+
+@pytest.mark.parametrize("signed", [False, True], ids=["encrypted", "signed-only"])
+def test_seal_into_builds_the_same_envelope_in_a_reused_buffer(
+        clock: FakeClock, family: Family, signed: bool) -> None:
+    p = make_pair(clock, family, signed=signed)
+    suite = p.sender.suite
+    recipients = p.sender.recipients
+    a = Sender(p.gcs.signing, clock=clock, suite=suite, recipients=recipients,
+               rng=_counter_rng())
+    b = Sender(p.gcs.signing, clock=clock, suite=suite, recipients=recipients,
+               rng=_counter_rng())
+    out = bytearray(b"left over from before" * 10_000)  # longer than any envelope below
+    payloads = [b"x" * 70_000, b"", bytes(range(256)) * 300, b"y" * 70_000]
+    for payload in payloads:
+        clock.now += 1_000
+        env = a.seal(payload, keyexpr=KE, content_type=CT)
+        got = b.seal_into(out, bytearray(payload), keyexpr=KE, content_type=CT)
+        assert got is out
+        assert len(out) == len(env)
+        assert p.receiver.open(out, keyexpr=KE, content_type=CT).payload == payload
+        if signed:  # HPKE wraps and ML-DSA signatures are randomized; nothing else is
+            body_end = len(env) - suite.sig_len
+            assert out[:body_end] == env[:body_end]
+            if family is not Family.PQ:
+                assert bytes(out) == env
+    with pytest.raises(EnvelopeValueError):
+        b.seal_into(b"not a bytearray", b"x", keyexpr=KE)  # type: ignore[arg-type]  # a wrong type on purpose
 
 
 def test_empty_payload(pair: Pair) -> None:

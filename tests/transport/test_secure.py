@@ -124,6 +124,12 @@ def _forget_injectors() -> Iterator[None]:
     _INJECTORS.clear()
 
 
+@pytest.fixture(params=[False, True], ids=["worker", "inline"])
+def inline(request: pytest.FixtureRequest) -> bool:
+    """Both ways a subscription can open samples: on the node's worker or on Zenoh's thread."""
+    return bool(request.param)
+
+
 def rejected(node: object, reason: Reason) -> int:
     return node.metrics.rejected(reason)  # type: ignore[attr-defined,no-any-return]
 
@@ -131,11 +137,12 @@ def rejected(node: object, reason: Reason) -> int:
 # --- round trips ------------------------------------------------------------------
 
 
-def test_peer_to_peer_round_trip_of_bytes(members: Members, net: Net, nodes: Nodes) -> None:
+def test_peer_to_peer_round_trip_of_bytes(members: Members, net: Net, nodes: Nodes,
+                                          inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
-    sub = uav.subscriber("fleet/uav1/cmd/**", content_type="raw")
+    sub = uav.subscriber("fleet/uav1/cmd/**", content_type="raw", inline=inline)
     pub = gcs.publisher(CMD, content_type="raw", block=True)  # no loss under CPU contention
     prime(pub, sub)
     payloads = [b"", b"\x00\xff" * 100, bytes(range(256)), b"x" * 70_000]
@@ -150,6 +157,22 @@ def test_peer_to_peer_round_trip_of_bytes(members: Members, net: Net, nodes: Nod
     assert [m.seq for m in got] == seqs
     assert "payload" not in repr(first)
     assert uav.metrics.snapshot()["accepted"] >= len(payloads)
+    assert sum(uav.metrics.snapshot()["rejected"].values()) == 0
+
+
+def test_large_payloads_reuse_the_publishers_buffer_intact(members: Members, net: Net,
+                                                          nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber(CMD, queue_size=64)
+    pub = gcs.publisher(CMD, block=True)
+    prime(pub, sub)
+    # same-sized frames (the buffer is reused as is), then a larger and a smaller one
+    payloads = [bytes([i]) * 200_000 for i in range(8)] + [b"L" * 300_000, b"s" * 20_000]
+    for p in payloads:
+        pub.put(p)
+    assert recv_payloads(sub, len(payloads), timeout=10.0) == payloads
     assert sum(uav.metrics.snapshot()["rejected"].values()) == 0
 
 
@@ -217,7 +240,7 @@ def test_through_a_router(members: Members, net: Net, nodes: Nodes) -> None:
 
 
 def test_late_joiner_receives_within_one_second(members: Members, net: Net,
-                                                nodes: Nodes) -> None:
+                                                nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
@@ -234,7 +257,7 @@ def test_late_joiner_receives_within_one_second(members: Members, net: Net,
     try:
         assert wait_for(lambda: pub.seq >= 20)
         joined = time.monotonic()
-        sub = uav.subscriber(CMD)
+        sub = uav.subscriber(CMD, inline=inline)
         m = sub.recv(timeout=1.0)
         assert time.monotonic() - joined < 1.0
         assert m.payload == b"setpoint"
@@ -244,14 +267,14 @@ def test_late_joiner_receives_within_one_second(members: Members, net: Net,
 
 
 def test_lost_announcement_recovered_by_query(members: Members, net: Net,
-                                              nodes: Nodes) -> None:
+                                              nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
     # the in-band repeat is off (30 s): only a key query can recover the key
     pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
     pub.put(b"announcement")  # carries the key block; nobody subscribes yet: lost
-    sub = uav.subscriber(CMD)
+    sub = uav.subscriber(CMD, inline=inline)
     joined = time.monotonic()
     got = None
     while got is None and time.monotonic() - joined < 1.0:
@@ -308,11 +331,11 @@ def test_rogue_key_responder_cannot_hide_the_real_key(members: Members, net: Net
 
 
 def test_rotation_under_traffic_loses_nothing(members: Members, net: Net,
-                                              nodes: Nodes) -> None:
+                                              nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
-    sub = uav.subscriber(CMD, queue_size=1024)
+    sub = uav.subscriber(CMD, queue_size=1024, inline=inline)
     pub = gcs.publisher(CMD, rotate_after_messages=5, block=True)
     prime(pub, sub)
     sent = [b"n:%d" % i for i in range(300)]
@@ -329,12 +352,12 @@ def test_rotation_under_traffic_loses_nothing(members: Members, net: Net,
 
 
 def test_valid_identity_without_publish_grant_is_not_authorized(
-        members: Members, net: Net, nodes: Nodes) -> None:
+        members: Members, net: Net, nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     rogue = nodes.node(a, members.rogue)
     gcs = nodes.node(a, members.gcs, options=NodeOptions(alerts=False))
     uav = nodes.node(b, members.uav)
-    sub = uav.subscriber("fleet/uav1/cmd/**")
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
     prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
     accepted = uav.metrics.get("accepted")
     pub = rogue.publisher(CMD)  # recipients from the policy: uav1
@@ -350,14 +373,14 @@ def test_valid_identity_without_publish_grant_is_not_authorized(
 
 
 def test_replay_of_captured_bytes_is_rejected(members: Members, net: Net,
-                                              nodes: Nodes) -> None:
+                                              nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
     captured: list[bytes] = []
     tap = b.subscribe(CMD, lambda _k, data: captured.append(data))
     try:
-        sub = uav.subscriber(CMD)
+        sub = uav.subscriber(CMD, inline=inline)
         pub = gcs.publisher(CMD, block=True)
         prime(pub, sub)
         pub.put(b"arm")
@@ -371,11 +394,12 @@ def test_replay_of_captured_bytes_is_rejected(members: Members, net: Net,
         tap.close()
 
 
-def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes) -> None:
+def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes,
+                                        inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
-    sub = uav.subscriber("fleet/uav1/cmd/**")
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
     pub = gcs.publisher(CMD, block=True)
     prime(pub, sub)
     junk = {
@@ -396,12 +420,12 @@ def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes
 
 
 def test_overlapping_subscriptions_each_get_one_copy_and_replays_none(
-        members: Members, net: Net, nodes: Nodes) -> None:
+        members: Members, net: Net, nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
-    wide = uav.subscriber("fleet/uav1/cmd/**")
-    exact = uav.subscriber(CMD)
+    wide = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
+    exact = uav.subscriber(CMD, inline=inline)
     captured: list[bytes] = []
     tap = b.subscribe(CMD, lambda _k, data: captured.append(data))
     try:
@@ -424,7 +448,7 @@ def test_overlapping_subscriptions_each_get_one_copy_and_replays_none(
 
 
 def test_unknown_sender_is_fetched_by_the_hook_and_the_held_sample_delivered(
-        members: Members, net: Net, nodes: Nodes) -> None:
+        members: Members, net: Net, nodes: Nodes, inline: bool) -> None:
     fleet = members.fleet
     known = [c for c in (members.uav.certificate, members.gcs2.certificate) if c is not None]
     local = FleetTrust(fleet.authority.certificate, certificates=known)  # gcs1 is missing
@@ -442,7 +466,7 @@ def test_unknown_sender_is_fetched_by_the_hook_and_the_held_sample_delivered(
     gcs = nodes.node(a, members.gcs)
     gcs2 = nodes.node(a, members.gcs2, options=NodeOptions(alerts=False, metrics_period=0))
     uav = nodes.node(b, members.uav, trust=local, on_unknown_sender=fetch_certificate)
-    sub = uav.subscriber("fleet/uav1/cmd/**")
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
     prime(gcs2.publisher("fleet/uav1/cmd/prime", block=True), sub)  # the route is live
     held_before = uav.metrics.get("held")  # priming may have held a warm-up for its key
     pub = gcs.publisher(CMD, block=True)
@@ -491,11 +515,11 @@ def test_unknown_sender_look_ups_are_bounded(members: Members, net: Net,
 
 
 def test_unknown_key_that_never_comes_expires(members: Members, net: Net,
-                                              nodes: Nodes) -> None:
+                                              nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav, options=NodeOptions(hold_seconds=0.3))
-    sub = uav.subscriber("fleet/uav1/cmd/**")
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
     prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
     # a genuine gcs1 stream whose key nobody serves: no block, no queryable
     s = Sender(members.gcs.signing_key, clock=gcs.clock,
@@ -690,7 +714,7 @@ def test_closed_node_refuses_and_wakes_readers(members: Members, net: Net,
 
 
 def test_handler_raising_does_not_stop_delivery(members: Members, net: Net,
-                                                nodes: Nodes) -> None:
+                                                nodes: Nodes, inline: bool) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
@@ -701,9 +725,34 @@ def test_handler_raising_does_not_stop_delivery(members: Members, net: Net,
         if m.payload == b"boom":
             raise RuntimeError("handler bug, with " + m.payload.decode())
 
-    uav.subscriber(CMD, handler)
+    uav.subscriber(CMD, handler, inline=inline)
     pub = gcs.publisher(CMD)
     assert wait_for(lambda: pub.put(b"boom") and b"boom" in seen, interval=0.02)
     assert wait_for(lambda: pub.put(b"after") and b"after" in seen, interval=0.02)
     assert uav.metrics.get("handler_error") >= 1
     assert uav.metrics.get("internal_error") == 0
+
+
+def test_inline_handlers_run_on_zenohs_thread_and_others_on_the_worker(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    threads: dict[str, set[str]] = {"inline": set(), "worker": set()}
+    uav.subscriber(CMD, lambda m: threads["inline"].add(threading.current_thread().name),
+                   inline=True)
+    uav.subscriber(TELEMETRY.replace("telemetry/battery", "cmd/takeoff"),
+                   lambda m: threads["worker"].add(threading.current_thread().name))
+    land = gcs.publisher(CMD)
+    takeoff = gcs.publisher("fleet/uav1/cmd/takeoff")
+    assert wait_for(lambda: land.put(b"x") and takeoff.put(b"y") and all(threads.values()),
+                    interval=0.02)
+    assert threads["worker"] == {f"skyseal-rx-{uav.name}"}
+    # a sample that had to wait for its key was released on the worker; once the key
+    # is known and nothing is held, every sample is opened on the thread it came on
+    assert wait_for(lambda: uav._holds_idle)
+    threads["inline"].clear()
+    for _ in range(20):
+        land.put(b"x")
+    assert wait_for(lambda: len(threads["inline"]) >= 1)
+    assert not any(name.startswith("skyseal-") for name in threads["inline"]), threads
