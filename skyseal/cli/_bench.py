@@ -61,9 +61,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "Zenoh, Zenoh with mutual TLS and SecureNode per suite, side by side over "
                     "loopback TCP (shared memory off).", epilog=_EPILOG_TRANSPORT,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    t.add_argument("--candidates", default="zenoh,zenoh-mtls,ed25519,p256,pq,ed25519-signed",
+    t.add_argument("--candidates",
+                   default="zenoh,zenoh-mtls,ed25519,ed25519+inline,p256,pq,ed25519-signed",
                    help="comma-separated: zenoh (always run: the baseline), zenoh-mtls, "
-                        "suite names (default: %(default)s)")
+                        "suite names (SecureNode subscriptions on the node's worker), a suite "
+                        "name + '+inline' (subscriptions opened on Zenoh's thread) "
+                        "(default: %(default)s)")
     t.add_argument("--payloads", default="setpoint,text-3888B,64KiB,1MiB",
                    help="comma-separated payload names (default: %(default)s)")
     t.add_argument("--pings", type=int, default=None,
@@ -139,8 +142,9 @@ def _transport(args: argparse.Namespace) -> int:
     candidates = [c for c in args.candidates.split(",") if c]
     payloads = [p for p in args.payloads.split(",") if p]
     for c in candidates:
-        if c not in bt.CANDIDATES:
-            raise CliError(f"unknown candidate {c!r}; known: {', '.join(bt.CANDIDATES)}")
+        if not bt.known(c):
+            raise CliError(f"unknown candidate {c!r}; known: {', '.join(bt.CANDIDATES)}, "
+                           f"or any suite with {bt.INLINE}")
     for p in payloads:
         if p not in bt.PAYLOADS:
             raise CliError(f"unknown payload {p!r}; known: {', '.join(bt.PAYLOADS)}")

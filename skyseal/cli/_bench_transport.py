@@ -11,7 +11,10 @@ network path). Candidates:
 - ``zenoh-mtls``: the same over ``tls/`` with mutual TLS, link certificates
   from :func:`skyseal.keyring.write_zenoh_configs` in a temporary directory;
 - one per suite: :class:`~skyseal.transport.SecureNode` publishers and
-  subscribers (handler callbacks) over plain ``tcp/``.
+  subscribers (handler callbacks) over plain ``tcp/``;
+- ``<suite>+inline``: the same with ``inline`` subscriptions at both ends
+  (opened and handled on Zenoh's callback thread, no hand-off to the node's
+  worker), as the drone gateway's ROS routes use them.
 
 Every publisher is ``express`` (what ``SecurePublisher`` uses). Measurements,
 every candidate in every round (round-robin), so a load change hits all of them:
@@ -70,9 +73,11 @@ __all__ = ["CANDIDATES", "PAYLOADS", "Report", "format_report", "run", "targets"
 PAYLOADS: Final = ("setpoint", "text-3888B", "64KiB", "1MiB")
 """Payload names, as in ``skyseal bench crypto``."""
 SUITES: Final = ("ed25519", "p256", "pq", "ed25519-signed")
-CANDIDATES: Final = ("zenoh", "zenoh-mtls", *SUITES)
+INLINE: Final = "+inline"
+"""Candidate suffix: the SecureNode subscriptions at both ends are ``inline``."""
 BASELINE: Final = "zenoh"
 DEFAULT_SUITE: Final = "ed25519"
+CANDIDATES: Final = ("zenoh", "zenoh-mtls", *SUITES, DEFAULT_SUITE + INLINE)
 RECIPIENTS: Final = (1, 4, 16)
 RATE_HZ: Final = 50.0
 
@@ -134,11 +139,30 @@ def _median(values: Sequence[float]) -> float:
 # --- the key material both processes share ------------------------------------------------
 
 
+def suite_of(cand: str) -> str | None:
+    """The suite a SecureNode candidate runs (``ed25519+inline`` → ``ed25519``), else ``None``."""
+    name = cand.removesuffix(INLINE)
+    return name if name in SUITES else None
+
+
+def known(cand: str) -> bool:
+    """A candidate name this bench can run: a baseline, a suite, or a suite ``+inline``."""
+    return cand in (BASELINE, "zenoh-mtls") or suite_of(cand) is not None
+
+
+def _suite(cand: str) -> str:
+    suite = suite_of(cand)
+    if suite is None:
+        raise ValueError(f"{cand!r} is not a SecureNode candidate")
+    return suite
+
+
 def _family(cand: str) -> str | None:
-    if cand in SUITES:
+    suite = suite_of(cand)
+    if suite is not None:
         from skyseal.crypto import suite_by_name  # noqa: PLC0415
 
-        return suite_by_name(cand).family.value
+        return suite_by_name(suite).family.value
     return None
 
 
@@ -238,13 +262,14 @@ def _responder_node(cand: str, session: Any, ident: Any, *, trust: Any, store: A
         return int(snap.get("overflow", 0)) + sum(int(v) for v in rejected.values())
 
     sink = _Sink(ack, bad)
-    pong = node.publisher(_ke(cand, "pong"), suite=cand)
+    suite, inline = _suite(cand), cand.endswith(INLINE)
+    pong = node.publisher(_ke(cand, "pong"), suite=suite)
 
     def echo(m: Any) -> None:
         pong.put(m.payload)
 
-    node.subscriber(_ke(cand, "ping"), echo, suites=[cand])
-    node.subscriber(_ke(cand, "d/*"), lambda m: sink(m.payload), suites=[cand])
+    node.subscriber(_ke(cand, "ping"), echo, suites=[suite], inline=inline)
+    node.subscriber(_ke(cand, "d/*"), lambda m: sink(m.payload), suites=[suite], inline=inline)
     return node
 
 
@@ -422,14 +447,16 @@ def _declare_driver(c: _Cand, ident: Any, fleet: Any, dummies: Sequence[Any]) ->
         return
     node = c.node = SecureNode(session, ident, fleet.trust, fleet.authorizer,
                                policies=fleet.policies)
-    c.ping = node.publisher(_ke(cand, "ping"), suite=cand)
-    c.data["data"] = node.publisher(_ke(cand, "d/data"), suite=cand, block=True)
-    node.subscriber(_ke(cand, "pong"), lambda m: c.pongs.on_pong(m.payload), suites=[cand])
+    suite = _suite(cand)
+    c.ping = node.publisher(_ke(cand, "ping"), suite=suite)
+    c.data["data"] = node.publisher(_ke(cand, "d/data"), suite=suite, block=True)
+    node.subscriber(_ke(cand, "pong"), lambda m: c.pongs.on_pong(m.payload), suites=[suite],
+                    inline=cand.endswith(INLINE))
     if cand == DEFAULT_SUITE:
         peer = next(p for p in fleet.trust.peers() if p.name == f"b-{ident.family.value}")
         for n in RECIPIENTS:
             rcpts = [*dummies[: n - 1], peer.encryption_key]
-            c.data[f"r{n}"] = node.publisher(_ke(cand, f"d/r{n}"), suite=cand,
+            c.data[f"r{n}"] = node.publisher(_ke(cand, f"d/r{n}"), suite=suite,
                                              recipients=rcpts, block=True)
 
 
@@ -993,27 +1020,31 @@ def _clean(r: ThroughputRow) -> bool:
 
 
 def targets(rep: Report) -> list[tuple[str, bool, str]]:
-    """The issue's targets, evaluated on this run (default suite)."""
+    """The issue's targets, evaluated on this run: the default suite, with the worker
+    and with inline subscriptions (each that was measured)."""
     out: list[tuple[str, bool, str]] = []
     lat = {(r.payload, r.candidate): r for r in rep.latency}
     thr = {(r.payload, r.candidate): r for r in rep.throughput}
-    r = lat.get(("setpoint", DEFAULT_SUITE))
-    if r is not None:
-        # A p99 difference below the p50 difference is the baseline's own tail
-        # (scheduling noise), not a faster secure path: the median counts too.
-        out.append(("p99 added one-way latency ≤250 µs over zenoh (setpoint, 50 Hz)",
-                    max(r.added_p99_us, r.added_p50_us) <= 250 and r.lost == 0,
-                    f"{r.added_p99_us:.0f} µs (p50 {r.added_p50_us:.0f} µs)"))
-    t = thr.get(("setpoint", DEFAULT_SUITE))
-    if t is not None:
-        out.append(("≥10,000 verified samples/s on one receiver, no loss (setpoint)",
-                    t.samples_per_s >= 10_000 and _clean(t),
-                    f"{t.samples_per_s:,.0f}/s, lost {t.lost + t.stalled + t.rejected}"))
-    t = thr.get(("1MiB", DEFAULT_SUITE))
-    if t is not None:
-        out.append(("1 MiB frames ≥0.5× zenoh throughput, no loss",
-                    t.ratio >= 0.5 and _clean(t),
-                    f"{t.ratio:.2f}× ({t.mb_per_s:.0f} MB/s)"))
+    for cand in (DEFAULT_SUITE, DEFAULT_SUITE + INLINE):
+        r = lat.get(("setpoint", cand))
+        if r is not None:
+            # A p99 difference below the p50 difference is the baseline's own tail
+            # (scheduling noise), not a faster secure path: the median counts too.
+            out.append((f"p99 added one-way latency ≤250 µs over zenoh (setpoint, 50 Hz, "
+                        f"{cand})",
+                        max(r.added_p99_us, r.added_p50_us) <= 250 and r.lost == 0,
+                        f"{r.added_p99_us:.0f} µs (p50 {r.added_p50_us:.0f} µs)"))
+        t = thr.get(("setpoint", cand))
+        if t is not None:
+            out.append((f"≥10,000 verified samples/s on one receiver, no loss (setpoint, "
+                        f"{cand})",
+                        t.samples_per_s >= 10_000 and _clean(t),
+                        f"{t.samples_per_s:,.0f}/s, lost {t.lost + t.stalled + t.rejected}"))
+        t = thr.get(("1MiB", cand))
+        if t is not None:
+            out.append((f"1 MiB frames ≥0.5× zenoh throughput, no loss ({cand})",
+                        t.ratio >= 0.5 and _clean(t),
+                        f"{t.ratio:.2f}× ({t.mb_per_s:.0f} MB/s)"))
     if rep.recipients:
         last = rep.recipients[-1]
         out.append((f"receiver cost flat: {last.recipients} recipients ≤1.2× 1 recipient",

@@ -31,13 +31,15 @@ def _children_running_the_responder() -> list[int]:
 def test_bench_transport_json_has_every_comparison() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "skyseal", "bench", "transport", "--json",
-         "--candidates", "zenoh-mtls,ed25519,ed25519-signed", "--payloads", "setpoint,64KiB",
+         "--candidates", "zenoh-mtls,ed25519,ed25519+inline,ed25519-signed",
+         "--payloads", "setpoint,64KiB",
          "--pings", "4", "--seconds", "0.05", "--rounds", "1"],
         capture_output=True, text=True, timeout=240, check=False)
     assert out.returncode == 0, out.stderr
     assert "bench transport: latency setpoint" in out.stderr  # progress goes to stderr
     report = json.loads(out.stdout)
-    cands = ("zenoh", "zenoh-mtls", "ed25519", "ed25519-signed")  # zenoh: always, the baseline
+    # zenoh: always, the baseline
+    cands = ("zenoh", "zenoh-mtls", "ed25519", "ed25519+inline", "ed25519-signed")
     pairs = {(p, c) for p in ("setpoint", "64KiB") for c in cands}
     assert {(r["payload"], r["candidate"]) for r in report["latency"]} == pairs
     assert {(r["payload"], r["candidate"]) for r in report["throughput"]} == pairs
@@ -60,6 +62,7 @@ def test_bench_transport_json_has_every_comparison() -> None:
     assert by["setpoint", "zenoh"]["ratio"] == pytest.approx(1.0)
     assert by["setpoint", "ed25519"]["recipients"] == 1
     assert by["setpoint", "ed25519-signed"]["recipients"] == 0
+    assert by["setpoint", "ed25519+inline"]["recipients"] == 1
     assert [r["recipients"] for r in report["recipients"]] == [1, 4, 16]
     assert report["recipients"][0]["ratio"] == pytest.approx(1.0)
     assert all(r["delivered"] == r["sent"] > 0 for r in report["recipients"])
@@ -68,10 +71,23 @@ def test_bench_transport_json_has_every_comparison() -> None:
     assert pacing["open_b2b_p50_us"] > 0
     assert len(report["config"]["load_before"]) == 3
     targets = [t["target"] for t in report["targets"]]
-    assert len(targets) == 3  # no 1 MiB payload: that target is not evaluated
+    # no 1 MiB payload: that target is not evaluated; the others once per receive mode
+    assert len(targets) == 5
+    assert sum("ed25519+inline" in t for t in targets) == 2
     assert any("latency" in t for t in targets)
     assert any("recipients" in t for t in targets)
     assert all(isinstance(t["met"], bool) for t in report["targets"])
+
+
+def test_candidate_names() -> None:
+    assert bt.suite_of("ed25519+inline") == "ed25519"
+    assert bt.suite_of("pq") == "pq"
+    assert bt.suite_of("zenoh") is None
+    assert bt.suite_of("bogus+inline") is None
+    assert all(bt.known(c) for c in bt.CANDIDATES)
+    assert bt.known("p256+inline")
+    assert not bt.known("zenoh+inline")
+    assert not bt.known("ed25519+inline+inline")
 
 
 def test_bench_transport_table_and_cleanup() -> None:
