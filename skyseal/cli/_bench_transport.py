@@ -36,9 +36,10 @@ every candidate in every round (round-robin), so a load change hits all of them:
   process CPU time (every thread, Zenoh's included) per sample.
 - **recipients**: the throughput measurement on the default suite with 1, 4
   and 16 recipients in the envelope (the responder is the last one).
-- **pacing**: one seal and one open in the driver process, no network, one
-  every 20 ms vs back to back: what the 50 Hz path pays for a CPU that idled
-  between messages.
+- **pacing**: a seal, an open, a bare Ed25519 signature and a bare
+  verification in the driver process, no network, each timed first thing
+  after a 20 ms sleep vs back to back: what the 50 Hz path pays for a CPU that
+  idled between messages, down to the primitives every envelope needs.
 
 Pings and samples carry a sequence number in bytes 4..12 (the CDR
 ``timestamp`` of the TrajectorySetpoint) and an acknowledge flag in byte 12.
@@ -515,19 +516,14 @@ class ThroughputRow:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class PacingRow:
-    """Wall time of one seal and one open in the driver process, at 50 Hz and back to back."""
+    """Wall µs of one step in the driver process, first thing after a 20 ms sleep
+    (50 Hz) and back to back: p50/p99 per step (see :data:`PACING_STEPS`)."""
 
     payload: str
     suite: str
     samples: int
-    seal_p50_us: float
-    seal_p99_us: float
-    open_p50_us: float
-    open_p99_us: float
-    seal_b2b_p50_us: float
-    seal_b2b_p99_us: float
-    open_b2b_p50_us: float
-    open_b2b_p99_us: float
+    paced: dict[str, tuple[float, float]]
+    b2b: dict[str, tuple[float, float]]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -643,12 +639,20 @@ def _blast(c: _Cand, tag: str, base: bytes, *, seconds: float, acc: _Acc, rnd: i
     acc.rx_switches[rnd] = (sw1 - sw0) / max(1, delivered)
 
 
+PACING_STEPS: Final = ("seal", "open", "sign", "verify")
+"""``seal``/``open``: the envelope; ``sign``/``verify``: one bare Ed25519 signature or
+verification (libsodium) of the same 48 bytes an envelope signs, the floor of each end."""
+
+
 def _pacing(p: str, base: bytes, *, count: int, rounds: int, say: Callable[[str], None]
             ) -> PacingRow:
-    """Seal and open one envelope per 20 ms vs back to back, in this process, no network.
+    """Each step once per 20 ms vs back to back, in this process, no network.
 
     Separates what the CPU costs when it wakes for each message (50 Hz) from
-    what the same work costs in a tight loop (``skyseal bench crypto``).
+    what the same work costs in a tight loop (``skyseal bench crypto``). At
+    50 Hz the steps take turns, each timed first after its wake-up, so none is
+    warmed by another; untimed work a step needs (the seal before an open, the
+    open after a seal, for the replay window) runs after it or before the sleep.
     """
     from skyseal.crypto import (  # noqa: PLC0415
         DecryptionKey,
@@ -663,44 +667,65 @@ def _pacing(p: str, base: bytes, *, count: int, rounds: int, say: Callable[[str]
 
     suite = suite_by_name(DEFAULT_SUITE)
     sk, dk = SigningKey.generate(suite.family), DecryptionKey.generate(suite.family)
+    vk = sk.public()
 
     def clock() -> int:
         return time.time_ns() // 1000
 
     sender = Sender(sk, clock=clock, suite=suite, recipients=[dk.public()])
-    receiver = Receiver(trust=StaticTrust([Peer(name="a", role="a", verify_key=sk.public())]),
+    receiver = Receiver(trust=StaticTrust([Peer(name="a", role="a", verify_key=vk)]),
                         authorize=allow_all, clock=clock, decryption_key=dk, suites=[suite],
                         max_payload=2 * 1024 * 1024)
     ke = _ke(DEFAULT_SUITE, "ping")
     receiver.open(sender.seal(base, keyexpr=ke), keyexpr=ke)  # the one unwrap
+    digest = os.urandom(48)
+    signature = sk.sign(digest)
+
+    def step(name: str) -> float:
+        """Run ``name`` (timed) and what it needs (untimed); µs of the timed part."""
+        if name == "seal":
+            t0 = time.perf_counter_ns()
+            env = sender.seal(base, keyexpr=ke)
+            t1 = time.perf_counter_ns()
+            receiver.open(env, keyexpr=ke)
+        elif name == "open":
+            env = pending.pop() if pending else sender.seal(base, keyexpr=ke)
+            t0 = time.perf_counter_ns()
+            receiver.open(env, keyexpr=ke)
+            t1 = time.perf_counter_ns()
+        elif name == "sign":
+            t0 = time.perf_counter_ns()
+            sk.sign(digest)
+            t1 = time.perf_counter_ns()
+        else:
+            t0 = time.perf_counter_ns()
+            vk.verify(signature, digest)
+            t1 = time.perf_counter_ns()
+        return (t1 - t0) / 1000
+
+    pending: list[bytes] = []
     times: dict[tuple[str, bool], list[float]] = {
-        (k, paced): [] for k in ("seal", "open") for paced in (True, False)}
+        (k, paced): [] for k in PACING_STEPS for paced in (True, False)}
     per_round = max(1, math.ceil(count / rounds))
     for r in range(rounds):
         say(f"bench transport: seal/open at 50 Hz vs back to back ({p}), round {r + 1}/{rounds}")
-        for paced in (True, False):
-            due = time.perf_counter()
+        due = time.perf_counter()
+        for i in range(per_round * len(PACING_STEPS)):
+            name = PACING_STEPS[(i + r) % len(PACING_STEPS)]
+            if name == "open":
+                pending.append(sender.seal(base, keyexpr=ke))  # before the sleep
+            due += 1.0 / RATE_HZ
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            times[name, True].append(step(name))
+        for name in PACING_STEPS:
             for _ in range(per_round):
-                if paced:
-                    due += 1.0 / RATE_HZ
-                    delay = due - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                t0 = time.perf_counter_ns()
-                env = sender.seal(base, keyexpr=ke)
-                t1 = time.perf_counter_ns()
-                receiver.open(env, keyexpr=ke)
-                t2 = time.perf_counter_ns()
-                times["seal", paced].append((t1 - t0) / 1000)
-                times["open", paced].append((t2 - t1) / 1000)
+                times[name, False].append(step(name))
     return PacingRow(
-        payload=p, suite=DEFAULT_SUITE, samples=len(times["seal", True]),
-        seal_p50_us=_pct(times["seal", True], 50), seal_p99_us=_pct(times["seal", True], 99),
-        open_p50_us=_pct(times["open", True], 50), open_p99_us=_pct(times["open", True], 99),
-        seal_b2b_p50_us=_pct(times["seal", False], 50),
-        seal_b2b_p99_us=_pct(times["seal", False], 99),
-        open_b2b_p50_us=_pct(times["open", False], 50),
-        open_b2b_p99_us=_pct(times["open", False], 99))
+        payload=p, suite=DEFAULT_SUITE, samples=per_round * rounds,
+        paced={k: (_pct(times[k, True], 50), _pct(times[k, True], 99)) for k in PACING_STEPS},
+        b2b={k: (_pct(times[k, False], 50), _pct(times[k, False], 99)) for k in PACING_STEPS})
 
 
 def _ratios(num: dict[int, float], den: dict[int, float]) -> list[float]:
@@ -1006,12 +1031,12 @@ def format_report(rep: Report) -> str:
             f"{r.tx_cpu_us:>7.1f} | {r.sent:>7}{r.lost + r.stalled + r.rejected:>5}"
             for r in rep.recipients)
     for r in rep.pacing:
-        out += ["", f"seal and open in one process, no network ({r.payload}, {r.suite}, "
-                    f"n={r.samples}), wall µs p50/p99",
-                f"  one per 20 ms (50 Hz): seal {r.seal_p50_us:.0f}/{r.seal_p99_us:.0f}   "
-                f"open {r.open_p50_us:.0f}/{r.open_p99_us:.0f}",
-                f"  back to back:          seal {r.seal_b2b_p50_us:.0f}/{r.seal_b2b_p99_us:.0f}   "
-                f"open {r.open_b2b_p50_us:.0f}/{r.open_b2b_p99_us:.0f}"]
+        out += ["", f"each step alone in one process, no network ({r.payload}, {r.suite}, "
+                    f"n={r.samples} per step), wall µs p50/p99; sign/verify: bare Ed25519",
+                f"{'':24}" + "".join(f"{k:>14}" for k in PACING_STEPS)]
+        for label, d in (("first after 20 ms (50 Hz)", r.paced), ("back to back", r.b2b)):
+            out.append(f"{label:<24}" + "".join(
+                f"{d[k][0]:>8.0f}/{d[k][1]:<5.0f}" for k in PACING_STEPS))
     return "\n".join(out)
 
 

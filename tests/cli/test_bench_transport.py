@@ -67,8 +67,9 @@ def test_bench_transport_json_has_every_comparison() -> None:
     assert report["recipients"][0]["ratio"] == pytest.approx(1.0)
     assert all(r["delivered"] == r["sent"] > 0 for r in report["recipients"])
     (pacing,) = report["pacing"]
-    assert pacing["seal_p50_us"] > 0
-    assert pacing["open_b2b_p50_us"] > 0
+    for mode in ("paced", "b2b"):
+        assert set(pacing[mode]) == set(bt.PACING_STEPS)
+        assert all(0 < p50 <= p99 for p50, p99 in pacing[mode].values())
     assert len(report["config"]["load_before"]) == 3
     targets = [t["target"] for t in report["targets"]]
     # no 1 MiB payload: that target is not evaluated; the others once per receive mode
