@@ -38,6 +38,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from skyseal.cli._demo_baseline import TOPIC as BASELINE_TOPIC
+
 __all__ = ["FlightDemo", "run_flight_demo"]
 
 UAV = "uav1"
@@ -202,6 +204,8 @@ class _Flight:
         self.legit_sent: dict[int, float] = {}  # setpoint timestamp -> sent at (wall s)
         self.legit_cmds: set[int] = set()
         self.arrived: dict[int, float] = {}  # legit timestamp -> arrival at /fmu/in (wall s)
+        self.baseline_ms: list[float] = []  # plain rclpy setpoints: stamp -> monitor, ms
+        self.flying_window = (math.inf, -math.inf)  # wall s: the mission's setpoint stream
         self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
         self.captures: list[tuple[float, str, bytes]] = []  # (time, keyexpr, bytes)
         self.attempts: dict[str, int] = dict.fromkeys(ATTACKS, 0)
@@ -288,6 +292,12 @@ class _Flight:
             self.say(f"demo: simulated PX4 vehicle ({where})")
             procs.append(_start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
                                 r"ready", logs / "gateway.log", env))
+            if not self.opts.mavlink:
+                procs.append(_start("baseline", [
+                    sys.executable, "-m", "skyseal.cli._demo_baseline",
+                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
+                    r"ready", logs / "baseline.log", env))
+                self.say("demo: plain rclpy baseline publisher up (for the added latency)")
             self.say("demo: gateway up (Zenoh -> verify -> "
                      + ("signed MAVLink 2)" if self.opts.mavlink else "ROS 2 /fmu/in)"))
             self.fly()
@@ -321,6 +331,7 @@ class _Flight:
         period = 1.0 / self.opts.rate_hz
         last_ts = self.link_check(sp_pub, sp_type, from_data)
         self.t0 = time.time()
+        self.flying_window = (self.t0, self.t0 + self.opts.duration)
         next_at = time.monotonic()
         last_cmd = -10.0
         end = self.opts.duration
@@ -459,6 +470,7 @@ class _Flight:
             sent = len(self.legit_sent)
             delivered = len(self.arrived)
             lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000 for ts in self.arrived)
+            base = sorted(self.baseline_ms)
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
             # the gateway's document (every second) carries its node's counters too; the
             # node's own metrics document comes only every 5 s
@@ -468,8 +480,11 @@ class _Flight:
             status = self.mission_time(self.status)
             errors = _tracking(self.cmd_path, flown)
 
-        def pct(q: float) -> float | None:
-            return lat[min(len(lat) - 1, int(q * len(lat)))] if lat else None
+        def pct(q: float, xs: list[float] = lat) -> float | None:
+            return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else None
+
+        def minus(a: float | None, b: float | None) -> float | None:
+            return None if a is None or b is None else a - b
 
         with self.lock:
             missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
@@ -515,6 +530,11 @@ class _Flight:
             "rejected_at_gateway": rejected,
             "gateway_decisions": gateway_doc,
             "latency_ms": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] if lat else None},
+            # the same hop into the same monitor from a plain rclpy publisher, same run
+            "baseline_latency_ms": {"p50": pct(0.5, base), "p99": pct(0.99, base),
+                                    "samples": len(base)},
+            "added_latency_ms": {"p50": minus(pct(0.5), pct(0.5, base)),
+                                 "p99": minus(pct(0.99), pct(0.99, base))},
             "tracking_error_m": errors,
             "failsafe": _failsafe(status, self.opts.duration),
             "vehicle_log": str(getattr(self, "sim_log", "")),
@@ -580,6 +600,7 @@ class _Monitor:
                                      lambda m: self._seen("setpoint", m), qos)
             node.create_subscription(VehicleCommand, "/fmu/in/vehicle_command",
                                      lambda m: self._seen("command", m), qos)
+            node.create_subscription(TrajectorySetpoint, BASELINE_TOPIC, self._baseline, qos)
             ex = SingleThreadedExecutor(context=ctx)
             ex.add_node(node)
             self._ready.set()
@@ -588,6 +609,14 @@ class _Monitor:
         finally:
             node.destroy_node()
             rclpy.shutdown(context=ctx)
+
+    def _baseline(self, msg: Any) -> None:
+        """A plain rclpy setpoint: its one-way latency, while the mission flies."""
+        now = time.time()
+        start, end = self.f.flying_window
+        if start <= now <= end:
+            with self.f.lock:
+                self.f.baseline_ms.append((now - int(msg.timestamp) / 1e6) * 1000)
 
     def _seen(self, kind: str, msg: Any) -> None:
         ts = int(msg.timestamp)
@@ -905,6 +934,7 @@ rate_limit_hz = 5
 def format_report(r: dict[str, Any]) -> str:
     """The table printed at the end of the demo."""
     lat, trk, fs = r["latency_ms"], r["tracking_error_m"], r["failsafe"]
+    added, base = r["added_latency_ms"], r["baseline_latency_ms"]
 
     def num(v: object, fmt: str) -> str:
         return format(v, fmt) if isinstance(v, int | float) else "n/a"
@@ -922,6 +952,9 @@ def format_report(r: dict[str, Any]) -> str:
         f"  attacks that reached {to:<11}{r['attacks_accepted']}",
         f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
         f"p99 {num(lat['p99'], '.2f')} ms",
+        f"  added latency over plain ROS 2  p50 {num(added['p50'], '.2f')} ms   "
+        f"p99 {num(added['p99'], '.2f')} ms   (plain rclpy publisher: p50 "
+        f"{num(base['p50'], '.2f')} ms, p99 {num(base['p99'], '.2f')} ms)",
         f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
         f"max {num(trk['max'], '.2f')} m",
         f"  offboard from t = {num(fs['offboard_from_s'], '.1f')} s; after the setpoints "

@@ -78,8 +78,16 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     assert report["failsafe"]["offboard_from_s"] is not None
     assert report["failsafe"]["left_offboard_after_stop_s"] is not None
     assert report["tracking_error_m"]["samples"] > 0
+    # added latency: the same run's plain rclpy publisher into the same monitor
+    base, added, lat = (report["baseline_latency_ms"], report["added_latency_ms"],
+                        report["latency_ms"])
+    assert base["samples"] >= 12 * 50 * 0.5
+    for q in ("p50", "p99"):
+        assert base[q] > 0  # one wall clock on one host: arrival after the stamp
+        assert added[q] == pytest.approx(lat[q] - base[q])
     assert (out / "flight.png").stat().st_size > 10_000
     assert (out / "logs" / "gateway.log").exists()
+    assert (out / "logs" / "baseline.log").exists()
 
 
 def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
@@ -96,6 +104,9 @@ def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
     assert report["legit_rejected"] == 0
     assert report["rejections_beyond_attacks"] == {}
     assert report["rejected_at_gateway"].get("bad_signature", 0) > 0
+    # no ROS 2 hop to compare with over MAVLink: no added latency, and no baseline run
+    assert report["added_latency_ms"] == {"p50": None, "p99": None}
+    assert not (out / "logs" / "baseline.log").exists()
     log = (out / "logs" / "sim.log").read_text()
     assert "signing required" in log
     assert "FAILSAFE" in log  # the setpoints stopped: offboard loss took over

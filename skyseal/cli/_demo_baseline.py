@@ -1,0 +1,69 @@
+"""The demo's baseline: a plain rclpy publisher of TrajectorySetpoints, no skyseal.
+
+``python -m skyseal.cli._demo_baseline --domain-id D --rate-hz HZ`` publishes a
+setpoint every 1/HZ s on :data:`TOPIC` with PX4's ``/fmu/in`` QoS (best effort,
+volatile, keep last 1), each stamped with the wall clock in µs just before
+the publish, until SIGTERM or SIGINT. The demo's ROS 2 monitor subscribes to
+it exactly as to ``/fmu/in/trajectory_setpoint``, so the difference between
+the two latency distributions is what the secure path adds over plain ROS 2.
+It prints ``ready`` once its publisher exists.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Any
+
+TOPIC = "/skyseal_demo/baseline/trajectory_setpoint"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m skyseal.cli._demo_baseline",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--domain-id", type=int, required=True)
+    ap.add_argument("--rate-hz", type=float, default=50.0)
+    args = ap.parse_args(argv)
+    if not args.rate_hz > 0:
+        ap.error("--rate-hz must be positive")
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    # rclpy's stubs are partial: keep it Any-typed here
+    rclpy: Any = importlib.import_module("rclpy")
+    qos: Any = importlib.import_module("rclpy.qos")
+    from px4_msgs.msg import TrajectorySetpoint  # noqa: PLC0415 - built by scripts/setup.sh
+
+    stop = threading.Event()
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=args.domain_id)
+    node = rclpy.create_node("skyseal_demo_baseline", context=ctx)
+    try:
+        profile = qos.QoSProfile(reliability=qos.ReliabilityPolicy.BEST_EFFORT,
+                                 durability=qos.DurabilityPolicy.VOLATILE,
+                                 history=qos.HistoryPolicy.KEEP_LAST, depth=1)
+        pub = node.create_publisher(TrajectorySetpoint, TOPIC, profile)
+        nan = float("nan")
+        msg = TrajectorySetpoint(position=[0.0, 0.0, 0.0], velocity=[nan] * 3,
+                                 acceleration=[nan] * 3, jerk=[nan] * 3, yaw=0.0,
+                                 yawspeed=nan)
+        print("ready", flush=True)
+        period, due = 1.0 / args.rate_hz, time.monotonic()
+        while not stop.is_set():
+            msg.timestamp = time.time_ns() // 1000
+            pub.publish(msg)
+            due += period
+            stop.wait(max(0.0, due - time.monotonic()))
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
