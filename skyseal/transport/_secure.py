@@ -271,6 +271,9 @@ class _Sub:
     closed: bool = False
     handle: Any = None  # the session's subscription handle (has close())
     inline: bool = False  # opened and delivered on Zenoh's callback thread
+    # held while this subscription's handler runs: with ``inline`` the worker (for
+    # a sample it had to hold) and the Zenoh thread could otherwise both be in it
+    delivering: threading.Lock = field(default_factory=threading.Lock)
 
 
 @dataclass(frozen=True, slots=True)
@@ -978,8 +981,9 @@ class SecureNode:
         for its key or sender, goes to the worker as for other subscriptions, so
         the hold book, fan-out and release order stay the worker's alone.
         """
-        if st.closed or not self._holds_idle or len(self._matching(keyexpr)) != 1:
-            self._enqueue(st, keyexpr, data)
+        if (st.closed or st.inbox or not self._holds_idle
+                or len(self._matching(keyexpr)) != 1):
+            self._enqueue(st, keyexpr, data)  # behind what the worker has of it already
             return
         try:
             result = self._open(st, keyexpr, data)
@@ -1223,12 +1227,13 @@ class SecureNode:
         message = Message._from(opened)
         if st.handler is not None:
             self.metrics.add("accepted")
-            try:
-                st.handler(message)
-            except Exception as exc:  # noqa: BLE001 - outermost boundary of user code
-                self.metrics.add("handler_error")
-                _log.warning("node %r: handler of %r raised %s", self.name, st.keyexpr,
-                             type(exc).__name__)
+            with st.delivering:
+                try:
+                    st.handler(message)
+                except Exception as exc:  # noqa: BLE001 - outermost boundary of user code
+                    self.metrics.add("handler_error")
+                    _log.warning("node %r: handler of %r raised %s", self.name, st.keyexpr,
+                                 type(exc).__name__)
             return
         assert st.channel is not None
         if st.channel.qsize() >= st.queue_size:  # one producer per link: at most a few over
