@@ -45,10 +45,8 @@ from dataclasses import dataclass
 from typing import Final
 
 from skyseal.transport._session import Session
-from skyseal.transport._zenoh import translating, zenoh
 from skyseal.transport.errors import (
     BadReplyError,
-    ClosedError,
     KeyServiceError,
     NoReplyError,
     PinMismatchError,
@@ -377,30 +375,12 @@ class KeyedLimiter:
 
 def iter_replies(session: Session, selector: str, *, payload: bytes | None = None,
                  timeout: float = 1.0) -> Iterator[bytes]:
-    """Yield the payload of each successful reply as it arrives, from *every* queryable.
-
-    Unlike :meth:`Session.query` (Zenoh's defaults: the best-matching queryable,
-    replies consolidated to one per key), this asks all matching queryables and
-    keeps every reply, so a rogue or stale responder cannot hide the real key
-    service's answer. Stop iterating as soon as one answer verifies. Blocks up
-    to ``timeout``: never call it from a Zenoh callback.
+    """The payload of each successful reply, from *every* queryable, as it arrives
+    (:meth:`Session.replies`): stop iterating as soon as one answer verifies.
 
     Raises:
         ClosedError: the session is closed.
         TransportError: Zenoh refused the query.
     """
-    if session.closed:
-        raise ClosedError("session is closed")
-    z = session._z
-    with translating():
-        replies = z.get(selector, payload=payload, timeout=timeout,
-                        target=zenoh.QueryTarget.ALL,
-                        consolidation=zenoh.ConsolidationMode.NONE)
-        it = iter(replies)
-    while True:
-        with translating():
-            r = next(it, None)
-        if r is None:
-            return
-        if r.ok is not None:
-            yield r.ok.payload.to_bytes()
+    for reply in session.replies(selector, payload=payload, timeout=timeout):
+        yield reply.payload

@@ -9,7 +9,7 @@ threads: they must hand work off and return, and never call Zenoh back.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
@@ -173,19 +173,39 @@ class Session:
         with translating():
             return _Handle(self._z.declare_queryable(keyexpr, on_query))
 
-    def query(self, selector: str, *, payload: bytes | None = None,
-              timeout: float = 1.0) -> list[Reply]:
-        """Ask every matching queryable; returns the successful replies (may be empty).
+    def replies(self, selector: str, *, payload: bytes | None = None,
+                timeout: float = 1.0) -> Iterator[Reply]:
+        """Ask every matching queryable; yield each successful reply as it arrives.
 
-        Blocks up to ``timeout`` seconds: never call it from a Zenoh callback.
+        Every queryable is asked and every reply kept (Zenoh's query target
+        ``ALL``, consolidation ``NONE``; Zenoh's own defaults ask the best
+        matching queryable and keep one reply per key), so a rogue or stale
+        responder on the same key expression cannot hide another's answer.
+        Error replies are skipped. Blocks up to ``timeout`` seconds in all:
+        never call it from a Zenoh callback. Stop iterating to stop waiting.
+
+        Raises:
+            ClosedError: the session is closed.
+            TransportError: Zenoh refused the query.
         """
         self._check()
-        out: list[Reply] = []
         with translating():
-            replies = self._z.get(selector, payload=payload, timeout=timeout)
-            out.extend(Reply(str(r.ok.key_expr), r.ok.payload.to_bytes())
-                       for r in replies if r.ok is not None)
-        return out
+            it = iter(self._z.get(selector, payload=payload, timeout=timeout,
+                                  target=zenoh.QueryTarget.ALL,
+                                  consolidation=zenoh.ConsolidationMode.NONE))
+        while True:
+            with translating():
+                r = next(it, None)
+            if r is None:
+                return
+            if r.ok is not None:
+                yield Reply(str(r.ok.key_expr), r.ok.payload.to_bytes())
+
+    def query(self, selector: str, *, payload: bytes | None = None,
+              timeout: float = 1.0) -> list[Reply]:
+        """:meth:`replies`, all of them: waits the whole ``timeout`` unless every
+        queryable has answered; returns the successful replies (may be empty)."""
+        return list(self.replies(selector, payload=payload, timeout=timeout))
 
     def close(self) -> None:
         """Close the session (idempotent)."""
