@@ -601,7 +601,8 @@ class Gateway:
     # --- inbound --------------------------------------------------------------------
 
     def _on_message(self, ib: _Inbound, m: Message) -> None:
-        """The node's handler for one verified message of an inbound route (worker thread)."""
+        """The node's handler for one verified message of an inbound route (Zenoh's thread
+        for a ROS route, the node's worker for a MAVLink one or a sample it had to hold)."""
         try:
             decision = self._inbound_decision(ib, m)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of the handler

@@ -470,6 +470,9 @@ class _Flight:
             sent = len(self.legit_sent)
             delivered = len(self.arrived)
             lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000 for ts in self.arrived)
+            # added latency: setpoints only, like the baseline (commands are few and late)
+            sp_lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000
+                            for ts in self.arrived if ts not in self.legit_cmds)
             base = sorted(self.baseline_ms)
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
             # the gateway's document (every second) carries its node's counters too; the
@@ -533,8 +536,11 @@ class _Flight:
             # the same hop into the same monitor from a plain rclpy publisher, same run
             "baseline_latency_ms": {"p50": pct(0.5, base), "p99": pct(0.99, base),
                                     "samples": len(base)},
-            "added_latency_ms": {"p50": minus(pct(0.5), pct(0.5, base)),
-                                 "p99": minus(pct(0.99), pct(0.99, base))},
+            # a difference of percentiles (not a percentile of differences): noisy at p99
+            "added_latency_ms": {"p50": minus(pct(0.5, sp_lat), pct(0.5, base)),
+                                 "p99": minus(pct(0.99, sp_lat), pct(0.99, base)),
+                                 "setpoint_p50": pct(0.5, sp_lat),
+                                 "setpoint_p99": pct(0.99, sp_lat)},
             "tracking_error_m": errors,
             "failsafe": _failsafe(status, self.opts.duration),
             "vehicle_log": str(getattr(self, "sim_log", "")),
@@ -952,8 +958,10 @@ def format_report(r: dict[str, Any]) -> str:
         f"  attacks that reached {to:<11}{r['attacks_accepted']}",
         f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
         f"p99 {num(lat['p99'], '.2f')} ms",
-        f"  added latency over plain ROS 2  p50 {num(added['p50'], '.2f')} ms   "
-        f"p99 {num(added['p99'], '.2f')} ms   (plain rclpy publisher: p50 "
+        f"  added over plain ROS 2 (setpoints; difference of percentiles)   p50 "
+        f"{num(added['p50'], '.2f')} ms   p99 {num(added['p99'], '.2f')} ms",
+        f"    (skyseal setpoints p50 {num(added['setpoint_p50'], '.2f')} ms, p99 "
+        f"{num(added['setpoint_p99'], '.2f')} ms; plain rclpy publisher p50 "
         f"{num(base['p50'], '.2f')} ms, p99 {num(base['p99'], '.2f')} ms)",
         f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
         f"max {num(trk['max'], '.2f')} m",

@@ -329,18 +329,26 @@ class Sender:
 
         For large payloads: the envelope is built in place (the cipher writes
         into ``out``, the signature goes at its end), so no intermediate copy
-        is made, and a caller that reuses ``out`` for a stream of same-sized
-        payloads touches no newly allocated memory. Same arguments, same
-        result as :meth:`seal` (the same bytes for the same state).
+        of a ``bytes`` payload is made, and a caller that reuses ``out`` for a
+        stream of same-sized payloads touches no newly allocated memory. Same
+        arguments, same result as :meth:`seal` (the same bytes for the same
+        state).
 
         Returns:
             ``out``, now holding exactly the envelope.
 
         Raises:
-            EnvelopeValueError: bad argument types or sizes.
+            EnvelopeValueError: bad argument types or sizes, or ``out`` cannot
+                be resized (a memoryview of it is alive); the stream's state is
+                then unchanged.
         """
         if not isinstance(out, bytearray):
             raise EnvelopeValueError("out must be a bytearray")
+        try:  # before the sequence number and key schedule move on
+            out.append(0)
+            del out[-1]
+        except BufferError:
+            raise EnvelopeValueError("out cannot be resized while a view of it exists") from None
         header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
         start = len(header)
         end = start + len(data) + (0 if nonce is None else 16)

@@ -215,9 +215,13 @@ class HoldBook:
         times += [h.since + self.ttl for s in self._senders.values() for h in s.items[:1]]
         return min(times) if times else None
 
-    def empty(self) -> bool:
-        """Nothing held and no look-up pending."""
-        return not self._keys and not self._senders
+    def streams(self) -> list[tuple[int, bytes, str]]:
+        """``(subscription, sender id, keyexpr)`` of every sample held."""
+        out = [(h.sub, sid, h.keyexpr) for (sid, _k), slot in self._keys.items()
+               for h in slot.items]
+        out += [(h.sub, sid, h.keyexpr) for sid, slot in self._senders.items()
+                for h in slot.items]
+        return out
 
     def __len__(self) -> int:
         return sum(len(s.items) for s in self._keys.values()) + sum(

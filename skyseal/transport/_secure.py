@@ -114,7 +114,8 @@ UnknownSenderHook = Callable[[bytes], bool]
 (e.g. fetch its certificate); ``True`` if it now does."""
 
 Handler = Callable[["Message"], None]
-"""A subscription callback; runs on the node's worker thread."""
+"""A subscription callback; runs on the node's worker thread, or for an ``inline``
+subscription on Zenoh's callback thread; never on two threads at once."""
 
 
 def key_keyexpr(sender_id: bytes, keyexpr: str) -> str:
@@ -271,8 +272,11 @@ class _Sub:
     closed: bool = False
     handle: Any = None  # the session's subscription handle (has close())
     inline: bool = False  # opened and delivered on Zenoh's callback thread
-    # held while this subscription's handler runs: with ``inline`` the worker (for
-    # a sample it had to hold) and the Zenoh thread could otherwise both be in it
+    # inline: the (sender id, keyexpr) streams the worker has samples of (queued,
+    # being opened or held); replaced whole by the worker, read by the Zenoh thread
+    worker_streams: frozenset[tuple[bytes | None, str]] = frozenset()
+    # held while this subscription's handler runs: with ``inline`` the worker and
+    # the Zenoh thread could otherwise both be in it (different streams)
     delivering: threading.Lock = field(default_factory=threading.Lock)
 
 
@@ -518,9 +522,9 @@ class SecurePublisher:
 class SecureSubscriber:
     """Verified messages on a key expression; created by :meth:`SecureNode.subscriber`.
 
-    With a handler, messages go to it (on the node's worker thread). Without
-    one, read them with :meth:`recv`, :meth:`try_recv` or by iterating. A
-    context manager.
+    With a handler, messages go to it (on the node's worker thread, or Zenoh's
+    for an ``inline`` subscription). Without one, read them with :meth:`recv`,
+    :meth:`try_recv` or by iterating. A context manager.
     """
 
     __slots__ = ("_node", "_st")
@@ -685,7 +689,7 @@ class SecureNode:
         self._route_default = encrypting or self.suites
         self._unwraps_seen = 0
         self._rx_lock = threading.Lock()  # the receiver: the worker and inline callbacks
-        self._holds_idle = True  # nothing held: set by the worker, read by inline callbacks
+        self._in_handler = threading.local()  # a thread running one of our handlers
         self._cond = threading.Condition()
         self._closed = False
         self._stopping = False
@@ -968,6 +972,10 @@ class SecureNode:
                 dropped = True
             else:
                 st.inbox.append((keyexpr, data, time.monotonic()))
+                if st.inline:
+                    stream = (_sender_id_of(data), keyexpr)
+                    if stream not in st.worker_streams:
+                        st.worker_streams = st.worker_streams | {stream}
                 self._cond.notify()
                 dropped = False
         if dropped:
@@ -976,14 +984,18 @@ class SecureNode:
     def _inline(self, st: _Sub, keyexpr: str, data: bytes) -> None:
         """Zenoh callback of an inline subscription: open and deliver right here.
 
-        Only the common case is done here: one matching subscription and nothing
-        held anywhere in the node. Everything else, and a sample that must wait
-        for its key or sender, goes to the worker as for other subscriptions, so
-        the hold book, fan-out and release order stay the worker's alone.
+        Only the common case is done here: one matching subscription, and the
+        worker has nothing of this sample's stream (sender, key expression) for
+        this subscription, queued, being opened or held. Everything else, and a
+        sample that must wait for its key or sender, goes to the worker as for
+        other subscriptions, so the hold book, fan-out and release order stay
+        the worker's alone and no sample overtakes an older one of its stream.
+        This callback is the subscription's only producer, so nothing of the
+        stream can reach the worker between the check and the open.
         """
-        if (st.closed or st.inbox or not self._holds_idle
+        if (st.closed or (_sender_id_of(data), keyexpr) in st.worker_streams
                 or len(self._matching(keyexpr)) != 1):
-            self._enqueue(st, keyexpr, data)  # behind what the worker has of it already
+            self._enqueue(st, keyexpr, data)
             return
         try:
             result = self._open(st, keyexpr, data)
@@ -1017,6 +1029,12 @@ class SecureNode:
             st.handle.close()  # outside the lock: a Zenoh callback may be waiting on it
         if st.channel is not None:
             st.channel.put(_CLOSED)
+        if not getattr(self._in_handler, "active", False):
+            # Zenoh's undeclare does not wait for a callback in progress: wait for a
+            # handler that is running now, so none runs after close() returns (a
+            # handler closing its own node or subscription cannot wait for itself)
+            with st.delivering:
+                pass
 
     def _matching(self, keyexpr: str) -> tuple[int, ...]:
         """Ids of the live subscriptions whose expression matches the key ``keyexpr``."""
@@ -1075,10 +1093,23 @@ class SecureNode:
                     st, keyexpr, data, since = item
                     self._open_and_dispatch(st, keyexpr, data, since)
                 self._housekeeping()
-                self._holds_idle = self._holds.empty()
             except Exception as exc:  # noqa: BLE001 - outermost boundary of the worker
                 self.metrics.add("internal_error")
                 _log.error("node %r: worker error %s", self.name, type(exc).__name__)
+            finally:
+                self._hand_back_streams()
+
+    def _hand_back_streams(self) -> None:
+        """Give inline subscriptions back the streams the worker no longer has samples of."""
+        with self._cond:
+            busy = [st for st in self._subs.values() if st.worker_streams]
+            if not busy:
+                return
+            held = self._holds.streams()
+            for st in busy:
+                left = {(_sender_id_of(d), k) for k, d, _ in st.inbox}
+                left |= {(sid, k) for sub, sid, k in held if sub == st.id}
+                st.worker_streams = st.worker_streams & frozenset(left)
 
     def _housekeeping(self) -> None:
         deadline = self._holds.next_deadline()
@@ -1226,14 +1257,19 @@ class SecureNode:
             return
         message = Message._from(opened)
         if st.handler is not None:
-            self.metrics.add("accepted")
             with st.delivering:
+                if st.closed:  # closed while this thread waited for the lock
+                    return
+                self.metrics.add("accepted")
+                self._in_handler.active = True
                 try:
                     st.handler(message)
                 except Exception as exc:  # noqa: BLE001 - outermost boundary of user code
                     self.metrics.add("handler_error")
                     _log.warning("node %r: handler of %r raised %s", self.name, st.keyexpr,
                                  type(exc).__name__)
+                finally:
+                    self._in_handler.active = False
             return
         assert st.channel is not None
         if st.channel.qsize() >= st.queue_size:  # one producer per link: at most a few over
@@ -1362,8 +1398,12 @@ class SecureNode:
             self._cond.notify_all()
         self._recovery.put(None)
         me = threading.current_thread()
+        # from inside a handler the worker may be waiting for this very handler (a
+        # subscription's handler runs on one thread at a time): the threads stop on
+        # their own, do not wait for them
+        from_handler = getattr(self._in_handler, "active", False)
         for t in self._threads:
-            if t is not me:
+            if t is not me and not from_handler:
                 t.join(_JOIN_S)
                 if t.is_alive():
                     _log.warning("node %r: thread %s did not stop in %.0f s (a slow hook?)",

@@ -84,7 +84,8 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     assert base["samples"] >= 12 * 50 * 0.5
     for q in ("p50", "p99"):
         assert base[q] > 0  # one wall clock on one host: arrival after the stamp
-        assert added[q] == pytest.approx(lat[q] - base[q])
+        assert 0 < added[f"setpoint_{q}"] <= lat["max"]
+        assert added[q] == pytest.approx(added[f"setpoint_{q}"] - base[q])
     assert (out / "flight.png").stat().st_size > 10_000
     assert (out / "logs" / "gateway.log").exists()
     assert (out / "logs" / "baseline.log").exists()
@@ -105,7 +106,8 @@ def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
     assert report["rejections_beyond_attacks"] == {}
     assert report["rejected_at_gateway"].get("bad_signature", 0) > 0
     # no ROS 2 hop to compare with over MAVLink: no added latency, and no baseline run
-    assert report["added_latency_ms"] == {"p50": None, "p99": None}
+    assert report["added_latency_ms"]["p50"] is None
+    assert report["added_latency_ms"]["p99"] is None
     assert not (out / "logs" / "baseline.log").exists()
     log = (out / "logs" / "sim.log").read_text()
     assert "signing required" in log

@@ -90,6 +90,10 @@ def test_seal_into_builds_the_same_envelope_in_a_reused_buffer(
                 assert bytes(out) == env
     with pytest.raises(EnvelopeValueError):
         b.seal_into(b"not a bytearray", b"x", keyexpr=KE)  # type: ignore[arg-type]  # a wrong type on purpose
+    seq = b.seq
+    with memoryview(out), pytest.raises(EnvelopeValueError):
+        b.seal_into(out, b"x", keyexpr=KE)  # a live view: refused before the stream moves on
+    assert b.seq == seq
 
 
 def test_empty_payload(pair: Pair) -> None:

@@ -750,9 +750,56 @@ def test_inline_handlers_run_on_zenohs_thread_and_others_on_the_worker(
     assert threads["worker"] == {f"skyseal-rx-{uav.name}"}
     # a sample that had to wait for its key was released on the worker; once the key
     # is known and nothing is held, every sample is opened on the thread it came on
-    assert wait_for(lambda: uav._holds_idle)
+    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
     threads["inline"].clear()
     for _ in range(20):
         land.put(b"x")
     assert wait_for(lambda: len(threads["inline"]) >= 1)
     assert not any(name.startswith("skyseal-") for name in threads["inline"]), threads
+
+
+def test_inline_sample_never_overtakes_an_older_one_of_its_stream(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    """The worker holds sample 1 for its key; sample 2 brings the key in band. Opened
+    where it arrived, 2 would be delivered first and 1 would wait for a key reply that
+    never comes; it goes behind 1 instead, and the worker releases 1 first."""
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=True)
+    prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
+    # a genuine gcs1 stream nobody serves the key of (no queryable): only in band
+    s = Sender(members.gcs.signing_key, clock=gcs.clock,
+               recipients=[members.uav.decryption_key.public()])
+    first = s.seal(b"first", keyexpr=CMD, include_key=False)
+    second = s.seal(b"second", keyexpr=CMD, include_key=True)
+    inject(a, CMD, first)
+    inject(a, CMD, second)
+    assert recv_payloads(sub, 2) == [b"first", b"second"]
+    assert rejected(uav, Reason.UNKNOWN_KEY) == 0
+    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
+
+
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_no_handler_runs_after_close_returns(members: Members, net: Net, nodes: Nodes,
+                                             inline: bool) -> None:
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    started = threading.Event()
+    spans: list[tuple[float, float]] = []
+
+    def slow(m: Message) -> None:
+        t0 = time.monotonic()
+        started.set()
+        time.sleep(0.3)
+        spans.append((t0, time.monotonic()))
+
+    uav.subscriber(CMD, slow, inline=inline)
+    pub = gcs.publisher(CMD)
+    assert wait_for(lambda: pub.put(b"x") and started.is_set(), interval=0.02)
+    uav.close()
+    closed_at = time.monotonic()
+    time.sleep(0.4)  # anything still running or queued would finish or start by now
+    assert spans, "the running handler was not waited for"
+    assert all(end <= closed_at for _, end in spans), (spans, closed_at)

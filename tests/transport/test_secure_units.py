@@ -156,6 +156,18 @@ def test_sender_slot_outlives_its_expired_samples() -> None:
     assert book.take_sender(b"x") == []
 
 
+def test_streams_name_every_held_sample() -> None:
+    book = HoldBook(ttl=1.0, clock=lambda: 100.0)
+    assert book.streams() == []
+    book.hold_for_key(b"s" * 16, held("a/b"))
+    book.hold_for_key(b"s" * 16, held("a/b"))
+    book.hold_for_sender(b"t" * 16, Held(7, "a/c", b"x", 100.0, Reason.UNKNOWN_SENDER))
+    assert sorted(book.streams()) == [(1, b"s" * 16, "a/b"), (1, b"s" * 16, "a/b"),
+                                      (7, b"t" * 16, "a/c")]
+    book.take_key(b"s" * 16, "a/b")
+    assert book.streams() == [(7, b"t" * 16, "a/c")]
+
+
 def test_next_deadline() -> None:
     clock = Tick()
     book = HoldBook(ttl=1.0, query_interval=0.25, clock=clock)
