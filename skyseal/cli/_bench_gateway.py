@@ -926,7 +926,8 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
     ``skyseal seal`` the CDR serialisation and seal of process A; ``skyseal open``
     what the gateway's node does to an envelope (:class:`~skyseal.crypto.Receiver`);
     ``skyseal gateway`` the gateway's handler on the verified message (route
-    checks, CDR decode, safety filter, rclpy publish, heartbeat feed) in a
+    checks, the setpoint's fields read from its CDR, safety filter, rclpy publish
+    of the CDR, heartbeat feed) in a
     :class:`~skyseal.bridge_ros2.Gateway` built on the same TOML route. Warm:
     back to back; paced: one call every 20 ms (the 50 Hz stream), the items
     taking turns so that none warms the caches for another.
