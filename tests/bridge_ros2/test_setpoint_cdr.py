@@ -20,7 +20,7 @@ vec = st.tuples(f32, f32, f32)
 
 def _rclpy(stamp: int, sp: Setpoint) -> bytes:
     from px4_msgs.msg import TrajectorySetpoint  # noqa: PLC0415 - built by scripts/setup.sh
-    from rclpy.serialization import serialize_message  # noqa: PLC0415
+    from rclpy.serialization import serialize_message  # noqa: PLC0415 - rclpy only where used
 
     msg = TrajectorySetpoint(timestamp=stamp, position=list(sp.position),
                              velocity=list(sp.velocity), acceleration=list(sp.acceleration),
