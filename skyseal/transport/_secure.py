@@ -917,9 +917,10 @@ class SecureNode:
                 thread that delivered it, with no hand-off to the worker: less
                 latency and CPU per sample, for handlers that return at once
                 and never block (a blocked handler holds up that Zenoh link).
-                Samples that must wait (unknown key or sender, or while any
-                sample is held) and key expressions with overlapping
-                subscriptions still go through the worker (docs/transport.md §2).
+                Samples that must wait (unknown key or sender), samples behind
+                older ones of their stream that the worker has, and key
+                expressions with overlapping subscriptions still go through the
+                worker (docs/transport.md §2).
 
         Raises:
             TransportConfigError: invalid key expression, content type, suites or size.
