@@ -803,3 +803,39 @@ def test_no_handler_runs_after_close_returns(members: Members, net: Net, nodes: 
     time.sleep(0.4)  # anything still running or queued would finish or start by now
     assert spans, "the running handler was not waited for"
     assert all(end <= closed_at for _, end in spans), (spans, closed_at)
+
+
+def test_junk_from_unknown_senders_cannot_push_a_stream_off_the_inline_path(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    """While a stranger's envelopes wait on the worker for a slow certificate look-up,
+    a genuine stream on the same subscription is still opened where it arrives, in
+    order: the worker path is per stream, not per node."""
+    def slow_nobody(_sender_id: bytes) -> bool:
+        time.sleep(0.05)  # a key service that takes its time, then knows nobody
+        return False
+
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, on_unknown_sender=slow_nobody)
+    got: list[tuple[bytes, str]] = []
+    uav.subscriber("fleet/uav1/cmd/**",
+                   lambda m: got.append((m.payload, threading.current_thread().name)),
+                   inline=True)
+    pub = gcs.publisher(CMD, block=True)
+    assert wait_for(lambda: pub.put(WARMUP) and got, interval=0.02)
+    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
+    got.clear()
+    stranger = NodeIdentity.generate("stranger", role="gcs")  # valid keys, no certificate
+    s = Sender(stranger.signing_key, clock=uav.clock,
+               recipients=[members.uav.decryption_key.public()])
+    sent = [b"n:%d" % i for i in range(40)]
+    for p in sent:
+        inject(a, CMD, s.seal(b"junk", keyexpr=CMD))
+        pub.put(p)
+    assert wait_for(lambda: len([g for g in got if g[0] != WARMUP]) >= len(sent), timeout=5.0)
+    legit = [g for g in got if g[0] != WARMUP]
+    assert [p for p, _ in legit] == sent
+    assert not any(name.startswith("skyseal-") for _, name in legit), legit[:3]
+    assert wait_for(lambda: rejected(uav, Reason.UNKNOWN_SENDER) >= 1)
+    assert uav.metrics.get("held") >= 1  # the junk did wait on the worker
+    assert uav.metrics.get("internal_error") == 0
