@@ -254,6 +254,12 @@ def _setpoint_of(msg: Any) -> Setpoint:
                     yaw=float(msg.yaw), yawspeed=float(msg.yawspeed))
 
 
+def _flags_of(sp: Setpoint) -> ControlFlags:
+    """What a forwarded setpoint controls: the offboard heartbeat announces the same."""
+    return ControlFlags(position=sp.controls_position, velocity=sp.controls_velocity,
+                        acceleration=sp.controls_acceleration)
+
+
 def _store_setpoint(msg: Any, sp: Setpoint) -> None:
     msg.position = list(sp.position)
     msg.velocity = list(sp.velocity)
@@ -645,8 +651,7 @@ class Gateway:
             sp = verdict.setpoint
             if decision == CLAMPED:
                 _store_setpoint(msg, sp)
-            flags = ControlFlags(position=sp.controls_position, velocity=sp.controls_velocity,
-                                 acceleration=sp.controls_acceleration)
+            flags = _flags_of(sp)
             out = msg
         elif ib.commands is not None:
             verdict_c = ib.commands.check(int(msg.command), m.role)
@@ -694,9 +699,7 @@ class Gateway:
                 return None
             ib.publisher.publish(data)
         if self._heartbeat is not None:
-            self._heartbeat.feed(ControlFlags(position=out.controls_position,
-                                              velocity=out.controls_velocity,
-                                              acceleration=out.controls_acceleration))
+            self._heartbeat.feed(_flags_of(out))
         return verdict.decision
 
     def _send_command(self, ib: _Inbound, msg: Any) -> None:
