@@ -34,6 +34,8 @@ def _run(args: argparse.Namespace) -> int:
     from skyseal.bridge_ros2 import Gateway, GatewayConfig  # noqa: PLC0415 - loads rclpy
 
     config = GatewayConfig.from_file(args.config)
+    for line in config.warnings():
+        print(f"skyseal gateway: warning: {line}", file=sys.stderr, flush=True)
     env = os.environ.get("SKYSEAL_PASSPHRASE")
     stop = threading.Event()
 

@@ -20,10 +20,13 @@ _EPILOG = """\
 Prints one line when ready:
   skyseal router: listening on tls/127.0.0.1:7447 (zid ...)
 and exits 0 on SIGINT/SIGTERM; a bad configuration or a busy port is one line
-on stderr and exit status 2.
+on stderr and exit status 2. A configuration that leaves something open
+(an endpoint without TLS, no access control, the admin space or multicast
+scouting on) is named in one warning line on stderr first. A plain --listen
+endpoint on an address other than loopback is refused unless --insecure.
 
 examples:
-  skyseal keys zenoh-config --out zenoh --router-listen tls/127.0.0.1:7447 --default-deny
+  skyseal keys zenoh-config --out zenoh --router-listen tls/127.0.0.1:7447
   skyseal router --config zenoh/router.json5
   skyseal router --listen tcp/127.0.0.1:7447      # no TLS, no access control: local tests only
 """
@@ -36,12 +39,8 @@ def _cmd_router(args: argparse.Namespace) -> int:
     def factory() -> Router:
         if args.config:
             return Router.from_file(args.config)
-        router = Router.from_config(SessionConfig(mode="router", listen=tuple(args.listen),
-                                                  gossip=False))
-        print("note: a router without a config file has no access control"
-              + ("" if all(ep.startswith("tls/") for ep in args.listen) else " and no TLS")
-              + ": for local tests only", file=sys.stderr)
-        return router
+        return Router.from_config(SessionConfig(mode="router", listen=tuple(args.listen),
+                                                allow_insecure=args.insecure))
 
     try:
         return run_router(factory)
@@ -59,7 +58,10 @@ def _arguments(p: argparse.ArgumentParser) -> None:
                           "zenoh-config`)")
     src.add_argument("--listen", action="append", metavar="EP",
                      help="listen endpoint without a config file, e.g. tcp/127.0.0.1:7447 "
-                          "(repeatable)")
+                          "(repeatable; no access control: for local tests)")
+    p.add_argument("--insecure", action="store_true",
+                   help="with --listen: accept a plain (non-TLS) endpoint on an address other "
+                        "than loopback (warned about)")
     p.set_defaults(func=_cmd_router)
 
 

@@ -12,7 +12,13 @@
 The only subpackage besides the CLI that imports :mod:`zenoh`.
 """
 
-from skyseal.transport._config import Mode, SessionConfig, TlsConfig
+from skyseal.transport._config import (
+    Mode,
+    SessionConfig,
+    TlsConfig,
+    endpoint_host,
+    is_loopback,
+)
 from skyseal.transport._enrollment import Enrollment, enroll
 from skyseal.transport._keyservice import KeyService, KeyServiceEvent
 from skyseal.transport._ksproto import KE_PREFIX, EnrollmentRefusedError, EnrollStatus
@@ -40,6 +46,7 @@ from skyseal.transport.errors import (
     KeyServiceError,
     NoRecipientsError,
     NoReplyError,
+    NoTrustSourceError,
     PinMismatchError,
     TransportConfigError,
     TransportError,
@@ -65,6 +72,7 @@ __all__ = [
     "Mode",
     "NoRecipientsError",
     "NoReplyError",
+    "NoTrustSourceError",
     "NodeOptions",
     "PinMismatchError",
     "Publisher",
@@ -81,7 +89,9 @@ __all__ = [
     "TransportError",
     "TrustSync",
     "alerts_keyexpr",
+    "endpoint_host",
     "enroll",
+    "is_loopback",
     "key_keyexpr",
     "metrics_keyexpr",
 ]

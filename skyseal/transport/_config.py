@@ -1,9 +1,26 @@
 """Session configuration: an explicit object, from a dict or a TOML file.
 
-Secure defaults for a link nobody trusts: multicast scouting off (peers are
-named, not discovered), no endpoint unless given. Anything Zenoh offers that
-this object does not model can be passed through ``zenoh`` as raw
-``{"path/to/key": value}`` overrides.
+Secure defaults for a link nobody trusts: multicast scouting and gossip off
+(peers are named, not discovered or learned), no endpoint unless given.
+Anything Zenoh offers that this object does not model can be passed through
+``zenoh`` as raw ``{"path/to/key": value}`` overrides; a key Zenoh does not
+know is an error naming it.
+
+What weakens a session is refused unless ``allow_insecure`` is true, and then
+listed by :meth:`SessionConfig.warnings` for the process to print at start-up
+(:meth:`SessionConfig.weaknesses` says what they are):
+
+- multicast scouting or gossip on (anyone on the network finds the session,
+  or learns of peers through it);
+- a listen or connect endpoint that is not TLS (``tls/``, ``quic/``) on an
+  address other than loopback (the link is neither authenticated nor
+  encrypted, and a listener takes links around the router's access control);
+- raw overrides that turn on the admin space, scouting or gossip, name
+  endpoints behind the checks above, turn off mutual TLS or name checks, turn
+  off access control, or load plugins.
+
+Plain TCP on loopback (``tcp/127.0.0.1``: the drone's own router, tests) is
+allowed, and :meth:`SessionConfig.warnings` names it in one line.
 
 TOML form (``[session]`` table, or the top level)::
 
@@ -20,7 +37,9 @@ TOML form (``[session]`` table, or the top level)::
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -28,12 +47,74 @@ from pathlib import Path
 from typing import Any, Literal
 
 from skyseal.transport._zenoh import translating, zenoh
-from skyseal.transport.errors import TransportConfigError
+from skyseal.transport.errors import TransportConfigError, TransportError
 
-__all__ = ["Mode", "SessionConfig", "TlsConfig"]
+__all__ = ["Mode", "SessionConfig", "TlsConfig", "endpoint_host", "is_loopback"]
 
 Mode = Literal["peer", "client", "router"]
 _MODES = ("peer", "client", "router")
+_TLS_PROTOCOLS = ("tls", "quic")
+"""Endpoint protocols whose links are authenticated and encrypted by TLS."""
+_ENABLING_OVERRIDES = ("adminspace", "scouting/multicast", "scouting/gossip", "plugins",
+                       "plugins_loading")
+"""Raw override prefixes that may only switch things *off* without ``allow_insecure``."""
+_ENDPOINT_OVERRIDES = ("listen", "connect")
+_TLS_WEAKENING = {"transport/link/tls/enable_mtls": False,
+                  "transport/link/tls/verify_name_on_connect": False,
+                  "access_control/enabled": False}
+"""Raw overrides that weaken the session when set to the value given here."""
+
+
+def endpoint_host(endpoint: str) -> tuple[str, str]:
+    """``(protocol, host)`` of a Zenoh endpoint such as ``tcp/127.0.0.1:7447``.
+
+    The host has no brackets (``tls/[::1]:7447`` gives ``::1``); metadata
+    after ``?`` or ``#`` is ignored.
+    """
+    proto, _, rest = endpoint.partition("/")
+    addr = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if addr.startswith("["):
+        host = addr[1:].partition("]")[0]
+    else:
+        host = addr.rpartition(":")[0] if ":" in addr else addr
+    return proto, host
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an address or ``localhost``) stays on this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _endpoint_weakness(endpoint: str, role: str) -> str | None:
+    proto, host = endpoint_host(endpoint)
+    if proto in _TLS_PROTOCOLS or is_loopback(host):
+        return None
+    return f"{role} endpoint {endpoint} is {proto}/ without TLS on a non-loopback address"
+
+
+def _override_weaknesses(key: str, value: object) -> list[str]:
+    path = key.strip("/")
+    out: list[str] = []
+    if any(path == p or path.startswith(p + "/") for p in _ENABLING_OVERRIDES) \
+            and value is not False and value != {"enabled": False}:
+        out.append(f"raw override {key!r} = {json.dumps(value)} turns on "
+                   f"{path.split('/')[0]}")
+    if path in _TLS_WEAKENING and value == _TLS_WEAKENING[path]:
+        out.append(f"raw override {key!r} = {json.dumps(value)} turns off {path}")
+    if any(path == p or path.startswith(p + "/") for p in _ENDPOINT_OVERRIDES):
+        role = path.split("/")[0]
+        eps = value if isinstance(value, list) else [value] if isinstance(value, str) else None
+        if eps is None or not all(isinstance(e, str) for e in eps):
+            out.append(f"raw override {key!r} names endpoints skyseal cannot check "
+                       f"(use {role} = [...] instead)")
+        else:
+            out.extend(w for e in eps if (w := _endpoint_weakness(e, role)) is not None)
+    return out
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -110,15 +191,22 @@ class SessionConfig:
         gossip: let peers learn about each other through the ones they know.
         tls: TLS material for ``tls/`` endpoints.
         zenoh: raw overrides ``{"key/path": value}``, applied last.
+        allow_insecure: accept what :meth:`weaknesses` lists instead of refusing it
+            (the process then prints :meth:`warnings` at start-up).
+
+    Raises:
+        TransportConfigError: a bad value, a raw override key Zenoh does not know,
+            or a weakness (module docstring) without ``allow_insecure``.
     """
 
     mode: Mode = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
-    gossip: bool = True
+    gossip: bool = False
     tls: TlsConfig | None = None
     zenoh: Mapping[str, object] = field(default_factory=dict)
+    allow_insecure: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in _MODES:
@@ -129,6 +217,44 @@ class SessionConfig:
                 raise TransportConfigError(f"endpoint {ep!r} is not of the form proto/address")
         if self.mode == "client" and not self.connect and not self.multicast_scouting:
             raise TransportConfigError("a client needs at least one connect endpoint")
+        for name in ("multicast_scouting", "gossip", "allow_insecure"):
+            if not isinstance(getattr(self, name), bool):
+                raise TransportConfigError(f"{name} must be true or false")
+        _check_override_keys(self.zenoh)
+        weak = self.weaknesses()
+        if weak and not self.allow_insecure:
+            raise TransportConfigError(
+                f"{weak[0]}: this weakens the session; set allow_insecure = true to accept "
+                "it (it is then warned about at start-up)")
+
+    def weaknesses(self) -> tuple[str, ...]:
+        """What in this configuration weakens the session (module docstring), one line each."""
+        out: list[str] = []
+        if self.multicast_scouting:
+            out.append("multicast scouting is on")
+        if self.gossip:
+            out.append("gossip is on")
+        out.extend(w for ep in self.listen if (w := _endpoint_weakness(ep, "listen")))
+        out.extend(w for ep in self.connect if (w := _endpoint_weakness(ep, "connect")))
+        for key, value in self.zenoh.items():
+            out.extend(_override_weaknesses(key, value))
+        return tuple(out)
+
+    def warnings(self) -> tuple[str, ...]:
+        """Lines a process using this session prints at start-up (nothing if hardened).
+
+        Every accepted weakness, and one line if any endpoint is plain (not TLS)
+        on loopback: allowed, but the link has no mutual TLS.
+        """
+        out = list(self.weaknesses())
+        plain = [ep for ep in (*self.listen, *self.connect)
+                 if endpoint_host(ep)[0] not in _TLS_PROTOCOLS
+                 and _endpoint_weakness(ep, "") is None]
+        if plain:
+            out.append(f"{', '.join(plain)}: no TLS, so no mutual authentication or router "
+                       "access control by certificate (loopback only; see `skyseal keys "
+                       "zenoh-config`)")
+        return tuple(out)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, base: Path | None = None) -> SessionConfig:
@@ -137,7 +263,8 @@ class SessionConfig:
         Raises:
             TransportConfigError: an unknown key or a value of the wrong type.
         """
-        known = {"mode", "listen", "connect", "multicast_scouting", "gossip", "tls", "zenoh"}
+        known = {"mode", "listen", "connect", "multicast_scouting", "gossip", "tls", "zenoh",
+                 "allow_insecure"}
         unknown = set(data) - known
         if unknown:
             raise TransportConfigError(f"session: unknown key {sorted(unknown)[0]!r}")
@@ -152,10 +279,11 @@ class SessionConfig:
             mode=data.get("mode", "peer"),
             listen=tuple(data.get("listen", ())),
             connect=tuple(data.get("connect", ())),
-            multicast_scouting=bool(data.get("multicast_scouting", False)),
-            gossip=bool(data.get("gossip", True)),
+            multicast_scouting=data.get("multicast_scouting", False),
+            gossip=data.get("gossip", False),
             tls=TlsConfig.from_dict(tls, base=base) if tls is not None else None,
             zenoh=dict(raw),
+            allow_insecure=data.get("allow_insecure", False),
         )
 
     @classmethod
@@ -196,3 +324,19 @@ class SessionConfig:
             for key, value in self.zenoh.items():
                 conf.insert_json5(key, json.dumps(value))
         return conf
+
+
+def _check_override_keys(overrides: Mapping[str, object]) -> None:
+    """Every raw override names a key Zenoh knows, with a value it takes (one line otherwise)."""
+    if not overrides:
+        return
+    probe = zenoh.Config()
+    for key, value in overrides.items():
+        if not isinstance(key, str) or not key:
+            raise TransportConfigError(f"zenoh override key {key!r} must be a non-empty string")
+        try:
+            with translating():
+                probe.insert_json5(key, json.dumps(value))
+        except TransportError as exc:
+            what = "unknown key" if "unknown key" in str(exc) else "a value Zenoh refuses"
+            raise TransportConfigError(f"zenoh override {key!r}: {what}") from None

@@ -30,7 +30,7 @@ from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
 
-from skyseal.transport._config import SessionConfig
+from skyseal.transport._config import SessionConfig, endpoint_host
 from skyseal.transport._session import _init_log
 from skyseal.transport._zenoh import translating, zenoh
 from skyseal.transport.errors import TransportConfigError, TransportError
@@ -73,15 +73,32 @@ def _check_key_files(conf: Any, source: str) -> None:  # conf: zenoh.Config
                 raise TransportConfigError(f"{source}: {key}: {exc}") from None
 
 
+def _weaknesses(conf: Any, endpoints: tuple[str, ...]) -> tuple[str, ...]:  # zenoh.Config
+    """What a router configuration leaves open, one short phrase each (empty: hardened)."""
+    out = [f"{ep} has no TLS" for ep in endpoints
+           if endpoint_host(ep)[0] not in ("tls", "quic")]
+    if _get(conf, "access_control/enabled") is not True:
+        out.append("no access control")
+    if _get(conf, "adminspace/enabled") is True:
+        out.append("the admin space is on")
+    if _get(conf, "scouting/multicast/enabled") is True:
+        out.append("multicast scouting is on")
+    return tuple(out)
+
+
 class Router:
     """A running Zenoh router. A context manager; :meth:`close` stops it.
+
+    ``warnings`` lists what its configuration leaves open (plain endpoints, no
+    access control, admin space or multicast scouting on); :func:`run_router`
+    prints them as one line.
 
     Raises:
         TransportConfigError: a bad configuration (the file, a TLS file, the ACL).
         ConnectError: a listen endpoint cannot be opened (e.g. the port is busy).
     """
 
-    __slots__ = ("_closed", "_z", "endpoints", "source")
+    __slots__ = ("_closed", "_z", "endpoints", "source", "warnings")
 
     def __init__(self, conf: Any, *, source: str) -> None:  # conf: zenoh.Config
         """Open a router from a ``zenoh.Config`` (use :meth:`from_file` or :meth:`from_config`)."""
@@ -99,6 +116,7 @@ class Router:
         except TransportConfigError as exc:
             raise TransportConfigError(f"{source}: {exc}") from exc
         _check_key_files(conf, source)
+        self.warnings = _weaknesses(conf, self.endpoints)
         _init_log()
         try:
             with translating():
@@ -211,6 +229,9 @@ def run_router(router_factory: Callable[[], Router], *, out: Callable[[str], Non
     """
     with _stop_on_signals(stop) as event, router_factory() as router:
         where = ", ".join(router.endpoints) or "no endpoint"
+        if router.warnings:
+            print(f"skyseal router: warning: {'; '.join(router.warnings)}", file=sys.stderr,
+                  flush=True)
         out(f"skyseal router: listening on {where} (zid {router.zid})")
         sys.stdout.flush()
         while not event.wait(0.5):

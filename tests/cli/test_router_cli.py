@@ -290,7 +290,9 @@ def test_router_module_runs_until_sigterm(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=30) == 0
         assert proc.stderr is not None
-        assert "for local tests only" in proc.stderr.read()
+        warning = [ln for ln in proc.stderr.read().splitlines() if "warning" in ln]
+        assert warning == [f"skyseal router: warning: tcp/127.0.0.1:{port} has no TLS; "
+                           "no access control"]
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)
@@ -298,6 +300,14 @@ def test_router_module_runs_until_sigterm(tmp_path: Path) -> None:
         for pipe in (proc.stdout, proc.stderr):
             if pipe is not None:
                 pipe.close()
+
+
+def test_plain_listen_beyond_loopback_is_refused_without_insecure(run: Run) -> None:
+    status, _, err = run("router", "--listen", "tcp/0.0.0.0:1")
+    assert status == 2
+    assert "tcp/0.0.0.0:1 is tcp/ without TLS on a non-loopback address" in err
+    assert "allow_insecure" in err
+    assert len(err.strip().splitlines()) == 1
 
 
 def test_router_module_help_and_usage() -> None:
