@@ -35,11 +35,18 @@ subjects a link matches, any allow wins.
   with a declared publisher sends only where the router has told it of a
   matching subscriber);
 - subscribe on S: ``declare_subscriber`` ingress and ``put`` egress on S;
-- skyseal's own key space ``@skyseal/**`` (key recovery, alerts, metrics, key
-  service): ``put``, ``declare_subscriber``, ``query``, ``reply``,
-  ``declare_queryable``, ingress and egress, for every node. A querier needs
-  ``query`` ingress and ``reply`` egress; a queryable needs
-  ``declare_queryable`` ingress, ``query`` egress and ``reply`` ingress.
+- skyseal's shared infrastructure, key recovery ``@skyseal/key/**`` and the
+  key service ``@skyseal/ks/**`` (certificates, policy, CRL and enrollment,
+  all public and authority-signed, or wrapped for their recipients): ``put``,
+  ``declare_subscriber``, ``query``, ``reply``, ``declare_queryable``, ingress
+  and egress, for every node. A querier needs ``query`` ingress and ``reply``
+  egress; a queryable needs ``declare_queryable`` ingress, ``query`` egress
+  and ``reply`` ingress;
+- alerts ``@skyseal/alerts/**`` and metrics ``@skyseal/metrics/**`` are not
+  shared: like any key, only the grants open them (a node's own with a
+  publish grant such as ``@skyseal/alerts/${name}/**``, everyone's to a role
+  with a subscribe grant such as ``@skyseal/alerts/**``). They say why probes
+  were rejected, so a node without such a grant must not read them.
 
 With ``default_deny`` that whitelist is all there is. Otherwise the default
 permission is allow and each node gets a deny of ``put``/``delete`` ingress on
@@ -101,8 +108,9 @@ __all__ = [
 ]
 
 DEFAULT_LINK_VALIDITY: Final = dt.timedelta(days=365)
-SKYSEAL_KEYEXPRS: Final = ("@skyseal/**",)
-"""skyseal's own key space: key recovery, alerts, metrics, key service."""
+SKYSEAL_KEYEXPRS: Final = ("@skyseal/key/**", "@skyseal/ks/**")
+"""skyseal's shared key space: key recovery and the key service (not alerts or metrics,
+which only the grants open)."""
 SKYSEAL_MESSAGES: Final = ("put", "declare_subscriber", "query", "reply", "declare_queryable")
 """What every node may do in :data:`SKYSEAL_KEYEXPRS` (both flows)."""
 RESERVED_NAMES: Final = frozenset({"authority", "router"})

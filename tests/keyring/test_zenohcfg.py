@@ -391,14 +391,14 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert all(r["permission"] == "allow" for r in rules.values())
 
     assert policy_of(acl, "gcs1") == {
-        "skyseal": ["@skyseal/**"],
+        "skyseal": list(SKYSEAL_KEYEXPRS),
         "publish/gcs1": ["fleet/*/cmd/**"],
         "publish-matching/gcs1": ["**"],  # the logger's ** intersects it
         "subscribe/gcs1": ["fleet/*/telemetry/**"],
         "deliver/gcs1": ["fleet/*/telemetry/**"],
     }
     assert policy_of(acl, "uav1") == {
-        "skyseal": ["@skyseal/**"],
+        "skyseal": list(SKYSEAL_KEYEXPRS),
         "publish/uav1": ["fleet/uav1/telemetry/**"],
         "publish-matching/uav1": ["**"],
         "subscribe/uav1": ["fleet/uav1/cmd/**"],
@@ -409,7 +409,7 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert insider["subscribe/insider"] == ["fleet/insider/cmd/**"]
     assert not any("uav1" in e for exprs in insider.values() for e in exprs)
     assert policy_of(acl, "logger") == {
-        "skyseal": ["@skyseal/**"],
+        "skyseal": list(SKYSEAL_KEYEXPRS),
         "subscribe/logger": ["**"],  # canonical form of the grant's **/**
         "deliver/logger": ["**"],
     }
