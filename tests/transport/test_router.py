@@ -187,7 +187,8 @@ def test_granted_put_arrives_insider_put_is_dropped(pki: Pki,
     until(lambda: publisher.put(b"gcs1"), inbox, b"gcs1")
 
     insider = open_session(sessions, pki.config("insider"))
-    until(lambda: insider.put("@skyseal/ks/probe/insider", b"insider-ready"), inbox, b"insider-ready")
+    until(lambda: insider.put("@skyseal/ks/probe/insider", b"insider-ready"), inbox,
+          b"insider-ready")
     insider.put("fleet/uav1/cmd/arm", b"insider-cmd")
     insider.put("fleet/uav1/cmd/disarm", b"insider-cmd")
     insider.put("@skyseal/ks/probe/insider", b"barrier")
