@@ -189,8 +189,8 @@ def mavlink_sink(route: Route) -> SetpointSink:
         GatewayError: the sink is not available, or the signing key file is unusable.
     """
     assert route.url is not None
-    assert route.signing_key_file is not None
-    key = _signing_key(route.signing_key_file)
+    assert route.signing_key_file is not None or route.insecure
+    key = None if route.signing_key_file is None else _signing_key(route.signing_key_file)
     cls = None
     for module in ("skyseal.flight", "skyseal.flight._mavlink_sink"):
         try:
@@ -202,7 +202,7 @@ def mavlink_sink(route: Route) -> SetpointSink:
     if cls is None:
         raise GatewayError(f"route {route.name!r}: no MAVLink sink "
                            "(skyseal.flight.MavlinkSetpointSink is not installed)")
-    sink: SetpointSink = cls(route.url, signing_key=key)
+    sink: SetpointSink = cls(route.url, signing_key=key, insecure=key is None)
     return sink
 
 
@@ -532,6 +532,10 @@ class Gateway:
             if pub is None:
                 with _ros_errors(f"creating the publisher of {r.topic}"):
                     pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
+                if r.insecure:
+                    _log.warning("skyseal gateway: warning: route %r sends MAVLink to %s "
+                                 "unsigned (insecure = true): anyone on that link can command "
+                                 "the autopilot", r.name, r.url)
                         mtype.cls, r.topic, _qos(r.qos))
             ib.publisher = pub
         return ib

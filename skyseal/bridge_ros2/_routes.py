@@ -140,7 +140,10 @@ class Route:
         safety: inbound safety filter.
         allowed_commands: VehicleCommand routes: role → command ids allowed.
         url: MAVLink routes: the link (e.g. ``udpout:127.0.0.1:14540``).
-        signing_key_file: MAVLink routes: the MAVLink 2 signing key (0600).
+        signing_key_file: MAVLink routes: the MAVLink 2 signing key (0600);
+            required unless ``insecure``.
+        insecure: MAVLink routes: send unsigned (an autopilot without MAVLink
+            signing); must be set explicitly, excludes ``signing_key_file``.
     """
 
     name: str
@@ -167,6 +170,7 @@ class Route:
                 f"direction must be 'inbound' or 'outbound', not {self.direction!r}")
         if self.kind not in ("ros", "mavlink"):
             raise GatewayConfigError(f"kind must be 'ros' or 'mavlink', not {self.kind!r}")
+    insecure: bool = False
         if self.qos not in QOS_PROFILES:
             raise GatewayConfigError(
                 f"qos must be one of {', '.join(QOS_PROFILES)}, not {self.qos!r}")
@@ -185,8 +189,9 @@ class Route:
             if self.topic is None or not _TOPIC.match(self.topic):
                 raise GatewayConfigError(
                     f"topic must be an absolute ROS topic name, not {self.topic!r}")
-            if self.url is not None or self.signing_key_file is not None:
-                raise GatewayConfigError("url and signing_key_file are for kind = 'mavlink'")
+            if self.url is not None or self.signing_key_file is not None or self.insecure:
+                raise GatewayConfigError(
+                    "url, signing_key_file and insecure are for kind = 'mavlink'")
         else:
             if self.direction != "inbound":
                 raise GatewayConfigError("kind = 'mavlink' routes are inbound")
@@ -195,8 +200,14 @@ class Route:
             if self.type not in (SETPOINT_TYPE, COMMAND_TYPE):
                 raise GatewayConfigError(
                     f"a MAVLink route carries {SETPOINT_TYPE} or {COMMAND_TYPE}")
-            if not self.url or self.signing_key_file is None:
-                raise GatewayConfigError("a MAVLink route needs url and signing_key_file")
+            if not self.url:
+                raise GatewayConfigError("a MAVLink route needs url")
+            if self.signing_key_file is None and not self.insecure:
+                raise GatewayConfigError(
+                    "a MAVLink route needs signing_key_file (make one with `skyseal keys "
+                    "mavlink-key NAME`), or insecure = true to send unsigned")
+            if self.signing_key_file is not None and self.insecure:
+                raise GatewayConfigError("signing_key_file and insecure = true exclude each other")
         if self.direction == "outbound":
             for key, value in (("senders", self.senders), ("roles", self.roles),
                                ("suites", self.suites), ("safety", self.safety),
@@ -517,7 +528,7 @@ _GATEWAY: Final = ("metrics_period_s", "alerts", "alert_rate")
 _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
-                 "allowed_commands", "url", "signing_key_file")
+                 "allowed_commands", "url", "signing_key_file", "insecure")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
 _NODE_OPTIONS: Final = tuple(f.name for f in fields(NodeOptions))
@@ -797,4 +808,5 @@ class _Parser:
             suite=self._str(t, "suite", path),
             rate_limit_hz=self._number(t, "rate_limit_hz", path), rate_limit_burst=burst,
             safety=safety, allowed_commands=commands, url=self._str(t, "url", path),
-            signing_key_file=self._path(t, "signing_key_file", path))
+            signing_key_file=self._path(t, "signing_key_file", path),
+            insecure=self._bool(t, "insecure", path, False))

@@ -277,10 +277,8 @@ class _Flight:
             self.say(f"demo: router on {self.endpoint}")
             if self.opts.mavlink:
                 self.mav_port = _free_udp_port()
-                self.mav_key = self.out / "mavlink.key"
-                fd = os.open(self.mav_key, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-                with os.fdopen(fd, "w") as fh:
-                    fh.write(os.urandom(32).hex())
+                # as `skyseal keys mavlink-key uav1` makes it (gateway and vehicle share it)
+                self.mav_key = self.keystore.create_mavlink_key(UAV)
                 sim_argv = ["--mavlink", f"udpin:127.0.0.1:{self.mav_port}",
                             "--mavlink-key-file", str(self.mav_key)]
                 where = f"MAVLink face on udp 127.0.0.1:{self.mav_port}, signing required"

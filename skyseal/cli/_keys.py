@@ -536,6 +536,25 @@ def _cmd_enroll_token(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_mavlink_key(args: argparse.Namespace) -> int:
+    from skyseal.keyring import KeystoreExistsError  # noqa: PLC0415
+
+    ks = _keystore(args)
+    path = ks.mavlink_key_path(args.name)
+    if path.exists():
+        print(f"MAVLink 2 signing key {args.name!r}: {path} (exists, kept)")
+    else:
+        ks.create_mavlink_key(args.name)
+        print(f"created MAVLink 2 signing key {args.name!r}: {path}")
+    if args.out:
+        try:
+            out = ks.copy_mavlink_key(args.name, args.out)
+        except KeystoreExistsError:
+            raise CliError(f"{args.out} already exists; refusing to overwrite it") from None
+        print(f"  copied to  {out} (0600): the vehicle's --mavlink-key-file")
+    return 0
+
+
 _PEM_BLOCK = re.compile(rb"-----BEGIN ([A-Z0-9 ]+)-----.+?-----END \1-----", re.DOTALL)
 
 
@@ -766,6 +785,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--role", required=True, help="the role the node will get")
     p.add_argument("--ttl", type=_ttl, default=dt.timedelta(minutes=10),
                    help="lifetime: e.g. 90s, 10m (default), 2h; at most 7d")
+
+    p = _add(cmds, "mavlink-key", _cmd_mavlink_key,
+             help_text="create (or reuse) a MAVLink 2 signing key and copy it for the vehicle",
+             epilog="The key is 32 random bytes, written as 64 hex digits to\n"
+                    "<keystore>/mavlink/NAME.key (mode 0600, never overwritten); an existing\n"
+                    "key is kept. The gateway's MAVLink route reads it (signing_key_file), the\n"
+                    "vehicle gets the --out copy (skyseal sim --mavlink-key-file FILE). The key\n"
+                    "is never printed.\n\n"
+                    "examples:\n"
+                    "  skyseal keys mavlink-key uav1\n"
+                    "  skyseal keys mavlink-key uav1 --out /media/usb/uav1-mavlink.key\n",
+             parents=[store])
+    p.add_argument("name", metavar="NAME", help="what the key is for, e.g. the vehicle's name")
+    p.add_argument("--out", metavar="FILE",
+                   help="also copy the key to FILE (created 0600; never overwritten)")
 
     p = _add(cmds, "import", _cmd_import,
              help_text="import certificates (a bundle), a revocation list or a policy",

@@ -16,6 +16,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
@@ -37,8 +38,12 @@ then one line per change of arming, mode (nav_state) or failsafe, e.g.
 (--json-status: one JSON object per line instead). Exits 0 on SIGINT/SIGTERM.
 DDS discovery stays on this host unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
 
+With --mavlink URL the vehicle speaks MAVLink 2 instead, and refuses to start
+without --mavlink-key-file FILE (or an explicit --insecure).
+
 examples:
   skyseal sim --domain-id 7
+  skyseal sim --mavlink udpin:127.0.0.1:14580 --mavlink-key-file uav1-mavlink.key
   skyseal sim --domain-id 7 --offboard-loss-timeout 0.5 --failsafe-hold 2 --json-status
   ros2 run px4_ros_com offboard_control        # (with ROS_DOMAIN_ID=7) flies it
 """
@@ -142,6 +147,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     )
     if args.mavlink:
         return _run_mavlink(args, params, out, on_change)
+    if args.insecure or args.mavlink_key_file:
+        raise CliError("--insecure and --mavlink-key-file are for --mavlink URL")
     with _stop_on_signals() as stop:
         try:
             vehicle = SimVehicle.open(
@@ -164,13 +171,16 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _mavlink_key(path: str | None) -> bytes | None:
-    """A MAVLink 2 signing key file: 32 raw bytes or 64 hex digits."""
+    """A MAVLink 2 signing key file (0600): 32 raw bytes or 64 hex digits."""
+    from skyseal.keyring import KeystoreError  # noqa: PLC0415
+    from skyseal.keyring._files import read_private  # noqa: PLC0415 - the keystore's checks
+
     if path is None:
         return None
     try:
-        data = open(path, "rb").read()  # noqa: SIM115 - tiny file, read once
-    except OSError as exc:
-        raise CliError(f"{path}: {exc.strerror}") from None
+        data = read_private(Path(path), what="MAVLink signing key")
+    except KeystoreError as exc:
+        raise CliError(str(exc)) from None
     text = data.strip()
     if len(text) == 64:
         try:
@@ -189,6 +199,13 @@ def _run_mavlink(args: argparse.Namespace, params: object,
 
     assert isinstance(params, VehicleParams)
     key = _mavlink_key(args.mavlink_key_file)
+    if key is None and not args.insecure:
+        raise CliError("refusing to run the MAVLink face unsigned: pass --mavlink-key-file FILE "
+                       "(make one with `skyseal keys mavlink-key NAME --out FILE`), or "
+                       "--insecure to accept any sender")
+    if key is None:
+        print(f"skyseal sim: warning: MAVLink signing is off (--insecure): any sender that "
+              f"reaches {args.mavlink} can arm and fly the vehicle", file=sys.stderr, flush=True)
     with _stop_on_signals() as stop:
         try:
             face = MavlinkVehicle(Multirotor(params), args.mavlink, signing_key=key)
@@ -196,7 +213,7 @@ def _run_mavlink(args: argparse.Namespace, params: object,
             raise CliError(f"cannot start the MAVLink face: {exc}") from None
         with face:
             out(f"skyseal sim: running MAVLink face on {args.mavlink} (system 1, signing "
-                f"{'required' if key else 'off'}; COM_OF_LOSS_T "
+                f"{'required' if key else 'OFF (--insecure)'}; COM_OF_LOSS_T "
                 f"{params.offboard_loss_timeout:g} s)")
             last = None
             while not stop.wait(0.1):
@@ -238,9 +255,15 @@ def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mavlink", metavar="URL",
                    help="fly the vehicle's MAVLink face instead of ROS 2, e.g. "
                         "udpin:127.0.0.1:14580")
-    p.add_argument("--mavlink-key-file", metavar="FILE",
-                   help="MAVLink 2 signing key (32 bytes or 64 hex digits): unsigned or "
-                        "badly signed commands are refused")
+    signing = p.add_mutually_exclusive_group()
+    signing.add_argument("--mavlink-key-file", metavar="FILE",
+                         help="MAVLink 2 signing key (0600; 32 bytes or 64 hex digits, e.g. from "
+                              "`skyseal keys mavlink-key NAME --out FILE`): unsigned or badly "
+                              "signed frames are refused. Required with --mavlink unless "
+                              "--insecure")
+    signing.add_argument("--insecure", action="store_true",
+                         help="run the MAVLink face without signing: any sender on the link "
+                              "can arm and fly the vehicle (tests only; prints a warning)")
     p.set_defaults(func=_cmd_sim)
 
 

@@ -5,7 +5,8 @@ each verified PX4 TrajectorySetpoint into one SET_POSITION_TARGET_LOCAL_NED
 (NaN fields become type_mask ignore bits), sends commands with the MAVLink
 command protocol (COMMAND_LONG, retransmitted until a COMMAND_ACK), and signs
 every frame it sends. What it receives from the autopilot must be validly
-signed too; anything else is counted and dropped::
+signed too; anything else is counted and dropped. Unsigned operation (for an
+autopilot without MAVLink signing) must be asked for with ``insecure=True``::
 
     with MavlinkSetpointSink("udpout:127.0.0.1:14580", signing_key=key) as sink:
         sink.wait_heartbeat(timeout=5.0)
@@ -95,7 +96,8 @@ class MavlinkSetpointSink:
         self,
         url: str,
         *,
-        signing_key: bytes,
+        signing_key: bytes | None,
+        insecure: bool = False,
         system_id: int = 255,
         component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
         target_system: int = 1,
@@ -112,8 +114,11 @@ class MavlinkSetpointSink:
             url: ``udpout:HOST:PORT`` (send to the autopilot there) or
                 ``udpin:HOST:PORT`` (wait for the autopilot to send first, as
                 PX4 SITL does to port 14540).
-            signing_key: the 32-byte MAVLink 2 secret shared with the autopilot;
-                required (the sink never sends unsigned).
+            signing_key: the 32-byte MAVLink 2 secret shared with the autopilot.
+                ``None`` only together with ``insecure=True``.
+            insecure: send unsigned and accept anything the autopilot end
+                sends (for an autopilot without MAVLink signing); must be
+                asked for explicitly, and excludes ``signing_key``.
             system_id: this sink's MAVLink system id.
             component_id: this sink's component id (191 = onboard computer).
             target_system: the autopilot's system id.
@@ -130,8 +135,13 @@ class MavlinkSetpointSink:
             MavlinkConfigError: bad URL, key, ids or options.
             MavlinkError: the socket could not be opened.
         """
-        if signing_key is None:
-            raise MavlinkConfigError("the MAVLink sink always signs: signing_key is required")
+        if not isinstance(insecure, bool):
+            raise MavlinkConfigError("insecure must be a bool")
+        if signing_key is None and not insecure:
+            raise MavlinkConfigError("the MAVLink sink signs: give signing_key (or insecure=True "
+                                     "to send unsigned)")
+        if signing_key is not None and insecure:
+            raise MavlinkConfigError("signing_key and insecure=True exclude each other")
         endpoint = parse_url(url)
         for name, value in (("target_system", target_system),
                             ("target_component", target_component)):
@@ -143,7 +153,8 @@ class MavlinkSetpointSink:
             raise MavlinkConfigError("command_timeout must be a positive number")
         if not isinstance(command_retries, int) or command_retries < 0:
             raise MavlinkConfigError("command_retries must be an int >= 0")
-        signing = LinkSigning(signing_key, link_id=link_id, clock=clock)
+        signing = (None if signing_key is None
+                   else LinkSigning(signing_key, link_id=link_id, clock=clock))
         self._channel = Channel(system_id=system_id, component_id=component_id,
                                 signing=signing)
         self._target = (target_system, target_component)

@@ -21,6 +21,8 @@
         authority.crt             the pinned authority (on nodes without the authority)
         <name>-<serial>.crt       other nodes' certificates
         policy.bin, crl.pem       the fleet's policy and CRL, as last imported
+      mavlink/                    0700
+        <name>.key                a MAVLink 2 signing key (0600; 64 hex digits and a newline)
 
 Private files are created ``O_WRONLY|O_CREAT|O_EXCL`` with mode 0600 and refused
 on load when group or others have any permission, or when they are symlinks.
@@ -39,7 +41,7 @@ from typing import Final
 from cryptography.exceptions import UnsupportedAlgorithm
 from cryptography.hazmat.primitives import serialization
 
-from skyseal.crypto import DecryptionKey, Family, KeyFormatError, SigningKey, VerifyKey
+from skyseal.crypto import DecryptionKey, Family, KeyFormatError, Random, SigningKey, VerifyKey
 from skyseal.keyring._authority import (
     DEFAULT_CRL_INTERVAL,
     DEFAULT_NODE_VALIDITY,
@@ -87,6 +89,8 @@ from skyseal.keyring.errors import (
 )
 
 __all__ = ["DiskTokenBook", "Keystore", "default_root"]
+
+MAVLINK_KEY_LEN: Final = 32
 
 _PEM_BLOCK: Final = re.compile(rb"-----BEGIN ([A-Z ]+)-----.+?-----END \1-----", re.DOTALL)
 
@@ -717,6 +721,60 @@ class Keystore:
                 f"than the node in {path.parent}"
             )
         return replace_file(path, cert.to_pem())
+
+    # --- MAVLink 2 signing keys --------------------------------------------------
+
+    @property
+    def mavlink_dir(self) -> Path:
+        """``<root>/mavlink``."""
+        return self.root / "mavlink"
+
+    def mavlink_key_path(self, name: str) -> Path:
+        """``<root>/mavlink/<name>.key``.
+
+        Raises:
+            KeyringValueError: not a valid name.
+        """
+        return self.mavlink_dir / f"{validate_name(name)}.key"
+
+    def create_mavlink_key(self, name: str, *, rng: Random | None = None) -> Path:
+        """Make a MAVLink 2 signing key: 32 random bytes, stored as 64 hex digits (0600).
+
+        The format is the one ``skyseal sim --mavlink-key-file`` and a gateway
+        route's ``signing_key_file`` read. The key is never printed.
+
+        Args:
+            name: what the key is for, e.g. the vehicle's node name.
+            rng: deterministic randomness, for tests only (default ``os.urandom``).
+
+        Returns:
+            The key file.
+
+        Raises:
+            KeyringValueError: bad name, or ``rng`` gave an all-zero key.
+            KeystoreExistsError: a key of that name exists already (never overwritten).
+            KeystoreError: it cannot be written.
+        """
+        path = self.mavlink_key_path(name)
+        key = (rng or os.urandom)(MAVLINK_KEY_LEN)
+        if len(key) != MAVLINK_KEY_LEN or not any(key):
+            # MAVLink reads an all-zero key as "signing off".
+            raise KeyringValueError("a MAVLink signing key is 32 bytes, not all zero")
+        ensure_dir(self.root)
+        ensure_dir(self.mavlink_dir)
+        return write_new(path, key.hex().encode("ascii") + b"\n", mode=PRIVATE_MODE)
+
+    def copy_mavlink_key(self, name: str, dest: str | os.PathLike[str]) -> Path:
+        """Copy a MAVLink key kept here to ``dest`` (0600, O_EXCL) to hand it to the vehicle.
+
+        Raises:
+            KeystoreNotFoundError: no such key here.
+            KeyPermissionError: the stored key is group/world accessible.
+            KeystoreExistsError: ``dest`` exists (never overwritten).
+            KeystoreError: it cannot be read or written.
+        """
+        data = read_private(self.mavlink_key_path(name), what="MAVLink signing key")
+        return write_new(Path(dest).expanduser(), data, mode=PRIVATE_MODE)
 
     # --- peers ---------------------------------------------------------------------
 

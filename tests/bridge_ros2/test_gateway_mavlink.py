@@ -8,6 +8,8 @@ route's URL and key file.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import secrets
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -28,7 +30,13 @@ from test_gateway_support import (
     wait_for,
 )
 
-from skyseal.bridge_ros2 import Gateway, GatewayConfig, GatewayError, message_type
+from skyseal.bridge_ros2 import (
+    Gateway,
+    GatewayConfig,
+    GatewayConfigError,
+    GatewayError,
+    message_type,
+)
 from skyseal.keyring import Fleet
 from skyseal.transport import NodeOptions, SecureNode, SecurePublisher, Session
 
@@ -37,7 +45,8 @@ pytestmark = pytest.mark.ros
 flight = pytest.importorskip("skyseal.flight")
 
 
-def config(port: int, key_file: Path) -> str:
+def config(port: int, key_file: Path | None) -> str:
+    signing = "insecure = true" if key_file is None else f'signing_key_file = "{key_file}"'
     return f"""
 [gateway]
 metrics_period_s = 0
@@ -49,7 +58,7 @@ direction = "inbound"
 keyexpr = "fleet/${{name}}/cmd/mavlink_setpoint"
 type = "{SETPOINT}"
 url = "udpout:127.0.0.1:{port}"
-signing_key_file = "{key_file}"
+{signing}
 roles = ["gcs"]
 [route.safety]
 geofence_min = [-10, -10, -20]
@@ -67,11 +76,18 @@ class Link:
 
 @pytest.fixture
 def link(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Link]:
-    ros_env(monkeypatch, str(tmp_path / "ros_log"))
     key = secrets.token_bytes(32)
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(key.hex() + "\n", encoding="ascii")
     key_file.chmod(0o600)
+    with _link(tmp_path, monkeypatch, key, key_file) as made:
+        yield made
+
+
+@contextlib.contextmanager
+def _link(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, key: bytes | None,
+          key_file: Path | None) -> Iterator[Link]:
+    ros_env(monkeypatch, str(tmp_path / "ros_log"))
     fleet = Fleet.create(name="mavlink-test")
     gcs, uav = fleet.enroll("gcs1", role="gcs"), fleet.enroll("uav1", role="uav")
     fleet.set_policy(GRANTS)
@@ -136,3 +152,20 @@ def test_key_file_must_be_private(tmp_path: Path) -> None:
     key_file.write_bytes(b"short")
     with pytest.raises(GatewayError, match="32 bytes or 64 hex digits"):
         mavlink_sink(route)
+
+
+def test_unsigned_route_needs_insecure_and_is_warned_about(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    """Without a key a route refuses to load; with insecure = true it works and warns once."""
+    with pytest.raises(GatewayConfigError, match=r"needs signing_key_file .*insecure = true"):
+        GatewayConfig.from_text(config(9, None).replace("insecure = true", ""))
+    caplog.set_level(logging.WARNING, logger="skyseal.bridge_ros2")
+    with _link(tmp_path, monkeypatch, None, None) as unsigned:
+        warned = [r.getMessage() for r in caplog.records if "unsigned" in r.getMessage()]
+        assert len(warned) == 1
+        assert "route 'mavlink' sends MAVLink to udpout:127.0.0.1:" in warned[0]
+        assert "unsigned (insecure = true)" in warned[0]
+        metrics = unsigned.vehicle.metrics
+        good = setpoint_cdr(position=[1.0, 2.0, -3.0], yaw=0.5)
+        assert keep_sending(lambda: unsigned.pub.put(good), lambda: metrics()["setpoints"] >= 3)
+        assert not unsigned.vehicle.signed

@@ -294,8 +294,19 @@ def test_mavlink_routes() -> None:
     route = parse(mav).routes[0]
     assert route.signing_key_file == Path("/etc/skyseal/mav.key")
     assert route.topic is None
-    assert "needs url and signing_key_file" in error(mav.replace('url = "udpout:127.0.0.1:14540"',
-                                                                 ""))
+    assert route.insecure is False
+    assert "needs url" in error(mav.replace('url = "udpout:127.0.0.1:14540"', ""))
+    # signed by default: no key and no explicit insecure = true is refused, with the fix
+    unsigned = mav.replace('signing_key_file = "mav.key"', "")
+    assert "needs signing_key_file (make one with `skyseal keys mavlink-key NAME`), or " \
+           "insecure = true" in error(unsigned)
+    assert "needs signing_key_file" in error(unsigned.replace("roles", "insecure = false\nroles"))
+    insecure = parse(unsigned.replace("roles", "insecure = true\nroles")).routes[0]
+    assert insecure.insecure is True
+    assert insecure.signing_key_file is None
+    assert "exclude each other" in error(mav.replace("roles", "insecure = true\nroles"))
+    assert "insecure: must be true or false" in error(
+        unsigned.replace("roles", 'insecure = "yes"\nroles'))
     assert "has no topic" in error(mav.replace("[route.safety]", 'topic = "/x"\n[route.safety]'))
     assert "carries px4_msgs/msg/TrajectorySetpoint or px4_msgs/msg/VehicleCommand" in error(
         mav.replace("TrajectorySetpoint", "VehicleOdometry"))

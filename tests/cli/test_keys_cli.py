@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 SUBCOMMANDS = ["init-authority", "new-node", "issue", "policy", "revoke", "list", "show",
-               "export-public", "enroll-token", "import"]
+               "export-public", "enroll-token", "import", "mavlink-key"]
 
 GRANTS = """\
 [[grant]]
@@ -252,3 +252,24 @@ def test_pq_fleet(cli: Cli) -> None:
     bad = cli("enroll-token", "x", "--role", "uav", "--ttl", "30d", ok=False)
     assert bad.returncode == 2
     assert "at most 7 days" in bad.stderr
+
+
+def test_mavlink_key(cli: Cli, tmp_path: Path) -> None:
+    """A MAVLink 2 key the sim and the gateway read; 0600 everywhere; never printed."""
+    from skyseal.cli._sim import _mavlink_key  # noqa: PLC0415 - the vehicle side's reader
+
+    made = cli("mavlink-key", "uav1")
+    path = cli.ks / "mavlink/uav1.key"
+    assert made.stdout == f"created MAVLink 2 signing key 'uav1': {path}\n"
+    assert os.stat(path).st_mode & 0o777 == 0o600
+    key = _mavlink_key(str(path))
+    assert key is not None
+    assert len(key) == 32
+    again = cli("mavlink-key", "uav1", "--out", str(tmp_path / "vehicle.key"))
+    assert "(exists, kept)" in again.stdout
+    assert _mavlink_key(str(tmp_path / "vehicle.key")) == key
+    assert os.stat(tmp_path / "vehicle.key").st_mode & 0o777 == 0o600
+    cli.fails("mavlink-key", "uav1", "--out", str(tmp_path / "vehicle.key"),
+              match="vehicle.key already exists; refusing to overwrite it")
+    cli.fails("mavlink-key", "bad/name", match="invalid")
+    assert not any(key.hex() in text for text in cli.outputs)

@@ -392,6 +392,20 @@ def test_unsigned_face_accepts_unsigned_peers(model: RecordingMultirotor,
             g.close()
 
 
+def test_insecure_sink_sends_unsigned_only_when_asked(model: RecordingMultirotor) -> None:
+    with MavlinkVehicle(model, "udpin:127.0.0.1:0") as uav, \
+            MavlinkSetpointSink(f"udpout:127.0.0.1:{uav.local_port}", signing_key=None,
+                                insecure=True) as sink:
+        assert sink.send_setpoint(position=(0.0, 0.0, -1.0), yaw=0.0)
+        assert wait_until(lambda: uav.metrics()["setpoints"] >= 1)
+    with MavlinkVehicle(model, "udpin:127.0.0.1:0", signing_key=KEY) as signed, \
+            MavlinkSetpointSink(f"udpout:127.0.0.1:{signed.local_port}", signing_key=None,
+                                insecure=True) as sink:
+        sink.send_setpoint(position=(0.0, 0.0, -1.0), yaw=0.0)
+        assert wait_until(lambda: signed.metrics()["unsigned_refused"] >= 1)
+        assert signed.metrics()["setpoints"] == 0
+
+
 # --------------------------------------------------------------------------- telemetry
 
 
@@ -547,7 +561,9 @@ def test_sink_is_thread_safe(sink: MavlinkSetpointSink, face: MavlinkVehicle) ->
 
 
 @pytest.mark.parametrize("kwargs", [
-    {"signing_key": None},
+    {"signing_key": None},                      # unsigned only when asked for
+    {"signing_key": None, "insecure": 1},       # ... with a real bool
+    {"signing_key": KEY, "insecure": True},     # a key and "unsigned" contradict
     {"signing_key": b"short"},
     {"target_system": 256},
     {"heartbeat_hz": -1},

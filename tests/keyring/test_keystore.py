@@ -15,6 +15,7 @@ from skyseal.keyring import (
     CorruptFileError,
     ForeignFileError,
     KeyPermissionError,
+    KeyringValueError,
     Keystore,
     KeystoreError,
     KeystoreExistsError,
@@ -286,3 +287,38 @@ def test_read_private_checks_the_open_file(tmp_path: Path) -> None:
         read_private(path)
     with pytest.raises(KeystoreError, match="not a regular file"):
         read_private(tmp_path)
+
+
+def test_mavlink_key_is_private_random_hex_and_never_overwritten(store: Keystore,
+                                                                 tmp_path: Path) -> None:
+    path = store.create_mavlink_key("uav1")
+    assert path == store.root / "mavlink" / "uav1.key"
+    assert mode(path) == 0o600
+    assert mode(path.parent) == 0o700
+    text = path.read_bytes()
+    assert len(text) == 65
+    assert text.endswith(b"\n")
+    key = bytes.fromhex(text[:64].decode("ascii"))
+    assert any(key)
+    other = store.create_mavlink_key("uav2")
+    assert other.read_bytes() != text  # fresh randomness per key
+    with pytest.raises(KeystoreExistsError, match="refusing to overwrite"):
+        store.create_mavlink_key("uav1")
+    assert path.read_bytes() == text
+    with pytest.raises(KeyringValueError, match="invalid"):
+        store.create_mavlink_key("../uav1")
+    with pytest.raises(KeyringValueError, match="not all zero"):
+        store.create_mavlink_key("zero", rng=bytes)
+    assert not store.mavlink_key_path("zero").exists()
+
+    copy = store.copy_mavlink_key("uav1", tmp_path / "vehicle.key")
+    assert copy.read_bytes() == text
+    assert mode(copy) == 0o600
+    with pytest.raises(KeystoreExistsError, match="refusing to overwrite"):
+        store.copy_mavlink_key("uav1", copy)
+    with pytest.raises(KeystoreNotFoundError):
+        store.copy_mavlink_key("ghost", tmp_path / "ghost.key")
+    path.chmod(0o644)
+    with pytest.raises(KeyPermissionError, match="chmod 600"):
+        store.copy_mavlink_key("uav1", tmp_path / "leak.key")
+    assert not (tmp_path / "leak.key").exists()
