@@ -524,6 +524,10 @@ class Gateway:
             link = (r.url, str(r.signing_key_file))
             sink = self._sinks.get(link)
             if sink is None:
+                if r.insecure:
+                    _log.warning("skyseal gateway: warning: route %r sends MAVLink to %s "
+                                 "unsigned (insecure = true): anyone on that link can command "
+                                 "the autopilot", r.name, r.url)
                 sink = self._sinks[link] = self._sink_factory(r)
             ib.sink = sink
         else:
@@ -532,10 +536,6 @@ class Gateway:
             if pub is None:
                 with _ros_errors(f"creating the publisher of {r.topic}"):
                     pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
-                if r.insecure:
-                    _log.warning("skyseal gateway: warning: route %r sends MAVLink to %s "
-                                 "unsigned (insecure = true): anyone on that link can command "
-                                 "the autopilot", r.name, r.url)
                         mtype.cls, r.topic, _qos(r.qos))
             ib.publisher = pub
         return ib

@@ -163,6 +163,7 @@ class Route:
     allowed_commands: Mapping[str, frozenset[int]] = field(default_factory=dict)
     url: str | None = None
     signing_key_file: Path | None = None
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         if self.direction not in ("inbound", "outbound"):
@@ -170,7 +171,6 @@ class Route:
                 f"direction must be 'inbound' or 'outbound', not {self.direction!r}")
         if self.kind not in ("ros", "mavlink"):
             raise GatewayConfigError(f"kind must be 'ros' or 'mavlink', not {self.kind!r}")
-    insecure: bool = False
         if self.qos not in QOS_PROFILES:
             raise GatewayConfigError(
                 f"qos must be one of {', '.join(QOS_PROFILES)}, not {self.qos!r}")
