@@ -27,6 +27,7 @@ COUNTERS: Final = (
     "held",            # samples held while a key or a sender certificate was fetched
     "key_queries",     # key-recovery queries sent
     "key_replies",     # key-recovery queries answered by this node's publishers
+    "key_refused",     # key-recovery queries refused: the asker is revoked
     "unwraps",         # HPKE unwraps (at most one per sender key rotation)
     "hook_calls",      # on_unknown_sender calls
     "hook_errors",     # on_unknown_sender raised

@@ -17,7 +17,14 @@ Threads (all the node's own, named ``skyseal-*-<node name>``):
   known yet, and runs handlers. It never waits on the network.
 * the **recovery** thread sends key queries and calls ``on_unknown_sender``,
   one at a time, and posts the results back to the worker.
-* the **ticker** publishes alerts (rate-limited) and periodic metrics.
+* the **ticker** publishes alerts (rate-limited) and periodic metrics, and
+  re-resolves every publisher's recipients when the trust or policy store
+  changed (a revoked recipient's stream key is rotated even if nothing is put).
+
+Trust: unless told ``NodeOptions(static_trust=True)``, a node follows its key
+service through a :class:`~skyseal.transport.TrustSync` (its own, or the
+caller's via ``trust_sync=``) and refuses to start when none answers
+(:class:`~skyseal.transport.NoTrustSourceError`).
 
 The key expressions, formats and rates are in docs/transport.md.
 """
@@ -67,9 +74,11 @@ from skyseal.transport._hold import Held, HoldBook
 from skyseal.transport._ksproto import iter_replies
 from skyseal.transport._metrics import AlertBuffer, Metrics
 from skyseal.transport._session import Publisher, Query, Session
+from skyseal.transport._trustsync import TrustSync
 from skyseal.transport.errors import (
     ClosedError,
     NoRecipientsError,
+    NoTrustSourceError,
     TransportConfigError,
     TransportError,
 )
@@ -203,6 +212,12 @@ class NodeOptions:
         alerts: publish alerts on ``@skyseal/alerts/<name>``.
         alert_rate: alerts per second at most (counts aggregate meanwhile).
         metrics_period: seconds between metrics on ``@skyseal/metrics/<name>``; 0 disables.
+        static_trust: follow no key service: the trust store, policy and CRL change only
+            when the caller changes them, so a revocation published by the key service
+            never reaches this node. The explicit opt-out for in-process fleets, tests
+            and benches; without it the node needs a trust source (docs/transport.md §8).
+        trust_wait_seconds: how long the node waits at start for its key service to
+            answer (a policy or CRL) before it refuses to start.
     """
 
     max_age_seconds: float = 2.0
@@ -214,10 +229,13 @@ class NodeOptions:
     alerts: bool = True
     alert_rate: float = 5.0
     metrics_period: float = 5.0
+    static_trust: bool = False
+    trust_wait_seconds: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
-                     "key_query_timeout", "key_query_interval", "alert_rate"):
+                     "key_query_timeout", "key_query_interval", "alert_rate",
+                     "trust_wait_seconds"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value <= 0:
                 raise TransportConfigError(f"node option {name} must be a positive number")
@@ -230,6 +248,8 @@ class NodeOptions:
             raise TransportConfigError("node option metrics_period must be >= 0 (0 disables)")
         if not isinstance(self.alerts, bool):
             raise TransportConfigError("node option alerts must be true or false")
+        if not isinstance(self.static_trust, bool):
+            raise TransportConfigError("node option static_trust must be true or false")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> NodeOptions:
@@ -407,27 +427,41 @@ class SecurePublisher:
             raise TransportConfigError(f"publisher on {self.keyexpr!r}: {exc}") from exc
 
     def _current_sender(self) -> Sender:
-        """The sender with an up-to-date recipient set (lock held)."""
-        if self._fixed is not None or not self.suite.encrypted:
+        """The sender with an up-to-date recipient set (lock held).
+
+        Fixed recipients are used as given, less any the trust store lists as
+        revoked; otherwise they are resolved from the policy.
+        """
+        if not self.suite.encrypted:
             assert self._sender is not None
             return self._sender
         now = time.monotonic()
         fingerprint = self._node._trust_version()
         if self._sender is None or fingerprint != self._fingerprint or now >= self._refresh_at:
-            keys = self._node._resolve_recipients(self.keyexpr, self.suite)
+            if self._fixed is not None:
+                keys = self._node._unrevoked(self._fixed)
+            else:
+                keys = self._node._resolve_recipients(self.keyexpr, self.suite)
             self._fingerprint, self._refresh_at = fingerprint, now + _RECIPIENTS_REFRESH_S
             self._empty = not keys
             if keys:
                 if self._sender is None:
                     self._sender = self._new_sender(keys)
-                elif tuple(k.rcpt_id for k in keys) != tuple(
-                        k.rcpt_id for k in self._sender.recipients):
+                elif {k.rcpt_id for k in keys} != {k.rcpt_id for k in self._sender.recipients}:
                     self._sender.set_recipients(keys)  # rotates the content key
                     _log.info("publisher %r: recipients changed (%d), key rotated",
                               self.keyexpr, len(keys))
         if self._empty or self._sender is None:
             raise NoRecipientsError(f"no authorized recipient for {self.keyexpr!r}")
         return self._sender
+
+    def _refresh_recipients(self) -> None:
+        """Re-resolve the recipients now, rotating the key if they changed (the ticker)."""
+        with self._lock:
+            if self._closed or self._sender is None or not self.suite.encrypted:
+                return
+            with contextlib.suppress(NoRecipientsError):  # the next put raises it
+                self._current_sender()
 
     def put(self, payload: bytes) -> int:
         """Seal and publish ``payload``.
@@ -482,8 +516,19 @@ class SecurePublisher:
             return envelope
 
     def _on_key_query(self, query: Query) -> None:
-        """Answer a key-recovery query (on a Zenoh thread: no blocking besides the lock)."""
+        """Answer a key-recovery query (on a Zenoh thread: no blocking besides the lock).
+
+        A query names its asker (its 16-byte sender id as payload, unauthenticated):
+        an asker the trust store lists as revoked is refused, counted and alerted.
+        What keeps the key from a revoked node that does not say who it is: the
+        reply's key block is wrapped for the current recipients only, which the
+        lock-held re-resolution in :meth:`_key_envelope` has just brought up to date.
+        """
         try:
+            asker = query.payload
+            if len(asker) == 16 and self._node._is_revoked(asker):
+                self._node._refuse_key(self.keyexpr)
+                return
             envelope = self._key_envelope()
             if envelope is not None:
                 query.reply(envelope)
@@ -644,11 +689,23 @@ class SecureNode:
         on_unknown_sender: called (on the node's recovery thread, one call at a
             time) with the sender id of an envelope from an unknown sender;
             returns ``True`` once the trust store knows it. Held samples are
-            then opened again.
+            then opened again. Default with a trust source: its
+            :meth:`TrustSync.fetch_sender`.
+        trust_sync: a :class:`TrustSync` the caller owns (e.g. one that also
+            records updates in a keystore) over this node's ``trust`` and
+            ``policies``; started if it was not. Default: the node makes its
+            own over ``session`` and closes it with itself.
         options: tunables (:class:`NodeOptions`).
 
+    Trust source: the node follows revocations and policy updates from the
+    key service unless ``options.static_trust`` is true. It waits up to
+    ``options.trust_wait_seconds`` at start for the service's policy or CRL.
+
     Raises:
-        TransportConfigError: inconsistent suites or options.
+        NoTrustSourceError: no key service answered in time, or ``trust`` is not a
+            :class:`~skyseal.keyring.FleetTrust` with a ``policies`` store to keep
+            current, and ``static_trust`` is not set.
+        TransportConfigError: inconsistent suites, options or trust source.
         TransportError: Zenoh refused to declare the alerts or metrics publisher.
     """
 
@@ -663,6 +720,7 @@ class SecureNode:
         clock: Clock | None = None,
         suites: Iterable[Suite | str] | None = None,
         on_unknown_sender: UnknownSenderHook | None = None,
+        trust_sync: TrustSync | None = None,
         options: NodeOptions | None = None,
     ) -> None:
         self.session = session
@@ -708,7 +766,13 @@ class SecureNode:
         self._stop = threading.Event()
         self._alert_out: _SignedOut | None = None
         self._metrics_out: _SignedOut | None = None
+        self._seen_version: tuple[int, int, int] | None = None  # the ticker's, see _tick
+        self._sync: TrustSync | None = None
+        self._own_sync = False
         try:
+            self._sync = self._trust_source(trust_sync)
+            if self._hook is None and self._sync is not None:
+                self._hook = self._sync.fetch_sender
             if opts.alerts:
                 self._alert_out = _SignedOut(session, identity, alerts_keyexpr(identity.name),
                                              self.clock)
@@ -717,6 +781,7 @@ class SecureNode:
                                                metrics_keyexpr(identity.name), self.clock)
         except BaseException:
             self._close_outputs()
+            self._close_sync()
             raise
         name = identity.name
         self._threads = [
@@ -727,7 +792,48 @@ class SecureNode:
         for t in self._threads:
             t.start()
 
+    def _trust_source(self, given: TrustSync | None) -> TrustSync | None:
+        """The TrustSync this node follows (started and synced), or ``None`` if static."""
+        opts, name = self.options, self.identity.name
+        if opts.static_trust:
+            if given is not None:
+                raise TransportConfigError(
+                    f"node {name!r}: static_trust and trust_sync= exclude each other")
+            _log.warning("node %r: static trust: revocations and policy updates from a key "
+                         "service are not followed", name)
+            return None
+        hint = "or set NodeOptions(static_trust=True) to run without revocation updates"
+        if given is not None:
+            if given.trust is not self._trust or given.policies is not self._policies:
+                raise TransportConfigError(
+                    f"node {name!r}: trust_sync= must keep this node's own trust and "
+                    "policies stores")
+            sync = given.start()
+        else:
+            if not isinstance(self._trust, FleetTrust) or self._policies is None:
+                raise NoTrustSourceError(
+                    f"node {name!r} has no trust source: give it a FleetTrust and "
+                    f"policies= (it then follows the key service), {hint}")
+            sync = TrustSync(self.session, self._trust, self._policies)
+            self._own_sync = True
+            self._sync = sync  # closed by _close_sync if anything below fails
+            sync.start()
+        if not sync.wait_synced(opts.trust_wait_seconds):
+            raise NoTrustSourceError(
+                f"node {name!r} has no trust source: no key service answered within "
+                f"{opts.trust_wait_seconds:g} s (start one: skyseal keyservice), {hint}")
+        return sync
+
+    def _close_sync(self) -> None:
+        if self._own_sync and self._sync is not None:
+            self._sync.close()
+
     # --- properties ---------------------------------------------------------------
+
+    @property
+    def trust_sync(self) -> TrustSync | None:
+        """The :class:`TrustSync` this node follows; ``None`` with ``static_trust``."""
+        return self._sync
 
     @property
     def name(self) -> str:
@@ -866,6 +972,28 @@ class SecureNode:
         count = len(trust) if isinstance(trust, Sized) else -1
         crl = trust.revocations.current if isinstance(trust, FleetTrust) else None
         return (0 if policy is None else policy.serial, count, 0 if crl is None else crl.number)
+
+    def _unrevoked(self, keys: tuple[EncryptionKey, ...]) -> tuple[EncryptionKey, ...]:
+        """Fixed recipients minus those of peers the trust store lists as revoked."""
+        if not isinstance(self._trust, _Directory):
+            return keys
+        revoked = {p.encryption_key.rcpt_id for p in self._trust.peers()
+                   if p.revoked and p.encryption_key is not None}
+        return tuple(k for k in keys if k.rcpt_id not in revoked) if revoked else keys
+
+    def _is_revoked(self, sender_id: bytes) -> bool:
+        """Whether the trust store knows ``sender_id`` and lists it as revoked."""
+        peer = self._trust.peer(sender_id)
+        return peer is not None and peer.revoked
+
+    def _refuse_key(self, keyexpr: str) -> None:
+        """Count and alert a key query refused because the asker is revoked."""
+        self.metrics.add("key_refused")
+        self.metrics.reject(Reason.REVOKED)
+        _log.debug("node %r refused a key query on %r: the asker is revoked", self.name,
+                   keyexpr)
+        if self._alert_out is not None:
+            self._alerts.add(Reason.REVOKED.value, keyexpr, fold=keyexpr)
 
     def _resolve_recipients(self, keyexpr: str, suite: Suite) -> tuple[EncryptionKey, ...]:
         """Every trusted, valid, non-revoked peer the current policy lets subscribe."""
@@ -1314,6 +1442,7 @@ class SecureNode:
         try:
             for envelope in iter_replies(self.session,
                                          key_keyexpr(task.sender_id, task.keyexpr),
+                                         payload=self.sender_id,  # who asks (§6.1)
                                          timeout=self.options.key_query_timeout):
                 if _sender_id_of(envelope) != task.sender_id:
                     continue  # not even claiming to be from that sender
@@ -1344,6 +1473,7 @@ class SecureNode:
         next_metrics = time.monotonic() + period if self._metrics_out is not None else None
         while not self._stop.wait(_TICK_S):
             try:
+                self._follow_trust()
                 if self._alert_out is not None:
                     self._flush_alerts(self._alert_out)
                 if self._metrics_out is not None and next_metrics is not None \
@@ -1357,6 +1487,23 @@ class SecureNode:
             except Exception as exc:  # noqa: BLE001 - outermost boundary of the ticker
                 self.metrics.add("internal_error")
                 _log.error("node %r: ticker error %s", self.name, type(exc).__name__)
+
+    def _follow_trust(self) -> None:
+        """After a trust or policy change, re-resolve every publisher's recipients now.
+
+        A put re-resolves too, but an idle publisher would otherwise keep
+        its content key, and its key queryable would go on answering with it,
+        until its next put: here a revoked recipient loses the stream key
+        within a tick of the CRL reaching this node.
+        """
+        version = self._trust_version()
+        if version == self._seen_version:
+            return
+        self._seen_version = version
+        with self._cond:
+            pubs = list(self._publishers)
+        for pub in pubs:
+            pub._refresh_recipients()
 
     def _flush_alerts(self, out: _SignedOut) -> None:
         with self._cond:
@@ -1410,3 +1557,4 @@ class SecureNode:
                     _log.warning("node %r: thread %s did not stop in %.0f s (a slow hook?)",
                                  self.name, t.name, _JOIN_S)
         self._close_outputs()
+        self._close_sync()

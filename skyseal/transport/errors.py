@@ -5,6 +5,7 @@
     SkysealError
     └── TransportError             anything Zenoh refused, translated in one place
         ├── TransportConfigError   bad configuration or key expression (also ValueError)
+        │   └── NoTrustSourceError a node that would not learn revocations (no key service)
         ├── ConnectError           no link could be opened (endpoint down, TLS refused)
         ├── ClosedError            the session or entity was already closed
         ├── NoRecipientsError      the policy leaves a publisher nobody to encrypt for
@@ -31,6 +32,7 @@ __all__ = [
     "KeyServiceError",
     "NoRecipientsError",
     "NoReplyError",
+    "NoTrustSourceError",
     "PinMismatchError",
     "TransportConfigError",
     "TransportError",
@@ -43,6 +45,12 @@ class TransportError(SkysealError):
 
 class TransportConfigError(ValueError, TransportError):
     """A configuration value or key expression Zenoh does not accept."""
+
+
+class NoTrustSourceError(TransportConfigError):
+    """A :class:`~skyseal.transport.SecureNode` has no trust source: it would never learn a
+    revocation or a policy change (no key service answered, or nothing to sync into), and
+    the caller did not opt out with ``NodeOptions(static_trust=True)``."""
 
 
 class ConnectError(TransportError):

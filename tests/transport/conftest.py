@@ -8,6 +8,7 @@ modules: ``import conftest`` would be ambiguous next to ``tests/conftest.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import threading
 from collections.abc import Iterator
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 import pytest
 
 from skyseal.keyring import Fleet, NodeIdentity
-from skyseal.transport import ConnectError, SecureNode, Session, SessionConfig
+from skyseal.transport import ConnectError, NodeOptions, SecureNode, Session, SessionConfig
 
 GRANTS = """
 [[grant]]
@@ -36,8 +37,8 @@ subscribe = ["fleet/${name}/**"]
 """gcs commands UAVs and reads telemetry and alerts; a UAV takes only its own commands;
 a rogue is a valid fleet member with no publish grant at all."""
 
-NODE_THREADS = ("skyseal-rx-", "skyseal-recovery-", "skyseal-ticker-")
-"""Name prefixes of a SecureNode's threads."""
+NODE_THREADS = ("skyseal-rx-", "skyseal-recovery-", "skyseal-ticker-", "skyseal-trustsync")
+"""Name prefixes of a SecureNode's threads (and of the TrustSync it makes for itself)."""
 
 
 def free_port() -> int:
@@ -99,7 +100,15 @@ class Nodes:
     fleet: Fleet
     nodes: list[SecureNode] = field(default_factory=list)
 
-    def node(self, session: Session, identity: NodeIdentity, **kw: object) -> SecureNode:
+    def node(self, session: Session, identity: NodeIdentity, *, static: bool = True,
+             **kw: object) -> SecureNode:
+        """A node over the shared in-memory fleet. ``static``: it follows no key service
+        (the explicit opt-out; the tests change the fleet's stores directly). Pass
+        ``static=False`` for a node that must follow a key service."""
+        if static:
+            options = kw.get("options") or NodeOptions()
+            assert isinstance(options, NodeOptions)
+            kw["options"] = dataclasses.replace(options, static_trust=True)
         kw.setdefault("policies", self.fleet.policies)
         trust = kw.pop("trust", self.fleet.trust)
         authorize = kw.pop("authorize", self.fleet.authorizer)

@@ -201,10 +201,13 @@ def test_round_trip_in_other_families(family: str, net: Net) -> None:
     fleet.set_policy(GRANTS)
     a, b = net.pair()
     made = []
+    static = NodeOptions(static_trust=True)  # one in-memory fleet, no key service
     try:
-        gcs = SecureNode(a, gcs_id, fleet.trust, fleet.authorizer, policies=fleet.policies)
+        gcs = SecureNode(a, gcs_id, fleet.trust, fleet.authorizer, policies=fleet.policies,
+                         options=static)
         made.append(gcs)
-        uav = SecureNode(b, uav_id, fleet.trust, fleet.authorizer, policies=fleet.policies)
+        uav = SecureNode(b, uav_id, fleet.trust, fleet.authorizer, policies=fleet.policies,
+                         options=static)
         made.append(uav)
         sub = uav.subscriber(CMD)
         alerts = gcs.subscriber(alerts_keyexpr("uav1"), suites=[f"{family}-signed"])
