@@ -25,7 +25,14 @@ from typing import Any, Final, Literal, TypeVar
 from skyseal.bridge_ros2._messages import MessageError, message_type
 from skyseal.errors import SkysealError
 from skyseal.keyring import NAME_PLACEHOLDER, KeyringValueError, validate_key, validate_keyexpr
-from skyseal.transport import NodeOptions, SessionConfig, TlsConfig, TransportConfigError
+from skyseal.transport import (
+    NodeOptions,
+    SessionConfig,
+    TlsConfig,
+    TransportConfigError,
+    endpoint_host,
+    is_loopback,
+)
 
 __all__ = [
     "COMMAND_TYPE",
@@ -364,6 +371,28 @@ class GatewayConfig:
         problem = _route_set_problem(self.routes, self.heartbeat)
         if problem is not None:
             raise GatewayConfigError(f"route #{problem[0] + 1}: {problem[1]}")
+        exposed = self.exposed_listeners()
+        if exposed and not (self.session is not None and self.session.allow_insecure):
+            raise GatewayConfigError(
+                f"session: the gateway listens on {exposed[0]}, which takes links around the "
+                "router's access control; make it a client of the drone's router (mode = "
+                '"client") or listen on loopback only, or set allow_insecure = true')
+
+    def exposed_listeners(self) -> tuple[str, ...]:
+        """Listen endpoints of a peer or router gateway on an address other than loopback."""
+        if self.session is None or self.session.mode == "client":
+            return ()
+        return tuple(ep for ep in self.session.listen
+                     if not is_loopback(endpoint_host(ep)[1]))
+
+    def warnings(self) -> tuple[str, ...]:
+        """What the gateway prints at start-up, one line each (nothing if hardened)."""
+        if self.session is None:
+            return ()
+        out = list(self.session.warnings())
+        out.extend(f"listening on {ep} takes links around the router's access control"
+                   for ep in self.exposed_listeners())
+        return tuple(out)
 
     @classmethod
     def from_file(cls, path: str | Path) -> GatewayConfig:

@@ -15,7 +15,7 @@ from skyseal.bridge_ros2 import (
     SafetyConfig,
     message_type,
 )
-from skyseal.transport import NodeOptions, SessionConfig
+from skyseal.transport import NodeOptions, SessionConfig, TlsConfig
 
 pytestmark = pytest.mark.ros  # message types are resolved from the installed px4_msgs
 
@@ -66,7 +66,12 @@ def test_example_file_parses() -> None:
     assert config.node.name == "uav1"
     assert config.node.keystore == EXAMPLE.parent / "../keys/uav1"
     assert config.node.options.max_age_seconds == 1.0
-    assert config.session == SessionConfig(mode="peer", listen=("tcp/0.0.0.0:7447",))
+    zenoh_dir = EXAMPLE.parent / "../zenoh"
+    assert config.session == SessionConfig(
+        mode="client", connect=("tls/127.0.0.1:7447",),
+        tls=TlsConfig(root_ca=zenoh_dir / "authority.pem", certificate=zenoh_dir / "uav1.pem",
+                      private_key=zenoh_dir / "uav1.key"))
+    assert config.warnings() == ()
     command = config.routes[1]
     cmd_cls = message_type("px4_msgs/msg/VehicleCommand").cls
     assert command.allowed_commands["gcs"] == {
@@ -75,6 +80,31 @@ def test_example_file_parses() -> None:
     status = config.routes[3]
     assert (status.topic, status.qos, status.rate_limit_hz) == (
         "/fmu/out/vehicle_status_v1", "px4_out", 2.0)
+
+
+@pytest.mark.parametrize("listen", ["tls/0.0.0.0:7447", "tls/10.0.0.1:7447"])
+def test_a_gateway_listening_beyond_loopback_is_refused(listen: str) -> None:
+    text = BASE.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["{listen}"]')
+    message = error(text)
+    assert f"the gateway listens on {listen}" in message
+    assert "allow_insecure" in message
+    config = parse(text.replace("[session]\n", "[session]\nallow_insecure = true\n"))
+    assert config.warnings() == (
+        f"listening on {listen} takes links around the router's access control",)
+
+
+def test_a_loopback_peer_gateway_is_accepted_with_a_plain_tcp_warning() -> None:
+    config = parse(BASE)
+    (line,) = config.warnings()
+    assert line.startswith("tcp/127.0.0.1:7447: no TLS")
+
+
+def test_session_weaknesses_are_refused_with_their_line() -> None:
+    message = error(BASE.replace("[session]\n", "[session]\ngossip = true\n"))
+    assert "gossip is on" in message
+    assert "gw.toml" in message
+    message = error(BASE + '[session.zenoh]\n"adminspace/enabled" = true\n')
+    assert "turns on adminspace" in message
 
 
 def test_defaults() -> None:
@@ -164,7 +194,8 @@ def test_unknown_key_names_key_and_line(text: str, line: int, key: str, where: s
 
 def test_unknown_key_after_multiline_values_and_strings() -> None:
     text = BASE.replace("geofence_min = [-10, -10, -20]", "geofence_min = [\n  -10,\n  -10, -20]")
-    text += '\n[session.zenoh]\n"metadata/note" = """\n[route]\ncolour = 1\n"""\n'
+    text += ('\n[session.zenoh]\n"transport/link/tls/root_ca_certificate" = """\n[route]\n'
+             'colour = 1\n"""\n')
     text += "[heartbeat]\nenabled = true\ncolour = 2\n"
     assert error(text).startswith("gw.toml:29: unknown key 'colour' in heartbeat")
 
