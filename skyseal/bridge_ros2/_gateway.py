@@ -411,7 +411,8 @@ class Gateway:
         Everything opened here is closed by :meth:`close`. The node's trust
         store, policy and revocations stay current through
         :class:`~skyseal.transport.TrustSync`; unknown senders' certificates
-        are fetched from the key service on demand.
+        are fetched from the key service on demand. Without a key service the
+        gateway does not start, unless ``[node.options] static_trust = true``.
 
         Args:
             config: with ``node`` and ``session``.
@@ -423,6 +424,7 @@ class Gateway:
             GatewayError: unusable passphrase file, no certificate, ROS 2 refused.
             KeyringError: keystore problems (``skyseal.keyring.errors``).
             TransportError: Zenoh refused the session.
+            NoTrustSourceError: no key service answered (a ``TransportConfigError``).
         """
         from skyseal.keyring import Keystore, PolicyAuthorizer  # noqa: PLC0415
         from skyseal.transport import Session, TrustSync  # noqa: PLC0415
@@ -440,10 +442,14 @@ class Gateway:
                                    "(skyseal keys issue, or enroll)")
             trust, policies = ks.trust(), ks.policies()
             session = stack.enter_context(Session(config.session))
-            sync = stack.enter_context(TrustSync(session, trust, policies, keystore=ks))
+            # the node follows this TrustSync, which also records updates in the keystore;
+            # with no key service answering it refuses to start (NoTrustSourceError),
+            # unless [node.options] static_trust = true says so
+            sync = None if nc.options.static_trust else stack.enter_context(
+                TrustSync(session, trust, policies, keystore=ks))
             node = stack.enter_context(SecureNode(
                 session, identity, trust, PolicyAuthorizer(policies), policies=policies,
-                on_unknown_sender=sync.fetch_sender, options=nc.options))
+                trust_sync=sync, options=nc.options))
             context = _ros_context(config.ros.domain_id)
             stack.callback(context.try_shutdown)
             gateway = cls(node, config, context=context, sink_factory=sink_factory)

@@ -129,6 +129,9 @@ _GATEWAY_TOML: Final = """\
 keystore = "{keystore}"
 name = "{uav}"
 
+[node.options]
+static_trust = true      # the bench runs no key service (one more process would skew it)
+
 [session]
 mode = "peer"
 listen = ["{endpoint}"]
@@ -694,7 +697,7 @@ class _Driver:
         trust, policies = self.keystore.trust(), self.keystore.policies()
         ground = self.stack.enter_context(SecureNode(
             sess, self.identities[GCS], trust, PolicyAuthorizer(policies), policies=policies,
-            options=NodeOptions(alerts=False, metrics_period=0)))
+            options=NodeOptions(alerts=False, metrics_period=0, static_trust=True)))
         ground.subscriber(gateway_metrics_keyexpr(UAV), self.metrics,
                           suites=("ed25519-signed",))
         # the default publisher (congestion: drop), as a ground station streams setpoints
@@ -987,7 +990,7 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
         policies = keystore.policies()
         gw_node = stack.enter_context(SecureNode(
             sess, uav, keystore.trust(), PolicyAuthorizer(policies), policies=policies,
-            options=NodeOptions(alerts=False, metrics_period=0)))
+            options=NodeOptions(alerts=False, metrics_period=0, static_trust=True)))
         gw = stack.enter_context(Gateway(gw_node, config, context=ctx))
         # the handler the gateway's node calls with each verified message (private API:
         # this is the gateway's own per-message work, without the network around it)

@@ -252,9 +252,11 @@ class _Sink:
 
 def _responder_node(cand: str, session: Any, ident: Any, *, trust: Any, store: Any,
                     authorizer: Any) -> Any:
-    from skyseal.transport import SecureNode  # noqa: PLC0415
+    from skyseal.transport import NodeOptions, SecureNode  # noqa: PLC0415
 
-    node = SecureNode(session, ident, trust, authorizer, policies=store)
+    # a throwaway in-memory fleet and no key service: trust is static, said so explicitly
+    node = SecureNode(session, ident, trust, authorizer, policies=store,
+                      options=NodeOptions(static_trust=True))
     ack = session.publisher(_ke(cand, "ack"), block=True)
 
     def bad() -> int:
@@ -437,7 +439,7 @@ def _open_driver(cand: str, port: int, *, tls: dict[str, str] | None, ident: Any
 
 
 def _declare_driver(c: _Cand, ident: Any, fleet: Any, dummies: Sequence[Any]) -> None:
-    from skyseal.transport import SecureNode  # noqa: PLC0415
+    from skyseal.transport import NodeOptions, SecureNode  # noqa: PLC0415
 
     cand, session = c.name, c.session
     session.subscribe(_ke(cand, "ack"), lambda _k, d: c.acks.on_ack(d))
@@ -447,7 +449,8 @@ def _declare_driver(c: _Cand, ident: Any, fleet: Any, dummies: Sequence[Any]) ->
         session.subscribe(_ke(cand, "pong"), lambda _k, d: c.pongs.on_pong(d))
         return
     node = c.node = SecureNode(session, ident, fleet.trust, fleet.authorizer,
-                               policies=fleet.policies)
+                               policies=fleet.policies,
+                               options=NodeOptions(static_trust=True))  # no key service
     suite = _suite(cand)
     c.ping = node.publisher(_ke(cand, "ping"), suite=suite)
     c.data["data"] = node.publisher(_ke(cand, "d/data"), suite=suite, block=True)

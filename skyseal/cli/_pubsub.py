@@ -2,8 +2,9 @@
 
 Both run as one node of a keystore (``--keystore``, ``--node``), trust what
 that keystore trusts, and keep its policy and revocations current from the key
-service when one answers (``@skyseal/ks/...``); unknown senders' certificates
-are fetched from it on demand.
+service (``@skyseal/ks/...``); unknown senders' certificates are fetched from
+it on demand. With no key service answering they refuse to start, unless
+``--static-trust`` says to run on the keystore's trust as it is.
 """
 
 from __future__ import annotations
@@ -70,6 +71,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="session TOML (mode, endpoints, tls); overrides the flags above")
     p.add_argument("--type", metavar="TYPE", dest="msg_type",
                    help="ROS 2 message type, e.g. px4_msgs/msg/TrajectorySetpoint")
+    g.add_argument("--static-trust", action="store_true",
+                   help="run without a key service: trust, policy and revocations stay as the "
+                        "keystore has them (revocations published later are NOT followed)")
 
 
 def _session_config(args: argparse.Namespace) -> Any:
@@ -101,7 +105,13 @@ def _open_node(args: argparse.Namespace) -> Iterator[_Node]:
     import os  # noqa: PLC0415
 
     from skyseal.keyring import Keystore, PolicyAuthorizer, default_root  # noqa: PLC0415
-    from skyseal.transport import SecureNode, Session, TrustSync  # noqa: PLC0415
+    from skyseal.transport import (  # noqa: PLC0415
+        NodeOptions,
+        NoTrustSourceError,
+        SecureNode,
+        Session,
+        TrustSync,
+    )
 
     root = args.keystore or default_root(os.environ)
     ks = Keystore(root)
@@ -119,11 +129,19 @@ def _open_node(args: argparse.Namespace) -> Iterator[_Node]:
         raise CliError(f"node {name!r} has no certificate yet (skyseal keys issue, or enroll)")
     trust, policies = ks.trust(), ks.policies()
     config = _session_config(args)
+    options = NodeOptions(static_trust=bool(args.static_trust))
     with Session(config) as session:
-        sync = TrustSync(session, trust, policies, keystore=ks)
-        with sync, SecureNode(session, identity, trust, PolicyAuthorizer(policies),
-                              policies=policies, on_unknown_sender=sync.fetch_sender) as node:
-            yield _Node(node=node, name=name, sync=sync)
+        # the node follows this sync (which records updates in the keystore), and refuses
+        # to start when no key service answers, unless --static-trust
+        sync = None if options.static_trust else TrustSync(session, trust, policies, keystore=ks)
+        with sync or contextlib.nullcontext():
+            try:
+                node = SecureNode(session, identity, trust, PolicyAuthorizer(policies),
+                                  policies=policies, trust_sync=sync, options=options)
+            except NoTrustSourceError as exc:
+                raise CliError(f"{exc} (here: --static-trust)") from None
+            with node:
+                yield _Node(node=node, name=name, sync=sync)
 
 
 def _on_sigterm(signum: int, frame: object) -> None:

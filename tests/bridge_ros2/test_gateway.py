@@ -268,9 +268,10 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         try:
             drone, endpoint = listener(sessions)
             ground = connector(sessions, endpoint)
-            quiet = NodeOptions(alerts=False, metrics_period=0)
+            # one in-memory fleet and no key service: every node opts out explicitly
+            quiet = NodeOptions(alerts=False, metrics_period=0, static_trust=True)
             uav = SecureNode(drone, ids[UAV], fleet.trust, fleet.authorizer,
-                             policies=fleet.policies)
+                             policies=fleet.policies, options=NodeOptions(static_trust=True))
             closers.append(uav.close)
             for name in ("gcs1", "gcs2", "gcs3", "rogue1"):
                 clock = (lambda: time.time_ns() // 1000 - LAG_US) if name == "gcs3" else None

@@ -60,6 +60,7 @@ passphrase_file = "uav1.pass"
 
 [node.options]
 metrics_period = 0
+static_trust = true  # no key service in these tests
 
 [session]
 mode = "peer"
@@ -161,7 +162,8 @@ def test_gateway_process_forwards_and_stops_on_sigterm(setup: Setup,
         ground = connector(sessions, f"tcp/127.0.0.1:{setup.port}")
         with SecureNode(ground, ks.load_node("gcs1"), ks.trust(), ks.authorizer(),
                         policies=ks.policies(),
-                        options=NodeOptions(alerts=False, metrics_period=0)) as gcs:
+                        options=NodeOptions(alerts=False, metrics_period=0,
+                                            static_trust=True)) as gcs:
             pub = gcs.publisher("fleet/uav1/cmd/trajectory_setpoint",
                                 content_type=message_type(SETPOINT).content_type, block=True)
             sent = setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=0.625)
@@ -217,6 +219,23 @@ def test_unsafe_passphrase_file_is_refused(setup: Setup) -> None:
     assert r.returncode == 2
     assert "group/world accessible" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_without_a_key_service_the_gateway_refuses_to_start(setup: Setup) -> None:
+    """The fixture's config opts out (static_trust); without that, nobody answers: refused."""
+    opt_out = "static_trust = true  # no key service in these tests\n"
+    text = setup.config.read_text(encoding="utf-8")
+    assert opt_out in text
+    setup.config.write_text(text.replace(opt_out, "trust_wait_seconds = 0.5\n"), encoding="utf-8")
+    r = subprocess.run([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                        str(setup.config)], capture_output=True, text=True, env=gateway_env(),
+                       cwd=setup.config.parent, timeout=120, check=False)
+    assert r.returncode == 2
+    assert r.stdout == ""  # no ready line
+    errors = [line for line in r.stderr.splitlines() if line.startswith("skyseal: ")]
+    assert errors == ["skyseal: node 'uav1' has no trust source: no key service answered "
+                      "within 0.5 s (start one: skyseal keyservice), or set "
+                      "NodeOptions(static_trust=True) to run without revocation updates"]
 
 
 def test_confine_discovery() -> None:

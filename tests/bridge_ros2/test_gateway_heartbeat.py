@@ -200,7 +200,8 @@ def link(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Link]:
     try:
         drone, endpoint = listener(sessions)
         ground = connector(sessions, endpoint)
-        quiet = NodeOptions(alerts=False, metrics_period=0)
+        # one in-memory fleet and no key service: the nodes opt out explicitly
+        quiet = NodeOptions(alerts=False, metrics_period=0, static_trust=True)
         node = SecureNode(drone, uav, fleet.trust, fleet.authorizer, policies=fleet.policies,
                           options=quiet)
         closers.append(node.close)

@@ -37,6 +37,7 @@ def free_port() -> int:
 
 @pytest.fixture
 def keystore(tmp_path: Path) -> Path:
+    """A fleet keystore; the tests run no key service, so pub and echo get --static-trust."""
     ks = Keystore(tmp_path / "fleet")
     authority = Authority.create()
     ks.create_authority(authority)
@@ -63,7 +64,7 @@ def env() -> dict[str, str]:
 def start_echo(keystore: Path, port: int, *extra: str) -> subprocess.Popen[str]:
     proc = subprocess.Popen(
         skyseal("echo", "fleet/uav1/cmd/**", "--keystore", str(keystore), "--node", "uav1",
-                "--listen", f"tcp/127.0.0.1:{port}", *extra),
+                "--listen", f"tcp/127.0.0.1:{port}", "--static-trust", *extra),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
     assert proc.stderr is not None
     deadline = time.monotonic() + 30
@@ -86,7 +87,7 @@ def test_setpoint_from_pub_reaches_echo(keystore: Path) -> None:
                     "{position: [1, 2, -5], velocity: [.nan, .nan, .nan], yaw: 1.5}",
                     "--type", "px4_msgs/msg/TrajectorySetpoint", "--rate", "20", "--count", "5",
                     "--keystore", str(keystore), "--node", "gcs1",
-                    "--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer"),
+                    "--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer", "--static-trust"),
             capture_output=True, text=True, timeout=60, env=env(), check=False)
         assert pub.returncode == 0, pub.stderr
         assert pub.stdout.count("publishing #") == 5
@@ -108,7 +109,7 @@ def test_unauthorized_publisher_is_rejected_and_summarised(keystore: Path) -> No
         pub = subprocess.run(
             skyseal("pub", "fleet/uav1/cmd/land", "land now", "--count", "3", "--rate", "20",
                     "--keystore", str(keystore), "--node", "rogue",
-                    "--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer"),
+                    "--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer", "--static-trust"),
             capture_output=True, text=True, timeout=60, env=env(), check=False)
         assert pub.returncode == 0, pub.stderr
         time.sleep(0.5)  # let the last sample arrive before stopping the subscriber
@@ -140,3 +141,12 @@ def test_pub_errors_are_one_line(keystore: Path) -> None:
                        capture_output=True, text=True, timeout=60, env=env(), check=False)
     assert r.returncode == 2
     assert "Unable to connect" in r.stderr
+    # no key service answers: refused in one line, unless --static-trust (the tests above)
+    r = subprocess.run(skyseal("echo", "x/**", "--keystore", str(keystore), "--node", "uav1",
+                               "--listen", f"tcp/127.0.0.1:{free_port()}"),
+                       capture_output=True, text=True, timeout=60, env=env(), check=False)
+    assert r.returncode == 2
+    assert r.stderr.startswith("skyseal: node 'uav1' has no trust source: no key service "
+                               "answered"), r.stderr
+    assert r.stderr.rstrip().endswith("(here: --static-trust)")
+    assert len(r.stderr.strip().splitlines()) == 1
