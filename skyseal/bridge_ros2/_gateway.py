@@ -117,18 +117,23 @@ def gateway_metrics_keyexpr(name: str) -> str:
 
 
 def confine_discovery(environ: MutableMapping[str, str]) -> None:
-    """Make the next ``rclpy`` context discover DDS peers on this host only.
+    """Make the DDS participants created from now on stay on this host.
 
-    Jazzy's rclpy has no discovery option on ``Context.init``; rcl reads
-    ``ROS_AUTOMATIC_DISCOVERY_RANGE`` from the environment when a context is
-    initialised. Sets it to ``LOCALHOST`` and drops ``ROS_STATIC_PEERS`` (which
-    would add peers off the host) and the deprecated ``ROS_LOCALHOST_ONLY``.
-    Call it with ``os.environ`` before ``Context.init``; it changes the
-    process environment.
+    :func:`skyseal.flight.confine_dds`: the skyseal Fast DDS profile (loopback UDP
+    and shared memory only, no multicast, initial peers 127.0.0.1), named by
+    ``FASTRTPS_DEFAULT_PROFILES_FILE``; ``ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT``
+    (``LOCALHOST`` would make rmw_fastrtps add an unrestricted UDP transport on top);
+    ``ROS_STATIC_PEERS``, ``ROS_LOCALHOST_ONLY`` and discovery-server variables
+    removed. Call it with ``os.environ`` before the process's first rclpy context
+    (it changes the process environment), or with a child process's environment.
+
+    Raises:
+        DdsConfinementError: another RMW is selected, or this process already has a
+            participant that was not confined.
     """
-    environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    environ.pop("ROS_STATIC_PEERS", None)
-    environ.pop("ROS_LOCALHOST_ONLY", None)
+    from skyseal.flight._dds import confine_dds  # noqa: PLC0415 - pure, no rclpy
+
+    confine_dds(environ)
 
 
 # --- MAVLink sinks -------------------------------------------------------------------
@@ -364,6 +369,7 @@ class Gateway:
 
     Raises:
         GatewayError: ROS 2 refused a node, publisher or subscription; a sink failed.
+        DdsConfinementError: the node's DDS participant binds off loopback.
         TransportConfigError: a route's suites are not the node's.
         TransportError: Zenoh refused a subscription or publisher.
     """
@@ -422,6 +428,7 @@ class Gateway:
         Raises:
             GatewayConfigError: no ``[node]`` or ``[session]``.
             GatewayError: unusable passphrase file, no certificate, ROS 2 refused.
+            DdsConfinementError: DDS could not be kept on this host.
             KeyringError: keystore problems (``skyseal.keyring.errors``).
             TransportError: Zenoh refused the session.
             NoTrustSourceError: no key service answered (a ``TransportConfigError``).
@@ -459,8 +466,11 @@ class Gateway:
     def _start(self) -> None:
         from rclpy.node import Node  # noqa: PLC0415
 
+        from skyseal.flight._dds import confinement_check  # noqa: PLC0415 - pure
+
         config = self._config
-        with _ros_errors("creating the gateway node"):
+        # a context's first node brings its DDS participant: it must bind loopback only
+        with _ros_errors("creating the gateway node"), confinement_check("the gateway"):
             self._ros_node = Node(config.ros.node_name, context=self._context,
                                   use_global_arguments=False, start_parameter_services=False,
                                   enable_rosout=False)
@@ -845,7 +855,7 @@ class Gateway:
 
 
 def _ros_context(domain_id: int) -> Any:
-    """An rclpy context on ``domain_id`` with DDS discovery confined to this host."""
+    """An rclpy context on ``domain_id`` whose participant stays on this host."""
     from rclpy.context import Context  # noqa: PLC0415
 
     confine_discovery(os.environ)

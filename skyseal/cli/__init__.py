@@ -23,6 +23,7 @@ class CliError(SkysealError):
 def _parser() -> argparse.ArgumentParser:
     from . import (  # noqa: PLC0415 - lazy: keep start-up light
         _bench,
+        _dds,
         _demo,
         _gateway,
         _keys,
@@ -43,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     _pubsub.register(sub)
     _sim.register(sub)
     _gateway.register(sub)
+    _dds.register(sub)
     _demo.register(sub)
     _bench.register(sub)
     return parser

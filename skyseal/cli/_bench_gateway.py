@@ -215,7 +215,7 @@ def _qos() -> Any:
 
 
 def _ros_env(environ: dict[str, str] | os._Environ[str], log_dir: Path) -> None:
-    """DDS discovery on this host only; ROS logs (if any) in the bench's temp dir."""
+    """DDS on this host only (the skyseal profile); ROS logs in the bench's temp dir."""
     from skyseal.bridge_ros2 import confine_discovery  # noqa: PLC0415
 
     confine_discovery(environ)
@@ -226,16 +226,23 @@ def _ros_env(environ: dict[str, str] | os._Environ[str], log_dir: Path) -> None:
 def _ros_context(domain: int) -> Any:
     from rclpy.context import Context  # noqa: PLC0415
 
+    from skyseal.flight import confine_dds  # noqa: PLC0415
+
+    confine_dds()  # also in process B, before its first participant
     ctx = Context()
     ctx.init(args=[], initialize_logging=False, domain_id=domain)
     return ctx
 
 
 def _ros_node(name: str, ctx: Any) -> Any:
+    """The context's one node (it brings the participant, which must bind loopback only)."""
     from rclpy.node import Node  # noqa: PLC0415
 
-    return Node(name, context=ctx, use_global_arguments=False, start_parameter_services=False,
-                enable_rosout=False)
+    from skyseal.flight import confinement_check  # noqa: PLC0415
+
+    with confinement_check(name):
+        return Node(name, context=ctx, use_global_arguments=False,
+                    start_parameter_services=False, enable_rosout=False)
 
 
 _CLK_TCK: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import signal
 import sys
 import threading
@@ -31,7 +30,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if not args.rate_hz > 0:
         ap.error("--rate-hz must be positive")
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    from skyseal.flight import confine_dds, confinement_check  # noqa: PLC0415
+
+    confine_dds()  # on this host only, like every participant skyseal starts
     # rclpy's stubs are partial: keep it Any-typed here
     rclpy: Any = importlib.import_module("rclpy")
     qos: Any = importlib.import_module("rclpy.qos")
@@ -42,7 +43,8 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(s, lambda *_: stop.set())
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=args.domain_id)
-    node = rclpy.create_node("skyseal_demo_baseline", context=ctx)
+    with confinement_check("the demo's baseline publisher"):
+        node = rclpy.create_node("skyseal_demo_baseline", context=ctx)
     try:
         profile = qos.QoSProfile(reliability=qos.ReliabilityPolicy.BEST_EFFORT,
                                  durability=qos.DurabilityPolicy.VOLATILE,

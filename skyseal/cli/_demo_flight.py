@@ -592,10 +592,13 @@ class _Monitor:
         QoSProfile, ReliabilityPolicy = qos_mod.QoSProfile, qos_mod.ReliabilityPolicy  # noqa: N806
         SingleThreadedExecutor = executors.SingleThreadedExecutor  # noqa: N806
 
-        os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+        from skyseal.flight import confine_dds, confinement_check  # noqa: PLC0415
+
+        confine_dds()  # the drone's DDS stays on this host, the monitor's participant too
         ctx = rclpy.Context()
         rclpy.init(context=ctx, domain_id=self.f.domain)
-        node = rclpy.create_node("skyseal_demo_monitor", context=ctx)
+        with confinement_check("the demo's ROS 2 monitor"):
+            node = rclpy.create_node("skyseal_demo_monitor", context=ctx)
         try:
             qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                              durability=DurabilityPolicy.VOLATILE,

@@ -36,7 +36,7 @@ Prints one line when ready:
 then one line per change of arming, mode (nav_state) or failsafe, e.g.
   skyseal sim: t=3.21 armed OFFBOARD (14) pos=(0.0, 0.0, -0.4)
 (--json-status: one JSON object per line instead). Exits 0 on SIGINT/SIGTERM.
-DDS discovery stays on this host unless ROS_AUTOMATIC_DISCOVERY_RANGE says otherwise.
+DDS stays on this host: loopback UDP and shared memory only (docs/gateway.md).
 
 With --mavlink URL the vehicle speaks MAVLink 2 instead, and refuses to start
 without --mavlink-key-file FILE (or an explicit --insecure).
@@ -133,9 +133,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     topics = Px4Topics().namespaced(args.namespace) if args.namespace else Px4Topics()
     domain = args.domain_id if args.domain_id is not None else _env_domain()
-    # Discovery stays on this host unless the caller chose otherwise (DESIGN: ROS 2 / DDS
-    # never goes on the air). Read by rcl when the context is initialised.
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    # DDS stays on this host (DESIGN: ROS 2 / DDS never goes on the air): SimVehicle.open
+    # applies the skyseal Fast DDS profile before its participant exists.
     out_lock = threading.Lock()
 
     def out(line: str) -> None:
@@ -155,8 +154,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                 domain_id=domain, params=params, rate_hz=args.rate, topics=topics,
                 on_change=on_change,
             )
-        except (RuntimeError, ValueError) as exc:  # rclpy reports init failures so
-            raise CliError(f"cannot start the ROS 2 vehicle: {exc}") from None
+        except (RuntimeError, ValueError, SkysealError) as exc:  # rclpy's init failures,
+            raise CliError(f"cannot start the ROS 2 vehicle: {exc}") from None  # DDS unconfined
         with vehicle:
             out(
                 f"skyseal sim: running on ROS 2 domain {domain} ({args.rate:g} Hz, "

@@ -6,13 +6,21 @@ ROS 2 px4_msgs topics; it and :class:`Px4Topics` are imported on first use, so
 ``import skyseal.flight`` alone does not load rclpy. :class:`MavlinkVehicle` is the
 same vehicle's MAVLink face and :class:`MavlinkSetpointSink` a signed MAVLink 2
 link for autopilots reached over MAVLink (docs/mavlink.md); pymavlink also loads
-on first use. See ``docs/flight.md``.
+on first use. :func:`confine_dds` keeps every DDS participant of the process on
+this host (the gateway's too; docs/gateway.md). See ``docs/flight.md``.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from skyseal.flight._dds import (
+    DdsConfinementError,
+    confine_dds,
+    confinement_check,
+    profile_xml,
+    write_profile,
+)
 from skyseal.flight._model import (
     Ack,
     ArmingState,
@@ -44,6 +52,7 @@ __all__ = [
     "Ack",
     "ArmingState",
     "CommandResult",
+    "DdsConfinementError",
     "DisarmReason",
     "MavResult",
     "MavlinkConfigError",
@@ -58,8 +67,12 @@ __all__ = [
     "SimVehicle",
     "VehicleParams",
     "VehicleState",
+    "confine_dds",
+    "confinement_check",
     "nav_state_for_custom_mode",
+    "profile_xml",
     "px4_custom_mode",
+    "write_profile",
 ]
 
 _LAZY = {

@@ -44,6 +44,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
+from skyseal.flight._dds import confine_dds, confinement_check
 from skyseal.flight._model import (
     Ack,
     CommandResult,
@@ -240,21 +241,28 @@ class SimVehicle:
     def open(cls, *, domain_id: int, **kwargs: Any) -> SimVehicle:
         """A vehicle on its own rclpy context for ``domain_id``; closing it shuts that down.
 
-        DDS discovery follows the environment (``ROS_AUTOMATIC_DISCOVERY_RANGE``, read
-        when the context is initialised). Other arguments are those of the constructor.
+        Its DDS participant stays on this host (:func:`skyseal.flight.confine_dds`:
+        loopback UDP and shared memory only; this changes the process environment).
+        Other arguments are those of the constructor.
 
         Raises:
             ValueError: ``domain_id`` is outside 0..232 (what Fast DDS accepts).
+            DdsConfinementError: DDS could not be kept on this host.
         """
         if isinstance(domain_id, bool) or not isinstance(domain_id, int) or not (
             0 <= domain_id <= 232
         ):
             raise ValueError("domain_id must be an integer in 0..232")
+        confine_dds()
         context = Context()
         context.init(domain_id=domain_id)
+        vehicle: SimVehicle | None = None
         try:
-            vehicle = cls(context, **kwargs)
+            with confinement_check("the simulated vehicle"):  # the first node: participant
+                vehicle = cls(context, **kwargs)
         except BaseException:
+            if vehicle is not None:
+                vehicle.close()
             context.try_shutdown()
             raise
         vehicle._owned_context = context

@@ -2,7 +2,7 @@
 
 Run as ``python -m skyseal.cli._gateway`` (the ``skyseal`` parser gets the same
 ``register``). The process is started without ``ROS_AUTOMATIC_DISCOVERY_RANGE``
-in its environment: it confines DDS discovery itself.
+in its environment: it confines DDS itself (the skyseal Fast DDS profile).
 """
 
 from __future__ import annotations
@@ -239,7 +239,12 @@ def test_without_a_key_service_the_gateway_refuses_to_start(setup: Setup) -> Non
 
 
 def test_confine_discovery() -> None:
+    """The skyseal Fast DDS profile named; nothing left that adds peers off the host."""
     env = {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "ROS_STATIC_PEERS": "10.0.0.9",
-           "ROS_LOCALHOST_ONLY": "0", "OTHER": "x"}
+           "ROS_LOCALHOST_ONLY": "0", "ROS_DISCOVERY_SERVER": "10.0.0.9:11811", "OTHER": "x"}
     confine_discovery(env)
-    assert env == {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST", "OTHER": "x"}
+    profile = env.pop("FASTRTPS_DEFAULT_PROFILES_FILE")
+    assert env.pop("FASTDDS_DEFAULT_PROFILES_FILE") == profile
+    assert "<address>127.0.0.1</address>" in Path(profile).read_text(encoding="utf-8")
+    assert env == {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT", "SKIP_DEFAULT_XML_FILE": "1",
+                   "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp", "OTHER": "x"}

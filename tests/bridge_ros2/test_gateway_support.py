@@ -1,8 +1,8 @@
 """Helpers for the gateway tests (no tests here): fleets, Zenoh on loopback, ROS stand-ins.
 
 - Zenoh: sessions on ``tcp/127.0.0.1:<free port>``, multicast scouting off.
-- ROS 2: every rig has its own DDS domain, discovery on localhost only
-  (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` before each context is
+- ROS 2: every rig has its own DDS domain, DDS on this host only (the skyseal
+  Fast DDS profile, :func:`skyseal.flight.confine_dds`, before each context is
   initialised). Domains are drawn at random: other test processes on this
   machine may use some, so every check looks for values the test itself put
   in a message (markers), never for "any message".
@@ -28,6 +28,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from skyseal.bridge_ros2 import from_data, message_type
+from skyseal.flight import confine_dds
 from skyseal.transport import ConnectError, Session, SessionConfig
 
 GRANTS = """
@@ -81,11 +82,14 @@ def domain_id() -> int:
 
 
 def ros_env(mp: pytest.MonkeyPatch, log_dir: str) -> None:
-    """DDS discovery on localhost only, Fast DDS, ROS logs in the test's temp dir."""
-    mp.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "ROS_DOMAIN_ID"):
-        mp.delenv(name, raising=False)
+    """DDS on this host only (the skyseal profile), Fast DDS, ROS logs in the test's temp dir.
+
+    ``confine_dds`` changes ``os.environ`` for the whole process: Fast DDS reads the
+    profile once, at the process's first participant, so it must stay named.
+    """
+    mp.delenv("ROS_DOMAIN_ID", raising=False)
     mp.setenv("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    confine_dds()
     mp.setenv("ROS_LOG_DIR", log_dir)
 
 

@@ -13,6 +13,8 @@ from collections.abc import Callable, Iterator
 import pytest
 from rclpy.context import Context
 
+from skyseal.flight import confine_dds
+
 # Fast DDS accepts domain ids 0..232. Spread concurrent pytest processes apart by pid,
 # then hand out consecutive ids inside this process.
 _DOMAIN_BLOCK = 10
@@ -22,12 +24,14 @@ _domain_ids = itertools.cycle(range(_DOMAIN_BASE, _DOMAIN_BASE + _DOMAIN_BLOCK))
 
 @pytest.fixture
 def ros_env(monkeypatch: pytest.MonkeyPatch, tmp_path_factory: pytest.TempPathFactory) -> None:
-    """Confine DDS discovery to localhost (read by rcl when a context is initialised)."""
-    # Jazzy: ROS_AUTOMATIC_DISCOVERY_RANGE replaces the deprecated ROS_LOCALHOST_ONLY.
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    for name in ("ROS_LOCALHOST_ONLY", "ROS_STATIC_PEERS", "ROS_DOMAIN_ID"):
-        monkeypatch.delenv(name, raising=False)
+    """Confine DDS to this host: the skyseal Fast DDS profile (read at the first participant).
+
+    ``confine_dds`` changes ``os.environ`` for the whole process: Fast DDS reads the
+    profile once per process, so it stays named after the test.
+    """
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
     monkeypatch.setenv("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    confine_dds()
     # ROS log files go to pytest's temp dir instead of ~/.ros/log.
     monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path_factory.getbasetemp() / "ros_log"))
 
