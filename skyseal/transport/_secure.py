@@ -64,6 +64,7 @@ from skyseal.keyring import (
     FleetTrust,
     KeyringValueError,
     NodeIdentity,
+    PolicyAuthorizer,
     PolicyStore,
     matches,
     validate_key,
@@ -215,7 +216,7 @@ class NodeOptions:
         static_trust: follow no key service: the trust store, policy and CRL change only
             when the caller changes them, so a revocation published by the key service
             never reaches this node. The explicit opt-out for in-process fleets, tests
-            and benches; without it the node needs a trust source (docs/transport.md §8).
+            and benches; without it the node needs a trust source (docs/transport.md §1).
         trust_wait_seconds: how long the node waits at start for its key service to
             answer (a policy or CRL) before it refuses to start.
     """
@@ -730,6 +731,7 @@ class SecureNode:
         self.metrics = Metrics()
         self._trust = trust
         self._policies = policies
+        self._authorize = authorize
         self._hook = on_unknown_sender
         family = identity.family
         try:
@@ -803,6 +805,11 @@ class SecureNode:
                          "service are not followed", name)
             return None
         hint = "or set NodeOptions(static_trust=True) to run without revocation updates"
+        if isinstance(self._authorize, PolicyAuthorizer) \
+                and self._authorize.policies is not self._policies:
+            raise TransportConfigError(
+                f"node {name!r}: authorize reads another policy store than policies=, so "
+                "policy updates would never reach it: pass PolicyAuthorizer(policies)")
         if given is not None:
             if given.trust is not self._trust or given.policies is not self._policies:
                 raise TransportConfigError(

@@ -10,6 +10,11 @@ win: :class:`skyseal.keyring.RevocationStore` and
 :meth:`TrustSync.fetch_sender` is the ``on_unknown_sender`` hook of the secure
 subscriber: it fetches an unknown sender's certificate on demand, bounded so
 that junk sender ids cannot cause unbounded queries.
+
+A :class:`~skyseal.transport.SecureNode` makes and owns one of these unless it
+is handed one (``trust_sync=``, e.g. with ``keystore=`` so that updates are
+recorded) or told ``NodeOptions(static_trust=True)``; a TrustSync also works
+on its own, for code that keeps trust stores without a node.
 """
 
 from __future__ import annotations

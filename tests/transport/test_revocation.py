@@ -351,3 +351,13 @@ def test_a_callers_trustsync_is_followed_and_left_open(side: Fleetside, nodes: N
         node.close()
         side.service.revoke("gcs1")  # the caller's sync still runs after the node closed
         wait_for(lambda: sync.counters().get("crl_accepted", 0) >= 1, timeout=2.0)
+
+
+def test_an_authorizer_over_another_policy_store_is_refused(side: Fleetside) -> None:
+    """Policy updates reach ``policies=``; an authorizer reading another store would never
+    see them (``Keystore.authorizer()`` next to ``Keystore.policies()`` is such a pair)."""
+    stores, other = own_stores(side.members.fleet), own_stores(side.members.fleet)
+    with pytest.raises(TransportConfigError, match="another policy store"):
+        SecureNode(side.client(), side.members.uav, stores.trust, other.authorize,
+                   policies=stores.policies, options=QUIET)
+    wait_for(lambda: not _left_threads(), timeout=5.0)
