@@ -630,7 +630,7 @@ class _Driver:
         for name, role in ((GCS, "gcs"), (UAV, "uav")):
             ident = NodeIdentity.generate(name, role=role)
             ks.create_node(ident)
-            cert, _ = ks.issue(authority, ident.request())
+            cert, _ = ks.issue(authority, ident.request(), role=role)
             ks.install_certificate(cert)
             self.identities[name] = ident.with_certificate(cert)
         ks.publish_policy(authority, parse_grants(_GRANTS))

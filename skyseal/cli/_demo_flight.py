@@ -237,7 +237,7 @@ class _Flight:
                            ("insider", "observer")):
             ident = NodeIdentity.generate(name, role=role)
             ks.create_node(ident)
-            cert, _ = ks.issue(authority, ident.request())
+            cert, _ = ks.issue(authority, ident.request(), role=role)
             ks.install_certificate(cert)
             self.identities[name] = ident.with_certificate(cert)
         ks.publish_policy(authority, parse_grants(GRANTS))

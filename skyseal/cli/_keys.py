@@ -49,8 +49,8 @@ a fleet on one machine, start to finish:
   skyseal keys init-authority --family ed25519
   skyseal keys new-node gcs1 --role gcs
   skyseal keys new-node uav1 --role uav
-  skyseal keys issue ~/.local/share/skyseal/nodes/gcs1/request.csr
-  skyseal keys issue ~/.local/share/skyseal/nodes/uav1/request.csr
+  skyseal keys issue ~/.local/share/skyseal/nodes/gcs1/request.csr --role gcs
+  skyseal keys issue ~/.local/share/skyseal/nodes/uav1/request.csr --role uav
   skyseal keys policy grants.toml
   skyseal keys list
   skyseal keys revoke uav1 --reason key-compromise
@@ -226,13 +226,29 @@ def _cmd_issue(args: argparse.Namespace) -> int:
 
     ks = _existing_keystore(args)
     request = NodeRequest.from_pem(_read_input(args.request, "certificate request"))
+    if args.role is None:
+        raise CliError(f"pass --role ROLE: the role you grant {request.name!r} (the request asks "
+                       f"for {request.role!r}; it is issued only if the two are the same)")
+    if args.role != request.role:
+        raise CliError(f"refusing to issue: the request for {request.name!r} asks for role "
+                       f"{request.role!r}, but --role {args.role} was granted")
+    replaced = ks.live_certificates(request.name)
+    if replaced and not args.replace:
+        c = replaced[-1]
+        raise CliError(f"refusing to issue: {request.name!r} already has a valid certificate "
+                       f"(serial {c.serial_hex}, role {c.role}); pass --replace to revoke it "
+                       "(superseded) and issue this one")
     with _hint_passphrase():
         authority = ks.load_authority(passphrase=_passphrase(args))
-    cert, path = ks.issue(authority, request, validity=args.validity_days)
+    cert, path = ks.issue(authority, request, role=args.role, replace=args.replace,
+                          validity=args.validity_days)
     print(f"issued certificate for {cert.name!r} (role {cert.role}, {cert.family.value})")
     print(f"  serial       {cert.serial_hex}")
+    print(f"  role         {cert.role}")
     print(f"  valid until  {_when(cert.not_after)}")
     print(f"  recorded in  {path}")
+    for c in replaced:
+        print(f"  replaced     serial {c.serial_hex} (revoked: superseded)")
     if args.output:
         _write_output(args.output, cert.to_pem())
         if args.output != "-":
@@ -529,8 +545,22 @@ def _cmd_export_public(args: argparse.Namespace) -> int:
 
 def _cmd_enroll_token(args: argparse.Namespace) -> int:
     ks = _existing_keystore(args)
-    token, record = ks.new_token(name=args.name, role=args.role, ttl=args.ttl)
+    ks.authority_certificate()  # a clear error when there is no authority here
+    replaced = ks.live_certificates(args.name)
+    if replaced and not args.replace:
+        c = replaced[-1]
+        raise CliError(f"refusing a token: {args.name!r} already has a valid certificate "
+                       f"(serial {c.serial_hex}, role {c.role}); pass --replace to revoke it "
+                       "(superseded) now and enroll the node anew")
+    authority = None
+    if replaced:
+        with _hint_passphrase():
+            authority = ks.load_authority(passphrase=_passphrase(args))
+    token, record = ks.new_token(name=args.name, role=args.role, ttl=args.ttl,
+                                 replace=bool(replaced), authority=authority)
     print(token.to_string())
+    for c in replaced:
+        print(f"revoked {c.name!r} serial {c.serial_hex} (superseded)", file=sys.stderr)
     print(f"one-time token {record.id_hex} for {record.name!r} (role {record.role}), expires "
           f"{_when(record.expires_at)}; it is shown only now", file=sys.stderr)
     return 0
@@ -708,14 +738,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = _add(cmds, "issue", _cmd_issue,
              help_text="sign a node's certificate request (on the authority)",
-             epilog="The certificate is recorded under <keystore>/authority/issued/; when the\n"
-                    "node's keys are in the same keystore it is also installed as its node.crt.\n\n"
+             epilog="A request only asks; the operator grants. The request's role must be the\n"
+                    "--role given here, and a name that already has a valid certificate is\n"
+                    "refused unless --replace, which revokes the old certificate (superseded)\n"
+                    "in the same step. The certificate is recorded under\n"
+                    "<keystore>/authority/issued/; when the node's keys are in the same keystore\n"
+                    "it is also installed as its node.crt.\n\n"
                     "examples:\n"
-                    "  skyseal keys issue uav1.csr -o uav1.crt\n"
+                    "  skyseal keys issue uav1.csr --role uav -o uav1.crt\n"
                     "  skyseal keys issue ~/.local/share/skyseal/nodes/uav1/request.csr "
-                    "--validity-days 90\n",
+                    "--role uav --validity-days 90\n"
+                    "  skyseal keys issue uav1-new.csr --role uav --replace  # new keys for uav1\n",
              parents=[store, secret])
     p.add_argument("request", metavar="REQUEST.csr", help="the node's certificate request")
+    p.add_argument("--role", metavar="ROLE",
+                   help="the role you grant (required; must be the role the request asks for)")
+    p.add_argument("--replace", action="store_true",
+                   help="the name has a valid certificate: revoke it (superseded) and issue "
+                        "this one")
     p.add_argument("--validity-days", type=_days, default=dt.timedelta(days=365), metavar="N",
                    help="certificate lifetime in days (default: 365)")
     p.add_argument("-o", "--output", metavar="FILE", help="also write the certificate here "
@@ -776,15 +816,22 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = _add(cmds, "enroll-token", _cmd_enroll_token,
              help_text="make a one-time enrollment token for a new node",
              epilog="The token (sks1-...) is printed once on stdout; the authority keeps only\n"
-                    "a hash of its secret. It also pins the authority for the new node.\n\n"
+                    "a hash of its secret. It also pins the authority for the new node. The\n"
+                    "key service issues the name and role bound into the token, nothing else.\n"
+                    "A name that already has a valid certificate is refused unless --replace,\n"
+                    "which revokes that certificate (superseded) now; this needs the authority\n"
+                    "key and so its passphrase.\n\n"
                     "examples:\n"
                     "  skyseal keys enroll-token uav7 --role uav\n"
-                    "  skyseal keys enroll-token gcs2 --role gcs --ttl 1h\n",
-             parents=[store])
+                    "  skyseal keys enroll-token gcs2 --role gcs --ttl 1h\n"
+                    "  skyseal keys enroll-token uav1 --role uav --replace  # uav1 lost its keys\n",
+             parents=[store, secret])
     p.add_argument("name", metavar="NAME", help="the node name the token enrolls")
     p.add_argument("--role", required=True, help="the role the node will get")
     p.add_argument("--ttl", type=_ttl, default=dt.timedelta(minutes=10),
                    help="lifetime: e.g. 90s, 10m (default), 2h; at most 7d")
+    p.add_argument("--replace", action="store_true",
+                   help="the name has a valid certificate: revoke it (superseded) now")
 
     p = _add(cmds, "mavlink-key", _cmd_mavlink_key,
              help_text="create (or reuse) a MAVLink 2 signing key and copy it for the vehicle",

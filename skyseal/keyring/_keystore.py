@@ -49,7 +49,7 @@ from skyseal.keyring._authority import (
     NodeIdentity,
 )
 from skyseal.keyring._certs import AuthorityCertificate, NodeCertificate, NodeRequest
-from skyseal.keyring._common import resolve_now, validate_name
+from skyseal.keyring._common import resolve_now, validate_name, validate_role
 from skyseal.keyring._enroll import (
     DEFAULT_TOKEN_TTL,
     EnrollmentToken,
@@ -80,6 +80,7 @@ from skyseal.keyring.errors import (
     CorruptFileError,
     EnrollmentError,
     ForeignFileError,
+    IssueRefusedError,
     KeyringValueError,
     KeystoreExistsError,
     KeystoreNotFoundError,
@@ -455,20 +456,85 @@ class Keystore:
         ensure_dir(path.parent)
         return write_new(path, cert.to_pem())
 
-    def issue(self, authority: Authority, request: NodeRequest, *,
-              validity: dt.timedelta = DEFAULT_NODE_VALIDITY,
+    def issue(self, authority: Authority, request: NodeRequest, *, role: str,
+              replace: bool = False, validity: dt.timedelta = DEFAULT_NODE_VALIDITY,
               now: dt.datetime | None = None) -> tuple[NodeCertificate, Path]:
-        """Issue a certificate for ``request`` and record it.
+        """Issue a certificate for ``request`` and record it, refusing impersonation.
+
+        A request says which name and role it wants; only the operator grants
+        them. Refused (:class:`IssueRefusedError`, nothing written) when:
+
+        - the request's role is not ``role``, the role the operator grants;
+        - its signing key is already in a valid certificate of another name;
+        - its name already has a valid (unexpired, unrevoked) certificate,
+          unless ``replace``: then those certificates are revoked (reason
+          ``superseded``, next CRL number) in the same locked step, before the
+          new one is recorded. The same request offered twice is therefore
+          never two valid certificates.
+
+        Args:
+            authority: the authority, with its key.
+            request: the node's certificate request.
+            role: the role the operator grants; must equal the request's.
+            replace: revoke the name's valid certificates and issue anew.
+            validity: how long the certificate is valid.
+            now: the issue time (default: now).
 
         Returns:
             The certificate and the file it was recorded in.
 
         Raises:
-            CertificateError: the request is refused.
+            IssueRefusedError: see above.
+            CertificateError: the request is invalid.
+            KeyringValueError: ``role`` is not a valid role.
             KeystoreError: it cannot be recorded.
         """
-        cert = authority.issue(request, validity=validity, now=now)
-        return cert, self.save_issued(cert)
+        granted = validate_role(role)
+        self.authority_certificate()
+        when = resolve_now(now)
+        if request.role != granted:
+            raise IssueRefusedError(
+                f"the request for {request.name!r} asks for role {request.role!r}, but the role "
+                f"granted is {granted!r}; refusing to issue a role that was not granted"
+            )
+        with locked(self.authority_dir / ".lock"):
+            live = self.live_certificates(now=when)
+            for c in live:
+                if c.verify_key == request.verify_key and c.name != request.name:
+                    raise IssueRefusedError(
+                        f"the signing key of this request for {request.name!r} is already "
+                        f"certified as {c.name!r} (serial {c.serial_hex}); refusing to issue it "
+                        "under a second name"
+                    )
+            current = [c for c in live if c.name == request.name]
+            if current and not replace:
+                c = current[-1]
+                raise IssueRefusedError(
+                    f"{request.name!r} already has a valid certificate (serial {c.serial_hex}, "
+                    f"role {c.role}, expires {c.not_after:%Y-%m-%d}); refusing to issue a second "
+                    "one (--replace revokes it as superseded and issues the new one)"
+                )
+            cert = authority.issue(request, validity=validity, now=when)
+            if current:
+                self._revoke_locked(authority, [c.serial for c in current],
+                                    reason=RevocationReason.SUPERSEDED, now=when,
+                                    next_update=DEFAULT_CRL_INTERVAL)
+            return cert, self.save_issued(cert)
+
+    def live_certificates(self, name: str | None = None, *,
+                          now: dt.datetime | None = None) -> list[NodeCertificate]:
+        """Issued certificates (of ``name``, or all) not revoked and not expired at ``now``.
+
+        A certificate whose validity has not begun yet counts as live too.
+
+        Raises:
+            CorruptFileError: a file cannot be read.
+        """
+        when = resolve_now(now)
+        crl = self.revocations()
+        return [c for c in self.issued()
+                if (name is None or c.name == name) and when <= c.not_after
+                and (crl is None or not crl.is_revoked(c.serial))]
 
     def issued(self) -> list[NodeCertificate]:
         """Every certificate this authority issued, by name then issue time.
@@ -547,15 +613,21 @@ class Keystore:
         self.authority_certificate()
         when = resolve_now(now)
         with locked(self.authority_dir / ".lock"):
-            current = self.revocations()
-            entries = {e.serial: e for e in (current.entries if current else ())}
-            for serial in serials:
-                entries.setdefault(serial, Revocation(serial=serial, revoked_at=when,
-                                                      reason=reason))
-            number = 1 if current is None else current.number + 1
-            crl = authority.revocation_list(entries.values(), number=number, now=when,
-                                            next_update=next_update)
-            replace_file(self.authority_dir / "crl.pem", crl.to_pem())
+            return self._revoke_locked(authority, serials, reason=reason, now=when,
+                                       next_update=next_update)
+
+    def _revoke_locked(self, authority: Authority, serials: Iterable[int], *,
+                       reason: RevocationReason, now: dt.datetime,
+                       next_update: dt.timedelta) -> RevocationList:
+        """:meth:`revoke`, with ``authority/.lock`` already held by the caller."""
+        current = self.revocations()
+        entries = {e.serial: e for e in (current.entries if current else ())}
+        for serial in serials:
+            entries.setdefault(serial, Revocation(serial=serial, revoked_at=now, reason=reason))
+        number = 1 if current is None else current.number + 1
+        crl = authority.revocation_list(entries.values(), number=number, now=now,
+                                        next_update=next_update)
+        replace_file(self.authority_dir / "crl.pem", crl.to_pem())
         return crl
 
     def import_policy(self, policy: Policy) -> bool:
@@ -599,15 +671,43 @@ class Keystore:
         return DiskTokenBook(self.authority_dir / "tokens")
 
     def new_token(self, *, name: str, role: str, ttl: dt.timedelta = DEFAULT_TOKEN_TTL,
-                  now: dt.datetime | None = None) -> tuple[EnrollmentToken, TokenRecord]:
+                  now: dt.datetime | None = None, replace: bool = False,
+                  authority: Authority | None = None) -> tuple[EnrollmentToken, TokenRecord]:
         """Make and record a one-time enrollment token; returns token and record.
+
+        The token binds ``name`` and ``role``: the key service issues exactly
+        those. A name that already has a valid certificate is refused, so that
+        a token cannot mint a second identity for a live node, unless
+        ``replace``: then that name's valid certificates are revoked now
+        (reason ``superseded``, signed with ``authority``) and the token is
+        made; the node is out until it enrolls with it.
 
         Raises:
             KeystoreNotFoundError: no authority here.
+            IssueRefusedError: ``name`` has a valid certificate and no ``replace``.
+            KeyringValueError: bad name, role or ttl; ``replace`` without this
+                keystore's ``authority``.
         """
-        token, record = new_token(name=name, role=role, authority=self.authority_certificate(),
-                                  ttl=ttl, now=now)
-        self.tokens().add(record)
+        cert = self.authority_certificate()
+        if replace and (authority is None or authority.certificate != cert):
+            raise KeyringValueError("replace=True needs this keystore's authority (with its key)")
+        token, record = new_token(name=name, role=role, authority=cert, ttl=ttl, now=now)
+        when = resolve_now(now)
+        with locked(self.authority_dir / ".lock"):
+            current = self.live_certificates(name, now=when)
+            if current and not replace:
+                c = current[-1]
+                raise IssueRefusedError(
+                    f"{name!r} already has a valid certificate (serial {c.serial_hex}, role "
+                    f"{c.role}, expires {c.not_after:%Y-%m-%d}); refusing a token that would "
+                    "enroll a second one (--replace revokes it as superseded first)"
+                )
+            if current:
+                assert authority is not None
+                self._revoke_locked(authority, [c.serial for c in current],
+                                    reason=RevocationReason.SUPERSEDED, now=when,
+                                    next_update=DEFAULT_CRL_INTERVAL)
+            self.tokens().add(record)
         return token, record
 
     # --- node identities ---------------------------------------------------------

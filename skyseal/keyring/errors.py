@@ -14,6 +14,9 @@ there is one, the fix. No message contains key material::
         │   └── ForeignFileError       a valid file that does not belong here
         │                              (wrong key family, another authority, ...)
         ├── CertificateError           a certificate or request failed verification
+        ├── IssueRefusedError          the authority refuses to issue: the name has a
+        │                              valid certificate, the role was not granted, the
+        │                              key is certified already
         ├── PolicyError                a grants file or signed policy was refused
         ├── RevocationError            a revocation list was refused
         ├── RollbackError              an older (or conflicting) policy/CRL was offered
@@ -31,6 +34,7 @@ __all__ = [
     "CorruptFileError",
     "EnrollmentError",
     "ForeignFileError",
+    "IssueRefusedError",
     "KeyExprError",
     "KeyPermissionError",
     "KeyringError",
@@ -79,6 +83,15 @@ class ForeignFileError(KeystoreError):
 
 class CertificateError(KeyringError):
     """A certificate or certificate request failed verification."""
+
+
+class IssueRefusedError(KeyringError):
+    """Issuing (or an enrollment token) was refused: it would impersonate or widen a node.
+
+    The name already has a valid (unexpired, unrevoked) certificate and no
+    replacement was asked for, the request's role is not the role the operator
+    granted, or the request's signing key is already certified.
+    """
 
 
 class PolicyError(KeyringError):

@@ -59,7 +59,8 @@ _REFUSAL_TEXT: Final = {
     EnrollStatus.REFUSED: "the key service refused the token (unknown token or wrong secret)",
     EnrollStatus.USED: "the enrollment token was already used",
     EnrollStatus.EXPIRED: "the enrollment token has expired",
-    EnrollStatus.MISMATCH: "the token is for another node name or role",
+    EnrollStatus.MISMATCH: ("the token is for another node name or role, or that name already "
+                            "has a valid certificate"),
     EnrollStatus.MALFORMED: "the key service could not parse the request",
     EnrollStatus.BUSY: "the key service is rate limiting enrollment; try again later",
     EnrollStatus.UNAVAILABLE: "the key service cannot enroll nodes",

@@ -687,12 +687,13 @@ class KeyService:
                 del q  # the last reference: dropping it finishes the Zenoh query
 
     def _answer(self, q: Query, status: EnrollStatus, *, token: bytes | None = None,
-                name: str | None = None, role: str | None = None) -> None:
+                name: str | None = None, role: str | None = None,
+                detail: str | None = None) -> None:
         self._count(f"refused_{status.name.lower()}")
         if status is not EnrollStatus.BUSY:  # a flood must not flood the operator's screen
             self._event(KeyServiceEvent(kind="refused", name=name, role=role,
                                         token=token.hex() if token else None,
-                                        detail=_REASON_TEXT[status]))
+                                        detail=detail or _REASON_TEXT[status]))
         try:
             q.reply(encode_status(status))
         except TransportError:
@@ -749,7 +750,17 @@ class KeyService:
         if record.expired(now):
             self._answer(q, EnrollStatus.EXPIRED, token=tid, name=record.name)
             return
-        # S7: issue (no side effect yet), then consume the token atomically
+        # S7: never a second live identity: the name must hold no valid certificate now
+        # (one may have been issued since the token was made); then issue (no side effect
+        # yet) and consume the token atomically
+        self._reload()
+        crl = self._crls.current
+        live = [c for c in self._by_name.get(record.name, {}).values()
+                if now <= c.not_after and (crl is None or not crl.is_revoked(c.serial))]
+        if live:
+            self._answer(q, EnrollStatus.MISMATCH, token=tid, name=record.name,
+                         detail=f"the name has a valid certificate (serial {live[-1].serial_hex})")
+            return
         try:
             cert = issuer.issue(request, validity=self._validity, now=now)
         except KeyringError as exc:

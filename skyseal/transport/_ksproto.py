@@ -150,7 +150,7 @@ class EnrollStatus(enum.IntEnum):
     REFUSED = 1  # unknown token or invalid proof: nothing more is said
     USED = 2  # (after a valid proof) the token was used already
     EXPIRED = 3  # (after a valid proof) the token has expired
-    MISMATCH = 4  # (after a valid proof) the request's name or role is not the token's
+    MISMATCH = 4  # (after a valid proof) not the token's name or role, or the name is taken
     MALFORMED = 5  # not a well-formed request
     BUSY = 6  # rate limited or overloaded: try again later
     UNAVAILABLE = 7  # this service does not enroll, or failed to

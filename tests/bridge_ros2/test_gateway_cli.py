@@ -97,7 +97,7 @@ def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Setup:
     for name, role, passphrase in (("gcs1", "gcs", None), ("uav1", "uav", PASSPHRASE)):
         ident = NodeIdentity.generate(name, role=role)
         ks.create_node(ident, passphrase=passphrase)
-        cert, _ = ks.issue(authority, ident.request())
+        cert, _ = ks.issue(authority, ident.request(), role=role)
         ks.install_certificate(cert)
     ks.publish_policy(authority, parse_grants(GRANTS))
     secret = tmp_path / "uav1.pass"

@@ -71,8 +71,9 @@ def fleet(cli: Cli, tmp_path: Path) -> Cli:
     cli("init-authority", "--name", "test-ca")
     cli("new-node", "gcs1", "--role", "gcs")
     cli("new-node", "uav1", "--role", "uav")
-    cli("issue", str(cli.ks / "nodes/gcs1/request.csr"))
-    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "-o", str(tmp_path / "uav1.crt"))
+    cli("issue", str(cli.ks / "nodes/gcs1/request.csr"), "--role", "gcs")
+    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--role", "uav",
+        "-o", str(tmp_path / "uav1.crt"))
     (tmp_path / "grants.toml").write_text(GRANTS)
     cli("policy", str(tmp_path / "grants.toml"))
     return cli
@@ -153,7 +154,8 @@ def test_import_on_a_separate_node(fleet: Cli, tmp_path: Path) -> None:
     node = Cli(tmp_path / "n")
     node.ks = tmp_path / "n/ks"
     node("new-node", "uav2", "--role", "uav", "--family", "ed25519")
-    fleet("issue", str(node.ks / "nodes/uav2/request.csr"), "-o", str(tmp_path / "uav2.crt"))
+    fleet("issue", str(node.ks / "nodes/uav2/request.csr"), "--role", "uav",
+          "-o", str(tmp_path / "uav2.crt"))
     fleet("export-public", "-o", str(tmp_path / "fleet.pem"))
     pin = re.search(r"pin\s+(\w+)", fleet("show", "authority").stdout)
     assert pin is not None
@@ -196,7 +198,8 @@ def test_errors_are_one_line(fleet: Cli, tmp_path: Path) -> None:
     cli.fails("show", "ghost", match="unknown node 'ghost'")
     cli.fails("revoke", "ghost", match="unknown node or serial 'ghost'")
     cli.fails("export-public", "ghost", match="unknown node 'ghost'")
-    cli.fails("issue", str(tmp_path / "none.csr"), match="no such certificate request")
+    cli.fails("issue", str(tmp_path / "none.csr"), "--role", "uav",
+              match="no such certificate request")
     cli.fails("init-authority", match="already exists; refusing to overwrite")
     cli.fails("new-node", "uav1", "--role", "uav", match="already exists")
     cli.fails("new-node", "bad/name", "--role", "uav", match="invalid node name")
@@ -204,10 +207,12 @@ def test_errors_are_one_line(fleet: Cli, tmp_path: Path) -> None:
     csr = (cli.ks / "nodes/uav1/request.csr").read_bytes()
     tampered = tmp_path / "tampered.csr"
     tampered.write_bytes(csr.replace(b"MIIB", b"MIIC", 1) if b"MIIB" in csr else csr[:40])
-    cli.fails("issue", str(tampered), match="request")
+    cli.fails("issue", str(tampered), "--role", "uav", match="request")
+    cli("new-node", "uav3", "--role", "uav")
     key = cli.ks / "authority/authority.key"
     key.chmod(0o644)
-    cli.fails("issue", str(cli.ks / "nodes/uav1/request.csr"), match=r"chmod 600 .*authority\.key")
+    cli.fails("issue", str(cli.ks / "nodes/uav3/request.csr"), "--role", "uav",
+              match=r"chmod 600 .*authority\.key")
     key.chmod(0o600)
     cli.fails("enroll-token", "uav9", "--role", "uav", "--keystore", str(missing),
               match="no keystore", keystore=False)
@@ -224,15 +229,16 @@ def test_passphrase_and_environment(cli: Cli, tmp_path: Path) -> None:
     cli("new-node", "gcs1", "--role", "gcs")  # family follows the authority: p256
     assert "p256" in cli("show", str(cli.ks / "nodes/gcs1/request.csr")).stdout
     csr = str(cli.ks / "nodes/gcs1/request.csr")
-    cli.fails("issue", csr, match="passphrase-protected.*--passphrase-file FILE")
+    cli.fails("issue", csr, "--role", "gcs", match="passphrase-protected.*--passphrase-file FILE")
     wrong = tmp_path / "wrong"
     wrong.write_text("nope")
     wrong.chmod(0o600)
-    cli.fails("issue", csr, "--passphrase-file", str(wrong), match="wrong passphrase")
+    cli.fails("issue", csr, "--role", "gcs", "--passphrase-file", str(wrong),
+              match="wrong passphrase")
     pw.chmod(0o644)
-    cli.fails("issue", csr, "--passphrase-file", str(pw), match="chmod 600")
+    cli.fails("issue", csr, "--role", "gcs", "--passphrase-file", str(pw), match="chmod 600")
     pw.chmod(0o600)
-    cli("issue", csr, env={"SKYSEAL_PASSPHRASE": "s3cret passphrase"})
+    cli("issue", csr, "--role", "gcs", env={"SKYSEAL_PASSPHRASE": "s3cret passphrase"})
     # the keystore directory from the environment, then the XDG/HOME default
     out = cli("list", keystore=False, env={"SKYSEAL_KEYSTORE": str(cli.ks)}).stdout
     assert f"keystore {cli.ks}" in out
@@ -244,7 +250,7 @@ def test_passphrase_and_environment(cli: Cli, tmp_path: Path) -> None:
 def test_pq_fleet(cli: Cli) -> None:
     cli("init-authority", "--family", "pq", "--validity-days", "30")
     cli("new-node", "uav1", "--role", "uav")
-    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--validity-days", "7")
+    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--role", "uav", "--validity-days", "7")
     assert re.search(r"uav1\s+role uav\s+pq", cli("list").stdout)
     bad = cli("init-authority", "--validity-days", "0", ok=False)
     assert bad.returncode == 2
@@ -273,3 +279,66 @@ def test_mavlink_key(cli: Cli, tmp_path: Path) -> None:
               match="vehicle.key already exists; refusing to overwrite it")
     cli.fails("mavlink-key", "bad/name", match="invalid")
     assert not any(key.hex() in text for text in cli.outputs)
+
+
+def _issued(cli: Cli) -> set[str]:
+    return {p.name for p in (cli.ks / "authority/issued").glob("*.crt")}
+
+
+def test_issue_refuses_impersonation(fleet: Cli, tmp_path: Path) -> None:
+    """A CSR only asks: a live name, an ungranted role or a replayed CSR is refused."""
+    cli = fleet
+    before = _issued(cli)
+    attacker = Cli(tmp_path / "mallory")
+    attacker.ks = tmp_path / "mallory/ks"
+    attacker("new-node", "gcs1", "--role", "gcs")
+    evil = str(attacker.ks / "nodes/gcs1/request.csr")
+    err = cli.fails("issue", evil, "--role", "gcs",
+                    match=r"'gcs1' already has a valid certificate \(serial [0-9a-f]+, role gcs\)")
+    assert "pass --replace" in err
+    # the genuine gcs1 request offered again is a second certificate too: refused
+    cli.fails("issue", str(cli.ks / "nodes/gcs1/request.csr"), "--role", "gcs",
+              match="'gcs1' already has a valid certificate")
+    attacker("new-node", "uav5", "--role", "gcs")
+    climb = str(attacker.ks / "nodes/uav5/request.csr")
+    cli.fails("issue", climb, match=r"pass --role ROLE: the role you grant 'uav5' "
+                                    r"\(the request asks for 'gcs'")
+    cli.fails("issue", climb, "--role", "uav",
+              match="request for 'uav5' asks for role 'gcs', but --role uav was granted")
+    assert _issued(cli) == before  # nothing was signed
+    assert "revocation list: number 1, 0 revoked" in cli("list").stdout
+
+    # an explicit replacement: new keys for uav1, the old certificate revoked in the same step
+    old = re.search(r"uav1\s+role uav\s+ed25519\s+serial ([0-9a-f]+)\s+valid", cli("list").stdout)
+    assert old is not None
+    renewed = Cli(tmp_path / "uav1-new")
+    renewed.ks = tmp_path / "uav1-new/ks"
+    renewed("new-node", "uav1", "--role", "uav")
+    out = cli("issue", str(renewed.ks / "nodes/uav1/request.csr"), "--role", "uav",
+              "--replace").stdout
+    new = re.search(r"serial\s+([0-9a-f]+)\n\s+role\s+uav\n", out)
+    assert new is not None, out
+    assert f"replaced     serial {old.group(1)} (revoked: superseded)" in out
+    listing = cli("list").stdout
+    assert re.search(rf"uav1\s+role uav\s+ed25519\s+serial {old.group(1)}\s+revoked", listing)
+    assert re.search(rf"uav1\s+role uav\s+ed25519\s+serial {new.group(1)}\s+valid", listing)
+    assert "revocation list: number 2, 1 revoked" in listing
+    crl = subprocess.run(["openssl", "crl", "-text", "-noout", "-in",
+                          str(cli.ks / "authority/crl.pem")], capture_output=True, text=True,
+                         check=True)
+    assert "Superseded" in crl.stdout
+
+
+def test_enroll_token_refuses_a_live_name(fleet: Cli) -> None:
+    cli = fleet
+    err = cli.fails("enroll-token", "gcs1", "--role", "gcs",
+                    match=r"refusing a token: 'gcs1' already has a valid certificate")
+    assert "pass --replace" in err
+    assert "enrollment tokens" not in cli("list").stdout  # no record was made
+    cli("enroll-token", "gcs2", "--role", "gcs")  # a new name is fine
+    token = cli("enroll-token", "gcs1", "--role", "gcs", "--replace")
+    assert token.stdout.startswith("sks1-")
+    assert re.search(r"revoked 'gcs1' serial [0-9a-f]+ \(superseded\)", token.stderr)
+    listing = cli("list").stdout
+    assert re.search(r"gcs1\s+role gcs\s+ed25519\s+serial [0-9a-f]+\s+revoked", listing)
+    assert re.search(r"gcs1\s+role gcs\s+unused", listing)

@@ -44,7 +44,7 @@ def keystore(tmp_path: Path) -> Path:
     for name, role in (("gcs1", "gcs"), ("uav1", "uav"), ("rogue", "rogue")):
         ident = NodeIdentity.generate(name, role=role)
         ks.create_node(ident)
-        cert, _ = ks.issue(authority, ident.request())
+        cert, _ = ks.issue(authority, ident.request(), role=role)
         ks.install_certificate(cert)
     ks.publish_policy(authority, parse_grants(GRANTS))
     return tmp_path / "fleet"

@@ -66,7 +66,8 @@ def make_keystore(root: Path, *, family: str = "ed25519", passphrase: bytes | No
     authority = Authority.create(family=family)
     ks.create_authority(authority, passphrase=passphrase)
     for name, role in NODES:
-        ks.issue(authority, NodeIdentity.generate(name, role=role, family=family).request())
+        ks.issue(authority, NodeIdentity.generate(name, role=role, family=family).request(),
+                 role=role)
     if policy:
         ks.publish_policy(authority, parse_grants(GRANTS))
     return ks, authority

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import stat
 from pathlib import Path
@@ -14,6 +15,7 @@ from skyseal.keyring import (
     Authority,
     CorruptFileError,
     ForeignFileError,
+    IssueRefusedError,
     KeyPermissionError,
     KeyringValueError,
     Keystore,
@@ -149,7 +151,7 @@ def test_node_files_and_install(with_authority: Keystore, authority: Authority) 
     assert mode(d / "signing.key") == mode(d / "encryption.key") == 0o600
     assert mode(d) == mode(with_authority.nodes_dir) == 0o700
     request = with_authority.node_request("uav1")
-    cert, path = with_authority.issue(authority, request, now=NOW)
+    cert, path = with_authority.issue(authority, request, role="uav", now=NOW)
     assert path.parent.name == "issued"
     assert path.name == f"uav1-{cert.serial_hex}.crt"
     with_authority.install_certificate(cert)
@@ -245,7 +247,7 @@ def test_certificate_from_another_authority(with_authority: Keystore,
 
 def test_policy_and_revocation_serials(with_authority: Keystore, authority: Authority) -> None:
     node = NodeIdentity.generate("uav1", role="uav")
-    cert, _ = with_authority.issue(authority, node.request(), now=NOW)
+    cert, _ = with_authority.issue(authority, node.request(), role="uav", now=NOW)
     p1 = with_authority.publish_policy(authority, parse_grants(GRANTS), now=NOW)
     p2 = with_authority.publish_policy(authority, parse_grants(GRANTS), now=NOW)
     assert (p1.serial, p2.serial) == (1, 2)
@@ -322,3 +324,78 @@ def test_mavlink_key_is_private_random_hex_and_never_overwritten(store: Keystore
     with pytest.raises(KeyPermissionError, match="chmod 600"):
         store.copy_mavlink_key("uav1", tmp_path / "leak.key")
     assert not (tmp_path / "leak.key").exists()
+
+
+def test_issue_grants_only_the_operators_role(with_authority: Keystore,
+                                              authority: Authority) -> None:
+    climber = NodeIdentity.generate("uav5", role="gcs")
+    with pytest.raises(IssueRefusedError) as info:
+        with_authority.issue(authority, climber.request(), role="uav", now=NOW)
+    assert "asks for role 'gcs', but the role granted is 'uav'" in one_line(info)
+    assert with_authority.issued() == []
+    cert, _ = with_authority.issue(authority, climber.request(), role="gcs", now=NOW)
+    assert (cert.name, cert.role) == ("uav5", "gcs")
+
+
+def test_issue_refuses_a_live_name_and_a_replayed_request(with_authority: Keystore,
+                                                          authority: Authority) -> None:
+    gcs = NodeIdentity.generate("gcs1", role="gcs")
+    first, _ = with_authority.issue(authority, gcs.request(), role="gcs", now=NOW)
+    impostor = NodeIdentity.generate("gcs1", role="gcs")
+    for request in (impostor.request(), gcs.request()):  # an attacker's, and a replay
+        with pytest.raises(IssueRefusedError) as info:
+            with_authority.issue(authority, request, role="gcs", now=NOW)
+        expected = f"'gcs1' already has a valid certificate (serial {first.serial_hex}"
+        assert expected in one_line(info)
+    assert with_authority.issued() == [first]
+    crl = with_authority.revocations()
+    assert crl is not None
+    assert crl.number == 1  # nothing revoked by a refusal
+
+    # the same key under a second name is refused even as a replacement
+    twin = NodeIdentity(name="gcs9", role="gcs", signing_key=gcs.signing_key,
+                        decryption_key=gcs.decryption_key)
+    for replace in (False, True):
+        with pytest.raises(IssueRefusedError, match="already certified as 'gcs1'"):
+            with_authority.issue(authority, twin.request(), role="gcs", replace=replace, now=NOW)
+
+    # replace: the old one is revoked (superseded) in the same step; one live certificate
+    second, _ = with_authority.issue(authority, impostor.request(), role="gcs", replace=True,
+                                     now=NOW)
+    crl = with_authority.revocations()
+    assert crl is not None
+    assert crl.number == 2
+    assert [(e.serial, e.reason) for e in crl.entries] == [
+        (first.serial, RevocationReason.SUPERSEDED)]
+    assert with_authority.live_certificates("gcs1", now=NOW) == [second]
+
+    # a revoked or an expired certificate no longer holds the name
+    with_authority.revoke(authority, [second.serial], now=NOW)
+    third, _ = with_authority.issue(authority, gcs.request(), role="gcs", now=NOW,
+                                    validity=dt.timedelta(days=1))
+    later = NOW + dt.timedelta(days=2)
+    fourth, _ = with_authority.issue(authority, impostor.request(), role="gcs", now=later)
+    assert with_authority.live_certificates("gcs1", now=later) == [fourth]
+    assert third not in with_authority.live_certificates(now=later)
+
+
+def test_new_token_refuses_a_live_name(with_authority: Keystore, authority: Authority) -> None:
+    uav = NodeIdentity.generate("uav1", role="uav")
+    cert, _ = with_authority.issue(authority, uav.request(), role="uav", now=NOW)
+    with pytest.raises(IssueRefusedError) as info:
+        with_authority.new_token(name="uav1", role="uav", now=NOW)
+    assert "'uav1' already has a valid certificate" in one_line(info)
+    assert list(with_authority.tokens().records()) == []
+    with pytest.raises(KeyringValueError, match="needs this keystore's authority"):
+        with_authority.new_token(name="uav1", role="uav", now=NOW, replace=True)
+    with pytest.raises(KeyringValueError, match="needs this keystore's authority"):
+        with_authority.new_token(name="uav1", role="uav", now=NOW, replace=True,
+                                 authority=Authority.create(now=NOW))
+    _, record = with_authority.new_token(name="uav1", role="uav", now=NOW, replace=True,
+                                         authority=authority)
+    assert (record.name, record.role) == ("uav1", "uav")
+    crl = with_authority.revocations()
+    assert crl is not None
+    assert [(e.serial, e.reason) for e in crl.entries] == [
+        (cert.serial, RevocationReason.SUPERSEDED)]
+    with_authority.new_token(name="uav1", role="uav", now=NOW)  # no live certificate now

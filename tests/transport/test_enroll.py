@@ -286,6 +286,25 @@ def test_request_for_another_name_or_role_is_refused(setup: Setup, service: KeyS
                   timeout=5.0).certificate.name == "uav7"
 
 
+def test_a_token_cannot_enroll_a_second_identity_for_a_live_name(
+        setup: Setup, service: KeyService) -> None:
+    """A token made before the name was certified (by `keys issue`) enrolls nothing more."""
+    token = setup.fleet.new_token("uav7", role="uav")
+    meanwhile = setup.fleet.enroll("uav7", role="uav")
+    assert meanwhile.certificate is not None
+    service.add_certificate(meanwhile.certificate)
+    impostor = NodeIdentity.generate("uav7", role="uav")
+    with pytest.raises(EnrollmentRefusedError, match="already has a valid certificate") as info:
+        enroll(setup.node_session, impostor, token, timeout=5.0)
+    assert info.value.status is EnrollStatus.MISMATCH
+    refused = [e for e in setup.events if e.kind == "refused"]
+    assert refused[-1].detail.startswith("the name has a valid certificate (serial ")
+    assert service.counters().get("enrolled", 0) == 0
+    # once that certificate is revoked, the (unburned) token enrolls the node
+    service.update_crl(setup.fleet.revoke(meanwhile.certificate))
+    assert enroll(setup.node_session, impostor, token, timeout=5.0).certificate.name == "uav7"
+
+
 def test_malformed_requests(setup: Setup, service: KeyService) -> None:
     token = setup.fleet.new_token("uav7", role="uav")
     identity = NodeIdentity.generate("uav7", role="uav")

@@ -333,7 +333,7 @@ def test_keystore_service_publishes_a_revocation_made_by_another_process(
     authority = Authority.create(name="ks-fleet")
     ks.create_authority(authority)
     uav = NodeIdentity.generate("uav1", role="uav")
-    cert, _ = ks.issue(authority, uav.request())
+    cert, _ = ks.issue(authority, uav.request(), role="uav")
     events: list[KeyServiceEvent] = []
     trust = FleetTrust(authority.certificate, certificates=[cert])
     policies = PolicyStore(authority.certificate)
@@ -349,7 +349,7 @@ def test_keystore_service_publishes_a_revocation_made_by_another_process(
         assert elapsed < 2.0
         # and a revocation through the service lands in the keystore
         other = NodeIdentity.generate("uav2", role="uav")
-        cert2, _ = ks.issue(authority, other.request())
+        cert2, _ = ks.issue(authority, other.request(), role="uav")
         wait_for(lambda: len(service.certificates()) == 2)
         service.revoke("uav2")
         crl = ks.revocations()
