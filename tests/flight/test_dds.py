@@ -7,8 +7,12 @@ tests/bridge_ros2/test_dds_confinement.py (network namespaces, an attacker).
 from __future__ import annotations
 
 import os
+import re
 import socket
 import stat
+import subprocess
+import sys
+import textwrap
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -124,3 +128,52 @@ def test_confinement_check_ignores_sockets_opened_before() -> None:
         s.bind(("0.0.0.0", 0))  # noqa: S104 - e.g. another library's, not DDS's
         with confinement_check("probe"):
             pass
+
+
+_PROBE = textwrap.dedent("""
+    import os, sys
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from skyseal.flight import DdsConfinementError, confine_dds, confinement_check
+
+    mode, domain = sys.argv[1], int(sys.argv[2])
+    if mode in ("late", "gone"):  # a participant first, as a library might have made one
+        early = Context()
+        early.init(args=[], domain_id=domain)
+        node = Node("skyseal_test_early", context=early)
+        if mode == "gone":  # and gone again: Fast DDS has read its (default) profile
+            node.destroy_node()
+            early.try_shutdown()
+    try:
+        confine_dds()
+        if mode == "LOCALHOST":  # rmw_fastrtps's range on top of the profile
+            os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        ctx = Context()
+        ctx.init(args=[], domain_id=domain)
+        with confinement_check("probe"):
+            probe = Node("skyseal_test_probe", context=ctx)  # kept: a node's sockets
+    except DdsConfinementError as exc:
+        print(exc)
+    else:
+        print("confined")
+""")
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(("mode", "expected"), [
+    ("SYSTEM_DEFAULT", r"^confined$"),
+    # LOCALHOST makes rmw_fastrtps 8.4 add a UDPv4 transport without the white list
+    ("LOCALHOST", r"^probe: DDS is not confined to this host \(UDP bound on 0\.0\.0\.0:"),
+    ("late", r"^a DDS participant already exists in this process without the skyseal "),
+    ("gone", r"^probe: DDS is not confined to this host \(UDP bound on 0\.0\.0\.0:"),
+])
+def test_real_participants(tmp_path: Path, mode: str, expected: str) -> None:
+    """What Fast DDS really binds: loopback under the profile; refused otherwise."""
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(("ROS_", "FASTRTPS_", "FASTDDS_")) and k != "SKIP_DEFAULT_XML_FILE"}
+    env["ROS_LOG_DIR"] = str(tmp_path)
+    r = subprocess.run([sys.executable, "-c", _PROBE, mode, str(os.getpid() % 200 + 21)],
+                       capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120,
+                       check=False)
+    assert r.returncode == 0, r.stderr
+    assert re.search(expected, r.stdout), r.stdout
