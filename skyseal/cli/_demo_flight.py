@@ -5,10 +5,12 @@ Provisioned in a temporary keystore: an authority; the ground station
 belongs); an ``insider`` with a valid certificate but no grant on the command
 key expressions; and an outsider whose keys nobody certified.
 
-Processes: a Zenoh router (``skyseal router``), the drone's gateway
-(``skyseal gateway``) and the simulated PX4 vehicle (``skyseal sim``), each its
-own OS process; the ground station, the attackers and a ROS 2 monitor of the
-drone's ``/fmu/in`` topics run in this one. The ground station arms the
+Processes: a Zenoh router (``skyseal router``), the fleet's key service
+(``skyseal keyservice``: certificates, policy and revocations, which every
+node follows), the drone's gateway (``skyseal gateway``) and the simulated
+PX4 vehicle (``skyseal sim``), each its own OS process; the ground station,
+the attackers and a ROS 2 monitor of the drone's ``/fmu/in`` topics run in
+this one. The ground station arms the
 vehicle, switches it to offboard and flies a square at 50 Hz while the
 attackers inject forged, replayed (at once and 3 s late), tampered,
 re-addressed, mis-addressed, unauthorized and malformed samples. Every
@@ -275,6 +277,11 @@ class _Flight:
             procs.append(_start("router", [*py, "router", "--listen", self.endpoint],
                                 r"listening on", logs / "router.log", env))
             self.say(f"demo: router on {self.endpoint}")
+            procs.append(_start("keyservice", [
+                *py, "keyservice", "--keystore", str(self.ks_dir), "--connect", self.endpoint,
+                "--mode", "client"], r"ready", logs / "keyservice.log", env))
+            self.say("demo: key service up (certificates, policy and revocations for every "
+                     "node)")
             if self.opts.mavlink:
                 self.mav_port = _free_udp_port()
                 # as `skyseal keys mavlink-key uav1` makes it (gateway and vehicle share it)
