@@ -6,17 +6,19 @@ traffic leaves them. In the drone namespace run the real ``skyseal router``,
 ``skyseal sim`` and ``skyseal gateway`` processes (the gateway a client of the router
 on loopback, trust fixed by ``static_trust``), a confined ROS monitor, the ground
 station (a SecureNode on the gateway's odometry telemetry, over loopback), and a
-plain rclpy participant with ROS defaults (the positive control). In the attacker namespace a plain rclpy node with ROS defaults and
-``ROS_STATIC_PEERS=169.254.77.1`` (its own ``/dev/shm``, as on another machine)
-publishes setpoints, arm/offboard commands and fake ``/fmu/out`` odometry at x = 666
-and reads ``/fmu/out/vehicle_status_v1``.
+plain rclpy participant with ROS defaults (the positive control). In the attacker
+namespace a plain rclpy node with ROS defaults and ``ROS_STATIC_PEERS=169.254.77.1``
+(its own ``/dev/shm``, as on another machine) publishes setpoints, arm/offboard
+commands and fake ``/fmu/out`` odometry at x = 666 and reads
+``/fmu/out/vehicle_status_v1``.
 
 The control proves the attack works (it receives the attacker's setpoints and the
 attacker reads its status, over the veth); then nothing of the attacker's reached
 ``/fmu/in`` at the monitor or the vehicle, the attacker read nothing the drone's
 skyseal participants wrote, the ground never saw x = 666 in sealed telemetry, and
 ``ss`` in the drone namespace shows no socket of the sim, gateway or monitor off
-loopback (the control's show that the check sees exposure). Needs root (CI is).
+loopback and no TCP listener but the router's configured endpoint (the control's
+sockets show that the check sees exposure). Needs root (CI is).
 """
 
 from __future__ import annotations
@@ -197,15 +199,18 @@ def _wait(what: str, predicate: Callable[[], bool], deadline: float,
         time.sleep(0.05)
 
 
-def _sockets(ns: str) -> list[tuple[str, str, int]]:
-    """``ss`` in namespace ``ns``: (proto, local address, pid) of every listening socket."""
+def _sockets(ns: str) -> list[tuple[str, str, int, str]]:
+    """``ss`` in namespace ``ns``: (proto, local address, pid, address:port) of every
+    bound UDP and listening TCP socket."""
     out = []
     for proto, flags in (("udp", "-H -lunp"), ("tcp", "-H -ltnp")):
         r = subprocess.run(["ip", "netns", "exec", ns, "ss", *flags.split()],
                            check=True, capture_output=True, text=True, timeout=30)
         for line in r.stdout.splitlines():
-            address = line.split()[3].rsplit(":", 1)[0]
-            out.extend((proto, address, int(pid)) for pid in re.findall(r"pid=(\d+),", line))
+            local = line.split()[3]
+            address = local.rsplit(":", 1)[0]
+            out.extend((proto, address, int(pid), local)
+                       for pid in re.findall(r"pid=(\d+),", line))
     return out
 
 
@@ -289,10 +294,14 @@ def test_an_attacker_with_static_peers_reaches_no_skyseal_participant(
     # nothing skyseal started listens off loopback (its Zenoh endpoints are on loopback
     # too); the control does, which shows the check can see it
     pids = {procs[n].popen.pid: n for n in ("sim", "gateway", "monitor", "router", "ground")}
-    exposed = [(pids[pid], proto, addr) for proto, addr, pid in sockets
+    exposed = [(pids[pid], proto, local) for proto, addr, pid, local in sockets
                if pid in pids and not _loopback(addr)]
     assert exposed == [], exposed
-    assert {pid for _, _, pid in sockets} >= {procs["sim"].popen.pid,
-                                             gateway.popen.pid, monitor_p.popen.pid}
+    assert {pid for _, _, pid, _ in sockets} >= {procs["sim"].popen.pid,
+                                                gateway.popen.pid, monitor_p.popen.pid}
+    # TCP: the one Zenoh endpoint the configuration names (the router's); DDS has none
+    listening = sorted((pids[pid], local) for proto, _, pid, local in sockets
+                       if proto == "tcp" and pid in pids)
+    assert listening == [("router", ZENOH.removeprefix("tcp/"))], listening
     assert any(pid == procs["control"].popen.pid and not _loopback(addr)
-               for _, addr, pid in sockets)
+               for _, addr, pid, _ in sockets)
