@@ -109,6 +109,8 @@ venv_ok() {
 
 # The tests check that openssl reads every certificate, CSR and CRL skyseal writes.
 command -v openssl >/dev/null 2>&1 || ensure_debian_packages openssl
+# ip and ss: tests/bridge_ros2/test_dds_confinement.py builds network namespaces
+{ command -v ip && command -v ss; } >/dev/null 2>&1 || ensure_debian_packages iproute2
 
 # --- 1. virtualenv -------------------------------------------------------------
 need_venv=0
