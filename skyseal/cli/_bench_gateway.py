@@ -625,7 +625,7 @@ class _Driver:
         ks_dir = self.tmp / "keys"
         ks = Keystore(ks_dir)
         authority = Authority.create()
-        ks.create_authority(authority)
+        ks.create_authority(authority, unprotected=True)  # a throwaway authority for one run
         self.identities = {}
         for name, role in ((GCS, "gcs"), (UAV, "uav")):
             ident = NodeIdentity.generate(name, role=role)

@@ -233,7 +233,11 @@ class _Flight:
         self.ks_dir = self.out / "keys"
         ks = Keystore(self.ks_dir)
         authority = Authority.create()
-        ks.create_authority(authority)
+        # Opted out on purpose: a throwaway authority for this one run, in the run's own
+        # directory next to the (equally unprotected) demo node keys; the key service process
+        # loads it with nobody there to type a passphrase. A real fleet's authority is
+        # passphrase-protected (skyseal keys init-authority).
+        ks.create_authority(authority, unprotected=True)
         self.identities = {}
         for name, role in (("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"),
                            ("insider", "observer")):

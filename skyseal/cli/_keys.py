@@ -26,6 +26,7 @@ from skyseal.cli import CliError
 
 if TYPE_CHECKING:
     from skyseal.keyring import (
+        Authority,
         AuthorityCertificate,
         Keystore,
         NodeCertificate,
@@ -110,7 +111,40 @@ def _hint_passphrase() -> Iterator[None]:
     try:
         yield
     except PassphraseError as exc:
-        raise CliError(f"{exc} (give --passphrase-file FILE or set SKYSEAL_PASSPHRASE)") from None
+        raise CliError(f"{exc} (give --passphrase-file FILE or set SKYSEAL_PASSPHRASE, or run "
+                       "it on a terminal to be asked)") from None
+
+
+def _ask(prompt: str, *, confirm: bool = False) -> bytes | None:
+    """A passphrase typed on the terminal, or ``None`` when stdin is not a terminal."""
+    import getpass  # noqa: PLC0415
+
+    if not sys.stdin.isatty():
+        return None
+    try:
+        first = getpass.getpass(prompt)
+        if confirm and getpass.getpass("again: ") != first:
+            raise CliError("the two passphrases differ")
+    except EOFError:
+        return None
+    if not first:
+        raise CliError("an empty passphrase protects nothing")
+    return first.encode()
+
+
+def _authority_passphrase(ks: Keystore, args: argparse.Namespace) -> bytes | None:
+    """The authority key's passphrase: file, environment, else asked on a terminal."""
+    ks.authority_certificate()  # a clear error when there is no authority here
+    passphrase = _passphrase(args)
+    if passphrase is None and ks.authority_key_protected():
+        passphrase = _ask(f"passphrase of {ks.authority_dir / 'authority.key'}: ")
+    return passphrase
+
+
+def _load_authority(ks: Keystore, args: argparse.Namespace) -> Authority:
+    """The keystore's authority with its key; one line saying how to give the passphrase."""
+    with _hint_passphrase():
+        return ks.load_authority(passphrase=_authority_passphrase(ks, args))
 
 
 def _read_input(path: str, what: str) -> bytes:
@@ -184,20 +218,38 @@ def _status(cert: NodeCertificate, crl: RevocationList | None, now: dt.datetime)
 
 
 def _cmd_init_authority(args: argparse.Namespace) -> int:
-    from skyseal.keyring import Authority  # noqa: PLC0415
+    from skyseal.keyring import Authority, KeystoreExistsError  # noqa: PLC0415
 
     ks = _keystore(args)
-    passphrase = _passphrase(args)
+    if ks.has_authority() or (ks.authority_dir / "authority.key").exists():
+        raise KeystoreExistsError(f"{ks.authority_dir / 'authority.key'} already exists; "
+                                  "refusing to overwrite it")
+    if args.no_passphrase:
+        if args.passphrase_file:
+            raise CliError("give --passphrase-file FILE or --no-passphrase, not both")
+        if os.environ.get("SKYSEAL_PASSPHRASE"):
+            raise CliError("--no-passphrase, but SKYSEAL_PASSPHRASE is set: unset it, or drop "
+                           "--no-passphrase to protect the key with it")
+        passphrase = None
+    else:
+        passphrase = _passphrase(args) or _ask("passphrase for the new authority key: ",
+                                               confirm=True)
+        if passphrase is None:
+            raise CliError("the authority key needs a passphrase: give --passphrase-file FILE, "
+                           "set SKYSEAL_PASSPHRASE or run this on a terminal to be asked "
+                           "(--no-passphrase stores it unprotected)")
     authority = Authority.create(name=args.name, family=args.family, validity=args.validity_days)
-    d = ks.create_authority(authority, passphrase=passphrase)
+    d = ks.create_authority(authority, passphrase=passphrase, unprotected=passphrase is None)
     cert = authority.certificate
     print(f"created fleet authority {cert.name!r} ({cert.family.value}) in {d}")
     print(f"  valid until  {_when(cert.not_after)}")
     print(f"  fingerprint  sha256:{cert.fingerprint}")
     print(f"  pin          {cert.pin}")
+    print(f"  key          {d / 'authority.key'} "
+          f"({'passphrase-protected' if passphrase else 'NOT passphrase-protected'})")
     if passphrase is None:
-        print(f"note: {d / 'authority.key'} is not passphrase-protected "
-              "(use --passphrase-file FILE to protect it)", file=sys.stderr)
+        print(f"warning: {d / 'authority.key'} is not passphrase-protected (--no-passphrase): "
+              "whoever can read it can issue certificates for the whole fleet", file=sys.stderr)
     return 0
 
 
@@ -238,8 +290,7 @@ def _cmd_issue(args: argparse.Namespace) -> int:
         raise CliError(f"refusing to issue: {request.name!r} already has a valid certificate "
                        f"(serial {c.serial_hex}, role {c.role}); pass --replace to revoke it "
                        "(superseded) and issue this one")
-    with _hint_passphrase():
-        authority = ks.load_authority(passphrase=_passphrase(args))
+    authority = _load_authority(ks, args)
     cert, path = ks.issue(authority, request, role=args.role, replace=args.replace,
                           validity=args.validity_days)
     print(f"issued certificate for {cert.name!r} (role {cert.role}, {cert.family.value})")
@@ -274,8 +325,7 @@ def _cmd_policy(args: argparse.Namespace) -> int:
 
     ks = _existing_keystore(args)
     grants = read_grants(args.grants)
-    with _hint_passphrase():
-        authority = ks.load_authority(passphrase=_passphrase(args))
+    authority = _load_authority(ks, args)
     policy = ks.publish_policy(authority, grants)
     print(f"signed policy serial {policy.serial} with {len(policy.grants)} grant(s): "
           f"{ks.authority_dir / 'policy.bin'}")
@@ -298,8 +348,7 @@ def _cmd_revoke(args: argparse.Namespace) -> int:
     fresh = [c for c in targets if crl is None or not crl.is_revoked(c.serial)]
     if not fresh:
         raise CliError(f"{args.target!r} is already revoked")
-    with _hint_passphrase():
-        authority = ks.load_authority(passphrase=_passphrase(args))
+    authority = _load_authority(ks, args)
     new = ks.revoke(authority, [c.serial for c in fresh], reason=RevocationReason(args.reason))
     for c in fresh:
         print(f"revoked {c.name!r} serial {c.serial_hex} ({args.reason})")
@@ -552,10 +601,7 @@ def _cmd_enroll_token(args: argparse.Namespace) -> int:
         raise CliError(f"refusing a token: {args.name!r} already has a valid certificate "
                        f"(serial {c.serial_hex}, role {c.role}); pass --replace to revoke it "
                        "(superseded) now and enroll the node anew")
-    authority = None
-    if replaced:
-        with _hint_passphrase():
-            authority = ks.load_authority(passphrase=_passphrase(args))
+    authority = _load_authority(ks, args) if replaced else None
     token, record = ks.new_token(name=args.name, role=args.role, ttl=args.ttl,
                                  replace=bool(replaced), authority=authority)
     print(token.to_string())
@@ -711,11 +757,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
     p = _add(cmds, "init-authority", _cmd_init_authority,
              help_text="create the fleet authority (root key and self-signed certificate)",
-             epilog="examples:\n"
-                    "  skyseal keys init-authority\n"
+             epilog="The authority key is passphrase-protected: the passphrase comes from\n"
+                    "--passphrase-file FILE, else $SKYSEAL_PASSPHRASE, else it is asked for on a\n"
+                    "terminal (twice). Every command that uses the key (issue, policy, revoke,\n"
+                    "zenoh-config, keyservice, enroll-token --replace) then needs it too.\n"
+                    "--no-passphrase stores the key unprotected (with a warning): whoever can\n"
+                    "read it can issue certificates for the whole fleet.\n\n"
+                    "examples:\n"
+                    "  skyseal keys init-authority                  # asks for the passphrase\n"
                     "  skyseal keys init-authority --family pq --name fleet-ca "
-                    "--validity-days 1825 --passphrase-file ~/.ca-pass\n",
+                    "--validity-days 1825 --passphrase-file ~/.ca-pass\n"
+                    "  skyseal keys init-authority --keystore /tmp/lab --no-passphrase\n",
              parents=[store, secret])
+    p.add_argument("--no-passphrase", action="store_true",
+                   help="store the authority key without a passphrase (prints a warning)")
     p.add_argument("--family", choices=_FAMILIES, default="ed25519",
                    help="key family: ed25519 (default), p256 or pq (ML-DSA-65)")
     p.add_argument("--name", default="skyseal-authority",

@@ -118,7 +118,11 @@ def _say(line: str) -> None:
 
 
 def _cmd_keyservice(args: argparse.Namespace) -> int:
-    from skyseal.cli._keys import _existing_keystore, _hint_passphrase, _passphrase  # noqa: PLC0415
+    from skyseal.cli._keys import (  # noqa: PLC0415
+        _authority_passphrase,
+        _existing_keystore,
+        _hint_passphrase,
+    )
     from skyseal.keyring import DEFAULT_NODE_VALIDITY  # noqa: PLC0415
     from skyseal.transport import KeyService, Session, TransportError  # noqa: PLC0415
 
@@ -132,7 +136,7 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
         _say(str(event))
 
     with _hint_passphrase():
-        passphrase = _passphrase(args)
+        passphrase = _authority_passphrase(ks, args)
         ks.load_authority(passphrase=passphrase)  # fail before opening anything
     with _stop_on_signals() as stop:
         try:

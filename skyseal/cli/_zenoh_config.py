@@ -90,8 +90,7 @@ def _grants(args: argparse.Namespace, ks: Keystore) -> tuple[Grant, ...]:
 def _cmd_zenoh_config(args: argparse.Namespace) -> int:
     from skyseal.cli._keys import (  # noqa: PLC0415 - see the module docstring
         _existing_keystore,
-        _hint_passphrase,
-        _passphrase,
+        _load_authority,
         _read_input,
     )
     from skyseal.keyring import CertificateError  # noqa: PLC0415
@@ -129,8 +128,7 @@ def _cmd_zenoh_config(args: argparse.Namespace) -> int:
             requests.append(LinkRequest.from_pem(_read_input(path, "certificate request")))
         except CertificateError as exc:
             raise CliError(f"{path}: {exc}") from None
-    with _hint_passphrase():
-        authority = ks.load_authority(passphrase=_passphrase(args))
+    authority = _load_authority(ks, args)
     result = write_zenoh_configs(
         authority, out=args.out, router_listen=args.router_listen,
         router_connect=args.router_connect, router_name=args.router_name, nodes=nodes,
@@ -153,9 +151,10 @@ def _cmd_zenoh_config(args: argparse.Namespace) -> int:
     for name in result.awaiting_keys:
         print(f"  certified     {name} from its request: install its own key as "
               f"{Path(args.install_dir or d) / (name + '.key')}")
-    if result.keys:
-        print("note: link keys were generated here; in production generate each node's TLS key "
-              "on the node and certify it with --csr", file=sys.stderr)
+    router_key = d / f"{args.router_name}.key"
+    if [p for p in result.keys if p != router_key]:
+        print("note: node link keys were generated here; in production generate each node's "
+              "TLS key on the node and certify only its request with --csr", file=sys.stderr)
     if not args.default_deny:
         print("note: default-allow access control cannot stop wildcard puts (fleet/**); "
               "drop --default-allow for the default-deny whitelist", file=sys.stderr)

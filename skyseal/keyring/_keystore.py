@@ -5,7 +5,8 @@
     <root>/                       0700
       authority/                  0700, only where the authority lives
         authority.crt             root certificate (PEM)
-        authority.key             authority signing key (PKCS#8 PEM, 0600, optional passphrase)
+        authority.key             authority signing key (PKCS#8 PEM, 0600, passphrase unless
+                                  created with unprotected=True)
         policy.bin                current signed policy
         crl.pem                   current revocation list
         issued/<name>-<serial>.crt  every certificate this authority issued
@@ -339,16 +340,34 @@ class Keystore:
         return (self.authority_dir / "authority.crt").is_file()
 
     def create_authority(self, authority: Authority, *, passphrase: bytes | None = None,
-                         now: dt.datetime | None = None) -> Path:
+                         unprotected: bool = False, now: dt.datetime | None = None) -> Path:
         """Store a new authority: key (0600), certificate and an empty CRL (number 1).
+
+        The key is passphrase-protected: whoever reads an unprotected
+        ``authority.key`` can issue certificates for the whole fleet. Writing it
+        without a passphrase must be asked for with ``unprotected=True``.
+
+        Args:
+            authority: the authority, with its key.
+            passphrase: encrypts the key (PKCS#8, see docs/keystore.md §3).
+            unprotected: store the key without a passphrase instead (demos, tests).
+            now: the time of the first (empty) CRL.
 
         Returns:
             The authority directory.
 
         Raises:
+            KeyringValueError: no passphrase and not ``unprotected``, or both.
             KeystoreExistsError: an authority exists here already.
             KeystoreError: files cannot be written.
         """
+        if not isinstance(unprotected, bool):
+            raise KeyringValueError("unprotected must be a bool")
+        if not passphrase and not unprotected:
+            raise KeyringValueError("the authority key needs a passphrase (or unprotected=True "
+                                    "to store it without one)")
+        if passphrase and unprotected:
+            raise KeyringValueError("give a passphrase or unprotected=True, not both")
         d = self.authority_dir
         for name in ("authority.key", "authority.crt"):
             if (d / name).exists():
@@ -391,6 +410,16 @@ class Keystore:
         path = self.authority_dir / "authority.key"
         key = _load_signing(path, passphrase, cert.verify_key, f"authority {cert.name!r}")
         return Authority(key, cert)
+
+    def authority_key_protected(self) -> bool:
+        """Whether ``authority/authority.key`` is passphrase-protected (encrypted PKCS#8).
+
+        Raises:
+            KeystoreNotFoundError: no authority key here.
+            KeyPermissionError: the key file is group/world accessible.
+        """
+        data = read_private(self.authority_dir / "authority.key")
+        return b"-----BEGIN ENCRYPTED PRIVATE KEY-----" in data
 
     def trusted_authority(self) -> AuthorityCertificate:
         """The authority this keystore trusts: its own, else the pinned ``peers/authority.crt``.

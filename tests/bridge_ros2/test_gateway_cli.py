@@ -93,7 +93,7 @@ def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Setup:
     ros_env(monkeypatch, str(tmp_path / "ros_log"))
     ks = Keystore(tmp_path / "fleet")
     authority = Authority.create()
-    ks.create_authority(authority)
+    ks.create_authority(authority, unprotected=True)
     for name, role, passphrase in (("gcs1", "gcs", None), ("uav1", "uav", PASSPHRASE)):
         ident = NodeIdentity.generate(name, role=role)
         ks.create_node(ident, passphrase=passphrase)

@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import os
+import pty
 import re
+import select
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -68,6 +71,7 @@ def cli(tmp_path: Path) -> Cli:
 
 @pytest.fixture
 def fleet(cli: Cli, tmp_path: Path) -> Cli:
+    cli.env["SKYSEAL_PASSPHRASE"] = "fleet test passphrase"  # keys made here are protected
     cli("init-authority", "--name", "test-ca")
     cli("new-node", "gcs1", "--role", "gcs")
     cli("new-node", "uav1", "--role", "uav")
@@ -248,7 +252,7 @@ def test_passphrase_and_environment(cli: Cli, tmp_path: Path) -> None:
 
 
 def test_pq_fleet(cli: Cli) -> None:
-    cli("init-authority", "--family", "pq", "--validity-days", "30")
+    cli("init-authority", "--family", "pq", "--validity-days", "30", "--no-passphrase")
     cli("new-node", "uav1", "--role", "uav")
     cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--role", "uav", "--validity-days", "7")
     assert re.search(r"uav1\s+role uav\s+pq", cli("list").stdout)
@@ -342,3 +346,100 @@ def test_enroll_token_refuses_a_live_name(fleet: Cli) -> None:
     listing = cli("list").stdout
     assert re.search(r"gcs1\s+role gcs\s+ed25519\s+serial [0-9a-f]+\s+revoked", listing)
     assert re.search(r"gcs1\s+role gcs\s+unused", listing)
+
+
+def test_authority_key_needs_a_passphrase(cli: Cli, tmp_path: Path) -> None:
+    """No passphrase, no terminal, no --no-passphrase: nothing is created."""
+    err = cli.fails("init-authority", match="the authority key needs a passphrase")
+    for hint in ("--passphrase-file FILE", "SKYSEAL_PASSPHRASE", "--no-passphrase"):
+        assert hint in err
+    assert not (cli.ks / "authority").exists()
+    pw = tmp_path / "pw"
+    pw.write_text("pw\n")
+    pw.chmod(0o600)
+    cli.fails("init-authority", "--no-passphrase", "--passphrase-file", str(pw),
+              match="not both")
+    cli.fails("init-authority", "--no-passphrase", env={"SKYSEAL_PASSPHRASE": "x"},
+              match="SKYSEAL_PASSPHRASE is set")
+    assert not (cli.ks / "authority").exists()
+
+    made = cli("init-authority", env={"SKYSEAL_PASSPHRASE": "from the environment"})
+    assert "(passphrase-protected)" in made.stdout
+    assert made.stderr == ""
+    assert b"ENCRYPTED PRIVATE KEY" in (cli.ks / "authority/authority.key").read_bytes()
+    cli("new-node", "uav1", "--role", "uav")
+    csr = str(cli.ks / "nodes/uav1/request.csr")
+    err = cli.fails("issue", csr, "--role", "uav", match="passphrase-protected and no "
+                    "passphrase was given")
+    assert "--passphrase-file FILE or set SKYSEAL_PASSPHRASE" in err
+    cli("issue", csr, "--role", "uav", env={"SKYSEAL_PASSPHRASE": "from the environment"})
+    (tmp_path / "g.toml").write_text(GRANTS)
+    for args in (("policy", str(tmp_path / "g.toml")), ("revoke", "uav1"),
+                 ("enroll-token", "uav1", "--role", "uav", "--replace"),
+                 ("zenoh-config", "--out", str(tmp_path / "z"), "--router-listen",
+                  "tls/127.0.0.1:7447", "--nodes", "uav1", "--grants", str(tmp_path / "g.toml"))):
+        cli.fails(*args, match="passphrase-protected and no passphrase was given")
+
+
+def test_no_passphrase_is_explicit_and_warned(cli: Cli) -> None:
+    made = cli("init-authority", "--no-passphrase")
+    assert "(NOT passphrase-protected)" in made.stdout
+    warnings = made.stderr.strip().splitlines()
+    assert len(warnings) == 1
+    assert warnings[0].startswith("warning: ")
+    assert "is not passphrase-protected (--no-passphrase)" in warnings[0]
+    assert b"ENCRYPTED" not in (cli.ks / "authority/authority.key").read_bytes()
+    cli("new-node", "uav1", "--role", "uav")
+    cli("issue", str(cli.ks / "nodes/uav1/request.csr"), "--role", "uav")
+
+
+def _on_a_terminal(cli: Cli, answers: list[str], *args: str,
+                   keystore: Path | None = None) -> tuple[int, str]:
+    """Run ``skyseal keys ARGS`` on a pseudo-terminal, typing each answer at each prompt."""
+    argv = [sys.executable, "-m", "skyseal", "keys", *args, "--keystore",
+            str(keystore or cli.ks)]
+    pid, fd = pty.fork()
+    if pid == 0:  # pragma: no cover - the child
+        os.execve(argv[0], argv, cli.env)  # noqa: S606 - a fixed argv, no shell
+    out = b""
+    answered = 0  # out[:answered] holds the prompts answered so far
+    pending = list(answers)
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([fd], [], [], 0.2)
+            if ready:
+                try:
+                    chunk = os.read(fd, 4096)
+                except OSError:  # EIO: the child closed the terminal
+                    break
+                if not chunk:
+                    break
+                out += chunk
+                if pending and out[answered:].rstrip().endswith(b":"):
+                    os.write(fd, pending.pop(0).encode() + b"\n")
+                    answered = len(out)
+    finally:
+        os.close(fd)
+        _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status), out.decode(errors="replace")
+
+
+def test_passphrase_asked_on_a_terminal(cli: Cli) -> None:
+    code, out = _on_a_terminal(cli, ["typed passphrase", "typed passphrase"], "init-authority")
+    assert code == 0, out
+    assert "passphrase for the new authority key:" in out
+    assert "typed passphrase" not in out  # not echoed
+    assert b"ENCRYPTED PRIVATE KEY" in (cli.ks / "authority/authority.key").read_bytes()
+    cli("new-node", "uav1", "--role", "uav")
+    csr = str(cli.ks / "nodes/uav1/request.csr")
+    code, out = _on_a_terminal(cli, ["wrong"], "issue", csr, "--role", "uav")
+    assert code == 2
+    assert "wrong passphrase" in out
+    code, out = _on_a_terminal(cli, ["typed passphrase"], "issue", csr, "--role", "uav")
+    assert code == 0, out
+    assert "issued certificate for 'uav1' (role uav" in out
+    code, out = _on_a_terminal(cli, ["one", "two"], "init-authority",
+                               keystore=cli.ks.parent / "other")
+    assert code == 2
+    assert "the two passphrases differ" in out

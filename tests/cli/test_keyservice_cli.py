@@ -62,7 +62,7 @@ class Lines:
 def ground(tmp_path: Path) -> Keystore:
     ks = Keystore(tmp_path / "ground")
     authority = Authority.create(name="cli-fleet")
-    ks.create_authority(authority)
+    ks.create_authority(authority, unprotected=True)
     ks.publish_policy(authority, parse_grants(GRANTS))
     return ks
 

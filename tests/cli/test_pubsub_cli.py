@@ -40,7 +40,7 @@ def keystore(tmp_path: Path) -> Path:
     """A fleet keystore; the tests run no key service, so pub and echo get --static-trust."""
     ks = Keystore(tmp_path / "fleet")
     authority = Authority.create()
-    ks.create_authority(authority)
+    ks.create_authority(authority, unprotected=True)
     for name, role in (("gcs1", "gcs"), ("uav1", "uav"), ("rogue", "rogue")):
         ident = NodeIdentity.generate(name, role=role)
         ks.create_node(ident)

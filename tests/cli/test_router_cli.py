@@ -64,7 +64,7 @@ def make_keystore(root: Path, *, family: str = "ed25519", passphrase: bytes | No
                   policy: bool = True) -> tuple[Keystore, Authority]:
     ks = Keystore(root)
     authority = Authority.create(family=family)
-    ks.create_authority(authority, passphrase=passphrase)
+    ks.create_authority(authority, passphrase=passphrase, unprotected=passphrase is None)
     for name, role in NODES:
         ks.issue(authority, NodeIdentity.generate(name, role=role, family=family).request(),
                  role=role)
@@ -233,6 +233,19 @@ def test_csr_made_on_the_node(run: Run, tmp_path: Path) -> None:
     assert not (tmp_path / "z" / "uav1.key").exists()
     cert = x509.load_pem_x509_certificate((tmp_path / "z" / "uav1.pem").read_bytes())
     assert cert.public_key() == key.public_key()
+    assert "generate each node's TLS key on the node" in err  # gcs1's and insider's were not
+    requests = []
+    for name, _ in NODES:
+        node_csr = (x509.CertificateSigningRequestBuilder()
+                    .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+                    .sign(ec.generate_private_key(ec.SECP256R1()), hashes.SHA256()))
+        requests += ["--csr", str(tmp_path / f"{name}-all.csr")]
+        (tmp_path / f"{name}-all.csr").write_bytes(node_csr.public_bytes(
+            serialization.Encoding.PEM))
+    status, _, err = run(*base, "--out", str(tmp_path / "all"), *requests)
+    assert status == 0, err
+    assert err == ""  # the normal path: every node made its own key; no note
+    assert sorted(p.name for p in (tmp_path / "all").glob("*.key")) == ["router1.key"]
     junk = tmp_path / "junk.csr"
     junk.write_text("not a csr")
     status, _, err = run(*base, "--out", str(tmp_path / "y"), "--csr", str(junk))

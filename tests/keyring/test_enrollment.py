@@ -140,7 +140,7 @@ def test_concurrent_consumers_one_wins(tmp_path: Path, authority: Authority, kin
 
 def test_keystore_and_fleet_tokens(tmp_path: Path, authority: Authority) -> None:
     ks = Keystore(tmp_path / "ks")
-    ks.create_authority(authority, now=NOW)
+    ks.create_authority(authority, unprotected=True, now=NOW)
     token, record = ks.new_token(name="uav7", role="uav", now=NOW)
     assert ks.tokens().get(token.token_id) == record
     fleet = Fleet(authority)

@@ -52,7 +52,7 @@ def store(tmp_path: Path) -> Keystore:
 
 @pytest.fixture
 def with_authority(store: Keystore, authority: Authority) -> Keystore:
-    store.create_authority(authority, now=NOW)
+    store.create_authority(authority, unprotected=True, now=NOW)
     return store
 
 
@@ -82,7 +82,7 @@ def test_o_excl_never_overwrites(with_authority: Keystore, authority: Authority,
                                  tmp_path: Path) -> None:
     before = (with_authority.authority_dir / "authority.key").read_bytes()
     with pytest.raises(KeystoreExistsError) as info:
-        with_authority.create_authority(Authority.create(now=NOW))
+        with_authority.create_authority(Authority.create(now=NOW), unprotected=True)
     assert "refusing to overwrite" in one_line(info)
     assert (with_authority.authority_dir / "authority.key").read_bytes() == before
     node = NodeIdentity.generate("uav1", role="uav")
@@ -132,6 +132,20 @@ def test_passphrase_round_trip(store: Keystore, authority: Authority) -> None:
     with pytest.raises(PassphraseError, match="wrong passphrase") as info:
         store.load_authority(passphrase=b"wrong")
     one_line(info)
+    assert store.authority_key_protected()
+
+
+def test_authority_key_needs_a_passphrase_unless_opted_out(store: Keystore,
+                                                           authority: Authority) -> None:
+    for kwargs in ({}, {"passphrase": None}, {"passphrase": b""},
+                   {"passphrase": PASS, "unprotected": True}, {"unprotected": 1}):
+        with pytest.raises(KeyringValueError) as info:
+            store.create_authority(authority, now=NOW, **kwargs)  # type: ignore[arg-type]  # wrong types on purpose
+        one_line(info)
+        assert not store.authority_dir.exists()  # refused before anything is written
+    store.create_authority(authority, unprotected=True, now=NOW)
+    assert b"ENCRYPTED" not in (store.authority_dir / "authority.key").read_bytes()
+    assert not store.authority_key_protected()
 
 
 def test_node_passphrase_round_trip_pq(store: Keystore) -> None:

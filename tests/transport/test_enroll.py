@@ -126,7 +126,7 @@ def test_enrollment_end_to_end_with_keystores(tmp_path: Path, net: Net) -> None:
     """Authority keystore on the ground, node keystore on the drone, Zenoh in between."""
     ground = Keystore(tmp_path / "ground")
     authority = Authority.create(name="fleet-ca")
-    ground.create_authority(authority)
+    ground.create_authority(authority, unprotected=True)
     ground.publish_policy(authority, parse_grants(GRANTS))
     token, record = ground.new_token(name="uav7", role="uav")
     text = token.to_string()

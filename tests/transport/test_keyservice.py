@@ -331,7 +331,7 @@ def test_keystore_service_publishes_a_revocation_made_by_another_process(
         tmp_path: Path, wired: tuple[Session, Session, str]) -> None:
     ks = Keystore(tmp_path / "authority")
     authority = Authority.create(name="ks-fleet")
-    ks.create_authority(authority)
+    ks.create_authority(authority, unprotected=True)
     uav = NodeIdentity.generate("uav1", role="uav")
     cert, _ = ks.issue(authority, uav.request(), role="uav")
     events: list[KeyServiceEvent] = []
