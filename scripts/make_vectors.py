@@ -25,8 +25,10 @@ from skyseal.crypto import (
     Peer,
     Sender,
     SigningKey,
+    suite_by_name,
 )
 from skyseal.crypto._codec import FIXED_LEN, SIG_LABEL
+from skyseal.crypto._stream import envelope_overhead
 
 T0 = 1_800_000_000_000_000  # the vectors' clock, µs since the Unix epoch
 KE = "fleet/uav1/cmd/setpoint"
@@ -187,6 +189,46 @@ def build() -> dict[str, object]:
     bad[FIXED_LEN + len(KE) + 8 + 40] ^= 0xFF
     add("decrypt-failed-wrap", resign(bytes(bad), gsk, 64), expect="decrypt_failed",
         note="validly signed by a member, but its wrapped key is damaged")
+
+    # Sequence jumps (§6, the cost rule): a member that sets seq as it likes, re-signed.
+    # Signed-only, so rewriting seq needs no re-encryption; the window is the same.
+    def at_seq(env: bytes, seq: int) -> bytes:
+        b = bytearray(env)
+        b[32:40] = seq.to_bytes(8, "big")
+        return resign(bytes(b), gsk, 64)
+
+    top, window = 2**64 - 1, 1024
+    signed = ["ed25519-signed"]
+    j = sender(gsk, "ed25519-signed", label="jump")
+    add("seq-jump-first", j.seal(b"jump", keyexpr=KE), expect="ok", payload=b"jump",
+        suites=signed, note="seq 1 of the epoch")
+    tmpl = j.seal(b"jump", keyexpr=KE)
+    chain = ["seq-jump-first", "seq-jump-to-max"]
+    add("seq-jump-to-max", at_seq(tmpl, top), expect="ok", payload=b"jump", suites=signed,
+        before=chain[:1], note="seq 1 then 2^64-1: a jump of 2^64-2, O(1), the window resets")
+    add("seq-jump-next-in-window", at_seq(tmpl, top - 1), expect="ok", payload=b"jump",
+        suites=signed, before=chain, note="2^64-2 after 2^64-1: not seen yet, accepted")
+    add("seq-jump-window-lowest", at_seq(tmpl, top - window + 1), expect="ok", payload=b"jump",
+        suites=signed, before=chain, note="highest - 1024 + 1: the lowest number in the window")
+    add("seq-jump-window-boundary", at_seq(tmpl, top - window), expect="replayed",
+        suites=signed, before=chain, note="highest - 1024: outside the window, never seen")
+    add("seq-jump-old", at_seq(tmpl, 2), expect="replayed", suites=signed, before=chain,
+        note="seq 2 was skipped by the jump and is now far below the window")
+    m = sender(gsk, "ed25519-signed", label="jump-max")
+    tmpl = m.seal(b"max", keyexpr=KE)
+    add("seq-max-first", at_seq(tmpl, top), expect="ok", payload=b"max", suites=signed,
+        note="first envelope of its epoch at seq 2^64-1: a jump of 2^64-1 from the empty window")
+    add("seq-max-then-next", at_seq(tmpl, top - 1), expect="ok", payload=b"max",
+        suites=signed, before=["seq-max-first"], note="then 2^64-2: accepted")
+
+    # Whole-envelope limit (§7, §8 step 1): judged on the length alone, before parsing.
+    limit = 1024 + envelope_overhead(suite_by_name("ed25519"))  # 1024 + 7065
+    head = s.seal(b"x", keyexpr=KE, include_key=True)
+    add("too-large-before-parse", head + bytes(limit + 1 - len(head)), expect="too_large",
+        max_payload=1024, note="known sender id, trailing junk, one byte over max_payload + O "
+        "(O = 7065 for ed25519): too_large on its length, never parsed or hashed")
+    add("malformed-at-size-limit", head + bytes(limit - len(head)), expect="malformed",
+        max_payload=1024, note="the same at exactly max_payload + O: parsed, trailing bytes")
     return {
         "spec": "docs/envelope-v1.md",
         "clock_us": T0,

@@ -2,6 +2,11 @@
 
 ``check`` only reads; ``commit`` only runs after an envelope verified, so a
 forgery can neither advance a window nor evict one.
+
+Both are O(1) in time and memory whatever the sequence numbers (the cost rule
+for sequence jumps, §6): a jump of ``window`` or more starts a fresh bitmap
+instead of shifting the old one, so the bitmap never holds more than
+``window`` bits.
 """
 
 from __future__ import annotations
@@ -20,7 +25,9 @@ class _Window:
 
     def __init__(self, min_ts: int) -> None:
         self.highest = 0
-        self.bitmap = 0  # bit i set: seq == highest - i was accepted
+        # bit i set: seq == highest - i was accepted, for 0 <= i < window; a seq at or
+        # below highest - window is outside the window (REPLAYED, never stored)
+        self.bitmap = 0
         self.last_ts = 0
         self.min_ts = min_ts  # timestamps at or below this are replays (evicted history)
 
@@ -83,8 +90,11 @@ class ReplayGuard:
         else:
             state.epochs.move_to_end(epoch)
         if seq > w.highest:
-            w.bitmap = ((w.bitmap << (seq - w.highest)) | 1) & self._mask
+            jump = seq - w.highest
+            # a jump of a window or more leaves nothing of the old bitmap in range:
+            # start afresh rather than shift (a shift by 2**64 would allocate 2 EiB)
+            w.bitmap = 1 if jump >= self._window else ((w.bitmap << jump) | 1) & self._mask
             w.highest = seq
-        else:
+        elif w.highest - seq < self._window:
             w.bitmap |= 1 << (w.highest - seq)
         w.last_ts = max(w.last_ts, timestamp)

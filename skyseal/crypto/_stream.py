@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final
@@ -23,10 +22,12 @@ from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from skyseal.crypto._codec import (
+    FIXED_LEN,
     FLAG_KEYBLOCK,
     KIND_DATA,
     KIND_KEY,
     MAX_CTYPE,
+    MAX_KEYEXPR,
     MAX_RECIPIENTS,
     SIG_LABEL,
     ZERO_NONCE,
@@ -37,6 +38,7 @@ from skyseal.crypto._codec import (
     pack_header,
     parse,
 )
+from skyseal.crypto._keycache import KeyCache
 from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey
 from skyseal.crypto._peer import Authorizer, Peer, TrustStore
 from skyseal.crypto._replay import ReplayGuard
@@ -49,7 +51,10 @@ Clock = Callable[[], int]
 """Injected clock: microseconds since the Unix epoch (UTC)."""
 
 DEFAULT_MAX_PAYLOAD: Final = 16 * 1024 * 1024
-HEADER_ALLOWANCE: Final = 64 * 1024 + MAX_RECIPIENTS * 1168
+# AES-GCM in pyca/cryptography handles at most 2**31 - 1 bytes per call (beyond it
+# its Rust core panics rather than raising), so a payload cap stays well under it
+MAX_PAYLOAD_LIMIT: Final = 2**30
+DEFAULT_KEY_CACHE_SIZE: Final = 1024
 _KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
@@ -67,6 +72,26 @@ def _wrap_info(suite: Suite, sender_id: bytes, epoch: int, key_id: int, rcpt_id:
             rcpt_id,
         )
     )
+
+
+def envelope_overhead(suite: Suite) -> int:
+    """The most bytes an envelope of ``suite`` can hold beyond its payload (spec §7).
+
+    Fixed header, the longest key expression and content type, ``body_len``, the
+    signature and, for encrypting suites, the AES-GCM tag and 64 recipients each
+    with an id and a wrapped key.
+    """
+    out = FIXED_LEN + MAX_KEYEXPR + MAX_CTYPE + 4 + suite.sig_len
+    if suite.encrypted:
+        out += 16 + MAX_RECIPIENTS * (8 + suite.wrap_len)
+    return out
+
+
+def _payload_cap(value: object, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) \
+            or not 0 <= value <= MAX_PAYLOAD_LIMIT:
+        raise EnvelopeValueError(f"{what} must be an integer in 0..{MAX_PAYLOAD_LIMIT}")
+    return value
 
 
 def _suite(value: Suite | str) -> Suite:
@@ -193,7 +218,7 @@ class Sender:
         self._rotate_messages = rotate_after_messages
         self._rotate_us = int(rotate_after_seconds * _US)
         self._repeat_us = int(key_repeat_seconds * _US)
-        self._max_payload = max_payload
+        self._max_payload = _payload_cap(max_payload, "max_payload")
         self._recipients: tuple[EncryptionKey, ...] = ()
         self._rcpt_bytes = b""
         self._keyblock = b""
@@ -459,9 +484,16 @@ class Receiver:
         started_at_us: this receiver's start; default ``clock()`` now.
         max_age_seconds: oldest timestamp accepted, relative to now.
         max_skew_seconds: furthest future timestamp accepted.
-        max_payload: largest payload accepted.
-        key_cache_size: unwrapped content keys kept (LRU).
-        replay_window: sequence numbers remembered below the highest.
+        max_payload: largest payload accepted (at most ``MAX_PAYLOAD_LIMIT``); an
+            :meth:`open` call can narrow it for its route.
+        key_cache_size: unwrapped content keys kept, in all senders together;
+            least recently used within a sender, fair between senders
+            (:class:`~skyseal.crypto._keycache.KeyCache`).
+        replay_window: sequence numbers a replay window judges: ``highest`` and
+            the ``replay_window - 1`` below it.
+
+    Raises:
+        EnvelopeValueError: inconsistent arguments.
     """
 
     __slots__ = (
@@ -469,11 +501,10 @@ class Receiver:
         "_clock",
         "_dkey",
         "_key_cache",
-        "_key_cache_size",
         "_max_age",
         "_max_payload",
         "_max_skew",
-        "_max_total",
+        "_overhead",
         "_rcpt_id",
         "_replay",
         "_suites",
@@ -494,7 +525,7 @@ class Receiver:
         max_age_seconds: float = 2.0,
         max_skew_seconds: float = 0.5,
         max_payload: int = DEFAULT_MAX_PAYLOAD,
-        key_cache_size: int = 256,
+        key_cache_size: int = DEFAULT_KEY_CACHE_SIZE,
         replay_window: int = 1024,
     ) -> None:
         self._trust = trust
@@ -513,11 +544,14 @@ class Receiver:
         self.started_at_us = clock() if started_at_us is None else started_at_us
         self._max_age = int(max_age_seconds * _US)
         self._max_skew = int(max_skew_seconds * _US)
-        self._max_payload = max_payload
-        self._max_total = max_payload + 16 + HEADER_ALLOWANCE + 3309
-        self._key_cache: OrderedDict[tuple[bytes, int, int], AESGCM] = OrderedDict()
-        self._key_cache_size = key_cache_size
-        self._replay = ReplayGuard(window=replay_window)
+        self._max_payload = _payload_cap(max_payload, "max_payload")
+        # whole-envelope bound beyond the payload, over every suite this receiver accepts
+        self._overhead = max(envelope_overhead(s) for s in self._suites.values())
+        try:
+            self._key_cache: KeyCache[AESGCM] = KeyCache(key_cache_size)
+            self._replay = ReplayGuard(window=replay_window)
+        except ValueError as exc:
+            raise EnvelopeValueError(str(exc)) from None
         self.unwraps = 0
         """HPKE unwraps performed so far (at most one per sender key rotation)."""
 
@@ -535,8 +569,14 @@ class Receiver:
         keyexpr: str,
         content_type: str | None = None,
         suites: Iterable[Suite | str] | None = None,
+        max_payload: int | None = None,
     ) -> Opened:
         """Run the receive procedure (spec §8) on ``data``.
+
+        Total: whatever the bytes, the result is an :class:`Opened` or a
+        :class:`Rejected`, and the work done is bounded by the payload cap (one
+        SHA-256 and one AES-GCM pass over at most the capped envelope, one
+        signature check, at most one HPKE unwrap, O(1) replay and key-cache work).
 
         Args:
             data: the envelope as received.
@@ -544,6 +584,10 @@ class Receiver:
             content_type: the content type this route expects, or ``None`` for any.
             suites: narrow the accepted suites for this route (a subset of the
                 receiver's; others are ``UNSUPPORTED_SUITE``).
+            max_payload: narrow the payload cap for this route (the receiver's
+                ``max_payload`` when ``None``; a larger value does not widen it).
+                The whole envelope is checked against it, plus the header
+                allowance of §7, before anything is parsed or hashed.
 
         Returns:
             The verified envelope.
@@ -556,14 +600,30 @@ class Receiver:
             raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
         if not isinstance(keyexpr, str):
             raise EnvelopeValueError("keyexpr must be a str")
+        if content_type is not None and not isinstance(content_type, str):
+            raise EnvelopeValueError("content_type must be a str or None")
+        cap = self._max_payload
+        if max_payload is not None and _payload_cap(max_payload, "max_payload") < cap:
+            cap = max_payload
         # Small bytes are sliced directly (cheapest); anything else through a
         # memoryview, so hashing and decrypting a 16 MiB envelope copy nothing.
-        view: bytes | memoryview = (
-            data if isinstance(data, bytes) and len(data) <= 4096 else memoryview(data).cast("B")
-        )
-        # 1. size, before anything else
-        if len(view) > self._max_total:
+        if isinstance(data, bytes) and len(data) <= 4096:
+            view: bytes | memoryview = data
+        else:
+            view = memoryview(data)
+            if not view.c_contiguous:
+                raise EnvelopeValueError("data must be a contiguous buffer")
+            view = view.cast("B")
+        # 1. size of the whole envelope, before anything is parsed or hashed
+        if len(view) > cap + self._overhead:
             raise Rejected(Reason.TOO_LARGE)
+        try:
+            raw_keyexpr = keyexpr.encode("utf-8")
+            raw_ctype = None if content_type is None else content_type.encode("ascii")
+        except UnicodeEncodeError:
+            raise EnvelopeValueError(
+                "keyexpr must be encodable as UTF-8 and content_type as ASCII"
+            ) from None
         accepted = self._suites
         if suites is not None:
             narrowed = self._suite_map(suites)
@@ -571,19 +631,19 @@ class Receiver:
         # 2-4. version, suite, structure
         p = parse(view, accepted)
         suite = p.suite
-        if p.body_len > self._max_payload + (16 if suite.encrypted else 0):
+        if p.body_len > cap + (16 if suite.encrypted else 0):
             raise Rejected(Reason.TOO_LARGE)
         # 5. bound key expression
-        if p.keyexpr != keyexpr.encode("utf-8"):
+        if p.keyexpr != raw_keyexpr:
             raise Rejected(
                 Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
             )
         # 6. content type
-        if content_type is not None and p.ctype != content_type.encode("utf-8"):
+        if raw_ctype is not None and p.ctype != raw_ctype:
             raise Rejected(
                 Reason.WRONG_CONTENT_TYPE if ctype_is_valid(p.ctype) else Reason.MALFORMED
             )
-        if content_type is None and not ctype_is_valid(p.ctype):
+        if raw_ctype is None and not ctype_is_valid(p.ctype):
             raise Rejected(Reason.MALFORMED)
         # 7. sender
         peer = self._trust.peer(p.sender_id)
@@ -624,13 +684,11 @@ class Receiver:
         payload = b""
         if suite.encrypted:
             # 13. content key
-            cache_key = (p.sender_id, p.epoch, p.key_id)
-            aead = self._key_cache.get(cache_key)
+            aead = self._key_cache.get(p.sender_id, p.epoch, p.key_id)
             if aead is None and p.keyblock_start >= 0:
-                aead = self._unwrap(view, p, my_index, cache_key)
+                aead = self._unwrap(view, p, my_index)
             if aead is None:
                 raise Rejected(Reason.UNKNOWN_KEY)
-            self._key_cache.move_to_end(cache_key)
             # 14. body
             if p.kind == KIND_DATA:
                 try:
@@ -660,7 +718,6 @@ class Receiver:
         view: bytes | memoryview,
         p: Parsed,
         index: int,
-        cache_key: tuple[bytes, int, int],
     ) -> AESGCM:
         assert self._dkey is not None
         w = p.suite.wrap_len
@@ -671,8 +728,6 @@ class Receiver:
         if key is None:
             raise Rejected(Reason.DECRYPT_FAILED)
         aead = AESGCM(key)
-        self._key_cache[cache_key] = aead
-        while len(self._key_cache) > self._key_cache_size:
-            self._key_cache.popitem(last=False)
+        self._key_cache.put(p.sender_id, p.epoch, p.key_id, aead)
         return aead
 

@@ -114,3 +114,12 @@ def test_guard_epoch_eviction_sets_a_floor() -> None:
 def test_guard_rejects_bad_sizes() -> None:
     with pytest.raises(ValueError, match="positive"):
         ReplayGuard(window=0)
+
+
+def test_window_boundary_through_the_receiver(clock: FakeClock) -> None:
+    """Spec §6: with highest = 10 and a window of 8, seq 2 (= 10 - 8) is out, seq 3 in."""
+    p = make_pair(clock, replay_window=8)
+    envs = [p.sender.seal(b"%d" % i, keyexpr=KE, include_key=True) for i in range(1, 11)]
+    assert p.receiver.open(envs[9], keyexpr=KE).seq == 10
+    assert reason(p.receiver, envs[1]) is Reason.REPLAYED  # seq 2, never seen
+    assert p.receiver.open(envs[2], keyexpr=KE).seq == 3

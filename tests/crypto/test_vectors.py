@@ -106,3 +106,6 @@ def test_generator_reproduces_outcomes(tmp_path: Path) -> None:
     # ed25519 signed-only envelopes involve no HPKE and no hedged signature: byte-exact
     assert det["valid-ed25519-signed"] == BY_NAME["valid-ed25519-signed"]["envelope"]
     assert det["valid-p256-signed"] == BY_NAME["valid-p256-signed"]["envelope"]
+    for name in BY_NAME:  # so are the signed-only sequence-jump vectors
+        if name.startswith(("seq-jump-", "seq-max-")):
+            assert det[name] == BY_NAME[name]["envelope"], name
