@@ -219,6 +219,9 @@ class NodeOptions:
             and benches; without it the node needs a trust source (docs/transport.md §1).
         trust_wait_seconds: how long the node waits at start for its key service to
             answer (a policy or CRL) before it refuses to start.
+        key_cache_size: unwrapped content keys the receiver keeps, all senders
+            together (fair between senders, docs/envelope-v1.md §5); size it for the
+            streams the node receives.
     """
 
     max_age_seconds: float = 2.0
@@ -232,6 +235,7 @@ class NodeOptions:
     metrics_period: float = 5.0
     static_trust: bool = False
     trust_wait_seconds: float = 5.0
+    key_cache_size: int = 1024
 
     def __post_init__(self) -> None:
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
@@ -243,6 +247,9 @@ class NodeOptions:
         if isinstance(self.queue_size, bool) or not isinstance(self.queue_size, int) \
                 or self.queue_size < 1:
             raise TransportConfigError("node option queue_size must be a positive integer")
+        if isinstance(self.key_cache_size, bool) or not isinstance(self.key_cache_size, int) \
+                or self.key_cache_size < 1:
+            raise TransportConfigError("node option key_cache_size must be a positive integer")
         if isinstance(self.metrics_period, bool) or not isinstance(self.metrics_period,
                                                                   int | float) \
                 or self.metrics_period < 0:
@@ -741,6 +748,7 @@ class SecureNode:
                 trust=trust, authorize=authorize, clock=self.clock,
                 decryption_key=identity.decryption_key, suites=accepted,
                 max_age_seconds=opts.max_age_seconds, max_skew_seconds=opts.max_skew_seconds,
+                key_cache_size=opts.key_cache_size,
             )
         except EnvelopeValueError as exc:
             raise TransportConfigError(f"node {identity.name!r}: {exc}") from exc

@@ -1,9 +1,11 @@
-"""The secure transport's pure parts, without Zenoh: holding, fan-out, alerts, metrics."""
+"""The secure transport's pure parts, without Zenoh: holding, fan-out, alerts, metrics
+(and one check, on a single local session, that node options reach the receiver)."""
 
 from __future__ import annotations
 
 import json
 import threading
+from typing import TYPE_CHECKING
 
 import pytest
 from hypothesis import given, settings
@@ -24,6 +26,9 @@ from skyseal.transport._fanout import FanOut
 from skyseal.transport._hold import Held, HoldBook
 from skyseal.transport._metrics import Alert, AlertBuffer
 from skyseal.transport._secure import _sender_id_of
+
+if TYPE_CHECKING:
+    from conftest import Members, Net, Nodes
 
 
 class Tick:
@@ -295,6 +300,16 @@ def test_metrics_snapshot_is_complete_json_and_thread_safe() -> None:
 def test_node_options() -> None:
     assert NodeOptions.from_dict({"metrics_period": 0, "alerts": False}).metrics_period == 0
     for bad in ({"hold_seconds": 0}, {"queue_size": 0}, {"metrics_period": -1},
-                {"alerts": "yes"}, {"max_age_seconds": True}, {"nope": 1}):
+                {"alerts": "yes"}, {"max_age_seconds": True}, {"nope": 1},
+                {"key_cache_size": 0}, {"key_cache_size": True}, {"key_cache_size": 2.5}):
         with pytest.raises(TransportConfigError):
             NodeOptions.from_dict(bad)
+    assert NodeOptions().key_cache_size == 1024
+    assert NodeOptions.from_dict({"key_cache_size": 4096}).key_cache_size == 4096
+
+
+def test_key_cache_size_reaches_the_receiver(members: Members, net: Net, nodes: Nodes) -> None:
+    session, _ = net.listener()
+    node = nodes.node(session, members.uav, options=NodeOptions(
+        key_cache_size=7, alerts=False, metrics_period=0))
+    assert node._receiver._key_cache.size == 7
