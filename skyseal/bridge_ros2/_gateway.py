@@ -107,12 +107,12 @@ class GatewayError(SkysealError):
 
 
 def gateway_alerts_keyexpr(name: str) -> str:
-    """Where the gateway of node ``name`` publishes its alerts (signed JSON)."""
+    """Where the gateway of node ``name`` publishes its alerts (JSON, sealed for its readers)."""
     return f"{alerts_keyexpr(name)}/{GATEWAY_SUFFIX}"
 
 
 def gateway_metrics_keyexpr(name: str) -> str:
-    """Where the gateway of node ``name`` publishes its metrics document (signed JSON)."""
+    """Where the gateway of node ``name`` publishes its metrics (JSON, sealed for its readers)."""
     return f"{metrics_keyexpr(name)}/{GATEWAY_SUFFIX}"
 
 
@@ -484,15 +484,13 @@ class Gateway:
             self._inbound.append(self._make_inbound(r, ros_pubs))
         for r in outbound:
             self._outbound.append(self._make_outbound(r))
-        family = self._node.identity.family.value
         keys = []
         if config.alerts:
             keys.append(gateway_alerts_keyexpr(self._node.name))
         if config.metrics_period_s > 0:
             keys.append(gateway_metrics_keyexpr(self._node.name))
-        for key in keys:
-            self._gw_pubs[key] = self._node.publisher(key, content_type=_JSON,
-                                                      suite=f"{family}-signed", block=True)
+        for key in keys:  # sealed for the peers the policy lets read them, like any stream
+            self._gw_pubs[key] = self._node.publisher(key, content_type=_JSON, block=True)
         name = self._node.name
         if self._outbound:
             self._start_spinner(name)
@@ -789,10 +787,10 @@ class Gateway:
             try:
                 if alerts_pub is not None and self._alerts is not None:
                     for alert in self._alerts.take():
-                        alerts_pub.put(_canonical(alert))
+                        _put_unless_unread(alerts_pub, _canonical(alert))
                 if metrics_pub is not None and time.monotonic() >= next_metrics:
                     next_metrics = time.monotonic() + period
-                    metrics_pub.put(_canonical(self.snapshot()))
+                    _put_unless_unread(metrics_pub, _canonical(self.snapshot()))
             except ClosedError:
                 return
             except TransportError as exc:
@@ -852,6 +850,12 @@ class Gateway:
 
     def __repr__(self) -> str:
         return f"Gateway({self.name!r}, routes={len(self._routes)})"
+
+
+def _put_unless_unread(pub: SecurePublisher, body: bytes) -> None:
+    """Publish a gateway document; dropped if the policy lets nobody read it."""
+    with contextlib.suppress(NoRecipientsError):
+        pub.put(body)
 
 
 def _ros_context(domain_id: int) -> Any:

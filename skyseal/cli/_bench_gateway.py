@@ -705,8 +705,7 @@ class _Driver:
         ground = self.stack.enter_context(SecureNode(
             sess, self.identities[GCS], trust, PolicyAuthorizer(policies), policies=policies,
             options=NodeOptions(alerts=False, metrics_period=0, static_trust=True)))
-        ground.subscriber(gateway_metrics_keyexpr(UAV), self.metrics,
-                          suites=("ed25519-signed",))
+        ground.subscriber(gateway_metrics_keyexpr(UAV), self.metrics)
         # the default publisher (congestion: drop), as a ground station streams setpoints
         self.zpub = ground.publisher(SETPOINT_KE, content_type=self.mtype.content_type)
 

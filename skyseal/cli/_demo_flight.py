@@ -10,13 +10,24 @@ Processes: a Zenoh router (``skyseal router``), the fleet's key service
 node follows), the drone's gateway (``skyseal gateway``) and the simulated
 PX4 vehicle (``skyseal sim``), each its own OS process; the ground station,
 the attackers and a ROS 2 monitor of the drone's ``/fmu/in`` topics run in
-this one. The ground station arms the
-vehicle, switches it to offboard and flies a square at 50 Hz while the
-attackers inject forged, replayed (at once and 3 s late), tampered,
-re-addressed, mis-addressed, unauthorized and malformed samples. Every
-setpoint the ground station sends carries a unique timestamp, so the monitor
-can tell each message that reached ``/fmu/in`` as legitimate or not: an
-attack *accepted* is any message there that the ground station did not send.
+this one.
+
+The links are hardened as ``skyseal keys zenoh-config`` makes them: mutual TLS
+with link certificates of the fleet authority and the router's default-deny
+access control generated from the grants. An outsider without a link
+certificate is refused at the handshake (the demo tries, and counts it). The
+attackers then take the strongest position the threat model gives them: they
+control a router on the path (here a link called ``relay`` whose access rule
+lets it read and inject every ``fleet/**`` sample, as a compromised router
+can), so every attack reaches the gateway and meets the envelope's checks.
+
+The ground station arms the vehicle, switches it to offboard and flies a
+square at 50 Hz while the attackers inject forged, replayed (at once and 3 s
+late), tampered, re-addressed, mis-addressed, unauthorized and malformed
+samples. Every setpoint the ground station sends carries a unique timestamp,
+so the monitor can tell each message that reached ``/fmu/in`` as legitimate
+or not: an attack *accepted* is any message there that the ground station did
+not send.
 """
 
 from __future__ import annotations
@@ -52,6 +63,8 @@ COMMAND_KE = f"{CMD}/vehicle_command"
 ODOM_KE = f"{TEL}/vehicle_odometry"
 STATUS_KE = f"{TEL}/vehicle_status"
 MARKER_X = 666.0  # attackers' setpoints fly here; legit ones never do
+RELAY = "relay"  # the attackers' foothold: a compromised router's link (module docstring)
+KEYSERVICE = "keyservice"  # the key service's link: certificates, policy and CRL to every node
 
 GRANTS = """
 [[grant]]
@@ -201,7 +214,8 @@ class _Flight:
         self.say = opts.progress
         self.domain = 40 + random.randrange(150)  # noqa: S311 - an isolation id, not a secret
         self.zport = _free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.zport}"
+        self.endpoint = f"tls/127.0.0.1:{self.zport}"
+        self.link_refused = 0  # connection attempts without a link certificate, refused
         self.lock = threading.Lock()
         self.legit_sent: dict[int, float] = {}  # setpoint timestamp -> sent at (wall s)
         self.legit_cmds: set[int] = set()
@@ -246,11 +260,14 @@ class _Flight:
             cert, _ = ks.issue(authority, ident.request(), role=role)
             ks.install_certificate(cert)
             self.identities[name] = ident.with_certificate(cert)
-        ks.publish_policy(authority, parse_grants(GRANTS))
+        grants = parse_grants(GRANTS)
+        ks.publish_policy(authority, grants)
         self.outsider = NodeIdentity.generate("mallory", role="gcs")  # certified by nobody
         self.keystore = ks
+        self.zenoh_dir = _link_configs(authority, grants, self.out / "zenoh", self.endpoint)
         self.say(f"demo: fleet provisioned in {self.ks_dir} (authority, gcs1, uav1, uav2, "
-                 "insider; outsider uncertified)")
+                 "insider; outsider uncertified); mTLS link certificates and the router's "
+                 f"default-deny access control in {self.zenoh_dir}")
 
     def gateway_toml(self) -> Path:
         from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
@@ -260,6 +277,7 @@ class _Flight:
         template = _GATEWAY_MAVLINK_TOML if self.opts.mavlink else _GATEWAY_TOML
         path.write_text(template.format(
             keystore=self.ks_dir, node=UAV, endpoint=self.endpoint, domain=self.domain,
+            zenoh=self.zenoh_dir,
             setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE,
             url=f"udpout:127.0.0.1:{getattr(self, 'mav_port', 0)}",
             key=getattr(self, "mav_key", ""),
@@ -278,12 +296,15 @@ class _Flight:
         logs.mkdir(exist_ok=True)
         procs: list[_Proc] = []
         with _processes(procs):
-            procs.append(_start("router", [*py, "router", "--listen", self.endpoint],
+            procs.append(_start("router", [*py, "router", "--config",
+                                           str(self.zenoh_dir / "router.json5")],
                                 r"listening on", logs / "router.log", env))
-            self.say(f"demo: router on {self.endpoint}")
+            self.say(f"demo: router on {self.endpoint} (mutual TLS, default-deny access "
+                     "control)")
             procs.append(_start("keyservice", [
-                *py, "keyservice", "--keystore", str(self.ks_dir), "--connect", self.endpoint,
-                "--mode", "client"], r"ready", logs / "keyservice.log", env))
+                *py, "keyservice", "--keystore", str(self.ks_dir), "--config",
+                str(self.zenoh_dir / f"{KEYSERVICE}.toml")], r"ready", logs / "keyservice.log",
+                env))
             self.say("demo: key service up (certificates, policy and revocations for every "
                      "node)")
             if self.opts.mavlink:
@@ -316,15 +337,37 @@ class _Flight:
         from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
 
         monitor: Any = contextlib.nullcontext() if self.opts.mavlink else _Monitor(self)
-        with monitor, Session(SessionConfig(mode="client", connect=(self.endpoint,))) as sess:
+        self.try_outsider_link()
+        ground_link = SessionConfig.from_file(self.zenoh_dir / "gcs1.toml")
+        relay_link = SessionConfig.from_file(self.zenoh_dir / f"{RELAY}.toml")
+        with monitor, Session(ground_link) as sess, Session(relay_link) as relay:
             trust, policies = self.keystore.trust(), self.keystore.policies()
             from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
 
             with SecureNode(sess, self.identities["gcs1"], trust, PolicyAuthorizer(policies),
                             policies=policies) as ground:
-                self.ground_loop(ground, sess)
+                self.ground_loop(ground, relay)
 
-    def ground_loop(self, ground: Any, sess: Any) -> None:
+    def try_outsider_link(self) -> None:
+        """An outsider without a link certificate tries the router: mutual TLS refuses it."""
+        from skyseal.transport import (  # noqa: PLC0415
+            ConnectError,
+            Session,
+            SessionConfig,
+            TlsConfig,
+        )
+
+        tls = TlsConfig(root_ca=self.zenoh_dir / "authority.pem", mtls=False)
+        for _ in range(3):
+            try:
+                with Session(SessionConfig(mode="client", connect=(self.endpoint,), tls=tls)):
+                    pass
+            except ConnectError:
+                self.link_refused += 1
+        self.say(f"demo: an outsider without a link certificate tried the router "
+                 f"{3} times: refused {self.link_refused}")
+
+    def ground_loop(self, ground: Any, relay: Any) -> None:
         from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415
 
         sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
@@ -333,9 +376,8 @@ class _Flight:
         cmd_pub = ground.publisher(COMMAND_KE, content_type=cmd_type.content_type, block=True)
         ground.subscriber(ODOM_KE, self.on_odometry)
         ground.subscriber(STATUS_KE, self.on_status)
-        ground.subscriber("@skyseal/metrics/uav1/**", self.on_metrics,
-                          suites=("ed25519-signed",))
-        spy = sess.subscribe(f"{CMD}/**", self.on_capture)  # the attacker's radio receiver
+        ground.subscriber("@skyseal/metrics/uav1/**", self.on_metrics)
+        spy = relay.subscribe(f"{CMD}/**", self.on_capture)  # the attacker's capture
         attackers = _Attackers(self)
         period = 1.0 / self.opts.rate_hz
         last_ts = self.link_check(sp_pub, sp_type, from_data)
@@ -537,6 +579,8 @@ class _Flight:
             "attack_attempts": dict(self.attempts),
             "attacks_total": sum(self.attempts.values()),
             "attacks_accepted": accepted_attacks,
+            # an outsider without a link certificate, refused by mutual TLS (of 3 tries)
+            "outsider_links_refused": self.link_refused,
             "vehicle_flew_offboard": flew,
             "accepted_attack_samples": self.foreign[:10],
             "rejected_at_gateway": rejected,
@@ -559,6 +603,30 @@ class _Flight:
         report["plot"] = str(self.out / "flight.png")
         (self.out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
         return report
+
+
+def _link_configs(authority: Any, grants: Any, out: Path, endpoint: str) -> Path:
+    """mTLS link material and the router's default-deny ACL, as ``keys zenoh-config`` makes
+    them, plus the attackers' compromised-router link (module docstring)."""
+    from skyseal.keyring import LinkNode, write_zenoh_configs  # noqa: PLC0415
+
+    nodes = [LinkNode("gcs1", "gcs"), LinkNode(UAV, "uav"), LinkNode(RELAY, "relay"),
+             LinkNode(KEYSERVICE, "keyservice")]
+    written = write_zenoh_configs(authority, out=out, router_listen=[endpoint], nodes=nodes,
+                                  grants=grants)
+    path = written.router_config
+    header, _, body = path.read_text(encoding="utf-8").partition("\n")
+    doc = json.loads(body)
+    acl = doc["access_control"]
+    acl["rules"].append({"id": "compromised-router", "messages": ["put", "declare_subscriber"],
+                         "flows": ["ingress", "egress"], "permission": "allow",
+                         "key_exprs": ["fleet/**"]})
+    for policy in acl["policies"]:
+        if policy["id"] == f"node/{RELAY}":
+            policy["rules"].append("compromised-router")
+    path.write_text(header + "\n// skyseal demo: + the attackers' compromised-router rule\n"
+                    + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return written.directory
 
 
 def _sha(data: bytes) -> str:
@@ -699,7 +767,8 @@ class _Attackers:
         # modified copy meets the signature check rather than the replay window.
         self.intercepted = Sender(f.identities["gcs1"].signing_key, clock=clock,
                                   recipients=[uav1_key])
-        with Session(SessionConfig(mode="client", connect=(f.endpoint,))) as radio:
+        # the attackers' own link: a compromised router on the path (module docstring)
+        with Session(SessionConfig.from_file(f.zenoh_dir / f"{RELAY}.toml")) as radio:
             pubs = {"sp": radio.publisher(SETPOINT_KE, block=True),
                     "cmd": radio.publisher(COMMAND_KE, block=True)}
             kinds = list(ATTACKS)
@@ -841,6 +910,11 @@ name = "{node}"
 mode = "client"
 connect = ["{endpoint}"]
 
+[session.tls]                        # from skyseal keys zenoh-config
+root_ca = "{zenoh}/authority.pem"
+certificate = "{zenoh}/{node}.pem"
+private_key = "{zenoh}/{node}.key"
+
 [ros]
 domain_id = {domain}
 
@@ -968,6 +1042,8 @@ def format_report(r: dict[str, Any]) -> str:
         f"  not delivered                   {r['legit_rejected']}",
         f"  attack attempts                 {r['attacks_total']}",
         f"  attacks that reached {to:<11}{r['attacks_accepted']}",
+        f"  outsider links without a certificate refused by mTLS   "
+        f"{r.get('outsider_links_refused', 0)} of 3",
         f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
         f"p99 {num(lat['p99'], '.2f')} ms",
         f"  added over plain ROS 2 (setpoints; difference of percentiles)   p50 "

@@ -104,9 +104,9 @@ _log = logging.getLogger("skyseal.transport")
 KEY_PREFIX: Final = "@skyseal/key"
 """Key recovery: ``@skyseal/key/<sender id hex>/<keyexpr>`` (a queryable per publisher)."""
 ALERTS_PREFIX: Final = "@skyseal/alerts"
-"""Alerts: ``@skyseal/alerts/<node name>``, signed JSON."""
+"""Alerts: ``@skyseal/alerts/<node name>``, JSON sealed for the readers the policy grants."""
 METRICS_PREFIX: Final = "@skyseal/metrics"
-"""Metrics: ``@skyseal/metrics/<node name>``, signed JSON."""
+"""Metrics: ``@skyseal/metrics/<node name>``, JSON sealed for the readers the policy grants."""
 
 _JSON: Final = "application/json"
 _MAGIC: Final = b"SKSL"
@@ -337,29 +337,59 @@ _Item = _KeyReply | _SenderResult | tuple[_Sub, str, bytes, float]
 _CLOSED: Final = object()  # wakes channel readers when a subscription closes
 
 
-class _SignedOut:
-    """A signed-only stream on one key (alerts, metrics); thread-safe."""
+class _JsonOut:
+    """A node's alerts or metrics on one key: canonical JSON, thread-safe.
 
-    __slots__ = ("_keyexpr", "_lock", "_pub", "_sender")
+    With a policy and a directory of peers (every node the CLI, gateway and
+    key service build), the documents are encrypted like any stream, for the
+    peers the policy lets subscribe to the key: a router or an eavesdropper
+    learns nothing from them (docs/transport.md §6, "What is public"). A node without a
+    policy store cannot resolve readers and publishes signed-only.
+    """
 
-    def __init__(self, session: Session, identity: NodeIdentity, keyexpr: str,
-                 clock: Clock) -> None:
-        suite = suite_by_name(f"{identity.family.value}-signed")
-        self._sender = Sender(identity.signing_key, clock=clock, suite=suite)
+    __slots__ = ("_keyexpr", "_lock", "_pub", "_secure", "_sender")
+
+    def __init__(self, node: SecureNode, keyexpr: str) -> None:
         self._keyexpr = keyexpr
         self._lock = threading.Lock()
-        # blocking under congestion: an alert is not dropped on this side of the link
-        # (it is rate-limited, and only the ticker thread waits)
-        self._pub: Publisher = session.publisher(keyexpr, block=True)
+        self._secure: SecurePublisher | None = None
+        self._sender: Sender | None = None
+        self._pub: Publisher | None = None
+        if node._policies is not None and isinstance(node._trust, _Directory):
+            # blocking under congestion: an alert is not dropped on this side of the link
+            # (it is rate-limited, and only the ticker thread waits)
+            self._secure = node.publisher(keyexpr, content_type=_JSON, block=True)
+        else:
+            suite = suite_by_name(f"{node.identity.family.value}-signed")
+            self._sender = Sender(node.identity.signing_key, clock=node.clock, suite=suite)
+            self._pub = node.session.publisher(keyexpr, block=True)
 
-    def put_json(self, doc: Mapping[str, Any]) -> None:
+    @property
+    def encrypted(self) -> bool:
+        """Whether documents are sealed for the policy's readers (else signed-only)."""
+        return self._secure is not None
+
+    def put_json(self, doc: Mapping[str, Any]) -> bool:
+        """Publish one document; ``False`` if the policy lets nobody read this key."""
         body = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode("ascii")
+        if self._secure is not None:
+            try:
+                self._secure.put(body)
+            except NoRecipientsError:
+                return False
+            return True
+        assert self._sender is not None
+        assert self._pub is not None
         with self._lock:
             envelope = self._sender.seal(body, keyexpr=self._keyexpr, content_type=_JSON)
             self._pub.put(envelope)
+        return True
 
     def close(self) -> None:
-        self._pub.close()
+        if self._secure is not None:
+            self._secure.close()
+        if self._pub is not None:
+            self._pub.close()
 
 
 # --- publisher --------------------------------------------------------------------
@@ -774,8 +804,8 @@ class SecureNode:
         self._recovery: queue.Queue[_KeyTask | _SenderTask | None] = queue.Queue()
         self._alerts = AlertBuffer(rate=opts.alert_rate, burst=max(1, int(opts.alert_rate)))
         self._stop = threading.Event()
-        self._alert_out: _SignedOut | None = None
-        self._metrics_out: _SignedOut | None = None
+        self._alert_out: _JsonOut | None = None
+        self._metrics_out: _JsonOut | None = None
         self._seen_version: tuple[int, int, int] | None = None  # the ticker's, see _tick
         self._sync: TrustSync | None = None
         self._own_sync = False
@@ -784,11 +814,9 @@ class SecureNode:
             if self._hook is None and self._sync is not None:
                 self._hook = self._sync.fetch_sender
             if opts.alerts:
-                self._alert_out = _SignedOut(session, identity, alerts_keyexpr(identity.name),
-                                             self.clock)
+                self._alert_out = _JsonOut(self, alerts_keyexpr(identity.name))
             if opts.metrics_period > 0:
-                self._metrics_out = _SignedOut(session, identity,
-                                               metrics_keyexpr(identity.name), self.clock)
+                self._metrics_out = _JsonOut(self, metrics_keyexpr(identity.name))
         except BaseException:
             self._close_outputs()
             self._close_sync()
@@ -1520,7 +1548,7 @@ class SecureNode:
         for pub in pubs:
             pub._refresh_recipients()
 
-    def _flush_alerts(self, out: _SignedOut) -> None:
+    def _flush_alerts(self, out: _JsonOut) -> None:
         with self._cond:
             overflows = []
             for st in self._subs.values():
@@ -1530,8 +1558,8 @@ class SecureNode:
         for keyexpr, n in overflows:
             self._alerts.add("overflow", keyexpr, fold=keyexpr, n=n)
         for alert in self._alerts.take():
-            out.put_json(alert.to_json_dict())
-            self.metrics.add("alerts")
+            if out.put_json(alert.to_json_dict()):
+                self.metrics.add("alerts")
 
     # --- closing ----------------------------------------------------------------
 

@@ -622,12 +622,10 @@ def test_outbound_rate_limit(rig: Rig) -> None:
 # --- metrics and alerts -----------------------------------------------------------------------
 
 
-def test_gateway_metrics_and_alerts_are_published_signed(rig: Rig) -> None:
+def test_gateway_metrics_and_alerts_are_published_sealed(rig: Rig) -> None:
     gcs = rig.nodes["gcs1"]
-    metrics = gcs.subscriber(gateway_metrics_keyexpr(UAV), suites=["ed25519-signed"],
-                             content_type="application/json")
-    alerts = gcs.subscriber(gateway_alerts_keyexpr(UAV), suites=["ed25519-signed"],
-                            content_type="application/json")
+    metrics = gcs.subscriber(gateway_metrics_keyexpr(UAV), content_type="application/json")
+    alerts = gcs.subscriber(gateway_alerts_keyexpr(UAV), content_type="application/json")
     try:
         yaw = rig.marker()
         rig.pub("gcs1", SP_KEY).put(setpoint_cdr(position=[99.0, 0.0, -1.0], yaw=yaw))
@@ -644,7 +642,9 @@ def test_gateway_metrics_and_alerts_are_published_signed(rig: Rig) -> None:
         alert = next(a for a in seen if a["reason"] == "rejected_geofence")
         assert alert["keyexpr"] == SP_KEY
         assert set(alert) == {"count", "keyexpr", "reason"}
-        doc = json.loads(metrics.recv(timeout=DEADLINE_S).payload)
+        m = metrics.recv(timeout=DEADLINE_S)
+        assert m.suite == "ed25519"  # sealed for the readers the policy grants, not signed-only
+        doc = json.loads(m.payload)
     finally:
         metrics.close()
         alerts.close()

@@ -217,8 +217,11 @@ def test_unsafe_passphrase_file_is_refused(setup: Setup) -> None:
                         str(setup.config)], capture_output=True, text=True, env=gateway_env(),
                        timeout=120, check=False)
     assert r.returncode == 2
-    assert "group/world accessible" in r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1
+    # one error line (after the warning line a plain tcp/127.0.0.1 session prints)
+    errors = [ln for ln in r.stderr.strip().splitlines()
+              if not ln.startswith("skyseal gateway: warning:")]
+    assert len(errors) == 1
+    assert "group/world accessible" in errors[0]
 
 
 def test_without_a_key_service_the_gateway_refuses_to_start(setup: Setup) -> None:

@@ -89,6 +89,14 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     assert (out / "flight.png").stat().st_size > 10_000
     assert (out / "logs" / "gateway.log").exists()
     assert (out / "logs" / "baseline.log").exists()
+    # hardened links: mutual TLS and a default-deny ACL; an outsider's link is refused
+    assert report["outsider_links_refused"] == 3
+    router = (out / "zenoh" / "router.json5").read_text()
+    assert '"default_permission": "deny"' in router
+    assert '"enable_mtls": true' in router
+    assert "tls/127.0.0.1:" in (out / "gateway.toml").read_text()
+    for log in ("router.log", "gateway.log"):
+        assert "warning" not in (out / "logs" / log).read_text()
 
 
 def test_flight_demo_over_mavlink(tmp_path: Path) -> None:

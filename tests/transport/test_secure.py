@@ -38,9 +38,20 @@ GRANTS = """
 [[grant]]
 role = "gcs"
 publish = ["fleet/*/cmd/**"]
+subscribe = ["@skyseal/alerts/*"]
 [[grant]]
 role = "uav"
 publish = ["@skyseal/alerts/${name}"]
+subscribe = ["fleet/${name}/cmd/**"]
+"""
+
+GRANTS_NO_READERS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**"]
+[[grant]]
+role = "uav"
+publish = ["@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
 subscribe = ["fleet/${name}/cmd/**"]
 """
 
@@ -210,7 +221,7 @@ def test_round_trip_in_other_families(family: str, net: Net) -> None:
                          options=static)
         made.append(uav)
         sub = uav.subscriber(CMD)
-        alerts = gcs.subscriber(alerts_keyexpr("uav1"), suites=[f"{family}-signed"])
+        alerts = gcs.subscriber(alerts_keyexpr("uav1"))
         pub = gcs.publisher(CMD, block=True)
         prime(pub, sub)
         pub.put(b"family " + family.encode())
@@ -218,7 +229,7 @@ def test_round_trip_in_other_families(family: str, net: Net) -> None:
         assert (m.payload, m.suite) == (b"family " + family.encode(), family)
         inject(a, CMD, b"junk")
         alert = alerts.recv(timeout=2.0)
-        assert alert.suite == f"{family}-signed"
+        assert alert.suite == family  # sealed for the readers the policy grants
         assert json.loads(alert.payload)["reason"] == "malformed"
     finally:
         for n in reversed(made):
@@ -565,19 +576,22 @@ def test_recipients_follow_policy_and_revocation(members: Members, net: Net,
 # --- alerts and metrics -----------------------------------------------------------
 
 
-def test_alerts_are_signed_rate_limited_and_carry_no_payload(
+def test_alerts_are_sealed_for_their_readers_rate_limited_and_carry_no_payload(
         members: Members, net: Net, nodes: Nodes) -> None:
     fleet = members.fleet
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
     key = alerts_keyexpr("uav1")
-    alerts = gcs.subscriber(key, suites=["ed25519-signed"], content_type="application/json")
+    alerts = gcs.subscriber(key, content_type="application/json")
     raw: list[bytes] = []
     tap = a.subscribe(key, lambda _k, data: raw.append(data))
     try:
         independent = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=gcs.clock,
-                               suites=["ed25519-signed"])
+                               decryption_key=members.gcs.decryption_key)
+        # a fleet member the policy does not let read alerts cannot open them
+        outsider = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=gcs.clock,
+                            decryption_key=members.rogue.decryption_key)
         sub = uav.subscriber("fleet/uav1/cmd/**")
         prime(gcs.publisher("fleet/uav1/cmd/prime"), sub)
         secret = b"SECRET-PAYLOAD-BYTES"
@@ -585,11 +599,15 @@ def test_alerts_are_signed_rate_limited_and_carry_no_payload(
         first = alerts.recv(timeout=2.0)
         body = json.loads(first.payload)
         assert body == {"reason": "malformed", "keyexpr": CMD, "count": 1}
-        assert (first.sender, first.suite) == ("uav1", "ed25519-signed")
+        assert (first.sender, first.suite) == ("uav1", "ed25519")
         assert wait_for(lambda: raw)
         opened = independent.open(raw[0], keyexpr=key, content_type="application/json")
         assert opened.sender.name == "uav1"
         assert json.loads(opened.payload) == body
+        assert CMD.encode() not in raw[0]  # the probed key expression is not readable
+        with pytest.raises(Rejected) as refused:
+            outsider.open(raw[0], keyexpr=key, content_type="application/json")
+        assert refused.value.reason is Reason.WRONG_RECIPIENT
         tampered = bytearray(raw[0])
         tampered[-1] ^= 1
         with pytest.raises(Rejected):
@@ -618,17 +636,38 @@ def test_alerts_are_signed_rate_limited_and_carry_no_payload(
         tap.close()
 
 
-def test_metrics_are_published_signed(members: Members, net: Net, nodes: Nodes) -> None:
+def test_metrics_are_published_sealed(members: Members, net: Net, nodes: Nodes) -> None:
     a, b = net.pair()
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav, options=NodeOptions(metrics_period=0.2))
-    metrics = gcs.subscriber(metrics_keyexpr("uav1"), suites=["ed25519-signed"],
-                             content_type="application/json")
+    metrics = gcs.subscriber(metrics_keyexpr("uav1"), content_type="application/json")
     m = metrics.recv(timeout=2.0)
     body = json.loads(m.payload)
-    assert m.sender == "uav1"
+    assert (m.sender, m.suite) == ("uav1", "ed25519")
     assert set(body) == set(uav.metrics.snapshot())
     assert set(body["rejected"]) == {r.value for r in Reason}
+
+
+def test_alerts_and_metrics_go_nowhere_when_the_policy_grants_no_reader(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    fleet = members.fleet
+    fleet.set_policy(GRANTS_NO_READERS)
+    a, b = net.pair()
+    nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, options=NodeOptions(metrics_period=0.1))
+    raw: list[bytes] = []
+    tap = a.subscribe("@skyseal/*/uav1", lambda _k, data: raw.append(data))
+    uav.subscriber("fleet/uav1/cmd/**")
+    try:
+        def probe() -> bool:
+            inject(a, CMD, b"junk")
+            return rejected(uav, Reason.MALFORMED) >= 1
+        assert wait_for(probe, interval=0.05)
+        time.sleep(0.5)  # five metrics periods and the alert tick: nothing may appear
+        assert raw == []
+        assert uav.metrics.get("alerts") == 0
+    finally:
+        tap.close()
 
 
 # --- the API's own contract ------------------------------------------------------------
