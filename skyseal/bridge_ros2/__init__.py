@@ -6,6 +6,9 @@
   QoS) or a MAVLink link, through a safety filter and a command allowlist;
   the offboard heartbeat while setpoints arrive; ROS telemetry sealed back to
   the ground. Configured by :class:`GatewayConfig` (TOML, docs/gateway.md).
+- :func:`ros_context` (an rclpy context whose DDS stays on this host) and
+  :func:`qos_profile` (the QoS profiles routes name, PX4's among them), for
+  anything else on the drone's ROS 2 side (the harness's monitors and benches).
 """
 
 from skyseal.bridge_ros2._gateway import (
@@ -17,6 +20,8 @@ from skyseal.bridge_ros2._gateway import (
     gateway_alerts_keyexpr,
     gateway_metrics_keyexpr,
     mavlink_sink,
+    qos_profile,
+    ros_context,
 )
 from skyseal.bridge_ros2._messages import (
     MessageError,
@@ -59,5 +64,7 @@ __all__ = [
     "gateway_metrics_keyexpr",
     "mavlink_sink",
     "message_type",
+    "qos_profile",
+    "ros_context",
     "to_data",
 ]

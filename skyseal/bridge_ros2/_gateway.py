@@ -86,6 +86,8 @@ __all__ = [
     "gateway_alerts_keyexpr",
     "gateway_metrics_keyexpr",
     "mavlink_sink",
+    "qos_profile",
+    "ros_context",
 ]
 
 _log = logging.getLogger("skyseal.bridge_ros2")
@@ -214,7 +216,20 @@ def mavlink_sink(route: Route) -> SetpointSink:
 # --- ROS adapters ---------------------------------------------------------------------
 
 
-def _qos(name: str) -> Any:
+def qos_profile(name: str) -> Any:
+    """The rclpy QoS profile a route's ``qos`` names (docs/gateway.md, "QoS").
+
+    Args:
+        name: one of :data:`~skyseal.bridge_ros2.QOS_PROFILES`; ``px4_in`` is what
+            PX4's ``/fmu/in/*`` readers use, ``px4_out`` what its ``/fmu/out/*``
+            writers use.
+
+    Returns:
+        A new ``rclpy.qos.QoSProfile`` (keep last).
+
+    Raises:
+        KeyError: ``name`` is not a profile.
+    """
     from rclpy.qos import (  # noqa: PLC0415 - rclpy is imported when a gateway is built
         DurabilityPolicy,
         HistoryPolicy,
@@ -457,7 +472,7 @@ class Gateway:
             node = stack.enter_context(SecureNode(
                 session, identity, trust, PolicyAuthorizer(policies), policies=policies,
                 trust_sync=sync, options=nc.options))
-            context = _ros_context(config.ros.domain_id)
+            context = ros_context(config.ros.domain_id)
             stack.callback(context.try_shutdown)
             gateway = cls(node, config, context=context, sink_factory=sink_factory)
             gateway._owned = stack.pop_all()
@@ -514,7 +529,7 @@ class Gateway:
         self._hb_type = message_type("px4_msgs/msg/OffboardControlMode").cls
         with _ros_errors(f"creating the publisher of {hb.topic}"):
             self._hb_publisher = self._ros_node.create_publisher(self._hb_type, hb.topic,
-                                                                 _qos("px4_in"))
+                                                                 qos_profile("px4_in"))
         self._heartbeat = OffboardHeartbeat(self._publish_heartbeat, rate_hz=hb.rate_hz,
                                             timeout_s=hb.timeout_ms / 1000.0,
                                             name=self._node.name)
@@ -550,7 +565,7 @@ class Gateway:
             if pub is None:
                 with _ros_errors(f"creating the publisher of {r.topic}"):
                     pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
-                        mtype.cls, r.topic, _qos(r.qos))
+                        mtype.cls, r.topic, qos_profile(r.qos))
             ib.publisher = pub
         return ib
 
@@ -562,7 +577,7 @@ class Gateway:
         assert r.topic is not None
         with _ros_errors(f"subscribing to {r.topic}"):
             ob.subscription = self._ros_node.create_subscription(
-                mtype.cls, r.topic, functools.partial(self._on_ros, ob), _qos(r.qos),
+                mtype.cls, r.topic, functools.partial(self._on_ros, ob), qos_profile(r.qos),
                 raw=True)
         return ob
 
@@ -858,8 +873,15 @@ def _put_unless_unread(pub: SecurePublisher, body: bytes) -> None:
         pub.put(body)
 
 
-def _ros_context(domain_id: int) -> Any:
-    """An rclpy context on ``domain_id`` whose participant stays on this host."""
+def ros_context(domain_id: int) -> Any:
+    """An rclpy context on ``domain_id`` whose participant stays on this host.
+
+    :func:`confine_discovery` on ``os.environ`` first; no ROS arguments, no rcl
+    logging. The caller shuts it down (``context.try_shutdown()``).
+
+    Raises:
+        GatewayError: rclpy refused to initialise the context.
+    """
     from rclpy.context import Context  # noqa: PLC0415
 
     confine_discovery(os.environ)
