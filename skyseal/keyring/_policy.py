@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from skyseal.crypto import Peer, SigningKey, suite_by_name
+from skyseal.crypto import Family, Peer, SigningKey, suite_by_name
 from skyseal.keyring._certs import AuthorityCertificate
 from skyseal.keyring._common import (
     from_us,
@@ -476,27 +476,33 @@ class Policy:
                            role_templates=frozenset(templates))
 
     def recipients(self, keyexpr: str, peers: Iterable[Peer], *,
-                   now: dt.datetime | None = None) -> tuple[Peer, ...]:
+                   now: dt.datetime | None = None, now_us: int | None = None,
+                   family: Family | None = None) -> tuple[Peer, ...]:
         """The peers that should receive what is published on ``keyexpr``.
 
-        Keeps peers the policy lets subscribe, that are not revoked, have an
-        encryption key and (when ``now`` is given) are valid at ``now``; sorted
-        by recipient id, as envelopes list them.
+        The one recipient filter of skyseal (a secure publisher resolves its
+        recipients here). Keeps peers the policy lets subscribe, that are not
+        revoked, have an encryption key (of ``family``, when given) and, when
+        ``now`` or ``now_us`` (µs since the Unix epoch) is given, are valid
+        then; one peer per recipient id (the first), sorted by recipient id,
+        as envelopes list them.
 
         Raises:
             KeyExprError: ``keyexpr`` is not a valid key expression.
         """
         subs = self.subscribers_of(keyexpr)
-        now_us = to_us(resolve_now(now)) if now is not None else None
-        out: list[tuple[bytes, Peer]] = []
+        if now_us is None and now is not None:
+            now_us = to_us(resolve_now(now))
+        by_id: dict[bytes, Peer] = {}
         for p in peers:
-            if p.revoked or p.encryption_key is None or not subs.admits(p):
+            key = p.encryption_key
+            if p.revoked or key is None or (family is not None and key.family is not family):
                 continue
             if now_us is not None and not p.not_before_us <= now_us <= p.not_after_us:
                 continue
-            out.append((p.encryption_key.rcpt_id, p))
-        out.sort(key=lambda item: item[0])
-        return tuple(p for _, p in out)
+            if subs.admits(p):
+                by_id.setdefault(key.rcpt_id, p)
+        return tuple(by_id[k] for k in sorted(by_id))
 
     def __repr__(self) -> str:
         return f"Policy(serial={self.serial}, grants={len(self.grants)})"

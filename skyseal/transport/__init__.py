@@ -23,20 +23,17 @@ from skyseal.transport._enrollment import Enrollment, enroll
 from skyseal.transport._keyservice import KeyService, KeyServiceEvent
 from skyseal.transport._ksproto import KE_PREFIX, EnrollmentRefusedError, EnrollStatus
 from skyseal.transport._metrics import COUNTERS, Metrics
-from skyseal.transport._router import Router
-from skyseal.transport._secure import (
+from skyseal.transport._node import Message, NodeOptions, SecureNode, SecureSubscriber
+from skyseal.transport._publisher import (
     ALERTS_PREFIX,
     KEY_PREFIX,
     METRICS_PREFIX,
-    Message,
-    NodeOptions,
-    SecureNode,
     SecurePublisher,
-    SecureSubscriber,
     alerts_keyexpr,
     key_keyexpr,
     metrics_keyexpr,
 )
+from skyseal.transport._router import Router
 from skyseal.transport._session import Publisher, Query, Reply, Session
 from skyseal.transport._trustsync import TrustSync
 from skyseal.transport.errors import (

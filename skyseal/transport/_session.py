@@ -1,7 +1,7 @@
 """A Zenoh session with skyseal's vocabulary: bytes in, bytes out, errors translated.
 
 This is a thin adapter. Secure publishing and subscribing live in
-:mod:`skyseal.transport._secure`; this module only moves bytes. Callbacks given
+:mod:`skyseal.transport._node`; this module only moves bytes. Callbacks given
 to :meth:`Session.subscribe` and :meth:`Session.serve` run on Zenoh's callback
 threads: they must hand work off and return, and never call Zenoh back.
 """

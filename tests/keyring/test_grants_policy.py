@@ -190,6 +190,29 @@ def test_subscribers_and_recipients(policy: Policy) -> None:
     assert sorted(p.name for p in got) == ["gcs1", "logger"]  # gcs2 is revoked
 
 
+def test_recipients_is_the_one_filter_publishers_use(policy: Policy) -> None:
+    """Family, validity in µs and one peer per recipient id: what a SecurePublisher asks."""
+    uav1 = peer("uav1", "uav")
+    nist = NodeIdentity.generate("uav1", role="uav", family=Family.P256)
+    uav1_nist = Peer(name="uav1", role="uav", verify_key=nist.signing_key.public(),
+                     encryption_key=nist.decryption_key.public())
+    assert uav1.encryption_key is not None
+    twin = Peer(name="uav1", role="uav",  # re-certified signing key, same encryption key
+                verify_key=NodeIdentity.generate("uav1", role="uav").signing_key.public(),
+                encryption_key=uav1.encryption_key)
+    logger = NodeIdentity.generate("logger", role="ops")
+    late = Peer(name="logger", role="ops", verify_key=logger.signing_key.public(),
+                encryption_key=logger.decryption_key.public(), not_before_us=2_000)
+    peers = [uav1, uav1_nist, twin, late]
+    key = "fleet/uav1/cmd/setpoint"
+    assert {p.name for p in policy.recipients(key, peers)} == {"uav1", "logger"}
+    ed = policy.recipients(key, peers, family=Family.ED25519, now_us=1_000)
+    assert ed == (uav1,)  # not the NIST key, one per recipient id, logger not yet valid
+    assert policy.recipients(key, peers, family=Family.P256) == (uav1_nist,)
+    assert {p.name for p in policy.recipients(key, peers, now_us=2_000,
+                                                family=Family.ED25519)} == {"uav1", "logger"}
+
+
 def test_store_never_goes_back(authority: Authority, other_authority: Authority) -> None:
     grants = parse_grants(GRANTS)
     store = PolicyStore(authority.certificate)

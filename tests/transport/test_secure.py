@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from skyseal.crypto import Reason, Receiver, Rejected, Sender
+from skyseal.crypto import Reason, Receiver, Rejected, Sender, _stream
 from skyseal.keyring import Fleet, FleetTrust, NodeIdentity
 from skyseal.transport import (
     ClosedError,
@@ -54,6 +54,9 @@ role = "uav"
 publish = ["@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
 subscribe = ["fleet/${name}/cmd/**"]
 """
+
+KEY_BURST = getattr(_stream, "DEFAULT_KEY_BURST", 1)
+"""How many envelopes after a rotation carry the key block (a lost announcement is all)."""
 
 CMD = "fleet/uav1/cmd/land"
 TELEMETRY = "fleet/uav1/telemetry/battery"
@@ -287,7 +290,8 @@ def test_lost_announcement_recovered_by_query(members: Members, net: Net,
     uav = nodes.node(b, members.uav)
     # the in-band repeat is off (30 s): only a key query can recover the key
     pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
-    pub.put(b"announcement")  # carries the key block; nobody subscribes yet: lost
+    for _ in range(KEY_BURST):  # the key block and its burst; nobody subscribes yet: lost
+        pub.put(b"announcement")
     sub = uav.subscriber(CMD, inline=inline)
     joined = time.monotonic()
     got = None
@@ -321,7 +325,8 @@ def test_rogue_key_responder_cannot_hide_the_real_key(members: Members, net: Net
     gcs = nodes.node(a, members.gcs)
     uav = nodes.node(b, members.uav)
     pub = gcs.publisher(CMD, key_repeat_seconds=30, block=True)
-    pub.put(b"announcement")  # lost: nobody subscribes yet
+    for _ in range(KEY_BURST):
+        pub.put(b"announcement")  # lost: nobody subscribes yet
     key = key_keyexpr(members.gcs.sender_id, CMD)
     junk = b"SKSL\x01\x01\x02\x01" + members.gcs.sender_id + bytes(100)
     rogue = evil.serve(key, lambda q: q.reply(junk))
@@ -792,7 +797,7 @@ def test_inline_handlers_run_on_zenohs_thread_and_others_on_the_worker(
     assert threads["worker"] == {f"skyseal-rx-{uav.name}"}
     # a sample that had to wait for its key was released on the worker; once the key
     # is known and nothing is held, every sample is opened on the thread it came on
-    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
+    assert wait_for(uav._core.idle)
     threads["inline"].clear()
     for _ in range(20):
         land.put(b"x")
@@ -819,7 +824,7 @@ def test_inline_sample_never_overtakes_an_older_one_of_its_stream(
     inject(a, CMD, second)
     assert recv_payloads(sub, 2) == [b"first", b"second"]
     assert rejected(uav, Reason.UNKNOWN_KEY) == 0
-    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
+    assert wait_for(uav._core.idle)
 
 
 @pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
@@ -865,7 +870,7 @@ def test_junk_from_unknown_senders_cannot_push_a_stream_off_the_inline_path(
                    inline=True)
     pub = gcs.publisher(CMD, block=True)
     assert wait_for(lambda: pub.put(WARMUP) and got, interval=0.02)
-    assert wait_for(lambda: not any(st.worker_streams for st in uav._subs.values()))
+    assert wait_for(uav._core.idle)
     got.clear()
     stranger = NodeIdentity.generate("stranger", role="gcs")  # valid keys, no certificate
     s = Sender(stranger.signing_key, clock=uav.clock,

@@ -22,10 +22,10 @@ from skyseal.transport import (
     key_keyexpr,
     metrics_keyexpr,
 )
+from skyseal.transport._core import sender_id_of as _sender_id_of
 from skyseal.transport._fanout import FanOut
 from skyseal.transport._hold import Held, HoldBook
 from skyseal.transport._metrics import Alert, AlertBuffer
-from skyseal.transport._secure import _sender_id_of
 
 if TYPE_CHECKING:
     from conftest import Members, Net, Nodes
@@ -312,4 +312,4 @@ def test_key_cache_size_reaches_the_receiver(members: Members, net: Net, nodes: 
     session, _ = net.listener()
     node = nodes.node(session, members.uav, options=NodeOptions(
         key_cache_size=7, alerts=False, metrics_period=0))
-    assert node._receiver._key_cache.size == 7
+    assert node._core.receiver._key_cache.size == 7

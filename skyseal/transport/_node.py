@@ -1,22 +1,22 @@
 """Secure publish/subscribe over a :class:`~skyseal.transport.Session`: envelopes on the wire.
 
 A :class:`SecureNode` is one fleet member on one Zenoh session. Its
-:class:`SecurePublisher` objects seal every payload into an envelope v1
-(``skyseal.crypto.Sender``, one per exact key expression) and serve key
-recovery on ``@skyseal/key/<sender id>/<keyexpr>``. Its
-:class:`SecureSubscriber` objects hand what Zenoh delivers to the node's one
-worker thread, which opens it with the node's one
-:class:`~skyseal.crypto.Receiver` and delivers a :class:`Message`.
+:class:`~skyseal.transport.SecurePublisher` objects (:mod:`._publisher`) seal
+every payload into an envelope v1. Its :class:`SecureSubscriber` objects hand
+what Zenoh delivers to the node's receive core (:mod:`._core`, no threads and
+no I/O), which opens it with the node's one :class:`~skyseal.crypto.Receiver`;
+this module owns the threads, the lock and Zenoh, and carries out what the
+core decides (deliver a :class:`Message`, reject, ask for a key or a sender).
 
 Threads (all the node's own, named ``skyseal-*-<node name>``):
 
-* Zenoh's callback threads only append ``(keyexpr, bytes)`` to a bounded
-  per-subscription queue (drop and count ``overflow`` when full). They never
-  block and never call Zenoh.
-* the **worker** opens envelopes, holds samples whose key or sender is not
-  known yet, and runs handlers. It never waits on the network.
+* Zenoh's callback threads feed each sample to the core under the node's lock
+  and return; an inline subscription's sample may be opened right there.
+  They never block on the network and never call Zenoh.
+* the **worker** takes the core's next work (open, hold, release) and runs
+  handlers. It never waits on the network.
 * the **recovery** thread sends key queries and calls ``on_unknown_sender``,
-  one at a time, and posts the results back to the worker.
+  one at a time, and posts the results back to the core.
 * the **ticker** publishes alerts (rate-limited) and periodic metrics, and
   re-resolves every publisher's recipients when the trust or policy store
   changed (a revoked recipient's stream key is rotated even if nothing is put).
@@ -31,19 +31,15 @@ The key expressions, formats and rates are in docs/transport.md.
 
 from __future__ import annotations
 
-import contextlib
 import functools
-import hashlib
-import json
 import logging
 import queue
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sized
 from dataclasses import dataclass, field, fields
 from types import TracebackType
-from typing import Any, Final, Protocol, runtime_checkable
+from typing import Any, Final
 
 from skyseal.crypto import (
     Authorizer,
@@ -51,11 +47,8 @@ from skyseal.crypto import (
     EncryptionKey,
     EnvelopeValueError,
     Opened,
-    Peer,
     Reason,
     Receiver,
-    Rejected,
-    Sender,
     Suite,
     TrustStore,
     suite_by_name,
@@ -66,58 +59,54 @@ from skyseal.keyring import (
     NodeIdentity,
     PolicyAuthorizer,
     PolicyStore,
-    matches,
     validate_key,
     validate_keyexpr,
 )
-from skyseal.transport._fanout import FanOut
-from skyseal.transport._hold import Held, HoldBook
+from skyseal.transport._core import (
+    Action,
+    AskKey,
+    AskSender,
+    Deliver,
+    ReceiveCore,
+    Reject,
+    Route,
+    sender_id_of,
+)
 from skyseal.transport._ksproto import iter_replies
 from skyseal.transport._metrics import AlertBuffer, Metrics
-from skyseal.transport._session import Publisher, Query, Session
+from skyseal.transport._publisher import (
+    Directory,
+    JsonOut,
+    SecurePublisher,
+    alerts_keyexpr,
+    check_ctype,
+    key_keyexpr,
+    metrics_keyexpr,
+)
+from skyseal.transport._session import Session
 from skyseal.transport._trustsync import TrustSync
 from skyseal.transport.errors import (
     ClosedError,
-    NoRecipientsError,
     NoTrustSourceError,
     TransportConfigError,
     TransportError,
 )
 
 __all__ = [
-    "ALERTS_PREFIX",
-    "KEY_PREFIX",
-    "METRICS_PREFIX",
+    "Handler",
     "Message",
-    "NoRecipientsError",
     "NodeOptions",
     "SecureNode",
-    "SecurePublisher",
     "SecureSubscriber",
-    "alerts_keyexpr",
-    "key_keyexpr",
-    "metrics_keyexpr",
+    "UnknownSenderHook",
 ]
 
 _log = logging.getLogger("skyseal.transport")
 
-KEY_PREFIX: Final = "@skyseal/key"
-"""Key recovery: ``@skyseal/key/<sender id hex>/<keyexpr>`` (a queryable per publisher)."""
-ALERTS_PREFIX: Final = "@skyseal/alerts"
-"""Alerts: ``@skyseal/alerts/<node name>``, JSON sealed for the readers the policy grants."""
-METRICS_PREFIX: Final = "@skyseal/metrics"
-"""Metrics: ``@skyseal/metrics/<node name>``, JSON sealed for the readers the policy grants."""
-
-_JSON: Final = "application/json"
-_MAGIC: Final = b"SKSL"
-_KEY_REPLY_CACHE_S: Final = 0.1     # one KEY envelope answers every query for this long
 _MAX_KEY_REPLIES: Final = 16        # replies to one key query that are opened
-_RECIPIENTS_REFRESH_S: Final = 1.0  # full re-resolution of recipients at least this often
 _RECOVERY_BACKLOG: Final = 64       # pending key queries and look-ups
 _TICK_S: Final = 0.1
 _JOIN_S: Final = 2.0
-_MATCH_CACHE: Final = 1024
-_IN_PLACE: Final = 16 * 1024  # payloads from this size are sealed into a reused buffer
 
 UnknownSenderHook = Callable[[bytes], bool]
 """``on_unknown_sender(sender_id) -> bool``: make the trust store know ``sender_id``
@@ -128,39 +117,8 @@ Handler = Callable[["Message"], None]
 subscription on Zenoh's callback thread; never on two threads at once."""
 
 
-def key_keyexpr(sender_id: bytes, keyexpr: str) -> str:
-    """The key-recovery key expression of ``sender_id``'s stream on ``keyexpr``."""
-    return f"{KEY_PREFIX}/{bytes(sender_id).hex()}/{keyexpr}"
-
-
-def alerts_keyexpr(name: str) -> str:
-    """Where the node called ``name`` publishes its alerts."""
-    return f"{ALERTS_PREFIX}/{name}"
-
-
-def metrics_keyexpr(name: str) -> str:
-    """Where the node called ``name`` publishes its metrics."""
-    return f"{METRICS_PREFIX}/{name}"
-
-
-def _sender_id_of(data: bytes) -> bytes | None:
-    """The (unauthenticated) sender id of an envelope's fixed header (envelope-v1 §2.1)."""
-    if len(data) < 24 or data[:4] != _MAGIC or data[4] != 1:
-        return None
-    return bytes(data[8:24])
-
-
 def _wall_clock() -> int:
     return time.time_ns() // 1000
-
-
-def _check_ctype(content_type: object) -> str:
-    if not isinstance(content_type, str):
-        raise TransportConfigError("content_type must be a str")
-    raw = content_type.encode("utf-8")
-    if len(raw) > 255 or any(b < 0x20 or b > 0x7E for b in raw):
-        raise TransportConfigError("content_type must be printable ASCII of at most 255 bytes")
-    return content_type
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -273,39 +231,31 @@ class NodeOptions:
         return cls(**dict(data))
 
 
-@runtime_checkable
-class _Directory(Protocol):
-    """A trust store that can list its peers (``FleetTrust`` can)."""
-
-    def peers(self) -> Iterable[Peer]: ...
-
-
 # --- the node's work items --------------------------------------------------------
 
 
 @dataclass(slots=True)
 class _Sub:
-    """Worker-side state of one subscription."""
+    """Node-side state of one subscription (the core has its :class:`Route`)."""
 
-    id: int
-    keyexpr: str
-    content_type: str | None
-    suites: tuple[Suite, ...]
+    route: Route
     handler: Handler | None
-    queue_size: int
     channel: queue.Queue[Any] | None
-    inbox: deque[tuple[str, bytes, float]] = field(default_factory=deque)
-    overflow: int = 0
+    overflow: int = 0  # messages dropped because the channel was full
     overflow_reported: int = 0
     closed: bool = False
     handle: Any = None  # the session's subscription handle (has close())
-    inline: bool = False  # opened and delivered on Zenoh's callback thread
-    # inline: the (sender id, keyexpr) streams the worker has samples of (queued,
-    # being opened or held); replaced whole by the worker, read by the Zenoh thread
-    worker_streams: frozenset[tuple[bytes | None, str]] = frozenset()
     # held while this subscription's handler runs: with ``inline`` the worker and
     # the Zenoh thread could otherwise both be in it (different streams)
     delivering: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def id(self) -> int:
+        return self.route.id
+
+    @property
+    def keyexpr(self) -> str:
+        return self.route.keyexpr
 
 
 @dataclass(frozen=True, slots=True)
@@ -319,284 +269,7 @@ class _SenderTask:
     sender_id: bytes
 
 
-@dataclass(frozen=True, slots=True)
-class _KeyReply:
-    sender_id: bytes
-    keyexpr: str
-    envelopes: tuple[bytes, ...]
-
-
-@dataclass(frozen=True, slots=True)
-class _SenderResult:
-    sender_id: bytes
-    known: bool
-
-
-_Item = _KeyReply | _SenderResult | tuple[_Sub, str, bytes, float]
-
 _CLOSED: Final = object()  # wakes channel readers when a subscription closes
-
-
-class _JsonOut:
-    """A node's alerts or metrics on one key: canonical JSON, thread-safe.
-
-    With a policy and a directory of peers (every node the CLI, gateway and
-    key service build), the documents are encrypted like any stream, for the
-    peers the policy lets subscribe to the key: a router or an eavesdropper
-    learns nothing from them (docs/transport.md §6, "What is public"). A node without a
-    policy store cannot resolve readers and publishes signed-only.
-    """
-
-    __slots__ = ("_keyexpr", "_lock", "_pub", "_secure", "_sender")
-
-    def __init__(self, node: SecureNode, keyexpr: str) -> None:
-        self._keyexpr = keyexpr
-        self._lock = threading.Lock()
-        self._secure: SecurePublisher | None = None
-        self._sender: Sender | None = None
-        self._pub: Publisher | None = None
-        if node._policies is not None and isinstance(node._trust, _Directory):
-            # blocking under congestion: an alert is not dropped on this side of the link
-            # (it is rate-limited, and only the ticker thread waits)
-            self._secure = node.publisher(keyexpr, content_type=_JSON, block=True)
-        else:
-            suite = suite_by_name(f"{node.identity.family.value}-signed")
-            self._sender = Sender(node.identity.signing_key, clock=node.clock, suite=suite)
-            self._pub = node.session.publisher(keyexpr, block=True)
-
-    @property
-    def encrypted(self) -> bool:
-        """Whether documents are sealed for the policy's readers (else signed-only)."""
-        return self._secure is not None
-
-    def put_json(self, doc: Mapping[str, Any]) -> bool:
-        """Publish one document; ``False`` if the policy lets nobody read this key."""
-        body = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode("ascii")
-        if self._secure is not None:
-            try:
-                self._secure.put(body)
-            except NoRecipientsError:
-                return False
-            return True
-        assert self._sender is not None
-        assert self._pub is not None
-        with self._lock:
-            envelope = self._sender.seal(body, keyexpr=self._keyexpr, content_type=_JSON)
-            self._pub.put(envelope)
-        return True
-
-    def close(self) -> None:
-        if self._secure is not None:
-            self._secure.close()
-        if self._pub is not None:
-            self._pub.close()
-
-
-# --- publisher --------------------------------------------------------------------
-
-
-class SecurePublisher:
-    """Seals payloads for one exact key expression; created by :meth:`SecureNode.publisher`.
-
-    Thread-safe. A context manager; :meth:`close` undeclares the Zenoh
-    publisher and the key-recovery queryable.
-    """
-
-    __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
-                 "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
-                 "_sender_options", "_wire", "keyexpr", "suite")
-
-    def __init__(self, node: SecureNode, keyexpr: str, *, content_type: str, suite: Suite,
-                 recipients: tuple[EncryptionKey, ...] | None,
-                 sender_options: dict[str, Any], block: bool) -> None:
-        # Private: use SecureNode.publisher().
-        self._node = node
-        self.keyexpr = keyexpr
-        self.suite = suite
-        self._content_type = content_type
-        self._fixed = recipients
-        self._sender_options = sender_options
-        # _lock guards the Sender (shared with the key-query callback on a Zenoh
-        # thread); _wire keeps envelopes on the wire in seal order and may wait on
-        # Zenoh (block=True), so the Zenoh thread never waits behind a blocked put.
-        self._lock = threading.Lock()
-        self._wire = threading.Lock()
-        self._closed = False
-        self._sender: Sender | None = None
-        self._empty = False
-        self._fingerprint: tuple[int, int, int] | None = None
-        self._refresh_at = 0.0
-        self._key_cache: tuple[int, int, float, bytes] | None = None
-        self._buffer = bytearray()  # large envelopes are built here, under _wire
-        if not suite.encrypted or recipients is not None:
-            self._sender = self._new_sender(recipients or ())  # fails early on bad options
-        self._pub: Publisher = node.session.publisher(keyexpr, block=block)
-        self._queryable: Any = None
-        if suite.encrypted:
-            try:
-                self._queryable = node.session.serve(key_keyexpr(node.sender_id, keyexpr),
-                                                     self._on_key_query)
-            except BaseException:
-                self._pub.close()
-                raise
-
-    @property
-    def content_type(self) -> str:
-        """The content type bound into every envelope."""
-        return self._content_type
-
-    @property
-    def seq(self) -> int:
-        """The sequence number of the last envelope (0 before the first)."""
-        with self._lock:
-            return 0 if self._sender is None else self._sender.seq
-
-    @property
-    def recipients(self) -> tuple[EncryptionKey, ...]:
-        """The current recipients (resolved at the last put; empty for signed-only)."""
-        with self._lock:
-            return () if self._sender is None else self._sender.recipients
-
-    def _new_sender(self, recipients: Iterable[EncryptionKey]) -> Sender:
-        try:
-            return Sender(self._node.identity.signing_key, clock=self._node.clock,
-                          suite=self.suite, recipients=recipients, **self._sender_options)
-        except EnvelopeValueError as exc:
-            raise TransportConfigError(f"publisher on {self.keyexpr!r}: {exc}") from exc
-
-    def _current_sender(self) -> Sender:
-        """The sender with an up-to-date recipient set (lock held).
-
-        Fixed recipients are used as given, less any the trust store lists as
-        revoked; otherwise they are resolved from the policy.
-        """
-        if not self.suite.encrypted:
-            assert self._sender is not None
-            return self._sender
-        now = time.monotonic()
-        fingerprint = self._node._trust_version()
-        if self._sender is None or fingerprint != self._fingerprint or now >= self._refresh_at:
-            if self._fixed is not None:
-                keys = self._node._unrevoked(self._fixed)
-            else:
-                keys = self._node._resolve_recipients(self.keyexpr, self.suite)
-            self._fingerprint, self._refresh_at = fingerprint, now + _RECIPIENTS_REFRESH_S
-            self._empty = not keys
-            if keys:
-                if self._sender is None:
-                    self._sender = self._new_sender(keys)
-                elif {k.rcpt_id for k in keys} != {k.rcpt_id for k in self._sender.recipients}:
-                    self._sender.set_recipients(keys)  # rotates the content key
-                    _log.info("publisher %r: recipients changed (%d), key rotated",
-                              self.keyexpr, len(keys))
-        if self._empty or self._sender is None:
-            raise NoRecipientsError(f"no authorized recipient for {self.keyexpr!r}")
-        return self._sender
-
-    def _refresh_recipients(self) -> None:
-        """Re-resolve the recipients now, rotating the key if they changed (the ticker)."""
-        with self._lock:
-            if self._closed or self._sender is None or not self.suite.encrypted:
-                return
-            with contextlib.suppress(NoRecipientsError):  # the next put raises it
-                self._current_sender()
-
-    def put(self, payload: bytes) -> int:
-        """Seal and publish ``payload``.
-
-        Args:
-            payload: the plaintext (``bytes``, ``bytearray`` or ``memoryview``).
-
-        Returns:
-            The envelope's sequence number.
-
-        Raises:
-            NoRecipientsError: the policy names no recipient for this key (encrypting suites).
-            EnvelopeValueError: ``payload`` is not bytes-like or too large.
-            ClosedError: the publisher, node or session is closed.
-            TransportError: Zenoh refused the put.
-        """
-        with self._wire:
-            with self._lock:
-                if self._closed:
-                    raise ClosedError("publisher is closed")
-                self._node._check_open()
-                sender = self._current_sender()
-                envelope: bytes | bytearray
-                if isinstance(payload, bytes | bytearray | memoryview) \
-                        and len(payload) >= _IN_PLACE:
-                    # Built in this publisher's buffer: no intermediate copies, and no
-                    # fresh pages to fault in for every frame of a large stream. Zenoh
-                    # copies a bytearray before put() returns, so it can be reused.
-                    envelope = sender.seal_into(self._buffer, payload, keyexpr=self.keyexpr,
-                                                content_type=self._content_type)
-                else:
-                    envelope = sender.seal(payload, keyexpr=self.keyexpr,
-                                           content_type=self._content_type)
-                seq = sender.seq
-            self._pub.put(envelope)
-        self._node.metrics.add("published")
-        return seq
-
-    def _key_envelope(self) -> bytes | None:
-        with self._lock:
-            if self._closed or self._sender is None:
-                return None
-            sender = self._current_sender()  # never re-key a peer that was just revoked
-            now = time.monotonic()
-            cached = self._key_cache
-            if cached is not None and cached[:2] == (sender.epoch, sender.key_id) \
-                    and now - cached[2] < _KEY_REPLY_CACHE_S:
-                return cached[3]
-            envelope = sender.key_envelope(keyexpr=self.keyexpr,
-                                           content_type=self._content_type)
-            self._key_cache = (sender.epoch, sender.key_id, now, envelope)
-            return envelope
-
-    def _on_key_query(self, query: Query) -> None:
-        """Answer a key-recovery query (on a Zenoh thread: no blocking besides the lock).
-
-        A query names its asker (its 16-byte sender id as payload, unauthenticated):
-        an asker the trust store lists as revoked is refused, counted and alerted.
-        What keeps the key from a revoked node that does not say who it is: the
-        reply's key block is wrapped for the current recipients only, which the
-        lock-held re-resolution in :meth:`_key_envelope` has just brought up to date.
-        """
-        try:
-            asker = query.payload
-            if len(asker) == 16 and self._node._is_revoked(asker):
-                self._node._refuse_key(self.keyexpr)
-                return
-            envelope = self._key_envelope()
-            if envelope is not None:
-                query.reply(envelope)
-                self._node.metrics.add("key_replies")
-        except TransportError as exc:  # closed meanwhile, or nobody to encrypt for
-            _log.debug("key query on %r not answered: %s", self.keyexpr, type(exc).__name__)
-        except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
-            self._node.metrics.add("internal_error")
-            _log.error("key query on %r failed: %s", self.keyexpr, type(exc).__name__)
-
-    def close(self) -> None:
-        """Undeclare the publisher and its queryable (idempotent)."""
-        with self._lock:
-            if self._closed:
-                return
-            self._closed = True
-        if self._queryable is not None:
-            self._queryable.close()
-        self._pub.close()
-        self._node._forget_publisher(self)
-
-    def __enter__(self) -> SecurePublisher:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-    def __repr__(self) -> str:
-        return f"SecurePublisher({self.keyexpr!r}, suite={self.suite.name})"
 
 
 # --- subscriber -------------------------------------------------------------------
@@ -625,17 +298,17 @@ class SecureSubscriber:
     @property
     def content_type(self) -> str | None:
         """The content type required, or ``None`` for any."""
-        return self._st.content_type
+        return self._st.route.content_type
 
     @property
     def suites(self) -> tuple[str, ...]:
         """The suites accepted on this subscription."""
-        return tuple(s.name for s in self._st.suites)
+        return tuple(s.name for s in self._st.route.suites)
 
     @property
     def overflow(self) -> int:
         """Samples dropped because this subscription's queue or channel was full."""
-        return self._st.overflow
+        return self._st.route.overflow + self._st.overflow
 
     @property
     def closed(self) -> bool:
@@ -774,7 +447,7 @@ class SecureNode:
         try:
             names = (family.value, f"{family.value}-signed") if suites is None else suites
             accepted = tuple(s if isinstance(s, Suite) else suite_by_name(s) for s in names)
-            self._receiver = Receiver(
+            receiver = Receiver(
                 trust=trust, authorize=authorize, clock=self.clock,
                 decryption_key=identity.decryption_key, suites=accepted,
                 max_age_seconds=opts.max_age_seconds, max_skew_seconds=opts.max_skew_seconds,
@@ -785,27 +458,20 @@ class SecureNode:
         self.suites: tuple[Suite, ...] = tuple(dict.fromkeys(accepted))
         encrypting = tuple(s for s in self.suites if s.encrypted)
         self._route_default = encrypting or self.suites
-        self._unwraps_seen = 0
-        self._rx_lock = threading.Lock()  # the receiver: the worker and inline callbacks
         self._in_handler = threading.local()  # a thread running one of our handlers
+        # the node's one lock: every call into the core, and the worker's wake-ups
         self._cond = threading.Condition()
         self._closed = False
         self._stopping = False
         self._subs: dict[int, _Sub] = {}
-        self._order: list[int] = []
-        self._rr = 0
         self._next_sub = 1
-        self._match_cache: dict[str, tuple[int, ...]] = {}
-        self._control: deque[_KeyReply | _SenderResult] = deque()
         self._publishers: set[SecurePublisher] = set()
         self._pub_keys: set[str] = set()
-        self._holds = HoldBook(ttl=opts.hold_seconds, query_interval=opts.key_query_interval)
-        self._fanout = FanOut(ttl=opts.max_age_seconds + opts.max_skew_seconds)
         self._recovery: queue.Queue[_KeyTask | _SenderTask | None] = queue.Queue()
         self._alerts = AlertBuffer(rate=opts.alert_rate, burst=max(1, int(opts.alert_rate)))
         self._stop = threading.Event()
-        self._alert_out: _JsonOut | None = None
-        self._metrics_out: _JsonOut | None = None
+        self._alert_out: JsonOut | None = None
+        self._metrics_out: JsonOut | None = None
         self._seen_version: tuple[int, int, int] | None = None  # the ticker's, see _tick
         self._sync: TrustSync | None = None
         self._own_sync = False
@@ -814,13 +480,18 @@ class SecureNode:
             if self._hook is None and self._sync is not None:
                 self._hook = self._sync.fetch_sender
             if opts.alerts:
-                self._alert_out = _JsonOut(self, alerts_keyexpr(identity.name))
+                self._alert_out = JsonOut(self, alerts_keyexpr(identity.name))
             if opts.metrics_period > 0:
-                self._metrics_out = _JsonOut(self, metrics_keyexpr(identity.name))
+                self._metrics_out = JsonOut(self, metrics_keyexpr(identity.name))
         except BaseException:
             self._close_outputs()
             self._close_sync()
             raise
+        self._core = ReceiveCore(receiver, trust, metrics=self.metrics,
+                                 hold_seconds=opts.hold_seconds,
+                                 key_query_interval=opts.key_query_interval,
+                                 fanout_seconds=opts.max_age_seconds + opts.max_skew_seconds,
+                                 look_up_senders=self._hook is not None, now=time.monotonic())
         name = identity.name
         self._threads = [
             threading.Thread(target=self._work, name=f"skyseal-rx-{name}", daemon=True),
@@ -950,7 +621,7 @@ class SecureNode:
             validate_key(keyexpr)
         except KeyringValueError as exc:
             raise TransportConfigError(f"publisher: {exc}") from exc
-        content_type = _check_ctype(content_type)
+        content_type = check_ctype(content_type)
         family = self.identity.family
         chosen = self._suite(suite) if suite is not None else suite_by_name(family.value)
         if chosen.family is not self.identity.family:
@@ -964,7 +635,7 @@ class SecureNode:
             if chosen.encrypted and not fixed:
                 raise TransportConfigError("recipients= must name at least one key")
         elif chosen.encrypted and (self._policies is None
-                                   or not isinstance(self._trust, _Directory)):
+                                   or not isinstance(self._trust, Directory)):
             raise TransportConfigError(
                 "recipients are resolved from the policy: give the node policies= and a "
                 "trust store that lists its peers, or pass recipients=")
@@ -1018,7 +689,7 @@ class SecureNode:
 
     def _unrevoked(self, keys: tuple[EncryptionKey, ...]) -> tuple[EncryptionKey, ...]:
         """Fixed recipients minus those of peers the trust store lists as revoked."""
-        if not isinstance(self._trust, _Directory):
+        if not isinstance(self._trust, Directory):
             return keys
         revoked = {p.encryption_key.rcpt_id for p in self._trust.peers()
                    if p.revoked and p.encryption_key is not None}
@@ -1039,25 +710,16 @@ class SecureNode:
             self._alerts.add(Reason.REVOKED.value, keyexpr, fold=keyexpr)
 
     def _resolve_recipients(self, keyexpr: str, suite: Suite) -> tuple[EncryptionKey, ...]:
-        """Every trusted, valid, non-revoked peer the current policy lets subscribe."""
+        """The recipients of ``keyexpr`` under the current policy (``Policy.recipients``)."""
         policy = self._policies.current if self._policies is not None else None
-        if policy is None or not isinstance(self._trust, _Directory):
+        if policy is None or not isinstance(self._trust, Directory):
             return ()
         try:
-            subscribers = policy.subscribers_of(keyexpr)
+            peers = policy.recipients(keyexpr, self._trust.peers(), now_us=self.clock(),
+                                      family=suite.family)
         except KeyringValueError:
             return ()
-        now = self.clock()
-        by_id: dict[bytes, EncryptionKey] = {}
-        for peer in self._trust.peers():
-            key = peer.encryption_key
-            if peer.revoked or key is None or key.family is not suite.family:
-                continue
-            if not peer.not_before_us <= now <= peer.not_after_us:
-                continue
-            if subscribers.admits(peer):
-                by_id.setdefault(key.rcpt_id, key)
-        return tuple(by_id[k] for k in sorted(by_id))
+        return tuple(p.encryption_key for p in peers if p.encryption_key is not None)
 
     # --- subscribing --------------------------------------------------------------
 
@@ -1103,13 +765,13 @@ class SecureNode:
         except KeyringValueError as exc:
             raise TransportConfigError(f"subscriber: {exc}") from exc
         if content_type is not None:
-            content_type = _check_ctype(content_type)
+            content_type = check_ctype(content_type)
         if suites is None:
-            route = self._route_default
+            accepted = self._route_default
         else:
-            route = tuple(dict.fromkeys(self._suite(s) for s in suites))
-            foreign = [s.name for s in route if s not in self.suites]
-            if not route or foreign:
+            accepted = tuple(dict.fromkeys(self._suite(s) for s in suites))
+            foreign = [s.name for s in accepted if s not in self.suites]
+            if not accepted or foreign:
                 raise TransportConfigError(
                     f"subscriber suites must be some of the node's: "
                     f"{', '.join(s.name for s in self.suites)}")
@@ -1118,80 +780,41 @@ class SecureNode:
             raise TransportConfigError("queue_size must be a positive integer")
         with self._cond:
             self._check_open()
-            st = _Sub(id=self._next_sub, keyexpr=keyexpr, content_type=content_type,
-                      suites=route, handler=handler, queue_size=size,
-                      channel=None if handler is not None else queue.Queue(),
-                      inline=bool(inline))
+            route = Route(id=self._next_sub, keyexpr=keyexpr, content_type=content_type,
+                          suites=accepted, queue_size=size, inline=bool(inline))
+            st = _Sub(route=route, handler=handler,
+                      channel=None if handler is not None else queue.Queue())
             self._next_sub += 1
             self._subs[st.id] = st
-            self._order.append(st.id)
-            self._match_cache.clear()
+            self._core.add(route)
         try:
-            callback = self._inline if st.inline else self._enqueue
-            st.handle = self.session.subscribe(keyexpr, functools.partial(callback, st))
+            st.handle = self.session.subscribe(keyexpr, functools.partial(self._on_sample, st))
         except BaseException:
             self._unregister(st)
             raise
         return SecureSubscriber(self, st)
 
-    def _enqueue(self, st: _Sub, keyexpr: str, data: bytes) -> None:
-        """Zenoh callback: hand the sample to the worker, or drop it. Never blocks."""
-        with self._cond:
-            if st.closed:
-                return
-            if len(st.inbox) >= st.queue_size:
-                st.overflow += 1
-                dropped = True
-            else:
-                st.inbox.append((keyexpr, data, time.monotonic()))
-                if st.inline:
-                    stream = (_sender_id_of(data), keyexpr)
-                    if stream not in st.worker_streams:
-                        st.worker_streams = st.worker_streams | {stream}
-                self._cond.notify()
-                dropped = False
-        if dropped:
-            self.metrics.add("overflow")
-
-    def _inline(self, st: _Sub, keyexpr: str, data: bytes) -> None:
-        """Zenoh callback of an inline subscription: open and deliver right here.
-
-        Only the common case is done here: one matching subscription, and the
-        worker has nothing of this sample's stream (sender, key expression) for
-        this subscription, queued, being opened or held. Everything else, and a
-        sample that must wait for its key or sender, goes to the worker as for
-        other subscriptions, so the hold book, fan-out and release order stay
-        the worker's alone and no sample overtakes an older one of its stream.
-        This callback is the subscription's only producer, so nothing of the
-        stream can reach the worker between the check and the open.
-        """
-        if (st.closed or (_sender_id_of(data), keyexpr) in st.worker_streams
-                or len(self._matching(keyexpr)) != 1):
-            self._enqueue(st, keyexpr, data)
-            return
+    def _on_sample(self, st: _Sub, keyexpr: str, data: bytes) -> None:
+        """Zenoh callback: feed the core, run what it says. Never blocks on the network."""
         try:
-            result = self._open(st, keyexpr, data)
-            if isinstance(result, Reason):
-                if result is Reason.UNKNOWN_KEY or result is Reason.UNKNOWN_SENDER:
-                    self._enqueue(st, keyexpr, data)  # nothing committed: the worker holds it
-                else:
-                    self._reject(st, keyexpr, result)
-            elif not result.is_key:
-                self._deliver(st, result)
+            with self._cond:
+                if st.closed:
+                    return
+                actions = self._core.feed(st.id, keyexpr, data, time.monotonic())
+                self._cond.notify()
+            if actions:
+                self._run(actions)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
             self.metrics.add("internal_error")
-            _log.error("node %r: inline receive error %s", self.name, type(exc).__name__)
+            _log.error("node %r: receive error %s", self.name, type(exc).__name__)
 
     def _unregister(self, st: _Sub) -> bool:
         with self._cond:
             if st.closed:
                 return False
             st.closed = True
-            st.inbox.clear()
             self._subs.pop(st.id, None)
-            with contextlib.suppress(ValueError):
-                self._order.remove(st.id)
-            self._match_cache.clear()
+            self._core.remove(st.id)
             return True
 
     def _close_sub(self, st: _Sub) -> None:
@@ -1208,172 +831,25 @@ class SecureNode:
             with st.delivering:
                 pass
 
-    def _matching(self, keyexpr: str) -> tuple[int, ...]:
-        """Ids of the live subscriptions whose expression matches the key ``keyexpr``."""
-        with self._cond:
-            hit = self._match_cache.get(keyexpr)
-            if hit is not None:
-                return hit
-            out = []
-            for st in self._subs.values():
-                try:
-                    if matches(st.keyexpr, keyexpr):
-                        out.append(st.id)
-                except KeyringValueError:
-                    continue
-            if len(self._match_cache) >= _MATCH_CACHE:
-                self._match_cache.clear()
-            ids = self._match_cache[keyexpr] = tuple(out)
-            return ids
+    # --- carrying out the core's actions ------------------------------------------
 
-    # --- the worker thread ------------------------------------------------------
-
-    def _next_item(self) -> _Item | None:
-        """The next work item: control results first, then samples round-robin (lock held)."""
-        if self._control:
-            return self._control.popleft()
-        n = len(self._order)
-        for i in range(n):
-            st = self._subs[self._order[(self._rr + i) % n]]
-            if st.inbox:
-                self._rr = (self._rr + i + 1) % n
-                keyexpr, data, since = st.inbox.popleft()
-                return (st, keyexpr, data, since)
-        return None
-
-    def _work(self) -> None:
-        while True:
-            with self._cond:
-                while True:
-                    if self._stopping:
-                        return
-                    item: _Item | None = self._next_item()
-                    if item is not None:
-                        break
-                    deadline = self._holds.next_deadline()
-                    wait = None if deadline is None else max(0.005,
-                                                             deadline - time.monotonic())
-                    self._cond.wait(wait)
-                    if deadline is not None and time.monotonic() >= deadline:
-                        break
-            try:
-                if isinstance(item, _KeyReply):
-                    self._on_key_reply(item)
-                elif isinstance(item, _SenderResult):
-                    self._on_sender_result(item)
-                elif item is not None:
-                    st, keyexpr, data, since = item
-                    self._open_and_dispatch(st, keyexpr, data, since)
-                self._housekeeping()
-            except Exception as exc:  # noqa: BLE001 - outermost boundary of the worker
-                self.metrics.add("internal_error")
-                _log.error("node %r: worker error %s", self.name, type(exc).__name__)
-            finally:
-                self._hand_back_streams()
-
-    def _hand_back_streams(self) -> None:
-        """Give inline subscriptions back the streams the worker no longer has samples of."""
-        with self._cond:
-            busy = [st for st in self._subs.values() if st.worker_streams]
-            if not busy:
-                return
-            held = self._holds.streams()
-            for st in busy:
-                left = {(_sender_id_of(d), k) for k, d, _ in st.inbox}
-                left |= {(sid, k) for sub, sid, k in held if sub == st.id}
-                st.worker_streams = st.worker_streams & frozenset(left)
-
-    def _housekeeping(self) -> None:
-        deadline = self._holds.next_deadline()
-        if deadline is None or time.monotonic() < deadline:
-            return
-        for held in self._holds.expired():
-            self._reject(self._subs.get(held.sub), held.keyexpr, held.reason)
-        for sender_id, keyexpr in self._holds.requery():
-            self._ask(_KeyTask(sender_id, keyexpr))
-
-    def _count_unwraps(self) -> None:
-        now = self._receiver.unwraps
-        if now != self._unwraps_seen:
-            self.metrics.add("unwraps", now - self._unwraps_seen)
-            self._unwraps_seen = now
-
-    def _open(self, st: _Sub, keyexpr: str, data: bytes) -> Opened | Reason:
-        with self._rx_lock:
-            try:
-                return self._receiver.open(data, keyexpr=keyexpr,
-                                           content_type=st.content_type, suites=st.suites)
-            except Rejected as exc:
-                return exc.reason
-            finally:
-                self._count_unwraps()
-
-    def _open_and_dispatch(self, st: _Sub, keyexpr: str, data: bytes, since: float,
-                           *, releasing: bool = False) -> None:
-        if st.closed:
-            return
-        matching = self._matching(keyexpr)
-        digest = None
-        if len(matching) > 1:
-            digest = hashlib.sha256(data).digest()
-            known, copy = self._fanout.claim(digest, st.id)
-            if known:
-                if copy is None:
-                    self._reject(st, keyexpr, Reason.REPLAYED)
-                else:
-                    self._deliver_copy(st, copy)
-                return
-        result = self._open(st, keyexpr, data)
-        if isinstance(result, Reason):
-            self._on_rejected(st, keyexpr, data, since, result)
-            return
-        if digest is not None:
-            live = set(self._matching(keyexpr))
-            self._fanout.add(digest, result, live - {st.id})
-        sender_id = result.sender.sender_id
-        if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):
-            self._release_key(sender_id, keyexpr)  # older samples first
-        if not result.is_key:
-            self._deliver(st, result)
-
-    def _deliver_copy(self, st: _Sub, opened: Opened) -> None:
-        """Deliver an envelope opened for another subscription, under this one's rules."""
-        if st.content_type is not None and opened.content_type != st.content_type:
-            self._reject(st, opened.keyexpr, Reason.WRONG_CONTENT_TYPE)
-            return
-        if opened.suite not in st.suites:
-            self._reject(st, opened.keyexpr, Reason.UNSUPPORTED_SUITE)
-            return
-        current = self._trust.peer(opened.sender.sender_id)
-        if current is None or current.revoked:
-            self._reject(st, opened.keyexpr,
-                         Reason.UNKNOWN_SENDER if current is None else Reason.REVOKED)
-            return
-        if not opened.is_key:
-            self._deliver(st, opened)
-
-    def _on_rejected(self, st: _Sub, keyexpr: str, data: bytes, since: float,
-                     reason: Reason) -> None:
-        sender_id = _sender_id_of(data)
-        if sender_id is not None and reason is Reason.UNKNOWN_KEY:
-            held, ask = self._holds.hold_for_key(sender_id, Held(st.id, keyexpr, data, since,
-                                                                 reason))
-            if held:
-                self.metrics.add("held")
-                if ask:
-                    self._ask(_KeyTask(sender_id, keyexpr))
-                return
-        elif (sender_id is not None and reason is Reason.UNKNOWN_SENDER
-              and self._hook is not None):
-            held, ask = self._holds.hold_for_sender(sender_id, Held(st.id, keyexpr, data,
-                                                                    since, reason))
-            if held:
-                self.metrics.add("held")
-                if ask and not self._ask(_SenderTask(sender_id)):
-                    for h in self._holds.take_sender(sender_id):
-                        self._reject(self._subs.get(h.sub), h.keyexpr, h.reason)
-                return
-        self._reject(st, keyexpr, reason)
+    def _run(self, actions: Iterable[Action]) -> None:
+        """Carry out the core's actions, in order (never under the node's lock)."""
+        for action in actions:
+            if isinstance(action, Deliver):
+                st = self._subs.get(action.sub)
+                if st is not None:
+                    self._deliver(st, action.opened)
+            elif isinstance(action, Reject):
+                self._reject(self._subs.get(action.sub) if action.sub is not None else None,
+                             action.keyexpr, action.reason)
+            elif isinstance(action, AskKey):
+                self._ask(_KeyTask(action.sender_id, action.keyexpr))
+            elif isinstance(action, AskSender):
+                if not self._ask(_SenderTask(action.sender_id)):
+                    self._post(action.sender_id, known=False)  # no room: the answer is no
+            else:  # pragma: no cover - the four actions above are all there are
+                raise TypeError(f"unknown action {type(action).__name__}")
 
     def _ask(self, task: _KeyTask | _SenderTask) -> bool:
         """Queue a task for the recovery thread; ``False`` if its backlog is full."""
@@ -1381,41 +857,6 @@ class SecureNode:
             return False
         self._recovery.put(task)
         return True
-
-    def _release_key(self, sender_id: bytes, keyexpr: str) -> None:
-        for held in self._holds.take_key(sender_id, keyexpr):
-            self._reopen(held)
-
-    def _reopen(self, held: Held) -> None:
-        st = self._subs.get(held.sub)
-        if st is not None:
-            self._open_and_dispatch(st, held.keyexpr, held.data, held.since, releasing=True)
-
-    def _on_key_reply(self, reply: _KeyReply) -> None:
-        opened_any = False
-        for envelope in reply.envelopes:
-            try:
-                with self._rx_lock:
-                    try:
-                        opened = self._receiver.open(envelope, keyexpr=reply.keyexpr)
-                    finally:
-                        self._count_unwraps()
-            except Rejected as exc:
-                self._reject(None, reply.keyexpr, exc.reason)  # e.g. a rogue responder's junk
-            else:
-                opened_any = True
-                if not opened.is_key:
-                    _log.debug("key query on %r answered with data", reply.keyexpr)
-        if opened_any:
-            self._release_key(reply.sender_id, reply.keyexpr)
-
-    def _on_sender_result(self, result: _SenderResult) -> None:
-        held = self._holds.take_sender(result.sender_id)
-        for h in held:
-            if result.known:
-                self._reopen(h)
-            else:
-                self._reject(self._subs.get(h.sub), h.keyexpr, h.reason)
 
     def _reject(self, st: _Sub | None, keyexpr: str, reason: Reason) -> None:
         self.metrics.reject(reason)
@@ -1444,13 +885,36 @@ class SecureNode:
                     self._in_handler.active = False
             return
         assert st.channel is not None
-        if st.channel.qsize() >= st.queue_size:  # one producer per link: at most a few over
+        if st.channel.qsize() >= st.route.queue_size:  # one producer per link: a few over
             with self._cond:
                 st.overflow += 1
             self.metrics.add("overflow")
             return
         self.metrics.add("accepted")
         st.channel.put(message)
+
+    # --- the worker thread ------------------------------------------------------
+
+    def _work(self) -> None:
+        while True:
+            actions: list[Action] | None = None
+            try:
+                with self._cond:
+                    while actions is None:
+                        if self._stopping:
+                            return
+                        actions = self._core.step(time.monotonic())
+                        if actions is None:
+                            deadline = self._core.next_deadline()
+                            self._cond.wait(None if deadline is None else
+                                            max(0.005, deadline - time.monotonic()))
+                self._run(actions)
+            except Exception as exc:  # noqa: BLE001 - outermost boundary of the worker
+                self.metrics.add("internal_error")
+                _log.error("node %r: worker error %s", self.name, type(exc).__name__)
+            finally:
+                with self._cond:
+                    self._core.done()
 
     # --- the recovery thread ----------------------------------------------------
 
@@ -1461,20 +925,24 @@ class SecureNode:
                 return
             if isinstance(task, _KeyTask):
                 self._query_key(task)
-            elif not self._post(_SenderResult(task.sender_id, self._look_up(task.sender_id))):
+            elif not self._post(task.sender_id, known=self._look_up(task.sender_id)):
                 return
 
-    def _post(self, result: _KeyReply | _SenderResult) -> bool:
-        """Hand a result to the worker; ``False`` once the node is stopping."""
+    def _post(self, sender_id: bytes, *, known: bool | None = None,
+              reply: tuple[str, bytes] | None = None) -> bool:
+        """Hand a look-up answer or a key reply to the core; ``False`` once stopping."""
         with self._cond:
             if self._stopping:
                 return False
-            self._control.append(result)
+            if reply is not None:
+                self._core.post_key_reply(sender_id, *reply)
+            else:
+                self._core.post_sender_result(sender_id, bool(known))
             self._cond.notify()
             return True
 
     def _query_key(self, task: _KeyTask) -> None:
-        """Ask every queryable for the key; pass each candidate to the worker at once.
+        """Ask every queryable for the key; pass each candidate to the core at once.
 
         Every responder is heard and no reply is consolidated away
         (:func:`iter_replies`): a rogue queryable on the same key expression can
@@ -1487,9 +955,9 @@ class SecureNode:
                                          key_keyexpr(task.sender_id, task.keyexpr),
                                          payload=self.sender_id,  # who asks (§6.1)
                                          timeout=self.options.key_query_timeout):
-                if _sender_id_of(envelope) != task.sender_id:
+                if sender_id_of(envelope) != task.sender_id:
                     continue  # not even claiming to be from that sender
-                if not self._post(_KeyReply(task.sender_id, task.keyexpr, (envelope,))):
+                if not self._post(task.sender_id, reply=(task.keyexpr, envelope)):
                     return
                 passed += 1
                 if passed >= _MAX_KEY_REPLIES:
@@ -1508,6 +976,7 @@ class SecureNode:
             self.metrics.add("hook_errors")
             _log.warning("node %r: on_unknown_sender raised %s", self.name, type(exc).__name__)
             return False
+
 
     # --- the ticker thread ------------------------------------------------------
 
@@ -1548,13 +1017,14 @@ class SecureNode:
         for pub in pubs:
             pub._refresh_recipients()
 
-    def _flush_alerts(self, out: _JsonOut) -> None:
+    def _flush_alerts(self, out: JsonOut) -> None:
         with self._cond:
             overflows = []
             for st in self._subs.values():
-                if st.overflow > st.overflow_reported:
-                    overflows.append((st.keyexpr, st.overflow - st.overflow_reported))
-                    st.overflow_reported = st.overflow
+                total = st.route.overflow + st.overflow
+                if total > st.overflow_reported:
+                    overflows.append((st.keyexpr, total - st.overflow_reported))
+                    st.overflow_reported = total
         for keyexpr, n in overflows:
             self._alerts.add("overflow", keyexpr, fold=keyexpr, n=n)
         for alert in self._alerts.take():

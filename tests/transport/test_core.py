@@ -1,0 +1,302 @@
+"""The receive core without any network: bytes and a clock in, actions out.
+
+Real envelopes (``skyseal.crypto.Sender``) from an in-memory fleet, a real
+``Receiver``, an injected wall clock for the receiver and explicit monotonic
+``now`` values for the core. Nothing here opens a Zenoh session or a thread.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import pytest
+
+from skyseal.crypto import Opened, Reason, Receiver, Sender, suite_by_name
+from skyseal.keyring import FleetTrust, NodeIdentity
+from skyseal.transport import Metrics
+from skyseal.transport._core import (
+    Action,
+    AskKey,
+    AskSender,
+    Deliver,
+    ReceiveCore,
+    Reject,
+    Route,
+)
+from skyseal.transport._hold import (
+    TRANSITIONS,
+    Effect,
+    HoldBook,
+    HoldStateError,
+    SlotEvent,
+    SlotState,
+    transition,
+)
+
+if TYPE_CHECKING:
+    from conftest import Members
+
+CMD = "fleet/uav1/cmd/setpoint"
+OTHER = "fleet/uav1/cmd/land"
+
+
+class WallClock:
+    """µs since the Unix epoch, moved only by the test (starts just after the certificates)."""
+
+    def __init__(self) -> None:
+        self.us = time.time_ns() // 1000 + 1_000_000
+
+    def __call__(self) -> int:
+        return self.us
+
+
+@dataclass
+class Rig:
+    """A core over the fleet's uav1 receiver, and what a test needs around it."""
+
+    members: Members
+    wall: WallClock
+    core: ReceiveCore
+    metrics: Metrics
+    now: float = 1000.0
+    ids: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+
+    def sub(self, keyexpr: str = "fleet/uav1/cmd/**", *, inline: bool = False,
+            queue_size: int = 256, content_type: str | None = None) -> int:
+        route = Route(id=next(self.ids), keyexpr=keyexpr, content_type=content_type,
+                      suites=(suite_by_name("ed25519"),), queue_size=queue_size,
+                      inline=inline)
+        self.core.add(route)
+        return route.id
+
+    def sender(self, identity: NodeIdentity | None = None) -> Sender:
+        who = identity or self.members.gcs
+        return Sender(who.signing_key, clock=self.wall,
+                      recipients=[self.members.uav.decryption_key.public()])
+
+    def feed(self, sub: int, data: bytes, keyexpr: str = CMD) -> list[Action]:
+        self.now += 0.001
+        self.wall.us += 1000
+        return self.core.feed(sub, keyexpr, data, self.now)
+
+    def drain(self, limit: int = 10_000) -> list[Action]:
+        """Every action the worker's steps give until it has nothing left."""
+        out: list[Action] = []
+        for _ in range(limit):
+            got = self.core.step(self.now)
+            if got is None:
+                return out
+            out += got
+            self.core.done()
+        raise AssertionError("the core never ran out of work")
+
+
+def make_rig(members: Members, *, look_up: bool = False,
+             trust: FleetTrust | None = None) -> Rig:
+    wall = WallClock()
+    fleet = members.fleet
+    store = trust if trust is not None else fleet.trust
+    receiver = Receiver(trust=store, authorize=fleet.authorizer, clock=wall,
+                        decryption_key=members.uav.decryption_key,
+                        suites=("ed25519", "ed25519-signed"))
+    metrics = Metrics()
+    core = ReceiveCore(receiver, store, metrics=metrics, hold_seconds=1.0,
+                       key_query_interval=0.25, fanout_seconds=2.5,
+                       look_up_senders=look_up, now=1000.0)
+    return Rig(members, wall, core, metrics)
+
+
+@pytest.fixture
+def rig(members: Members) -> Rig:
+    return make_rig(members)
+
+
+def payloads(actions: Sequence[Action], sub: int | None = None) -> list[bytes]:
+    return [a.opened.payload for a in actions
+            if isinstance(a, Deliver) and (sub is None or a.sub == sub)]
+
+
+def reasons(actions: Sequence[Action]) -> list[Reason]:
+    return [a.reason for a in actions if isinstance(a, Reject)]
+
+
+# --- the basic paths -------------------------------------------------------------------
+
+
+def test_inline_sample_is_delivered_by_feed_worker_sample_by_step(rig: Rig) -> None:
+    inline = rig.sub(CMD, inline=True)
+    s = rig.sender()
+    got = rig.feed(inline, s.seal(b"one", keyexpr=CMD))
+    assert payloads(got) == [b"one"]
+    assert rig.core.step(rig.now) is None  # nothing was queued
+
+    queued = rig.sub(OTHER)
+    t = rig.sender()
+    assert rig.feed(queued, t.seal(b"two", keyexpr=OTHER), OTHER) == []
+    assert payloads(rig.drain()) == [b"two"]
+
+
+def test_junk_is_rejected_with_the_receivers_reason(rig: Rig) -> None:
+    sub = rig.sub(CMD, inline=True)
+    assert reasons(rig.feed(sub, b"junk")) == [Reason.MALFORMED]
+    assert reasons(rig.feed(sub, b"SKSL\x02" + bytes(200))) == [Reason.UNSUPPORTED_VERSION]
+    env = rig.sender().seal(b"x", keyexpr=OTHER)
+    assert reasons(rig.feed(sub, env)) == [Reason.WRONG_KEYEXPR]
+
+
+def test_unknown_key_is_held_asked_for_and_released_in_order(rig: Rig) -> None:
+    sub = rig.sub(CMD, inline=True)
+    s = rig.sender()
+    first = s.seal(b"first", keyexpr=CMD, include_key=False)
+    second = s.seal(b"second", keyexpr=CMD, include_key=True)
+    sid = rig.members.gcs.sender_id
+    assert rig.feed(sub, first) == [AskKey(sid, CMD)]
+    assert rig.core.holds.state_of(sid, CMD) is SlotState.KEY_WAIT
+    assert rig.metrics.get("held") == 1
+    # the stream is the worker's now: the next sample is not opened inline
+    assert rig.feed(sub, second) == []
+    assert payloads(rig.drain()) == [b"first", b"second"]
+    assert rig.core.holds.state_of(sid, CMD) is SlotState.FREE
+    third = s.seal(b"third", keyexpr=CMD)
+    assert payloads(rig.feed(sub, third)) == [b"third"]  # inline again
+
+
+def test_a_key_reply_releases_what_waited(rig: Rig) -> None:
+    sub = rig.sub(CMD)
+    s = rig.sender()
+    sid = rig.members.gcs.sender_id
+    rig.feed(sub, s.seal(b"held", keyexpr=CMD, include_key=False))
+    assert rig.drain() == [AskKey(sid, CMD)]
+    rig.core.post_key_reply(sid, CMD, s.key_envelope(keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"held"]
+    rig.core.post_key_reply(sid, CMD, b"junk from a rogue responder")
+    assert reasons(rig.drain()) == [Reason.MALFORMED]
+
+
+def test_held_samples_expire_and_are_re_queried(rig: Rig) -> None:
+    sub = rig.sub(CMD)
+    s = rig.sender()
+    sid = rig.members.gcs.sender_id
+    rig.feed(sub, s.seal(b"orphan", keyexpr=CMD, include_key=False))
+    assert rig.drain() == [AskKey(sid, CMD)]
+    rig.now += 0.3
+    assert rig.drain() == [AskKey(sid, CMD)]  # re-queried
+    rig.now += 1.0
+    assert reasons(rig.drain()) == [Reason.UNKNOWN_KEY]
+    assert rig.core.holds.state_of(sid, CMD) is SlotState.FREE
+    assert rig.core.next_deadline() is None
+
+
+def test_unknown_sender_is_looked_up_then_delivered(members: Members) -> None:
+    fleet = members.fleet
+    known = [c for c in (members.uav.certificate,) if c is not None]
+    local = FleetTrust(fleet.authority.certificate, certificates=known)  # gcs1 unknown
+    rig = make_rig(members, look_up=True, trust=local)
+    sub = rig.sub(CMD, inline=True)
+    sid = members.gcs.sender_id
+    assert rig.feed(sub, rig.sender().seal(b"who?", keyexpr=CMD)) == [AskSender(sid)]
+    assert rig.core.holds.state_of(sid) is SlotState.SENDER_WAIT
+    cert = fleet.trust.certificate(sid)
+    assert cert is not None
+    local.add(cert)
+    rig.core.post_sender_result(sid, True)
+    assert payloads(rig.drain()) == [b"who?"]
+
+
+def test_unknown_sender_answered_no_is_rejected(members: Members) -> None:
+    local = FleetTrust(members.fleet.authority.certificate)
+    rig = make_rig(members, look_up=True, trust=local)
+    sub = rig.sub(CMD)
+    rig.feed(sub, rig.sender().seal(b"who?", keyexpr=CMD))
+    sid = members.gcs.sender_id
+    assert rig.drain() == [AskSender(sid)]
+    rig.core.post_sender_result(sid, False)
+    assert reasons(rig.drain()) == [Reason.UNKNOWN_SENDER]
+
+
+def test_overlapping_subscriptions_each_get_one_copy(rig: Rig) -> None:
+    wide = rig.sub("fleet/uav1/cmd/**", inline=True)
+    exact = rig.sub(CMD, inline=True)
+    env = rig.sender().seal(b"both", keyexpr=CMD)
+    assert rig.feed(wide, env) == []  # two subscriptions match: never inline
+    assert rig.feed(exact, env) == []
+    got = rig.drain()
+    assert sorted((a.sub, a.opened.payload) for a in got if isinstance(a, Deliver)) == [
+        (wide, b"both"), (exact, b"both")]
+    rig.feed(wide, env)  # a replay of the same bytes, to each
+    rig.feed(exact, env)
+    assert reasons(rig.drain()) == [Reason.REPLAYED, Reason.REPLAYED]
+
+
+def test_a_full_queue_overflows_and_a_removed_subscription_gets_nothing(rig: Rig) -> None:
+    sub = rig.sub(CMD, queue_size=2)
+    s = rig.sender()
+    for i in range(4):
+        rig.feed(sub, s.seal(b"%d" % i, keyexpr=CMD))
+    route = rig.core.route(sub)
+    assert route is not None
+    assert route.overflow == 2
+    assert rig.metrics.get("overflow") == 2
+    rig.core.remove(sub)
+    assert rig.drain() == []
+    assert rig.core.idle()
+
+
+def test_opened_values_are_those_of_the_receiver(rig: Rig) -> None:
+    sub = rig.sub(CMD, inline=True)
+    s = rig.sender()
+    (action,) = rig.feed(sub, s.seal(b"v", keyexpr=CMD, content_type="t/x"))
+    assert isinstance(action, Deliver)
+    opened: Opened = action.opened
+    assert (opened.seq, opened.epoch, opened.content_type) == (s.seq, s.epoch, "t/x")
+
+
+# --- the hold transition table -----------------------------------------------------
+
+
+def test_every_missing_pair_of_the_table_is_an_error() -> None:
+    for state in SlotState:
+        for event in SlotEvent:
+            if (state, event) in TRANSITIONS:
+                assert transition(state, event) == TRANSITIONS[(state, event)]
+            else:
+                with pytest.raises(HoldStateError, match=state.value):
+                    transition(state, event)
+
+
+def test_table_shape() -> None:
+    # a key slot is never asked to look a sender up, nor a sender slot to re-query
+    assert (SlotState.KEY_WAIT, SlotEvent.HOLD_SENDER) not in TRANSITIONS
+    assert (SlotState.SENDER_WAIT, SlotEvent.QUERY_DUE) not in TRANSITIONS
+    assert (SlotState.FREE, SlotEvent.QUERY_DUE) not in TRANSITIONS
+    # release and denial always free the slot; expiry frees a key slot only when empty
+    for (state, event), (after, effect) in TRANSITIONS.items():
+        if event in (SlotEvent.RESOLVED, SlotEvent.DENIED):
+            assert after is SlotState.FREE
+        if effect is Effect.REFUSE:
+            assert after is state
+
+
+def test_the_book_walks_the_table() -> None:
+    t = [100.0]
+    book = HoldBook(ttl=1.0, query_interval=0.25, clock=lambda: t[0])
+    from skyseal.transport._hold import Held  # noqa: PLC0415 - only this test builds items
+
+    def item(reason: Reason = Reason.UNKNOWN_KEY) -> Held:
+        return Held(1, "k", b"d", t[0], reason)
+
+    assert book.state_of(b"s", "k") is SlotState.FREE
+    book.hold_for_key(b"s", item())
+    assert book.state_of(b"s", "k") is SlotState.KEY_WAIT
+    assert len(book.take_key(b"s", "k")) == 1
+    assert book.state_of(b"s", "k") is SlotState.FREE
+    book.hold_for_sender(b"x", item(Reason.UNKNOWN_SENDER))
+    t[0] += 2.0
+    assert len(book.expired()) == 1
+    assert book.state_of(b"x") is SlotState.SENDER_WAIT  # until the look-up answers
+    assert book.take_sender(b"x", known=False) == []
+    assert book.state_of(b"x") is SlotState.FREE
