@@ -93,7 +93,8 @@ def build() -> dict[str, object]:
     def add(name: str, env: bytes, *, expect: str, receiver: str = "uav1/ed25519",
             payload: bytes | None = None, keyexpr: str = KE, content_type: str | None = None,
             suites: list[str] | None = None, before: list[str] | None = None,
-            max_payload: int | None = None, note: str = "") -> None:
+            max_payload: int | None = None, started_at_us: int | None = None,
+            late_checks_burst: int | None = None, note: str = "") -> None:
         v: dict[str, object] = {"name": name, "receiver": receiver, "keyexpr": keyexpr,
                                 "envelope": env.hex(), "expect": expect, "note": note}
         if payload is not None:
@@ -106,6 +107,10 @@ def build() -> dict[str, object]:
             v["before"] = before
         if max_payload is not None:
             v["max_payload"] = max_payload
+        if started_at_us is not None:
+            v["started_at_us"] = started_at_us
+        if late_checks_burst is not None:
+            v["late_checks_burst"] = late_checks_burst
         vectors.append(v)
 
     fams = {f: (register("gcs1", "gcs", f), register("uav1", "uav", f)) for f in Family}
@@ -136,7 +141,7 @@ def build() -> dict[str, object]:
     add("replayed", first, expect="replayed", before=["valid-first"],
         note="the same envelope a second time")
     clock.now += 1000
-    no_key = s.seal(b"second", keyexpr=KE, content_type=CT)
+    no_key = s.seal(b"second", keyexpr=KE, content_type=CT, include_key=False)
     add("valid-after-key", no_key, expect="ok", payload=b"second", before=["valid-first"],
         note="no key block: uses the key cached from valid-first")
     add("unknown-key", no_key, expect="unknown_key",
@@ -178,6 +183,18 @@ def build() -> dict[str, object]:
     clock.now = T0 - 3_000_000
     add("stale-old", sender(gsk, label="old").seal(b"x", keyexpr=KE), expect="stale",
         note="3 s old; max_age is 2 s")
+    # Late or stale (§6.1): over age, from a receiver that started 10 s earlier
+    clock.now = T0 - 3_000_000
+    late = sender(gsk, label="late").seal(b"late", keyexpr=KE)
+    up = T0 - 10_000_000
+    add("late", late, expect="late", started_at_us=up,
+        note="3 s old (max_age 2 s), authentic, unknown to the window: verified, LATE")
+    add("late-second-copy", late, expect="replayed", started_at_us=up, before=["late"],
+        note="the same late envelope again: the window recorded it")
+    add("stale-over-age-unchecked", late, expect="stale", started_at_us=up,
+        late_checks_burst=0, note="over age with no late budget: STALE, no signature check")
+    add("bad-signature-over-age", late[:-1] + bytes([late[-1] ^ 1]), expect="bad_signature",
+        started_at_us=up, note="an over-age forgery with a known sender id")
     clock.now = T0 + 1_000_000
     add("stale-future", sender(gsk, label="fut").seal(b"x", keyexpr=KE), expect="stale",
         note="1 s ahead; max_skew is 0.5 s")

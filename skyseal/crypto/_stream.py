@@ -21,6 +21,7 @@ from typing import Final
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
+from skyseal.crypto._budget import LateBudget
 from skyseal.crypto._codec import (
     FIXED_LEN,
     FLAG_KEYBLOCK,
@@ -55,6 +56,10 @@ DEFAULT_MAX_PAYLOAD: Final = 16 * 1024 * 1024
 # its Rust core panics rather than raising), so a payload cap stays well under it
 MAX_PAYLOAD_LIMIT: Final = 2**30
 DEFAULT_KEY_CACHE_SIZE: Final = 1024
+DEFAULT_KEY_BURST: Final = 3
+DEFAULT_KEY_RETAIN_SECONDS: Final = 5.0
+DEFAULT_LATE_CHECKS_PER_SECOND: Final = 64.0
+DEFAULT_LATE_CHECKS_BURST: Final = 256
 _KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
@@ -160,6 +165,11 @@ class Sender:
         rotate_after_messages: new content key after this many messages.
         rotate_after_seconds: new content key after this long.
         key_repeat_seconds: repeat the key block in a DATA envelope this often.
+        key_burst: the first this many DATA envelopes after a rotation carry the
+            key block (at least 1), so one lost datagram does not lose the new key.
+        key_retain_seconds: after a rotation by time or count, the previous key
+            can still be announced (:meth:`key_envelope` with ``key_id=``) this long;
+            0 keeps nothing. Never after a change of recipients.
         max_payload: largest payload accepted by :meth:`seal`.
 
     Raises:
@@ -169,6 +179,8 @@ class Sender:
 
     __slots__ = (
         "_aead",
+        "_burst",
+        "_burst_left",
         "_clock",
         "_key_id",
         "_key_sent_at",
@@ -176,9 +188,11 @@ class Sender:
         "_keyblock",
         "_max_payload",
         "_messages_on_key",
+        "_previous",
         "_rcpt_bytes",
         "_recipients",
         "_repeat_us",
+        "_retain_us",
         "_rng",
         "_rotate_messages",
         "_rotate_us",
@@ -200,6 +214,8 @@ class Sender:
         rotate_after_messages: int = 100_000,
         rotate_after_seconds: float = 600.0,
         key_repeat_seconds: float = 0.25,
+        key_burst: int = DEFAULT_KEY_BURST,
+        key_retain_seconds: float = DEFAULT_KEY_RETAIN_SECONDS,
         max_payload: int = DEFAULT_MAX_PAYLOAD,
     ) -> None:
         if not isinstance(signing_key, SigningKey):
@@ -211,6 +227,12 @@ class Sender:
             )
         if rotate_after_messages < 1 or rotate_after_seconds <= 0 or key_repeat_seconds <= 0:
             raise EnvelopeValueError("rotation and repeat intervals must be positive")
+        if isinstance(key_burst, bool) or not isinstance(key_burst, int) or key_burst < 1:
+            raise EnvelopeValueError("key_burst must be a positive integer")
+        if isinstance(key_retain_seconds, bool) \
+                or not isinstance(key_retain_seconds, int | float) \
+                or not 0 <= key_retain_seconds < float("inf"):
+            raise EnvelopeValueError("key_retain_seconds must be a finite number >= 0")
         self._signing_key = signing_key
         self._sender_id = signing_key.public().sender_id
         self._clock = clock
@@ -218,6 +240,11 @@ class Sender:
         self._rotate_messages = rotate_after_messages
         self._rotate_us = int(rotate_after_seconds * _US)
         self._repeat_us = int(key_repeat_seconds * _US)
+        self._burst = key_burst
+        self._burst_left = 0
+        self._retain_us = int(key_retain_seconds * _US)
+        # (key id, key block, retained until µs) of the key before the current one
+        self._previous: tuple[int, bytes, int] | None = None
         self._max_payload = _payload_cap(max_payload, "max_payload")
         self._recipients: tuple[EncryptionKey, ...] = ()
         self._rcpt_bytes = b""
@@ -247,6 +274,17 @@ class Sender:
         """The current recipients, in wire order."""
         return self._recipients
 
+    @property
+    def key_ids(self) -> tuple[int, ...]:
+        """Key ids :meth:`key_envelope` can announce now: the current one, then the
+        previous one while it is retained (empty for signed-only suites)."""
+        if not self.suite.encrypted:
+            return ()
+        prev = self._previous
+        if prev is not None and self._clock() < prev[2]:
+            return (self._key_id, prev[0])
+        return (self._key_id,)
+
     def _new_epoch(self) -> None:
         epoch = 0
         while epoch == 0:
@@ -254,6 +292,7 @@ class Sender:
         self.epoch = epoch
         self._seq = 0
         self._key_id = 0
+        self._previous = None  # a KEY envelope cannot name another epoch's key
 
     def set_recipients(self, recipients: Iterable[EncryptionKey]) -> None:
         """Replace the recipient set; an encrypting stream rotates its key at once."""
@@ -278,12 +317,23 @@ class Sender:
             raise EnvelopeValueError(f"at most {MAX_RECIPIENTS} recipients")
         self._recipients = tuple(by_id[k] for k in sorted(by_id))
         self._rcpt_bytes = b"".join(k.rcpt_id for k in self._recipients)
-        self.rotate()
+        # new recipients: the previous key (wrapped for the old set) is never announced again
+        self._rotate(retain=False)
 
     def rotate(self) -> None:
-        """Start a new content key now (no-op for signed-only suites)."""
+        """Start a new content key now (no-op for signed-only suites).
+
+        The previous key stays announceable for ``key_retain_seconds`` (spec §5).
+        """
+        self._rotate(retain=True)
+
+    def _rotate(self, *, retain: bool) -> None:
         if not self.suite.encrypted:
             return
+        now = self._clock()
+        self._previous = None
+        if retain and self._key_id > 0 and self._retain_us > 0:
+            self._previous = (self._key_id, self._keyblock, now + self._retain_us)
         if self._key_id >= _U32_MAX:
             self._new_epoch()
         self._key_id += 1
@@ -296,8 +346,9 @@ class Sender:
                                            self._key_id, k.rcpt_id))
             for k in self._recipients
         )
-        self._key_started_at = self._clock()
+        self._key_started_at = now
         self._key_sent_at = -(2**62)  # send the key block with the next envelope
+        self._burst_left = self._burst  # ... and the ones after it (spec §5, "why a burst")
         self._messages_on_key = 0
 
     def _next(self, now: int) -> int:
@@ -418,10 +469,12 @@ class Sender:
             )
             return header, data, None
         with_key = include_key if include_key is not None else (
-            now - self._key_sent_at >= self._repeat_us
+            self._burst_left > 0 or now - self._key_sent_at >= self._repeat_us
         )
         if with_key:
             self._key_sent_at = now
+            if self._burst_left > 0:
+                self._burst_left -= 1
         nonce = nonce_for(self._key_id, seq)
         header = pack_header(
             suite=self.suite, kind=KIND_DATA, flags=FLAG_KEYBLOCK if with_key else 0,
@@ -433,24 +486,41 @@ class Sender:
         self._messages_on_key += 1
         return header, data, nonce
 
-    def key_envelope(self, *, keyexpr: str, content_type: str = "") -> bytes:
-        """A KEY envelope announcing the current content key on ``keyexpr``.
+    def key_envelope(self, *, keyexpr: str, content_type: str = "",
+                     key_id: int | None = None) -> bytes:
+        """A KEY envelope announcing a content key on ``keyexpr``.
+
+        Args:
+            keyexpr: the key expression of the stream.
+            content_type: the stream's content type.
+            key_id: one of :attr:`key_ids`; default the current key. The previous
+                key is announced under the next sequence number of the current epoch
+                (a KEY envelope has no body, so its nonce is never used with a key).
 
         Raises:
-            EnvelopeValueError: the suite does not encrypt, or bad arguments.
+            EnvelopeValueError: the suite does not encrypt, ``key_id`` is not
+                announceable (any more), or bad arguments.
         """
         if not self.suite.encrypted:
             raise EnvelopeValueError(f"suite {self.suite.name} has no content key")
         raw_key = _encoded_keyexpr(keyexpr)
         raw_ctype = self._encoded_ctype(content_type)
+        if key_id is not None and (isinstance(key_id, bool) or not isinstance(key_id, int)):
+            raise EnvelopeValueError("key_id must be an int or None")
         now = self._clock()
-        seq = self._next(now)
+        seq = self._next(now)  # may rotate (or start an epoch): judge key_id after it
+        kid, keyblock = self._key_id, self._keyblock
+        if key_id is not None and key_id != kid:
+            prev = self._previous
+            if prev is None or prev[0] != key_id or now >= prev[2]:
+                raise EnvelopeValueError(f"key id {key_id} is not announceable")
+            kid, keyblock = prev[0], prev[1]
         header = pack_header(
             suite=self.suite, kind=KIND_KEY, flags=FLAG_KEYBLOCK, sender_id=self._sender_id,
-            epoch=self.epoch, seq=seq, timestamp=now, key_id=self._key_id,
-            nonce=nonce_for(self._key_id, seq), keyexpr=raw_key, ctype=raw_ctype,
+            epoch=self.epoch, seq=seq, timestamp=now, key_id=kid,
+            nonce=nonce_for(kid, seq), keyexpr=raw_key, ctype=raw_ctype,
             recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
-            keyblock=self._keyblock, body_len=0,
+            keyblock=keyblock, body_len=0,
         )
         return self._finish(header, b"")
 
@@ -491,6 +561,11 @@ class Receiver:
             (:class:`~skyseal.crypto._keycache.KeyCache`).
         replay_window: sequence numbers a replay window judges: ``highest`` and
             the ``replay_window - 1`` below it.
+        late_checks_per_second: over-age envelopes whose signature is checked to
+            tell ``LATE`` from ``STALE`` (spec §6.1), per second per sender; the
+            receiver as a whole gets four times as many.
+        late_checks_burst: the per-sender bucket size (receiver-wide: four times);
+            0 never checks (every over-age envelope is ``STALE``).
 
     Raises:
         EnvelopeValueError: inconsistent arguments.
@@ -501,6 +576,7 @@ class Receiver:
         "_clock",
         "_dkey",
         "_key_cache",
+        "_late",
         "_max_age",
         "_max_payload",
         "_max_skew",
@@ -527,6 +603,8 @@ class Receiver:
         max_payload: int = DEFAULT_MAX_PAYLOAD,
         key_cache_size: int = DEFAULT_KEY_CACHE_SIZE,
         replay_window: int = 1024,
+        late_checks_per_second: float = DEFAULT_LATE_CHECKS_PER_SECOND,
+        late_checks_burst: int = DEFAULT_LATE_CHECKS_BURST,
     ) -> None:
         self._trust = trust
         self._authorize = authorize
@@ -550,6 +628,7 @@ class Receiver:
         try:
             self._key_cache: KeyCache[AESGCM] = KeyCache(key_cache_size)
             self._replay = ReplayGuard(window=replay_window)
+            self._late = LateBudget(rate=late_checks_per_second, burst=late_checks_burst)
         except ValueError as exc:
             raise EnvelopeValueError(str(exc)) from None
         self.unwraps = 0
@@ -666,10 +745,12 @@ class Receiver:
                     break
             else:
                 raise Rejected(Reason.WRONG_RECIPIENT)
-        # 9. freshness
+        # 9. freshness: before our start or from the future is stale at once; over age
+        # is judged after the window and the grant (late or stale, spec §6.1)
         ts = p.timestamp
-        if ts < self.started_at_us or ts < now - self._max_age or ts > now + self._max_skew:
+        if ts < self.started_at_us or ts > now + self._max_skew:
             raise Rejected(Reason.STALE)
+        over_age = ts < now - self._max_age
         # 10. replay window (read only)
         if self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts):
             raise Rejected(Reason.REPLAYED)
@@ -677,10 +758,17 @@ class Receiver:
         # 11. authorization
         if not self._authorize(peer, keyexpr_str):
             raise Rejected(Reason.NOT_AUTHORIZED)
+        if over_age and not self._late.take(p.sender_id, now):
+            raise Rejected(Reason.STALE)  # no signature spent on it
         # 12. signature over the whole envelope
         digest = hashlib.sha256(view[: p.sig_start]).digest()
         if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
             raise Rejected(Reason.BAD_SIGNATURE)
+        if over_age:
+            # authentic, first copy, too old: recorded so a second copy is REPLAYED
+            # (and costs no second check); never unwrapped, decrypted or delivered
+            self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
+            raise Rejected(Reason.LATE)
         payload = b""
         if suite.encrypted:
             # 13. content key
@@ -712,6 +800,111 @@ class Receiver:
             timestamp_us=ts,
             is_key=p.kind == KIND_KEY,
         )
+
+    def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
+        self,
+        data: bytes | bytearray | memoryview,
+        *,
+        keyexpr: str,
+        content_type: str | None = None,
+        suites: Iterable[Suite | str] | None = None,
+        max_payload: int | None = None,
+        replay: bool = True,
+    ) -> Reason | None:
+        """The verdict of :meth:`open`'s cheap steps (spec §8, steps 1-11), nothing more.
+
+        For an ingress filter that must drop junk before any queue: the same
+        size, structure, key expression, content type, sender, recipient,
+        freshness, replay-window and authorization checks as :meth:`open`, in
+        its order and with its reasons, but no hash, no signature check, no
+        unwrap, no decryption, and no change of state (the replay window and
+        the late budget are only read or not touched). Work and allocation are
+        bounded by the envelope's header limits, never by its payload.
+
+        Args:
+            data: the envelope as received.
+            keyexpr: the key expression the sample actually arrived on.
+            content_type: as for :meth:`open`.
+            suites: as for :meth:`open`.
+            max_payload: as for :meth:`open`.
+            replay: judge the replay window (step 10); ``False`` for a caller
+                that hands copies of one envelope to several routes and judges
+                those itself.
+
+        Returns:
+            The reason :meth:`open` would reject ``data`` with at one of these
+            steps, or ``None`` when they pass. ``None`` is no promise: the
+            signature, the content key or the body may still fail, and an
+            over-age envelope is left to :meth:`open` (``LATE`` or ``STALE``).
+
+        Raises:
+            EnvelopeValueError: the caller's own arguments are wrong.
+        """
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
+        if not isinstance(keyexpr, str):
+            raise EnvelopeValueError("keyexpr must be a str")
+        if content_type is not None and not isinstance(content_type, str):
+            raise EnvelopeValueError("content_type must be a str or None")
+        cap = self._max_payload
+        if max_payload is not None and _payload_cap(max_payload, "max_payload") < cap:
+            cap = max_payload
+        if isinstance(data, bytes) and len(data) <= 4096:
+            view: bytes | memoryview = data
+        else:
+            view = memoryview(data)
+            if not view.c_contiguous:
+                raise EnvelopeValueError("data must be a contiguous buffer")
+            view = view.cast("B")
+        if len(view) > cap + self._overhead:
+            return Reason.TOO_LARGE
+        try:
+            raw_keyexpr = keyexpr.encode("utf-8")
+            raw_ctype = None if content_type is None else content_type.encode("ascii")
+        except UnicodeEncodeError:
+            raise EnvelopeValueError(
+                "keyexpr must be encodable as UTF-8 and content_type as ASCII"
+            ) from None
+        accepted = self._suites
+        if suites is not None:
+            narrowed = self._suite_map(suites)
+            accepted = {k: v for k, v in narrowed.items() if k in self._suites}
+        try:
+            p = parse(view, accepted)
+        except Rejected as exc:
+            return exc.reason
+        suite = p.suite
+        if p.body_len > cap + (16 if suite.encrypted else 0):
+            return Reason.TOO_LARGE
+        if p.keyexpr != raw_keyexpr:
+            return Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
+        if raw_ctype is not None and p.ctype != raw_ctype:
+            return Reason.WRONG_CONTENT_TYPE if ctype_is_valid(p.ctype) else Reason.MALFORMED
+        if raw_ctype is None and not ctype_is_valid(p.ctype):
+            return Reason.MALFORMED
+        peer = self._trust.peer(p.sender_id)
+        if peer is None:
+            return Reason.UNKNOWN_SENDER
+        if peer.revoked:
+            return Reason.REVOKED
+        now = self._clock()
+        if not peer.not_before_us <= now <= peer.not_after_us:
+            return Reason.EXPIRED
+        if peer.family is not suite.family:
+            return Reason.UNSUPPORTED_SUITE
+        if suite.encrypted:
+            start, rid = p.rcpt_start, self._rcpt_id
+            if not any(view[start + 8 * i : start + 8 * i + 8] == rid
+                       for i in range(p.rcpt_count)):
+                return Reason.WRONG_RECIPIENT
+        ts = p.timestamp
+        if ts < self.started_at_us or ts > now + self._max_skew:
+            return Reason.STALE
+        if replay and self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts):
+            return Reason.REPLAYED
+        if not self._authorize(peer, p.keyexpr.decode("utf-8")):
+            return Reason.NOT_AUTHORIZED
+        return None
 
     def _unwrap(
         self,

@@ -35,6 +35,7 @@ class Reason(enum.StrEnum):
     EXPIRED = "expired"
     WRONG_RECIPIENT = "wrong_recipient"
     STALE = "stale"
+    LATE = "late"
     REPLAYED = "replayed"
     NOT_AUTHORIZED = "not_authorized"
     BAD_SIGNATURE = "bad_signature"

@@ -24,7 +24,7 @@ def test_demo_json_report() -> None:
     assert by_name["legitimate setpoint"]["outcome"] == "delivered"
     assert "-5.0" in by_name["legitimate setpoint"]["detail"]
     outcomes = {c["outcome"] for c in report["cases"]}
-    for reason in ("replayed", "stale", "bad_signature", "unknown_sender", "wrong_keyexpr",
+    for reason in ("replayed", "bad_signature", "unknown_sender", "wrong_keyexpr",
                    "wrong_recipient", "malformed", "not_authorized", "revoked"):
         assert reason in outcomes
     assert sum(c["outcome"] == "delivered" for c in report["cases"]) == 1
@@ -62,13 +62,13 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     attempts = report["attack_attempts"]
     assert all(n > 0 for n in attempts.values()), attempts
     rejected = report["rejected_at_gateway"]
-    for reason in ("replayed", "stale", "bad_signature", "wrong_keyexpr", "wrong_recipient",
+    for reason in ("replayed", "bad_signature", "wrong_keyexpr", "wrong_recipient",
                    "not_authorized", "unknown_sender", "malformed"):
         assert rejected.get(reason, 0) > 0, rejected
     # every attempt was rejected with the reason its kind must get, and nothing else was
     expected: dict[str, int] = {}
     for kind, n in attempts.items():
-        reason = {"replay_immediate": "replayed", "replay_delayed": "stale",
+        reason = {"replay_immediate": "replayed", "replay_delayed": "replayed",
                   "tampered": "bad_signature", "forged_signature": "bad_signature",
                   "keyexpr_swap": "wrong_keyexpr", "wrong_recipient": "wrong_recipient",
                   "insider_unauthorized": "not_authorized", "outsider": "unknown_sender",

@@ -317,9 +317,14 @@ def test_every_signed_byte_is_covered(clock: FakeClock, pair: Pair) -> None:
     assert pair.receiver.open(env, keyexpr=KE).payload == b"body!"
 
 
+def lose_key_burst(pair: Pair) -> None:
+    """Seal (and "lose") the envelopes that carry the key block after a rotation."""
+    for _ in range(3):  # key_burst: the first three carry the key block
+        assert pair.sender.seal(b"lost", keyexpr=KE)[7] & 1  # KEYBLOCK flag
+
+
 def test_late_joiner_recovers_from_repeated_key_block(clock: FakeClock, pair: Pair) -> None:
-    first = pair.sender.seal(b"1", keyexpr=KE)  # carries the key block; "lost"
-    del first
+    lose_key_burst(pair)
     clock.advance(0.01)
     env = pair.sender.seal(b"2", keyexpr=KE)
     assert reason_of(pair, env) is Reason.UNKNOWN_KEY
@@ -332,7 +337,7 @@ def test_late_joiner_recovers_from_repeated_key_block(clock: FakeClock, pair: Pa
 
 
 def test_key_envelope_recovers_at_once(clock: FakeClock, pair: Pair) -> None:
-    pair.sender.seal(b"lost", keyexpr=KE)
+    lose_key_burst(pair)
     env = pair.sender.seal(b"x", keyexpr=KE)
     assert reason_of(pair, env) is Reason.UNKNOWN_KEY
     key_env = pair.sender.key_envelope(keyexpr=KE)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from skyseal.crypto import Reason, Receiver, Rejected, Sender, allow_all
+from skyseal.crypto import EnvelopeValueError, Reason, Receiver, Rejected, Sender, allow_all
 from skyseal.crypto._replay import ReplayGuard
-from tests.conftest import FakeClock, Pair, make_pair
+from tests.conftest import FakeClock, Pair, make_node, make_pair
 
 KE = "fleet/uav1/cmd/setpoint"
 
@@ -23,10 +23,74 @@ def test_immediate_replay(pair: Pair) -> None:
     assert reason(pair.receiver, env) is Reason.REPLAYED
 
 
-def test_delayed_replay_is_stale(clock: FakeClock, pair: Pair) -> None:
+def test_authentic_sample_over_max_age_is_late_not_stale(clock: FakeClock, pair: Pair) -> None:
+    """Spec §6.1: verified, not known to the window, older than max_age: LATE."""
     env = pair.sender.seal(b"arm", keyexpr=KE)
     clock.advance(2.001)
-    assert reason(pair.receiver, env) is Reason.STALE
+    assert reason(pair.receiver, env) is Reason.LATE
+    # recorded in the window: a second copy is a replay and costs no second check
+    assert reason(pair.receiver, env) is Reason.REPLAYED
+    # it was neither unwrapped nor delivered: the key block it carried is unknown
+    assert pair.receiver.unwraps == 0
+
+
+def test_delayed_replay_of_an_accepted_sample_is_replayed(clock: FakeClock, pair: Pair
+                                                          ) -> None:
+    env = pair.sender.seal(b"arm", keyexpr=KE)
+    pair.receiver.open(env, keyexpr=KE)
+    clock.advance(3.0)
+    assert reason(pair.receiver, env) is Reason.REPLAYED
+
+
+def test_over_age_forgery_is_a_bad_signature(clock: FakeClock, pair: Pair) -> None:
+    env = pair.sender.seal(b"arm", keyexpr=KE)
+    forged = env[:-1] + bytes([env[-1] ^ 1])
+    clock.advance(2.5)
+    assert reason(pair.receiver, forged) is Reason.BAD_SIGNATURE
+    assert reason(pair.receiver, env) is Reason.LATE  # the forgery recorded nothing
+
+
+def test_late_checks_off_makes_over_age_stale(clock: FakeClock) -> None:
+    p = make_pair(clock, late_checks_burst=0)
+    env = p.sender.seal(b"arm", keyexpr=KE)
+    clock.advance(2.5)
+    assert reason(p.receiver, env) is Reason.STALE
+    assert reason(p.receiver, env) is Reason.STALE  # nothing recorded
+
+
+def test_late_budget_per_sender_then_stale(clock: FakeClock) -> None:
+    """The per-sender bucket: ``burst`` checks at once, then ``rate`` per second; an
+    envelope beyond the budget is STALE unverified (a forgery there too)."""
+    p = make_pair(clock, late_checks_burst=4, late_checks_per_second=2.0)
+    envs = [p.sender.seal(b"%d" % i, keyexpr=KE) for i in range(8)]
+    clock.advance(2.5)
+    got = [reason(p.receiver, e) for e in envs[:6]]
+    assert got == [Reason.LATE] * 4 + [Reason.STALE] * 2
+    forged = envs[6][:-1] + bytes([envs[6][-1] ^ 1])
+    assert reason(p.receiver, forged) is Reason.STALE  # no signature spent on it
+    clock.advance(0.5)  # one token back (2/s)
+    assert reason(p.receiver, envs[6]) is Reason.LATE
+    assert reason(p.receiver, envs[7]) is Reason.STALE
+
+
+def test_one_senders_late_captures_do_not_use_up_anothers_budget(clock: FakeClock) -> None:
+    p = make_pair(clock, late_checks_burst=2, late_checks_per_second=0.0)
+    other = make_node("gcs2", "gcs")
+    p.trust.add(other.peer())
+    s2 = Sender(other.signing, clock=clock, recipients=[p.uav.decryption.public()])
+    mine = [p.sender.seal(b"a", keyexpr=KE) for _ in range(4)]
+    theirs = s2.seal(b"b", keyexpr=KE)
+    clock.advance(2.5)
+    assert [reason(p.receiver, e) for e in mine] == [Reason.LATE] * 2 + [Reason.STALE] * 2
+    assert reason(p.receiver, theirs) is Reason.LATE
+
+
+def test_late_budget_arguments_are_checked(clock: FakeClock) -> None:
+    for kw in ({"late_checks_burst": -1}, {"late_checks_burst": 1.5},
+               {"late_checks_per_second": -1.0}, {"late_checks_per_second": float("inf")},
+               {"late_checks_burst": True}):
+        with pytest.raises(EnvelopeValueError, match="late_checks"):
+            make_pair(clock, **kw)
 
 
 def test_future_timestamp_is_stale(clock: FakeClock, pair: Pair) -> None:

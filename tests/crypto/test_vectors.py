@@ -54,13 +54,15 @@ def _receiver(v: dict[str, Any]) -> Receiver:
     kw: dict[str, Any] = {}
     if "max_payload" in v:
         kw["max_payload"] = v["max_payload"]
+    if "late_checks_burst" in v:
+        kw["late_checks_burst"] = v["late_checks_burst"]
     return Receiver(
         trust=StaticTrust(_peer(e) for e in DOC["keys"].values()),
         authorize=lambda peer, ke: ke in grants.get(peer.name, ()),
         clock=lambda: DOC["clock_us"],
         decryption_key=dk,
         suites=v.get("suites", DOC["default_suites"]),
-        started_at_us=DOC["receiver_started_at_us"],
+        started_at_us=v.get("started_at_us", DOC["receiver_started_at_us"]),
         max_age_seconds=DOC["max_age_seconds"],
         max_skew_seconds=DOC["max_skew_seconds"],
         **kw,
@@ -83,9 +85,14 @@ def test_signing_keys_rederive_from_labels() -> None:
 def test_vector(name: str) -> None:
     v = BY_NAME[name]
     rcv = _receiver(v)
-    for prior in v.get("before", []):
+    for prior in v.get("before", []):  # each with its own outcome (e.g. late)
         p = BY_NAME[prior]
-        rcv.open(bytes.fromhex(p["envelope"]), keyexpr=p["keyexpr"])
+        if p["expect"] == "ok":
+            rcv.open(bytes.fromhex(p["envelope"]), keyexpr=p["keyexpr"])
+        else:
+            with pytest.raises(Rejected) as prior_info:
+                rcv.open(bytes.fromhex(p["envelope"]), keyexpr=p["keyexpr"])
+            assert prior_info.value.reason.value == p["expect"]
     data = bytes.fromhex(v["envelope"])
     ct = v.get("content_type")
     if v["expect"] == "ok":
