@@ -28,7 +28,7 @@ Writes into --out (a new directory, or one without these files; nothing is
 overwritten):
   authority.pem              the fleet authority: the TLS root of every link
   ROUTER.pem, ROUTER.key     the router's link certificate (SAN = router host) and key
-  router.json5               Zenoh router config: TLS listener, mTLS, access control
+  router.json5               Zenoh router config: TLS/QUIC listeners, mTLS, access control
   NODE.pem, NODE.key         each node's link certificate (CN = node name) and key
   NODE.json5, NODE.toml      the node's Zenoh client config / skyseal SessionConfig
 
@@ -45,8 +45,14 @@ Access control is default-deny (a whitelist of the grants). --default-allow
 keeps Zenoh's permissive default plus deny rules, which cannot stop a wildcard
 put such as fleet/** (docs/zenoh-hardening.md).
 
+Endpoints are tls/HOST:PORT (TLS over TCP) or quic/HOST:PORT (QUIC over UDP,
+for the wireless hop); one certificate set serves both, and a router may
+listen on both (nodes then try the connect endpoints in order).
+
 examples:
   skyseal keys zenoh-config --out zenoh --router-listen tls/127.0.0.1:7447
+  skyseal keys zenoh-config --out zenoh --router-listen quic/0.0.0.0:7447 \
+      --router-listen tls/0.0.0.0:7447 --router-connect quic/10.0.0.1:7447
   skyseal keys zenoh-config --out zenoh --router-listen tls/0.0.0.0:7447 \\
       --router-connect tls/10.0.0.1:7447 --nodes gcs1,uav1 --csr uav1-link.csr
   skyseal router --config zenoh/router.json5
@@ -182,10 +188,12 @@ def register_keys(keys_sub: argparse._SubParsersAction[argparse.ArgumentParser])
                         "$SKYSEAL_PASSPHRASE, else none)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
     p.add_argument("--router-listen", required=True, action="append", metavar="EP",
-                   help="router listen endpoint, tls/HOST:PORT (repeatable)")
+                   help="router listen endpoint, tls/HOST:PORT or quic/HOST:PORT "
+                        "(repeatable)")
     p.add_argument("--router-connect", action="append", default=[], metavar="EP",
-                   help="endpoint nodes connect to, if not the listen endpoint (repeatable; "
-                        "needed for tls/0.0.0.0:PORT); its host goes into the router's SAN")
+                   help="endpoint nodes connect to (tls/ or quic/), if not the listen "
+                        "endpoints (repeatable; needed for tls/0.0.0.0:PORT); its host goes "
+                        "into the router's SAN")
     p.add_argument("--router-name", default="router1", metavar="NAME",
                    help="the router certificate's CN (default: router1)")
     p.add_argument("--nodes", type=_names, default=None, metavar="NAME,...",

@@ -11,10 +11,18 @@ Generated file set (docs/zenoh-hardening.md)::
     <out>/
       authority.pem        the fleet authority certificate: the TLS root of every link
       <router>.pem/.key    the router's link certificate (serverAuth+clientAuth, SAN) and key
-      router.json5         Zenoh router config: TLS listener, mTLS, access_control
+      router.json5         Zenoh router config: TLS/QUIC listeners, mTLS, access_control
       <node>.pem/.key      each node's link certificate (clientAuth) and key (0600, O_EXCL)
       <node>.json5         Zenoh client config of the node
       <node>.toml          the same as a skyseal SessionConfig (SessionConfig.from_file)
+
+Endpoints are ``tls/HOST:PORT`` (TLS over TCP) or ``quic/HOST:PORT`` (QUIC,
+for the wireless hop: UDP-based, reliable streams, no TCP head-of-line
+blocking across streams, connection migration). Zenoh 1.x configures both
+from the one ``transport/link/tls`` section (root CA, listen and connect
+certificate and key, ``enable_mtls``, ``verify_name_on_connect``,
+``close_link_on_expiration``), so one certificate set serves both, and the
+router's access control sees the same certificate CN on either link.
 
 Link keys are not envelope identity keys. The TLS key sits in a file Zenoh
 reads unencrypted and signs handshakes with; an envelope signing key may be
@@ -129,21 +137,27 @@ LinkPublicKey = ec.EllipticCurvePublicKey | ed25519.Ed25519PublicKey
 # --- endpoints -------------------------------------------------------------------------
 
 
+TLS_PROTOCOLS: Final = ("tls", "quic")
+"""Endpoint protocols whose links are mutual TLS: TLS over TCP, and QUIC (TLS 1.3 over UDP)."""
+
+
 @dataclass(frozen=True, slots=True)
 class Endpoint:
-    """A parsed ``tls/HOST:PORT`` Zenoh endpoint.
+    """A parsed ``tls/HOST:PORT`` or ``quic/HOST:PORT`` Zenoh endpoint.
 
     Attributes:
         text: the endpoint as given (Zenoh reads this).
         host: the host part without brackets: an IP address or a DNS name.
-        port: the TCP port.
+        port: the TCP (``tls``) or UDP (``quic``) port.
         ip: the host as an IP address, or ``None`` for a DNS name.
+        protocol: ``tls`` or ``quic``.
     """
 
     text: str
     host: str
     port: int
     ip: ipaddress.IPv4Address | ipaddress.IPv6Address | None
+    protocol: str = "tls"
 
     @property
     def unspecified(self) -> bool:
@@ -158,19 +172,20 @@ class Endpoint:
 
 
 def parse_endpoint(text: str) -> Endpoint:
-    """Parse a ``tls/HOST:PORT`` endpoint (``tls/[::1]:7447`` for IPv6).
+    """Parse a ``tls/HOST:PORT`` or ``quic/HOST:PORT`` endpoint (``tls/[::1]:7447`` for IPv6).
 
     Raises:
-        KeyringValueError: not a ``tls/`` endpoint, or a bad host or port.
+        KeyringValueError: not a ``tls/`` or ``quic/`` endpoint, or a bad host or port.
     """
     if not isinstance(text, str):
         raise KeyringValueError("an endpoint must be a str")
     m = _ENDPOINT.match(text)
     if m is None:
         raise KeyringValueError(f"endpoint {text!r} is not of the form tls/HOST:PORT")
-    if m.group("proto") != "tls":
+    proto = m.group("proto")
+    if proto not in TLS_PROTOCOLS:
         raise KeyringValueError(
-            f"endpoint {text!r}: mutual TLS needs a tls/ endpoint, not {m.group('proto')}/"
+            f"endpoint {text!r}: mutual TLS needs a tls/ or quic/ endpoint, not {proto}/"
         )
     addr = m.group("addr")
     if addr.startswith("["):
@@ -192,7 +207,7 @@ def parse_endpoint(text: str) -> Endpoint:
             raise KeyringValueError(
                 f"endpoint {text!r}: {host!r} is neither an IP address nor a DNS name"
             ) from None
-    return Endpoint(text=text, host=host, port=int(port_text), ip=ip)
+    return Endpoint(text=text, host=host, port=int(port_text), ip=ip, protocol=proto)
 
 
 # --- link keys and certificates --------------------------------------------------------
@@ -583,7 +598,8 @@ def write_zenoh_configs(
     Args:
         authority: the fleet authority (ed25519 or p256); it signs every link certificate.
         out: the output directory (created 0700; no existing file is overwritten).
-        router_listen: the router's ``tls/HOST:PORT`` listen endpoints.
+        router_listen: the router's ``tls/HOST:PORT`` and ``quic/HOST:PORT`` listen
+            endpoints (one certificate set serves both).
         nodes: the nodes (name and policy role) to configure.
         grants: the policy's grants; the router's access control mirrors them.
         router_name: the router's certificate CN.

@@ -255,15 +255,18 @@ def test_router_san_from_connect_endpoints(authority: Authority, tmp_path: Path)
     ("tls/[::1]:7448", "::1", 7448, True),
     ("tls/router-1.example.org:1", "router-1.example.org", 1, False),
     ("tls/localhost:65535#iface=lo", "localhost", 65535, False),
+    ("quic/127.0.0.1:7447", "127.0.0.1", 7447, True),
+    ("quic/[::1]:7448", "::1", 7448, True),
 ])
 def test_parse_endpoint(text: str, host: str, port: int, is_ip: bool) -> None:
     ep = parse_endpoint(text)
     assert (ep.text, ep.host, ep.port, ep.ip is not None) == (text, host, port, is_ip)
+    assert ep.protocol == text.partition("/")[0]
 
 
 @pytest.mark.parametrize(("text", "match"), [
-    ("tcp/127.0.0.1:7447", "needs a tls/ endpoint"),
-    ("quic/127.0.0.1:7447", "needs a tls/ endpoint"),
+    ("tcp/127.0.0.1:7447", "needs a tls/ or quic/ endpoint"),
+    ("udp/127.0.0.1:7447", "needs a tls/ or quic/ endpoint"),
     ("tls/127.0.0.1", "tls/HOST:PORT"),
     ("tls/127.0.0.1:0", "port must be"),
     ("tls/127.0.0.1:70000", "port must be"),
