@@ -522,7 +522,7 @@ class Gateway:
             ib.subscriber = self._node.subscriber(
                 ib.route.keyexpr, functools.partial(self._on_message, ib),
                 content_type=ib.mtype.content_type, suites=ib.route.suites,
-                inline=ib.sink is None)
+                inline=ib.sink is None, max_payload=ib.route.payload_cap)
 
     def _start_heartbeat(self) -> None:
         hb = self._config.heartbeat

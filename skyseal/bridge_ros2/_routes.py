@@ -66,6 +66,14 @@ _MAX_DOMAIN_ID: Final = 232  # Fast DDS accepts 0..232
 _UINT32: Final = 2**32 - 1
 
 
+FIXED_MESSAGE_CAP: Final = 4096
+"""Default ``max_payload`` of an inbound route whose message has only fixed-size fields."""
+VARIABLE_MESSAGE_CAP: Final = 1 << 20
+"""Default ``max_payload`` of an inbound route whose message has strings or sequences."""
+_FIXED_FIELD: Final = re.compile(
+    r"(boolean|bool|byte|char|octet|u?int(8|16|32|64)|float(32|64)?|double)(\[\d+\])?")
+
+
 class GatewayConfigError(ValueError, SkysealError):
     """A gateway configuration that cannot be used (one line, with file and line when read)."""
 
@@ -151,6 +159,9 @@ class Route:
             required unless ``insecure``.
         insecure: MAVLink routes: send unsigned (an autopilot without MAVLink
             signing); must be set explicitly, excludes ``signing_key_file``.
+        max_payload: inbound: the largest payload accepted (bytes); a longer
+            sample is rejected ``too_large`` before it is copied or hashed.
+            Default (:attr:`payload_cap`) sized for the message type.
     """
 
     name: str
@@ -171,6 +182,7 @@ class Route:
     url: str | None = None
     signing_key_file: Path | None = None
     insecure: bool = False
+    max_payload: int | None = None
 
     def __post_init__(self) -> None:
         if self.direction not in ("inbound", "outbound"):
@@ -215,9 +227,12 @@ class Route:
                     "mavlink-key NAME`), or insecure = true to send unsigned")
             if self.signing_key_file is not None and self.insecure:
                 raise GatewayConfigError("signing_key_file and insecure = true exclude each other")
+        if self.max_payload is not None and not 1 <= self.max_payload <= 2**30:
+            raise GatewayConfigError("max_payload must be an integer in 1..2**30")
         if self.direction == "outbound":
             for key, value in (("senders", self.senders), ("roles", self.roles),
                                ("suites", self.suites), ("safety", self.safety),
+                               ("max_payload", self.max_payload),
                                ("allowed_commands", self.allowed_commands or None)):
                 if value:
                     raise GatewayConfigError(f"{key} is for inbound routes")
@@ -229,6 +244,19 @@ class Route:
             if self.suites is not None and not self.suites:
                 raise GatewayConfigError("suites must name at least one suite")
         self._check_type_rules()
+
+    @property
+    def payload_cap(self) -> int:
+        """``max_payload``, else a default for the message type: a few KiB when every
+        field has a fixed size (every px4_msgs message), 1 MiB with strings or sequences."""
+        if self.max_payload is not None:
+            return self.max_payload
+        try:
+            types = message_type(self.type).cls.get_fields_and_field_types().values()
+        except MessageError:
+            return VARIABLE_MESSAGE_CAP
+        return FIXED_MESSAGE_CAP if all(_FIXED_FIELD.fullmatch(t) for t in types) \
+            else VARIABLE_MESSAGE_CAP
 
     def _check_type_rules(self) -> None:
         inbound = self.direction == "inbound"
@@ -557,7 +585,7 @@ _GATEWAY: Final = ("metrics_period_s", "alerts", "alert_rate")
 _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
-                 "allowed_commands", "url", "signing_key_file", "insecure")
+                 "allowed_commands", "url", "signing_key_file", "insecure", "max_payload")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
 _NODE_OPTIONS: Final = tuple(f.name for f in fields(NodeOptions))
@@ -838,4 +866,5 @@ class _Parser:
             rate_limit_hz=self._number(t, "rate_limit_hz", path), rate_limit_burst=burst,
             safety=safety, allowed_commands=commands, url=self._str(t, "url", path),
             signing_key_file=self._path(t, "signing_key_file", path),
-            insecure=self._bool(t, "insecure", path, False))
+            insecure=self._bool(t, "insecure", path, False),
+            max_payload=self._int(t, "max_payload", path))

@@ -15,7 +15,7 @@ from skyseal.crypto._keys import (
     sender_id,
 )
 from skyseal.crypto._peer import Authorizer, Peer, StaticTrust, TrustStore, allow_all
-from skyseal.crypto._stream import Clock, Opened, Receiver, Sender
+from skyseal.crypto._stream import Clock, Opened, Receiver, Sender, envelope_overhead
 from skyseal.crypto._suites import DEFAULT_SUITE, SUITES, Family, Suite, suite_by_id, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, KeyFormatError, Reason, Rejected
 
@@ -42,6 +42,7 @@ __all__ = [
     "TrustStore",
     "VerifyKey",
     "allow_all",
+    "envelope_overhead",
     "recipient_id",
     "sender_id",
     "suite_by_id",

@@ -108,6 +108,7 @@ class Route:
     suites: tuple[Suite, ...]
     queue_size: int
     inline: bool = False
+    max_payload: int | None = None  # the route's payload cap (None: the receiver's)
     overflow: int = 0  # samples of this subscription dropped from a full queue
     inbox: deque[tuple[str, bytes, float]] = field(default_factory=deque)
 
@@ -224,20 +225,51 @@ class ReceiveCore:
     def feed(self, sub: int, keyexpr: str, data: bytes, now: float) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
+        First the ingress filter (:meth:`~skyseal.crypto.Receiver.precheck`: the
+        route's size cap, structure, key expression, content type, sender known,
+        unrevoked and granted for this exact key, recipient, timestamp within
+        skew and after the receiver's start, sequence number not a replay by the
+        window): what fails is rejected here, counted as ``filtered``, and never
+        queued; no hash, signature or unwrap is spent on it. An unknown sender
+        is held for a look-up instead when the hold book's budget allows.
+
         Returns:
-            What to do now: for an inline subscription whose sample could be
-            opened at once, its delivery or rejection; otherwise nothing (the
-            sample is queued for :meth:`step`, or dropped and counted as
-            ``overflow`` when the subscription's queue is full).
+            What to do now: the filter's rejection; for an inline subscription
+            whose sample could be opened at once, its delivery or rejection;
+            otherwise nothing (the sample is queued for :meth:`step`, or dropped
+            and counted as ``overflow`` when the subscription's queue is full).
         """
         self._now = now
         route = self._routes.get(sub)
         if route is None:
             return []
-        if route.inline and self._inline_ok(route, keyexpr, data):
+        single = len(self.matching(keyexpr)) == 1
+        # a key several subscriptions match arrives once per subscription: the copies
+        # after the first are judged by the fan-out, not by the window (replay=False)
+        reason = self._receiver.precheck(data, keyexpr=keyexpr, content_type=route.content_type,
+                                         suites=route.suites, max_payload=route.max_payload,
+                                         replay=single)
+        if reason is not None:
+            return self._filtered(route, keyexpr, data, now, reason)
+        if route.inline and single and self._inline_ok(route, keyexpr, data):
             return self._inline(route, keyexpr, data, now)
         self._queue(route, keyexpr, data, now)
         return []
+
+    def too_large(self, sub: int, keyexpr: str) -> list[Action]:
+        """Zenoh's payload for ``sub`` was longer than the route allows: never copied."""
+        self._metrics.add("filtered")
+        return [Reject(sub if sub in self._routes else None, keyexpr, Reason.TOO_LARGE)]
+
+    def _filtered(self, route: Route, keyexpr: str, data: bytes, now: float,
+                  reason: Reason) -> list[Action]:
+        if reason is Reason.UNKNOWN_SENDER and self._look_up:
+            out = self._rejected(route, keyexpr, data, now, reason)  # held, if budget allows
+            if out and isinstance(out[-1], Reject):
+                self._metrics.add("filtered")
+            return out
+        self._metrics.add("filtered")
+        return [Reject(route.id, keyexpr, reason)]
 
     def _stream_busy(self, stream: _Stream) -> bool:
         """Whether the worker has samples of ``stream``: queued, in hand or held."""
@@ -248,9 +280,8 @@ class ReceiveCore:
                                     or self._holds.waiting_for_sender(sid))
 
     def _inline_ok(self, route: Route, keyexpr: str, data: bytes) -> bool:
-        if self._stream_busy((route.id, sender_id_of(data), keyexpr)):
-            return False  # behind older samples of its stream, or released after them
-        return len(self.matching(keyexpr)) == 1
+        # not behind older samples of its stream, nor released after them
+        return not self._stream_busy((route.id, sender_id_of(data), keyexpr))
 
     def _inline(self, route: Route, keyexpr: str, data: bytes, now: float) -> list[Action]:
         result = self._open(route, keyexpr, data)
@@ -351,7 +382,7 @@ class ReceiveCore:
     def _open(self, route: Route, keyexpr: str, data: bytes) -> Opened | Reason:
         try:
             return self._receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
-                                       suites=route.suites)
+                                       suites=route.suites, max_payload=route.max_payload)
         except Rejected as exc:
             return exc.reason
         finally:

@@ -51,6 +51,7 @@ from skyseal.crypto import (
     Receiver,
     Suite,
     TrustStore,
+    envelope_overhead,
     suite_by_name,
 )
 from skyseal.keyring import (
@@ -117,8 +118,19 @@ Handler = Callable[["Message"], None]
 subscription on Zenoh's callback thread; never on two threads at once."""
 
 
+DEFAULT_MAX_PAYLOAD: Final = 16 * 1024 * 1024
+"""The default payload cap of a node (the receiver's own default)."""
+MAX_PAYLOAD_LIMIT: Final = 2**30
+"""The largest payload cap skyseal.crypto accepts."""
+
+
 def _wall_clock() -> int:
     return time.time_ns() // 1000
+
+
+def _is_payload_cap(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) \
+        and 0 <= value <= MAX_PAYLOAD_LIMIT
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -180,6 +192,10 @@ class NodeOptions:
         key_cache_size: unwrapped content keys the receiver keeps, all senders
             together (fair between senders, docs/envelope-v1.md §5); size it for the
             streams the node receives.
+        max_payload: the largest payload any subscription accepts (bytes, at most
+            2**30); ``subscriber(max_payload=)`` narrows it per route. A sample
+            longer than the cap plus the envelope's header allowance is rejected
+            ``too_large`` before Zenoh's buffer is even copied.
     """
 
     max_age_seconds: float = 2.0
@@ -194,6 +210,7 @@ class NodeOptions:
     static_trust: bool = False
     trust_wait_seconds: float = 5.0
     key_cache_size: int = 1024
+    max_payload: int = DEFAULT_MAX_PAYLOAD
 
     def __post_init__(self) -> None:
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
@@ -208,6 +225,9 @@ class NodeOptions:
         if isinstance(self.key_cache_size, bool) or not isinstance(self.key_cache_size, int) \
                 or self.key_cache_size < 1:
             raise TransportConfigError("node option key_cache_size must be a positive integer")
+        if not _is_payload_cap(self.max_payload):
+            raise TransportConfigError(
+                f"node option max_payload must be an integer in 0..{MAX_PAYLOAD_LIMIT}")
         if isinstance(self.metrics_period, bool) or not isinstance(self.metrics_period,
                                                                   int | float) \
                 or self.metrics_period < 0:
@@ -304,6 +324,13 @@ class SecureSubscriber:
     def suites(self) -> tuple[str, ...]:
         """The suites accepted on this subscription."""
         return tuple(s.name for s in self._st.route.suites)
+
+    @property
+    def max_payload(self) -> int:
+        """This route's payload cap in bytes."""
+        cap = self._st.route.max_payload
+        assert cap is not None
+        return cap
 
     @property
     def overflow(self) -> int:
@@ -451,7 +478,7 @@ class SecureNode:
                 trust=trust, authorize=authorize, clock=self.clock,
                 decryption_key=identity.decryption_key, suites=accepted,
                 max_age_seconds=opts.max_age_seconds, max_skew_seconds=opts.max_skew_seconds,
-                key_cache_size=opts.key_cache_size,
+                key_cache_size=opts.key_cache_size, max_payload=opts.max_payload,
             )
         except EnvelopeValueError as exc:
             raise TransportConfigError(f"node {identity.name!r}: {exc}") from exc
@@ -732,6 +759,7 @@ class SecureNode:
         suites: Iterable[Suite | str] | None = None,
         queue_size: int | None = None,
         inline: bool = False,
+        max_payload: int | None = None,
     ) -> SecureSubscriber:
         """Subscribe to ``keyexpr`` (wildcards allowed).
 
@@ -754,6 +782,10 @@ class SecureNode:
                 older ones of their stream that the worker has, and key
                 expressions with overlapping subscriptions still go through the
                 worker (docs/transport.md §2).
+            max_payload: this route's payload cap in bytes; default
+                :attr:`NodeOptions.max_payload` (a larger value does not widen it).
+                Size it for the route's messages: a longer sample is rejected
+                ``too_large`` on Zenoh's thread, before it is copied or hashed.
 
         Raises:
             TransportConfigError: invalid key expression, content type, suites or size.
@@ -778,17 +810,27 @@ class SecureNode:
         size = self.options.queue_size if queue_size is None else queue_size
         if isinstance(size, bool) or not isinstance(size, int) or size < 1:
             raise TransportConfigError("queue_size must be a positive integer")
+        if max_payload is not None and not _is_payload_cap(max_payload):
+            raise TransportConfigError(
+                f"max_payload must be an integer in 0..{MAX_PAYLOAD_LIMIT}")
+        cap = self.options.max_payload if max_payload is None \
+            else min(max_payload, self.options.max_payload)
+        # what Zenoh may hand over at most: the cap and the largest header of the route
+        max_size = cap + max(envelope_overhead(s) for s in accepted)
         with self._cond:
             self._check_open()
             route = Route(id=self._next_sub, keyexpr=keyexpr, content_type=content_type,
-                          suites=accepted, queue_size=size, inline=bool(inline))
+                          suites=accepted, queue_size=size, inline=bool(inline),
+                          max_payload=cap)
             st = _Sub(route=route, handler=handler,
                       channel=None if handler is not None else queue.Queue())
             self._next_sub += 1
             self._subs[st.id] = st
             self._core.add(route)
         try:
-            st.handle = self.session.subscribe(keyexpr, functools.partial(self._on_sample, st))
+            st.handle = self.session.subscribe(
+                keyexpr, functools.partial(self._on_sample, st), max_size=max_size,
+                on_oversize=functools.partial(self._on_oversize, st))
         except BaseException:
             self._unregister(st)
             raise
@@ -804,6 +846,18 @@ class SecureNode:
                 self._cond.notify()
             if actions:
                 self._run(actions)
+        except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
+            self.metrics.add("internal_error")
+            _log.error("node %r: receive error %s", self.name, type(exc).__name__)
+
+    def _on_oversize(self, st: _Sub, keyexpr: str) -> None:
+        """Zenoh callback: a sample over the route's cap, rejected without copying it."""
+        try:
+            with self._cond:
+                if st.closed:
+                    return
+                actions = self._core.too_large(st.id, keyexpr)
+            self._run(actions)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
             self.metrics.add("internal_error")
             _log.error("node %r: receive error %s", self.name, type(exc).__name__)

@@ -150,15 +150,29 @@ class Session:
             return Publisher(self._z.declare_publisher(keyexpr, express=express,
                                                        congestion_control=cc))
 
-    def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None]) -> _Handle:
+    def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None], *,
+                  max_size: int | None = None,
+                  on_oversize: Callable[[str], None] | None = None) -> _Handle:
         """Call ``callback(keyexpr, payload)`` for each sample on a Zenoh thread.
 
         The callback must not block: decode, hand off, return.
+
+        Args:
+            keyexpr: what to subscribe to.
+            callback: gets each sample's key and payload bytes.
+            max_size: a sample whose payload is longer is never copied out of
+                Zenoh: ``on_oversize(keyexpr)`` is called instead (if given).
+            on_oversize: see ``max_size``.
         """
         self._check()
 
         def on_sample(sample: Any) -> None:
-            callback(str(sample.key_expr), sample.payload.to_bytes())
+            payload = sample.payload
+            if max_size is not None and len(payload) > max_size:
+                if on_oversize is not None:
+                    on_oversize(str(sample.key_expr))
+                return
+            callback(str(sample.key_expr), payload.to_bytes())
 
         with translating():
             return _Handle(self._z.declare_subscriber(keyexpr, on_sample))

@@ -366,3 +366,25 @@ def test_programmatic_routes_are_validated() -> None:
         SafetyConfig(geofence_min=(0.0, 0.0, 0.0), geofence_max=(1.0, 1.0, float("nan")))
     with pytest.raises(GatewayConfigError, match="no \\[\\[route\\]\\]"):
         GatewayConfig()
+
+
+def test_max_payload_defaults_to_the_message_type_and_is_inbound_only() -> None:
+    config = parse(BASE)
+    setpoint = config.routes[0]
+    assert setpoint.max_payload is None
+    assert setpoint.payload_cap == 4096  # fixed-size fields: a few KiB
+    config = parse(BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nmax_payload = 512'))
+    assert config.routes[0].payload_cap == 512
+    strings = Route(name="s", direction="inbound", keyexpr="a/b", type="std_msgs/msg/String",
+                    topic="/s", roles=("gcs",))
+    assert strings.payload_cap == 1 << 20  # a string: no fixed bound
+    assert "max_payload must be" in error(BASE.replace('roles = ["gcs"]',
+                                                       'roles = ["gcs"]\nmax_payload = 0'))
+    assert "max_payload is for inbound routes" in error(BASE + """
+        [[route]]
+        direction = "outbound"
+        topic = "/fmu/out/vehicle_odometry"
+        keyexpr = "fleet/${name}/telemetry/odom"
+        type = "px4_msgs/msg/VehicleOdometry"
+        max_payload = 100
+    """)

@@ -7,7 +7,9 @@ Real envelopes (``skyseal.crypto.Sender``) from an in-memory fleet, a real
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -15,6 +17,8 @@ from typing import TYPE_CHECKING
 
 import pytest
 
+import skyseal.crypto._stream as stream_module
+import skyseal.transport._core as core_module
 from skyseal.crypto import Opened, Reason, Receiver, Sender, suite_by_name
 from skyseal.keyring import FleetTrust, NodeIdentity
 from skyseal.transport import Metrics
@@ -66,10 +70,11 @@ class Rig:
     ids: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
 
     def sub(self, keyexpr: str = "fleet/uav1/cmd/**", *, inline: bool = False,
-            queue_size: int = 256, content_type: str | None = None) -> int:
+            queue_size: int = 256, content_type: str | None = None,
+            max_payload: int | None = None) -> int:
         route = Route(id=next(self.ids), keyexpr=keyexpr, content_type=content_type,
                       suites=(suite_by_name("ed25519"),), queue_size=queue_size,
-                      inline=inline)
+                      inline=inline, max_payload=max_payload)
         self.core.add(route)
         return route.id
 
@@ -211,9 +216,10 @@ def test_unknown_sender_answered_no_is_rejected(members: Members) -> None:
     local = FleetTrust(members.fleet.authority.certificate)
     rig = make_rig(members, look_up=True, trust=local)
     sub = rig.sub(CMD)
-    rig.feed(sub, rig.sender().seal(b"who?", keyexpr=CMD))
     sid = members.gcs.sender_id
-    assert rig.drain() == [AskSender(sid)]
+    # held by the ingress filter itself: nothing for the worker to open
+    assert rig.feed(sub, rig.sender().seal(b"who?", keyexpr=CMD)) == [AskSender(sid)]
+    assert rig.drain() == []
     rig.core.post_sender_result(sid, False)
     assert reasons(rig.drain()) == [Reason.UNKNOWN_SENDER]
 
@@ -253,6 +259,112 @@ def test_opened_values_are_those_of_the_receiver(rig: Rig) -> None:
     assert isinstance(action, Deliver)
     opened: Opened = action.opened
     assert (opened.seq, opened.epoch, opened.content_type) == (s.seq, s.epoch, "t/x")
+
+
+# --- the ingress filter -------------------------------------------------------------
+
+
+class HashCounter:
+    """Stands in for ``hashlib`` in the receiver and the core: counts SHA-256 calls."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def sha256(self, data: object = b"") -> object:
+        self.calls += 1
+        return hashlib.sha256(data)  # type: ignore[arg-type]  # whatever the caller passed
+
+
+@pytest.fixture
+def hashes(monkeypatch: pytest.MonkeyPatch) -> HashCounter:
+    counter = HashCounter()
+    monkeypatch.setattr(stream_module, "hashlib", counter)
+    monkeypatch.setattr(core_module, "hashlib", counter)
+    return counter
+
+
+def junk_of_each_kind(rig: Rig, captured: bytes) -> dict[str, tuple[Reason, bytes]]:
+    """One sample of every kind the ingress filter must drop, from a plain attacker or an
+    insider, keyed by kind: ``(reason, bytes on CMD)``."""
+    m = rig.members
+    gcs = rig.sender()
+    stranger = NodeIdentity.generate("stranger", role="gcs")  # valid keys, no certificate
+    future = bytearray(gcs.seal(b"f", keyexpr=CMD))
+    future[40:48] = (rig.wall.us + 60_000_000).to_bytes(8, "big")
+    random_id = bytearray(gcs.seal(b"r", keyexpr=CMD))
+    random_id[8:24] = os.urandom(16)
+    other = Sender(m.gcs.signing_key, clock=rig.wall,
+                   recipients=[m.gcs2.decryption_key.public()])
+    return {
+        "garbage": (Reason.MALFORMED, os.urandom(300)),
+        "bad magic": (Reason.MALFORMED, b"XKSL" + captured[4:]),
+        "version": (Reason.UNSUPPORTED_VERSION, b"SKSL\x02" + captured[5:]),
+        "suite": (Reason.UNSUPPORTED_SUITE, b"SKSL\x01\x7f" + captured[6:]),
+        "uncertified sender": (Reason.UNKNOWN_SENDER,
+                               rig.sender(stranger).seal(b"u", keyexpr=CMD)),
+        "random sender id": (Reason.UNKNOWN_SENDER, bytes(random_id)),
+        "oversized, known sender": (Reason.TOO_LARGE, gcs.seal(b"x" * 5000, keyexpr=CMD)),
+        "replay": (Reason.REPLAYED, captured),
+        "another key's envelope": (Reason.WRONG_KEYEXPR, gcs.seal(b"o", keyexpr=OTHER)),
+        "insider without a grant": (Reason.NOT_AUTHORIZED,
+                                    rig.sender(m.rogue).seal(b"n", keyexpr=CMD)),
+        "for another recipient": (Reason.WRONG_RECIPIENT, other.seal(b"w", keyexpr=CMD)),
+        "from the future": (Reason.STALE, bytes(future)),
+    }
+
+
+def test_ingress_filter_drops_each_kind_before_any_queue_or_hash(
+        rig: Rig, hashes: HashCounter) -> None:
+    sub = rig.sub(CMD, max_payload=1024)  # a worker route: anything let through is queued
+    captured = rig.sender().seal(b"legit", keyexpr=CMD)
+    rig.feed(sub, captured)
+    assert payloads(rig.drain()) == [b"legit"]
+    kinds = junk_of_each_kind(rig, captured)
+    hashes.calls = 0
+    for kind, (reason, data) in kinds.items():
+        got = rig.feed(sub, data)
+        assert got == [Reject(sub, CMD, reason)], kind
+        assert rig.core.idle(), kind  # nothing queued, held or in hand
+    assert hashes.calls == 0
+    assert rig.metrics.get("filtered") == len(kinds)
+    assert rig.core.step(rig.now) is None
+
+
+def test_an_unknown_sender_is_held_from_ingress_within_the_look_up_budget(
+        members: Members, hashes: HashCounter) -> None:
+    rig = make_rig(members, look_up=True)
+    sub = rig.sub(CMD)
+    ids = [os.urandom(16) for _ in range(50)]
+    env = bytearray(rig.sender().seal(b"r", keyexpr=CMD))
+    hashes.calls = 0
+    asks = rejects = 0
+    for sid in ids:
+        env[8:24] = sid
+        got = rig.feed(sub, bytes(env))
+        asks += sum(isinstance(a, AskSender) for a in got)
+        rejects += len(reasons(got))
+    assert asks == 8  # pending look-ups at once (then 10 a second overall)
+    assert rejects == 42
+    assert rig.metrics.get("filtered") == 42
+    assert hashes.calls == 0
+    assert rig.core.step(rig.now) is None  # held, not queued for opening
+
+
+def test_the_filter_judges_the_window_on_one_route_and_the_fan_out_on_several(
+        rig: Rig) -> None:
+    exact = rig.sub(CMD)
+    env = rig.sender().seal(b"once", keyexpr=CMD)
+    rig.feed(exact, env)
+    rig.drain()
+    assert rig.feed(exact, env) == [Reject(exact, CMD, Reason.REPLAYED)]  # at ingress
+    wide = rig.sub("fleet/**")
+    both = rig.sender().seal(b"both", keyexpr=CMD)
+    assert rig.feed(exact, both) == []
+    assert rig.feed(wide, both) == []  # the second copy is not a replay by the window
+    assert sorted(a.sub for a in rig.drain() if isinstance(a, Deliver)) == [exact, wide]
+    assert rig.feed(exact, both) == []  # with two routes, copies are judged on the worker
+    assert rig.feed(wide, both) == []
+    assert reasons(rig.drain()) == [Reason.REPLAYED, Reason.REPLAYED]
 
 
 # --- the hold transition table -----------------------------------------------------
