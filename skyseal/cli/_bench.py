@@ -1,4 +1,4 @@
-"""``skyseal bench``: benchmarks, reported as ratios measured side by side."""
+"""``skyseal bench``: argument handling and printing; the benches are :mod:`skyseal.lab.bench`."""
 
 from __future__ import annotations
 
@@ -105,7 +105,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _crypto(args: argparse.Namespace) -> int:
-    from skyseal.cli import _bench_crypto as bc  # noqa: PLC0415 - loads rclpy/px4_msgs
+    from skyseal.lab.bench import crypto as bc  # noqa: PLC0415 - loads rclpy/px4_msgs
 
     suites = [s for s in args.suites.split(",") if s]
     payloads = [p for p in args.payloads.split(",") if p]
@@ -137,7 +137,7 @@ def _crypto(args: argparse.Namespace) -> int:
 
 
 def _transport(args: argparse.Namespace) -> int:
-    from skyseal.cli import _bench_transport as bt  # noqa: PLC0415 - loads zenoh, rclpy
+    from skyseal.lab.bench import transport as bt  # noqa: PLC0415 - loads zenoh, rclpy
 
     candidates = [c for c in args.candidates.split(",") if c]
     payloads = [p for p in args.payloads.split(",") if p]
@@ -151,7 +151,7 @@ def _transport(args: argparse.Namespace) -> int:
     if not payloads:
         raise CliError("--payloads names no payload")
     if "setpoint" in payloads:
-        from skyseal.cli._bench_crypto import trajectory_setpoint_cdr  # noqa: PLC0415
+        from skyseal.lab.bench.crypto import trajectory_setpoint_cdr  # noqa: PLC0415
 
         try:
             trajectory_setpoint_cdr()
@@ -185,7 +185,7 @@ def _transport(args: argparse.Namespace) -> int:
 
 
 def _gateway(args: argparse.Namespace) -> int:
-    from skyseal.cli import _bench_gateway as bg  # noqa: PLC0415 - loads zenoh, rclpy
+    from skyseal.lab.bench import gateway as bg  # noqa: PLC0415 - loads zenoh, rclpy
 
     try:
         rates = sorted({int(r) for r in (args.rates or "").split(",") if r.strip()}) \

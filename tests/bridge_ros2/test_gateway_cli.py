@@ -25,7 +25,6 @@ from test_gateway_support import (
     Px4Side,
     connector,
     domain_id,
-    free_port,
     keep_sending,
     ros_context,
     ros_env,
@@ -34,7 +33,8 @@ from test_gateway_support import (
 )
 
 from skyseal.bridge_ros2 import confine_discovery, message_type
-from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants
+from skyseal.keyring import Keystore
+from skyseal.lab import free_port, keystore_fleet
 from skyseal.transport import NodeOptions, SecureNode, Session
 
 pytestmark = pytest.mark.ros
@@ -91,15 +91,8 @@ max_speed = 5
 @pytest.fixture
 def setup(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Setup:
     ros_env(monkeypatch, str(tmp_path / "ros_log"))
-    ks = Keystore(tmp_path / "fleet")
-    authority = Authority.create()
-    ks.create_authority(authority, unprotected=True)
-    for name, role, passphrase in (("gcs1", "gcs", None), ("uav1", "uav", PASSPHRASE)):
-        ident = NodeIdentity.generate(name, role=role)
-        ks.create_node(ident, passphrase=passphrase)
-        cert, _ = ks.issue(authority, ident.request(), role=role)
-        ks.install_certificate(cert)
-    ks.publish_policy(authority, parse_grants(GRANTS))
+    keystore_fleet(tmp_path / "fleet", (("gcs1", "gcs"), ("uav1", "uav")), grants=GRANTS,
+                   passphrases={"uav1": PASSPHRASE})
     secret = tmp_path / "uav1.pass"
     secret.write_bytes(PASSPHRASE + b"\n")
     secret.chmod(0o600)

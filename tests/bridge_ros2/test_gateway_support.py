@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import random
-import socket
 import threading
 import time
 from collections.abc import Callable
@@ -29,7 +28,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from skyseal.bridge_ros2 import from_data, message_type
 from skyseal.flight import confine_dds
-from skyseal.transport import ConnectError, Session, SessionConfig
+from skyseal.lab import on_free_port
+from skyseal.transport import Session, SessionConfig
 
 GRANTS = """
 [[grant]]
@@ -67,13 +67,6 @@ PX4_OUT_WRITER_QOS = QoSProfile(  # type: ignore[no-untyped-call]  # rclpy is un
 
 DEADLINE_S = 15.0
 NAN = math.nan
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def domain_id() -> int:
@@ -130,16 +123,10 @@ def keep_sending(send: Callable[[], object], done: Callable[[], object], *,
 
 def listener(sessions: list[Session]) -> tuple[Session, str]:
     """A peer session listening on a free loopback port, and its endpoint."""
-    for _ in range(5):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
-        try:
-            s = Session(SessionConfig(mode="peer", listen=(endpoint,),
-                                      zenoh={"scouting/delay": 0}))
-        except ConnectError:
-            continue
-        sessions.append(s)
-        return s, endpoint
-    raise AssertionError("no free port")
+    s, endpoint = on_free_port(lambda e: Session(SessionConfig(
+        mode="peer", listen=(e,), zenoh={"scouting/delay": 0})))
+    sessions.append(s)
+    return s, endpoint
 
 
 def connector(sessions: list[Session], endpoint: str) -> Session:

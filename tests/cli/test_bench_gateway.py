@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from skyseal.cli import _bench_gateway as bg
+from skyseal.lab.bench import gateway as bg
 
 
 def _processes_of(tmp: Path) -> list[int]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from skyseal.cli import _bench_transport as bt
+from skyseal.lab.bench import transport as bt
 
 
 def _children_running_the_responder() -> list[int]:
@@ -22,7 +22,7 @@ def _children_running_the_responder() -> list[int]:
             cmdline = (stat.parent / "cmdline").read_bytes()
         except OSError:
             continue
-        if int(fields[1]) == me and b"skyseal.cli._bench_transport" in cmdline:
+        if int(fields[1]) == me and b"skyseal.lab.bench.transport" in cmdline:
             found.append(int(stat.parent.name))
     return found
 

@@ -6,7 +6,6 @@ import argparse
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -18,16 +17,11 @@ from typing import IO
 import pytest
 
 from skyseal.cli import _keyservice
-from skyseal.keyring import Authority, Keystore, parse_grants
+from skyseal.keyring import Authority, Keystore
+from skyseal.lab import free_port, keystore_fleet
 
 GRANTS = '[[grant]]\nrole = "uav"\nsubscribe = ["fleet/${name}/cmd/**"]\n'
 CMD = [sys.executable, "-m", "skyseal.cli._keyservice"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class Lines:
@@ -60,11 +54,8 @@ class Lines:
 
 @pytest.fixture
 def ground(tmp_path: Path) -> Keystore:
-    ks = Keystore(tmp_path / "ground")
-    authority = Authority.create(name="cli-fleet")
-    ks.create_authority(authority, unprotected=True)
-    ks.publish_policy(authority, parse_grants(GRANTS))
-    return ks
+    return keystore_fleet(tmp_path / "ground", (), grants=GRANTS,
+                          authority_name="cli-fleet").keystore
 
 
 @pytest.fixture

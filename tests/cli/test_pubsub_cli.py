@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants
+from skyseal.lab import free_port, keystore_fleet
 
 GRANTS = """
 [[grant]]
@@ -29,25 +28,11 @@ subscribe = ["fleet/uav1/**"]
 """
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def keystore(tmp_path: Path) -> Path:
     """A fleet keystore; the tests run no key service, so pub and echo get --static-trust."""
-    ks = Keystore(tmp_path / "fleet")
-    authority = Authority.create()
-    ks.create_authority(authority, unprotected=True)
-    for name, role in (("gcs1", "gcs"), ("uav1", "uav"), ("rogue", "rogue")):
-        ident = NodeIdentity.generate(name, role=role)
-        ks.create_node(ident)
-        cert, _ = ks.issue(authority, ident.request(), role=role)
-        ks.install_certificate(cert)
-    ks.publish_policy(authority, parse_grants(GRANTS))
-    return tmp_path / "fleet"
+    return keystore_fleet(tmp_path / "fleet", (("gcs1", "gcs"), ("uav1", "uav"),
+                                               ("rogue", "rogue")), grants=GRANTS).root
 
 
 def skyseal(*args: str) -> list[str]:

@@ -26,6 +26,7 @@ from cryptography.x509.oid import NameOID
 
 import skyseal.cli
 from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants
+from skyseal.lab import free_port
 
 GRANTS = """\
 [[grant]]
@@ -83,13 +84,6 @@ def one_line_error(status: int, err: str, match: str) -> None:
 
 def acl_of(out: Path) -> Any:
     return json.loads((out / "router.json5").read_text().split("\n", 1)[1])["access_control"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 # --- help --------------------------------------------------------------------------

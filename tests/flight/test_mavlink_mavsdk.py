@@ -13,7 +13,6 @@ mavsdk_server to kill in v4).
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any, TypeVar
@@ -29,6 +28,7 @@ from mavsdk.plugins.telemetry import FlightMode
 
 from skyseal.flight._mavlink_face import MavlinkVehicle
 from skyseal.flight._model import Multirotor, NavState
+from skyseal.lab import free_port
 
 KEY = bytes(range(1, 33))
 STEP = 10.0  # s: bound on any single await
@@ -60,13 +60,6 @@ async def wait_for_state(face: MavlinkVehicle, predicate: Callable[[Any], bool],
     while not predicate(face.state()):
         assert time.monotonic() < deadline, face.state()
         await asyncio.sleep(0.01)
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def test_mavsdk_connects_reads_telemetry_arms_and_flies_offboard() -> None:
@@ -114,7 +107,7 @@ def test_mavsdk_connects_reads_telemetry_arms_and_flies_offboard() -> None:
 
 
 def test_mavsdk_without_the_key_reads_signed_telemetry_but_cannot_command() -> None:
-    port = _free_udp_port()
+    port = free_port(udp=True)
 
     async def scenario() -> MavlinkVehicle:
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)

@@ -31,6 +31,7 @@ from skyseal.lab import (
     ProxyStats,
     TcpImpairment,
     UdpImpairment,
+    free_port,
     proxy_for,
 )
 from skyseal.transport import Publisher, Session, SessionConfig
@@ -51,12 +52,6 @@ def wait_until(pred: Callable[[], bool], timeout: float = DEADLINE) -> bool:
 
 def proxy_threads() -> list[str]:
     return [t.name for t in threading.enumerate() if t.name.startswith("skyseal-impair-")]
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
 
 
 # --------------------------------------------------------------------------- peers
@@ -224,7 +219,7 @@ def test_listen_address_and_caps_are_checked(cls: type[UdpImpairment | TcpImpair
         cls(9, max_held_packets=0)
     with pytest.raises(ImpairmentValueError, match="impairment must be an Impairment"):
         cls(9, {"loss": 0.1})  # type: ignore[arg-type]
-    port = free_port(socket.SOCK_DGRAM if cls is UdpImpairment else socket.SOCK_STREAM)
+    port = free_port(udp=cls is UdpImpairment)
     with pytest.raises(ImpairmentValueError, match="is the proxy itself"):
         cls(port, port=port)
     assert proxy_threads() == []
@@ -595,7 +590,7 @@ def test_tcp_hold_cap_pauses_reading_instead_of_dropping() -> None:
 
 
 def test_tcp_target_not_listening_closes_the_client() -> None:
-    port = free_port(socket.SOCK_STREAM)
+    port = free_port()
     with TcpImpairment(port) as proxy, \
             socket.create_connection(proxy.address, timeout=DEADLINE) as conn:
         with contextlib.suppress(ConnectionResetError):
@@ -647,7 +642,7 @@ def test_close_runs_on_exceptions_too(echo: UdpEcho) -> None:
 def zenoh_pair(proto: str, impairment: Impairment, *, clean_first: bool
                ) -> Iterator[tuple[Session, Session, UdpImpairment | TcpImpairment]]:
     """A listening peer, a proxy in front of it, and a peer connected through it."""
-    port = free_port(socket.SOCK_DGRAM if proto == "udp" else socket.SOCK_STREAM)
+    port = free_port(udp=proto == "udp")
     with contextlib.ExitStack() as stack:
         listener = stack.enter_context(
             Session(SessionConfig(mode="peer", listen=(f"{proto}/{HOST}:{port}",))))

@@ -9,7 +9,6 @@ modules: ``import conftest`` would be ambiguous next to ``tests/conftest.py``.
 from __future__ import annotations
 
 import dataclasses
-import socket
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -17,7 +16,8 @@ from dataclasses import dataclass, field
 import pytest
 
 from skyseal.keyring import Fleet, NodeIdentity
-from skyseal.transport import ConnectError, NodeOptions, SecureNode, Session, SessionConfig
+from skyseal.lab import on_free_port
+from skyseal.transport import NodeOptions, SecureNode, Session, SessionConfig
 
 GRANTS = """
 [[grant]]
@@ -41,13 +41,6 @@ NODE_THREADS = ("skyseal-rx-", "skyseal-recovery-", "skyseal-ticker-", "skyseal-
 """Name prefixes of a SecureNode's threads (and of the TrustSync it makes for itself)."""
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass
 class Net:
     """Opens sessions and closes them at teardown."""
@@ -61,14 +54,8 @@ class Net:
 
     def listener(self, mode: str = "peer") -> tuple[Session, str]:
         """A session listening on a free port; returns it and its endpoint."""
-        for _ in range(5):
-            endpoint = f"tcp/127.0.0.1:{free_port()}"
-            try:
-                return self.open(SessionConfig(mode=mode, listen=(endpoint,),  # type: ignore[arg-type]  # a wrong type on purpose
-                                               zenoh={"scouting/delay": 0})), endpoint
-            except ConnectError:  # the port was taken in between: try another
-                continue
-        raise AssertionError("no free port")
+        return on_free_port(lambda endpoint: self.open(SessionConfig(
+            mode=mode, listen=(endpoint,), zenoh={"scouting/delay": 0})))  # type: ignore[arg-type]  # a wrong type on purpose
 
     def connector(self, endpoint: str, mode: str = "peer") -> Session:
         return self.open(SessionConfig(mode=mode, connect=(endpoint,),  # type: ignore[arg-type]  # a wrong type on purpose

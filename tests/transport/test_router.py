@@ -19,7 +19,6 @@ import os
 import queue
 import re
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -34,6 +33,7 @@ import zenoh
 from skyseal.crypto import Family
 from skyseal.keyring import Authority, LinkNode, parse_grants, write_zenoh_configs
 from skyseal.keyring._zenohcfg import issue_link_certificate, new_link_key
+from skyseal.lab import free_port
 from skyseal.transport import (
     ConnectError,
     Reply,
@@ -58,13 +58,6 @@ subscribe = ["fleet/${name}/cmd/**"]
 """)
 NODES = [LinkNode("gcs1", "gcs"), LinkNode("uav1", "uav"), LinkNode("insider", "uav")]
 DEADLINE = 10.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 class Inbox:

@@ -1,4 +1,5 @@
-"""``skyseal bench gateway``: Zenoh in → ROS 2 out through the gateway vs plain rclpy, side by side.
+"""The gateway bench (``skyseal bench gateway``): Zenoh in → ROS 2 out through the gateway vs
+plain rclpy, side by side.
 
 Three processes on this host; the bench ends both children by pid (SIGTERM to
 the gateway, B's stdin closed; SIGKILL by pid for either still running 10 s later):
@@ -13,7 +14,7 @@ the gateway, B's stdin closed; SIGKILL by pid for either still running 10 s late
   on a temporary keystore and TOML (one inbound setpoint route with its safety
   filter, the offboard heartbeat on, metrics every 0.5 s); it verifies, filters
   and publishes on ``/fmu/in/trajectory_setpoint``.
-- **B**, the PX4 stand-in (``python -m skyseal.cli._bench_gateway``): one
+- **B**, the PX4 stand-in (``python -m skyseal.lab.bench.gateway``): one
   rclpy node, one ``SingleThreadedExecutor``, one subscription per path, PX4's
   ``/fmu/in`` reader QoS (best effort, volatile, depth 1). It records, first
   thing in each callback, ``time.monotonic_ns()``.
@@ -61,12 +62,8 @@ import json
 import math
 import os
 import platform
-import queue
 import random
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -74,7 +71,13 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import Any, Final
+
+from skyseal.lab._fleet import keystore_fleet
+from skyseal.lab._net import free_port
+from skyseal.lab._procs import Child, ProcessGroup, cpu_seconds
+from skyseal.lab._ros import RosSpinner, ros_context, ros_env, ros_node, ros_qos
+from skyseal.lab._stats import nan_to_none, pct
 
 __all__ = [
     "CANDIDATES",
@@ -178,104 +181,21 @@ action = "reject"
 # --- helpers ------------------------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pct(values: Sequence[float], p: float) -> float:
-    """The ``p``-th percentile (linear interpolation between closest ranks)."""
-    if not values:
-        return math.nan
-    xs = sorted(values)
-    k = (len(xs) - 1) * p / 100.0
-    lo = math.floor(k)
-    hi = min(lo + 1, len(xs) - 1)
-    return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
-
-
-def _num(v: Any) -> Any:
-    """``v``, with NaN as ``None`` (strict JSON)."""
-    return None if isinstance(v, float) and math.isnan(v) else v
-
-
-def _qos() -> Any:
-    """PX4's ``/fmu/in`` QoS: best effort, volatile, keep last 1 (readers and our writers)."""
-    from rclpy.qos import (  # noqa: PLC0415 - rclpy is imported when the bench runs
-        DurabilityPolicy,
-        HistoryPolicy,
-        QoSProfile,
-        ReliabilityPolicy,
-    )
-
-    make: Any = QoSProfile
-    return make(history=HistoryPolicy.KEEP_LAST, depth=1,
-                reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
-
-
-def _ros_env(environ: dict[str, str] | os._Environ[str], log_dir: Path) -> None:
-    """DDS on this host only (the skyseal profile); ROS logs in the bench's temp dir."""
-    from skyseal.bridge_ros2 import confine_discovery  # noqa: PLC0415
-
-    confine_discovery(environ)
-    environ.pop("ROS_DOMAIN_ID", None)
-    environ["ROS_LOG_DIR"] = str(log_dir)
-
-
-def _ros_context(domain: int) -> Any:
-    from rclpy.context import Context  # noqa: PLC0415
-
-    from skyseal.flight import confine_dds  # noqa: PLC0415
-
-    confine_dds()  # also in process B, before its first participant
-    ctx = Context()
-    ctx.init(args=[], initialize_logging=False, domain_id=domain)
-    return ctx
-
-
-def _ros_node(name: str, ctx: Any) -> Any:
-    """The context's one node (it brings the participant, which must bind loopback only)."""
-    from rclpy.node import Node  # noqa: PLC0415
-
-    from skyseal.flight import confinement_check  # noqa: PLC0415
-
-    with confinement_check(name):
-        return Node(name, context=ctx, use_global_arguments=False,
-                    start_parameter_services=False, enable_rosout=False)
-
-
-_CLK_TCK: Final = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
-
-
-def _cpu_s(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` (all its threads), from /proc."""
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return math.nan
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK  # utime, stime (fields 14, 15)
-
-
 # --- process B: the PX4 stand-in ------------------------------------------------------------
 
 
 def _receiver() -> int:
-    """``python -m skyseal.cli._bench_gateway``: set up from stdin, answer until stdin closes.
+    """``python -m skyseal.lab.bench.gateway``: set up from stdin, answer until stdin closes.
 
     Commands, one a line: ``count`` → ``{candidate: n}``; ``take <candidate>`` →
     ``[[recv_ns, sent_ns, seq], ...]`` recorded since the last take (then dropped).
     """
-    from rclpy.executors import SingleThreadedExecutor  # noqa: PLC0415
-
     from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
 
     doc = json.loads(sys.stdin.readline())
     marker = float(doc["marker"])
     cls = message_type(SETPOINT).cls
-    ctx = _ros_context(int(doc["domain"]))
-    node = _ros_node("skyseal_bench_px4", ctx)
+    ros = RosSpinner("skyseal_bench_px4", int(doc["domain"]), spin_timeout=0.1)
     records: dict[str, list[tuple[int, int, int]]] = {c: [] for c in CANDIDATES}
     counts = dict.fromkeys(CANDIDATES, 0)
 
@@ -290,17 +210,8 @@ def _receiver() -> int:
         return on_msg
 
     for cand, topic in TOPICS.items():
-        node.create_subscription(cls, topic, callback(cand), _qos())
-    executor = SingleThreadedExecutor(context=ctx)
-    executor.add_node(node)
-    stop = threading.Event()
-
-    def spin() -> None:
-        while not stop.is_set():
-            executor.spin_once(timeout_sec=0.1)
-
-    spinner = threading.Thread(target=spin, name="bench-px4-spin", daemon=True)
-    spinner.start()
+        ros.subscribe(cls, topic, callback(cand), ros_qos("px4_in"))
+    ros.start()
     out = sys.stdout
 
     def reply(obj: object) -> None:
@@ -323,97 +234,8 @@ def _receiver() -> int:
             else:
                 reply({"error": f"unknown command {line.strip()!r}"})
     finally:
-        stop.set()
-        spinner.join(5)
-        executor.shutdown()
-        node.destroy_node()
-        ctx.try_shutdown()
+        ros.close()
     return 0
-
-
-# --- child processes --------------------------------------------------------------------------
-
-
-class _Child:
-    """One child process; its stdout lines (tagged ones to a queue) pumped by a thread."""
-
-    def __init__(self, name: str, argv: list[str], *, env: dict[str, str], log: Path,
-                 stdin: bool) -> None:
-        self.name = name
-        self.log = log
-        self._logf: IO[str] = log.open("w", encoding="utf-8")
-        # argv is this interpreter running skyseal itself, built here: no untrusted input
-        self.proc = subprocess.Popen(  # noqa: S603
-            argv, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
-            stdout=subprocess.PIPE, stderr=self._logf, env=env, text=True, bufsize=1)
-        self.lines: queue.Queue[tuple[bool, str] | None] = queue.Queue()  # (tagged, text)
-        self._pump = threading.Thread(target=self._read, name=f"bench-{name}-out", daemon=True)
-        self._pump.start()
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            if line.startswith(_TAG):
-                self.lines.put((True, line[len(_TAG):].rstrip("\n")))
-            else:  # the gateway's ready line; anything a library prints
-                self.lines.put((False, line.rstrip("\n")))
-                self._logf.write(line)
-                self._logf.flush()
-        self.lines.put(None)
-
-    def tail(self) -> str:
-        with contextlib.suppress(OSError):
-            self._logf.flush()
-            return self.log.read_text(encoding="utf-8", errors="replace")[-1200:]
-        return ""
-
-    def wait_line(self, accept: Callable[[bool, str], bool], timeout: float, what: str
-                  ) -> str:
-        deadline = time.monotonic() + timeout
-        while True:
-            left = deadline - time.monotonic()
-            try:
-                item = self.lines.get(timeout=max(0.01, left))
-            except queue.Empty:
-                if time.monotonic() >= deadline:
-                    raise RuntimeError(f"{self.name}: no {what} within {timeout:.0f} s "
-                                       f"(log {self.log}):\n{self.tail()}") from None
-                continue
-            if item is None:
-                raise RuntimeError(f"{self.name} exited (status {self.proc.wait()}) before "
-                                   f"{what} (log {self.log}):\n{self.tail()}")
-            if accept(*item):
-                return item[1]
-
-    def ask(self, cmd: str) -> Any:
-        assert self.proc.stdin is not None
-        self.proc.stdin.write(cmd + "\n")
-        self.proc.stdin.flush()
-        line = self.wait_line(lambda tagged, _s: tagged, _REPLY_S, f"reply to {cmd!r}")
-        return json.loads(line)
-
-    def stop(self, *, signum: int | None) -> None:
-        """Ask it to end (close stdin, or ``signum``), then SIGKILL it by pid."""
-        if self.proc.stdin is not None:
-            with contextlib.suppress(OSError):
-                self.proc.stdin.close()
-        if signum is not None and self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.proc.pid, signum)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self.proc.wait(timeout=10)
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=10)
-        self._pump.join(timeout=5)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        self._logf.close()
 
 
 # --- results ----------------------------------------------------------------------------------
@@ -437,9 +259,9 @@ class LatencyRow:
         return self.sent - self.received
 
     def as_dict(self) -> dict[str, Any]:
-        d = {k: _num(v) for k, v in asdict(self).items()}
+        d = {k: nan_to_none(v) for k, v in asdict(self).items()}
         d["lost"] = self.lost
-        d["round_p50_us"] = [_num(v) for v in self.round_p50_us]
+        d["round_p50_us"] = [nan_to_none(v) for v in self.round_p50_us]
         return d
 
 
@@ -475,7 +297,7 @@ class RateStep:
     def passed(self) -> bool:
         return self.rounds > 0 and self.lost == 0 and not self.sender_limited
 
-    def cpu_pct(self, who: str) -> float:
+    def cpupct(self, who: str) -> float:
         """CPU of process ``who`` (A, B, C) over the rounds and their drains, % of one core."""
         if not self.cpu_wall_s:
             return math.nan
@@ -488,9 +310,9 @@ class RateStep:
             "lost_per_round": self.lost_per_round, "seconds": round(self.seconds, 4),
             "achieved_hz": round(self.achieved_hz, 1), "sender_limited": self.sender_limited,
             "passed": self.passed,
-            "p50_us": _num(_pct(self.latencies_us, 50)),
-            "p99_us": _num(_pct(self.latencies_us, 99)),
-            "cpu_pct_of_one_core": {k: _num(round(self.cpu_pct(k), 1)) for k in self.cpu_s},
+            "p50_us": nan_to_none(pct(self.latencies_us, 50)),
+            "p99_us": nan_to_none(pct(self.latencies_us, 99)),
+            "cpu_pct_of_one_core": {k: nan_to_none(round(self.cpupct(k), 1)) for k in self.cpu_s},
             "gateway": self.gateway,
         }
 
@@ -508,8 +330,8 @@ class PacingRow:
         return self.paced_us / self.warm_us if self.warm_us > 0 else math.nan
 
     def as_dict(self) -> dict[str, Any]:
-        return {"item": self.item, "warm_us": _num(self.warm_us),
-                "paced_us": _num(self.paced_us), "factor": _num(self.factor)}
+        return {"item": self.item, "warm_us": nan_to_none(self.warm_us),
+                "paced_us": nan_to_none(self.paced_us), "factor": nan_to_none(self.factor)}
 
 
 @dataclass(slots=True, kw_only=True)
@@ -549,7 +371,7 @@ class Report:
             sustained[c] = {"rate_hz": hz, "first_failed_hz": fail.rate_hz if fail else None,
                             "untested_above": fail is None}
         return {"config": self.config, "latency": [r.as_dict() for r in self.latency],
-                "added_us": {"p50": _num(p50), "p99": _num(p99)},
+                "added_us": {"p50": nan_to_none(p50), "p99": nan_to_none(p99)},
                 "steps": [s.as_dict() for s in self.steps], "sustained": sustained,
                 "pacing": [p.as_dict() for p in self.pacing]}
 
@@ -605,12 +427,12 @@ class _Driver:
         self.tmp = tmp
         self.say = say
         self.domain = random.SystemRandom().randint(1, 232)
-        self.port = _free_port()
+        self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.marker = float(random.SystemRandom().randint(1, 2**23))
         self.seq = 0
         self.stack = contextlib.ExitStack()
-        self.children: dict[str, _Child] = {}
+        self.children: dict[str, Child] = {}
         self.metrics = _Metrics()
         self.msg: Any = None
         self.mtype: Any = None
@@ -620,21 +442,10 @@ class _Driver:
     # --- set-up ---------------------------------------------------------------------
 
     def provision(self) -> Path:
-        from skyseal.keyring import Authority, Keystore, NodeIdentity, parse_grants  # noqa: PLC0415
-
-        ks_dir = self.tmp / "keys"
-        ks = Keystore(ks_dir)
-        authority = Authority.create()
-        ks.create_authority(authority, unprotected=True)  # a throwaway authority for one run
-        self.identities = {}
-        for name, role in ((GCS, "gcs"), (UAV, "uav")):
-            ident = NodeIdentity.generate(name, role=role)
-            ks.create_node(ident)
-            cert, _ = ks.issue(authority, ident.request(), role=role)
-            ks.install_certificate(cert)
-            self.identities[name] = ident.with_certificate(cert)
-        ks.publish_policy(authority, parse_grants(_GRANTS))
-        self.keystore = ks
+        fleet = keystore_fleet(self.tmp / "keys", ((GCS, "gcs"), (UAV, "uav")), grants=_GRANTS)
+        ks_dir = fleet.root
+        self.identities = dict(fleet.identities)
+        self.keystore = fleet.keystore
         toml = self.tmp / "gateway.toml"
         toml.write_text(_GATEWAY_TOML.format(
             keystore=ks_dir, uav=UAV, endpoint=self.endpoint, domain=self.domain,
@@ -646,24 +457,22 @@ class _Driver:
         toml = self.provision()
         log_dir = self.tmp / "logs"
         log_dir.mkdir()
-        _ros_env(os.environ, log_dir)  # for this process's own rclpy context too
+        ros_env(os.environ, log_dir)  # for this process's own rclpy context too
         env = dict(os.environ)
         env.setdefault("RUST_LOG", "error")
         env["PYTHONUNBUFFERED"] = "1"
         py = [sys.executable, "-m"]
         self.say(f"bench gateway: ROS 2 domain {self.domain}, Zenoh {self.endpoint}; "
                  "starting the gateway (C) and the PX4 stand-in (B)")
-        c = _Child("gateway", [*py, "skyseal", "gateway", "--config", str(toml)], env=env,
-                   log=log_dir / "gateway.log", stdin=False)
+        # ended by pid when the driver closes: SIGTERM to the gateway, B's stdin closed
+        procs = self.stack.enter_context(ProcessGroup())
+        c = procs.start("gateway", [*py, "skyseal", "gateway", "--config", str(toml)], env=env,
+                        log=log_dir / "gateway.log", tag=_TAG)
         self.children["gateway"] = c
-        self.stack.callback(c.stop, signum=signal.SIGTERM)
-        b = _Child("px4-standin", [*py, "skyseal.cli._bench_gateway"], env=env,
-                   log=log_dir / "px4-standin.log", stdin=True)
+        b = procs.start("px4-standin", [*py, "skyseal.lab.bench.gateway"], env=env,
+                        log=log_dir / "px4-standin.log", stdin=True, tag=_TAG, stop_signal=None)
         self.children["px4"] = b
-        self.stack.callback(b.stop, signum=None)
-        assert b.proc.stdin is not None
-        b.proc.stdin.write(json.dumps({"domain": self.domain, "marker": self.marker}) + "\n")
-        b.proc.stdin.flush()
+        b.send(json.dumps({"domain": self.domain, "marker": self.marker}))
         self._open_senders()
         c.wait_line(lambda _t, s: s.startswith("skyseal gateway:") and "ready" in s, _READY_S,
                     "ready line")
@@ -683,11 +492,11 @@ class _Driver:
         msg.yaw = 0.0
         msg.yawspeed = self.marker
         self.msg = msg
-        ctx = _ros_context(self.domain)
+        ctx = ros_context(self.domain)
         self.stack.callback(ctx.try_shutdown)
-        node = _ros_node("skyseal_bench_baseline", ctx)
+        node = ros_node("skyseal_bench_baseline", ctx)
         self.stack.callback(node.destroy_node)
-        self.ros_pub = node.create_publisher(self.mtype.cls, BASELINE_TOPIC, _qos())
+        self.ros_pub = node.create_publisher(self.mtype.cls, BASELINE_TOPIC, ros_qos("px4_in"))
 
     def _open_ground(self) -> None:
         from skyseal.bridge_ros2 import gateway_metrics_keyexpr  # noqa: PLC0415
@@ -753,27 +562,27 @@ class _Driver:
             if child.proc.poll() is not None:
                 raise RuntimeError(f"{child.name} exited (status {child.proc.returncode}; "
                                    f"log {child.log}):\n{child.tail()}")
-        got = self.children["px4"].ask(f"take {cand}")
+        got = self.children["px4"].ask(f"take {cand}", _REPLY_S)
         return [(r, s, q) for r, s, q in got if first <= q < first + n]
 
     def cpu(self) -> dict[str, float]:
         return {"A": time.process_time(),
-                "B": _cpu_s(self.children["px4"].pid),
-                "C": _cpu_s(self.children["gateway"].pid)}
+                "B": cpu_seconds(self.children["px4"].pid),
+                "C": cpu_seconds(self.children["gateway"].pid)}
 
     def warm_up(self) -> None:
         """Stream at 50 Hz until B has heard both paths (DDS matching, Zenoh routes, keys)."""
         b = self.children["px4"]
         deadline = time.monotonic() + _WARM_S
         for cand in CANDIDATES:
-            while b.ask("count")[cand] < 10:
+            while b.ask("count", _REPLY_S)[cand] < 10:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"{cand}: nothing reached the PX4 stand-in within "
                                        f"{_WARM_S:.0f} s (logs in {self.tmp / 'logs'})")
                 self.stream(cand, 50, 0.2)
             self.stream(cand, 50, 1.0)   # settle, discarded
             time.sleep(0.2)
-            b.ask(f"take {cand}")
+            b.ask(f"take {cand}", _REPLY_S)
 
     def close(self) -> None:
         self.stack.close()
@@ -869,10 +678,10 @@ def _latency(driver: _Driver, *, seconds: float, rounds: int, drain_s: float,
             got = _latency_us(driver.take(cand, first, n))
             lat[cand].extend(got)
             sent[cand] += n
-            round_p50[cand].append(_pct(got, 50))
+            round_p50[cand].append(pct(got, 50))
     return [LatencyRow(candidate=c, sent=sent[c], received=len(lat[c]),
-                       p50_us=_pct(lat[c], 50), p90_us=_pct(lat[c], 90),
-                       p99_us=_pct(lat[c], 99), max_us=max(lat[c], default=math.nan),
+                       p50_us=pct(lat[c], 50), p90_us=pct(lat[c], 90),
+                       p99_us=pct(lat[c], 99), max_us=max(lat[c], default=math.nan),
                        round_p50_us=tuple(round_p50[c])) for c in CANDIDATES]
 
 
@@ -986,12 +795,12 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
                                 burst=ROUTE_BURST)
     config = GatewayConfig.from_text(text, source="bench")
     with contextlib.ExitStack() as stack:
-        ctx = _ros_context(domain)
+        ctx = ros_context(domain)
         stack.callback(ctx.try_shutdown)
-        node = _ros_node("skyseal_bench_pacing", ctx)
+        node = ros_node("skyseal_bench_pacing", ctx)
         stack.callback(node.destroy_node)
         ros_pub = node.create_publisher(mtype.cls, "/skyseal_bench/pacing/trajectory_setpoint",
-                                        _qos())
+                                        ros_qos("px4_in"))
         sess = stack.enter_context(Session(SessionConfig(mode="peer", zenoh=dict(_ZENOH))))
         policies = keystore.policies()
         gw_node = stack.enter_context(SecureNode(
@@ -1034,7 +843,7 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
             t = time.thread_time_ns()
             calls[item]()
             paced[item].append((time.thread_time_ns() - t) / 1000)
-    return [PacingRow(item=k, warm_us=_pct(warm[k], 50), paced_us=_pct(paced[k], 50))
+    return [PacingRow(item=k, warm_us=pct(warm[k], 50), paced_us=pct(paced[k], 50))
             for k in PACING_ITEMS]
 
 
@@ -1076,9 +885,9 @@ def format_report(rep: Report) -> str:
             why += (f" (gateway: {g['node_delivered']} verified, {g['node_overflow']} queue "
                     f"overflow, {g['node_rejected']} rejected, {g['published']} published)")
         lines.append(f"{st.rate_hz:>8} {st.candidate:<10}{st.achieved_hz:>9.0f}{st.lost:>7}"
-                     f"{_f(_pct(st.latencies_us, 50)):>9}{_f(_pct(st.latencies_us, 99)):>9}"
-                     f"{_f(st.cpu_pct('A')):>6}{_f(st.cpu_pct('B')):>6}"
-                     f"{_f(st.cpu_pct('C')):>6}  {why}")
+                     f"{_f(pct(st.latencies_us, 50)):>9}{_f(pct(st.latencies_us, 99)):>9}"
+                     f"{_f(st.cpupct('A')):>6}{_f(st.cpupct('B')):>6}"
+                     f"{_f(st.cpupct('C')):>6}  {why}")
     lines.append("")
     for c in CANDIDATES:
         hz, fail = rep.sustained_hz(c)

@@ -1,6 +1,6 @@
 """The demo's baseline: a plain rclpy publisher of TrajectorySetpoints, no skyseal.
 
-``python -m skyseal.cli._demo_baseline --domain-id D --rate-hz HZ`` publishes a
+``python -m skyseal.lab._baseline --domain-id D --rate-hz HZ`` publishes a
 setpoint every 1/HZ s on :data:`TOPIC` with PX4's ``/fmu/in`` QoS (best effort,
 volatile, keep last 1), each stamped with the wall clock in µs just before
 the publish, until SIGTERM or SIGINT. The demo's ROS 2 monitor subscribes to
@@ -12,44 +12,36 @@ It prints ``ready`` once its publisher exists.
 from __future__ import annotations
 
 import argparse
-import importlib
 import signal
 import sys
 import threading
 import time
-from typing import Any
+
+__all__ = ["TOPIC", "main"]
 
 TOPIC = "/skyseal_demo/baseline/trajectory_setpoint"
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m skyseal.cli._demo_baseline",
+    ap = argparse.ArgumentParser(prog="python -m skyseal.lab._baseline",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--domain-id", type=int, required=True)
     ap.add_argument("--rate-hz", type=float, default=50.0)
     args = ap.parse_args(argv)
     if not args.rate_hz > 0:
         ap.error("--rate-hz must be positive")
-    from skyseal.flight import confine_dds, confinement_check  # noqa: PLC0415
-
-    confine_dds()  # on this host only, like every participant skyseal starts
-    # rclpy's stubs are partial: keep it Any-typed here
-    rclpy: Any = importlib.import_module("rclpy")
-    qos: Any = importlib.import_module("rclpy.qos")
     from px4_msgs.msg import TrajectorySetpoint  # noqa: PLC0415 - built by scripts/setup.sh
+
+    from skyseal.lab._ros import ros_context, ros_node, ros_qos  # noqa: PLC0415 - loads rclpy
 
     stop = threading.Event()
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, lambda *_: stop.set())
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=args.domain_id)
-    with confinement_check("the demo's baseline publisher"):
-        node = rclpy.create_node("skyseal_demo_baseline", context=ctx)
+    # on this host only, like every participant skyseal starts
+    ctx = ros_context(args.domain_id)
+    node = ros_node("skyseal_demo_baseline", ctx)
     try:
-        profile = qos.QoSProfile(reliability=qos.ReliabilityPolicy.BEST_EFFORT,
-                                 durability=qos.DurabilityPolicy.VOLATILE,
-                                 history=qos.HistoryPolicy.KEEP_LAST, depth=1)
-        pub = node.create_publisher(TrajectorySetpoint, TOPIC, profile)
+        pub = node.create_publisher(TrajectorySetpoint, TOPIC, ros_qos("px4_in"))
         nan = float("nan")
         msg = TrajectorySetpoint(position=[0.0, 0.0, 0.0], velocity=[nan] * 3,
                                  acceleration=[nan] * 3, jerk=[nan] * 3, yaw=0.0,
@@ -63,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             stop.wait(max(0.0, due - time.monotonic()))
     finally:
         node.destroy_node()
-        rclpy.shutdown(context=ctx)
+        ctx.try_shutdown()
     return 0
 
 

@@ -5,7 +5,8 @@ AES-256 key wrapped with RSA-2048 OAEP(SHA-1), AES-256-CBC with PKCS#7, an
 RSA-2048 PKCS#1 v1.5 SHA-256 signature over the *plaintext*, every field
 base64 and joined with ``|`` into one string. It has no freshness, no replay
 protection and no binding of the signature to the ciphertext. Never use it for
-anything but measuring; nothing outside ``skyseal bench`` imports it.
+anything but measuring; nothing but the crypto bench
+(:mod:`skyseal.lab.bench.crypto`) imports it.
 """
 
 from __future__ import annotations

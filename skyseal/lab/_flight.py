@@ -1,4 +1,5 @@
-"""The full ``skyseal demo``: a sealed flight under attack, in separate processes.
+"""The flight demo behind ``skyseal demo``: a sealed flight under attack, in separate
+processes.
 
 Provisioned in a temporary keystore: an authority; the ground station
 ``gcs1``; the drone ``uav1`` (and ``uav2``, to whom a mis-addressed capture
@@ -9,8 +10,9 @@ Processes: a Zenoh router (``skyseal router``), the fleet's key service
 (``skyseal keyservice``: certificates, policy and revocations, which every
 node follows), the drone's gateway (``skyseal gateway``) and the simulated
 PX4 vehicle (``skyseal sim``), each its own OS process; the ground station,
-the attackers and a ROS 2 monitor of the drone's ``/fmu/in`` topics run in
-this one.
+the attackers (:mod:`skyseal.lab._attacks`) and a ROS 2 monitor of the drone's
+``/fmu/in`` topics run in this one. The report's evaluation and the plot are
+:mod:`skyseal.lab._flight_report`.
 
 The links are hardened as ``skyseal keys zenoh-config`` makes them: mutual TLS
 with link certificates of the fleet authority and the router's default-deny
@@ -33,27 +35,28 @@ not send.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import math
 import os
 import random
-import re
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from skyseal.cli._demo_baseline import TOPIC as BASELINE_TOPIC
+from skyseal.lab._attacks import ATTACKS, Attackers
+from skyseal.lab._baseline import TOPIC as BASELINE_TOPIC
+from skyseal.lab._fleet import keystore_fleet, link_configs
+from skyseal.lab._flight_report import failsafe, plot, rejections, tracking
+from skyseal.lab._net import free_port
+from skyseal.lab._procs import ProcessGroup
+from skyseal.lab._stats import nan_to_none, pct
 
-__all__ = ["FlightDemo", "run_flight_demo"]
+__all__ = ["FlightDemo", "commanded", "run_flight_demo"]
 
 UAV = "uav1"
 CMD = f"fleet/{UAV}/cmd"
@@ -62,7 +65,6 @@ SETPOINT_KE = f"{CMD}/trajectory_setpoint"
 COMMAND_KE = f"{CMD}/vehicle_command"
 ODOM_KE = f"{TEL}/vehicle_odometry"
 STATUS_KE = f"{TEL}/vehicle_status"
-MARKER_X = 666.0  # attackers' setpoints fly here; legit ones never do
 RELAY = "relay"  # the attackers' foothold: a compromised router's link (module docstring)
 KEYSERVICE = "keyservice"  # the key service's link: certificates, policy and CRL to every node
 
@@ -83,85 +85,9 @@ role = "observer"
 subscribe = ["fleet/*/telemetry/**"]
 """
 
-ATTACKS: dict[str, str] = {
-    # kind -> the rejection reason the gateway must give it
-    "replay_immediate": "replayed",
-    "replay_delayed": "stale",
-    "tampered": "bad_signature",
-    "forged_signature": "bad_signature",
-    "keyexpr_swap": "wrong_keyexpr",
-    "wrong_recipient": "wrong_recipient",
-    "insider_unauthorized": "not_authorized",
-    "outsider": "unknown_sender",
-    "junk": "malformed",
-}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
 
 def _now_us() -> int:
     return time.time_ns() // 1000
-
-
-@dataclass
-class _Proc:
-    name: str
-    popen: subprocess.Popen[str]
-    log: Path
-
-    def stop(self, timeout: float = 10.0) -> int | None:
-        if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
-            try:
-                self.popen.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.popen.kill()
-                self.popen.wait()
-        return self.popen.returncode
-
-
-def _start(name: str, argv: list[str], ready: str, log: Path, env: dict[str, str], *,
-           timeout: float = 60.0) -> _Proc:
-    """Start a process, wait for a stdout line matching ``ready``."""
-    logf = log.open("w", encoding="utf-8")
-    # argv is this interpreter running skyseal itself, built here: no untrusted input
-    popen = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=logf, text=True,  # noqa: S603
-                             env=env)
-    proc = _Proc(name, popen, log)
-    assert popen.stdout is not None
-    deadline = time.monotonic() + timeout
-    pattern = re.compile(ready)
-    lines: list[str] = []
-    ready_event = threading.Event()
-
-    def pump() -> None:
-        assert popen.stdout is not None
-        for line in popen.stdout:
-            logf.write(line)
-            logf.flush()
-            if not ready_event.is_set():
-                lines.append(line)
-                if pattern.search(line):
-                    ready_event.set()
-        logf.close()
-
-    threading.Thread(target=pump, name=f"demo-log-{name}", daemon=True).start()
-    while not ready_event.wait(0.1):
-        if popen.poll() is not None or time.monotonic() > deadline:
-            proc.stop()
-            tail = log.read_text(encoding="utf-8", errors="replace")[-800:]
-            raise RuntimeError(f"{name} did not start (see {log}):\n{tail}")
-    return proc
 
 
 def commanded(t: float) -> tuple[float, float, float]:
@@ -189,15 +115,6 @@ class FlightDemo:
     progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
 
 
-@contextlib.contextmanager
-def _processes(procs: list[_Proc]) -> Iterator[list[_Proc]]:
-    try:
-        yield procs
-    finally:
-        for p in reversed(procs):
-            p.stop()
-
-
 def run_flight_demo(opts: FlightDemo) -> dict[str, Any]:
     """Run the demo; returns the JSON report (also written to ``out/report.json``)."""
     out = opts.out or Path(tempfile.mkdtemp(prefix="skyseal-demo-"))
@@ -213,7 +130,7 @@ class _Flight:
         self.out = out
         self.say = opts.progress
         self.domain = 40 + random.randrange(150)  # noqa: S311 - an isolation id, not a secret
-        self.zport = _free_port()
+        self.zport = free_port()
         self.endpoint = f"tls/127.0.0.1:{self.zport}"
         self.link_refused = 0  # connection attempts without a link certificate, refused
         self.lock = threading.Lock()
@@ -223,48 +140,33 @@ class _Flight:
         self.baseline_ms: list[float] = []  # plain rclpy setpoints: stamp -> monitor, ms
         self.flying_window = (math.inf, -math.inf)  # wall s: the mission's setpoint stream
         self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
-        self.captures: list[tuple[float, str, bytes]] = []  # (time, keyexpr, bytes)
         self.attempts: dict[str, int] = dict.fromkeys(ATTACKS, 0)
         self.attack_times: list[tuple[float, str]] = []
         self.flown: list[tuple[float, float, float, float]] = []  # wall time, x, y, z
         self.cmd_path: list[tuple[float, float, float, float]] = []
         self.status: list[tuple[float, int, int]] = []  # wall time, nav_state, arming_state
         self.gateway_metrics: dict[str, Any] = {}
-        self.stop_attacks = threading.Event()
         self.t0 = 0.0
         self.warmup = 0
 
     # --- provisioning -------------------------------------------------------------
 
     def provision(self) -> None:
-        from skyseal.keyring import (  # noqa: PLC0415
-            Authority,
-            Keystore,
-            NodeIdentity,
-            parse_grants,
-        )
+        from skyseal.keyring import NodeIdentity  # noqa: PLC0415
 
-        self.ks_dir = self.out / "keys"
-        ks = Keystore(self.ks_dir)
-        authority = Authority.create()
-        # Opted out on purpose: a throwaway authority for this one run, in the run's own
-        # directory next to the (equally unprotected) demo node keys; the key service process
-        # loads it with nobody there to type a passphrase. A real fleet's authority is
-        # passphrase-protected (skyseal keys init-authority).
-        ks.create_authority(authority, unprotected=True)
-        self.identities = {}
-        for name, role in (("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"),
-                           ("insider", "observer")):
-            ident = NodeIdentity.generate(name, role=role)
-            ks.create_node(ident)
-            cert, _ = ks.issue(authority, ident.request(), role=role)
-            ks.install_certificate(cert)
-            self.identities[name] = ident.with_certificate(cert)
-        grants = parse_grants(GRANTS)
-        ks.publish_policy(authority, grants)
+        fleet = keystore_fleet(self.out / "keys", (("gcs1", "gcs"), (UAV, "uav"),
+                                                   ("uav2", "uav"), ("insider", "observer")),
+                               grants=GRANTS)
+        self.ks_dir = fleet.root
+        self.identities = dict(fleet.identities)
         self.outsider = NodeIdentity.generate("mallory", role="gcs")  # certified by nobody
-        self.keystore = ks
-        self.zenoh_dir = _link_configs(authority, grants, self.out / "zenoh", self.endpoint)
+        self.keystore = fleet.keystore
+        # mTLS links as `keys zenoh-config` makes them, plus the attackers' compromised-router
+        # link (module docstring)
+        self.zenoh_dir = link_configs(
+            fleet, self.out / "zenoh", endpoint=self.endpoint,
+            links=(("gcs1", "gcs"), (UAV, "uav"), (RELAY, "relay"), (KEYSERVICE, "keyservice")),
+            compromised=RELAY, note="skyseal demo")
         self.say(f"demo: fleet provisioned in {self.ks_dir} (authority, gcs1, uav1, uav2, "
                  "insider; outsider uncertified); mTLS link certificates and the router's "
                  f"default-deny access control in {self.zenoh_dir}")
@@ -294,21 +196,19 @@ class _Flight:
         py = [sys.executable, "-m", "skyseal"]
         logs = self.out / "logs"
         logs.mkdir(exist_ok=True)
-        procs: list[_Proc] = []
-        with _processes(procs):
-            procs.append(_start("router", [*py, "router", "--config",
-                                           str(self.zenoh_dir / "router.json5")],
-                                r"listening on", logs / "router.log", env))
+        with ProcessGroup() as procs:
+            procs.start("router", [*py, "router", "--config", str(self.zenoh_dir / "router.json5")],
+                        ready=r"listening on", log=logs / "router.log", env=env)
             self.say(f"demo: router on {self.endpoint} (mutual TLS, default-deny access "
                      "control)")
-            procs.append(_start("keyservice", [
+            procs.start("keyservice", [
                 *py, "keyservice", "--keystore", str(self.ks_dir), "--config",
-                str(self.zenoh_dir / f"{KEYSERVICE}.toml")], r"ready", logs / "keyservice.log",
-                env))
+                str(self.zenoh_dir / f"{KEYSERVICE}.toml")], ready=r"ready",
+                log=logs / "keyservice.log", env=env)
             self.say("demo: key service up (certificates, policy and revocations for every "
                      "node)")
             if self.opts.mavlink:
-                self.mav_port = _free_udp_port()
+                self.mav_port = free_port(udp=True)
                 # as `skyseal keys mavlink-key uav1` makes it (gateway and vehicle share it)
                 self.mav_key = self.keystore.create_mavlink_key(UAV)
                 sim_argv = ["--mavlink", f"udpin:127.0.0.1:{self.mav_port}",
@@ -318,15 +218,16 @@ class _Flight:
                 sim_argv = _SIM_ARGS(self.domain)
                 where = f"ROS 2 domain {self.domain}"
             self.sim_log = logs / "sim.log"
-            procs.append(_start("sim", [*py, "sim", *sim_argv], _SIM_READY, self.sim_log, env))
+            procs.start("sim", [*py, "sim", *sim_argv], ready=_SIM_READY, log=self.sim_log,
+                        env=env)
             self.say(f"demo: simulated PX4 vehicle ({where})")
-            procs.append(_start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
-                                r"ready", logs / "gateway.log", env))
+            procs.start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
+                        ready=r"ready", log=logs / "gateway.log", env=env)
             if not self.opts.mavlink:
-                procs.append(_start("baseline", [
-                    sys.executable, "-m", "skyseal.cli._demo_baseline",
+                procs.start("baseline", [
+                    sys.executable, "-m", "skyseal.lab._baseline",
                     "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
-                    r"ready", logs / "baseline.log", env))
+                    ready=r"ready", log=logs / "baseline.log", env=env)
                 self.say("demo: plain rclpy baseline publisher up (for the added latency)")
             self.say("demo: gateway up (Zenoh -> verify -> "
                      + ("signed MAVLink 2)" if self.opts.mavlink else "ROS 2 /fmu/in)"))
@@ -339,8 +240,8 @@ class _Flight:
         monitor: Any = contextlib.nullcontext() if self.opts.mavlink else _Monitor(self)
         self.try_outsider_link()
         ground_link = SessionConfig.from_file(self.zenoh_dir / "gcs1.toml")
-        relay_link = SessionConfig.from_file(self.zenoh_dir / f"{RELAY}.toml")
-        with monitor, Session(ground_link) as sess, Session(relay_link) as relay:
+        self.relay_link = SessionConfig.from_file(self.zenoh_dir / f"{RELAY}.toml")
+        with monitor, Session(ground_link) as sess, Session(self.relay_link) as relay:
             trust, policies = self.keystore.trust(), self.keystore.policies()
             from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
 
@@ -377,8 +278,11 @@ class _Flight:
         ground.subscriber(ODOM_KE, self.on_odometry)
         ground.subscriber(STATUS_KE, self.on_status)
         ground.subscriber("@skyseal/metrics/uav1/**", self.on_metrics)
-        spy = relay.subscribe(f"{CMD}/**", self.on_capture)  # the attacker's capture
-        attackers = _Attackers(self)
+        # the attackers, on the compromised router's link (module docstring)
+        attackers = Attackers(link=self.relay_link, identities=self.identities,
+                              outsider=self.outsider, setpoint_ke=SETPOINT_KE,
+                              command_ke=COMMAND_KE, on_attempt=self.on_attempt)
+        spy = relay.subscribe(f"{CMD}/**", attackers.capture)  # the attacker's capture
         period = 1.0 / self.opts.rate_hz
         last_ts = self.link_check(sp_pub, sp_type, from_data)
         self.t0 = time.time()
@@ -486,10 +390,10 @@ class _Flight:
 
     # --- callbacks (SecureNode worker / Zenoh threads: short, no blocking) ---------
 
-    def on_capture(self, keyexpr: str, data: bytes) -> None:
+    def on_attempt(self, kind: str) -> None:
         with self.lock:
-            self.captures.append((time.time(), keyexpr, data))
-            del self.captures[:-400]
+            self.attempts[kind] += 1
+            self.attack_times.append((time.time() - self.t0, kind))
 
     def on_odometry(self, m: Any) -> None:
         from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
@@ -528,14 +432,15 @@ class _Flight:
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
             # the gateway's document (every second) carries its node's counters too; the
             # node's own metrics document comes only every 5 s
-            rejected = _rejections(gateway_doc.get("transport")
-                                   or self.gateway_metrics.get(f"@skyseal/metrics/{UAV}", {}))
+            rejected = rejections(gateway_doc.get("transport")
+                                  or self.gateway_metrics.get(f"@skyseal/metrics/{UAV}", {}))
             flown = self.mission_time(self.flown)
             status = self.mission_time(self.status)
-            errors = _tracking(self.cmd_path, flown)
+            errors = tracking(self.cmd_path, flown)
 
-        def pct(q: float, xs: list[float] = lat) -> float | None:
-            return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else None
+        def q(p: float, xs: list[float] = lat) -> float | None:
+            """The report's percentile rule: a sample, never interpolated; None for none."""
+            return nan_to_none(pct(xs, p, rule="floor"))
 
         def minus(a: float | None, b: float | None) -> float | None:
             return None if a is None or b is None else a - b
@@ -585,53 +490,27 @@ class _Flight:
             "accepted_attack_samples": self.foreign[:10],
             "rejected_at_gateway": rejected,
             "gateway_decisions": gateway_doc,
-            "latency_ms": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] if lat else None},
+            "latency_ms": {"p50": q(50), "p99": q(99), "max": lat[-1] if lat else None},
             # the same hop into the same monitor from a plain rclpy publisher, same run
-            "baseline_latency_ms": {"p50": pct(0.5, base), "p99": pct(0.99, base),
+            "baseline_latency_ms": {"p50": q(50, base), "p99": q(99, base),
                                     "samples": len(base)},
             # a difference of percentiles (not a percentile of differences): noisy at p99
-            "added_latency_ms": {"p50": minus(pct(0.5, sp_lat), pct(0.5, base)),
-                                 "p99": minus(pct(0.99, sp_lat), pct(0.99, base)),
-                                 "setpoint_p50": pct(0.5, sp_lat),
-                                 "setpoint_p99": pct(0.99, sp_lat)},
+            "added_latency_ms": {"p50": minus(q(50, sp_lat), q(50, base)),
+                                 "p99": minus(q(99, sp_lat), q(99, base)),
+                                 "setpoint_p50": q(50, sp_lat),
+                                 "setpoint_p99": q(99, sp_lat)},
             "tracking_error_m": errors,
-            "failsafe": _failsafe(status, self.opts.duration),
+            "failsafe": failsafe(status, self.opts.duration),
             "vehicle_log": str(getattr(self, "sim_log", "")),
             "out": str(self.out),
         }
-        _plot(self, self.out / "flight.png")
+        with self.lock:
+            cmd_path, attack_times = list(self.cmd_path), list(self.attack_times)
+            flown_plot = [f for f in self.mission_time(self.flown) if f[0] >= 0]
+        plot(self.out / "flight.png", cmd_path, flown_plot, attack_times)
         report["plot"] = str(self.out / "flight.png")
         (self.out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
         return report
-
-
-def _link_configs(authority: Any, grants: Any, out: Path, endpoint: str) -> Path:
-    """mTLS link material and the router's default-deny ACL, as ``keys zenoh-config`` makes
-    them, plus the attackers' compromised-router link (module docstring)."""
-    from skyseal.keyring import LinkNode, write_zenoh_configs  # noqa: PLC0415
-
-    nodes = [LinkNode("gcs1", "gcs"), LinkNode(UAV, "uav"), LinkNode(RELAY, "relay"),
-             LinkNode(KEYSERVICE, "keyservice")]
-    written = write_zenoh_configs(authority, out=out, router_listen=[endpoint], nodes=nodes,
-                                  grants=grants)
-    path = written.router_config
-    header, _, body = path.read_text(encoding="utf-8").partition("\n")
-    doc = json.loads(body)
-    acl = doc["access_control"]
-    acl["rules"].append({"id": "compromised-router", "messages": ["put", "declare_subscriber"],
-                         "flows": ["ingress", "egress"], "permission": "allow",
-                         "key_exprs": ["fleet/**"]})
-    for policy in acl["policies"]:
-        if policy["id"] == f"node/{RELAY}":
-            policy["rules"].append("compromised-router")
-    path.write_text(header + "\n// skyseal demo: + the attackers' compromised-router rule\n"
-                    + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    return written.directory
-
-
-def _sha(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()[:12]
-
 
 
 # --- the monitor: what reaches the vehicle's /fmu/in topics --------------------------
@@ -642,59 +521,32 @@ class _Monitor:
 
     def __init__(self, flight: _Flight) -> None:
         self.f = flight
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
+        self._ros: Any = None
 
     def __enter__(self) -> _Monitor:
-        self._thread = threading.Thread(target=self._spin, name="demo-monitor", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(30):
-            raise RuntimeError("the ROS 2 monitor did not start")
+        from px4_msgs.msg import TrajectorySetpoint, VehicleCommand  # noqa: PLC0415
+
+        from skyseal.lab._ros import RosSpinner, ros_qos  # noqa: PLC0415 - loads rclpy
+
+        # the drone's DDS stays on this host, the monitor's participant too
+        ros = RosSpinner("skyseal_demo_monitor", self.f.domain)
+        try:
+            profile = ros_qos("px4_in", depth=50)
+            ros.subscribe(TrajectorySetpoint, "/fmu/in/trajectory_setpoint",
+                          lambda m: self._seen("setpoint", m), profile)
+            ros.subscribe(VehicleCommand, "/fmu/in/vehicle_command",
+                          lambda m: self._seen("command", m), profile)
+            ros.subscribe(TrajectorySetpoint, BASELINE_TOPIC, self._baseline, profile)
+            ros.start()
+        except BaseException:
+            ros.close()
+            raise
+        self._ros = ros
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(10)
-
-    def _spin(self) -> None:
-        import importlib  # noqa: PLC0415
-
-        from px4_msgs.msg import TrajectorySetpoint, VehicleCommand  # noqa: PLC0415
-
-        # rclpy's stubs are partial: keep it Any-typed inside this adapter
-        rclpy: Any = importlib.import_module("rclpy")
-        qos_mod: Any = importlib.import_module("rclpy.qos")
-        executors: Any = importlib.import_module("rclpy.executors")
-        DurabilityPolicy, HistoryPolicy = qos_mod.DurabilityPolicy, qos_mod.HistoryPolicy  # noqa: N806
-        QoSProfile, ReliabilityPolicy = qos_mod.QoSProfile, qos_mod.ReliabilityPolicy  # noqa: N806
-        SingleThreadedExecutor = executors.SingleThreadedExecutor  # noqa: N806
-
-        from skyseal.flight import confine_dds, confinement_check  # noqa: PLC0415
-
-        confine_dds()  # the drone's DDS stays on this host, the monitor's participant too
-        ctx = rclpy.Context()
-        rclpy.init(context=ctx, domain_id=self.f.domain)
-        with confinement_check("the demo's ROS 2 monitor"):
-            node = rclpy.create_node("skyseal_demo_monitor", context=ctx)
-        try:
-            qos = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
-                             durability=DurabilityPolicy.VOLATILE,
-                             history=HistoryPolicy.KEEP_LAST, depth=50)
-            node.create_subscription(TrajectorySetpoint, "/fmu/in/trajectory_setpoint",
-                                     lambda m: self._seen("setpoint", m), qos)
-            node.create_subscription(VehicleCommand, "/fmu/in/vehicle_command",
-                                     lambda m: self._seen("command", m), qos)
-            node.create_subscription(TrajectorySetpoint, BASELINE_TOPIC, self._baseline, qos)
-            ex = SingleThreadedExecutor(context=ctx)
-            ex.add_node(node)
-            self._ready.set()
-            while not self._stop.is_set():
-                ex.spin_once(timeout_sec=0.05)
-        finally:
-            node.destroy_node()
-            rclpy.shutdown(context=ctx)
+        if self._ros is not None:
+            self._ros.close()
 
     def _baseline(self, msg: Any) -> None:
         """A plain rclpy setpoint: its one-way latency, while the mission flies."""
@@ -714,186 +566,6 @@ class _Monitor:
                 x = float(msg.position[0]) if kind == "setpoint" else math.nan
                 self.f.foreign.append({"kind": kind, "timestamp": ts, "x": x,
                                        "t": round(now - self.f.t0, 3)})
-
-
-# --- the attackers --------------------------------------------------------------------
-
-
-class _Attackers:
-    """Radio-link attackers, an insider and an outsider, cycling through every attack."""
-
-    def __init__(self, flight: _Flight) -> None:
-        self.f = flight
-        self._thread = threading.Thread(target=self._run, name="demo-attackers", daemon=True)
-
-    def __enter__(self) -> _Attackers:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.f.stop_attacks.set()
-        self._thread.join(10)
-
-    def _run(self) -> None:
-        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415
-        from skyseal.crypto import Sender  # noqa: PLC0415
-        from skyseal.transport import Session, SessionConfig  # noqa: PLC0415
-
-        f = self.f
-        sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
-        uav1_key = f.identities[UAV].peer().encryption_key
-        uav2_key = f.identities["uav2"].peer().encryption_key
-        assert uav1_key is not None
-        assert uav2_key is not None
-        self.ct = sp_type.content_type
-
-        def evil() -> bytes:
-            msg = from_data(sp_type, {"timestamp": _now_us() + 7, "position":
-                                      [MARKER_X, MARKER_X, -50.0], "yaw": 0.0})
-            return sp_type.serialize(msg)
-
-        self.evil = evil
-        clock = _now_us
-        self.senders = {
-            "insider_unauthorized": Sender(f.identities["insider"].signing_key, clock=clock,
-                                           recipients=[uav1_key]),
-            "outsider": Sender(f.outsider.signing_key, clock=clock, recipients=[uav1_key]),
-            # gcs1's genuine envelope, but sealed for uav2: a capture from another drone's link
-            "wrong_recipient": Sender(f.identities["gcs1"].signing_key, clock=clock,
-                                      recipients=[uav2_key]),
-        }
-        # Genuine gcs1 envelopes for uav1 that the attacker intercepted on the radio link
-        # before they arrived (a man in the middle): the drone has not seen them, so a
-        # modified copy meets the signature check rather than the replay window.
-        self.intercepted = Sender(f.identities["gcs1"].signing_key, clock=clock,
-                                  recipients=[uav1_key])
-        # the attackers' own link: a compromised router on the path (module docstring)
-        with Session(SessionConfig.from_file(f.zenoh_dir / f"{RELAY}.toml")) as radio:
-            pubs = {"sp": radio.publisher(SETPOINT_KE, block=True),
-                    "cmd": radio.publisher(COMMAND_KE, block=True)}
-            kinds = list(ATTACKS)
-            i = 0
-            f.stop_attacks.wait(2.0)  # let the legit stream start
-            while not f.stop_attacks.wait(0.12):
-                kind = kinds[i % len(kinds)]
-                i += 1
-                data, target = self._craft(kind)
-                if data is None:
-                    continue
-                pubs[target].put(data)
-                with f.lock:
-                    f.attempts[kind] += 1
-                    f.attack_times.append((time.time() - f.t0, kind))
-
-    def intercept(self) -> bytes:
-        """A genuine gcs1 setpoint envelope that never reached the drone."""
-        return bytes(self.intercepted.seal(self.evil(), keyexpr=SETPOINT_KE,
-                                           content_type=self.ct))
-
-    def _craft(self, kind: str) -> tuple[bytes | None, str]:
-        """The bytes of one attack of ``kind`` and which key expression they go to."""
-        from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
-
-        f = self.f
-        now = time.time()
-        with f.lock:
-            caps = [c for c in f.captures if c[1] == SETPOINT_KE]
-        fresh = caps[-1][2] if caps else None
-        data: bytes | None = None
-        target = "sp"
-        if kind in self.senders:
-            data = self.senders[kind].seal(self.evil(), keyexpr=SETPOINT_KE, content_type=self.ct)
-        elif kind == "junk":
-            data = os.urandom(random.randrange(1, 400))  # noqa: S311 - junk, not a secret
-        elif fresh is None:
-            data = None
-        elif kind == "replay_immediate":
-            data = fresh
-        elif kind == "replay_delayed":
-            old = [c for c in caps if now - c[0] > 3.0]
-            data = old[-1][2] if old else None
-        elif kind == "tampered":
-            caught = self.intercept()
-            i = len(caught) - 64 - 20
-            data = caught[:i] + bytes([caught[i] ^ 0x10]) + caught[i + 1:]
-        elif kind == "forged_signature":
-            body = self.intercept()[:-64]
-            data = body + f.outsider.signing_key.sign(SIG_LABEL + hashlib.sha256(body).digest())
-        elif kind == "keyexpr_swap":
-            data, target = fresh, "cmd"  # a setpoint capture replayed as a vehicle command
-        return data, target
-
-
-# --- evaluation -------------------------------------------------------------------------
-
-
-def _rejections(metrics: dict[str, Any]) -> dict[str, int]:
-    rejected = metrics.get("rejected") or metrics.get("node", {}).get("rejected") or {}
-    return {str(k): int(v) for k, v in rejected.items() if int(v)}
-
-
-def _tracking(cmd: list[tuple[float, float, float, float]],
-              flown: list[tuple[float, float, float, float]]) -> dict[str, float | None]:
-    """Distance between flown and commanded position after the climb (t > 8 s)."""
-    if not cmd or not flown:
-        return {"mean": None, "max": None, "samples": 0}
-    errs = []
-    j = 0
-    for t, x, y, z in flown:
-        if t < 8.0 or t > cmd[-1][0]:
-            continue
-        while j + 1 < len(cmd) and cmd[j + 1][0] <= t:
-            j += 1
-        _, cx, cy, cz = cmd[j]
-        errs.append(math.dist((x, y, z), (cx, cy, cz)))
-    if not errs:
-        return {"mean": None, "max": None, "samples": 0}
-    return {"mean": sum(errs) / len(errs), "max": max(errs), "samples": len(errs)}
-
-
-def _failsafe(status: list[tuple[float, int, int]], end: float) -> dict[str, Any]:
-    offboard = [t for t, nav, _ in status if nav == 14 and t >= 0]
-    after = [(t, nav) for t, nav, _ in status if t > end and nav != 14]
-    return {"offboard_from_s": offboard[0] if offboard else None,
-            "left_offboard_after_stop_s": (after[0][0] - end) if after else None,
-            "nav_state_after_stop": after[0][1] if after else None}
-
-
-def _plot(flight: _Flight, path: Path) -> None:
-    import matplotlib  # noqa: PLC0415
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415
-
-    with flight.lock:
-        cmd = list(flight.cmd_path)
-        flown = [f for f in flight.mission_time(flight.flown) if f[0] >= 0]
-        attacks = list(flight.attack_times)
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 5))
-    if cmd:
-        ax1.plot([c[2] for c in cmd], [c[1] for c in cmd], "--", label="commanded")
-    if flown:
-        ax1.plot([p[2] for p in flown], [p[1] for p in flown], label="flown")
-    ax1.set_xlabel("east (m)")
-    ax1.set_ylabel("north (m)")
-    ax1.set_title("path (attacker setpoints aimed at (666, 666): never flown)")
-    ax1.axis("equal")
-    ax1.legend()
-    if flown:
-        ax2.plot([p[0] for p in flown], [-p[3] for p in flown], label="altitude flown (m)")
-    if cmd:
-        ax2.plot([c[0] for c in cmd], [-c[3] for c in cmd], "--", label="altitude commanded")
-    kinds = sorted({k for _, k in attacks})
-    for n, kind in enumerate(kinds):
-        ts = [t for t, k in attacks if k == kind]
-        ax2.plot(ts, [-1.0 - 0.4 * n] * len(ts), "x", markersize=3, label=f"attack: {kind}")
-    ax2.set_xlabel("time (s)")
-    ax2.set_ylabel("altitude (m); attack attempts plotted below 0")
-    ax2.set_title("altitude and attack attempts (all rejected)")
-    ax2.legend(fontsize=6, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
 
 
 def _SIM_ARGS(domain: int) -> list[str]:  # noqa: N802 - a constant-like argv builder
@@ -925,6 +597,21 @@ alerts = true
 
 _SIM_READY = r"ready|running"
 
+# the setpoint route's safety filter and the command route's allowlist, on both faces
+_SETPOINT_SAFETY = """
+[route.safety]
+geofence_min = [-50.0, -50.0, -30.0]
+geofence_max = [50.0, 50.0, 0.5]
+max_speed = 8.0
+max_age_ms = 1000
+action = "reject"
+"""
+
+_ALLOWED_COMMANDS = """
+[route.allowed_commands]
+gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
+"""
+
 _GATEWAY_MAVLINK_TOML = _GATEWAY_HEAD + """
 [heartbeat]
 enabled = false          # over MAVLink the setpoint stream itself is PX4's proof of life
@@ -941,14 +628,7 @@ roles = ["gcs"]
 suites = ["ed25519"]
 rate_limit_hz = 100
 rate_limit_burst = 50
-
-[route.safety]
-geofence_min = [-50.0, -50.0, -30.0]
-geofence_max = [50.0, 50.0, 0.5]
-max_speed = 8.0
-max_age_ms = 1000
-action = "reject"
-
+""" + _SETPOINT_SAFETY + """
 [[route]]
 name = "command"
 kind = "mavlink"
@@ -959,10 +639,7 @@ url = "{url}"
 signing_key_file = "{key}"
 roles = ["gcs"]
 rate_limit_hz = 10
-
-[route.allowed_commands]
-gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
-"""
+""" + _ALLOWED_COMMANDS
 
 _GATEWAY_TOML = _GATEWAY_HEAD + """
 [heartbeat]
@@ -983,14 +660,7 @@ qos = "px4_in"
 # delivers a burst of late samples; a drone's gateway would use tighter values.
 rate_limit_hz = 100
 rate_limit_burst = 50
-
-[route.safety]
-geofence_min = [-50.0, -50.0, -30.0]
-geofence_max = [50.0, 50.0, 0.5]
-max_speed = 8.0
-max_age_ms = 1000
-action = "reject"
-
+""" + _SETPOINT_SAFETY + """
 [[route]]
 name = "command"
 direction = "inbound"
@@ -999,10 +669,7 @@ topic = "/fmu/in/vehicle_command"
 type = "px4_msgs/msg/VehicleCommand"
 roles = ["gcs"]
 rate_limit_hz = 10
-
-[route.allowed_commands]
-gcs = ["VEHICLE_CMD_COMPONENT_ARM_DISARM", "VEHICLE_CMD_DO_SET_MODE", "VEHICLE_CMD_NAV_LAND"]
-
+""" + _ALLOWED_COMMANDS + """
 [[route]]
 name = "odometry"
 direction = "outbound"
@@ -1021,53 +688,3 @@ type = "px4_msgs/msg/VehicleStatus"
 qos = "px4_out"
 rate_limit_hz = 5
 """
-
-
-def format_report(r: dict[str, Any]) -> str:
-    """The table printed at the end of the demo."""
-    lat, trk, fs = r["latency_ms"], r["tracking_error_m"], r["failsafe"]
-    added, base = r["added_latency_ms"], r["baseline_latency_ms"]
-
-    def num(v: object, fmt: str) -> str:
-        return format(v, fmt) if isinstance(v, int | float) else "n/a"
-
-    to = "/fmu/in" if r.get("face") != "mavlink" else "MAVLink"
-    lines = [
-        "",
-        "skyseal demo: a sealed flight under attack"
-        + (" (MAVLink face, signed MAVLink 2)" if to == "MAVLink" else " (ROS 2 / px4_msgs)"),
-        "",
-        f"  legitimate commands sent        {r['legit_sent']}",
-        f"  delivered to {to:<19}{r['legit_delivered']}",
-        f"  not delivered                   {r['legit_rejected']}",
-        f"  attack attempts                 {r['attacks_total']}",
-        f"  attacks that reached {to:<11}{r['attacks_accepted']}",
-        f"  outsider links without a certificate refused by mTLS   "
-        f"{r.get('outsider_links_refused', 0)} of 3",
-        f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
-        f"p99 {num(lat['p99'], '.2f')} ms",
-        f"  added over plain ROS 2 (setpoints; difference of percentiles)   p50 "
-        f"{num(added['p50'], '.2f')} ms   p99 {num(added['p99'], '.2f')} ms",
-        f"    (skyseal setpoints p50 {num(added['setpoint_p50'], '.2f')} ms, p99 "
-        f"{num(added['setpoint_p99'], '.2f')} ms; plain rclpy publisher p50 "
-        f"{num(base['p50'], '.2f')} ms, p99 {num(base['p99'], '.2f')} ms)",
-        f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
-        f"max {num(trk['max'], '.2f')} m",
-        f"  offboard from t = {num(fs['offboard_from_s'], '.1f')} s; after the setpoints "
-        f"stopped, left offboard in {num(fs['left_offboard_after_stop_s'], '.2f')} s"
-        if to != "MAVLink" else
-        f"  vehicle flew offboard: {'yes' if r.get('vehicle_flew_offboard') else 'NO'} "
-        f"(its status lines: {r.get('vehicle_log')})",
-        "",
-        f"  {'attack':<22}{'attempts':>9}   expected reason",
-    ]
-    for kind, n in r["attack_attempts"].items():
-        lines.append(f"  {kind:<22}{n:>9}   {ATTACKS[kind]}")
-    lines.append("")
-    lines.append("  rejected at the gateway, by reason:")
-    for reason, n in sorted(r["rejected_at_gateway"].items()):
-        lines.append(f"    {reason:<20}{n:>7}")
-    lines.append("")
-    lines.append(f"  report {r['out']}/report.json" + (f", plot {r['plot']}" if r.get("plot")
-                                                         else ""))
-    return "\n".join(lines)

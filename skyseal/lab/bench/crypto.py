@@ -1,4 +1,4 @@
-"""``skyseal bench crypto``: per-message CPU of envelope v1, side by side.
+"""The crypto bench (``skyseal bench crypto``): per-message CPU of envelope v1, side by side.
 
 For every payload and suite, in one run and interleaved round by round:
 
@@ -8,7 +8,7 @@ For every payload and suite, in one run and interleaved round by round:
   SHA-256, one signature or verification), i.e. the floor any envelope of this
   suite could reach in Python;
 - ``legacy``: the earlier research scheme (RSA-2048 + AES-CBC, base64 fields;
-  :mod:`skyseal.cli._legacy`).
+  :mod:`skyseal.lab.bench._legacy`).
 
 Times are CPU time per message (``time.process_time_ns``), the median over
 rounds. Ratios are computed from numbers of the same run.
@@ -25,7 +25,6 @@ from dataclasses import asdict, dataclass
 from cryptography.hazmat.primitives.asymmetric import ed25519
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
-from skyseal.cli._legacy import LegacyNode
 from skyseal.crypto import (
     DecryptionKey,
     Peer,
@@ -37,6 +36,7 @@ from skyseal.crypto import (
     suite_by_name,
 )
 from skyseal.crypto._codec import SIG_LABEL
+from skyseal.lab.bench._legacy import LegacyNode
 
 __all__ = ["PAYLOADS", "Row", "run", "trajectory_setpoint_cdr"]
 

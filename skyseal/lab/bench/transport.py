@@ -1,7 +1,8 @@
-"""``skyseal bench transport``: Zenoh vs Zenoh+mTLS vs SecureNode, side by side, two processes.
+"""The transport bench (``skyseal bench transport``): Zenoh vs Zenoh+mTLS vs SecureNode, side
+by side, two processes.
 
 The bench process (the *driver*) starts one *responder* process
-(``python -m skyseal.cli._bench_transport``, this module) and opens, for every
+(``python -m skyseal.lab.bench.transport``, this module) and opens, for every
 candidate, one Zenoh peer session in each process, connected over
 ``tcp/127.0.0.1`` (``tls/127.0.0.1`` for mTLS) on a free port, multicast
 scouting and gossip off, **shared memory off** (so every byte takes the
@@ -53,13 +54,9 @@ import json
 import math
 import os
 import platform
-import queue
 import resource
 import shutil
-import signal
-import socket
 import struct
-import subprocess
 import sys
 import tempfile
 import threading
@@ -68,6 +65,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final, TypeVar
+
+from skyseal.lab._net import free_port
+from skyseal.lab._procs import Child
+from skyseal.lab._stats import median, pct
 
 __all__ = ["CANDIDATES", "PAYLOADS", "Report", "format_report", "run", "targets"]
 
@@ -86,7 +87,7 @@ _T = TypeVar("_T")
 
 _ZENOH: Final = {"transport/shared_memory/enabled": False, "scouting/delay": 0}
 _ACK: Final = struct.Struct("<QQQQQ")  # flagged seq, delivered, CPU ns, bad, switches
-_TAG: Final = b"@@bench "            # responder protocol lines (Zenoh logs go to stdout too)
+_TAG: Final = "@@bench "             # responder protocol lines (Zenoh logs go to stdout too)
 _WAIT_S: Final = 10.0               # longest wait for one acknowledgement or echo
 _READY_S: Final = 60.0
 _WINDOW_BYTES: Final = 8 * 1024 * 1024
@@ -113,28 +114,6 @@ def _window(size: int) -> tuple[int, int]:
     """(samples in flight at most, acknowledge every k-th)."""
     w = max(4, min(_MAX_WINDOW, _WINDOW_BYTES // max(1, size)))
     return w, max(1, w // 4)
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _pct(values: Sequence[float], p: float) -> float:
-    data = sorted(values)
-    if not data:
-        return math.nan
-    if len(data) == 1:
-        return data[0]
-    pos = (len(data) - 1) * p / 100
-    lo = math.floor(pos)
-    hi = min(lo + 1, len(data) - 1)
-    return data[lo] + (data[hi] - data[lo]) * (pos - lo)
-
-
-def _median(values: Sequence[float]) -> float:
-    return _pct(values, 50)
 
 
 # --- the key material both processes share ------------------------------------------------
@@ -289,7 +268,7 @@ def _raw_sink(sink: _Sink) -> Callable[[str, bytes], None]:
 
 
 def _responder() -> int:
-    """``python -m skyseal.cli._bench_transport``: set up from stdin, serve until stdin closes."""
+    """``python -m skyseal.lab.bench.transport``: set up from stdin, serve until stdin closes."""
     from skyseal.crypto import DecryptionKey, SigningKey  # noqa: PLC0415
     from skyseal.keyring import (  # noqa: PLC0415
         AuthorityCertificate,
@@ -335,7 +314,7 @@ def _responder() -> int:
             else:
                 nodes.append(_responder_node(cand, session, idents[fam], trust=trust,
                                              store=store, authorizer=authorizer))
-        sys.stdout.buffer.write(_TAG + b"ready\n")
+        sys.stdout.write(_TAG + "ready\n")
         sys.stdout.flush()
         for _line in sys.stdin:  # the driver closes stdin when it is done
             pass
@@ -727,8 +706,8 @@ def _pacing(p: str, base: bytes, *, count: int, rounds: int, say: Callable[[str]
                 times[name, False].append(step(name))
     return PacingRow(
         payload=p, suite=DEFAULT_SUITE, samples=per_round * rounds,
-        paced={k: (_pct(times[k, True], 50), _pct(times[k, True], 99)) for k in PACING_STEPS},
-        b2b={k: (_pct(times[k, False], 50), _pct(times[k, False], 99)) for k in PACING_STEPS})
+        paced={k: (pct(times[k, True], 50), pct(times[k, True], 99)) for k in PACING_STEPS},
+        b2b={k: (pct(times[k, False], 50), pct(times[k, False], 99)) for k in PACING_STEPS})
 
 
 def _ratios(num: dict[int, float], den: dict[int, float]) -> list[float]:
@@ -755,62 +734,27 @@ def _warm_up(c: _Cand, base: bytes) -> None:
             raise RuntimeError(f"candidate {c.name}: no acknowledgement from the responder")
 
 
-class _Responder:
-    """The responder process; killed by pid when the driver is done."""
+def _start_responder(doc: dict[str, Any]) -> Child:
+    """The responder process, given its set-up and ready; ended by pid when the driver is done.
 
-    def __init__(self, doc: dict[str, Any]) -> None:
-        env = dict(os.environ)
-        env.setdefault("RUST_LOG", "error")
-        self.proc = subprocess.Popen(  # our own interpreter and module
-            [sys.executable, "-m", "skyseal.cli._bench_transport"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
-        self._lines: queue.Queue[bytes] = queue.Queue()
-        self._reader = threading.Thread(target=self._read, name="bench-responder-out",
-                                        daemon=True)
-        try:
-            self._reader.start()
-            assert self.proc.stdin is not None
-            self.proc.stdin.write(json.dumps(doc).encode() + b"\n")
-            self.proc.stdin.flush()
-        except BaseException:
-            self.stop()
-            raise
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            if line.startswith(_TAG):
-                self._lines.put(line[len(_TAG):].strip())
-            else:  # Zenoh logs: not ours to parse, passed on
-                sys.stderr.write(line.decode("utf-8", "replace"))
-        self._lines.put(b"eof")
-
-    def alive(self) -> bool:
-        """Whether the process still runs."""
-        return self.proc.poll() is None
-
-    def wait_ready(self) -> None:
-        try:
-            line = self._lines.get(timeout=_READY_S)
-        except queue.Empty:
-            raise RuntimeError("the responder process did not get ready") from None
-        if line != b"ready":
-            raise RuntimeError(f"the responder process failed (exit status {self.proc.poll()})")
-
-    def stop(self) -> None:
-        with contextlib.suppress(OSError):
-            assert self.proc.stdin is not None
-            self.proc.stdin.close()
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            self.proc.wait(timeout=5)
-        if self.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.proc.pid, signal.SIGKILL)
-            self.proc.wait(timeout=5)
-        if self._reader.ident is not None:
-            self._reader.join(timeout=5)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
+    Raises:
+        RuntimeError: it exited or did not get ready.
+    """
+    env = dict(os.environ)
+    env.setdefault("RUST_LOG", "error")
+    # our own interpreter and module; its stderr and Zenoh's log lines are passed on
+    child = Child("the responder process", [sys.executable, "-m", "skyseal.lab.bench.transport"],
+                  env=env, stdin=True, tag=_TAG, stop_signal=None)
+    try:
+        child.send(json.dumps(doc))
+        line = child.wait_line(lambda tagged, _s: tagged, _READY_S, "ready line")
+    except BaseException:
+        child.stop(timeout=5)
+        raise
+    if line != "ready":
+        status = child.stop(timeout=5)
+        raise RuntimeError(f"the responder process failed (exit status {status})")
+    return child
 
 
 def run(
@@ -843,16 +787,16 @@ def run(
     Raises:
         RuntimeError: the responder process failed or a candidate never answered.
     """
-    from skyseal.cli._bench_crypto import PAYLOADS as BODIES  # noqa: PLC0415
     from skyseal.crypto import DecryptionKey, Family  # noqa: PLC0415
+    from skyseal.lab.bench.crypto import PAYLOADS as BODIES  # noqa: PLC0415
 
     say = progress or (lambda _m: None)
     cands = [BASELINE, *[c for c in dict.fromkeys(candidates) if c != BASELINE]]
     counts = {p: (300 if p == "setpoint" else 100) for p in payloads} | (pings or {})
     bodies = {p: BODIES[p]() for p in payloads}
     tmp = Path(tempfile.mkdtemp(prefix="skyseal-bench-"))
-    ports = {c: _free_port() for c in cands}
-    responder: _Responder | None = None
+    ports = {c: free_port() for c in cands}
+    responder: Child | None = None
     drivers: list[_Cand] = []
     load0 = os.getloadavg()
     started = time.monotonic()
@@ -866,8 +810,7 @@ def run(
         doc["ports"] = ports
         dummies = [DecryptionKey.generate(Family.ED25519).public()
                    for _ in range(max(RECIPIENTS) - 1)]
-        responder = _Responder(doc)
-        responder.wait_ready()
+        responder = _start_responder(doc)
         for c in cands:
             fam = _family(c)
             tls = None
@@ -902,7 +845,7 @@ def run(
             with contextlib.suppress(Exception):
                 d.session.close()
         if responder is not None:
-            responder.stop()
+            responder.stop(timeout=5)
         shutil.rmtree(tmp, ignore_errors=True)
     config = {
         "rate_hz": RATE_HZ, "pings": counts, "ping_block": ping_block,
@@ -934,16 +877,16 @@ def _latency(p: str, base: bytes, drivers: Sequence[_Cand], *, count: int, ping_
         for d in _turn(drivers, r):
             lost[d.name] += _ping_round(d, base, per_round, paced[d.name], paced=True)
             lost[d.name] += _ping_round(d, base, per_round, b2b[d.name], paced=False)
-    z = {k: _pct(paced[BASELINE], k) / 2 for k in (50, 99)}
-    zb = {k: _pct(b2b[BASELINE], k) / 2 for k in (50, 99)}
+    z = {k: pct(paced[BASELINE], k) / 2 for k in (50, 99)}
+    zb = {k: pct(b2b[BASELINE], k) / 2 for k in (50, 99)}
     out = []
     for d in drivers:
         v, vb = paced[d.name], b2b[d.name]
-        o50, o99 = _pct(v, 50) / 2, _pct(v, 99) / 2
-        b50, b99 = _pct(vb, 50) / 2, _pct(vb, 99) / 2
+        o50, o99 = pct(v, 50) / 2, pct(v, 99) / 2
+        b50, b99 = pct(vb, 50) / 2, pct(vb, 99) / 2
         out.append(LatencyRow(
             payload=p, size=len(base), candidate=d.name, samples=len(v), lost=lost[d.name],
-            rtt_p50_us=_pct(v, 50), rtt_p99_us=_pct(v, 99), oneway_p50_us=o50,
+            rtt_p50_us=pct(v, 50), rtt_p99_us=pct(v, 99), oneway_p50_us=o50,
             oneway_p99_us=o99, added_p50_us=o50 - z[50], added_p99_us=o99 - z[99],
             oneway_b2b_p50_us=b50, oneway_b2b_p99_us=b99, added_b2b_p50_us=b50 - zb[50],
             added_b2b_p99_us=b99 - zb[99]))
@@ -958,12 +901,12 @@ def _turn(items: Sequence[_T], r: int) -> list[_T]:
 
 def _row(p: str, base: bytes, name: str, *, n: int, a: _Acc, ratio: list[float]
          ) -> ThroughputRow:
-    rate = _median(list(a.rates.values()))
+    rate = median(list(a.rates.values()))
     return ThroughputRow(
         payload=p, size=len(base), candidate=name, recipients=n,
-        samples_per_s=rate, mb_per_s=rate * len(base) / 1e6, ratio=_median(ratio),
-        rx_cpu_us=_median(list(a.rx_cpu.values())), tx_cpu_us=_median(list(a.tx_cpu.values())),
-        rx_switches=_median(list(a.rx_switches.values())),
+        samples_per_s=rate, mb_per_s=rate * len(base) / 1e6, ratio=median(ratio),
+        rx_cpu_us=median(list(a.rx_cpu.values())), tx_cpu_us=median(list(a.tx_cpu.values())),
+        rx_switches=median(list(a.rx_switches.values())),
         sent=a.sent, delivered=a.delivered, lost=a.lost, stalled=a.stalled,
         rejected=a.rejected, rounds=tuple(round(a.rates[r]) for r in sorted(a.rates)),
         rx_cpu_rounds=tuple(round(a.rx_cpu[r], 1) for r in sorted(a.rx_cpu)))
