@@ -16,18 +16,37 @@ table), the :class:`~skyseal.transport._fanout.FanOut` and the sample queues.
 It is not thread-safe: the node calls it under one lock and runs the actions
 outside it.
 
+The receive pipeline (docs/transport.md §4):
+
+1. **Ingress filter** (:meth:`ReceiveCore.feed`, on Zenoh's thread):
+   :meth:`~skyseal.crypto.Receiver.precheck`, constant work per sample. What
+   fails is rejected at once and never queued.
+2. **Per-stream queues.** A *stream* is ``(sender id, epoch)`` as the header
+   says. A stream some sample of which verified (opened, or held for its key
+   after its signature checked) has a bounded queue of its own; samples of
+   every other stream, the unknown and the failing, share one small queue.
+   Both drop their oldest sample when full.
+3. **Verified first** (:meth:`ReceiveCore.step`): the worker serves the
+   verified streams round-robin; the shared queue only when none of them has
+   work, and at most ``unverified_rate`` samples a second. So a verified
+   stream's wait does not depend on how much junk arrives.
+4. Only then the expensive steps (``Receiver.open``: hash, signature, unwrap,
+   decrypt), bounded by the route's cap.
+
 Inline subscriptions: :meth:`ReceiveCore.feed` opens a sample at once (on
 the caller's thread) when its subscription is ``inline``, its key matches
-that subscription only and the worker has nothing of its stream (queued, in
-hand or held); otherwise it queues it. The worker's :meth:`ReceiveCore.step`
-takes one item and returns what it led to; :meth:`ReceiveCore.done` tells the
-core that those actions ran, so the stream may go back to the inline path.
+that subscription only, its stream has verified and the worker has nothing of
+that stream (queued, in hand or held); otherwise it queues it. The worker's
+:meth:`ReceiveCore.step` takes one item and returns what it led to;
+:meth:`ReceiveCore.done` tells the core that those actions ran, so the stream
+may go back to the inline path.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections import Counter, deque
+import itertools
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Final
@@ -51,6 +70,10 @@ __all__ = [
 
 _MAGIC: Final = b"SKSL"
 _MATCH_CACHE: Final = 1024
+_MAX_STREAMS: Final = 4096  # verified streams remembered (least recently verified go first)
+
+StreamKey = tuple[bytes, int]
+"""``(sender id, epoch)`` as an envelope's header says (unauthenticated until opened)."""
 
 
 def sender_id_of(data: bytes) -> bytes | None:
@@ -58,6 +81,11 @@ def sender_id_of(data: bytes) -> bytes | None:
     if len(data) < 24 or data[:4] != _MAGIC or data[4] != 1:
         return None
     return bytes(data[8:24])
+
+
+def _stream_of(data: bytes) -> StreamKey:
+    """The stream of an envelope the ingress filter passed (its fixed header is whole)."""
+    return bytes(data[8:24]), int.from_bytes(data[24:32], "big")
 
 
 # --- actions --------------------------------------------------------------------------
@@ -106,11 +134,28 @@ class Route:
     keyexpr: str
     content_type: str | None
     suites: tuple[Suite, ...]
-    queue_size: int
+    queue_size: int  # per stream, for this subscription's samples
     inline: bool = False
     max_payload: int | None = None  # the route's payload cap (None: the receiver's)
-    overflow: int = 0  # samples of this subscription dropped from a full queue
-    inbox: deque[tuple[str, bytes, float]] = field(default_factory=deque)
+    overflow: int = 0  # samples of this subscription dropped from a full stream queue
+
+
+@dataclass(slots=True)
+class _Sample:
+    sub: int
+    keyexpr: str
+    data: bytes = field(repr=False)
+    since: float
+    stream: StreamKey
+
+
+@dataclass(slots=True)
+class _Stream:
+    """A stream that has verified: its own queue, its place in the round-robin."""
+
+    key: StreamKey
+    queue: deque[_Sample] = field(default_factory=deque)
+    ready: bool = False  # in the round-robin of streams with queued samples
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,7 +171,30 @@ class _SenderResult:
     known: bool
 
 
-_Stream = tuple[int, bytes | None, str]  # (subscription, sender id, keyexpr) on the worker
+class _Bucket:
+    """A token bucket over the core's monotonic ``now`` (seconds)."""
+
+    __slots__ = ("burst", "last", "rate", "tokens")
+
+    def __init__(self, rate: float, burst: float, now: float) -> None:
+        self.rate, self.burst, self.tokens, self.last = rate, burst, burst, now
+
+    def _fill(self, now: float) -> None:
+        if now > self.last:
+            self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
+            self.last = now
+
+    def take(self, now: float) -> bool:
+        self._fill(now)
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+    def ready_at(self, now: float) -> float:
+        """When a token will be there (``now`` if one is)."""
+        self._fill(now)
+        return now if self.tokens >= 1.0 else now + (1.0 - self.tokens) / self.rate
 
 
 class ReceiveCore:
@@ -135,21 +203,27 @@ class ReceiveCore:
     Args:
         receiver: the node's receiver (the core is its only user).
         trust: the receiver's trust store (fan-out copies re-check revocation).
-        metrics: counts ``held``, ``overflow`` and ``unwraps`` here.
+        metrics: counts ``held``, ``overflow``, ``filtered``, ``unverified_dropped``
+            and ``unwraps`` here.
         hold_seconds: how long a sample may wait for its key or sender.
         key_query_interval: least seconds between key queries per stream.
         fanout_seconds: how long a fan-out copy is remembered.
         look_up_senders: whether ``UNKNOWN_SENDER`` samples are held for a look-up.
         now: the monotonic time at creation (seconds).
+        unverified_rate: samples of streams that have not verified opened per
+            second at most (the burst is a quarter second's worth, at least 1).
+        unverified_queue: the shared queue of those samples (oldest dropped).
     """
 
-    __slots__ = ("_control", "_fanout", "_holds", "_in_hand", "_look_up", "_match_cache",
-                 "_metrics", "_now", "_order", "_receiver", "_routes", "_rr", "_trust",
-                 "_unwraps_seen", "_worker")
+    __slots__ = ("_budget", "_control", "_fanout", "_holds", "_in_hand", "_look_up",
+                 "_match_cache", "_metrics", "_now", "_pending", "_ready", "_receiver",
+                 "_routes", "_streams", "_trust", "_unverified", "_unverified_size",
+                 "_unwraps_seen")
 
     def __init__(self, receiver: Receiver, trust: TrustStore, *, metrics: Metrics,
                  hold_seconds: float, key_query_interval: float, fanout_seconds: float,
-                 look_up_senders: bool, now: float) -> None:
+                 look_up_senders: bool, now: float, unverified_rate: float = 200.0,
+                 unverified_queue: int = 64) -> None:
         self._receiver = receiver
         self._trust = trust
         self._metrics = metrics
@@ -159,12 +233,15 @@ class ReceiveCore:
         self._holds = HoldBook(ttl=hold_seconds, query_interval=key_query_interval, clock=clock)
         self._fanout = FanOut(ttl=fanout_seconds, clock=clock)
         self._routes: dict[int, Route] = {}
-        self._order: list[int] = []
-        self._rr = 0
         self._match_cache: dict[str, tuple[int, ...]] = {}
         self._control: deque[_KeyReply | _SenderResult] = deque()
-        self._worker: Counter[_Stream] = Counter()  # samples queued for the worker, per stream
-        self._in_hand: _Stream | None = None  # the stream of the worker's current step
+        self._streams: OrderedDict[StreamKey, _Stream] = OrderedDict()  # verified, LRU
+        self._ready: deque[_Stream] = deque()  # verified streams with samples, round-robin
+        self._unverified: deque[_Sample] = deque()
+        self._unverified_size = unverified_queue
+        self._budget = _Bucket(unverified_rate, max(1.0, unverified_rate / 4), now)
+        self._pending: Counter[StreamKey] = Counter()  # queued samples per stream, all queues
+        self._in_hand: StreamKey | None = None  # the stream of the worker's current step
         self._unwraps_seen = receiver.unwraps
 
     def _clock(self) -> float:
@@ -180,24 +257,33 @@ class ReceiveCore:
         """The hold book (read it under the node's lock)."""
         return self._holds
 
+    def verified(self, sender_id: bytes, epoch: int) -> bool:
+        """Whether the stream ``(sender_id, epoch)`` has verified (is served first)."""
+        return (sender_id, epoch) in self._streams
+
     # --- subscriptions ------------------------------------------------------------
 
     def add(self, route: Route) -> None:
         """Start routing samples to ``route``."""
         self._routes[route.id] = route
-        self._order.append(route.id)
         self._match_cache.clear()
 
     def remove(self, sub: int) -> None:
         """Stop routing to subscription ``sub``; its queued samples are dropped."""
-        route = self._routes.pop(sub, None)
-        if route is None:
+        if self._routes.pop(sub, None) is None:
             return
-        route.inbox.clear()
-        self._order.remove(sub)
         self._match_cache.clear()
-        for stream in [s for s in self._worker if s[0] == sub]:
-            del self._worker[stream]
+        for stream in self._streams.values():
+            self._drop_sub(stream.queue, sub)
+        self._drop_sub(self._unverified, sub)
+
+    def _drop_sub(self, queue: deque[_Sample], sub: int) -> None:
+        keep = [s for s in queue if s.sub != sub]
+        for s in queue:
+            if s.sub == sub:
+                self._unpend(s.stream)
+        queue.clear()
+        queue.extend(keep)
 
     def route(self, sub: int) -> Route | None:
         """The live subscription ``sub``, or ``None``."""
@@ -232,12 +318,13 @@ class ReceiveCore:
         window): what fails is rejected here, counted as ``filtered``, and never
         queued; no hash, signature or unwrap is spent on it. An unknown sender
         is held for a look-up instead when the hold book's budget allows.
+        What passes goes to its stream's queue if the stream has verified, else
+        to the shared queue of unverified streams.
 
         Returns:
             What to do now: the filter's rejection; for an inline subscription
             whose sample could be opened at once, its delivery or rejection;
-            otherwise nothing (the sample is queued for :meth:`step`, or dropped
-            and counted as ``overflow`` when the subscription's queue is full).
+            otherwise nothing (the sample is queued for :meth:`step`).
         """
         self._now = now
         route = self._routes.get(sub)
@@ -251,9 +338,14 @@ class ReceiveCore:
                                          replay=single)
         if reason is not None:
             return self._filtered(route, keyexpr, data, now, reason)
-        if route.inline and single and self._inline_ok(route, keyexpr, data):
-            return self._inline(route, keyexpr, data, now)
-        self._queue(route, keyexpr, data, now)
+        key = _stream_of(data)
+        stream = self._streams.get(key)
+        if stream is None:
+            self._queue_unverified(_Sample(sub, keyexpr, data, now, key))
+            return []
+        if route.inline and single and not self._stream_busy(key, keyexpr):
+            return self._process(route, keyexpr, data, now)
+        self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key))
         return []
 
     def too_large(self, sub: int, keyexpr: str) -> list[Action]:
@@ -271,31 +363,39 @@ class ReceiveCore:
         self._metrics.add("filtered")
         return [Reject(route.id, keyexpr, reason)]
 
-    def _stream_busy(self, stream: _Stream) -> bool:
-        """Whether the worker has samples of ``stream``: queued, in hand or held."""
-        _sub, sid, keyexpr = stream
-        if self._worker[stream] or self._in_hand == stream:
+    def _stream_busy(self, key: StreamKey, keyexpr: str) -> bool:
+        """Whether the worker has samples of the stream: queued, in hand or held."""
+        if self._pending[key] or self._in_hand == key:
             return True
-        return sid is not None and (self._holds.waiting_for_key(sid, keyexpr)
-                                    or self._holds.waiting_for_sender(sid))
+        sid = key[0]
+        return self._holds.waiting_for_key(sid, keyexpr) or self._holds.waiting_for_sender(sid)
 
-    def _inline_ok(self, route: Route, keyexpr: str, data: bytes) -> bool:
-        # not behind older samples of its stream, nor released after them
-        return not self._stream_busy((route.id, sender_id_of(data), keyexpr))
-
-    def _inline(self, route: Route, keyexpr: str, data: bytes, now: float) -> list[Action]:
-        result = self._open(route, keyexpr, data)
-        if isinstance(result, Reason):
-            return self._rejected(route, keyexpr, data, now, result)
-        return [] if result.is_key else [Deliver(route.id, result)]
-
-    def _queue(self, route: Route, keyexpr: str, data: bytes, now: float) -> None:
-        if len(route.inbox) >= route.queue_size:
-            route.overflow += 1
+    def _queue_verified(self, stream: _Stream, route: Route, sample: _Sample) -> None:
+        if len(stream.queue) >= route.queue_size:
+            old = stream.queue.popleft()  # the oldest: a stale setpoint is worth least
+            self._unpend(old.stream)
+            dropped = self._routes.get(old.sub, route)
+            dropped.overflow += 1
             self._metrics.add("overflow")
-            return
-        route.inbox.append((keyexpr, data, now))
-        self._worker[(route.id, sender_id_of(data), keyexpr)] += 1
+        stream.queue.append(sample)
+        self._pending[sample.stream] += 1
+        if not stream.ready:
+            stream.ready = True
+            self._ready.append(stream)
+
+    def _queue_unverified(self, sample: _Sample) -> None:
+        if len(self._unverified) >= self._unverified_size:
+            self._unpend(self._unverified.popleft().stream)
+            self._metrics.add("unverified_dropped")
+        self._unverified.append(sample)
+        self._pending[sample.stream] += 1
+
+    def _unpend(self, key: StreamKey) -> None:
+        left = self._pending[key] - 1
+        if left > 0:
+            self._pending[key] = left
+        else:
+            del self._pending[key]
 
     # --- the worker side ------------------------------------------------------------
 
@@ -308,24 +408,30 @@ class ReceiveCore:
         self._control.append(_SenderResult(sender_id, known))
 
     def pending(self) -> bool:
-        """Whether :meth:`step` has a control result or a sample to take."""
-        return bool(self._control) or any(r.inbox for r in self._routes.values())
+        """Whether :meth:`step` has a control result or a queued sample (verified or not)."""
+        return bool(self._control or self._ready or self._unverified)
 
     def idle(self) -> bool:
         """Whether the worker has no sample at all: none queued, in hand or held."""
-        return not self._worker and self._in_hand is None and not len(self._holds) \
-            and not self.pending()
+        return not self._pending and self._in_hand is None and not len(self._holds) \
+            and not self._control
 
     def next_deadline(self) -> float | None:
-        """When :meth:`step` next has timed work (holds expiring or re-queried)."""
-        return self._holds.next_deadline()
+        """When :meth:`step` next has timed work: holds expiring or re-queried, or a
+        token for the unverified queue."""
+        deadline = self._holds.next_deadline()
+        if self._unverified and not self._ready and not self._control:
+            at = self._budget.ready_at(self._now)
+            deadline = at if deadline is None else min(deadline, at)
+        return deadline
 
     def step(self, now: float) -> list[Action] | None:
-        """The worker's next piece of work: control results first, then samples.
+        """The worker's next piece of work: control results, then verified streams
+        round-robin, then (within the budget) the unverified queue.
 
         Returns:
             The actions it led to (possibly none), or ``None`` when there was
-            nothing to do. Call :meth:`done` once the actions ran.
+            nothing to do now. Call :meth:`done` once the actions ran.
         """
         self._now = now
         out: list[Action] | None = None
@@ -334,14 +440,12 @@ class ReceiveCore:
             out = (self._on_key_reply(item) if isinstance(item, _KeyReply)
                    else self._on_sender_result(item))
         else:
-            taken = self._take()
-            if taken is not None:
-                route, keyexpr, data, since = taken
-                self._in_hand = (route.id, sender_id_of(data), keyexpr)
-                self._worker[self._in_hand] -= 1
-                if self._worker[self._in_hand] <= 0:
-                    del self._worker[self._in_hand]
-                out = self._process(route, keyexpr, data, since)
+            sample = self._take(now)
+            if sample is not None:
+                route = self._routes.get(sample.sub)
+                self._in_hand = sample.stream
+                out = [] if route is None else self._process(
+                    route, sample.keyexpr, sample.data, sample.since)
         due = self._housekeeping()
         if due:
             out = [*(out or []), *due]
@@ -351,15 +455,24 @@ class ReceiveCore:
         """The actions of the last :meth:`step` ran: its stream may go inline again."""
         self._in_hand = None
 
-    def _take(self) -> tuple[Route, str, bytes, float] | None:
-        """The next queued sample, round-robin over subscriptions."""
-        n = len(self._order)
-        for i in range(n):
-            route = self._routes[self._order[(self._rr + i) % n]]
-            if route.inbox:
-                self._rr = (self._rr + i + 1) % n
-                keyexpr, data, since = route.inbox.popleft()
-                return route, keyexpr, data, since
+    def _take(self, now: float) -> _Sample | None:
+        """The next sample: verified streams round-robin, else one unverified if budget."""
+        while self._ready:
+            stream = self._ready.popleft()
+            if not stream.queue:
+                stream.ready = False
+                continue
+            sample = stream.queue.popleft()
+            if stream.queue:
+                self._ready.append(stream)  # its turn again after the others'
+            else:
+                stream.ready = False
+            self._unpend(sample.stream)
+            return sample
+        if self._unverified and self._budget.take(now):
+            sample = self._unverified.popleft()
+            self._unpend(sample.stream)
+            return sample
         return None
 
     def _housekeeping(self) -> list[Action]:
@@ -370,6 +483,34 @@ class ReceiveCore:
                                     h.reason) for h in self._holds.expired()]
         out += [AskKey(sid, keyexpr) for sid, keyexpr in self._holds.requery()]
         return out
+
+    # --- verified streams -----------------------------------------------------------
+
+    def _promote(self, key: StreamKey) -> None:
+        """Stream ``key`` verified: serve it first from now on (and what it has waiting)."""
+        stream = self._streams.get(key)
+        if stream is not None:
+            self._streams.move_to_end(key)
+            return
+        stream = self._streams[key] = _Stream(key)
+        if self._pending[key]:  # its older samples wait in the shared queue: move them
+            mine = [s for s in self._unverified if s.stream == key]
+            rest = [s for s in self._unverified if s.stream != key]
+            self._unverified.clear()
+            self._unverified.extend(rest)
+            stream.queue.extend(mine)
+            if mine:
+                stream.ready = True
+                self._ready.append(stream)
+        if len(self._streams) > _MAX_STREAMS:
+            # forget the least recently verified idle streams (a few looked at, O(1));
+            # forgotten, a stream is unverified again until its next sample opens
+            for old_key in list(itertools.islice(self._streams, 8)):
+                old = self._streams[old_key]
+                if not old.queue and not old.ready and old_key != self._in_hand:
+                    del self._streams[old_key]
+                    if len(self._streams) <= _MAX_STREAMS:
+                        break
 
     # --- opening --------------------------------------------------------------------
 
@@ -402,7 +543,10 @@ class ReceiveCore:
                 return self._copy(route, copy)
         result = self._open(route, keyexpr, data)
         if isinstance(result, Reason):
+            if result is Reason.UNKNOWN_KEY:  # its signature verified: a genuine stream
+                self._promote(_stream_of(data))
             return self._rejected(route, keyexpr, data, since, result)
+        self._promote((result.sender.sender_id, result.epoch))
         if digest is not None:
             self._fanout.add(digest, result, set(self.matching(keyexpr)) - {route.id})
         out: list[Action] = []
@@ -461,7 +605,7 @@ class ReceiveCore:
             return [Reject(None, reply.keyexpr, exc.reason)]  # e.g. a rogue responder's junk
         finally:
             self._count_unwraps()
-        del opened  # a KEY envelope: the key is in the cache now (data would be odd, harmless)
+        self._promote((opened.sender.sender_id, opened.epoch))
         return self._release_key(reply.sender_id, reply.keyexpr)
 
     def _on_sender_result(self, result: _SenderResult) -> list[Action]:

@@ -24,6 +24,7 @@ COUNTERS: Final = (
     "accepted",        # messages delivered to a subscriber (one per subscriber)
     "overflow",        # samples dropped: a subscriber's queue or channel was full
     "filtered",        # samples the ingress filter rejected before any queue (and rejected.*)
+    "unverified_dropped",  # samples of unverified streams dropped from their shared queue
     "handler_error",   # a subscriber's handler raised
     "held",            # samples held while a key or a sender certificate was fetched
     "key_queries",     # key-recovery queries sent

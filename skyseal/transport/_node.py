@@ -196,6 +196,12 @@ class NodeOptions:
             2**30); ``subscriber(max_payload=)`` narrows it per route. A sample
             longer than the cap plus the envelope's header allowance is rejected
             ``too_large`` before Zenoh's buffer is even copied.
+        unverified_rate: samples of streams that have not verified yet (unknown
+            or failing senders, a new publisher's first samples) opened per
+            second at most, all together; they wait while any verified stream
+            has work (docs/transport.md §4).
+        unverified_queue: the shared queue of those samples; when full, the
+            oldest is dropped (``unverified_dropped``).
     """
 
     max_age_seconds: float = 2.0
@@ -211,20 +217,23 @@ class NodeOptions:
     trust_wait_seconds: float = 5.0
     key_cache_size: int = 1024
     max_payload: int = DEFAULT_MAX_PAYLOAD
+    unverified_rate: float = 200.0
+    unverified_queue: int = 64
 
     def __post_init__(self) -> None:
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
                      "key_query_timeout", "key_query_interval", "alert_rate",
-                     "trust_wait_seconds"):
+                     "trust_wait_seconds", "unverified_rate"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value <= 0:
                 raise TransportConfigError(f"node option {name} must be a positive number")
         if isinstance(self.queue_size, bool) or not isinstance(self.queue_size, int) \
                 or self.queue_size < 1:
             raise TransportConfigError("node option queue_size must be a positive integer")
-        if isinstance(self.key_cache_size, bool) or not isinstance(self.key_cache_size, int) \
-                or self.key_cache_size < 1:
-            raise TransportConfigError("node option key_cache_size must be a positive integer")
+        for name in ("key_cache_size", "unverified_queue"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise TransportConfigError(f"node option {name} must be a positive integer")
         if not _is_payload_cap(self.max_payload):
             raise TransportConfigError(
                 f"node option max_payload must be an integer in 0..{MAX_PAYLOAD_LIMIT}")
@@ -518,7 +527,9 @@ class SecureNode:
                                  hold_seconds=opts.hold_seconds,
                                  key_query_interval=opts.key_query_interval,
                                  fanout_seconds=opts.max_age_seconds + opts.max_skew_seconds,
-                                 look_up_senders=self._hook is not None, now=time.monotonic())
+                                 look_up_senders=self._hook is not None, now=time.monotonic(),
+                                 unverified_rate=opts.unverified_rate,
+                                 unverified_queue=opts.unverified_queue)
         name = identity.name
         self._threads = [
             threading.Thread(target=self._work, name=f"skyseal-rx-{name}", daemon=True),

@@ -11,6 +11,7 @@ import hashlib
 import itertools
 import os
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
@@ -135,8 +136,12 @@ def reasons(actions: Sequence[Action]) -> list[Reason]:
 def test_inline_sample_is_delivered_by_feed_worker_sample_by_step(rig: Rig) -> None:
     inline = rig.sub(CMD, inline=True)
     s = rig.sender()
+    # a stream's first sample has not verified: the worker opens it, within its budget
+    assert rig.feed(inline, s.seal(b"zero", keyexpr=CMD)) == []
+    assert payloads(rig.drain()) == [b"zero"]
+    assert rig.core.verified(rig.members.gcs.sender_id, s.epoch)
     got = rig.feed(inline, s.seal(b"one", keyexpr=CMD))
-    assert payloads(got) == [b"one"]
+    assert payloads(got) == [b"one"]  # a verified stream: opened right where it arrived
     assert rig.core.step(rig.now) is None  # nothing was queued
 
     queued = rig.sub(OTHER)
@@ -159,7 +164,9 @@ def test_unknown_key_is_held_asked_for_and_released_in_order(rig: Rig) -> None:
     first = s.seal(b"first", keyexpr=CMD, include_key=False)
     second = s.seal(b"second", keyexpr=CMD, include_key=True)
     sid = rig.members.gcs.sender_id
-    assert rig.feed(sub, first) == [AskKey(sid, CMD)]
+    assert rig.feed(sub, first) == []
+    assert rig.drain() == [AskKey(sid, CMD)]  # its signature verified: the stream too
+    assert rig.core.verified(sid, s.epoch)
     assert rig.core.holds.state_of(sid, CMD) is SlotState.KEY_WAIT
     assert rig.metrics.get("held") == 1
     # the stream is the worker's now: the next sample is not opened inline
@@ -241,12 +248,17 @@ def test_overlapping_subscriptions_each_get_one_copy(rig: Rig) -> None:
 def test_a_full_queue_overflows_and_a_removed_subscription_gets_nothing(rig: Rig) -> None:
     sub = rig.sub(CMD, queue_size=2)
     s = rig.sender()
+    rig.feed(sub, s.seal(b"first", keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"first"]
     for i in range(4):
         rig.feed(sub, s.seal(b"%d" % i, keyexpr=CMD))
     route = rig.core.route(sub)
     assert route is not None
     assert route.overflow == 2
     assert rig.metrics.get("overflow") == 2
+    assert payloads(rig.drain()) == [b"2", b"3"]  # the oldest went first
+    for i in range(2):
+        rig.feed(sub, s.seal(b"%d" % i, keyexpr=CMD))
     rig.core.remove(sub)
     assert rig.drain() == []
     assert rig.core.idle()
@@ -255,6 +267,8 @@ def test_a_full_queue_overflows_and_a_removed_subscription_gets_nothing(rig: Rig
 def test_opened_values_are_those_of_the_receiver(rig: Rig) -> None:
     sub = rig.sub(CMD, inline=True)
     s = rig.sender()
+    rig.feed(sub, s.seal(b"first", keyexpr=CMD, content_type="t/x"))
+    rig.drain()
     (action,) = rig.feed(sub, s.seal(b"v", keyexpr=CMD, content_type="t/x"))
     assert isinstance(action, Deliver)
     opened: Opened = action.opened
@@ -365,6 +379,139 @@ def test_the_filter_judges_the_window_on_one_route_and_the_fan_out_on_several(
     assert rig.feed(exact, both) == []  # with two routes, copies are judged on the worker
     assert rig.feed(wide, both) == []
     assert reasons(rig.drain()) == [Reason.REPLAYED, Reason.REPLAYED]
+
+
+# --- fair scheduling -------------------------------------------------------------------
+
+
+class Flood:
+    """Junk of one kind, cheap per sample (a pool, header fields patched, as a flooder does)."""
+
+    def __init__(self, rig: Rig, kind: str, captures: list[bytes]) -> None:
+        m = rig.members
+        self.kind, self.rig, self.captures, self.n = kind, rig, captures, 0
+        stranger = NodeIdentity.generate("stranger", role="gcs")
+        if kind == "insider stream":  # a granted fleet member flooding genuine envelopes
+            self.insider = rig.sender(m.gcs2)
+        pool_sender = rig.sender(stranger)
+        self.pool = [pool_sender.seal(b"j" * 40, keyexpr=CMD) for _ in range(16)]
+        self.big = rig.sender().seal(b"x" * 5000, keyexpr=CMD)
+        self.gcs_id = m.gcs.sender_id
+
+    def next(self) -> bytes:
+        self.n += 1
+        kind = self.kind
+        if kind == "garbage":
+            return os.urandom(16 + self.n % 500)
+        if kind == "oversized":
+            return self.big
+        if kind == "replay":
+            return self.captures[self.n % len(self.captures)]
+        if kind == "insider stream":
+            return self.insider.seal(b"i", keyexpr=CMD)
+        base = bytearray(self.pool[self.n % len(self.pool)])
+        base[32:40] = base[56:64] = (self.n + 1).to_bytes(8, "big")  # seq, and the nonce's
+        base[40:48] = self.rig.wall.us.to_bytes(8, "big")  # fresh: meets the check it aims at
+        if kind == "random sender ids":
+            base[8:24] = os.urandom(16)
+        elif kind == "known sender, bad signature":  # passes the filter: only a signature fails
+            base[8:24] = self.gcs_id
+        return bytes(base)  # "uncertified sender": as signed by a key nobody certified
+
+
+FLOOD_KINDS = {  # kind: the reasons its samples end with (besides unverified_dropped)
+    "garbage": {Reason.MALFORMED},
+    "uncertified sender": {Reason.UNKNOWN_SENDER},
+    "random sender ids": {Reason.UNKNOWN_SENDER},
+    "known sender, bad signature": {Reason.BAD_SIGNATURE},
+    "oversized": {Reason.TOO_LARGE},
+    "replay": {Reason.REPLAYED},
+    # genuine and granted, in a verified stream of its own: what the worker cannot keep up
+    # with is dropped from that stream's queue, key blocks too (then unknown_key)
+    "insider stream": {Reason.UNKNOWN_KEY},
+}
+
+
+@pytest.mark.parametrize("kind", FLOOD_KINDS)
+def test_a_flood_of_any_kind_never_delays_a_verified_stream(members: Members,
+                                                            kind: str) -> None:
+    """50 Hz of genuine setpoints through a worker route, 400 junk samples between two of
+    them, and a worker that only gets 10 steps per setpoint (far fewer than the junk):
+    every setpoint is delivered, by the very next step after it arrives. Look-ups and key
+    queries stay within their rate limits whatever the junk."""
+    rig = make_rig(members, look_up=True)  # unknown senders may even be looked up
+    sub = rig.sub(CMD, max_payload=1024)
+    legit = rig.sender()
+    captures: list[bytes] = []
+    first = legit.seal(b"establish", keyexpr=CMD)
+    rig.feed(sub, first)
+    assert payloads(rig.drain()) == [b"establish"]
+    captures.append(first)
+    flood = Flood(rig, kind, captures)
+    delivered: list[bytes] = []
+    waits: list[int] = []
+    rejected: Counter[Reason] = Counter()
+    asks: Counter[type] = Counter()  # type: ignore[type-arg]  # action classes
+    for i in range(60):
+        for _ in range(400):
+            got = rig.core.feed(sub, CMD, flood.next(), rig.now)
+            rejected.update(reasons(got))
+            asks.update(type(a) for a in got if isinstance(a, AskKey | AskSender))
+        rig.now += 0.02  # 50 Hz
+        rig.wall.us += 20_000
+        data = legit.seal(b"sp %d" % i, keyexpr=CMD)
+        captures.append(data)
+        assert rig.core.feed(sub, CMD, data, rig.now) == []  # queued behind nothing
+        for step in range(10):
+            got = rig.core.step(rig.now) or []
+            rig.core.done()
+            rejected.update(reasons(got))
+            asks.update(type(a) for a in got if isinstance(a, AskKey | AskSender))
+            mine = [p for p in payloads(got) if p.startswith(b"sp ")]
+            if mine:
+                delivered += mine
+                waits.append(step)
+    assert delivered == [b"sp %d" % i for i in range(60)]
+    # the verified stream went first; only another verified stream may take one turn
+    assert max(waits) <= (1 if kind == "insider stream" else 0), waits
+    snap = rig.metrics.snapshot()
+    assert snap["internal_error"] == 0
+    # at most 8 look-ups pending, 10 a second overall: 1.2 s of flood, whatever its rate
+    assert asks[AskSender] <= 8 + 10 * 1.2
+    if kind != "insider stream":  # key queries only for signatures that checked
+        assert asks[AskKey] == 0
+    assert set(rejected) <= FLOOD_KINDS[kind], rejected  # each kind met its own check
+    assert set(rejected) == FLOOD_KINDS[kind] or kind == "insider stream", rejected
+    if kind == "known sender, bad signature":
+        # the only kind that reaches a signature check: within the budget (200/s, a
+        # quarter second's burst), the rest waits in the small shared queue, oldest dropped
+        assert 0 < rejected[Reason.BAD_SIGNATURE] <= 200 * 60 * 0.02 + 50
+        assert snap["unverified_dropped"] > 0
+    elif kind != "insider stream":
+        # all at ingress, none queued; a few unknown senders held for a look-up (within
+        # its budget) expire as unknown_sender later
+        still_held = len(rig.core.holds)
+        assert snap["filtered"] + snap["held"] - still_held == sum(rejected.values())
+
+
+def test_a_new_stream_is_verified_through_the_shared_budget_then_served_first(
+        rig: Rig) -> None:
+    sub = rig.sub(CMD)
+    flood = Flood(rig, "known sender, bad signature", [])
+    for _ in range(100):  # the shared queue is full of forgeries
+        rig.core.feed(sub, CMD, flood.next(), rig.now)
+    new = rig.sender()
+    rig.feed(sub, new.seal(b"first", keyexpr=CMD))
+    rig.feed(sub, new.seal(b"second", keyexpr=CMD))
+    delivered: list[bytes] = []
+    for _ in range(40):  # a second of budget: enough for the queue's 64
+        rig.now += 0.025
+        delivered += payloads(rig.drain())
+    assert delivered == [b"first", b"second"]  # its turn came, in order
+    assert rig.core.verified(rig.members.gcs.sender_id, new.epoch)
+    rig.core.feed(sub, CMD, flood.next(), rig.now)
+    rig.feed(sub, new.seal(b"third", keyexpr=CMD))
+    assert payloads(rig.core.step(rig.now) or []) == [b"third"]  # verified: served first
 
 
 # --- the hold transition table -----------------------------------------------------
