@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,12 +12,7 @@ from pathlib import Path
 import pytest
 
 from skyseal.flight import MavlinkSetpointSink, MavResult, NoAckError
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from skyseal.lab import free_port
 
 
 def test_sim_mavlink_face_arms_only_for_the_key(tmp_path: Path) -> None:
@@ -26,7 +20,7 @@ def test_sim_mavlink_face_arms_only_for_the_key(tmp_path: Path) -> None:
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(key.hex())
     key_file.chmod(0o600)
-    port = free_udp_port()
+    port = free_port(udp=True)
     proc = subprocess.Popen(
         [sys.executable, "-m", "skyseal", "sim", "--mavlink", f"udpin:127.0.0.1:{port}",
          "--mavlink-key-file", str(key_file)],
@@ -90,7 +84,7 @@ def _stop(proc: subprocess.Popen[str]) -> tuple[str, str]:
 
 def test_sim_mavlink_refuses_to_start_unsigned() -> None:
     """Without a key and without --insecure the face never comes up."""
-    proc = _sim("--mavlink", f"udpin:127.0.0.1:{free_udp_port()}")
+    proc = _sim("--mavlink", f"udpin:127.0.0.1:{free_port(udp=True)}")
     assert proc.stdout is not None
     first = proc.stdout.readline()  # "" (EOF) when it refused; the ready line if not
     if "running MAVLink face" in first:
@@ -110,7 +104,7 @@ def test_sim_mavlink_key_file_must_be_private(tmp_path: Path) -> None:
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(os.urandom(32).hex())
     key_file.chmod(0o644)
-    proc = _sim("--mavlink", f"udpin:127.0.0.1:{free_udp_port()}",
+    proc = _sim("--mavlink", f"udpin:127.0.0.1:{free_port(udp=True)}",
                 "--mavlink-key-file", str(key_file))
     _, err = _exit(proc)
     assert proc.returncode == 2
@@ -132,7 +126,7 @@ def test_sim_insecure_is_explicit_and_warned(tmp_path: Path) -> None:
     assert alone.returncode == 2
     assert "are for --mavlink URL" in alone.stderr
 
-    port = free_udp_port()
+    port = free_port(udp=True)
     proc = _sim("--mavlink", f"udpin:127.0.0.1:{port}", "--insecure")
     try:
         assert proc.stdout is not None
