@@ -32,6 +32,15 @@ examples:
   skyseal bench gateway --rates 50,500 --check
 """
 
+_EPILOG_FLOOD = """\
+examples:
+  skyseal bench flood                       every kind, 10 s each (about 2.5 minutes)
+  skyseal bench flood --quick               every kind, 4 s each
+  skyseal bench flood --kinds garbage,bad_signature --seconds 20 --check
+  skyseal bench flood --attack-rate 500     paced attackers instead of as fast as they can
+kinds: garbage, uncertified, random_ids, bad_signature, oversized, replay, seq_jump
+"""
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     bench = sub.add_parser("bench", help="run benchmarks",
@@ -102,6 +111,28 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     g.add_argument("--check", action="store_true",
                    help="exit 1 when the gateway issue's latency target is missed")
     g.set_defaults(func=_gateway)
+    f = bsub.add_parser(
+        "flood", help="a 50 Hz setpoint stream through router -> gateway -> ROS 2 under flood",
+        description="A legitimate 50 Hz TrajectorySetpoint stream through an mTLS router, the "
+                    "key service, 'skyseal gateway' and the simulated vehicle, while one "
+                    "attacker process per kind floods the setpoint key from a compromised "
+                    "router's link. Per kind: attack rate, legitimate delivery and latency, "
+                    "whether the vehicle left offboard, gateway CPU and RSS, rejections.",
+        epilog=_EPILOG_FLOOD, formatter_class=argparse.RawDescriptionHelpFormatter)
+    f.add_argument("--kinds", default=None,
+                   help="comma-separated attack kinds, in order (default: all)")
+    f.add_argument("--seconds", type=float, default=None,
+                   help="seconds each kind floods (default 10; --quick 4)")
+    f.add_argument("--attack-rate", type=float, default=0.0, metavar="HZ",
+                   help="samples/s per attacker (default 0: as fast as it can)")
+    f.add_argument("--out", default=None, metavar="DIR",
+                   help="directory for logs, configs and report.json (default: a new temp dir)")
+    f.add_argument("--quick", action="store_true", help="4 s per kind, shorter gaps")
+    f.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    f.add_argument("--check", action="store_true",
+                   help="exit 1 when a goal is missed (>= 99 %% delivery, p99 <= 20 ms, "
+                        "offboard kept, RSS back within 10 MB, nothing foreign at /fmu/in)")
+    f.set_defaults(func=_flood)
 
 
 def _crypto(args: argparse.Namespace) -> int:
@@ -219,6 +250,36 @@ def _gateway(args: argparse.Namespace) -> int:
                    unit="µs (one-way latency), messages/s, % of one core",
                    text=lambda: _load_line(rep.config, "three") + bg.format_report(rep),
                    heading="target (gateway issue)")
+
+
+def _flood(args: argparse.Namespace) -> int:
+    from pathlib import Path  # noqa: PLC0415
+
+    from skyseal.lab.bench import flood as bf  # noqa: PLC0415 - loads zenoh, rclpy
+    from skyseal.lab.bench.flood import FloodOptions  # noqa: PLC0415
+
+    kinds = tuple(k for k in (args.kinds or ",".join(bf.KINDS)).split(",") if k)
+    unknown = [k for k in kinds if k not in bf.KINDS]
+    if unknown or not kinds:
+        raise CliError(f"unknown attack kind {unknown[0] if unknown else '(none)'!r}; known: "
+                       f"{', '.join(bf.KINDS)}")
+    seconds = args.seconds if args.seconds is not None else (4.0 if args.quick else 10.0)
+    if not seconds > 0 or args.attack_rate < 0:
+        raise CliError("--seconds must be positive and --attack-rate at least 0")
+    opts = FloodOptions(kinds=kinds, seconds=seconds, gap=1.0 if args.quick else 2.0,
+                        baseline=2.0 if args.quick else 4.0, attack_rate=args.attack_rate,
+                        out=Path(args.out) if args.out else None)
+    try:
+        report = bf.run_flood(opts)
+    except RuntimeError as exc:
+        raise CliError(f"bench flood: {exc}") from exc
+    missed = bf.goals_missed(report)
+    if args.json:
+        report["goals_missed"] = missed
+        print(json.dumps(report, indent=1, default=lambda v: None))
+    else:
+        print(bf.format_flood(report))
+    return 1 if args.check and missed else 0
 
 
 Check = tuple[str, bool, str]

@@ -26,22 +26,21 @@ from skyseal.lab._junk import KINDS, junk_source
 
 __all__ = ["main"]
 
-SETPOINT_CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
-
-
 def _now_us() -> int:
     return time.time_ns() // 1000
 
 
-def _setpoint_payload() -> bytes:
-    """A plausible TrajectorySetpoint CDR far outside any geofence (never a valid command)."""
+def _setpoint() -> tuple[bytes, str]:
+    """A TrajectorySetpoint far outside any geofence (never a valid command): CDR and the
+    content type the gateway's route binds, so forged envelopes meet the checks after it."""
     from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415 - loads rclpy
 
     t = message_type("px4_msgs/msg/TrajectorySetpoint")
     nan = float("nan")
-    return bytes(t.serialize(from_data(t, {"timestamp": _now_us(),
-                                           "position": [666.0, 666.0, -50.0],
-                                           "velocity": [nan] * 3, "yaw": 0.0})))
+    cdr = bytes(t.serialize(from_data(t, {"timestamp": _now_us(),
+                                          "position": [666.0, 666.0, -50.0],
+                                          "velocity": [nan] * 3, "yaw": 0.0})))
+    return cdr, t.content_type
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -77,8 +76,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         tap = None
         if args.kind == "replay":
             tap = session.subscribe(args.keyexpr, lambda _k, data: captured.append(data))
-        source = junk_source(args.kind, keyexpr=args.keyexpr, content_type=SETPOINT_CT,
-                             payload=_setpoint_payload(), recipient=recipient, clock=_now_us,
+        payload, content_type = _setpoint()
+        source = junk_source(args.kind, keyexpr=args.keyexpr, content_type=content_type,
+                             payload=payload, recipient=recipient, clock=_now_us,
                              known_sender_id=forged.sender_id, insider=insider,
                              captures=lambda: tuple(captured))
         pub = session.publisher(args.keyexpr)
