@@ -55,6 +55,9 @@ Mode = Literal["peer", "client", "router"]
 _MODES = ("peer", "client", "router")
 _TLS_PROTOCOLS = ("tls", "quic")
 """Endpoint protocols whose links are authenticated and encrypted by TLS."""
+_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
+"""Zenoh's ``connect/retry`` for every session: after a lost link, retry after 100, 150,
+225, then every 250 ms (docs/gateway.md §8, router restarts)."""
 _ENABLING_OVERRIDES = ("adminspace", "scouting/multicast", "scouting/gossip", "plugins",
                        "plugins_loading")
 """Raw override prefixes that may only switch things *off* without ``allow_insecure``."""
@@ -319,6 +322,9 @@ class SessionConfig:
             conf.insert_json5("scouting/gossip/enabled", json.dumps(self.gossip))
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            # reconnect within 100-250 ms of a router's return (Zenoh's default retries
+            # after 1 s, 2 s, 4 s: a router restart then outlasts PX4's 1 s COM_OF_LOSS_T)
+            conf.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
             if self.tls is not None:
                 conf.insert_json5("transport/link/tls", json.dumps(self.tls.zenoh_dict()))
             for key, value in self.zenoh.items():
