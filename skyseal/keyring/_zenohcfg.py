@@ -514,12 +514,19 @@ def router_config(*, listen: Sequence[str], root: Path, cert: Path, key: Path,
     }
 
 
+CONNECT_RETRY: Final = {"period_init_ms": 100, "period_max_ms": 250,
+                        "period_increase_factor": 1.5}
+"""A node's reconnect schedule after a lost link (the same as every skyseal
+``SessionConfig``'s): after 100, 150, 225, then every 250 ms, so a router restart costs
+the restart and at most 250 ms more, not Zenoh's default 1 s, 2 s, 4 s."""
+
+
 def client_config(*, connect: Sequence[str], root: Path, cert: Path, key: Path
                   ) -> dict[str, object]:
     """A node's Zenoh client config (a JSON-able dict)."""
     return {
         "mode": "client",
-        "connect": {"endpoints": list(connect)},
+        "connect": {"endpoints": list(connect), "retry": dict(CONNECT_RETRY)},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": {"link": {"tls": _tls(root, cert, key, listen=False)}},

@@ -244,8 +244,10 @@ def test_router_san_from_connect_endpoints(authority: Authority, tmp_path: Path)
                                                        ipaddress.ip_address("fd00::1")]
     assert san.get_values_for_type(x509.DNSName) == ["router.fleet.example"]
     node = load_json5(tmp_path / "b" / "uav1.json5")
-    assert node["connect"] == {"endpoints": ["tls/10.1.2.3:7447", "tls/router.fleet.example:7447",
-                                             "tls/[fd00::1]:7447"]}
+    assert node["connect"]["endpoints"] == ["tls/10.1.2.3:7447", "tls/router.fleet.example:7447",
+                                            "tls/[fd00::1]:7447"]
+    assert node["connect"]["retry"] == {"period_init_ms": 100, "period_max_ms": 250,
+                                        "period_increase_factor": 1.5}  # fast reconnect
     assert load_json5(tmp_path / "b" / "router.json5")["listen"] == {
         "endpoints": ["tls/0.0.0.0:7447"]}
 

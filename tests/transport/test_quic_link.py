@@ -109,7 +109,7 @@ def test_generated_files_name_quic_and_share_the_tls_section(pki: QuicPki) -> No
     router = load_json5(pki.out / "router.json5")
     assert router["listen"] == {"endpoints": [pki.quic, pki.tls]}
     node = load_json5(pki.out / "uav1.json5")
-    assert node["connect"] == {"endpoints": [pki.quic]}
+    assert node["connect"]["endpoints"] == [pki.quic]  # type: ignore[index]  # JSON
     tls = node["transport"]["link"]["tls"]  # type: ignore[index]  # JSON document
     assert tls["enable_mtls"] is True
     assert tls["verify_name_on_connect"] is True
@@ -156,6 +156,17 @@ def test_a_client_without_a_fleet_certificate_is_refused_on_quic(
     no_cert = dataclasses.replace(config.tls, certificate=None, private_key=None, mtls=False)
     with pytest.raises(ConnectError):
         Session(dataclasses.replace(config, tls=no_cert, allow_insecure=True))
+
+
+def test_nodes_reconnect_fast_whichever_config_they_use() -> None:
+    """The generated JSON5 (plain Zenoh) retries as every skyseal SessionConfig does:
+    100, 150, 225, then every 250 ms after a lost link, not Zenoh's 1, 2, 4 s."""
+    from skyseal.keyring._zenohcfg import CONNECT_RETRY  # noqa: PLC0415
+
+    session = SessionConfig(mode="client", connect=("tcp/127.0.0.1:7447",)).to_zenoh()
+    assert json.loads(session.get_json("connect/retry")) == CONNECT_RETRY
+    assert CONNECT_RETRY == {"period_init_ms": 100, "period_max_ms": 250,
+                             "period_increase_factor": 1.5}
 
 
 def test_the_cli_writes_a_quic_configuration(tmp_path: Path) -> None:
