@@ -241,7 +241,7 @@ class ReceiveCore:
         self._unverified_size = unverified_queue
         self._budget = _Bucket(unverified_rate, max(1.0, unverified_rate / 4), now)
         self._pending: Counter[StreamKey] = Counter()  # queued samples per stream, all queues
-        self._in_hand: StreamKey | None = None  # the stream of the worker's current step
+        self._in_hand: set[StreamKey] = set()  # streams the worker's current step touches
         self._unwraps_seen = receiver.unwraps
 
     def _clock(self) -> float:
@@ -365,7 +365,7 @@ class ReceiveCore:
 
     def _stream_busy(self, key: StreamKey, keyexpr: str) -> bool:
         """Whether the worker has samples of the stream: queued, in hand or held."""
-        if self._pending[key] or self._in_hand == key:
+        if self._pending[key] or key in self._in_hand:
             return True
         sid = key[0]
         return self._holds.waiting_for_key(sid, keyexpr) or self._holds.waiting_for_sender(sid)
@@ -413,7 +413,7 @@ class ReceiveCore:
 
     def idle(self) -> bool:
         """Whether the worker has no sample at all: none queued, in hand or held."""
-        return not self._pending and self._in_hand is None and not len(self._holds) \
+        return not self._pending and not self._in_hand and not len(self._holds) \
             and not self._control
 
     def next_deadline(self) -> float | None:
@@ -443,7 +443,7 @@ class ReceiveCore:
             sample = self._take(now)
             if sample is not None:
                 route = self._routes.get(sample.sub)
-                self._in_hand = sample.stream
+                self._in_hand.add(sample.stream)
                 out = [] if route is None else self._process(
                     route, sample.keyexpr, sample.data, sample.since)
         due = self._housekeeping()
@@ -452,8 +452,8 @@ class ReceiveCore:
         return out
 
     def done(self) -> None:
-        """The actions of the last :meth:`step` ran: its stream may go inline again."""
-        self._in_hand = None
+        """The actions of the last :meth:`step` ran: its streams may go inline again."""
+        self._in_hand.clear()
 
     def _take(self, now: float) -> _Sample | None:
         """The next sample: verified streams round-robin, else one unverified if budget."""
@@ -507,7 +507,7 @@ class ReceiveCore:
             # forgotten, a stream is unverified again until its next sample opens
             for old_key in list(itertools.islice(self._streams, 8)):
                 old = self._streams[old_key]
-                if not old.queue and not old.ready and old_key != self._in_hand:
+                if not old.queue and not old.ready and old_key not in self._in_hand:
                     del self._streams[old_key]
                     if len(self._streams) <= _MAX_STREAMS:
                         break
@@ -573,15 +573,16 @@ class ReceiveCore:
                   reason: Reason) -> list[Action]:
         """Hold what may be opened later, reject the rest."""
         sender_id = sender_id_of(data)
+        epoch = int.from_bytes(data[24:32], "big") if sender_id is not None else 0
         if sender_id is not None and reason is Reason.UNKNOWN_KEY:
             held, ask = self._holds.hold_for_key(sender_id, Held(route.id, keyexpr, data,
-                                                                 since, reason))
+                                                                 since, reason, epoch))
             if held:
                 self._metrics.add("held")
                 return [AskKey(sender_id, keyexpr)] if ask else []
         elif sender_id is not None and reason is Reason.UNKNOWN_SENDER and self._look_up:
             held, ask = self._holds.hold_for_sender(sender_id, Held(route.id, keyexpr, data,
-                                                                    since, reason))
+                                                                    since, reason, epoch))
             if held:
                 self._metrics.add("held")
                 return [AskSender(sender_id)] if ask else []
@@ -590,6 +591,9 @@ class ReceiveCore:
     def _reopen(self, held: Iterable[Held]) -> list[Action]:
         out: list[Action] = []
         for h in held:
+            # delivered by this step, outside the lock: no newer sample of the stream may
+            # take the inline path before they are (done() lets it)
+            self._in_hand.add((sender_id_of(h.data) or b"", h.epoch))
             route = self._routes.get(h.sub)
             if route is not None:
                 out += self._process(route, h.keyexpr, h.data, h.since, releasing=True)

@@ -189,6 +189,23 @@ def test_a_key_reply_releases_what_waited(rig: Rig) -> None:
     assert reasons(rig.drain()) == [Reason.MALFORMED]
 
 
+def test_a_sample_released_by_a_key_reply_is_not_overtaken_inline(rig: Rig) -> None:
+    """The worker delivers released samples outside the node's lock: until it says done(),
+    a newer sample of that stream must queue behind them, not open inline."""
+    sub = rig.sub(CMD, inline=True)
+    s = rig.sender()
+    sid = rig.members.gcs.sender_id
+    rig.feed(sub, s.seal(b"held", keyexpr=CMD, include_key=False))
+    assert rig.drain() == [AskKey(sid, CMD)]
+    rig.core.post_key_reply(sid, CMD, s.key_envelope(keyexpr=CMD))
+    got = rig.core.step(rig.now)  # the release: its Deliver not yet carried out
+    assert payloads(got or []) == [b"held"]
+    assert rig.feed(sub, s.seal(b"newer", keyexpr=CMD)) == []  # queued, not inline
+    rig.core.done()
+    assert payloads(rig.drain()) == [b"newer"]
+    assert payloads(rig.feed(sub, s.seal(b"inline", keyexpr=CMD))) == [b"inline"]
+
+
 def test_held_samples_expire_and_are_re_queried(rig: Rig) -> None:
     sub = rig.sub(CMD)
     s = rig.sender()
