@@ -571,7 +571,8 @@ class Gateway:
 
     def _make_outbound(self, r: Route) -> _Outbound:
         mtype = message_type(r.type)
-        pub = self._node.publisher(r.keyexpr, content_type=mtype.content_type, suite=r.suite)
+        pub = self._node.publisher(r.keyexpr, content_type=mtype.content_type, suite=r.suite,
+                                   priority=r.priority, express=r.express)
         ob = _Outbound(route=r, publisher=pub,
                        bucket=TokenBucket(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None)
         assert r.topic is not None

@@ -26,6 +26,7 @@ from skyseal.bridge_ros2._messages import MessageError, message_type
 from skyseal.errors import SkysealError
 from skyseal.keyring import NAME_PLACEHOLDER, KeyringValueError, validate_key, validate_keyexpr
 from skyseal.transport import (
+    PRIORITIES,
     NodeOptions,
     SessionConfig,
     TlsConfig,
@@ -162,6 +163,10 @@ class Route:
         max_payload: inbound: the largest payload accepted (bytes); a longer
             sample is rejected ``too_large`` before it is copied or hashed.
             Default (:attr:`payload_cap`) sized for the message type.
+        priority: outbound: the Zenoh priority of the route's samples (one of
+            ``skyseal.transport.PRIORITIES``); default the node's rule
+            (``real_time`` on ``fleet/*/cmd/**``, else ``data``).
+        express: outbound: send each sample at once rather than batched (default true).
     """
 
     name: str
@@ -183,6 +188,8 @@ class Route:
     signing_key_file: Path | None = None
     insecure: bool = False
     max_payload: int | None = None
+    priority: str | None = None
+    express: bool = True
 
     def __post_init__(self) -> None:
         if self.direction not in ("inbound", "outbound"):
@@ -229,6 +236,9 @@ class Route:
                 raise GatewayConfigError("signing_key_file and insecure = true exclude each other")
         if self.max_payload is not None and not 1 <= self.max_payload <= 2**30:
             raise GatewayConfigError("max_payload must be an integer in 1..2**30")
+        if self.priority is not None and self.priority not in PRIORITIES:
+            raise GatewayConfigError(
+                f"priority must be one of {', '.join(PRIORITIES)}, not {self.priority!r}")
         if self.direction == "outbound":
             for key, value in (("senders", self.senders), ("roles", self.roles),
                                ("suites", self.suites), ("safety", self.safety),
@@ -239,6 +249,9 @@ class Route:
         else:
             if self.suite is not None:
                 raise GatewayConfigError("suite is for outbound routes (inbound: suites)")
+            if self.priority is not None or not self.express:
+                raise GatewayConfigError("priority and express are for outbound routes (an "
+                                         "inbound route's are its publisher's)")
             if not self.senders and not self.roles:
                 raise GatewayConfigError("an inbound route names its senders and/or roles")
             if self.suites is not None and not self.suites:
@@ -585,7 +598,8 @@ _GATEWAY: Final = ("metrics_period_s", "alerts", "alert_rate")
 _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
-                 "allowed_commands", "url", "signing_key_file", "insecure", "max_payload")
+                 "allowed_commands", "url", "signing_key_file", "insecure", "max_payload",
+                 "priority", "express")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
 _NODE_OPTIONS: Final = tuple(f.name for f in fields(NodeOptions))
@@ -867,4 +881,5 @@ class _Parser:
             safety=safety, allowed_commands=commands, url=self._str(t, "url", path),
             signing_key_file=self._path(t, "signing_key_file", path),
             insecure=self._bool(t, "insecure", path, False),
-            max_payload=self._int(t, "max_payload", path))
+            max_payload=self._int(t, "max_payload", path),
+            priority=self._str(t, "priority", path), express=self._bool(t, "express", path, True))

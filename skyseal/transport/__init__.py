@@ -34,7 +34,7 @@ from skyseal.transport._publisher import (
     metrics_keyexpr,
 )
 from skyseal.transport._router import Router
-from skyseal.transport._session import Publisher, Query, Reply, Session
+from skyseal.transport._session import PRIORITIES, Publisher, Query, Reply, Session
 from skyseal.transport._trustsync import TrustSync
 from skyseal.transport.errors import (
     BadReplyError,
@@ -55,6 +55,7 @@ __all__ = [
     "KEY_PREFIX",
     "KE_PREFIX",
     "METRICS_PREFIX",
+    "PRIORITIES",
     "BadReplyError",
     "ClosedError",
     "ConnectError",

@@ -60,6 +60,7 @@ from skyseal.keyring import (
     NodeIdentity,
     PolicyAuthorizer,
     PolicyStore,
+    matches,
     validate_key,
     validate_keyexpr,
 )
@@ -202,6 +203,9 @@ class NodeOptions:
             has work (docs/transport.md §4).
         unverified_queue: the shared queue of those samples; when full, the
             oldest is dropped (``unverified_dropped``).
+        realtime_keyexprs: publishers on a key these expressions match send at
+            Zenoh's ``real_time`` priority unless told otherwise (setpoints and
+            commands); every other publisher at ``data``.
     """
 
     max_age_seconds: float = 2.0
@@ -219,8 +223,19 @@ class NodeOptions:
     max_payload: int = DEFAULT_MAX_PAYLOAD
     unverified_rate: float = 200.0
     unverified_queue: int = 64
+    realtime_keyexprs: tuple[str, ...] = ("fleet/*/cmd/**",)
 
     def __post_init__(self) -> None:
+        exprs = self.realtime_keyexprs
+        if isinstance(exprs, str) or not isinstance(exprs, tuple | list):
+            raise TransportConfigError("node option realtime_keyexprs must be a list of "
+                                       "key expressions")
+        for expr in exprs:
+            try:
+                validate_keyexpr(expr)
+            except KeyringValueError as exc:
+                raise TransportConfigError(f"node option realtime_keyexprs: {exc}") from None
+        object.__setattr__(self, "realtime_keyexprs", tuple(exprs))  # a TOML list is fine
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
                      "key_query_timeout", "key_query_interval", "alert_rate",
                      "trust_wait_seconds", "unverified_rate"):
@@ -629,6 +644,8 @@ class SecureNode:
         rotate_after_seconds: float = 600.0,
         key_repeat_seconds: float = 0.25,
         block: bool = False,
+        priority: str | None = None,
+        express: bool = True,
     ) -> SecurePublisher:
         """Declare the node's secure publisher on the exact key expression ``keyexpr``.
 
@@ -647,6 +664,12 @@ class SecureNode:
             rotate_after_seconds: new content key after this long.
             key_repeat_seconds: repeat the key block in data this often.
             block: under congestion, block instead of dropping.
+            priority: Zenoh priority (``real_time``, ``interactive_high``,
+                ``interactive_low``, ``data_high``, ``data``, ``data_low``,
+                ``background``); default ``real_time`` on a key
+                :attr:`NodeOptions.realtime_keyexprs` matches (setpoints and
+                commands), else ``data``.
+            express: send each sample at once instead of batching it.
 
         Raises:
             TransportConfigError: a wildcard or invalid key, a key this node already
@@ -682,6 +705,9 @@ class SecureNode:
             raise TransportConfigError("rotate_after_messages must be a positive integer")
         if not rotate_after_seconds > 0 or not key_repeat_seconds > 0:
             raise TransportConfigError("rotate_after_seconds and key_repeat_seconds must be > 0")
+        if priority is None:
+            priority = "real_time" if any(matches(e, keyexpr)
+                                          for e in self.options.realtime_keyexprs) else "data"
         options = {"rotate_after_messages": rotate_after_messages,
                    "rotate_after_seconds": rotate_after_seconds,
                    "key_repeat_seconds": key_repeat_seconds}
@@ -692,7 +718,8 @@ class SecureNode:
             self._pub_keys.add(keyexpr)  # reserved while the publisher is declared
         try:
             pub = SecurePublisher(self, keyexpr, content_type=content_type, suite=chosen,
-                                  recipients=fixed, sender_options=options, block=block)
+                                  recipients=fixed, sender_options=options, block=block,
+                                  priority=priority, express=express)
         except BaseException:
             with self._cond:
                 self._pub_keys.discard(keyexpr)

@@ -165,15 +165,20 @@ class SecurePublisher:
 
     __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
                  "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
-                 "_sender_options", "_wire", "keyexpr", "suite")
+                 "_sender_options", "_wire", "express", "keyexpr", "priority", "suite")
 
     def __init__(self, node: SecureNode, keyexpr: str, *, content_type: str, suite: Suite,
                  recipients: tuple[EncryptionKey, ...] | None,
-                 sender_options: dict[str, Any], block: bool) -> None:
+                 sender_options: dict[str, Any], block: bool, priority: str = "data",
+                 express: bool = True) -> None:
         # Private: use SecureNode.publisher().
         self._node = node
         self.keyexpr = keyexpr
         self.suite = suite
+        self.priority = priority
+        """The Zenoh priority of its samples (``real_time`` ... ``background``)."""
+        self.express = express
+        """Whether its samples are sent at once rather than batched."""
         self._content_type = content_type
         self._fixed = recipients
         self._sender_options = sender_options
@@ -191,7 +196,8 @@ class SecurePublisher:
         self._buffer = bytearray()  # large envelopes are built here, under _wire
         if not suite.encrypted or recipients is not None:
             self._sender = self._new_sender(recipients or ())  # fails early on bad options
-        self._pub: Publisher = node.session.publisher(keyexpr, block=block)
+        self._pub: Publisher = node.session.publisher(keyexpr, block=block, priority=priority,
+                                                      express=express)
         self._queryable: Any = None
         if suite.encrypted:
             try:
@@ -357,4 +363,5 @@ class SecurePublisher:
         self.close()
 
     def __repr__(self) -> str:
-        return f"SecurePublisher({self.keyexpr!r}, suite={self.suite.name})"
+        return (f"SecurePublisher({self.keyexpr!r}, suite={self.suite.name}, "
+                f"priority={self.priority})")

@@ -12,13 +12,27 @@ import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any
+from typing import Any, Final
 
 from skyseal.transport._config import SessionConfig
 from skyseal.transport._zenoh import translating, zenoh
-from skyseal.transport.errors import ClosedError, TransportError
+from skyseal.transport.errors import ClosedError, TransportConfigError, TransportError
 
-__all__ = ["Query", "Reply", "Session"]
+__all__ = ["PRIORITIES", "Query", "Reply", "Session"]
+
+PRIORITIES: Final = ("real_time", "interactive_high", "interactive_low", "data_high", "data",
+                     "data_low", "background")
+"""Zenoh's priorities, highest first (``zenoh.Priority``); ``data`` is Zenoh's default."""
+
+_PRIORITY: Final[dict[str, Any]] = {
+    "real_time": zenoh.Priority.REAL_TIME,
+    "interactive_high": zenoh.Priority.INTERACTIVE_HIGH,
+    "interactive_low": zenoh.Priority.INTERACTIVE_LOW,
+    "data_high": zenoh.Priority.DATA_HIGH,
+    "data": zenoh.Priority.DATA,
+    "data_low": zenoh.Priority.DATA_LOW,
+    "background": zenoh.Priority.BACKGROUND,
+}
 
 _LOG_ONCE = threading.Lock()
 _log_initialised = False
@@ -142,13 +156,33 @@ class Session:
         with translating():
             self._z.put(keyexpr, payload)
 
-    def publisher(self, keyexpr: str, *, express: bool = True, block: bool = False) -> Publisher:
-        """Declare a publisher; ``block`` trades drops for back-pressure when congested."""
+    def publisher(self, keyexpr: str, *, express: bool = True, block: bool = False,
+                  priority: str = "data") -> Publisher:
+        """Declare a publisher.
+
+        Args:
+            keyexpr: where it publishes.
+            express: send each sample at once rather than batch it (lower latency).
+            block: under congestion, block instead of dropping (back-pressure).
+            priority: one of :data:`PRIORITIES`; Zenoh's links and routers send
+                higher priorities first (``real_time`` for setpoints and commands).
+
+        Raises:
+            TransportConfigError: an unknown priority or a bad key expression.
+            ClosedError: the session is closed.
+        """
         self._check()
+        level = _PRIORITY.get(priority) if isinstance(priority, str) else None
+        if level is None:
+            raise TransportConfigError(
+                f"priority must be one of {', '.join(PRIORITIES)}, not {priority!r}")
+        if not isinstance(express, bool):
+            raise TransportConfigError("express must be true or false")
         with translating():
             cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
             return Publisher(self._z.declare_publisher(keyexpr, express=express,
-                                                       congestion_control=cc))
+                                                       congestion_control=cc,
+                                                       priority=level))
 
     def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None], *,
                   max_size: int | None = None,

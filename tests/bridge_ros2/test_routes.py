@@ -388,3 +388,28 @@ def test_max_payload_defaults_to_the_message_type_and_is_inbound_only() -> None:
         type = "px4_msgs/msg/VehicleOdometry"
         max_payload = 100
     """)
+
+
+def test_priority_and_express_are_outbound_route_keys() -> None:
+    config = parse(BASE + """
+        [[route]]
+        direction = "outbound"
+        topic = "/fmu/out/vehicle_odometry"
+        keyexpr = "fleet/${name}/telemetry/odom"
+        type = "px4_msgs/msg/VehicleOdometry"
+        priority = "interactive_high"
+        express = false
+    """)
+    odom = config.routes[1]
+    assert (odom.priority, odom.express) == ("interactive_high", False)
+    assert (config.routes[0].priority, config.routes[0].express) == (None, True)
+    assert "priority must be one of" in error(BASE + """
+        [[route]]
+        direction = "outbound"
+        topic = "/fmu/out/vehicle_odometry"
+        keyexpr = "fleet/${name}/telemetry/odom"
+        type = "px4_msgs/msg/VehicleOdometry"
+        priority = "urgent"
+    """)
+    assert "for outbound routes" in error(
+        BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\npriority = "real_time"'))

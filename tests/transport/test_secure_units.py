@@ -308,6 +308,35 @@ def test_node_options() -> None:
     assert NodeOptions.from_dict({"key_cache_size": 4096}).key_cache_size == 4096
 
 
+def test_new_node_options_are_checked() -> None:
+    opts = NodeOptions.from_dict({"max_payload": 4096, "unverified_rate": 50,
+                                  "unverified_queue": 16,
+                                  "realtime_keyexprs": ["fleet/*/cmd/**", "ops/**"]})
+    assert (opts.max_payload, opts.unverified_rate, opts.unverified_queue) == (4096, 50, 16)
+    assert opts.realtime_keyexprs == ("fleet/*/cmd/**", "ops/**")  # a TOML list is fine
+    for bad in ({"max_payload": -1}, {"max_payload": 2**31}, {"max_payload": True},
+                {"unverified_rate": 0}, {"unverified_queue": 0},
+                {"realtime_keyexprs": "fleet/**"}, {"realtime_keyexprs": ["a/$*"]}):
+        with pytest.raises(TransportConfigError):
+            NodeOptions.from_dict(bad)
+
+
+def test_publishers_on_command_keys_default_to_real_time(members: Members, net: Net,
+                                                          nodes: Nodes) -> None:
+    session, _ = net.listener()
+    gcs = nodes.node(session, members.gcs, options=NodeOptions(alerts=False,
+                                                               metrics_period=0))
+    assert gcs.publisher("fleet/uav1/cmd/trajectory_setpoint").priority == "real_time"
+    uav = nodes.node(session, members.uav, options=NodeOptions(alerts=False,
+                                                               metrics_period=0))
+    tele = uav.publisher("fleet/uav1/telemetry/odom")
+    assert (tele.priority, tele.express) == ("data", True)
+    slow = uav.publisher("fleet/uav1/telemetry/log", priority="background", express=False)
+    assert (slow.priority, slow.express) == ("background", False)
+    with pytest.raises(TransportConfigError, match="priority"):
+        uav.publisher("fleet/uav1/telemetry/x", priority="urgent")
+
+
 def test_key_cache_size_reaches_the_receiver(members: Members, net: Net, nodes: Nodes) -> None:
     session, _ = net.listener()
     node = nodes.node(session, members.uav, options=NodeOptions(

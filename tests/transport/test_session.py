@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from skyseal.transport import ClosedError, Reply
+from skyseal.transport import PRIORITIES, ClosedError, Reply, TransportConfigError
 
 if TYPE_CHECKING:
     from conftest import Net
@@ -39,3 +39,45 @@ def test_replies_of_a_closed_session_raise(net: Net) -> None:
         next(s.replies("@skyseal/test/x"))
     with pytest.raises(ClosedError):
         s.query("@skyseal/test/x")
+
+
+def _sample_qos(net: Net, **publisher_kw: object) -> tuple[object, bool]:
+    """Publish once through ``Session.publisher(**publisher_kw)``; the (priority, express)
+    a plain Zenoh subscriber on the other session sees on the sample."""
+    import zenoh  # noqa: PLC0415 - only to read the sample's QoS, which Session hides
+
+    a, endpoint = net.listener()
+    raw = zenoh.open(net.connector(endpoint).config.to_zenoh())
+    got: list[tuple[object, bool]] = []
+    sub = raw.declare_subscriber("demo/qos", lambda s: got.append((s.priority, s.express)))
+    try:
+        pub = a.publisher("demo/qos", **publisher_kw)  # type: ignore[arg-type]  # test-only pass-through
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            pub.put(b"x")
+            time.sleep(0.02)
+        pub.close()
+        assert got, "nothing arrived"
+        return got[0]
+    finally:
+        sub.undeclare()
+        raw.close()
+
+
+def test_publisher_priority_and_express_reach_the_sample(net: Net) -> None:
+    import zenoh  # noqa: PLC0415
+
+    assert _sample_qos(net, priority="real_time") == (zenoh.Priority.REAL_TIME, True)
+    assert _sample_qos(net) == (zenoh.Priority.DATA, True)  # Zenoh's default priority
+    assert _sample_qos(net, priority="background", express=False) == (
+        zenoh.Priority.BACKGROUND, False)
+
+
+def test_unknown_priorities_are_refused(net: Net) -> None:
+    s, _endpoint = net.listener()
+    for bad in ("urgent", 1, None):
+        with pytest.raises(TransportConfigError, match="priority must be one of"):
+            s.publisher("demo/x", priority=bad)  # type: ignore[arg-type]  # wrong on purpose
+    with pytest.raises(TransportConfigError, match="express"):
+        s.publisher("demo/x", express="yes")  # type: ignore[arg-type]  # wrong on purpose
+    assert PRIORITIES[0] == "real_time"
