@@ -36,6 +36,7 @@ from typing import Any, Final, Protocol
 
 from skyseal.bridge_ros2 import _setpoint_cdr as setpoint_cdr
 from skyseal.bridge_ros2._heartbeat import ControlFlags, OffboardHeartbeat
+from skyseal.bridge_ros2._matchgate import MatchGate
 from skyseal.bridge_ros2._messages import MessageError, MessageType, message_type
 from skyseal.bridge_ros2._routes import (
     COMMAND_TYPE,
@@ -353,6 +354,7 @@ class _Inbound:
     publisher: Any = None                # rclpy publisher (kind ros)
     sink: SetpointSink | None = None     # kind mavlink
     subscriber: SecureSubscriber | None = None
+    gate: MatchGate | None = None        # kind ros: publish once PX4's reader has matched
 
     def admits(self, m: Message) -> bool:
         r = self.route
@@ -509,7 +511,7 @@ class Gateway:
         name = self._node.name
         if self._outbound:
             self._start_spinner(name)
-        if keys:
+        if keys or any(ib.gate is not None for ib in self._inbound):
             t = threading.Thread(target=self._tick, name=f"skyseal-gw-ticker-{name}",
                                  daemon=True)
             self._threads.append(t)
@@ -567,6 +569,15 @@ class Gateway:
                     pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
                         mtype.cls, r.topic, qos_profile(r.qos))
             ib.publisher = pub
+            if r.match_settle_ms > 0 or r.match_hold_ms > 0:
+                # PX4 reads /fmu/in with KEEP_LAST 1: of a burst released at once it keeps
+                # the last, so a setpoint route holds only its newest setpoint (the others
+                # are superseded: not_matched); other routes release every message in order
+                readers = r.match_readers
+                ib.gate = MatchGate(lambda: bool(pub.get_subscription_count() >= readers),
+                                    hold_s=r.match_hold_ms / 1000.0,
+                                    settle_s=r.match_settle_ms / 1000.0,
+                                    latest_only=r.type == SETPOINT_TYPE)
         return ib
 
     def _make_outbound(self, r: Route) -> _Outbound:
@@ -693,15 +704,19 @@ class Gateway:
                 return verdict_c
             msg.from_external = True  # it came from off the vehicle, whatever it claims
             out = msg
-        if ib.stamp and ib.sink is None and int(msg.timestamp) == 0:
-            msg.timestamp = self._ros_now_us()
-            out = msg
+        if ib.sink is None:
+            if ib.stamp and int(msg.timestamp) == 0:
+                def stamped() -> Any:  # stamped when it is published (it may be held)
+                    msg.timestamp = self._ros_now_us()
+                    return msg
+                return self._to_ros(ib, stamped, flags, decision)
+            return self._to_ros(ib, lambda: out, flags, decision)
         with self._lock:
             if self._closing:
                 return None
-            if ib.sink is not None and ib.commands is not None:
+            if ib.commands is not None:
                 self._send_command(ib, msg)
-            elif ib.sink is not None:
+            else:
                 sp = _setpoint_of(msg)
                 stamp = int(msg.timestamp)
                 if not ib.sink.send_setpoint(position=sp.position, velocity=sp.velocity,
@@ -709,10 +724,6 @@ class Gateway:
                                              yawspeed=sp.yawspeed,
                                              timestamp_us=stamp or None):
                     return NOT_SENT
-            else:
-                ib.publisher.publish(out)
-        if flags is not None and ib.sink is None and self._heartbeat is not None:
-            self._heartbeat.feed(flags)
         return decision
 
     def _forward_setpoint(self, ib: _Inbound, m: Message, stamp: int,
@@ -725,16 +736,38 @@ class Gateway:
         out = verdict.setpoint
         if out is None:
             return verdict.decision
-        data = m.payload
         if verdict.decision == CLAMPED or (ib.stamp and stamp == 0):
-            data = setpoint_cdr.encode(stamp or self._ros_now_us(), out)
-        with self._lock:
-            if self._closing:
-                return None
-            ib.publisher.publish(data)
-        if self._heartbeat is not None:
-            self._heartbeat.feed(_flags_of(out))
-        return verdict.decision
+            def encoded() -> bytes:  # stamped when it is published (it may be held)
+                return setpoint_cdr.encode(stamp or self._ros_now_us(), out)
+            return self._to_ros(ib, encoded, _flags_of(out), verdict.decision)
+        return self._to_ros(ib, lambda: m.payload, _flags_of(out), verdict.decision)
+
+    def _to_ros(self, ib: _Inbound, make: Callable[[], Any], flags: ControlFlags | None,
+                decision: str) -> str | None:
+        """Publish ``make()`` on the route's topic and feed the heartbeat; or, while the
+        route's writer has no settled reader, hold it (:class:`MatchGate`). Returns the
+        decision of this message (``held`` while it waits); those of held messages
+        that ended now are counted here."""
+        def send() -> str | None:
+            data = make()
+            with self._lock:
+                if self._closing:
+                    return None
+                ib.publisher.publish(data)
+            if flags is not None and self._heartbeat is not None:
+                self._heartbeat.feed(flags)
+            return decision
+
+        if ib.gate is None:
+            return send()
+        *ended, current = ib.gate.submit(send)
+        self._count_ended(ib, ended)
+        return current
+
+    def _count_ended(self, ib: _Inbound, decisions: Sequence[str | None]) -> None:
+        for d in decisions:
+            if d is not None:
+                self._counters.add(ib.route.name, d)
 
     def _send_command(self, ib: _Inbound, msg: Any) -> None:
         """Hand a verified, allowed command to the MAVLink link on its own thread: the
@@ -801,6 +834,7 @@ class Gateway:
         metrics_pub = self._gw_pubs.get(gateway_metrics_keyexpr(self.name))
         while not self._stop.wait(_TICK_S):
             try:
+                self._poll_gates()
                 if alerts_pub is not None and self._alerts is not None:
                     for alert in self._alerts.take():
                         _put_unless_unread(alerts_pub, _canonical(alert))
@@ -813,6 +847,18 @@ class Gateway:
                 _log.warning("gateway metrics/alerts publish failed: %s", type(exc).__name__)
             except Exception as exc:  # noqa: BLE001 - outermost boundary of the ticker
                 _log.error("gateway ticker error: %s", type(exc).__name__)
+
+    def _poll_gates(self) -> None:
+        """Release held messages whose reader has settled, drop the ones too old (a
+        stream that stopped while its route waited for a reader is not held forever)."""
+        for ib in self._inbound:
+            if ib.gate is not None:
+                try:
+                    self._count_ended(ib, ib.gate.poll())
+                except Exception as exc:  # noqa: BLE001 - a held publish failed: count it
+                    self._counters.add(ib.route.name, ERROR)
+                    _log.error("route %r: %s while releasing", ib.route.name,
+                               type(exc).__name__)
 
     # --- closing ----------------------------------------------------------------------
 
@@ -828,6 +874,8 @@ class Gateway:
         for ib in self._inbound:
             if ib.subscriber is not None:
                 ib.subscriber.close()
+            if ib.gate is not None:
+                ib.gate.drop_all()
         if self._heartbeat is not None:
             self._heartbeat.close()
         self._stop.set()

@@ -167,6 +167,16 @@ class Route:
             ``skyseal.transport.PRIORITIES``); default the node's rule
             (``real_time`` on ``fleet/*/cmd/**``, else ``data``).
         express: outbound: send each sample at once rather than batched (default true).
+        match_settle_ms: inbound ROS routes: publish only once the topic's writer
+            has had a matched reader this long (after a restart PX4 needs a moment
+            to discover the gateway; until then nothing reaches it); 0 with
+            ``match_hold_ms`` 0 turns the wait off.
+        match_hold_ms: inbound ROS routes: what arrives meanwhile is held (counted
+            ``held``) and published in order once the reader has settled, unless
+            it waited longer than this (``not_matched``).
+        match_readers: inbound ROS routes: how many matched readers the writer
+            waits for (default 1, PX4's; more when other processes must get every
+            message too).
     """
 
     name: str
@@ -190,6 +200,9 @@ class Route:
     max_payload: int | None = None
     priority: str | None = None
     express: bool = True
+    match_settle_ms: float = 500.0
+    match_hold_ms: float = 500.0
+    match_readers: int = 1
 
     def __post_init__(self) -> None:
         if self.direction not in ("inbound", "outbound"):
@@ -239,6 +252,13 @@ class Route:
         if self.priority is not None and self.priority not in PRIORITIES:
             raise GatewayConfigError(
                 f"priority must be one of {', '.join(PRIORITIES)}, not {self.priority!r}")
+        for what, ms in (("match_settle_ms", self.match_settle_ms),
+                         ("match_hold_ms", self.match_hold_ms)):
+            if not (math.isfinite(ms) and 0 <= ms <= 60_000):
+                raise GatewayConfigError(f"{what} must be between 0 and 60000")
+        if isinstance(self.match_readers, bool) or not isinstance(self.match_readers, int) \
+                or not 1 <= self.match_readers <= 1000:
+            raise GatewayConfigError("match_readers must be an integer in 1..1000")
         if self.direction == "outbound":
             for key, value in (("senders", self.senders), ("roles", self.roles),
                                ("suites", self.suites), ("safety", self.safety),
@@ -599,7 +619,8 @@ _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
                  "allowed_commands", "url", "signing_key_file", "insecure", "max_payload",
-                 "priority", "express")
+                 "priority", "express",
+                 "match_settle_ms", "match_hold_ms", "match_readers")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
 _NODE_OPTIONS: Final = tuple(f.name for f in fields(NodeOptions))
@@ -882,4 +903,7 @@ class _Parser:
             signing_key_file=self._path(t, "signing_key_file", path),
             insecure=self._bool(t, "insecure", path, False),
             max_payload=self._int(t, "max_payload", path),
-            priority=self._str(t, "priority", path), express=self._bool(t, "express", path, True))
+            priority=self._str(t, "priority", path), express=self._bool(t, "express", path, True),
+            **{k: v for k in ("match_settle_ms", "match_hold_ms")
+               if (v := self._number(t, k, path)) is not None},
+            **{k: v for k in ("match_readers",) if (v := self._int(t, k, path)) is not None})

@@ -24,6 +24,8 @@ __all__ = [
     "CLAMPED",
     "DECISIONS",
     "ERROR",
+    "HELD",
+    "NOT_MATCHED",
     "NOT_SENT",
     "NO_RECIPIENTS",
     "RATE_LIMITED",
@@ -59,10 +61,13 @@ ERROR: Final = "error"                                  # could not publish / se
 SENT: Final = "sent"                                    # outbound: sealed and put
 NO_RECIPIENTS: Final = "no_recipients"                  # outbound: the policy names no reader
 NOT_SENT: Final = "not_sent"                            # MAVLink: the sink had nobody to send to
+HELD: Final = "held"                # waited for the ROS writer to match (then counted again)
+NOT_MATCHED: Final = "not_matched"  # held, then dropped: no reader matched in time
 
 DECISIONS: Final = (ACCEPTED, CLAMPED, RATE_LIMITED, WRONG_SENDER, REJECTED_MALFORMED,
                     REJECTED_STALE, REJECTED_GEOFENCE, REJECTED_SPEED, REJECTED_ACCELERATION,
-                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, ERROR, NOT_SENT, SENT, NO_RECIPIENTS)
+                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, ERROR, NOT_SENT, SENT, NO_RECIPIENTS,
+                    HELD, NOT_MATCHED)
 """Every decision the gateway counts, per route and in total."""
 
 _MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed

@@ -57,7 +57,7 @@ _TLS_PROTOCOLS = ("tls", "quic")
 """Endpoint protocols whose links are authenticated and encrypted by TLS."""
 _CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
 """Zenoh's ``connect/retry`` for every session: after a lost link, retry after 100, 150,
-225, then every 250 ms (docs/gateway.md §8, router restarts)."""
+225, then every 250 ms (docs/gateway.md §10, router restarts)."""
 _ENABLING_OVERRIDES = ("adminspace", "scouting/multicast", "scouting/gossip", "plugins",
                        "plugins_loading")
 """Raw override prefixes that may only switch things *off* without ``allow_insecure``."""

@@ -1,0 +1,160 @@
+"""Hold an inbound ROS route's messages until its writer reaches a reader (docs/gateway.md §3).
+
+A DDS writer that has not matched any reader publishes into nothing: after
+the gateway (re)starts, PX4's readers take a moment to discover its new
+participant (0.1 to 1.2 s measured with Fast DDS on loopback), and every
+best-effort setpoint published meanwhile is lost, although the gateway
+verified and accepted it. Worse, a writer that has just matched can still
+lose what it publishes for a few hundred milliseconds (measured: samples
+published 80 to 320 ms after ``get_subscription_count()`` first turned
+positive were lost in 6 of 9 slow discoveries, none after 500 ms).
+
+So a :class:`MatchGate` lets a route publish only once its writer has had a
+matched reader for ``settle_s``; until then it holds what the route would
+have published, in order and bounded (``capacity``; the oldest goes first),
+and when the reader has settled it publishes what is younger than
+``hold_s`` and drops the rest. With ``latest_only`` (setpoints: each one
+supersedes the one before, and PX4 reads ``/fmu/in`` with KEEP_LAST 1, so
+of several published at once it would keep only the last) the gate holds
+only the newest message, and a message arriving once the gate is open
+supersedes the held one instead of following it. A reader that goes away closes the gate
+again. Each message ends in exactly one decision besides ``held``: its own
+(``accepted``, ``clamped``) when it is published, ``not_matched`` when it is
+dropped. No ROS here: the gateway passes ``matched() -> bool`` (the
+writer's ``get_subscription_count() > 0``, about 1 µs) and ``send()``
+callables (``send`` publishes and returns the decision to count). Thread-safe;
+``send`` runs under the gate's lock, so releases and new messages reach ROS in
+arrival order.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+
+from skyseal.bridge_ros2._safety import HELD, NOT_MATCHED
+
+__all__ = ["MatchGate"]
+
+Send = Callable[[], "str | None"]
+"""Publish one message; returns the decision to count (``None``: the gateway is closing)."""
+
+
+class MatchGate:
+    """Holds sends until ``matched()`` has been true for ``settle_s`` (module docstring).
+
+    Args:
+        matched: whether the route's writer has a matched reader now.
+        hold_s: a held message older than this is dropped (``not_matched``), not sent.
+        settle_s: how long the writer must have had a reader before anything is sent.
+        capacity: messages held at most; the oldest is dropped beyond it.
+        latest_only: hold only the newest message; one sent through an open gate
+            supersedes what is held (both dropped ones count ``not_matched``).
+        clock: monotonic seconds.
+
+    Raises:
+        ValueError: a negative time or a capacity below 1.
+    """
+
+    __slots__ = ("_capacity", "_clock", "_held", "_hold", "_latest", "_lock", "_matched",
+                 "_settle", "_since", "held_total")
+
+    def __init__(self, matched: Callable[[], bool], *, hold_s: float, settle_s: float,
+                 capacity: int = 256, latest_only: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if hold_s < 0 or settle_s < 0 or capacity < 1:
+            raise ValueError("hold_s and settle_s must be >= 0 and capacity >= 1")
+        self._matched = matched
+        self._hold = hold_s
+        self._settle = settle_s
+        self._capacity = 1 if latest_only else capacity
+        self._latest = latest_only
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._held: deque[tuple[float, Send]] = deque()
+        self._since: float | None = None  # when matched() was first seen true, in this run
+        self.held_total = 0
+        """Messages held so far (each later sent or dropped)."""
+
+    @property
+    def holding(self) -> int:
+        """Messages held now."""
+        with self._lock:
+            return len(self._held)
+
+    @property
+    def open(self) -> bool:
+        """Whether a send now would go out at once."""
+        with self._lock:
+            return self._is_open(self._clock())
+
+    def _is_open(self, now: float) -> bool:
+        if not self._matched():
+            self._since = None
+            return False
+        if self._since is None:
+            self._since = now
+        return now - self._since >= self._settle
+
+    def submit(self, send: Send) -> list[str | None]:
+        """Send now (after whatever is held) if the gate is open, else hold.
+
+        Returns:
+            The decisions to count, in order: one per held message that ended now
+            (what its ``send`` returned, or ``not_matched`` when dropped), then this
+            message's (what ``send`` returned, or ``held``).
+        """
+        with self._lock:
+            now = self._clock()
+            if self._is_open(now):
+                out = self._drop_all() if self._latest else self._release(now)
+                out.append(send())
+                return out
+            out = self._expire(now)
+            self._held.append((now, send))
+            self.held_total += 1
+            if len(self._held) > self._capacity:
+                self._held.popleft()
+                out.append(NOT_MATCHED)
+            out.append(HELD)
+            return out
+
+    def poll(self) -> list[str | None]:
+        """Release what is held if the gate is open, else drop what is too old
+        (the gateway's ticker calls this, so a stream that stopped is not held forever).
+
+        Returns:
+            The decisions of the held messages that ended, as for :meth:`submit`.
+        """
+        with self._lock:
+            now = self._clock()
+            if not self._held:
+                self._is_open(now)  # keep the settle clock running
+                return []
+            return self._release(now) if self._is_open(now) else self._expire(now)
+
+    def _release(self, now: float) -> list[str | None]:
+        out: list[str | None] = []
+        while self._held:
+            since, send = self._held.popleft()
+            out.append(NOT_MATCHED if now - since > self._hold else send())
+        return out
+
+    def _expire(self, now: float) -> list[str | None]:
+        out: list[str | None] = []
+        while self._held and now - self._held[0][0] > self._hold:
+            self._held.popleft()
+            out.append(NOT_MATCHED)
+        return out
+
+    def _drop_all(self) -> list[str | None]:
+        out: list[str | None] = [NOT_MATCHED] * len(self._held)
+        self._held.clear()
+        return out
+
+    def drop_all(self) -> int:
+        """Forget everything held (the gateway is closing); returns how many."""
+        with self._lock:
+            return len(self._drop_all())

@@ -1,0 +1,184 @@
+"""MatchGate: an inbound ROS route publishes only once its writer has a settled reader.
+
+Pure: a fake clock and a ``matched`` flag stand in for rclpy's
+``get_subscription_count()``; ``send`` records what would be published.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from skyseal.bridge_ros2 import GatewayConfig, GatewayConfigError, Route
+from skyseal.bridge_ros2._matchgate import MatchGate
+from skyseal.bridge_ros2._safety import ACCEPTED, CLAMPED, HELD, NOT_MATCHED
+
+
+class Rig:
+    def __init__(self, *, hold_s: float = 0.5, settle_s: float = 0.5, capacity: int = 256
+                 ) -> None:
+        self.now = 100.0
+        self.matched = False
+        self.sent: list[int] = []
+        self.gate = MatchGate(lambda: self.matched, hold_s=hold_s, settle_s=settle_s,
+                              capacity=capacity, clock=lambda: self.now)
+
+    def send(self, i: int, decision: str = ACCEPTED) -> list[str | None]:
+        def publish() -> str | None:
+            self.sent.append(i)
+            return decision
+        return self.gate.submit(publish)
+
+
+def test_nothing_is_published_before_a_reader_and_everything_is_held() -> None:
+    r = Rig()
+    assert [r.send(i) for i in range(3)] == [[HELD]] * 3
+    assert r.sent == []
+    assert r.gate.holding == 3
+    assert r.gate.held_total == 3
+    assert not r.gate.open
+
+
+def test_a_reader_must_settle_then_the_held_go_first_in_order() -> None:
+    r = Rig()
+    r.send(0)
+    r.now += 0.1
+    r.send(1, CLAMPED)
+    r.matched = True
+    assert r.send(2) == [HELD]  # matched just now: not settled (Fast DDS loses samples here)
+    r.now += 0.2
+    assert r.send(3) == [HELD]
+    r.now += 0.31  # matched for 0.51 s; entry 0 waited 0.61 s (> hold), 1 0.51, 2 0.51
+    assert r.send(4) == [NOT_MATCHED, NOT_MATCHED, NOT_MATCHED, ACCEPTED, ACCEPTED]
+    assert r.sent == [3, 4]
+    assert r.gate.holding == 0
+    assert r.send(5) == [ACCEPTED]  # open now: straight through
+    assert r.sent == [3, 4, 5]
+
+
+def test_the_ticker_releases_or_expires_without_new_messages() -> None:
+    r = Rig()
+    r.send(0)
+    r.now += 0.6
+    assert r.gate.poll() == [NOT_MATCHED]  # nobody matched within hold_s
+    r.send(1)
+    r.matched = True
+    assert r.gate.poll() == []  # matched now, settling
+    r.now += 0.5
+    assert r.gate.poll() == [ACCEPTED]
+    assert r.sent == [1]
+
+
+def test_a_reader_that_goes_away_closes_the_gate_again() -> None:
+    r = Rig(settle_s=0.25)
+    r.matched = True
+    assert r.send(0) == [HELD]  # the first sight of the reader starts the settle clock
+    r.now += 0.25
+    assert r.send(1) == [ACCEPTED, ACCEPTED]
+    r.matched = False  # the vehicle's participant went away
+    assert r.send(2) == [HELD]
+    r.matched = True
+    assert r.gate.poll() == []  # seen again: settling from the start
+    r.now += 0.125
+    assert r.send(3) == [HELD]
+    r.now += 0.125
+    assert r.send(4) == [ACCEPTED, ACCEPTED, ACCEPTED]
+    assert r.sent == [0, 1, 2, 3, 4]
+
+
+def test_the_hold_is_bounded_oldest_first() -> None:
+    r = Rig(capacity=2, settle_s=0.4)
+    assert r.send(0) == [HELD]
+    assert r.send(1) == [HELD]
+    assert r.send(2) == [NOT_MATCHED, HELD]
+    r.matched = True
+    assert r.gate.poll() == []  # seen matched (the ticker looks every 0.2 s), settling
+    r.now += 0.45
+    assert r.send(3) == [ACCEPTED, ACCEPTED, ACCEPTED]
+    assert r.sent == [1, 2, 3]
+
+
+def test_closing_sends_count_nothing_and_drop_all_forgets() -> None:
+    r = Rig(settle_s=0.0)
+    r.send(0)
+    assert r.gate.drop_all() == 1
+    r.matched = True
+    assert r.gate.submit(lambda: None) == [None]  # the gateway was closing
+    assert r.sent == []
+
+
+def test_without_settle_a_matched_reader_is_enough() -> None:
+    r = Rig(settle_s=0.0)
+    r.matched = True
+    assert r.send(0) == [ACCEPTED]
+
+
+@pytest.mark.parametrize("kw", [{"hold_s": -1.0}, {"settle_s": -0.1}, {"capacity": 0}])
+def test_bad_arguments(kw: dict[str, float]) -> None:
+    args = {"hold_s": 0.5, "settle_s": 0.5, "capacity": 4, **kw}
+    with pytest.raises(ValueError, match="hold_s"):
+        MatchGate(lambda: True, **args)  # type: ignore[arg-type]  # floats and an int
+
+
+def test_latest_only_holds_the_newest_and_a_new_one_supersedes_it() -> None:
+    """Setpoints: each supersedes the last, and a KEEP_LAST 1 reader would keep only
+    the last of a burst anyway."""
+    r = Rig(settle_s=0.25)
+    r.gate = MatchGate(lambda: r.matched, hold_s=0.5, settle_s=0.25, latest_only=True,
+                       clock=lambda: r.now)
+    assert r.send(0) == [HELD]
+    assert r.send(1) == [NOT_MATCHED, HELD]  # 0 superseded by 1
+    r.matched = True
+    assert r.gate.poll() == []
+    r.now += 0.25
+    assert r.send(2) == [NOT_MATCHED, ACCEPTED]  # 1 superseded by 2: never a burst
+    assert r.sent == [2]
+    assert r.send(3) == [ACCEPTED]
+    r.matched = False
+    assert r.send(4) == [HELD]
+    r.matched = True
+    assert r.gate.poll() == []
+    r.now += 0.25
+    assert r.gate.poll() == [ACCEPTED]  # no newer one came: the held one goes out
+    assert r.sent[-1] == 4
+
+
+# --- the route keys --------------------------------------------------------------------
+
+ROUTE = """
+[[route]]
+direction = "inbound"
+keyexpr = "fleet/${name}/cmd/trajectory_setpoint"
+topic = "/fmu/in/trajectory_setpoint"
+type = "px4_msgs/msg/TrajectorySetpoint"
+roles = ["gcs"]
+EXTRA
+[route.safety]
+geofence_min = [-10, -10, -20]
+geofence_max = [10, 10, 0]
+max_speed = 5
+"""
+
+
+def route(extra: str = "") -> Route:
+    (r,) = GatewayConfig.from_text(ROUTE.replace("EXTRA", extra), source="gw.toml").routes
+    return r
+
+
+def test_route_keys_and_defaults() -> None:
+    r = route()
+    assert (r.match_settle_ms, r.match_hold_ms, r.match_readers) == (500.0, 500.0, 1)
+    r = route("match_settle_ms = 0\nmatch_hold_ms = 250\nmatch_readers = 2")
+    assert (r.match_settle_ms, r.match_hold_ms, r.match_readers) == (0.0, 250.0, 2)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    ("match_settle_ms = -1", "match_settle_ms must be between 0 and 60000"),
+    ("match_hold_ms = 1e9", "match_hold_ms must be between 0 and 60000"),
+    ("match_readers = 0", "match_readers must be an integer in 1..1000"),
+    ("match_readers = 1.5", "must be an integer"),
+    ("match_hold_ms = \"soon\"", "must be a number"),
+])
+def test_route_keys_are_checked_on_their_line(extra: str, message: str) -> None:
+    with pytest.raises(GatewayConfigError, match=message) as info:
+        route(extra)
+    assert "gw.toml:8:" in str(info.value)  # the line of the key
