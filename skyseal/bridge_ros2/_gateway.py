@@ -59,6 +59,7 @@ from skyseal.bridge_ros2._safety import (
     SENT,
     WRONG_SENDER,
     CommandFilter,
+    SenderBuckets,
     Setpoint,
     SetpointFilter,
     TokenBucket,
@@ -348,7 +349,7 @@ class _Inbound:
     route: Route
     mtype: MessageType
     stamp: bool                          # a px4_msgs type with a µs ``timestamp`` field
-    bucket: TokenBucket | None
+    bucket: SenderBuckets | None         # the route's rate limit, per verified sender
     setpoints: SetpointFilter | None
     commands: CommandFilter | None
     publisher: Any = None                # rclpy publisher (kind ros)
@@ -545,7 +546,7 @@ class Gateway:
         ib = _Inbound(
             route=r, mtype=mtype,
             stamp=r.type.startswith("px4_msgs/") and fields.get("timestamp") == "uint64",
-            bucket=TokenBucket(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None,
+            bucket=SenderBuckets(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None,
             setpoints=(SetpointFilter(r.safety)
                        if r.type == SETPOINT_TYPE and r.safety is not None else None),
             commands=CommandFilter(r.allowed_commands) if r.type == COMMAND_TYPE else None)
@@ -675,7 +676,7 @@ class Gateway:
         if r.safety is not None and is_stale(m.timestamp_us, self._clock(),
                                              r.safety.max_age_ms):
             return REJECTED_STALE
-        if ib.bucket is not None and not ib.bucket.allow():
+        if ib.bucket is not None and not ib.bucket.allow(m.sender_id):
             return RATE_LIMITED
         if ib.setpoints is not None and ib.sink is None:
             fast = setpoint_cdr.decode(m.payload)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from typing import Final
@@ -39,6 +40,7 @@ __all__ = [
     "SENT",
     "WRONG_SENDER",
     "CommandFilter",
+    "SenderBuckets",
     "Setpoint",
     "SetpointFilter",
     "TokenBucket",
@@ -261,3 +263,45 @@ class TokenBucket:
                 self._tokens -= 1.0
                 return True
             return False
+
+
+class SenderBuckets:
+    """A route's rate limit, one :class:`TokenBucket` per verified sender; thread-safe.
+
+    One sender spending its budget (an insider with a valid grant flooding
+    genuine envelopes) cannot take another sender's: each sender id has its
+    own ``rate`` and ``burst``. Only senders whose envelopes verified reach
+    it, so the map is bounded by the fleet; ``max_senders`` bounds it anyway
+    (the least recently seen sender's bucket is forgotten, and it starts full
+    again when that sender returns).
+
+    Args:
+        rate: tokens per second, per sender.
+        burst: bucket size per sender.
+        max_senders: buckets kept.
+        clock: monotonic seconds (injected in tests).
+    """
+
+    __slots__ = ("_buckets", "_burst", "_clock", "_lock", "_max", "_rate")
+
+    def __init__(self, rate: float, burst: int = 1, *, max_senders: int = 256,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        TokenBucket(rate, burst, clock=clock)  # the same argument checks
+        if max_senders < 1:
+            raise ValueError("max_senders must be at least 1")
+        self._rate, self._burst, self._max, self._clock = rate, burst, max_senders, clock
+        self._buckets: OrderedDict[bytes, TokenBucket] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def allow(self, sender_id: bytes) -> bool:
+        """Take one of ``sender_id``'s tokens if it has one."""
+        with self._lock:
+            bucket = self._buckets.get(sender_id)
+            if bucket is None:
+                bucket = self._buckets[sender_id] = TokenBucket(self._rate, self._burst,
+                                                                clock=self._clock)
+                if len(self._buckets) > self._max:
+                    self._buckets.popitem(last=False)
+            else:
+                self._buckets.move_to_end(sender_id)
+        return bucket.allow()

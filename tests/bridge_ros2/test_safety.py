@@ -19,6 +19,7 @@ from skyseal.bridge_ros2._safety import (
     REJECTED_MALFORMED,
     REJECTED_SPEED,
     CommandFilter,
+    SenderBuckets,
     Setpoint,
     SetpointFilter,
     TokenBucket,
@@ -214,3 +215,22 @@ def test_token_bucket() -> None:
     assert [bucket.allow() for _ in range(3)] == [True, True, False]
     with pytest.raises(ValueError, match="rate"):
         TokenBucket(0.0)
+
+
+def test_sender_buckets_keep_one_senders_flood_from_another() -> None:
+    now = [0.0]
+    buckets = SenderBuckets(10.0, 2, max_senders=2, clock=lambda: now[0])
+    insider, gcs = b"i" * 16, b"g" * 16
+    assert [buckets.allow(insider) for _ in range(50)].count(True) == 2  # its burst only
+    assert [buckets.allow(gcs) for _ in range(2)] == [True, True]  # untouched by the flood
+    now[0] += 0.1
+    assert buckets.allow(gcs)
+    assert not buckets.allow(gcs)
+    buckets.allow(b"x" * 16)  # a third sender: the least recently seen (the insider) forgotten
+    buckets.allow(gcs)
+    assert len(buckets._buckets) == 2
+    assert insider not in buckets._buckets
+    with pytest.raises(ValueError, match="rate"):
+        SenderBuckets(0.0)
+    with pytest.raises(ValueError, match="max_senders"):
+        SenderBuckets(1.0, max_senders=0)
