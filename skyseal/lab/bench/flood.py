@@ -312,7 +312,7 @@ def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, g
                     time.sleep(0.1)
                 say("flood: vehicle armed in offboard; measuring the stream alone")
                 time.sleep(1.0)
-                rows.append(_measure(ground, gateway, "none", opts.baseline, None))
+                rows.append(_measure(ground, gateway, "none", opts.baseline, None, procs=procs))
                 for kind in opts.kinds:
                     argv = [sys.executable, "-m", "skyseal.lab._flooder", "--kind", kind,
                             "--session", str(zdir / f"{RELAY}.toml"), "--keystore",
@@ -321,7 +321,8 @@ def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, g
                             "--seconds", str(opts.seconds), "--rate", str(opts.attack_rate)]
                     attacker = procs.start(f"flood-{kind}", argv, ready=r"^ready$",
                                            log=logs / f"flood-{kind}.log", env=env, stdin=True)
-                    row = _measure(ground, gateway, kind, opts.seconds, attacker, gap=opts.gap)
+                    row = _measure(ground, gateway, kind, opts.seconds, attacker, gap=opts.gap,
+                                   procs=procs)
                     rows.append(row)
                     say(f"flood: {kind:<14} {row['attack_rate']:>8.0f}/s  delivery "
                         f"{row['delivery_pct']:6.2f} %  p99 {row['p99_ms']:7.2f} ms  "
@@ -336,11 +337,20 @@ def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, g
     return rows
 
 
+def _cpu_all(procs: ProcessGroup) -> dict[str, float]:
+    """CPU seconds so far of every child and of this process (ground station + monitor)."""
+    out = {c.name: cpu_seconds(c.pid) for c in procs.children}
+    out["bench (ground, monitor)"] = cpu_seconds(os.getpid())
+    return out
+
+
 def _measure(ground: _Ground, gateway: Child, kind: str, seconds: float,
-             attacker: Child | None, *, gap: float = 0.0) -> dict[str, Any]:
+             attacker: Child | None, *, procs: ProcessGroup,
+             gap: float = 0.0) -> dict[str, Any]:
     rss_before = _rss_mb(gateway.pid)
     rej_before = ground.rejected()
     cpu0 = cpu_seconds(gateway.pid)
+    all0 = _cpu_all(procs)
     t0 = time.time()
     if attacker is not None:
         attacker.send("go")
@@ -351,6 +361,7 @@ def _measure(ground: _Ground, gateway: Child, kind: str, seconds: float,
         time.sleep(0.2)
     t1 = time.time()
     cpu1 = cpu_seconds(gateway.pid)
+    all1 = _cpu_all(procs)
     summary: dict[str, Any] = {}
     if attacker is not None:
         line = attacker.wait_line(lambda tagged, s: not tagged and s.startswith("{"),
@@ -365,6 +376,10 @@ def _measure(ground: _Ground, gateway: Child, kind: str, seconds: float,
     row = {"kind": kind, "attack_sent": summary.get("sent", 0),
            "attack_rate": float(summary.get("rate", 0.0)),
            "gateway_cpu_pct": 100.0 * (cpu1 - cpu0) / (t1 - t0),
+           # every process's share of one core in the window: on a small machine the
+           # attacker's own process competes for the same cores
+           "cpu_pct": {n: round(100.0 * (all1[n] - all0[n]) / (t1 - t0), 1)
+                       for n in all1 if n in all0 and not math.isnan(all1[n] - all0[n])},
            "rss_mb": {"before": rss_before, "peak": peak, "after": _rss_mb(gateway.pid)},
            "rejected": _delta(ground.rejected(), rej_before), **ground.window(t0, t1)}
     return row
@@ -413,6 +428,19 @@ def format_flood(report: dict[str, Any]) -> str:
             f"{num(r['gateway_cpu_pct'], '.0f'):>7}%"
             f"{num(rss['before'], '.0f'):>11}/{num(rss['peak'], '.0f')}/{num(rss['after'], '.0f')}"
             f"  {top}")
+    names: list[str] = []
+    for r in report.get("kinds", []):
+        names += [n for n in r.get("cpu_pct", {}) if n not in names]
+    if names:
+        lines += ["", "  CPU by process in each window (% of one core; the machine has "
+                  f"{os.cpu_count()} cores):",
+                  "  " + f"{'kind':<14}" + "".join(f"{n[:12]:>13}" for n in names)
+                  + f"{'total':>9}"]
+        for r in report.get("kinds", []):
+            cpu = r.get("cpu_pct", {})
+            lines.append("  " + f"{r['kind']:<14}"
+                         + "".join(f"{num(cpu.get(n), '.0f'):>13}" for n in names)
+                         + f"{num(sum(cpu.values()), '.0f'):>9}")
     missed = goals_missed(report)
     lines += ["", "  goals (>= 99 % delivery, p99 <= 20 ms, offboard kept, RSS back within "
               "10 MB): " + ("met" if not missed else "MISSED"), *[f"    {m}" for m in missed],
