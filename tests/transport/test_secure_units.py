@@ -183,7 +183,7 @@ def test_next_deadline() -> None:
     assert book.next_deadline() == pytest.approx(clock.t + 0.1)
 
 
-@settings(max_examples=50)
+@settings(max_examples=50, deadline=None)  # bounds, not timing
 @given(st.lists(st.tuples(st.integers(0, 20), st.booleans(), st.floats(0, 0.5)), max_size=200))
 def test_hold_book_never_exceeds_its_bounds(ops: list[tuple[int, bool, float]]) -> None:
     clock = Tick()
@@ -260,6 +260,7 @@ def test_alert_buffer_folds_when_full() -> None:
     assert alerts[0].to_json_dict() == {"reason": "replayed", "keyexpr": "k0", "count": 1}
 
 
+@settings(deadline=None)  # counts, not timing: a loaded CI machine must not fail it
 @given(st.lists(st.tuples(st.sampled_from(list(Reason)), st.integers(0, 200)), max_size=300))
 def test_alert_counts_are_conserved(events: list[tuple[Reason, int]]) -> None:
     clock = Tick()
