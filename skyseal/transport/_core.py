@@ -71,6 +71,9 @@ __all__ = [
 _MAGIC: Final = b"SKSL"
 _MATCH_CACHE: Final = 1024
 _MAX_STREAMS: Final = 4096  # verified streams remembered (least recently verified go first)
+_UNVERIFIED_PER_STREAM: Final = 4  # samples kept per stream in the unverified class
+_EVICT_SCAN: Final = 8  # streams looked at, oldest first, for one to evict
+_SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond their samples
 
 StreamKey = tuple[bytes, int]
 """``(sender id, epoch)`` as an envelope's header says (unauthenticated until opened)."""
@@ -151,11 +154,12 @@ class _Sample:
 
 @dataclass(slots=True)
 class _Stream:
-    """A stream that has verified: its own queue, its place in the round-robin."""
+    """A stream's queue: a verified one's (with its place in the round-robin), or an
+    unverified one's in the shared class (with how often it arrived)."""
 
     key: StreamKey
     queue: deque[_Sample] = field(default_factory=deque)
-    ready: bool = False  # in the round-robin of streams with queued samples
+    ready: bool = False  # verified: in the round-robin of streams with queued samples
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +221,8 @@ class ReceiveCore:
 
     __slots__ = ("_budget", "_control", "_fanout", "_holds", "_in_hand", "_look_up",
                  "_match_cache", "_metrics", "_now", "_pending", "_ready", "_receiver",
-                 "_routes", "_streams", "_trust", "_unverified", "_unverified_size",
+                 "_routes", "_seen", "_streams", "_trust", "_unverified", "_unverified_n",
+                 "_unverified_size",
                  "_unwraps_seen")
 
     def __init__(self, receiver: Receiver, trust: TrustStore, *, metrics: Metrics,
@@ -237,8 +242,14 @@ class ReceiveCore:
         self._control: deque[_KeyReply | _SenderResult] = deque()
         self._streams: OrderedDict[StreamKey, _Stream] = OrderedDict()  # verified, LRU
         self._ready: deque[_Stream] = deque()  # verified streams with samples, round-robin
-        self._unverified: deque[_Sample] = deque()
+        # unverified streams in the order they came (a served one goes last: round-robin);
+        # at most unverified_queue samples in all
+        self._unverified: OrderedDict[StreamKey, _Stream] = OrderedDict()
+        self._unverified_n = 0
         self._unverified_size = unverified_queue
+        # how often each recent unverified stream arrived, beyond the life of its samples:
+        # a stream that keeps sending is not evicted for one seen once
+        self._seen: OrderedDict[StreamKey, int] = OrderedDict()
         self._budget = _Bucket(unverified_rate, max(1.0, unverified_rate / 4), now)
         self._pending: Counter[StreamKey] = Counter()  # queued samples per stream, all queues
         self._in_hand: set[StreamKey] = set()  # streams the worker's current step touches
@@ -275,15 +286,21 @@ class ReceiveCore:
         self._match_cache.clear()
         for stream in self._streams.values():
             self._drop_sub(stream.queue, sub)
-        self._drop_sub(self._unverified, sub)
+        for key in list(self._unverified):
+            stream = self._unverified[key]
+            self._unverified_n -= self._drop_sub(stream.queue, sub)
+            if not stream.queue:
+                del self._unverified[key]
 
-    def _drop_sub(self, queue: deque[_Sample], sub: int) -> None:
+    def _drop_sub(self, queue: deque[_Sample], sub: int) -> int:
         keep = [s for s in queue if s.sub != sub]
         for s in queue:
             if s.sub == sub:
                 self._unpend(s.stream)
+        dropped = len(queue) - len(keep)
         queue.clear()
         queue.extend(keep)
+        return dropped
 
     def route(self, sub: int) -> Route | None:
         """The live subscription ``sub``, or ``None``."""
@@ -384,11 +401,51 @@ class ReceiveCore:
             self._ready.append(stream)
 
     def _queue_unverified(self, sample: _Sample) -> None:
-        if len(self._unverified) >= self._unverified_size:
-            self._unpend(self._unverified.popleft().stream)
-            self._metrics.add("unverified_dropped")
-        self._unverified.append(sample)
-        self._pending[sample.stream] += 1
+        """Into the shared class: per stream (at most a few samples each), all bounded.
+
+        Fair between streams, so one sender id flooding forgeries in one stream
+        cannot crowd out a genuine new stream of the same id; when full, a stream
+        seen once (random epochs, random ids) goes before one that keeps sending.
+        """
+        key = sample.stream
+        stream = self._unverified.get(key)
+        if stream is None:  # in order of first arrival: sending often moves no one back
+            stream = self._unverified[key] = _Stream(key)
+        self._seen[key] = self._seen.pop(key, 0) + 1
+        if len(self._seen) > _SEEN:
+            self._seen.popitem(last=False)
+        if len(stream.queue) >= _UNVERIFIED_PER_STREAM:
+            self._drop_unverified(stream)
+        elif self._unverified_n >= self._unverified_size:
+            self._drop_unverified(self._victim(stream))
+        self._unverified.setdefault(key, stream)  # a drop may have emptied and removed it
+        stream.queue.append(sample)
+        self._unverified_n += 1
+        self._pending[key] += 1
+
+    def _victim(self, arriving: _Stream) -> _Stream:
+        """The stream that loses its oldest sample when the shared class is full: among
+        the few longest there, one seen only once, else the first of them."""
+        fallback = None
+        for key in itertools.islice(self._unverified, _EVICT_SCAN):
+            stream = self._unverified[key]
+            if stream is arriving or not stream.queue:
+                continue
+            if self._seen.get(key, 0) <= 1:
+                return stream
+            fallback = fallback or stream
+        if fallback is None:  # the few oldest are all the arriving stream's: look further
+            fallback = next((s for s in self._unverified.values()
+                             if s is not arriving and s.queue), arriving)
+        return fallback
+
+    def _drop_unverified(self, stream: _Stream) -> None:
+        old = stream.queue.popleft()  # its oldest
+        self._unverified_n -= 1
+        self._unpend(old.stream)
+        self._metrics.add("unverified_dropped")
+        if not stream.queue and self._unverified.get(stream.key) is stream:
+            del self._unverified[stream.key]
 
     def _unpend(self, key: StreamKey) -> None:
         left = self._pending[key] - 1
@@ -409,7 +466,7 @@ class ReceiveCore:
 
     def pending(self) -> bool:
         """Whether :meth:`step` has a control result or a queued sample (verified or not)."""
-        return bool(self._control or self._ready or self._unverified)
+        return bool(self._control or self._ready or self._unverified_n)
 
     def idle(self) -> bool:
         """Whether the worker has no sample at all: none queued, in hand or held."""
@@ -420,7 +477,7 @@ class ReceiveCore:
         """When :meth:`step` next has timed work: holds expiring or re-queried, or a
         token for the unverified queue."""
         deadline = self._holds.next_deadline()
-        if self._unverified and not self._ready and not self._control:
+        if self._unverified_n and not self._ready and not self._control:
             at = self._budget.ready_at(self._now)
             deadline = at if deadline is None else min(deadline, at)
         return deadline
@@ -469,8 +526,15 @@ class ReceiveCore:
                 stream.ready = False
             self._unpend(sample.stream)
             return sample
-        if self._unverified and self._budget.take(now):
-            sample = self._unverified.popleft()
+        if self._unverified_n and self._budget.take(now):
+            # the unverified stream next in turn
+            key, stream = next((k, s) for k, s in self._unverified.items() if s.queue)
+            sample = stream.queue.popleft()
+            self._unverified_n -= 1
+            if stream.queue:
+                self._unverified.move_to_end(key)  # its turn again after the others'
+            else:
+                del self._unverified[key]
             self._unpend(sample.stream)
             return sample
         return None
@@ -493,15 +557,12 @@ class ReceiveCore:
             self._streams.move_to_end(key)
             return
         stream = self._streams[key] = _Stream(key)
-        if self._pending[key]:  # its older samples wait in the shared queue: move them
-            mine = [s for s in self._unverified if s.stream == key]
-            rest = [s for s in self._unverified if s.stream != key]
-            self._unverified.clear()
-            self._unverified.extend(rest)
-            stream.queue.extend(mine)
-            if mine:
-                stream.ready = True
-                self._ready.append(stream)
+        waiting = self._unverified.pop(key, None)
+        if waiting is not None and waiting.queue:  # its older samples: to its own queue
+            self._unverified_n -= len(waiting.queue)
+            stream.queue.extend(waiting.queue)
+            stream.ready = True
+            self._ready.append(stream)
         if len(self._streams) > _MAX_STREAMS:
             # forget the least recently verified idle streams (a few looked at, O(1));
             # forgotten, a stream is unverified again until its next sample opens

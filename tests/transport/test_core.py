@@ -433,6 +433,9 @@ class Flood:
             base[8:24] = os.urandom(16)
         elif kind == "known sender, bad signature":  # passes the filter: only a signature fails
             base[8:24] = self.gcs_id
+        elif kind == "known sender, random epochs":  # ... each forgery a stream of its own
+            base[8:24] = self.gcs_id
+            base[24:32] = os.urandom(8)
         return bytes(base)  # "uncertified sender": as signed by a key nobody certified
 
 
@@ -509,6 +512,45 @@ def test_a_flood_of_any_kind_never_delays_a_verified_stream(members: Members,
         # its budget) expire as unknown_sender later
         still_held = len(rig.core.holds)
         assert snap["filtered"] + snap["held"] - still_held == sum(rejected.values())
+
+
+@pytest.mark.parametrize("kind", ["known sender, bad signature",
+                                  "known sender, random epochs"])
+def test_a_new_stream_of_a_flooded_sender_id_is_verified_within_a_few_turns(
+        rig: Rig, kind: str) -> None:
+    """A ground station restarts (a new epoch) while forgeries under its own sender id
+    arrive 400 per setpoint, 100 times the unverified budget: its stream still wins a
+    turn of the shared budget within a few setpoints, then is served first."""
+    sub = rig.sub(CMD)
+    flood = Flood(rig, kind, [])
+    restarted = rig.sender()
+    delivered: list[int] = []
+    for i in range(50):
+        for _ in range(400):
+            rig.core.feed(sub, CMD, flood.next(), rig.now)
+        rig.now += 0.02
+        rig.wall.us += 20_000
+        rig.core.feed(sub, CMD, restarted.seal(b"sp %d" % i, keyexpr=CMD), rig.now)
+        for _ in range(10):
+            got = rig.core.step(rig.now) or []
+            rig.core.done()
+            delivered += [int(p.split()[1]) for p in payloads(got)]
+    assert delivered, "never verified"
+    assert delivered[0] <= 5  # verified within a few setpoints (0.1 s) of its first
+    assert delivered == list(range(delivered[0], 50))  # then every one, in order
+    assert rig.core.verified(rig.members.gcs.sender_id, restarted.epoch)
+
+
+def test_the_unverified_class_is_bounded_whatever_the_junk(rig: Rig) -> None:
+    sub = rig.sub(CMD)
+    flood = Flood(rig, "known sender, random epochs", [])
+    for _ in range(5000):
+        rig.core.feed(sub, CMD, flood.next(), rig.now)
+        assert rig.core._unverified_n <= 64
+    assert len(rig.core._unverified) <= 64
+    assert len(rig.core._seen) <= 1024
+    assert sum(rig.core._pending.values()) == rig.core._unverified_n
+    assert rig.metrics.get("unverified_dropped") == 5000 - 64
 
 
 def test_a_new_stream_is_verified_through_the_shared_budget_then_served_first(
