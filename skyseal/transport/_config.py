@@ -109,8 +109,13 @@ def _override_weaknesses(key: str, value: object) -> list[str]:
                    f"{path.split('/')[0]}")
     if path in _TLS_WEAKENING and value == _TLS_WEAKENING[path]:
         out.append(f"raw override {key!r} = {json.dumps(value)} turns off {path}")
-    if any(path == p or path.startswith(p + "/") for p in _ENDPOINT_OVERRIDES):
-        role = path.split("/")[0]
+    # the endpoint lists (``listen/endpoints``, or the whole ``listen`` table) are checked;
+    # other keys under them (``connect/retry``, timeouts) are tuning, not endpoints
+    role = path.split("/")[0]
+    if role in _ENDPOINT_OVERRIDES and (path in (role, f"{role}/endpoints")
+                                        or path.startswith(f"{role}/endpoints/")):
+        if path == role and isinstance(value, dict):
+            value = value.get("endpoints", [])
         eps = value if isinstance(value, list) else [value] if isinstance(value, str) else None
         if eps is None or not all(isinstance(e, str) for e in eps):
             out.append(f"raw override {key!r} names endpoints skyseal cannot check "

@@ -72,6 +72,15 @@ def test_defaults_are_gossip_and_multicast_off() -> None:
     assert SessionConfig.from_dict({"mode": "client", "connect": list(LOCAL)}).gossip is False
 
 
+def test_endpoint_tuning_overrides_are_not_endpoints() -> None:
+    conf = SessionConfig(mode="client", connect=LOCAL,
+                         zenoh={"connect/retry": {"period_init_ms": 50}, "connect/timeout_ms": 500})
+    assert conf.weaknesses() == ()
+    with pytest.raises(TransportConfigError, match=r"connect endpoint tcp/10\.0\.0\.1:1"):
+        SessionConfig(mode="client", connect=LOCAL,
+                      zenoh={"connect": {"endpoints": ["tcp/10.0.0.1:1"]}})
+
+
 def test_unknown_override_key_is_one_clear_error() -> None:
     with pytest.raises(TransportConfigError) as err:
         SessionConfig(mode="client", connect=LOCAL, zenoh={"invented/key": 1})
