@@ -75,6 +75,11 @@ _UNVERIFIED_PER_STREAM: Final = 4  # samples kept per stream in the unverified c
 _EVICT_SCAN: Final = 8  # streams looked at, oldest first, for one to evict
 _SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond their samples
 
+_FIXED_LEN: Final = 70  # envelope-v1 fixed header
+# what Receiver.open decides before its hash (the precheck's reasons); the others need one
+_CHEAP: Final = frozenset(Reason) - {Reason.BAD_SIGNATURE, Reason.UNKNOWN_KEY,
+                                     Reason.DECRYPT_FAILED, Reason.LATE}
+
 StreamKey = tuple[bytes, int]
 """``(sender id, epoch)`` as an envelope's header says (unauthenticated until opened)."""
 
@@ -89,6 +94,13 @@ def sender_id_of(data: bytes) -> bytes | None:
 def _stream_of(data: bytes) -> StreamKey:
     """The stream of an envelope the ingress filter passed (its fixed header is whole)."""
     return bytes(data[8:24]), int.from_bytes(data[24:32], "big")
+
+
+def _claimed_stream(data: bytes) -> StreamKey | None:
+    """The stream a v1 header claims, or ``None`` (nothing in it is checked yet)."""
+    if len(data) < _FIXED_LEN or data[:4] != _MAGIC or data[4] != 1:
+        return None
+    return _stream_of(data)
 
 
 # --- actions --------------------------------------------------------------------------
@@ -222,8 +234,7 @@ class ReceiveCore:
     __slots__ = ("_budget", "_control", "_fanout", "_holds", "_in_hand", "_look_up",
                  "_match_cache", "_metrics", "_now", "_pending", "_ready", "_receiver",
                  "_routes", "_seen", "_streams", "_trust", "_unverified", "_unverified_n",
-                 "_unverified_size",
-                 "_unwraps_seen")
+                 "_unverified_size", "_unwraps_seen", "wakeups")
 
     def __init__(self, receiver: Receiver, trust: TrustStore, *, metrics: Metrics,
                  hold_seconds: float, key_query_interval: float, fanout_seconds: float,
@@ -254,6 +265,9 @@ class ReceiveCore:
         self._pending: Counter[StreamKey] = Counter()  # queued samples per stream, all queues
         self._in_hand: set[StreamKey] = set()  # streams the worker's current step touches
         self._unwraps_seen = receiver.unwraps
+        self.wakeups = 0
+        """Grows whenever the worker's schedule changed (a sample queued or held): a
+        caller whose :meth:`feed` changed it wakes the worker, and only then."""
 
     def _clock(self) -> float:
         return self._now
@@ -348,6 +362,16 @@ class ReceiveCore:
         if route is None:
             return []
         single = len(self.matching(keyexpr)) == 1
+        claimed = _claimed_stream(data) if route.inline and single else None
+        if claimed is not None and claimed in self._streams \
+                and not self._stream_busy(claimed, keyexpr):
+            # the common case of an inline route: a verified stream's next sample. open()
+            # runs the filter's checks first, with the same verdicts (the precheck is pinned
+            # to them), so the filter is not run twice; what they reject is counted alike
+            out = self._process(route, keyexpr, data, now)
+            if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
+                self._metrics.add("filtered")
+            return out
         # a key several subscriptions match arrives once per subscription: the copies
         # after the first are judged by the fan-out, not by the window (replay=False)
         reason = self._receiver.precheck(data, keyexpr=keyexpr, content_type=route.content_type,
@@ -360,8 +384,6 @@ class ReceiveCore:
         if stream is None:
             self._queue_unverified(_Sample(sub, keyexpr, data, now, key))
             return []
-        if route.inline and single and not self._stream_busy(key, keyexpr):
-            return self._process(route, keyexpr, data, now)
         self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key))
         return []
 
@@ -388,6 +410,7 @@ class ReceiveCore:
         return self._holds.waiting_for_key(sid, keyexpr) or self._holds.waiting_for_sender(sid)
 
     def _queue_verified(self, stream: _Stream, route: Route, sample: _Sample) -> None:
+        self.wakeups += 1
         if len(stream.queue) >= route.queue_size:
             old = stream.queue.popleft()  # the oldest: a stale setpoint is worth least
             self._unpend(old.stream)
@@ -407,6 +430,7 @@ class ReceiveCore:
         cannot crowd out a genuine new stream of the same id; when full, a stream
         seen once (random epochs, random ids) goes before one that keeps sending.
         """
+        self.wakeups += 1
         key = sample.stream
         stream = self._unverified.get(key)
         if stream is None:  # in order of first arrival: sending often moves no one back
@@ -640,12 +664,14 @@ class ReceiveCore:
                                                                  since, reason, epoch))
             if held:
                 self._metrics.add("held")
+                self.wakeups += 1  # a new deadline for the worker
                 return [AskKey(sender_id, keyexpr)] if ask else []
         elif sender_id is not None and reason is Reason.UNKNOWN_SENDER and self._look_up:
             held, ask = self._holds.hold_for_sender(sender_id, Held(route.id, keyexpr, data,
                                                                     since, reason, epoch))
             if held:
                 self._metrics.add("held")
+                self.wakeups += 1  # a new deadline for the worker
                 return [AskSender(sender_id)] if ask else []
         return [Reject(route.id, keyexpr, reason)]
 

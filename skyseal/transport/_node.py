@@ -880,8 +880,10 @@ class SecureNode:
             with self._cond:
                 if st.closed:
                     return
+                before = self._core.wakeups
                 actions = self._core.feed(st.id, keyexpr, data, time.monotonic())
-                self._cond.notify()
+                if self._core.wakeups != before:  # queued or held: the worker has work
+                    self._cond.notify()
             if actions:
                 self._run(actions)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback

@@ -361,6 +361,26 @@ def test_ingress_filter_drops_each_kind_before_any_queue_or_hash(
     assert rig.core.step(rig.now) is None
 
 
+def test_an_inline_verified_stream_skips_no_check(rig: Rig, hashes: HashCounter) -> None:
+    """On the inline path a verified stream's sample goes straight to open(), whose own
+    cheap checks come first: junk of that stream is still rejected at feed, counted as
+    filtered, never queued and never hashed."""
+    sub = rig.sub(CMD, inline=True, max_payload=1024)
+    s = rig.sender()
+    first = s.seal(b"first", keyexpr=CMD)
+    rig.feed(sub, first)
+    assert payloads(rig.drain()) == [b"first"]
+    big = s.seal(b"x" * 5000, keyexpr=CMD)
+    moved = s.seal(b"m", keyexpr=OTHER)
+    hashes.calls = 0
+    assert rig.feed(sub, first) == [Reject(sub, CMD, Reason.REPLAYED)]
+    assert rig.feed(sub, big) == [Reject(sub, CMD, Reason.TOO_LARGE)]
+    assert rig.feed(sub, moved) == [Reject(sub, CMD, Reason.WRONG_KEYEXPR)]
+    assert hashes.calls == 0
+    assert rig.metrics.get("filtered") == 3
+    assert rig.core.idle()
+
+
 def test_an_unknown_sender_is_held_from_ingress_within_the_look_up_budget(
         members: Members, hashes: HashCounter) -> None:
     rig = make_rig(members, look_up=True)
