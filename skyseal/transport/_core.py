@@ -430,7 +430,10 @@ class ReceiveCore:
         cannot crowd out a genuine new stream of the same id; when full, a stream
         seen once (random epochs, random ids) goes before one that keeps sending.
         """
-        self.wakeups += 1
+        if not self._unverified_n:
+            # the worker's wait already counts with the budget while the class has
+            # samples: only its first sample changes the schedule (not every forgery)
+            self.wakeups += 1
         key = sample.stream
         stream = self._unverified.get(key)
         if stream is None:  # in order of first arrival: sending often moves no one back
