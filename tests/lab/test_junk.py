@@ -6,13 +6,49 @@ import itertools
 import tracemalloc
 
 import pytest
-from conftest import FakeClock, make_node
 
-from skyseal.crypto import Opened, Reason, Receiver, Rejected, Sender, StaticTrust, allow_all
+from skyseal.crypto import (
+    DecryptionKey,
+    Opened,
+    Peer,
+    Reason,
+    Receiver,
+    Rejected,
+    Sender,
+    SigningKey,
+    StaticTrust,
+    allow_all,
+)
 from skyseal.lab._junk import KINDS, junk_source
 
 KEY = "fleet/uav1/cmd/trajectory_setpoint"
 CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
+
+
+class FakeClock:
+    """µs since the Unix epoch, moving only when told to."""
+
+    def __init__(self) -> None:
+        self.now = 1_800_000_000_000_000
+
+    def __call__(self) -> int:
+        return self.now
+
+
+class Node:
+    """A fleet member's keys (this package's tests keep their own small fixtures)."""
+
+    def __init__(self, name: str, role: str) -> None:
+        self.name, self.role = name, role
+        self.signing, self.decryption = SigningKey.generate(), DecryptionKey.generate()
+
+    def peer(self) -> Peer:
+        return Peer(name=self.name, role=self.role, verify_key=self.signing.public(),
+                    encryption_key=self.decryption.public())
+
+
+def make_node(name: str, role: str) -> Node:
+    return Node(name, role)
 
 
 def outcome(receiver: Receiver, data: bytes, **kw: object) -> Reason | None:

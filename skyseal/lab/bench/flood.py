@@ -195,13 +195,15 @@ class _Ground:
         with self.lock:
             sent = [(ts, at) for ts, at in self.sent.items() if t0 <= at < t1]
             lat = [(self.arrived[ts] - at) * 1000 for ts, at in sent if ts in self.arrived]
+            missing = sorted(round(at - t0, 3) for ts, at in sent if ts not in self.arrived)
             status = [s for s in self.status if t0 <= s[0] < t1]
         left = any(s[1:] != (OFFBOARD, ARMED) for s in status)
         return {"sent": len(sent), "delivered": len(lat),
                 "delivery_pct": 100.0 * len(lat) / len(sent) if sent else math.nan,
                 "p50_ms": pct(lat, 50), "p99_ms": pct(lat, 99),
                 "max_ms": max(lat) if lat else math.nan,
-                "left_offboard": left, "status_samples": len(status)}
+                "left_offboard": left, "status_samples": len(status),
+                "missing_at_s": missing[:20]}
 
     def rejected(self) -> dict[str, int]:
         with self.lock:
