@@ -249,7 +249,7 @@ def test_csr_made_on_the_node(run: Run, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(("args", "match"), [
-    (("--router-listen", "tcp/127.0.0.1:7447"), "needs a tls/ endpoint"),
+    (("--router-listen", "tcp/127.0.0.1:7447"), "needs a tls/ or quic/ endpoint"),
     (("--router-listen", "tls/0.0.0.0:7447"), "--router-connect"),
     (("--router-listen", "tls/127.0.0.1:7447", "--router-name", "bad/name"), "invalid node name"),
 ])
