@@ -45,6 +45,18 @@ from pathlib import Path
 from typing import Any, Final
 
 from skyseal.lab._fleet import keystore_fleet, link_configs
+
+# the demo's fleet, key expressions and grants: one definition, in skyseal.lab._flight
+from skyseal.lab._flight import (
+    COMMAND_KE,
+    GRANTS,
+    KEYSERVICE,
+    ODOM_KE,
+    RELAY,
+    SETPOINT_KE,
+    STATUS_KE,
+    UAV,
+)
 from skyseal.lab._junk import KINDS
 from skyseal.lab._net import free_port
 from skyseal.lab._procs import Child, ProcessGroup, cpu_seconds
@@ -52,30 +64,10 @@ from skyseal.lab._stats import nan_to_none, pct
 
 __all__ = ["GOALS", "KINDS", "FloodOptions", "format_flood", "goals_missed", "run_flood"]
 
-UAV: Final = "uav1"
-SETPOINT_KE: Final = f"fleet/{UAV}/cmd/trajectory_setpoint"
-COMMAND_KE: Final = f"fleet/{UAV}/cmd/vehicle_command"
-ODOM_KE: Final = f"fleet/{UAV}/telemetry/vehicle_odometry"
-STATUS_KE: Final = f"fleet/{UAV}/telemetry/vehicle_status"
-RELAY: Final = "relay"
-KEYSERVICE: Final = "keyservice"
 OFFBOARD: Final = 14  # VehicleStatus.NAVIGATION_STATE_OFFBOARD
 ARMED: Final = 2  # VehicleStatus.ARMING_STATE_ARMED
 
 GOALS: Final = {"delivery_pct": 99.0, "p99_ms": 20.0, "rss_back_mb": 10.0}
-
-GRANTS: Final = """
-[[grant]]
-role = "gcs"
-publish = ["fleet/*/cmd/**", "@skyseal/alerts/${name}/**", "@skyseal/metrics/${name}/**"]
-subscribe = ["fleet/*/telemetry/**", "@skyseal/alerts/**", "@skyseal/metrics/**"]
-
-[[grant]]
-role = "uav"
-subscribe = ["fleet/${name}/cmd/**"]
-publish = ["fleet/${name}/telemetry/**", "@skyseal/alerts/${name}/**",
-           "@skyseal/metrics/${name}/**"]
-"""
 
 
 @dataclass
