@@ -180,7 +180,7 @@ def _has_participant() -> bool:
     try:
         with open("/proc/self/maps", encoding="utf-8", errors="replace") as fh:
             # a path Fast DDS names, matched in our own memory map, never opened
-            return any("/dev/shm/fastrtps_" in line for line in fh)  # noqa: S108
+            return any("/dev/shm/fastrtps_" in line for line in fh)  # noqa: S108 - Fast DDS's path, read
     except OSError:  # not Linux: confinement_check still inspects the sockets
         return False
 

@@ -509,7 +509,7 @@ class _Proxy:
     def _rng(self, flow: int, direction: Direction) -> random.Random:
         seed = self._impairment.seed
         # S311: these draws impair a test link reproducibly; nothing secret comes from them
-        return random.Random(  # noqa: S311
+        return random.Random(  # noqa: S311 - seeded impairment, not a secret
             f"{seed}:{self._kind}:{self._generation}:{flow}:{direction}")
 
     def _reseed_locked(self) -> None:

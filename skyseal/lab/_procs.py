@@ -62,7 +62,7 @@ class Child:
         self.lines: queue.Queue[tuple[bool, str] | None] = queue.Queue()  # (tagged, text)
         try:
             # argv is this interpreter running skyseal itself, built by the harness
-            self.proc = subprocess.Popen(  # noqa: S603
+            self.proc = subprocess.Popen(  # noqa: S603 - argv built by the harness, no shell
                 list(argv), stdin=subprocess.PIPE if stdin else subprocess.DEVNULL,
                 stdout=subprocess.PIPE, stderr=self._logf,
                 env=dict(env) if env is not None else None, text=True, encoding="utf-8",

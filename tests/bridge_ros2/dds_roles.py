@@ -70,10 +70,10 @@ def _ros(role: str, domain: int, counts: dict[str, int], stop: threading.Event) 
     ctx.init(args=[], domain_id=domain)
     node: Any = Node(f"skyseal_test_{role}", context=ctx, enable_rosout=False,
                      start_parameter_services=False)
-    qin: Any = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,  # type: ignore[no-untyped-call]
+    qin: Any = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,  # type: ignore[no-untyped-call]  # partial stubs
                           reliability=ReliabilityPolicy.BEST_EFFORT,
                           durability=DurabilityPolicy.VOLATILE)
-    qout: Any = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,  # type: ignore[no-untyped-call]
+    qout: Any = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,  # type: ignore[no-untyped-call]  # partial stubs
                            reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
 

@@ -144,9 +144,9 @@ def test_each_cheap_step_gives_opens_reason(clock: FakeClock) -> None:
         Reason.NOT_AUTHORIZED: (s.seal(b"x", keyexpr=DENIED), {"keyexpr": DENIED}),
     }
     for reason, (data, kw) in cases.items():
-        assert rx.precheck(data, **{"keyexpr": KE, **kw}) is reason  # type: ignore[arg-type]
+        assert rx.precheck(data, **{"keyexpr": KE, **kw}) is reason  # type: ignore[arg-type]  # wrong types on purpose
         with pytest.raises(Rejected) as info:
-            rx.open(data, **{"keyexpr": KE, **kw})  # type: ignore[arg-type]
+            rx.open(data, **{"keyexpr": KE, **kw})  # type: ignore[arg-type]  # wrong types on purpose
         assert info.value.reason is reason
     assert rx.precheck(ok, keyexpr=KE) is None
     rx.open(ok, keyexpr=KE)
@@ -186,8 +186,8 @@ def test_precheck_changes_no_state_and_never_hashes(clock: FakeClock,
 def test_caller_errors_are_value_errors() -> None:
     rx = World().receiver
     with pytest.raises(ValueError, match="bytes-like"):
-        rx.precheck(object(), keyexpr=KE)  # type: ignore[arg-type]
+        rx.precheck(object(), keyexpr=KE)  # type: ignore[arg-type]  # wrong types on purpose
     with pytest.raises(ValueError, match="keyexpr"):
-        rx.precheck(b"x", keyexpr=object())  # type: ignore[arg-type]
+        rx.precheck(b"x", keyexpr=object())  # type: ignore[arg-type]  # wrong types on purpose
     with pytest.raises(ValueError, match="max_payload"):
         rx.precheck(b"x", keyexpr=KE, max_payload=-1)

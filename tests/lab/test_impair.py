@@ -178,7 +178,7 @@ def test_impairment_is_a_frozen_validated_value() -> None:
     assert imp.blackouts == ((1.0, 0.5),)
     assert isinstance(imp.delay_ms, float)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        imp.loss = 0.5  # type: ignore[misc]
+        imp.loss = 0.5  # type: ignore[misc]  # frozen on purpose: the assignment must fail
     assert Impairment.lossy_link(seed=9) == Impairment(
         loss=0.2, delay_ms=50, jitter_ms=20, reorder=0.05, duplicate=0.01, seed=9)
     assert hash(imp) == hash(dataclasses.replace(imp))
@@ -193,7 +193,7 @@ def test_impairment_is_a_frozen_validated_value() -> None:
 ])
 def test_impairment_refuses_bad_fields(kwargs: dict[str, object]) -> None:
     with pytest.raises(ImpairmentValueError) as info:
-        Impairment(**kwargs)  # type: ignore[arg-type]
+        Impairment(**kwargs)  # type: ignore[arg-type]  # test-only: wrong types on purpose
     assert isinstance(info.value, ValueError)
     assert isinstance(info.value, LabError)
 
@@ -207,7 +207,7 @@ def test_non_loopback_or_bad_targets_are_refused(cls: type[UdpImpairment | TcpIm
                                                  target: object) -> None:
     before = proxy_threads()
     with pytest.raises(ImpairmentValueError, match="target"):
-        cls(target)  # type: ignore[arg-type]
+        cls(target)  # type: ignore[arg-type]  # test-only: wrong types on purpose
     assert proxy_threads() == before
 
 
@@ -218,7 +218,7 @@ def test_listen_address_and_caps_are_checked(cls: type[UdpImpairment | TcpImpair
     with pytest.raises(ImpairmentValueError, match="max_held_packets"):
         cls(9, max_held_packets=0)
     with pytest.raises(ImpairmentValueError, match="impairment must be an Impairment"):
-        cls(9, {"loss": 0.1})  # type: ignore[arg-type]
+        cls(9, {"loss": 0.1})  # type: ignore[arg-type]  # test-only: wrong types on purpose
     port = free_port(udp=cls is UdpImpairment)
     with pytest.raises(ImpairmentValueError, match="is the proxy itself"):
         cls(port, port=port)

@@ -46,7 +46,7 @@ def test_a_weakness_is_refused_then_accepted_with_a_warning(kwargs: dict[str, ob
     with pytest.raises(TransportConfigError, match="allow_insecure") as err:
         SessionConfig(**kwargs)  # type: ignore[arg-type]  # parametrized keyword arguments
     assert says in str(err.value)
-    accepted = SessionConfig(**kwargs, allow_insecure=True)  # type: ignore[arg-type]
+    accepted = SessionConfig(**kwargs, allow_insecure=True)  # type: ignore[arg-type]  # parametrized keywords
     assert any(says in w for w in accepted.warnings())
 
 

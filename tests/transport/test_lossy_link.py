@@ -214,9 +214,9 @@ def test_a_lossy_link_with_a_key_rotation_has_no_false_rejects(
         pub = link.gcs.publisher(KE, rotate_after_seconds=ROTATE_S, block=block)
         warm_up(pub, got)
         unwraps_before = link.uav.metrics.get("unwraps")
-        link.proxy.set_impairment(Impairment.lossy_link(seed=seed))  # type: ignore[attr-defined]
+        link.proxy.set_impairment(Impairment.lossy_link(seed=seed))  # type: ignore[attr-defined]  # loosely typed fixture
         sent = stream(pub, SECONDS)
-        lost_on_link = link.proxy.stats().upstream.dropped_loss  # type: ignore[attr-defined]
+        lost_on_link = link.proxy.stats().upstream.dropped_loss  # type: ignore[attr-defined]  # loosely typed fixture
         drain(link, pub, got)
         delivered = got.stream()
         rejected = rejections(link.uav)
@@ -249,7 +249,7 @@ def test_a_rotation_whose_key_blocks_are_all_lost_recovers_within_the_hold(
         start = time.monotonic()
         for i in range(150):
             if warm + i == rotate_after:  # this put rotates: its burst is 3 puts long
-                link.proxy.blackout(0.05)  # type: ignore[attr-defined]
+                link.proxy.blackout(0.05)  # type: ignore[attr-defined]  # loosely typed fixture
             payload = b"sp%05d" % i
             if rotate_after <= warm + i < rotate_after + 3:
                 lost.append(payload)
@@ -261,7 +261,7 @@ def test_a_rotation_whose_key_blocks_are_all_lost_recovers_within_the_hold(
         held = link.uav.metrics.get("held")
         rejected = rejections(link.uav)
         unwraps = link.uav.metrics.get("unwraps")
-        blacked_out = link.proxy.stats().upstream.dropped_blackout  # type: ignore[attr-defined]
+        blacked_out = link.proxy.stats().upstream.dropped_blackout  # type: ignore[attr-defined]  # loosely typed fixture
     assert blacked_out >= 3
     assert rejected == {}, rejected  # in particular no unknown_key
     assert held > 0, "nothing waited for the key: the blackout missed the key blocks"
@@ -284,7 +284,7 @@ def test_after_a_blackout_authentic_samples_are_late_not_stale(members: Members,
                             content_type="application/json")
         pub = link.gcs.publisher(KE)
         warm_up(pub, got)
-        link.proxy.blackout(2.0)  # type: ignore[attr-defined]
+        link.proxy.blackout(2.0)  # type: ignore[attr-defined]  # loosely typed fixture
         sent = stream(pub, 2.0)
         drain(link, pub, got)
         late = link.uav.metrics.rejected(Reason.LATE)
