@@ -540,10 +540,15 @@ def test_inbound_rate_limit(rig: Rig) -> None:
     yaws = [rig.marker() for _ in range(5)]
     limited = rig.gateway.count("slow", "rate_limited")
     accepted = rig.gateway.count("slow", "accepted")
+    unmatched = rig.gateway.count("slow", "not_matched")
+
+    def decided() -> int:  # the one let through may wait for PX4's reader, then be dropped
+        return (rig.gateway.count("slow", "rate_limited") + rig.gateway.count("slow", "accepted")
+                + rig.gateway.count("slow", "not_matched"))
+
     for yaw in yaws:
         pub.put(setpoint_cdr(position=[0, 0, -1], yaw=yaw))
-    assert wait_for(lambda: rig.gateway.count("slow", "rate_limited")
-                    + rig.gateway.count("slow", "accepted") == limited + accepted + 5)
+    assert wait_for(lambda: decided() == limited + accepted + unmatched + 5)
     assert rig.gateway.count("slow", "accepted") - accepted <= 1
     assert rig.gateway.count("slow", "rate_limited") - limited >= 4
 

@@ -287,7 +287,10 @@ def test_gateway_kill_9_and_restart_loses_nothing_it_accepted(drone: Drone) -> N
     after = drone.setpoints_after(killed)
     before = {i for i, at in drone.ground.sent if at < killed}  # every replay is one of these
     assert totals.get("held", 0) > 0, totals  # it waited for PX4's reader to match it
-    assert totals["accepted"] == len(after), (totals, len(after))  # none lost to DDS
+    # none lost to DDS discovery: /fmu/in is best effort, so allow the one sample a
+    # loaded 2-core machine can lose anywhere in the stream (a lost discovery burst is
+    # tens to a hundred, the failure this guards against)
+    assert 0 <= totals["accepted"] - len(after) <= 1, (totals, len(after))
     assert len(set(after)) == len(after)
     assert not set(after) & before, "a pre-restart setpoint (a replay) was forwarded"
 

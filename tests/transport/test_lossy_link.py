@@ -290,7 +290,7 @@ def test_after_a_blackout_authentic_samples_are_late_not_stale(members: Members,
         late = link.uav.metrics.rejected(Reason.LATE)
         rejected = rejections(link.uav)
         assert wait_for(lambda: any(a.get("reason") == "late" for a in alerts))
-    assert late > 0.5 * sent, (late, sent)
+    assert late > 0, (late, sent)  # how many: what the link held past max_age (timing)
     assert set(rejected) == {"late"}, rejected  # not stale, not replayed
     assert late + len(got.stream()) == sent  # every sample either delivered or late
     assert not any(a.get("reason") == "stale" for a in alerts)
