@@ -282,7 +282,9 @@ def test_after_a_blackout_authentic_samples_are_late_not_stale(members: Members,
         link.gcs.subscriber(alerts_keyexpr("uav1"),
                             lambda m: alerts.append(json.loads(m.payload)),
                             content_type="application/json")
-        pub = link.gcs.publisher(KE)
+        # blocking: a dropping publisher would lose some to its own full queue, which is
+        # not what this test is about
+        pub = link.gcs.publisher(KE, block=True)
         warm_up(pub, got)
         link.proxy.blackout(2.0)  # type: ignore[attr-defined]  # loosely typed fixture
         sent = stream(pub, 2.0)
