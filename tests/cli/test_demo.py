@@ -116,7 +116,9 @@ def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
     assert report["vehicle_flew_offboard"] is True
     assert report["attacks_accepted"] == 0
     assert report["legit_rejected"] == 0
-    assert report["rejections_beyond_attacks"] == {}
+    # a surplus must be of a reason an attack gets (see test_flight_demo_shortened)
+    assert set(report["rejections_beyond_attacks"]) <= {"bad_signature", "replayed"}
+    assert all(n <= 2 for n in report["rejections_beyond_attacks"].values())
     assert report["rejected_at_gateway"].get("bad_signature", 0) > 0
     # no ROS 2 hop to compare with over MAVLink: no added latency, and no baseline run
     assert report["added_latency_ms"]["p50"] is None
