@@ -85,12 +85,20 @@ class Attackers:
         self._period = period
         self._lock = threading.Lock()
         self._captures: list[tuple[float, str, bytes]] = []  # (time, keyexpr, bytes)
+        # digests of what the attackers put themselves: the capture subscription sees those
+        # too, and a "replay" of the attackers' own forgery is not a replay (3.0 s back, 25
+        # periods of 0.12 s, is a forged_signature put: the delayed replay picked it at times)
+        self._own: set[bytes] = set()
+        self._own_order: list[bytes] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="lab-attackers", daemon=True)
 
     def capture(self, keyexpr: str, data: bytes) -> None:
         """A sample seen on the link (a Zenoh callback: short, never blocks)."""
+        digest = hashlib.blake2b(data, digest_size=16).digest()
         with self._lock:
+            if digest in self._own:
+                return
             self._captures.append((time.time(), keyexpr, data))
             del self._captures[:-_KEEP_CAPTURES]
 
@@ -147,8 +155,17 @@ class Attackers:
                 data, to = self._craft(kind)
                 if data is None:
                     continue
+                self._mark_own(data)  # before the put: the capture may see it at once
                 pubs[to].put(data)
                 self._on_attempt(kind)
+
+    def _mark_own(self, data: bytes) -> None:
+        digest = hashlib.blake2b(data, digest_size=16).digest()
+        with self._lock:
+            self._own.add(digest)
+            self._own_order.append(digest)
+            if len(self._own_order) > 4 * _KEEP_CAPTURES:
+                self._own.discard(self._own_order.pop(0))
 
     def intercept(self) -> bytes:
         """A genuine ground setpoint envelope that never reached the drone."""
