@@ -9,6 +9,8 @@
 - :func:`ros_context` (an rclpy context whose DDS stays on this host) and
   :func:`qos_profile` (the QoS profiles routes name, PX4's among them), for
   anything else on the drone's ROS 2 side (the harness's monitors and benches).
+- :class:`StageTrace` / :func:`read_trace`: the gateway's per-message stage
+  times (``skyseal gateway --trace``), for latency accounting.
 """
 
 from skyseal.bridge_ros2._gateway import (
@@ -41,10 +43,12 @@ from skyseal.bridge_ros2._routes import (
     SafetyConfig,
 )
 from skyseal.bridge_ros2._safety import DECISIONS
+from skyseal.bridge_ros2._trace import TRACE_COLUMNS, StageTrace, read_trace
 
 __all__ = [
     "DECISIONS",
     "QOS_PROFILES",
+    "TRACE_COLUMNS",
     "Gateway",
     "GatewayConfig",
     "GatewayConfigError",
@@ -58,6 +62,7 @@ __all__ = [
     "SafetyConfig",
     "SetpointSink",
     "SinkFactory",
+    "StageTrace",
     "confine_discovery",
     "from_data",
     "gateway_alerts_keyexpr",
@@ -65,6 +70,7 @@ __all__ = [
     "mavlink_sink",
     "message_type",
     "qos_profile",
+    "read_trace",
     "ros_context",
     "to_data",
 ]

@@ -19,6 +19,7 @@ px4_msgs are imported when a gateway is built, not when the package is.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import importlib
 import json
@@ -65,6 +66,7 @@ from skyseal.bridge_ros2._safety import (
     TokenBucket,
     is_stale,
 )
+from skyseal.bridge_ros2._trace import StageTrace
 from skyseal.errors import SkysealError
 from skyseal.transport import (
     ClosedError,
@@ -393,8 +395,9 @@ class Gateway:
     """
 
     def __init__(self, node: SecureNode, config: GatewayConfig, *, context: Any,
-                 sink_factory: SinkFactory | None = None) -> None:
+                 sink_factory: SinkFactory | None = None, trace: Path | None = None) -> None:
         self._node = node
+        self._trace = None if trace is None else StageTrace(trace)
         self._config = config
         self._context = context
         self._sink_factory = sink_factory or mavlink_sink
@@ -429,7 +432,7 @@ class Gateway:
 
     @classmethod
     def open(cls, config: GatewayConfig, *, passphrase: bytes | None = None,
-             sink_factory: SinkFactory | None = None) -> Gateway:
+             sink_factory: SinkFactory | None = None, trace: Path | None = None) -> Gateway:
         """Run a gateway from its configuration: keystore identity, session, ROS context.
 
         Everything opened here is closed by :meth:`close`. The node's trust
@@ -442,6 +445,9 @@ class Gateway:
             config: with ``node`` and ``session``.
             passphrase: the node keys' passphrase when ``node.passphrase_file`` is not set.
             sink_factory: see the constructor.
+            trace: write one line per message published to ROS to this file, with
+                where it was when (:class:`StageTrace`); turns on the node's
+                ``stage_stamps``.
 
         Raises:
             GatewayConfigError: no ``[node]`` or ``[session]``.
@@ -472,12 +478,15 @@ class Gateway:
             # unless [node.options] static_trust = true says so
             sync = None if nc.options.static_trust else stack.enter_context(
                 TrustSync(session, trust, policies, keystore=ks))
+            options = nc.options if trace is None else dataclasses.replace(
+                nc.options, stage_stamps=True)
             node = stack.enter_context(SecureNode(
                 session, identity, trust, PolicyAuthorizer(policies), policies=policies,
-                trust_sync=sync, options=nc.options))
+                trust_sync=sync, options=options))
             context = ros_context(config.ros.domain_id)
             stack.callback(context.try_shutdown)
-            gateway = cls(node, config, context=context, sink_factory=sink_factory)
+            gateway = cls(node, config, context=context, sink_factory=sink_factory,
+                          trace=trace)
             gateway._owned = stack.pop_all()
             return gateway
 
@@ -710,8 +719,9 @@ class Gateway:
                 def stamped() -> Any:  # stamped when it is published (it may be held)
                     msg.timestamp = self._ros_now_us()
                     return msg
-                return self._to_ros(ib, stamped, flags, decision)
-            return self._to_ros(ib, lambda: out, flags, decision)
+                return self._to_ros(ib, stamped, flags, decision, m=m, stamp=0)
+            return self._to_ros(ib, lambda: out, flags, decision, m=m,
+                                stamp=int(getattr(msg, "timestamp", 0)))
         with self._lock:
             if self._closing:
                 return None
@@ -740,21 +750,26 @@ class Gateway:
         if verdict.decision == CLAMPED or (ib.stamp and stamp == 0):
             def encoded() -> bytes:  # stamped when it is published (it may be held)
                 return setpoint_cdr.encode(stamp or self._ros_now_us(), out)
-            return self._to_ros(ib, encoded, _flags_of(out), verdict.decision)
-        return self._to_ros(ib, lambda: m.payload, _flags_of(out), verdict.decision)
+            return self._to_ros(ib, encoded, _flags_of(out), verdict.decision, m=m,
+                                stamp=stamp)
+        return self._to_ros(ib, lambda: m.payload, _flags_of(out), verdict.decision, m=m,
+                            stamp=stamp)
 
     def _to_ros(self, ib: _Inbound, make: Callable[[], Any], flags: ControlFlags | None,
-                decision: str) -> str | None:
+                decision: str, *, m: Message, stamp: int) -> str | None:
         """Publish ``make()`` on the route's topic and feed the heartbeat; or, while the
         route's writer has no settled reader, hold it (:class:`MatchGate`). Returns the
         decision of this message (``held`` while it waits); those of held messages
-        that ended now are counted here."""
+        that ended now are counted here. ``m`` and its ``stamp`` (the ROS message's
+        timestamp field) go to the trace, when there is one."""
         def send() -> str | None:
             data = make()
             with self._lock:
                 if self._closing:
                     return None
                 ib.publisher.publish(data)
+            if self._trace is not None:
+                self._trace.row(ib.route.name, stamp, m, time.time())
             if flags is not None and self._heartbeat is not None:
                 self._heartbeat.feed(flags)
             return decision
@@ -905,6 +920,8 @@ class Gateway:
                 self._ros_node.destroy_node()
         if self._owned is not None:
             self._owned.close()
+        if self._trace is not None:
+            self._trace.close()
 
     def __enter__(self) -> Gateway:
         return self

@@ -27,6 +27,7 @@ _EXAMPLES = """\
 examples:
   skyseal gateway --config /etc/skyseal/gateway.toml
   SKYSEAL_PASSPHRASE=... skyseal gateway --config examples/gateway.toml
+  skyseal gateway --config gateway.toml --trace /tmp/stages.csv   # per-stage times
 """
 
 
@@ -47,7 +48,8 @@ def _run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        with Gateway.open(config, passphrase=env.encode() if env else None) as gateway:
+        with Gateway.open(config, passphrase=env.encode() if env else None,
+                          trace=args.trace) as gateway:
             print(f"skyseal gateway: {gateway.name} ready, {len(gateway.routes)} routes",
                   flush=True)
             stop.wait()
@@ -71,6 +73,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         epilog=_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", metavar="FILE", type=Path, required=True,
                    help="the gateway TOML (docs/gateway.md)")
+    p.add_argument("--trace", metavar="FILE", type=Path,
+                   help="write one CSV line per message published to ROS: where it was when "
+                        "(router, Zenoh callback, queue, opened, published; wall seconds). "
+                        "For latency accounting; no payload is written")
     p.set_defaults(func=_run)
 
 

@@ -23,7 +23,7 @@ from skyseal.transport._enrollment import Enrollment, enroll
 from skyseal.transport._keyservice import KeyService, KeyServiceEvent
 from skyseal.transport._ksproto import KE_PREFIX, EnrollmentRefusedError, EnrollStatus
 from skyseal.transport._metrics import COUNTERS, Metrics
-from skyseal.transport._node import Message, NodeOptions, SecureNode, SecureSubscriber
+from skyseal.transport._node import Message, NodeOptions, SecureNode, SecureSubscriber, Stamps
 from skyseal.transport._publisher import (
     ALERTS_PREFIX,
     KEY_PREFIX,
@@ -82,6 +82,7 @@ __all__ = [
     "SecureSubscriber",
     "Session",
     "SessionConfig",
+    "Stamps",
     "TlsConfig",
     "TransportConfigError",
     "TransportError",

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import math
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -71,7 +72,10 @@ __all__ = [
 _MAGIC: Final = b"SKSL"
 _MATCH_CACHE: Final = 1024
 _MAX_STREAMS: Final = 4096  # verified streams remembered (least recently verified go first)
-_UNVERIFIED_PER_STREAM: Final = 4  # samples kept per stream in the unverified class
+# samples kept per stream in the unverified class: a new publisher's first burst (before
+# the worker has opened its first sample) fits; a full stream loses its second-oldest,
+# never its first, which carries the stream's content-key block and proves the stream
+_UNVERIFIED_PER_STREAM: Final = 16
 _EVICT_SCAN: Final = 8  # streams looked at, oldest first, for one to evict
 _SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond their samples
 
@@ -108,10 +112,19 @@ def _claimed_stream(data: bytes) -> StreamKey | None:
 
 @dataclass(frozen=True, slots=True)
 class Deliver:
-    """Hand ``opened`` to subscription ``sub``."""
+    """Hand ``opened`` to subscription ``sub``.
+
+    ``received`` is when Zenoh handed the sample to the core and ``taken`` when
+    its opening began (the ``now`` of :meth:`ReceiveCore.feed` or
+    :meth:`ReceiveCore.step`), both in the core's monotonic seconds; ``source``
+    the router's timestamp of it (wall seconds) when it was fed one, else NaN.
+    """
 
     sub: int
     opened: Opened
+    received: float = math.nan
+    taken: float = math.nan
+    source: float = math.nan
 
 
 @dataclass(frozen=True, slots=True)
@@ -162,6 +175,7 @@ class _Sample:
     data: bytes = field(repr=False)
     since: float
     stream: StreamKey
+    source: float = math.nan  # the router's timestamp (wall s), if the node was given it
 
 
 @dataclass(slots=True)
@@ -339,7 +353,8 @@ class ReceiveCore:
 
     # --- the Zenoh side -------------------------------------------------------------
 
-    def feed(self, sub: int, keyexpr: str, data: bytes, now: float) -> list[Action]:
+    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,
+             source: float = math.nan) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
         First the ingress filter (:meth:`~skyseal.crypto.Receiver.precheck`: the
@@ -356,6 +371,9 @@ class ReceiveCore:
             What to do now: the filter's rejection; for an inline subscription
             whose sample could be opened at once, its delivery or rejection;
             otherwise nothing (the sample is queued for :meth:`step`).
+
+        ``source`` (the router's timestamp of the sample, wall seconds) is only
+        carried to its :class:`Deliver`, for latency accounting.
         """
         self._now = now
         route = self._routes.get(sub)
@@ -368,7 +386,7 @@ class ReceiveCore:
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
-            out = self._process(route, keyexpr, data, now)
+            out = self._process(route, keyexpr, data, now, source=source)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
             return out
@@ -382,9 +400,9 @@ class ReceiveCore:
         key = _stream_of(data)
         stream = self._streams.get(key)
         if stream is None:
-            self._queue_unverified(_Sample(sub, keyexpr, data, now, key))
+            self._queue_unverified(_Sample(sub, keyexpr, data, now, key, source))
             return []
-        self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key))
+        self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
         return []
 
     def too_large(self, sub: int, keyexpr: str) -> list[Action]:
@@ -442,7 +460,7 @@ class ReceiveCore:
         if len(self._seen) > _SEEN:
             self._seen.popitem(last=False)
         if len(stream.queue) >= _UNVERIFIED_PER_STREAM:
-            self._drop_unverified(stream)
+            self._drop_unverified(stream, keep_first=True)
         elif self._unverified_n >= self._unverified_size:
             self._drop_unverified(self._victim(stream))
         self._unverified.setdefault(key, stream)  # a drop may have emptied and removed it
@@ -466,8 +484,13 @@ class ReceiveCore:
                              if s is not arriving and s.queue), arriving)
         return fallback
 
-    def _drop_unverified(self, stream: _Stream) -> None:
-        old = stream.queue.popleft()  # its oldest
+    def _drop_unverified(self, stream: _Stream, *, keep_first: bool = False) -> None:
+        if keep_first and len(stream.queue) > 1:
+            first = stream.queue.popleft()
+            old = stream.queue.popleft()  # the oldest after the first
+            stream.queue.appendleft(first)
+        else:
+            old = stream.queue.popleft()  # its oldest
         self._unverified_n -= 1
         self._unpend(old.stream)
         self._metrics.add("unverified_dropped")
@@ -529,7 +552,7 @@ class ReceiveCore:
                 route = self._routes.get(sample.sub)
                 self._in_hand.add(sample.stream)
                 out = [] if route is None else self._process(
-                    route, sample.keyexpr, sample.data, sample.since)
+                    route, sample.keyexpr, sample.data, sample.since, source=sample.source)
         due = self._housekeeping()
         if due:
             out = [*(out or []), *due]
@@ -618,7 +641,7 @@ class ReceiveCore:
             self._count_unwraps()
 
     def _process(self, route: Route, keyexpr: str, data: bytes, since: float, *,
-                 releasing: bool = False) -> list[Action]:
+                 releasing: bool = False, source: float = math.nan) -> list[Action]:
         """Open one sample for ``route`` (fan-out first) and say what follows."""
         matching = self.matching(keyexpr)
         digest = None
@@ -628,7 +651,7 @@ class ReceiveCore:
             if known:
                 if copy is None:
                     return [Reject(route.id, keyexpr, Reason.REPLAYED)]
-                return self._copy(route, copy)
+                return self._copy(route, copy, since, source)
         result = self._open(route, keyexpr, data)
         if isinstance(result, Reason):
             if result is Reason.UNKNOWN_KEY:  # its signature verified: a genuine stream
@@ -642,10 +665,11 @@ class ReceiveCore:
         if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):
             out += self._release_key(sender_id, keyexpr)  # older samples first
         if not result.is_key:
-            out.append(Deliver(route.id, result))
+            out.append(Deliver(route.id, result, since, self._now, source))
         return out
 
-    def _copy(self, route: Route, opened: Opened) -> list[Action]:
+    def _copy(self, route: Route, opened: Opened, since: float,
+              source: float) -> list[Action]:
         """An envelope opened for another subscription, under this one's rules."""
         if route.content_type is not None and opened.content_type != route.content_type:
             return [Reject(route.id, opened.keyexpr, Reason.WRONG_CONTENT_TYPE)]
@@ -655,7 +679,7 @@ class ReceiveCore:
         if current is None or current.revoked:
             return [Reject(route.id, opened.keyexpr,
                            Reason.UNKNOWN_SENDER if current is None else Reason.REVOKED)]
-        return [] if opened.is_key else [Deliver(route.id, opened)]
+        return [] if opened.is_key else [Deliver(route.id, opened, since, self._now, source)]
 
     def _rejected(self, route: Route, keyexpr: str, data: bytes, since: float,
                   reason: Reason) -> list[Action]:

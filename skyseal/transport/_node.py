@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import queue
 import threading
 import time
@@ -134,6 +135,24 @@ def _is_payload_cap(value: object) -> bool:
         and 0 <= value <= MAX_PAYLOAD_LIMIT
 
 
+@dataclass(frozen=True, slots=True)
+class Stamps:
+    """Where one delivered message was when (wall seconds, the receiving host's clock).
+
+    Attributes:
+        source: the Zenoh timestamp the router gave the sample on its way in
+            (NaN when none came: a peer link with no router, or a held sample).
+        received: when Zenoh handed the sample to the node's callback.
+        taken: when its opening began (after any wait in its stream's queue).
+        handed: when it was opened (verified, decrypted) and handed to the handler.
+    """
+
+    source: float
+    received: float
+    taken: float
+    handed: float
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Message:
     """A verified, fresh, authorized and decrypted sample.
@@ -149,6 +168,7 @@ class Message:
         timestamp_us: the sender's timestamp, µs since the Unix epoch.
         content_type: the content type bound into the envelope.
         suite: the suite name (``ed25519``, ``ed25519-signed``, ...).
+        stamps: where it was when, with ``NodeOptions(stage_stamps=True)``; else ``None``.
     """
 
     payload: bytes = field(repr=False)
@@ -161,13 +181,14 @@ class Message:
     timestamp_us: int
     content_type: str
     suite: str
+    stamps: Stamps | None = None
 
     @classmethod
-    def _from(cls, opened: Opened) -> Message:
+    def _from(cls, opened: Opened, stamps: Stamps | None = None) -> Message:
         return cls(payload=opened.payload, keyexpr=opened.keyexpr, sender=opened.sender.name,
                    role=opened.sender.role, sender_id=opened.sender.sender_id, seq=opened.seq,
                    epoch=opened.epoch, timestamp_us=opened.timestamp_us,
-                   content_type=opened.content_type, suite=opened.suite.name)
+                   content_type=opened.content_type, suite=opened.suite.name, stamps=stamps)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -206,6 +227,10 @@ class NodeOptions:
         realtime_keyexprs: publishers on a key these expressions match send at
             Zenoh's ``real_time`` priority unless told otherwise (setpoints and
             commands); every other publisher at ``data``.
+        stage_stamps: give each delivered :class:`Message` its :class:`Stamps`
+            (router, callback, queue, opened): for latency accounting (``skyseal
+            gateway --trace``, ``skyseal bench flood``); costs a Zenoh timestamp
+            lookup per sample.
     """
 
     max_age_seconds: float = 2.0
@@ -224,6 +249,7 @@ class NodeOptions:
     unverified_rate: float = 200.0
     unverified_queue: int = 64
     realtime_keyexprs: tuple[str, ...] = ("fleet/*/cmd/**",)
+    stage_stamps: bool = False
 
     def __post_init__(self) -> None:
         exprs = self.realtime_keyexprs
@@ -258,8 +284,9 @@ class NodeOptions:
             raise TransportConfigError("node option metrics_period must be >= 0 (0 disables)")
         if not isinstance(self.alerts, bool):
             raise TransportConfigError("node option alerts must be true or false")
-        if not isinstance(self.static_trust, bool):
-            raise TransportConfigError("node option static_trust must be true or false")
+        for name in ("static_trust", "stage_stamps"):
+            if not isinstance(getattr(self, name), bool):
+                raise TransportConfigError(f"node option {name} must be true or false")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> NodeOptions:
@@ -510,6 +537,7 @@ class SecureNode:
         encrypting = tuple(s for s in self.suites if s.encrypted)
         self._route_default = encrypting or self.suites
         self._in_handler = threading.local()  # a thread running one of our handlers
+        self._wall_offset = time.time() - time.monotonic()  # Stamps are wall seconds
         # the node's one lock: every call into the core, and the worker's wake-ups
         self._cond = threading.Condition()
         self._closed = False
@@ -868,20 +896,22 @@ class SecureNode:
         try:
             st.handle = self.session.subscribe(
                 keyexpr, functools.partial(self._on_sample, st), max_size=max_size,
-                on_oversize=functools.partial(self._on_oversize, st))
+                on_oversize=functools.partial(self._on_oversize, st),
+                stamped=self.options.stage_stamps)
         except BaseException:
             self._unregister(st)
             raise
         return SecureSubscriber(self, st)
 
-    def _on_sample(self, st: _Sub, keyexpr: str, data: bytes) -> None:
+    def _on_sample(self, st: _Sub, keyexpr: str, data: bytes,
+                   source: float = math.nan) -> None:
         """Zenoh callback: feed the core, run what it says. Never blocks on the network."""
         try:
             with self._cond:
                 if st.closed:
                     return
                 before = self._core.wakeups
-                actions = self._core.feed(st.id, keyexpr, data, time.monotonic())
+                actions = self._core.feed(st.id, keyexpr, data, time.monotonic(), source)
                 if self._core.wakeups != before:  # queued or held: the worker has work
                     self._cond.notify()
             if actions:
@@ -933,7 +963,7 @@ class SecureNode:
             if isinstance(action, Deliver):
                 st = self._subs.get(action.sub)
                 if st is not None:
-                    self._deliver(st, action.opened)
+                    self._deliver(st, action.opened, action)
             elif isinstance(action, Reject):
                 self._reject(self._subs.get(action.sub) if action.sub is not None else None,
                              action.keyexpr, action.reason)
@@ -959,10 +989,15 @@ class SecureNode:
             # rejections on skyseal's own keys are counted, not alerted: no alert loops
             self._alerts.add(reason.value, keyexpr, fold=st.keyexpr if st else keyexpr)
 
-    def _deliver(self, st: _Sub, opened: Opened) -> None:
+    def _deliver(self, st: _Sub, opened: Opened, action: Deliver | None = None) -> None:
         if st.closed:
             return
-        message = Message._from(opened)
+        stamps = None
+        if action is not None and self.options.stage_stamps:
+            off = self._wall_offset
+            stamps = Stamps(action.source, action.received + off, action.taken + off,
+                            time.monotonic() + off)
+        message = Message._from(opened, stamps)
         if st.handler is not None:
             with st.delivering:
                 if st.closed:  # closed while this thread waited for the lock

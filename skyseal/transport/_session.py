@@ -8,6 +8,7 @@ threads: they must hand work off and return, and never call Zenoh back.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -184,9 +185,10 @@ class Session:
                                                        congestion_control=cc,
                                                        priority=level))
 
-    def subscribe(self, keyexpr: str, callback: Callable[[str, bytes], None], *,
+    def subscribe(self, keyexpr: str, callback: Callable[..., None], *,
                   max_size: int | None = None,
-                  on_oversize: Callable[[str], None] | None = None) -> _Handle:
+                  on_oversize: Callable[[str], None] | None = None,
+                  stamped: bool = False) -> _Handle:
         """Call ``callback(keyexpr, payload)`` for each sample on a Zenoh thread.
 
         The callback must not block: decode, hand off, return.
@@ -197,6 +199,10 @@ class Session:
             max_size: a sample whose payload is longer is never copied out of
                 Zenoh: ``on_oversize(keyexpr)`` is called instead (if given).
             on_oversize: see ``max_size``.
+            stamped: call ``callback(keyexpr, payload, source)`` instead, where
+                ``source`` is the sample's Zenoh timestamp in seconds since the
+                Unix epoch (a router stamps what it forwards) or NaN: for
+                latency accounting, at the cost of one more lookup per sample.
         """
         self._check()
 
@@ -208,8 +214,19 @@ class Session:
                 return
             callback(str(sample.key_expr), payload.to_bytes())
 
+        def on_stamped(sample: Any) -> None:
+            payload = sample.payload
+            if max_size is not None and len(payload) > max_size:
+                if on_oversize is not None:
+                    on_oversize(str(sample.key_expr))
+                return
+            ts = sample.timestamp
+            source = ts.get_time_as_ntp64().as_secs_f64() if ts is not None else math.nan
+            callback(str(sample.key_expr), payload.to_bytes(), source)
+
         with translating():
-            return _Handle(self._z.declare_subscriber(keyexpr, on_sample))
+            return _Handle(self._z.declare_subscriber(
+                keyexpr, on_stamped if stamped else on_sample))
 
     def serve(self, keyexpr: str, handler: Callable[[Query], None]) -> _Handle:
         """Declare a queryable; ``handler(query)`` runs on a Zenoh thread."""

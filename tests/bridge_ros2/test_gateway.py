@@ -548,7 +548,9 @@ def test_inbound_rate_limit(rig: Rig) -> None:
 
     for yaw in yaws:
         pub.put(setpoint_cdr(position=[0, 0, -1], yaw=yaw))
-    assert wait_for(lambda: decided() == limited + accepted + unmatched + 5)
+    assert wait_for(lambda: decided() == limited + accepted + unmatched + 5), (
+        rig.gateway.snapshot()["routes"]["slow"], (limited, accepted, unmatched),
+        rig.gateway.node.metrics.snapshot())
     assert rig.gateway.count("slow", "accepted") - accepted <= 1
     assert rig.gateway.count("slow", "rate_limited") - limited >= 4
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from skyseal.lab.bench.flood import KINDS, FloodOptions, run_flood
+from skyseal.lab.bench.flood import KINDS, STAGES, FloodOptions, run_flood
 
 pytestmark = pytest.mark.ros
 
@@ -44,4 +44,9 @@ def test_paced_junk_of_every_kind_loses_no_legitimate_setpoint(tmp_path: Path) -
         if kind != "none":
             assert row["attack_sent"] >= 500 * 2 * 0.5, (kind, row)
             assert row["rejected"].get(EXPECTED[kind], 0) > 0, (kind, row["rejected"])
+        # the gateway's trace accounts for every delivered setpoint, stage by stage
+        stages = row["stages"]
+        assert stages["traced"] == row["delivered"], (kind, stages)
+        for name, _, _ in STAGES:
+            assert stages[name]["p50_ms"] >= -0.05, (kind, name, stages)  # one clock
     assert (tmp_path / "report.json").exists()

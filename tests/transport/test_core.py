@@ -638,3 +638,20 @@ def test_the_book_walks_the_table() -> None:
     assert book.state_of(b"x") is SlotState.SENDER_WAIT  # until the look-up answers
     assert book.take_sender(b"x", known=False) == []
     assert book.state_of(b"x") is SlotState.FREE
+
+
+def test_a_new_publishers_first_burst_waits_whole_and_a_full_stream_keeps_its_first(
+        rig: Rig) -> None:
+    """A new stream's first samples arrive before the worker opens any: a burst of 16 is
+    kept whole; past that the second-oldest goes, never the first (its key block)."""
+    sub = rig.sub(CMD)
+    burst = rig.sender()
+    for i in range(16):
+        rig.core.feed(sub, CMD, burst.seal(b"b %d" % i, keyexpr=CMD), rig.now)
+    assert payloads(rig.drain()) == [b"b %d" % i for i in range(16)]
+    assert rig.metrics.get("unverified_dropped") == 0
+    late = rig.sender()
+    for i in range(20):  # 4 too many: the 2nd..5th go
+        rig.core.feed(sub, CMD, late.seal(b"l %d" % i, keyexpr=CMD), rig.now)
+    assert payloads(rig.drain()) == [b"l 0", *(b"l %d" % i for i in range(5, 20))]
+    assert rig.metrics.get("unverified_dropped") == 4

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import os
 import threading
 import time
@@ -89,9 +90,10 @@ def test_oversized_envelope_of_a_known_sender_is_too_large_and_never_copied_or_h
     fed: list[int] = []
     real_feed = ReceiveCore.feed
 
-    def spy(self: ReceiveCore, sub: int, keyexpr: str, data: bytes, now: float) -> object:
+    def spy(self: ReceiveCore, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0917 - ReceiveCore.feed, self included
+            source: float = math.nan) -> object:
         fed.append(len(data))
-        return real_feed(self, sub, keyexpr, data, now)
+        return real_feed(self, sub, keyexpr, data, now, source)
 
     hashes = BigHashes(limit=4096)
     monkeypatch.setattr(ReceiveCore, "feed", spy)

@@ -253,6 +253,41 @@ def test_through_a_router(members: Members, net: Net, nodes: Nodes) -> None:
     assert recv_payloads(sub, 5) == [b"via router %d" % i for i in range(5)]
 
 
+@pytest.mark.parametrize("inline", [False, True], ids=["worker", "inline"])
+def test_stage_stamps_through_a_router_are_in_path_order(members: Members, net: Net,
+                                                          nodes: Nodes, *, inline: bool) -> None:
+    """With ``stage_stamps`` each message says where it was when: sealed, the router's
+    ingress stamp, the callback, the start of opening, the hand-over, in that order on
+    this host's one clock; without it, nothing is stamped."""
+    _router, endpoint = net.listener(mode="router")
+    a = net.connector(endpoint, mode="client")
+    b = net.connector(endpoint, mode="client")
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav, options=NodeOptions(stage_stamps=True))
+    sub = uav.subscriber(CMD, inline=inline)
+    pub = gcs.publisher(CMD, block=True)
+    prime(pub, sub)
+    pub.put(b"stamped")
+    m = sub.recv(timeout=2.0)
+    while m.payload != b"stamped":
+        m = sub.recv(timeout=2.0)
+    st = m.stamps
+    assert st is not None
+    sealed = m.timestamp_us / 1e6
+    # the sender's µs stamp and Zenoh's NTP64 round differently: a few µs of slack
+    assert sealed - 1e-5 <= st.source <= st.received + 1e-5
+    assert st.received <= st.taken <= st.handed <= time.time()
+    assert st.handed - sealed < 5.0
+    plain = nodes.node(net.connector(endpoint, mode="client"), members.uav)
+    sub2 = plain.subscriber(CMD)
+    prime(pub, sub2)
+    pub.put(b"plain")
+    m2 = sub2.recv(timeout=2.0)
+    while m2.payload != b"plain":
+        m2 = sub2.recv(timeout=2.0)
+    assert m2.stamps is None
+
+
 # --- keys: late joiners, lost announcements, rotation --------------------------
 
 

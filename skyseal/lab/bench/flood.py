@@ -253,12 +253,16 @@ def run_flood(opts: FloodOptions) -> dict[str, Any]:
                     ready=r"ready", log=logs / "keyservice.log", env=env)
         procs.start("sim", [*py, "sim", "--domain-id", str(domain)], ready=r"ready|running",
                     log=logs / "sim.log", env=env)
-        gateway = procs.start("gateway", [*py, "gateway", "--config", str(gw_toml)],
+        trace = out / "gateway-trace.csv"
+        gateway = procs.start("gateway", [*py, "gateway", "--config", str(gw_toml),
+                                          "--trace", str(trace)],
                               ready=r"ready", log=logs / "gateway.log", env=env)
         say(f"flood: router, key service, vehicle and gateway up (gateway pid {gateway.pid})")
-        report["kinds"] = _fly_and_flood(opts, fleet=fleet, zdir=zdir, domain=domain,
-                                         gateway=gateway, procs=procs, logs=logs, env=env,
-                                         say=say, report=report)
+        ground, report["kinds"] = _fly_and_flood(
+            opts, fleet=fleet, zdir=zdir, domain=domain, gateway=gateway, procs=procs,
+            logs=logs, env=env, say=say, report=report)
+    # the gateway has stopped (and flushed its trace): where each setpoint's time went
+    _add_stages(report["kinds"], ground, trace)
     report["load_avg_end"] = os.getloadavg()[0]
     (out / "report.json").write_text(json.dumps(report, indent=1, default=nan_to_none),
                                      encoding="utf-8")
@@ -267,7 +271,8 @@ def run_flood(opts: FloodOptions) -> dict[str, Any]:
 
 def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, gateway: Child,
                    procs: ProcessGroup, logs: Path, env: dict[str, str],
-                   say: Callable[[str], None], report: dict[str, Any]) -> list[dict[str, Any]]:
+                   say: Callable[[str], None], report: dict[str, Any]
+                   ) -> tuple[_Ground, list[dict[str, Any]]]:
     from px4_msgs.msg import TrajectorySetpoint, VehicleStatus  # noqa: PLC0415
 
     from skyseal.bridge_ros2 import gateway_metrics_keyexpr, message_type  # noqa: PLC0415
@@ -328,7 +333,7 @@ def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, g
                 flyer.join(5)
     report["ground_errors"] = ground.errors
     report["foreign_at_fmu_in"] = ground.foreign
-    return rows
+    return ground, rows
 
 
 def _cpu_all(procs: ProcessGroup) -> dict[str, float]:
@@ -367,7 +372,7 @@ def _measure(ground: _Ground, gateway: Child, kind: str, seconds: float,
         peak = max(peak, _rss_mb(gateway.pid))
         time.sleep(0.2)
     time.sleep(1.2)  # the gateway's metrics document comes every second
-    row = {"kind": kind, "attack_sent": summary.get("sent", 0),
+    row = {"kind": kind, "window": [t0, t1], "attack_sent": summary.get("sent", 0),
            "attack_rate": float(summary.get("rate", 0.0)),
            "gateway_cpu_pct": 100.0 * (cpu1 - cpu0) / (t1 - t0),
            # every process's share of one core in the window: on a small machine the
@@ -377,6 +382,51 @@ def _measure(ground: _Ground, gateway: Child, kind: str, seconds: float,
            "rss_mb": {"before": rss_before, "peak": peak, "after": _rss_mb(gateway.pid)},
            "rejected": _delta(ground.rejected(), rej_before), **ground.window(t0, t1)}
     return row
+
+
+STAGES: Final = (
+    # (name, from, to): one-way times on one host's clock, per setpoint
+    ("seal", "sent", "sealed"),  # gcs1 signs and encrypts (the envelope's timestamp)
+    ("to router", "sealed", "source"),  # gcs1's Zenoh put, TLS, the router's ingress stamp
+    ("router to gateway", "source", "received"),  # router egress, link, Zenoh rx + callback
+    ("queue", "received", "taken"),  # the gateway's stream queue (0 on the inline path)
+    ("open", "taken", "handed"),  # ingress filter, signature, unwrap, decrypt, window
+    ("to ROS", "handed", "published"),  # the route: sender rule, safety filter, publish
+    ("DDS", "published", "arrived"),  # rclpy/Fast DDS to the monitor's callback
+)
+"""The stages of ``report.kinds[].stages``, in path order."""
+
+
+def _add_stages(rows: list[dict[str, Any]], ground: _Ground, trace: Path) -> None:
+    """Per kind window: p50/p99 of each of :data:`STAGES` (ms), from the gateway's trace
+    joined to gcs1's send and the monitor's arrival times on the setpoint's timestamp."""
+    from skyseal.bridge_ros2 import read_trace  # noqa: PLC0415
+
+    try:
+        traced = {int(r["stamp_us"]): r for r in read_trace(trace)
+                  if r["route"] == "setpoint" and r["sender"] == "gcs1"}
+    except (OSError, ValueError) as exc:
+        for row in rows:
+            row["stages"] = {"error": str(exc)}
+        return
+    with ground.lock:
+        sent, arrived = dict(ground.sent), dict(ground.arrived)
+    for row in rows:
+        t0, t1 = row["window"]
+        times: dict[str, list[float]] = {name: [] for name, _, _ in STAGES}
+        n = 0
+        for ts, at in sent.items():
+            r = traced.get(ts)
+            if not t0 <= at < t1 or r is None:
+                continue
+            n += 1
+            point = {**r, "sent": at, "arrived": arrived.get(ts, math.nan)}
+            for name, a, b in STAGES:
+                d = (float(point[b]) - float(point[a])) * 1000
+                if not math.isnan(d):
+                    times[name].append(d)
+        row["stages"] = {"traced": n, **{name: {"p50_ms": pct(v, 50), "p99_ms": pct(v, 99)}
+                                          for name, v in times.items()}}
 
 
 def goals_missed(report: dict[str, Any]) -> list[str]:
