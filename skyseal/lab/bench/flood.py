@@ -485,6 +485,16 @@ def format_flood(report: dict[str, Any]) -> str:
             lines.append("  " + f"{r['kind']:<14}"
                          + "".join(f"{num(cpu.get(n), '.0f'):>13}" for n in names)
                          + f"{num(sum(cpu.values()), '.0f'):>9}")
+    staged = [r for r in report.get("kinds", []) if "traced" in r.get("stages", {})]
+    if staged:
+        lines += ["", "  where a setpoint's time went, per stage (p50/p99 ms; one-way, one clock; "
+                  "the gateway's trace):",
+                  "  " + f"{'kind':<14}" + "".join(f"{n:>19}" for n, _, _ in STAGES)]
+        for r in staged:
+            st = r["stages"]
+            lines.append("  " + f"{r['kind']:<14}" + "".join(
+                f"{num(st[n]['p50_ms'], '.2f') + '/' + num(st[n]['p99_ms'], '.2f'):>19}"
+                for n, _, _ in STAGES))
     missed = goals_missed(report)
     lines += ["", "  goals (>= 99 % delivery, p99 <= 20 ms, offboard kept, RSS back within "
               "10 MB): " + ("met" if not missed else "MISSED"), *[f"    {m}" for m in missed],
