@@ -133,6 +133,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="exit 1 when a goal is missed (>= 99 %% delivery, p99 <= 20 ms, "
                         "offboard kept, RSS back within 10 MB, nothing foreign at /fmu/in)")
     f.set_defaults(func=_flood)
+    i = bsub.add_parser(
+        "ingress", help="per-sample CPU floor of each receive stage vs an attacker's put",
+        description="What one sample costs an attacker (a zenoh-python put) and each stage "
+                    "of the receiver (zenoh-python's callback, indirect and direct; skyseal's "
+                    "receive path per junk kind), CPU µs per sample, same run. The floors "
+                    "behind 'skyseal bench flood' (docs/performance.md).",
+        epilog="examples:\n  skyseal bench ingress           about 1 minute\n"
+               "  skyseal bench ingress --quick --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    i.add_argument("--rounds", type=int, default=None, help="rounds (default 3; --quick 1)")
+    i.add_argument("--quick", action="store_true", help="one round, fewer samples")
+    i.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    i.set_defaults(func=_ingress)
 
 
 def _crypto(args: argparse.Namespace) -> int:
@@ -283,6 +296,20 @@ def _flood(args: argparse.Namespace) -> int:
 
 
 Check = tuple[str, bool, str]
+
+
+def _ingress(args: argparse.Namespace) -> int:
+    from skyseal.lab.bench import ingress as bi  # noqa: PLC0415 - loads zenoh
+
+    rounds = args.rounds if args.rounds is not None else (1 if args.quick else 3)
+    if rounds < 1:
+        raise CliError("--rounds must be at least 1")
+    opts = bi.IngressOptions(rounds=rounds, samples=20_000 if args.quick else 50_000,
+                             calls=2_000 if args.quick else 5_000,
+                             progress=lambda m: print(m, file=sys.stderr))
+    report = bi.run_ingress(opts)
+    print(json.dumps(report, indent=1) if args.json else bi.format_ingress(report))
+    return 0
 
 
 def _load_line(cfg: dict[str, Any], processes: str) -> str:

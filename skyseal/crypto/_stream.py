@@ -27,10 +27,12 @@ from skyseal.crypto._codec import (
     FLAG_KEYBLOCK,
     KIND_DATA,
     KIND_KEY,
+    MAGIC,
     MAX_CTYPE,
     MAX_KEYEXPR,
     MAX_RECIPIENTS,
     SIG_LABEL,
+    VERSION,
     ZERO_NONCE,
     Parsed,
     ctype_is_valid,
@@ -572,6 +574,7 @@ class Receiver:
     """
 
     __slots__ = (
+        "_accepted_cache",
         "_authorize",
         "_clock",
         "_dkey",
@@ -612,6 +615,7 @@ class Receiver:
         self._dkey = decryption_key
         self._rcpt_id = decryption_key.public().rcpt_id if decryption_key else b""
         self._suites = self._suite_map(suites)
+        self._accepted_cache: dict[tuple[Suite | str, ...], dict[int, Suite]] = {}
         for s in self._suites.values():
             if s.encrypted and decryption_key is None:
                 raise EnvelopeValueError(f"suite {s.name} needs a decryption key")
@@ -633,6 +637,22 @@ class Receiver:
             raise EnvelopeValueError(str(exc)) from None
         self.unwraps = 0
         """HPKE unwraps performed so far (at most one per sender key rotation)."""
+
+    def _accepted(self, suites: Iterable[Suite | str]) -> dict[int, Suite]:
+        """The suites of this receiver that ``suites`` names, by id (a route's tuple of
+        suites is looked up once, then cached: every sample of the route asks)."""
+        key = suites if isinstance(suites, tuple) else None
+        if key is not None:
+            got = self._accepted_cache.get(key)
+            if got is not None:
+                return got
+        narrowed = self._suite_map(suites)
+        out = {k: v for k, v in narrowed.items() if k in self._suites}
+        if key is not None:
+            if len(self._accepted_cache) >= 64:  # a few routes' tuples; bounded whatever
+                self._accepted_cache.clear()
+            self._accepted_cache[key] = out
+        return out
 
     @staticmethod
     def _suite_map(suites: Iterable[Suite | str]) -> dict[int, Suite]:
@@ -703,10 +723,7 @@ class Receiver:
             raise EnvelopeValueError(
                 "keyexpr must be encodable as UTF-8 and content_type as ASCII"
             ) from None
-        accepted = self._suites
-        if suites is not None:
-            narrowed = self._suite_map(suites)
-            accepted = {k: v for k, v in narrowed.items() if k in self._suites}
+        accepted = self._suites if suites is None else self._accepted(suites)
         # 2-4. version, suite, structure
         p = parse(view, accepted)
         suite = p.suite
@@ -865,10 +882,12 @@ class Receiver:
             raise EnvelopeValueError(
                 "keyexpr must be encodable as UTF-8 and content_type as ASCII"
             ) from None
-        accepted = self._suites
-        if suites is not None:
-            narrowed = self._suite_map(suites)
-            accepted = {k: v for k, v in narrowed.items() if k in self._suites}
+        # parse()'s first verdicts, without its unpacking or an exception: most junk ends here
+        if len(view) < FIXED_LEN or view[:4] != MAGIC:
+            return Reason.MALFORMED
+        if view[4] != VERSION:
+            return Reason.UNSUPPORTED_VERSION
+        accepted = self._suites if suites is None else self._accepted(suites)
         try:
             p = parse(view, accepted)
         except Rejected as exc:
