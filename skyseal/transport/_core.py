@@ -76,6 +76,7 @@ _MAX_STREAMS: Final = 4096  # verified streams remembered (least recently verifi
 # the worker has opened its first sample) fits; a full stream loses its second-oldest,
 # never its first, which carries the stream's content-key block and proves the stream
 _UNVERIFIED_PER_STREAM: Final = 16
+_RECENT: Final = 4096  # identities of recently accepted envelopes (a replay of one: 1 lookup)
 _EVICT_SCAN: Final = 8  # streams looked at, oldest first, for one to evict
 _SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond their samples
 
@@ -86,6 +87,14 @@ _CHEAP: Final = frozenset(Reason) - {Reason.BAD_SIGNATURE, Reason.UNKNOWN_KEY,
 
 StreamKey = tuple[bytes, int]
 """``(sender id, epoch)`` as an envelope's header says (unauthenticated until opened)."""
+
+
+def _identity(data: bytes) -> bytes:
+    """What tells byte-identical copies apart in constant time, without a hash over the
+    input: the fixed header (sender, epoch, sequence number, timestamp, nonce), the
+    signature's last 32 bytes and the length. A tampered copy that keeps all of them
+    is taken for a copy: rejected as ``REPLAYED`` rather than for what it changed."""
+    return data[:_FIXED_LEN] + data[-32:] + len(data).to_bytes(4, "big")
 
 
 def sender_id_of(data: bytes) -> bytes | None:
@@ -166,6 +175,10 @@ class Route:
     inline: bool = False
     max_payload: int | None = None  # the route's payload cap (None: the receiver's)
     overflow: int = 0  # samples of this subscription dropped from a full stream queue
+    suite_ids: frozenset[int] = frozenset()  # of ``suites`` (set from them)
+
+    def __post_init__(self) -> None:
+        self.suite_ids = frozenset(s.id for s in self.suites)
 
 
 @dataclass(slots=True)
@@ -186,6 +199,7 @@ class _Stream:
     key: StreamKey
     queue: deque[_Sample] = field(default_factory=deque)
     ready: bool = False  # verified: in the round-robin of streams with queued samples
+    inline: _Bucket | None = None  # verified: its samples opened on Zenoh's thread, at most
 
 
 @dataclass(frozen=True, slots=True)
@@ -243,17 +257,44 @@ class ReceiveCore:
         unverified_rate: samples of streams that have not verified opened per
             second at most (the burst is a quarter second's worth, at least 1).
         unverified_queue: the shared queue of those samples (oldest dropped).
+        inline_rate: samples per second of one verified stream that an inline
+            subscription opens on Zenoh's thread (the burst is a quarter second's
+            worth, at least 1); beyond it the stream's samples wait in its queue
+            for the worker, so a fast stream (an insider's flood, replays under a
+            genuine stream's id) never holds up the thread every sample comes on.
     """
 
-    __slots__ = ("_budget", "_control", "_fanout", "_holds", "_in_hand", "_look_up",
-                 "_match_cache", "_metrics", "_now", "_pending", "_ready", "_receiver",
-                 "_routes", "_seen", "_streams", "_trust", "_unverified", "_unverified_n",
-                 "_unverified_size", "_unwraps_seen", "wakeups")
+    __slots__ = (
+        "_budget",
+        "_control",
+        "_fanout",
+        "_holds",
+        "_in_hand",
+        "_inline_rate",
+        "_look_up",
+        "_match_cache",
+        "_metrics",
+        "_now",
+        "_pending",
+        "_ready",
+        "_receiver",
+        "_recent",
+        "_recent_ttl",
+        "_routes",
+        "_seen",
+        "_streams",
+        "_trust",
+        "_unverified",
+        "_unverified_n",
+        "_unverified_size",
+        "_unwraps_seen",
+        "wakeups",
+    )
 
     def __init__(self, receiver: Receiver, trust: TrustStore, *, metrics: Metrics,
                  hold_seconds: float, key_query_interval: float, fanout_seconds: float,
                  look_up_senders: bool, now: float, unverified_rate: float = 200.0,
-                 unverified_queue: int = 64) -> None:
+                 unverified_queue: int = 64, inline_rate: float = 200.0) -> None:
         self._receiver = receiver
         self._trust = trust
         self._metrics = metrics
@@ -276,6 +317,10 @@ class ReceiveCore:
         # a stream that keeps sending is not evicted for one seen once
         self._seen: OrderedDict[StreamKey, int] = OrderedDict()
         self._budget = _Bucket(unverified_rate, max(1.0, unverified_rate / 4), now)
+        self._inline_rate = inline_rate
+        # identities of envelopes accepted on single-subscription keys: (keyexpr, until)
+        self._recent: OrderedDict[bytes, tuple[str, float]] = OrderedDict()
+        self._recent_ttl = fanout_seconds
         self._pending: Counter[StreamKey] = Counter()  # queued samples per stream, all queues
         self._in_hand: set[StreamKey] = set()  # streams the worker's current step touches
         self._unwraps_seen = receiver.unwraps
@@ -380,9 +425,14 @@ class ReceiveCore:
         if route is None:
             return []
         single = len(self.matching(keyexpr)) == 1
-        claimed = _claimed_stream(data) if route.inline and single else None
-        if claimed is not None and claimed in self._streams \
-                and not self._stream_busy(claimed, keyexpr):
+        claimed = _claimed_stream(data) if single else None
+        verified = self._streams.get(claimed) if claimed is not None else None
+        early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=verified)
+        if early is not None:
+            return early
+        if route.inline and verified is not None \
+                and not self._stream_busy(verified.key, keyexpr) \
+                and self._inline_turn(verified, now):
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
@@ -404,6 +454,43 @@ class ReceiveCore:
             return []
         self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
         return []
+
+    def _pregate(self, route: Route, keyexpr: str, data: bytes, now: float, *,
+                 claimed: StreamKey | None, verified: _Stream | None) -> list[Action] | None:
+        """The verdicts one lookup at the header's fixed offsets reaches, before the
+        receiver's steps parse anything; ``None`` when none applies."""
+        sub = route.id
+        if verified is not None:
+            # a copy of an envelope accepted on this key moments ago is a replay (the
+            # window would say so, after parsing it): one dict lookup instead of the
+            # receiver's steps, for a replay flood (:func:`_identity`)
+            seen = self._recent.get(_identity(data))
+            if seen is not None and seen[0] == keyexpr and seen[1] >= now:
+                self._metrics.add("filtered")
+                return [Reject(sub, keyexpr, Reason.REPLAYED)]
+        elif claimed is not None and self._trust.peer(claimed[0]) is None \
+                and data[5] in route.suite_ids:
+            # nobody the trust store knows, in a suite the route takes: one lookup at the
+            # header's fixed offset instead of the receiver's steps. The one difference
+            # from their order: the rest of an unknown sender's header is not looked at,
+            # so a malformed envelope of an unknown sender counts as unknown_sender
+            return self._filtered(route, keyexpr, data, now, Reason.UNKNOWN_SENDER)
+        elif claimed is not None:
+            waiting = self._unverified.get(claimed)
+            if waiting is not None and len(waiting.queue) >= _UNVERIFIED_PER_STREAM:
+                # an unverified stream that already waits with all it may keep: this one
+                # would only push out its own second-oldest (a flood under one stream id,
+                # such as a known sender's forgeries), so it goes before any parsing
+                self._metrics.add("unverified_dropped")
+                return []
+        return None
+
+    def _inline_turn(self, stream: _Stream, now: float) -> bool:
+        """Whether one more of ``stream``'s samples may be opened on Zenoh's thread."""
+        if stream.inline is None:
+            rate = self._inline_rate
+            stream.inline = _Bucket(rate, max(1.0, rate / 4), now)
+        return stream.inline.take(now)
 
     def too_large(self, sub: int, keyexpr: str) -> list[Action]:
         """Zenoh's payload for ``sub`` was longer than the route allows: never copied."""
@@ -660,6 +747,11 @@ class ReceiveCore:
         self._promote((result.sender.sender_id, result.epoch))
         if digest is not None:
             self._fanout.add(digest, result, set(self.matching(keyexpr)) - {route.id})
+        else:  # one subscription: remember it, so that a copy is rejected for one hash
+            recent = self._recent
+            recent[_identity(data)] = (keyexpr, self._now + self._recent_ttl)
+            if len(recent) > _RECENT:
+                recent.popitem(last=False)
         out: list[Action] = []
         sender_id = result.sender.sender_id
         if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):

@@ -224,6 +224,12 @@ class NodeOptions:
             has work (docs/transport.md §4).
         unverified_queue: the shared queue of those samples; when full, the
             oldest is dropped (``unverified_dropped``).
+        inline_rate: samples per second of one verified stream that an
+            ``inline`` subscription opens on Zenoh's callback thread; beyond it
+            the stream's samples are queued for the worker (docs/transport.md
+            §4): the thread every sample arrives on only filters and queues
+            while a stream floods (an insider's genuine envelopes, replays
+            under a genuine stream's id).
         realtime_keyexprs: publishers on a key these expressions match send at
             Zenoh's ``real_time`` priority unless told otherwise (setpoints and
             commands); every other publisher at ``data``.
@@ -248,6 +254,7 @@ class NodeOptions:
     max_payload: int = DEFAULT_MAX_PAYLOAD
     unverified_rate: float = 200.0
     unverified_queue: int = 64
+    inline_rate: float = 200.0
     realtime_keyexprs: tuple[str, ...] = ("fleet/*/cmd/**",)
     stage_stamps: bool = False
 
@@ -264,7 +271,7 @@ class NodeOptions:
         object.__setattr__(self, "realtime_keyexprs", tuple(exprs))  # a TOML list is fine
         for name in ("max_age_seconds", "max_skew_seconds", "hold_seconds",
                      "key_query_timeout", "key_query_interval", "alert_rate",
-                     "trust_wait_seconds", "unverified_rate"):
+                     "trust_wait_seconds", "unverified_rate", "inline_rate"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or value <= 0:
                 raise TransportConfigError(f"node option {name} must be a positive number")
@@ -572,7 +579,8 @@ class SecureNode:
                                  fanout_seconds=opts.max_age_seconds + opts.max_skew_seconds,
                                  look_up_senders=self._hook is not None, now=time.monotonic(),
                                  unverified_rate=opts.unverified_rate,
-                                 unverified_queue=opts.unverified_queue)
+                                 unverified_queue=opts.unverified_queue,
+                                 inline_rate=opts.inline_rate)
         name = identity.name
         self._threads = [
             threading.Thread(target=self._work, name=f"skyseal-rx-{name}", daemon=True),

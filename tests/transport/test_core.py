@@ -641,9 +641,10 @@ def test_the_book_walks_the_table() -> None:
 
 
 def test_a_new_publishers_first_burst_waits_whole_and_a_full_stream_keeps_its_first(
-        rig: Rig) -> None:
+        rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
     """A new stream's first samples arrive before the worker opens any: a burst of 16 is
-    kept whole; past that the second-oldest goes, never the first (its key block)."""
+    kept whole (the first carries the key block); past that, what arrives is dropped
+    before it is parsed (a flood under one stream id costs a lookup each)."""
     sub = rig.sub(CMD)
     burst = rig.sender()
     for i in range(16):
@@ -651,7 +652,70 @@ def test_a_new_publishers_first_burst_waits_whole_and_a_full_stream_keeps_its_fi
     assert payloads(rig.drain()) == [b"b %d" % i for i in range(16)]
     assert rig.metrics.get("unverified_dropped") == 0
     late = rig.sender()
-    for i in range(20):  # 4 too many: the 2nd..5th go
+    parsed: list[int] = []
+    real_parse = stream_module.parse
+    for i in range(20):  # 4 too many: the last 4 go, unparsed
+        if i == 16:
+            monkeypatch.setattr(stream_module, "parse",
+                                lambda *a: parsed.append(1) or real_parse(*a))
         rig.core.feed(sub, CMD, late.seal(b"l %d" % i, keyexpr=CMD), rig.now)
-    assert payloads(rig.drain()) == [b"l 0", *(b"l %d" % i for i in range(5, 20))]
+    assert parsed == []
+    monkeypatch.undo()
+    assert payloads(rig.drain()) == [b"l %d" % i for i in range(16)]
     assert rig.metrics.get("unverified_dropped") == 4
+
+
+def test_a_stream_faster_than_its_inline_budget_is_queued_for_the_worker(rig: Rig) -> None:
+    """An inline route opens a verified stream's samples on Zenoh's thread up to the
+    stream's budget (200/s, burst 50); past it they queue for the worker, in order, so
+    a flooding stream (an insider's) never makes that thread verify at its rate."""
+    sub = rig.sub(CMD, inline=True)
+    fast = rig.sender()
+    rig.feed(sub, fast.seal(b"first", keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"first"]  # verified through the worker
+    inline: list[bytes] = []
+    for i in range(100):  # 100 samples in 0.1 s: 1000/s
+        inline += payloads(rig.feed(sub, fast.seal(b"f %d" % i, keyexpr=CMD)))
+    assert 45 <= len(inline) <= 75  # the burst, and what 0.1 s at 200/s adds
+    queued = payloads(rig.drain())
+    assert inline + queued == [b"f %d" % i for i in range(100)]  # every one, in order
+    slow = rig.sender(rig.members.gcs2)  # another stream keeps its own budget
+    rig.feed(sub, slow.seal(b"s0", keyexpr=CMD))
+    rig.drain()
+    assert payloads(rig.feed(sub, slow.seal(b"s1", keyexpr=CMD))) == [b"s1"]
+
+
+def test_a_copy_of_an_accepted_envelope_is_rejected_without_parsing(
+        rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    sub = rig.sub(CMD, inline=True)
+    genuine = rig.sender().seal(b"legit", keyexpr=CMD)
+    rig.feed(sub, genuine)
+    assert payloads(rig.drain()) == [b"legit"]
+    parsed: list[int] = []
+    real_parse = stream_module.parse
+    monkeypatch.setattr(stream_module, "parse", lambda *a: parsed.append(1) or real_parse(*a))
+    filtered = rig.metrics.get("filtered")
+    for _ in range(50):
+        assert rig.feed(sub, genuine) == [Reject(sub, CMD, Reason.REPLAYED)]
+    assert parsed == []
+    assert rig.metrics.get("filtered") == filtered + 50
+    assert rig.core.idle()
+    # the same bytes on another key are judged there, by the receiver's own steps
+    other = rig.sub(OTHER, inline=True)
+    assert rig.feed(other, genuine, keyexpr=OTHER) == [Reject(other, OTHER,
+                                                              Reason.WRONG_KEYEXPR)]
+    assert parsed
+
+
+def test_an_unknown_sender_is_rejected_by_its_id_without_parsing(
+        rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    sub = rig.sub(CMD)
+    stranger = rig.sender(NodeIdentity.generate("stranger", role="gcs"))
+    flood = [stranger.seal(b"u %d" % i, keyexpr=CMD) for i in range(50)]
+    parsed: list[int] = []
+    real_parse = stream_module.parse
+    monkeypatch.setattr(stream_module, "parse", lambda *a: parsed.append(1) or real_parse(*a))
+    for data in flood:
+        assert rig.feed(sub, data) == [Reject(sub, CMD, Reason.UNKNOWN_SENDER)]
+    assert parsed == []
+    assert rig.core.idle()

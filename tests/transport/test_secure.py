@@ -456,11 +456,14 @@ def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes
     sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
     pub = gcs.publisher(CMD, block=True)
     prime(pub, sub)
+    known = members.gcs.sender_id
     junk = {
         Reason.MALFORMED: [b"", b"junk", b"SKSL", bytes(70), b"\xff" * 5000,
-                           b"SKSL\x01\x01\x07" + bytes(200)],  # unknown kind
+                           b"SKSL\x01\x01\x07\x00" + known + bytes(200)],  # unknown kind
         Reason.UNSUPPORTED_VERSION: [b"SKSL\x02" + bytes(200)],
         Reason.UNSUPPORTED_SUITE: [b"SKSL\x01\x00" + bytes(200)],
+        # a sender nobody knows is judged by its id alone, before the rest of its header
+        Reason.UNKNOWN_SENDER: [b"SKSL\x01\x01\x07\x00" + bytes(16) + bytes(200)],
     }
     for samples in junk.values():
         for data in samples:
