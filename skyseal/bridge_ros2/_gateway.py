@@ -534,7 +534,11 @@ class Gateway:
             ib.subscriber = self._node.subscriber(
                 ib.route.keyexpr, functools.partial(self._on_message, ib),
                 content_type=ib.mtype.content_type, suites=ib.route.suites,
-                inline=ib.sink is None, max_payload=ib.route.payload_cap)
+                inline=ib.sink is None, max_payload=ib.route.payload_cap,
+                # per stream, twice what the route forwards: what its rate limit would
+                # refuse after the signature check goes before it (an insider's flood)
+                max_rate=None if ib.route.rate_limit_hz is None else 2 * ib.route.rate_limit_hz,
+                max_burst=None if ib.route.rate_limit_hz is None else 2 * ib.route.burst)
 
     def _start_heartbeat(self) -> None:
         hb = self._config.heartbeat

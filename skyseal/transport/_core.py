@@ -176,6 +176,8 @@ class Route:
     max_payload: int | None = None  # the route's payload cap (None: the receiver's)
     overflow: int = 0  # samples of this subscription dropped from a full stream queue
     suite_ids: frozenset[int] = frozenset()  # of ``suites`` (set from them)
+    max_rate: float | None = None  # samples/s of one stream opened at most (None: no cap)
+    max_burst: float = 1.0
 
     def __post_init__(self) -> None:
         self.suite_ids = frozenset(s.id for s in self.suites)
@@ -200,6 +202,7 @@ class _Stream:
     queue: deque[_Sample] = field(default_factory=deque)
     ready: bool = False  # verified: in the round-robin of streams with queued samples
     inline: _Bucket | None = None  # verified: its samples opened on Zenoh's thread, at most
+    rate: _Bucket | None = None  # verified, on a route with max_rate: its samples opened
 
 
 @dataclass(frozen=True, slots=True)
@@ -468,6 +471,14 @@ class ReceiveCore:
             if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                 self._metrics.add("filtered")
                 return [Reject(sub, keyexpr, Reason.REPLAYED)]
+            if route.max_rate is not None:
+                # a stream faster than its route takes (an insider's genuine flood): what
+                # the route would refuse after the signature check goes before it
+                if verified.rate is None:
+                    verified.rate = _Bucket(route.max_rate, route.max_burst, now)
+                if not verified.rate.take(now):
+                    self._metrics.add("rate_dropped")
+                    return []
         elif claimed is not None and self._trust.peer(claimed[0]) is None \
                 and data[5] in route.suite_ids:
             # nobody the trust store knows, in a suite the route takes: one lookup at the

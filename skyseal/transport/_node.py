@@ -834,6 +834,8 @@ class SecureNode:
         queue_size: int | None = None,
         inline: bool = False,
         max_payload: int | None = None,
+        max_rate: float | None = None,
+        max_burst: int | None = None,
     ) -> SecureSubscriber:
         """Subscribe to ``keyexpr`` (wildcards allowed).
 
@@ -860,6 +862,13 @@ class SecureNode:
                 :attr:`NodeOptions.max_payload` (a larger value does not widen it).
                 Size it for the route's messages: a longer sample is rejected
                 ``too_large`` on Zenoh's thread, before it is copied or hashed.
+            max_rate: samples per second of one verified stream this route opens
+                at most (a token bucket of ``max_burst``, default a quarter
+                second's worth); beyond it they are dropped on Zenoh's thread
+                before any signature check (``rate_dropped``): a fleet member
+                flooding genuine envelopes costs the lookup, not the verification.
+                ``None``: no cap.
+            max_burst: the bucket of ``max_rate``.
 
         Raises:
             TransportConfigError: invalid key expression, content type, suites or size.
@@ -889,13 +898,22 @@ class SecureNode:
                 f"max_payload must be an integer in 0..{MAX_PAYLOAD_LIMIT}")
         cap = self.options.max_payload if max_payload is None \
             else min(max_payload, self.options.max_payload)
+        if max_rate is not None and (isinstance(max_rate, bool)
+                                     or not isinstance(max_rate, int | float)
+                                     or not 0 < max_rate < float("inf")):
+            raise TransportConfigError("max_rate must be a positive number of samples/s")
+        if max_burst is not None and (max_rate is None or isinstance(max_burst, bool)
+                                      or not isinstance(max_burst, int) or max_burst < 1):
+            raise TransportConfigError("max_burst must be a positive integer, with max_rate")
+        burst = float(max_burst) if max_burst is not None else \
+            max(1.0, (max_rate or 0.0) / 4)
         # what Zenoh may hand over at most: the cap and the largest header of the route
         max_size = cap + max(envelope_overhead(s) for s in accepted)
         with self._cond:
             self._check_open()
             route = Route(id=self._next_sub, keyexpr=keyexpr, content_type=content_type,
                           suites=accepted, queue_size=size, inline=bool(inline),
-                          max_payload=cap)
+                          max_payload=cap, max_rate=max_rate, max_burst=burst)
             st = _Sub(route=route, handler=handler,
                       channel=None if handler is not None else queue.Queue())
             self._next_sub += 1

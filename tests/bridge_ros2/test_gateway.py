@@ -535,24 +535,29 @@ def test_clamp_route_pulls_setpoints_into_the_limits(rig: Rig) -> None:
 
 
 def test_inbound_rate_limit(rig: Rig) -> None:
-    """0.5 Hz, burst 1: of five setpoints in a burst, one goes through."""
+    """0.5 Hz, burst 1: of five setpoints in a burst, one goes through. Past twice the
+    route's rate (1/s, burst 2) a verified stream's samples are dropped before their
+    signature check (the node's ``rate_dropped``); the route limits what is left."""
     pub = rig.pub("gcs1", SLOW_KEY)
     yaws = [rig.marker() for _ in range(5)]
+    node = rig.gateway.node.metrics
     limited = rig.gateway.count("slow", "rate_limited")
     accepted = rig.gateway.count("slow", "accepted")
     unmatched = rig.gateway.count("slow", "not_matched")
+    dropped = node.get("rate_dropped")
 
     def decided() -> int:  # the one let through may wait for PX4's reader, then be dropped
         return (rig.gateway.count("slow", "rate_limited") + rig.gateway.count("slow", "accepted")
-                + rig.gateway.count("slow", "not_matched"))
+                + rig.gateway.count("slow", "not_matched") + node.get("rate_dropped"))
 
     for yaw in yaws:
         pub.put(setpoint_cdr(position=[0, 0, -1], yaw=yaw))
-    assert wait_for(lambda: decided() == limited + accepted + unmatched + 5), (
+    assert wait_for(lambda: decided() == limited + accepted + unmatched + dropped + 5), (
         rig.gateway.snapshot()["routes"]["slow"], (limited, accepted, unmatched),
-        rig.gateway.node.metrics.snapshot())
+        node.snapshot())
     assert rig.gateway.count("slow", "accepted") - accepted <= 1
-    assert rig.gateway.count("slow", "rate_limited") - limited >= 4
+    assert (rig.gateway.count("slow", "rate_limited") - limited
+            + node.get("rate_dropped") - dropped) >= 4
 
 
 def test_mavlink_route_goes_to_the_sink_through_the_filter(rig: Rig) -> None:

@@ -719,3 +719,26 @@ def test_an_unknown_sender_is_rejected_by_its_id_without_parsing(
         assert rig.feed(sub, data) == [Reject(sub, CMD, Reason.UNKNOWN_SENDER)]
     assert parsed == []
     assert rig.core.idle()
+
+
+def test_a_verified_stream_over_its_routes_max_rate_is_dropped_before_any_open(
+        rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    route = Route(id=next(rig.ids), keyexpr=CMD, content_type=None,
+                  suites=(suite_by_name("ed25519"),), queue_size=256, inline=True,
+                  max_rate=100.0, max_burst=10.0)
+    rig.core.add(route)
+    insider = rig.sender()
+    rig.feed(route.id, insider.seal(b"first", keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"first"]
+    opened: list[int] = []
+    real_open = Receiver.open
+    monkeypatch.setattr(Receiver, "open",
+                        lambda *a, **k: opened.append(1) or real_open(*a, **k))
+    got: list[Action] = []
+    for i in range(200):  # 200 in 0.2 s: 1000/s against 100/s, burst 10
+        got += rig.feed(route.id, insider.seal(b"f %d" % i, keyexpr=CMD))
+    got += rig.drain()
+    delivered = payloads(got)
+    assert 20 <= len(delivered) <= 40  # the burst and 0.2 s at 100/s
+    assert len(opened) == len(delivered)  # the rest never reached a signature check
+    assert rig.metrics.get("rate_dropped") == 200 - len(delivered)
