@@ -17,7 +17,10 @@ callback). This bench measures the per-sample CPU of each side, same run:
   payload out (what ``Session.subscribe`` does before skyseal sees it);
 - **skyseal, per kind**: :meth:`SecureNode._on_sample` (ingress filter, queue or
   inline open, counting) for each junk kind of :mod:`skyseal.lab._junk`, and
-  for a genuine setpoint, called in a loop on this thread (no network).
+  for a genuine setpoint, called in a loop on this thread (no network), on an
+  inline subscription with no inline budget (``inline_rate`` unbounded), so
+  ``genuine`` and ``seq_jump`` are the full cost of opening a verified
+  stream's sample on the callback thread.
 
 Every figure is CPU µs per sample (user + system of the process, or of this
 thread for the skyseal rows), medians of ``rounds``.
@@ -175,7 +178,11 @@ def _skyseal_rows(opts: IngressOptions) -> dict[str, float]:
     out: dict[str, list[float]] = {}
     try:
         node = SecureNode(session, uav, fleet.trust, fleet.authorizer,
-                          options=NodeOptions(metrics_period=0, static_trust=True))
+                          # no inline budget: the genuine and seq_jump rows are the cost of
+                          # opening on the callback thread (with the default budget, a stream
+                          # past 200/s only queues there: docs/transport.md §4)
+                          options=NodeOptions(metrics_period=0, static_trust=True,
+                                              inline_rate=1e9))
         try:
             sub = node.subscriber(_KE, handler=lambda m: None, inline=True)
             # the bench drives the node's Zenoh callback itself, with no network
