@@ -192,7 +192,7 @@ class SecurePublisher:
         self._empty = False
         self._fingerprint: tuple[int, int, int] | None = None
         self._refresh_at = 0.0
-        self._key_cache: tuple[int, int, float, bytes] | None = None
+        self._key_cache: tuple[int, tuple[int, ...], float, tuple[bytes, ...]] | None = None
         self._buffer = bytearray()  # large envelopes are built here, under _wire
         if not suite.encrypted or recipients is not None:
             self._sender = self._new_sender(recipients or ())  # fails early on bad options
@@ -305,20 +305,31 @@ class SecurePublisher:
         self._node.metrics.add("published")
         return seq
 
-    def _key_envelope(self) -> bytes | None:
+    def _key_envelopes(self) -> tuple[bytes, ...]:
+        """KEY envelopes for a key query: the previous content key while the sender
+        retains it (samples sealed just before a rotation may be what the asker
+        holds), then the current one."""
         with self._lock:
             if self._closed or self._sender is None:
-                return None
+                return ()
             sender = self._current_sender()  # never re-key a peer that was just revoked
             now = time.monotonic()
+            ids = sender.key_ids
             cached = self._key_cache
-            if cached is not None and cached[:2] == (sender.epoch, sender.key_id) \
+            if cached is not None and cached[:2] == (sender.epoch, ids) \
                     and now - cached[2] < _KEY_REPLY_CACHE_S:
                 return cached[3]
-            envelope = sender.key_envelope(keyexpr=self.keyexpr,
-                                           content_type=self._content_type)
-            self._key_cache = (sender.epoch, sender.key_id, now, envelope)
-            return envelope
+            out: list[bytes] = []
+            for kid in reversed(ids):
+                try:
+                    out.append(sender.key_envelope(keyexpr=self.keyexpr,
+                                                   content_type=self._content_type,
+                                                   key_id=kid))
+                except EnvelopeValueError:
+                    continue  # the key rotated under this very call: that one is gone
+            envelopes = tuple(out)
+            self._key_cache = (sender.epoch, sender.key_ids, now, envelopes)
+            return envelopes
 
     def _on_key_query(self, query: Query) -> None:
         """Answer a key-recovery query (on a Zenoh thread: no blocking besides the lock).
@@ -327,15 +338,14 @@ class SecurePublisher:
         an asker the trust store lists as revoked is refused, counted and alerted.
         What keeps the key from a revoked node that does not say who it is: the
         reply's key block is wrapped for the current recipients only, which the
-        lock-held re-resolution in :meth:`_key_envelope` has just brought up to date.
+        lock-held re-resolution in :meth:`_key_envelopes` has just brought up to date.
         """
         try:
             asker = query.payload
             if len(asker) == 16 and self._node._is_revoked(asker):
                 self._node._refuse_key(self.keyexpr)
                 return
-            envelope = self._key_envelope()
-            if envelope is not None:
+            for envelope in self._key_envelopes():
                 query.reply(envelope)
                 self._node.metrics.add("key_replies")
         except TransportError as exc:  # closed meanwhile, or nobody to encrypt for

@@ -350,6 +350,29 @@ def test_lost_announcement_recovered_by_query(members: Members, net: Net,
     assert rejected(uav, Reason.UNKNOWN_KEY) == 0
 
 
+def test_a_key_query_after_a_rotation_is_answered_with_the_previous_key_too(
+        members: Members, net: Net, nodes: Nodes) -> None:
+    """Samples sealed just before a rotation may be what an asker holds: while the sender
+    retains the previous key, a key query gets it (first) and the current one, each a
+    KEY envelope the asker's receiver opens."""
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    pub = gcs.publisher(CMD, key_repeat_seconds=30, rotate_after_messages=3, block=True)
+    for _ in range(4):  # the fourth starts the second key
+        pub.put(b"x")
+    key = key_keyexpr(members.gcs.sender_id, CMD)
+    assert wait_for(lambda: len(list(iter_replies(b, key, timeout=0.5))) >= 2)
+    got = list(iter_replies(b, key, timeout=0.5))
+    key_ids = sorted(int.from_bytes(r[48:52], "big") for r in got)  # envelope-v1 §2.1
+    assert len(got) == 2
+    assert key_ids[1] == key_ids[0] + 1  # the previous key and the current one
+    receiver = uav._core.receiver
+    for r in got:
+        assert receiver.open(r, keyexpr=CMD).is_key
+    assert gcs.metrics.get("key_replies") >= 4
+
+
 def test_rogue_key_responder_cannot_hide_the_real_key(members: Members, net: Net,
                                                       nodes: Nodes) -> None:
     """Through a router, Zenoh's default get would return only one of two replies."""
