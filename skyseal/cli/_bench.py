@@ -146,6 +146,27 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     i.add_argument("--quick", action="store_true", help="one round, fewer samples")
     i.add_argument("--json", action="store_true", help="print JSON instead of the table")
     i.set_defaults(func=_ingress)
+    lo = bsub.add_parser(
+        "lossy", help="a secure 50 Hz stream over an impaired wireless hop (UDP, TCP, QUIC)",
+        description="A ground station reaches a router through skyseal.lab's impairment "
+                    "proxy (20 %% loss, 50 ± 20 ms, 5 %% reorder, 1 %% duplicates, both "
+                    "directions, seeded); the drone's node is on the router's loopback side. "
+                    "Per link, publisher mode and seed: delivery, rejections by reason, "
+                    "latency, samples held for a key and key queries.",
+        epilog="examples:\n  skyseal bench lossy                          3 links x 2 modes x "
+               "3 seeds, 10 s each (about 4 minutes)\n"
+               "  skyseal bench lossy --links udp --seeds 1 --seconds 4 --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    lo.add_argument("--links", default="udp,tcp,quic",
+                    help="comma-separated (default: %(default)s)")
+    lo.add_argument("--modes", default="drop,block",
+                    help="publisher modes under congestion (default: %(default)s)")
+    lo.add_argument("--seeds", default="1,2,3", help="impairment seeds (default: %(default)s)")
+    lo.add_argument("--seconds", type=float, default=10.0, help="per run (default: 10)")
+    lo.add_argument("--max-age", type=float, default=2.0,
+                    help="the receiver's max_age in seconds (default: 2)")
+    lo.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    lo.set_defaults(func=_lossy)
 
 
 def _crypto(args: argparse.Namespace) -> int:
@@ -309,6 +330,28 @@ def _ingress(args: argparse.Namespace) -> int:
                              progress=lambda m: print(m, file=sys.stderr))
     report = bi.run_ingress(opts)
     print(json.dumps(report, indent=1) if args.json else bi.format_ingress(report))
+    return 0
+
+
+def _lossy(args: argparse.Namespace) -> int:
+    from skyseal.lab.bench import lossy as bl  # noqa: PLC0415 - loads zenoh
+
+    try:
+        seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
+    except ValueError:
+        raise CliError(f"--seeds must be comma-separated integers, not {args.seeds!r}") from None
+    if not seeds or not args.seconds > 0 or not args.max_age > 0:
+        raise CliError("--seeds needs one seed at least; --seconds and --max-age must be > 0")
+    opts = bl.LossyOptions(links=tuple(x.strip() for x in args.links.split(",") if x.strip()),
+                           modes=tuple(x.strip() for x in args.modes.split(",") if x.strip()),
+                           seeds=seeds, seconds=args.seconds, max_age=args.max_age,
+                           progress=lambda m: print(m, file=sys.stderr))
+    try:
+        report = bl.run_lossy(opts)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    print(json.dumps(report, indent=1, default=lambda v: None) if args.json
+          else bl.format_lossy(report))
     return 0
 
 

@@ -40,19 +40,11 @@ from typing import TYPE_CHECKING
 
 import pytest
 
-from skyseal.crypto import Family, Reason
-from skyseal.keyring import Authority, LinkNode, parse_grants, write_zenoh_configs
-from skyseal.lab import Impairment, free_port, proxy_for
-from skyseal.transport import (
-    Message,
-    NodeOptions,
-    Router,
-    SecureNode,
-    SecurePublisher,
-    Session,
-    SessionConfig,
-    alerts_keyexpr,
-)
+from skyseal.crypto import Reason
+from skyseal.lab import Impairment
+from skyseal.lab.bench.lossy import Link
+from skyseal.lab.bench.lossy import wireless as lossy_wireless
+from skyseal.transport import Message, SecureNode, SecurePublisher, alerts_keyexpr
 
 if TYPE_CHECKING:
     from conftest import Members
@@ -61,20 +53,6 @@ KE = "fleet/uav1/cmd/trajectory_setpoint"
 RATE_HZ = 50
 SECONDS = 4.0
 ROTATE_S = 2.0
-LINK_GRANTS = parse_grants("""
-[[grant]]
-role = "gcs"
-publish = ["fleet/*/cmd/**"]
-subscribe = ["fleet/*/telemetry/**", "@skyseal/alerts/*"]
-
-[[grant]]
-role = "uav"
-publish = ["fleet/${name}/telemetry/**", "@skyseal/alerts/${name}"]
-subscribe = ["fleet/${name}/cmd/**"]
-""")
-"""The link ACL for the QUIC router: what tests/transport/conftest.py's fleet grants."""
-
-
 def wait_for(predicate: object, timeout: float = 10.0) -> bool:
     assert callable(predicate)
     end = time.monotonic() + timeout
@@ -107,55 +85,13 @@ class Collected:
             return [p for p in self.payloads if p.startswith(b"sp")]
 
 
-@dataclass
-class Link:
-    """A router, a proxy in front of its wireless listener, and the two nodes."""
-
-    gcs: SecureNode
-    uav: SecureNode
-    proxy: object  # UdpImpairment | TcpImpairment
-
-
 @contextlib.contextmanager
 def wireless(members: Members, proto: str, tmp_path: Path, *, max_age: float,
              impairment: Impairment | None = None) -> Iterator[Link]:
-    """gcs1 ─(proto, through the proxy)─► router ◄─(tcp loopback)─ uav1."""
-    fleet = members.fleet
-    options = NodeOptions(static_trust=True, max_age_seconds=max_age, metrics_period=0)
-    with contextlib.ExitStack() as stack:
-        wire_port, local = free_port(udp=proto in ("udp", "quic")), free_port()
-        proxy = stack.enter_context(proxy_for(proto, wire_port, impairment))
-        if proto == "quic":
-            # the generated QUIC + mTLS configuration: router listens on quic/ (the
-            # wireless hop) and on loopback tcp for the drone; the ground station's
-            # node config connects to the proxy in front of the quic/ listener
-            out = tmp_path / "zenoh"
-            write_zenoh_configs(Authority.create(family=Family.P256), out=out,
-                                router_listen=[f"quic/127.0.0.1:{wire_port}"],
-                                router_connect=[proxy.endpoint()],
-                                nodes=[LinkNode("gcs1", "gcs"), LinkNode("uav1", "uav")],
-                                grants=LINK_GRANTS, default_deny=False)
-            doc = json.loads((out / "router.json5").read_text().split("\n", 1)[1])
-            doc["listen"]["endpoints"].append(f"tcp/127.0.0.1:{local}")
-            doc["access_control"]["enabled"] = False  # the loopback link has no certificate
-            (out / "router-test.json5").write_text(json.dumps(doc))
-            stack.enter_context(Router.from_file(out / "router-test.json5"))
-            gcs_config = SessionConfig.from_file(out / "gcs1.toml")
-        else:
-            stack.enter_context(Router.from_config(SessionConfig(
-                mode="router", listen=(f"{proto}/127.0.0.1:{wire_port}",
-                                       f"tcp/127.0.0.1:{local}"))))
-            gcs_config = SessionConfig(mode="client", connect=(proxy.endpoint(),))
-        gcs_session = stack.enter_context(Session(gcs_config))
-        uav_session = stack.enter_context(Session(SessionConfig(
-            mode="client", connect=(f"tcp/127.0.0.1:{local}",))))
-        uav = stack.enter_context(SecureNode(uav_session, members.uav, fleet.trust,
-                                             fleet.authorizer, policies=fleet.policies,
-                                             options=options))
-        gcs = stack.enter_context(SecureNode(gcs_session, members.gcs, fleet.trust,
-                                             fleet.authorizer, policies=fleet.policies,
-                                             options=options))
-        yield Link(gcs=gcs, uav=uav, proxy=proxy)
+    """gcs1 ─(proto, through the proxy)─► router ◄─(tcp loopback)─ uav1 (the bench's rig)."""
+    with lossy_wireless(members.fleet, members.gcs, members.uav, proto, tmp_path,
+                        max_age=max_age, impairment=impairment) as link:
+        yield link
 
 
 def warm_up(pub: SecurePublisher, got: Collected) -> None:
