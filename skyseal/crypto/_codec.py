@@ -7,6 +7,7 @@ raises :class:`Rejected` with the reason the spec assigns.
 
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 from typing import Final
@@ -49,6 +50,7 @@ FIXED_LEN: Final = _FIXED.size  # 70
 _U32: Final = struct.Struct(">I")
 _NONCE: Final = struct.Struct(">IQ")
 _WILDCARDS: Final = frozenset(b"*$?#")
+_CONTROL: Final = frozenset(range(0x20)) | {0x7F}
 
 
 def nonce_for(key_id: int, seq: int) -> bytes:
@@ -113,9 +115,14 @@ def _malformed() -> Rejected:
     return Rejected(Reason.MALFORMED)
 
 
+@functools.lru_cache(maxsize=1024)
 def keyexpr_is_valid(raw: bytes) -> bool:
-    """True when ``raw`` is a concrete Zenoh key expression envelope v1 may name."""
-    if not raw or len(raw) > MAX_KEYEXPR or not _WILDCARDS.isdisjoint(raw):
+    """True when ``raw`` is a concrete Zenoh key expression envelope v1 may name: 1 to
+    1024 bytes of UTF-8, no wildcard (``*``, ``$``, ``?``, ``#``), no control character
+    (NUL and the other C0 codes, DEL). Cached: a receiver asks for every sample, of the
+    few key expressions its routes carry."""
+    if not raw or len(raw) > MAX_KEYEXPR or not _WILDCARDS.isdisjoint(raw) \
+            or not _CONTROL.isdisjoint(raw):
         return False
     try:
         raw.decode("utf-8")

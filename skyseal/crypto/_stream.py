@@ -729,11 +729,14 @@ class Receiver:
         suite = p.suite
         if p.body_len > cap + (16 if suite.encrypted else 0):
             raise Rejected(Reason.TOO_LARGE)
-        # 5. bound key expression
+        # 5. bound key expression; concrete, even when it is the one the sample came on
+        # (a Zenoh put on fleet/*/cmd/land reaches every matching subscriber with that key)
         if p.keyexpr != raw_keyexpr:
             raise Rejected(
                 Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
             )
+        if not keyexpr_is_valid(p.keyexpr):
+            raise Rejected(Reason.MALFORMED)
         # 6. content type
         if raw_ctype is not None and p.ctype != raw_ctype:
             raise Rejected(
@@ -897,6 +900,8 @@ class Receiver:
             return Reason.TOO_LARGE
         if p.keyexpr != raw_keyexpr:
             return Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
+        if not keyexpr_is_valid(p.keyexpr):
+            return Reason.MALFORMED
         if raw_ctype is not None and p.ctype != raw_ctype:
             return Reason.WRONG_CONTENT_TYPE if ctype_is_valid(p.ctype) else Reason.MALFORMED
         if raw_ctype is None and not ctype_is_valid(p.ctype):

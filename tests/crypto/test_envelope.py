@@ -428,3 +428,24 @@ def test_family_mismatch_receiver_config(clock: FakeClock) -> None:
     signed_only = Receiver(trust=StaticTrust(), authorize=allow_all, clock=clock,
                            suites=["pq-signed"])
     assert signed_only.unwraps == 0
+
+
+@pytest.mark.parametrize("bound", ["fleet/uav*/cmd/setpoint", "fleet/uav1/cmd/set#oint",
+                                   "fleet/uav1/cmd/setp\x00int", "fleet/uav1/cmd/setp\x7fint"])
+def test_a_signed_key_expression_that_is_not_concrete_is_malformed_even_on_its_own_key(
+        pair: Pair, bound: str) -> None:
+    """An insider signs an envelope bound to a wildcard (or control-character) key and
+    puts it on that very key (Zenoh delivers a put on fleet/*/cmd/... to every matching
+    subscriber with that key): envelope-v1 §2 says MALFORMED, whatever the arrival key."""
+    import hashlib  # noqa: PLC0415
+
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+
+    assert len(bound.encode()) == len(KE)
+    env = bytearray(pair.sender.seal(b"land", keyexpr=KE))
+    env[FIXED_LEN:FIXED_LEN + len(KE)] = bound.encode()
+    sig_len = pair.sender.suite.sig_len
+    digest = hashlib.sha256(bytes(env[:-sig_len])).digest()
+    env[-sig_len:] = pair.gcs.signing.sign(SIG_LABEL + digest)  # the insider's own signature
+    assert reason_of(pair, bytes(env), keyexpr=bound) is Reason.MALFORMED
+    assert pair.receiver.precheck(bytes(env), keyexpr=bound) is Reason.MALFORMED
