@@ -562,7 +562,9 @@ class Gateway:
             bucket=SenderBuckets(r.rate_limit_hz, r.burst) if r.rate_limit_hz else None,
             setpoints=(SetpointFilter(r.safety)
                        if r.type == SETPOINT_TYPE and r.safety is not None else None),
-            commands=CommandFilter(r.allowed_commands) if r.type == COMMAND_TYPE else None)
+            commands=CommandFilter(r.allowed_commands, target_system=r.target_system,
+                                   allow_forced=r.allow_forced)
+            if r.type == COMMAND_TYPE else None)
         if r.kind == "mavlink":
             # One sink per link: two sinks with one key and one link id would look like
             # replays of each other to a signing autopilot.
@@ -713,7 +715,9 @@ class Gateway:
             flags = _flags_of(sp)
             out = msg
         elif ib.commands is not None:
-            verdict_c = ib.commands.check(int(msg.command), m.role)
+            verdict_c = ib.commands.check(int(msg.command), m.role,
+                                          target_system=int(msg.target_system),
+                                          param2=float(msg.param2))
             if verdict_c != ACCEPTED:
                 return verdict_c
             msg.from_external = True  # it came from off the vehicle, whatever it claims

@@ -155,6 +155,11 @@ class Route:
         rate_limit_burst: bucket size (default: a quarter second's worth inbound, 1 outbound).
         safety: inbound safety filter.
         allowed_commands: VehicleCommand routes: role → command ids allowed.
+        target_system: VehicleCommand routes: the vehicle's MAVLink system id; a
+            command with another ``target_system`` is ``rejected_target``.
+        allow_forced: VehicleCommand routes: let PX4's forced arm/disarm through
+            (ARM_DISARM with param2 = 21196: disarms in flight); default refused,
+            ``rejected_forced``.
         url: MAVLink routes: the link (e.g. ``udpout:127.0.0.1:14540``).
         signing_key_file: MAVLink routes: the MAVLink 2 signing key (0600);
             required unless ``insecure``.
@@ -194,6 +199,8 @@ class Route:
     rate_limit_burst: int | None = None
     safety: SafetyConfig | None = None
     allowed_commands: Mapping[str, frozenset[int]] = field(default_factory=dict)
+    target_system: int = 1
+    allow_forced: bool = False
     url: str | None = None
     signing_key_file: Path | None = None
     insecure: bool = False
@@ -210,6 +217,9 @@ class Route:
                 f"direction must be 'inbound' or 'outbound', not {self.direction!r}")
         if self.kind not in ("ros", "mavlink"):
             raise GatewayConfigError(f"kind must be 'ros' or 'mavlink', not {self.kind!r}")
+        if isinstance(self.target_system, bool) or not isinstance(self.target_system, int) \
+                or not 1 <= self.target_system <= 255:
+            raise GatewayConfigError("target_system must be a MAVLink system id, 1 to 255")
         if self.qos not in QOS_PROFILES:
             raise GatewayConfigError(
                 f"qos must be one of {', '.join(QOS_PROFILES)}, not {self.qos!r}")
@@ -619,7 +629,7 @@ _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
                  "allowed_commands", "url", "signing_key_file", "insecure", "max_payload",
-                 "priority", "express",
+                 "priority", "express", "target_system", "allow_forced",
                  "match_settle_ms", "match_hold_ms", "match_readers")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
@@ -904,6 +914,8 @@ class _Parser:
             insecure=self._bool(t, "insecure", path, False),
             max_payload=self._int(t, "max_payload", path),
             priority=self._str(t, "priority", path), express=self._bool(t, "express", path, True),
+            allow_forced=self._bool(t, "allow_forced", path, False),
+            **{k: ts for k in ("target_system",) if (ts := self._int(t, k, path)) is not None},
             **{k: v for k in ("match_settle_ms", "match_hold_ms")
                if (v := self._number(t, k, path)) is not None},
             **{k: v for k in ("match_readers",) if (v := self._int(t, k, path)) is not None})

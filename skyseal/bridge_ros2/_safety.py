@@ -32,11 +32,13 @@ __all__ = [
     "RATE_LIMITED",
     "REJECTED_ACCELERATION",
     "REJECTED_COMMAND",
+    "REJECTED_FORCED",
     "REJECTED_GEOFENCE",
     "REJECTED_IMPLIED_SPEED",
     "REJECTED_MALFORMED",
     "REJECTED_SPEED",
     "REJECTED_STALE",
+    "REJECTED_TARGET",
     "SENT",
     "WRONG_SENDER",
     "CommandFilter",
@@ -59,6 +61,8 @@ REJECTED_SPEED: Final = "rejected_speed"                # velocity norm over max
 REJECTED_ACCELERATION: Final = "rejected_acceleration"  # acceleration norm over the limit
 REJECTED_IMPLIED_SPEED: Final = "rejected_implied_speed"  # position jump faster than the limit
 REJECTED_COMMAND: Final = "rejected_command"            # VehicleCommand id not allowed for the role
+REJECTED_TARGET: Final = "rejected_target"              # VehicleCommand for another system
+REJECTED_FORCED: Final = "rejected_forced"              # forced arm/disarm (PX4 magic 21196)
 ERROR: Final = "error"                                  # could not publish / send (logged by type)
 SENT: Final = "sent"                                    # outbound: sealed and put
 NO_RECIPIENTS: Final = "no_recipients"                  # outbound: the policy names no reader
@@ -68,8 +72,8 @@ NOT_MATCHED: Final = "not_matched"  # held, then dropped: no reader matched in t
 
 DECISIONS: Final = (ACCEPTED, CLAMPED, RATE_LIMITED, WRONG_SENDER, REJECTED_MALFORMED,
                     REJECTED_STALE, REJECTED_GEOFENCE, REJECTED_SPEED, REJECTED_ACCELERATION,
-                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, ERROR, NOT_SENT, SENT, NO_RECIPIENTS,
-                    HELD, NOT_MATCHED)
+                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, REJECTED_TARGET, REJECTED_FORCED,
+                    ERROR, NOT_SENT, SENT, NO_RECIPIENTS, HELD, NOT_MATCHED)
 """Every decision the gateway counts, per route and in total."""
 
 _MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed
@@ -218,17 +222,42 @@ class SetpointFilter:
         return replace(sp, position=(pos[0], pos[1], pos[2]))
 
 
+ARM_DISARM: Final = 400  # VehicleCommand.VEHICLE_CMD_COMPONENT_ARM_DISARM
+FORCE_MAGIC: Final = 21196.0  # PX4: param2 of ARM_DISARM that skips the checks (disarm in flight)
+
+
 class CommandFilter:
-    """VehicleCommand allowlist: command ids per sender role (default deny)."""
+    """VehicleCommand allowlist: command ids per sender role (default deny), for this
+    vehicle only, and never PX4's forced arm/disarm unless the route allows it.
 
-    __slots__ = ("_allowed",)
+    Args:
+        allowed: role -> command ids.
+        target_system: the vehicle's MAVLink system id; a command addressed to any
+            other (0, "every system", included) is refused.
+        allow_forced: let ARM_DISARM with param2 = 21196 through (PX4 then arms
+            without its checks, or disarms in flight: the vehicle falls).
+    """
 
-    def __init__(self, allowed: Mapping[str, Iterable[int]]) -> None:
+    __slots__ = ("_allow_forced", "_allowed", "_target")
+
+    def __init__(self, allowed: Mapping[str, Iterable[int]], *, target_system: int = 1,
+                 allow_forced: bool = False) -> None:
         self._allowed = {role: frozenset(ids) for role, ids in allowed.items()}
+        self._target = target_system
+        self._allow_forced = allow_forced
 
-    def check(self, command: int, role: str) -> str:
-        """``ACCEPTED`` if ``role`` may send ``command``, else ``REJECTED_COMMAND``."""
-        return ACCEPTED if command in self._allowed.get(role, frozenset()) else REJECTED_COMMAND
+    def check(self, command: int, role: str, *, target_system: int | None = None,
+              param2: float = 0.0) -> str:
+        """``ACCEPTED``, or ``REJECTED_COMMAND`` (not allowed for ``role``),
+        ``REJECTED_TARGET`` (addressed to another system) or ``REJECTED_FORCED``.
+        ``target_system`` ``None``: the caller addresses the vehicle itself (MAVLink)."""
+        if command not in self._allowed.get(role, frozenset()):
+            return REJECTED_COMMAND
+        if target_system is not None and target_system != self._target:
+            return REJECTED_TARGET
+        if command == ARM_DISARM and param2 == FORCE_MAGIC and not self._allow_forced:
+            return REJECTED_FORCED
+        return ACCEPTED
 
 
 class TokenBucket:

@@ -478,6 +478,23 @@ def test_disallowed_vehicle_command_is_rejected(rig: Rig) -> None:
     assert rig.px4.with_param1(CMD_TOPIC, marker) == []
 
 
+@pytest.mark.parametrize(("fields", "decision"), [
+    ({"param2": 21196.0}, "rejected_forced"),  # PX4's forced disarm: the vehicle falls
+    ({"target_system": 99}, "rejected_target"),
+    ({"target_system": 0}, "rejected_target"),  # "every system" is not this one's order
+], ids=["forced", "other-system", "broadcast"])
+def test_an_allowed_command_with_forbidden_parameters_is_rejected(
+        rig: Rig, fields: dict[str, float], decision: str) -> None:
+    marker, ok = rig.marker(), rig.marker()
+    pub = rig.pub("gcs1", CMD_KEY, COMMAND)
+    before = rig.gateway.count("command", decision)
+    pub.put(command_cdr(ARM, marker=marker, **fields))
+    assert wait_for(lambda: rig.gateway.count("command", decision) == before + 1)
+    assert keep_sending(lambda: pub.put(command_cdr(ARM, marker=ok)),
+                        lambda: rig.px4.with_param1(CMD_TOPIC, ok))
+    assert rig.px4.with_param1(CMD_TOPIC, marker) == []
+
+
 def test_sender_not_on_the_route_is_rejected(rig: Rig) -> None:
     """gcs2 has the publish grant, but the route accepts gcs1 and gcs3 only."""
     yaw = rig.marker()

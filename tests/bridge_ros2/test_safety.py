@@ -14,10 +14,12 @@ from skyseal.bridge_ros2._safety import (
     CLAMPED,
     REJECTED_ACCELERATION,
     REJECTED_COMMAND,
+    REJECTED_FORCED,
     REJECTED_GEOFENCE,
     REJECTED_IMPLIED_SPEED,
     REJECTED_MALFORMED,
     REJECTED_SPEED,
+    REJECTED_TARGET,
     CommandFilter,
     SenderBuckets,
     Setpoint,
@@ -197,6 +199,22 @@ def test_command_allowlist_per_role() -> None:
     assert f.check(185, "gcs") == REJECTED_COMMAND
     assert f.check(400, "observer") == REJECTED_COMMAND
     assert f.check(400, "uav") == REJECTED_COMMAND  # roles not named: nothing allowed
+
+
+def test_commands_for_another_system_or_forced_are_refused() -> None:
+    """PX4 disarms in flight on ARM_DISARM with param1 = 0, param2 = 21196; a command
+    addressed to another system (or to all, 0) is not this vehicle's to take."""
+    f = CommandFilter({"gcs": [400, 176]}, target_system=1)
+    assert f.check(400, "gcs", target_system=1, param2=0.0) == ACCEPTED
+    assert f.check(400, "gcs", target_system=99) == REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=0) == REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, param2=21196.0) == REJECTED_FORCED
+    assert f.check(176, "gcs", target_system=1, param2=21196.0) == ACCEPTED  # not ARM_DISARM
+    assert f.check(185, "gcs", target_system=99) == REJECTED_COMMAND  # the allowlist first
+    assert CommandFilter({"gcs": [400]}, allow_forced=True).check(
+        400, "gcs", target_system=1, param2=21196.0) == ACCEPTED
+    assert CommandFilter({"gcs": [400]}, target_system=7).check(
+        400, "gcs", target_system=7) == ACCEPTED
 
 
 def test_staleness() -> None:
