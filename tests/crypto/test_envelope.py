@@ -386,9 +386,9 @@ def test_malicious_sender_bad_wrap_is_decrypt_failed(clock: FakeClock, pair: Pai
     kb = FIXED_LEN + len(KE) + 8
     env[kb + 40] ^= 0xFF  # damage the wrapped key ...
     sig_len = pair.sender.suite.sig_len
-    import hashlib  # noqa: PLC0415
+    import hashlib  # noqa: PLC0415 - imported where the test needs it
 
-    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415 - imported where the test needs it
 
     digest = hashlib.sha256(bytes(env[:-sig_len])).digest()
     env[-sig_len:] = pair.gcs.signing.sign(SIG_LABEL + digest)  # ... and re-sign it
@@ -396,9 +396,9 @@ def test_malicious_sender_bad_wrap_is_decrypt_failed(clock: FakeClock, pair: Pai
 
 
 def test_malicious_sender_bad_ciphertext_is_decrypt_failed(clock: FakeClock, pair: Pair) -> None:
-    import hashlib  # noqa: PLC0415
+    import hashlib  # noqa: PLC0415 - imported where the test needs it
 
-    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415 - imported where the test needs it
 
     pair.receiver.open(pair.sender.seal(b"warm up the key", keyexpr=KE), keyexpr=KE)
     env = bytearray(pair.sender.seal(b"xxxx", keyexpr=KE))
@@ -437,9 +437,9 @@ def test_a_signed_key_expression_that_is_not_concrete_is_malformed_even_on_its_o
     """An insider signs an envelope bound to a wildcard (or control-character) key and
     puts it on that very key (Zenoh delivers a put on fleet/*/cmd/... to every matching
     subscriber with that key): envelope-v1 §2 says MALFORMED, whatever the arrival key."""
-    import hashlib  # noqa: PLC0415
+    import hashlib  # noqa: PLC0415 - imported where the test needs it
 
-    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+    from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415 - imported where the test needs it
 
     assert len(bound.encode()) == len(KE)
     env = bytearray(pair.sender.seal(b"land", keyexpr=KE))

@@ -151,7 +151,7 @@ class _Ground:
             return bool(self.status) and self.status[-1][1:] == (OFFBOARD, ARMED)
 
     def fly(self, sp_pub: Any, cmd_pub: Any) -> None:
-        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415
+        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415 - heavy import, on first use
 
         sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
         cmd_type = message_type("px4_msgs/msg/VehicleCommand")
@@ -273,12 +273,12 @@ def _fly_and_flood(opts: FloodOptions, *, fleet: Any, zdir: Path, domain: int, g
                    procs: ProcessGroup, logs: Path, env: dict[str, str],
                    say: Callable[[str], None], report: dict[str, Any]
                    ) -> tuple[_Ground, list[dict[str, Any]]]:
-    from px4_msgs.msg import TrajectorySetpoint, VehicleStatus  # noqa: PLC0415
+    from px4_msgs.msg import TrajectorySetpoint, VehicleStatus  # noqa: PLC0415 - heavy import, on first use
 
-    from skyseal.bridge_ros2 import gateway_metrics_keyexpr, message_type  # noqa: PLC0415
-    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
-    from skyseal.lab._ros import RosSpinner, ros_env, ros_qos  # noqa: PLC0415
-    from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
+    from skyseal.bridge_ros2 import gateway_metrics_keyexpr, message_type  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.lab._ros import RosSpinner, ros_env, ros_qos  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415 - heavy import, on first use
 
     ros_env(os.environ, logs / "ros")
     ground = _Ground(opts.rate_hz)
@@ -400,7 +400,7 @@ STAGES: Final = (
 def _add_stages(rows: list[dict[str, Any]], ground: _Ground, trace: Path) -> None:
     """Per kind window: p50/p99 of each of :data:`STAGES` (ms), from the gateway's trace
     joined to gcs1's send and the monitor's arrival times on the setpoint's timestamp."""
-    from skyseal.bridge_ros2 import read_trace  # noqa: PLC0415
+    from skyseal.bridge_ros2 import read_trace  # noqa: PLC0415 - heavy import, on first use
 
     try:
         traced = {int(r["stamp_us"]): r for r in read_trace(trace)

@@ -75,7 +75,7 @@ class IngressOptions:
 
 
 def _cfg(mode: str, **kw: object) -> Any:
-    import zenoh  # noqa: PLC0415
+    import zenoh  # noqa: PLC0415 - heavy import, on first use
 
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -92,7 +92,7 @@ def _cpu() -> float:
 
 def _putter(endpoint: str, n: int) -> None:
     """The child: a router on ``endpoint`` and a publisher in one process; prints JSON."""
-    import zenoh  # noqa: PLC0415
+    import zenoh  # noqa: PLC0415 - heavy import, on first use
 
     router: Any = zenoh.open(_cfg("router", **{"listen/endpoints": [endpoint]}))
     pub_s: Any = zenoh.open(_cfg("client", **{"connect/endpoints": [endpoint]}))
@@ -112,7 +112,7 @@ def _putter(endpoint: str, n: int) -> None:
 
 
 def _zenoh_round(n: int, *, direct: bool, copy: bool) -> dict[str, float]:
-    import zenoh  # noqa: PLC0415
+    import zenoh  # noqa: PLC0415 - heavy import, on first use
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     child = subprocess.Popen([sys.executable, "-m", "skyseal.lab.bench.ingress", "--put",  # noqa: S603 - our own module
@@ -162,11 +162,11 @@ def _zenoh_round(n: int, *, direct: bool, copy: bool) -> dict[str, float]:
 
 def _skyseal_rows(opts: IngressOptions) -> dict[str, float]:
     """µs of this thread per ``SecureNode._on_sample`` call, per junk kind and genuine."""
-    from skyseal.crypto import Sender  # noqa: PLC0415
-    from skyseal.keyring import Fleet  # noqa: PLC0415
-    from skyseal.lab._junk import junk_source  # noqa: PLC0415
-    from skyseal.lab._net import on_free_port  # noqa: PLC0415
-    from skyseal.transport import NodeOptions, SecureNode, Session, SessionConfig  # noqa: PLC0415
+    from skyseal.crypto import Sender  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.keyring import Fleet  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.lab._junk import junk_source  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.lab._net import on_free_port  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.transport import NodeOptions, SecureNode, Session, SessionConfig  # noqa: PLC0415 - heavy import, on first use
 
     fleet = Fleet.create()
     gcs = fleet.enroll("gcs1", role="gcs")
@@ -205,7 +205,7 @@ def _skyseal_rows(opts: IngressOptions) -> dict[str, float]:
                 src = junk_source(kind, keyexpr=_KE, content_type="raw", payload=payload,
                                   recipient=key, clock=clock, known_sender_id=gcs.sender_id,
                                   insider=gcs2.signing_key, captures=lambda: caps)
-                sources[kind] = lambda src=src: src.next(clock())  # type: ignore[misc]
+                sources[kind] = lambda src=src: src.next(clock())  # type: ignore[misc]  # a default binds each loop's source
             sources["genuine"] = lambda: legit.seal(payload, keyexpr=_KE, content_type="raw")
             for _ in range(opts.rounds):
                 for kind, make in sources.items():

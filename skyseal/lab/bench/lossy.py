@@ -95,9 +95,9 @@ def wireless(fleet: Any, gcs: Any, uav: Any, proto: str, out: Path, *, max_age: 
         max_age: both nodes' ``max_age_seconds``.
         impairment: the proxy's impairment to start with (default: none).
     """
-    from skyseal.crypto import Family  # noqa: PLC0415
-    from skyseal.keyring import Authority, LinkNode, parse_grants, write_zenoh_configs  # noqa: PLC0415
-    from skyseal.transport import NodeOptions, Router, SecureNode, Session, SessionConfig  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.keyring import Authority, LinkNode, parse_grants, write_zenoh_configs  # noqa: PLC0415 - heavy import, on first use
+    from skyseal.transport import NodeOptions, Router, SecureNode, Session, SessionConfig  # noqa: PLC0415 - heavy import, on first use
 
     options = NodeOptions(static_trust=True, max_age_seconds=max_age, metrics_period=0)
     with contextlib.ExitStack() as stack:
@@ -214,7 +214,7 @@ def _one(fleet: Any, gcs: Any, uav: Any, *, proto: str, mode: str, seed: int,
 
 def run_lossy(opts: LossyOptions, out: Path | None = None) -> dict[str, Any]:
     """Run the series; returns the report."""
-    from skyseal.keyring import Fleet  # noqa: PLC0415
+    from skyseal.keyring import Fleet  # noqa: PLC0415 - heavy import, on first use
 
     bad = [x for x in opts.links if x not in LINKS] + \
         [m for m in opts.modes if m not in ("drop", "block")]
