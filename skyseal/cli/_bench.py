@@ -287,10 +287,10 @@ def _gateway(args: argparse.Namespace) -> int:
 
 
 def _flood(args: argparse.Namespace) -> int:
-    from pathlib import Path  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415 - only this command needs it
 
     from skyseal.lab.bench import flood as bf  # noqa: PLC0415 - loads zenoh, rclpy
-    from skyseal.lab.bench.flood import FloodOptions  # noqa: PLC0415
+    from skyseal.lab.bench.flood import FloodOptions  # noqa: PLC0415 - loads zenoh, rclpy
 
     kinds = tuple(k for k in (args.kinds or ",".join(bf.KINDS)).split(",") if k)
     unknown = [k for k in kinds if k not in bf.KINDS]

@@ -212,21 +212,15 @@ class Session:
                 if on_oversize is not None:
                     on_oversize(str(sample.key_expr))
                 return
-            callback(str(sample.key_expr), payload.to_bytes())
-
-        def on_stamped(sample: Any) -> None:
-            payload = sample.payload
-            if max_size is not None and len(payload) > max_size:
-                if on_oversize is not None:
-                    on_oversize(str(sample.key_expr))
+            if not stamped:
+                callback(str(sample.key_expr), payload.to_bytes())
                 return
             ts = sample.timestamp
             source = ts.get_time_as_ntp64().as_secs_f64() if ts is not None else math.nan
             callback(str(sample.key_expr), payload.to_bytes(), source)
 
         with translating():
-            return _Handle(self._z.declare_subscriber(
-                keyexpr, on_stamped if stamped else on_sample))
+            return _Handle(self._z.declare_subscriber(keyexpr, on_sample))
 
     def serve(self, keyexpr: str, handler: Callable[[Query], None]) -> _Handle:
         """Declare a queryable; ``handler(query)`` runs on a Zenoh thread."""

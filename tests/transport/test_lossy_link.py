@@ -31,10 +31,9 @@ from __future__ import annotations
 
 import contextlib
 import json
-import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -42,9 +41,9 @@ import pytest
 
 from skyseal.crypto import Reason
 from skyseal.lab import Impairment
-from skyseal.lab.bench.lossy import Link
+from skyseal.lab.bench.lossy import Collected, Link, mark, stream
 from skyseal.lab.bench.lossy import wireless as lossy_wireless
-from skyseal.transport import Message, SecureNode, SecurePublisher, alerts_keyexpr
+from skyseal.transport import SecureNode, SecurePublisher, alerts_keyexpr
 
 if TYPE_CHECKING:
     from conftest import Members
@@ -63,28 +62,6 @@ def wait_for(predicate: object, timeout: float = 10.0) -> bool:
     return bool(predicate())
 
 
-@dataclass
-class Collected:
-    """Sequence numbers delivered, by payload prefix."""
-
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    seqs: list[int] = field(default_factory=list)
-    payloads: list[bytes] = field(default_factory=list)
-
-    def __call__(self, m: Message) -> None:
-        with self.lock:
-            self.seqs.append(m.seq)
-            self.payloads.append(m.payload)
-
-    def has(self, payload: bytes) -> bool:
-        with self.lock:
-            return payload in self.payloads
-
-    def stream(self) -> list[bytes]:
-        with self.lock:
-            return [p for p in self.payloads if p.startswith(b"sp")]
-
-
 @contextlib.contextmanager
 def wireless(members: Members, proto: str, tmp_path: Path, *, max_age: float,
              impairment: Impairment | None = None) -> Iterator[Link]:
@@ -96,33 +73,13 @@ def wireless(members: Members, proto: str, tmp_path: Path, *, max_age: float,
 
 def warm_up(pub: SecurePublisher, got: Collected) -> None:
     """Until the clean link delivers: declarations propagate asynchronously."""
-    end = time.monotonic() + 15.0
-    while not got.has(b"warm") and time.monotonic() < end:
-        pub.put(b"warm")
-        wait_for(lambda: got.has(b"warm"), 0.1)
-    assert got.has(b"warm"), "the link never came up"
-
-
-def stream(pub: SecurePublisher, seconds: float) -> int:
-    """``seconds`` of 50 Hz setpoints, numbered; returns how many were put."""
-    n = int(seconds * RATE_HZ)
-    start = time.monotonic()
-    for i in range(n):
-        pub.put(b"sp%05d" % i)
-        delay = start + (i + 1) / RATE_HZ - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-    return n
+    assert mark(pub, got, b"warm", 15.0), "the link never came up"
 
 
 def drain(link: Link, pub: SecurePublisher, got: Collected) -> None:
     """Clean link, then markers until one arrives; a little longer for held-back ones."""
-    link.proxy.set_impairment(Impairment())  # type: ignore[attr-defined]  # either proxy
-    end = time.monotonic() + 20.0
-    while not got.has(b"end") and time.monotonic() < end:
-        pub.put(b"end")
-        wait_for(lambda: got.has(b"end"), 0.2)
-    assert got.has(b"end")
+    link.proxy.set_impairment(Impairment())
+    assert mark(pub, got, b"end", 20.0)
     time.sleep(0.3)  # the proxy's reorder hold-back (100 ms) and key holds settle
 
 

@@ -161,7 +161,7 @@ def test_a_client_without_a_fleet_certificate_is_refused_on_quic(
 def test_nodes_reconnect_fast_whichever_config_they_use() -> None:
     """The generated JSON5 (plain Zenoh) retries as every skyseal SessionConfig does:
     100, 150, 225, then every 250 ms after a lost link, not Zenoh's 1, 2, 4 s."""
-    from skyseal.keyring._zenohcfg import CONNECT_RETRY  # noqa: PLC0415
+    from skyseal.keyring._zenohcfg import CONNECT_RETRY  # noqa: PLC0415 - imported where the test needs it
 
     session = SessionConfig(mode="client", connect=("tcp/127.0.0.1:7447",)).to_zenoh()
     assert json.loads(session.get_json("connect/retry")) == CONNECT_RETRY

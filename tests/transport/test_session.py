@@ -65,7 +65,7 @@ def _sample_qos(net: Net, **publisher_kw: object) -> tuple[object, bool]:
 
 
 def test_publisher_priority_and_express_reach_the_sample(net: Net) -> None:
-    import zenoh  # noqa: PLC0415
+    import zenoh  # noqa: PLC0415 - imported where the test needs it
 
     assert _sample_qos(net, priority="real_time") == (zenoh.Priority.REAL_TIME, True)
     assert _sample_qos(net) == (zenoh.Priority.DATA, True)  # Zenoh's default priority

@@ -32,7 +32,8 @@ from skyseal.lab._impair import Impairment, proxy_for
 from skyseal.lab._net import free_port
 from skyseal.lab._stats import pct
 
-__all__ = ["LINKS", "LossyOptions", "format_lossy", "run_lossy", "wireless"]
+__all__ = ["LINKS", "Collected", "LossyOptions", "format_lossy", "mark", "run_lossy", "stream",
+           "wireless"]
 
 LINKS: Final = ("udp", "tcp", "quic")
 KE: Final = "fleet/uav1/cmd/trajectory_setpoint"
@@ -136,7 +137,9 @@ def wireless(fleet: Any, gcs: Any, uav: Any, proto: str, out: Path, *, max_age: 
         yield Link(gcs=gcs_node, uav=uav_node, proxy=proxy)
 
 
-class _Collected:
+class Collected:
+    """A subscription handler keeping every payload, and the stream's latencies (ms)."""
+
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.payloads: list[bytes] = []
@@ -167,31 +170,43 @@ def _until(predicate: Callable[[], bool], timeout: float) -> bool:
     return predicate()
 
 
-def _mark(pub: Any, got: _Collected, marker: bytes, timeout: float) -> None:
+def mark(pub: Any, got: Collected, marker: bytes, timeout: float) -> bool:
+    """Put ``marker`` until ``got`` has it (declarations propagate asynchronously, and a
+    lossy link may eat some); whether it arrived within ``timeout`` seconds."""
     end = time.monotonic() + timeout
     while not got.has(marker) and time.monotonic() < end:
         pub.put(marker)
         _until(lambda: got.has(marker), 0.2)
-    if not got.has(marker):
+    return got.has(marker)
+
+
+def _mark(pub: Any, got: Collected, marker: bytes, timeout: float) -> None:
+    if not mark(pub, got, marker, timeout):
         raise RuntimeError(f"the link never delivered {marker!r} within {timeout:.0f} s")
+
+
+def stream(pub: Any, seconds: float) -> int:
+    """``seconds`` of 50 Hz setpoints ``sp00000``, ``sp00001``, ...; how many were put."""
+    n = int(seconds * RATE_HZ)
+    start = time.monotonic()
+    for i in range(n):
+        pub.put(b"sp%05d" % i)
+        delay = start + (i + 1) / RATE_HZ - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    return n
 
 
 def _one(fleet: Any, gcs: Any, uav: Any, *, proto: str, mode: str, seed: int,
          opts: LossyOptions, out: Path) -> dict[str, Any]:
     with wireless(fleet, gcs, uav, proto, out, max_age=opts.max_age) as link:
-        got = _Collected()
+        got = Collected()
         link.uav.subscriber("fleet/uav1/cmd/**", got)
         pub = link.gcs.publisher(KE, rotate_after_seconds=opts.rotate, block=mode == "block")
         _mark(pub, got, b"warm", 15.0)  # declarations propagate asynchronously
         before = link.uav.metrics.snapshot()
         link.proxy.set_impairment(Impairment.lossy_link(seed=seed))
-        n = int(opts.seconds * RATE_HZ)
-        start = time.monotonic()
-        for i in range(n):
-            pub.put(b"sp%05d" % i)
-            delay = start + (i + 1) / RATE_HZ - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        n = stream(pub, opts.seconds)
         stats = link.proxy.stats()
         link.proxy.set_impairment(Impairment())  # a clean link to drain
         _mark(pub, got, b"end", 20.0)
