@@ -5,8 +5,10 @@ keeps its untyped objects inside a few small adapters:
 
 - :class:`LinkSigning` checks the signature block of every received frame itself,
   following the MAVLink 2 signing rules more strictly than pymavlink does
-  (signature before timestamp, constant-time compare, replay and stale checks
-  counted separately) and keeps the link's signing timestamp close to the clock.
+  (signature before timestamp, constant-time compare, our own frames reflected
+  back refused, far-future timestamps refused without touching any state,
+  replay state per stream, each refusal counted separately) and keeps the
+  link's outgoing signing timestamp on its own clock.
 - :class:`Channel` encodes (signed when a key is set) and decodes datagrams: one
   datagram is parsed on its own, so a partial frame never joins the next one.
 - :class:`UdpLink` is one UDP socket in ``udpin:`` or ``udpout:`` mode; in
@@ -17,7 +19,9 @@ keeps its untyped objects inside a few small adapters:
 Why not pymavlink's own signing check: it records the stream timestamp of a
 frame *before* it compares the signature, so one forged frame with a far-future
 timestamp makes every later genuine frame of that stream look replayed; it
-compares digests with ``!=``; and it reports every refusal as one exception.
+compares digests with ``!=``; it lifts its own outgoing timestamp to any
+accepted frame's, so one key holder with a clock a day ahead drags every later
+frame of ours a day ahead; and it reports every refusal as one exception.
 pymavlink still builds and signs outgoing frames (its signing of *outgoing*
 frames is plain and correct).
 """
@@ -74,6 +78,9 @@ SIGNING_EPOCH_US: Final = 1_420_070_400 * 1_000_000
 STALE_WINDOW: Final = 6_000_000
 """A new stream's first timestamp may lag the local one by at most one minute (10 µs units)."""
 
+FUTURE_WINDOW: Final = 6_000_000
+"""Any frame's timestamp may lead the local one by at most one minute (10 µs units)."""
+
 _SIG_BLOCK: Final = 13  # link id (1) + timestamp (6) + signature (6)
 _MAX_DATAGRAM: Final = 65_535
 
@@ -114,8 +121,10 @@ class Verdict(enum.Enum):
     ACCEPTED = "accepted"
     UNSIGNED = "unsigned_refused"
     BAD_SIGNATURE = "bad_signature_refused"
+    REFLECTED = "reflected_refused"
     REPLAYED = "replayed_refused"
     STALE = "stale_refused"
+    FUTURE = "future_refused"
 
 
 class Counters:
@@ -179,21 +188,33 @@ def _check_key(key: object) -> bytes:
 class LinkSigning:
     """The signing state of one link: key, link id, local timestamp, stream table.
 
-    Receive rules (MAVLink 2 "Message Signing", applied in this order):
+    Receive rules (MAVLink 2 "Message Signing", applied in this order; the
+    first that matches decides):
 
     1. a frame without a signature block (MAVLink 1, or MAVLink 2 without the
        signed flag) is refused as ``UNSIGNED``;
     2. the 48-bit signature must match (compared in constant time), else
-       ``BAD_SIGNATURE`` — and the frame changes no state at all;
-    3. on a known stream ``(link id, system id, component id)`` the timestamp
-       must be strictly greater than the last accepted one, else ``REPLAYED``;
-    4. a new stream's timestamp may lag the local timestamp by at most one
-       minute, else ``STALE``.
+       ``BAD_SIGNATURE``;
+    3. a frame whose source system and component are this endpoint's own
+       (``own``, given by the :class:`Channel`) is one of our frames sent back
+       to us: ``REFLECTED``, on every link id;
+    4. a timestamp more than :data:`FUTURE_WINDOW` (one minute) ahead of the
+       local timestamp is refused as ``FUTURE``;
+    5. on a known stream ``(link id, system id, component id)`` the timestamp
+       must be strictly greater than the last accepted one of *that* stream,
+       else ``REPLAYED``;
+    6. a new stream's timestamp may lag the local timestamp by at most
+       :data:`STALE_WINDOW` (one minute), else ``STALE``.
 
-    An accepted frame records its stream timestamp and lifts the local
-    timestamp to it if greater. Outgoing timestamps are the larger of the
-    clock's and the last used + 1, so they never go backwards and do not fall
-    behind the clock (pymavlink alone only adds one per frame).
+    Only an accepted frame changes state, and only its own stream's entry: a
+    refused frame (rules 1-6) changes nothing, so a frame from a key holder
+    whose clock is far ahead cannot make later frames of any stream look
+    replayed. The local timestamp is ``max(clock, last sent + 1)`` and is never
+    lifted to a received timestamp (the MAVLink guide's rule for systems
+    without a clock; here every end has one), so no peer can push our outgoing
+    timestamps ahead of our clock either. Outgoing timestamps therefore never
+    go backwards and do not fall behind the clock (pymavlink alone only adds
+    one per frame).
     """
 
     __slots__ = ("_clock", "_key", "_lock", "_streams", "_timestamp", "link_id")
@@ -217,9 +238,13 @@ class LinkSigning:
 
     @property
     def timestamp(self) -> int:
-        """The local signing timestamp (10 µs units since 2015-01-01)."""
+        """The local signing timestamp (10 µs units since 2015-01-01): clock or last sent."""
         with self._lock:
-            return self._timestamp
+            return self._local()
+
+    def _local(self) -> int:
+        # Caller holds the lock. Never from a received frame: see the class docstring.
+        return max(self._timestamp, signing_timestamp(self._clock()))
 
     def next_timestamp(self) -> int:
         """The timestamp for the next outgoing frame (advances the local one)."""
@@ -227,8 +252,15 @@ class LinkSigning:
             self._timestamp = max(self._timestamp + 1, signing_timestamp(self._clock()))
             return self._timestamp
 
-    def check(self, frame: bytes | bytearray) -> Verdict:
-        """Apply the receive rules to one whole frame (header to signature)."""
+    def check(self, frame: bytes | bytearray, *,  # noqa: PLR0911 - one return per rule
+              own: tuple[int, int] | None = None) -> Verdict:
+        """Apply the receive rules to one whole frame (header to signature).
+
+        Args:
+            frame: the frame's bytes.
+            own: this endpoint's ``(system id, component id)``: a frame from
+                that source is ``REFLECTED``. ``None`` skips rule 3.
+        """
         if len(frame) < 10 + 2 + _SIG_BLOCK or frame[0] != mavlink.PROTOCOL_MARKER_V2:
             return Verdict.UNSIGNED
         if not frame[2] & mavlink.MAVLINK_IFLAG_SIGNED:
@@ -236,18 +268,22 @@ class LinkSigning:
         digest = hashlib.sha256(self._key + bytes(frame[:-6])).digest()[:6]
         if not hmac.compare_digest(digest, bytes(frame[-6:])):
             return Verdict.BAD_SIGNATURE
+        if own is not None and (frame[5], frame[6]) == own:
+            return Verdict.REFLECTED
         link_id = frame[-_SIG_BLOCK]
         stamp = int.from_bytes(frame[-12:-6], "little")
         stream = (link_id, frame[5], frame[6])  # (link, system id, component id)
         with self._lock:
+            local = self._local()
+            if stamp > local + FUTURE_WINDOW:
+                return Verdict.FUTURE
             last = self._streams.get(stream)
             if last is not None:
                 if stamp <= last:
                     return Verdict.REPLAYED
-            elif stamp + STALE_WINDOW < self._timestamp:
+            elif stamp + STALE_WINDOW < local:
                 return Verdict.STALE
             self._streams[stream] = stamp
-            self._timestamp = max(self._timestamp, stamp)
         return Verdict.ACCEPTED
 
 
@@ -260,8 +296,9 @@ class Channel:
     Outgoing frames carry ``system_id``/``component_id`` and are signed when
     ``signing`` is given. Incoming datagrams are parsed with a parser that has
     no key (so pymavlink never judges signatures) and each frame is then put
-    through :meth:`LinkSigning.check`; without ``signing`` every well-formed
-    frame is accepted.
+    through :meth:`LinkSigning.check` with this channel's ids as ``own``;
+    without ``signing`` every well-formed frame is accepted except one whose
+    source is this channel's own ids (``REFLECTED``).
     """
 
     def __init__(self, *, system_id: int, component_id: int,
@@ -281,6 +318,7 @@ class Channel:
         self.system_id = system_id
         self.component_id = component_id
         self.signing = signing
+        self._own = (system_id, component_id)
         self._lock = threading.Lock()
         self._encoder: Any = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         if signing is not None:
@@ -317,10 +355,12 @@ class Channel:
             if msg_id < 0 or msg.get_type().startswith("UNKNOWN_"):
                 yield msg, None
                 continue
-            if self.signing is None:
-                yield msg, Verdict.ACCEPTED
+            if self.signing is not None:
+                yield msg, self.signing.check(msg.get_msgbuf(), own=self._own)
+            elif (msg.get_srcSystem(), msg.get_srcComponent()) == self._own:
+                yield msg, Verdict.REFLECTED  # unsigned links too never learn from our own
             else:
-                yield msg, self.signing.check(msg.get_msgbuf())
+                yield msg, Verdict.ACCEPTED
 
 
 # --------------------------------------------------------------------------- UDP
@@ -374,7 +414,8 @@ class UdpLink:
     datagram goes to each peer that sent an accepted frame in the last
     ``peer_timeout`` seconds (at most ``max_peers``, the oldest forgotten
     first); the caller reports accepted frames with :meth:`note_peer`, so a
-    forged or unsigned datagram can never redirect the link.
+    forged, unsigned, replayed or reflected datagram can never redirect the
+    link.
     """
 
     def __init__(self, endpoint: Endpoint, *, peer_timeout: float = 10.0,

@@ -33,7 +33,10 @@ What it speaks (docs/mavlink.md has the table):
 With ``signing_key`` every received frame must carry a valid MAVLink 2
 signature with a fresh timestamp (see :class:`LinkSigning`); anything else is
 counted and dropped before it is even looked at, so a refused frame never
-reaches the model. Everything the face sends is then signed too.
+reaches the model. Everything the face sends is then signed too. A frame from
+the face's own system and component id (its own telemetry sent back to it) is
+refused as reflected, signed or not, and never makes its sender a peer: only
+an accepted frame teaches the ``udpin`` socket an address to stream to.
 """
 
 from __future__ import annotations
@@ -65,7 +68,7 @@ from skyseal.flight._model import Multirotor, NavState, VehicleState, px4_custom
 __all__ = ["FACE_COUNTERS", "MavlinkVehicle"]
 
 FACE_COUNTERS: Final = (
-    *VERDICT_COUNTERS,   # accepted, unsigned_refused, bad_signature_refused, replayed/stale
+    *VERDICT_COUNTERS,   # accepted, unsigned/bad_signature/reflected/replayed/stale/future_refused
     "malformed",         # bytes that were no well-formed frame of a known message
     "not_for_us",        # accepted, but addressed to another system/component
     "commands",          # COMMAND_LONG / COMMAND_INT answered
@@ -274,7 +277,7 @@ class MavlinkVehicle:
                 continue
             self._counters.add(verdict.value)
             if verdict is not Verdict.ACCEPTED:
-                continue  # refused: never looked at, never reaches the model
+                continue  # refused: never looked at, never reaches the model, never a peer
             self._link.note_peer(addr)
             self._dispatch(msg)
 

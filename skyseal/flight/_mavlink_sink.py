@@ -5,7 +5,10 @@ each verified PX4 TrajectorySetpoint into one SET_POSITION_TARGET_LOCAL_NED
 (NaN fields become type_mask ignore bits), sends commands with the MAVLink
 command protocol (COMMAND_LONG, retransmitted until a COMMAND_ACK), and signs
 every frame it sends. What it receives from the autopilot must be validly
-signed too; anything else is counted and dropped. Unsigned operation (for an
+signed too; anything else is counted and dropped. A frame from the sink's own
+system and component id (its own frames sent back to it) is refused as
+reflected; only an accepted frame from ``target_system``/``target_component``
+teaches a ``udpin`` sink an address. Unsigned operation (for an
 autopilot without MAVLink signing) must be asked for with ``insecure=True``::
 
     with MavlinkSetpointSink("udpout:127.0.0.1:14580", signing_key=key) as sink:
@@ -52,7 +55,7 @@ from skyseal.flight._mavlink_common import (
 __all__ = ["SINK_COUNTERS", "MavlinkSetpointSink", "VehicleHeartbeat"]
 
 SINK_COUNTERS: Final = (
-    *VERDICT_COUNTERS,   # received frames: accepted, unsigned_refused, bad_signature_refused, ...
+    *VERDICT_COUNTERS,   # received: accepted, unsigned/bad_signature/reflected/...(_refused)
     "malformed",         # received bytes that were no well-formed frame
     "setpoints_sent",    # SET_POSITION_TARGET_LOCAL_NED sent
     "setpoint_invalid",  # setpoints not sent: nothing controlled (all NaN / non-finite)

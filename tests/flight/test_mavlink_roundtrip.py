@@ -1,10 +1,12 @@
 """The MAVLink face and sink over real UDP on 127.0.0.1 (free ports, deadlines, no sleeps).
 
 Sink -> face round trip (offboard, arm, setpoints fly the model, stream loss ->
-failsafe), signing enforcement at the face (unsigned, wrong key, replayed, stale and
-forged frames are counted and never reach the model), telemetry decoded by pymavlink's
-own signing check, the command answers MAVSDK and PX4 tools rely on, and the sink's
-own checks of what the autopilot sends back.
+failsafe), signing enforcement at the face (unsigned, wrong key, replayed, stale,
+far-future and forged frames are counted and never reach the model; its own frames
+reflected back are refused and never make the reflecting address a peer),
+telemetry decoded by pymavlink's own signing check, the command answers MAVSDK and
+PX4 tools rely on, and the sink's own checks of what the autopilot sends back (its
+own frames reflected are refused too).
 
 The vehicle runs on a :class:`FakeClock` that the tests advance, so model time is
 deterministic: each setpoint is sent 0.1 s of model time after the previous one.
@@ -24,6 +26,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from skyseal.flight._mavlink_common import (
+    FUTURE_WINDOW,
     Channel,
     LinkSigning,
     MavlinkConfigError,
@@ -31,6 +34,7 @@ from skyseal.flight._mavlink_common import (
     NoAckError,
     Verdict,
     decode_custom_mode,
+    signing_timestamp,
 )
 from skyseal.flight._mavlink_face import FACE_COUNTERS, MavlinkVehicle, _rotate
 from skyseal.flight._mavlink_sink import SINK_COUNTERS, MavlinkSetpointSink
@@ -365,6 +369,91 @@ def test_forged_future_frame_does_not_lock_out_the_sink(
     forger.send(command_long(*DISARM))
     assert wait_until(lambda: face.metrics()["bad_signature_refused"] == 1)
     assert sink.arm() is MavResult.ACCEPTED
+
+
+def _stamp(msg: Any) -> int:
+    """The signing timestamp of an accepted (signed) message."""
+    return int.from_bytes(msg.get_msgbuf()[-12:-6], "little")
+
+
+def test_reflected_own_frames_are_refused_and_never_make_a_peer(
+        face: MavlinkVehicle, ground_factory: Callable[..., Ground],
+        model: RecordingMultirotor) -> None:
+    """The face's own captured telemetry sent back to it from another address."""
+    g = ground_factory()
+    g.send(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))  # the ground is a peer now
+    captured = []
+    while len(captured) < 41:
+        msg = g.receive(lambda m: True)
+        assert msg is not None
+        captured.append(bytes(msg.get_msgbuf()))
+    accepted = face.metrics()["accepted"]
+    attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        attacker.bind(("127.0.0.1", 0))
+        for frame in captured:
+            attacker.sendto(frame, ("127.0.0.1", face.local_port))
+        assert wait_until(lambda: face.metrics()["reflected_refused"] == 41)
+        assert face.metrics()["accepted"] == accepted
+        assert model.calls == []
+        # Everything the face sends from now on goes to every peer, the ground's
+        # datagrams after the attacker's (or before them, one datagram apart): once
+        # the ground has the PING answer and three frames more, a peer would have some.
+        g.send(mavlink.MAVLink_ping_message(1, 7, 0, 0))
+        assert g.receive(lambda m: m.get_type() == "PING" and m.seq == 7) is not None
+        for _ in range(3):
+            assert g.receive(lambda m: True) is not None
+        ready, _, _ = select.select([attacker], [], [], 0)
+        assert not ready, "the reflecting address was sent telemetry"
+    finally:
+        attacker.close()
+
+
+def test_far_future_frame_from_a_key_holder_does_not_lock_out_the_link(
+        sink: MavlinkSetpointSink, face: MavlinkVehicle, clock: FakeClock,
+        ground_factory: Callable[..., Ground], model: RecordingMultirotor) -> None:
+    """A key holder a day ahead, on the sink's own stream and on a stream of its own."""
+    assert sink.wait_heartbeat(DEADLINE) is not None  # the face knows the sink's stream
+    day_ahead = FakeClock(T0 + 86_400_000_000)
+    on_sink_stream = ground_factory(clock=day_ahead, system_id=255, link_id=0,
+                                    component_id=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
+    on_sink_stream.send(command_long(*DISARM))
+    own_stream = ground_factory(clock=day_ahead)
+    own_stream.send(command_long(*DISARM))
+    assert wait_until(lambda: face.metrics()["future_refused"] == 2)
+    assert model.calls == []
+    assert sink.arm() is MavResult.ACCEPTED  # the correct-clock sink, right after
+    newcomer = ground_factory(system_id=200)  # a new stream on the correct clock
+    newcomer.send(command_long(*ARM))
+    ack = newcomer.receive(is_ack(400))
+    assert ack is not None
+    # the face's own timestamps were not pushed ahead by the frames it refused (they
+    # run ahead of the frozen test clock only by one per frame sent)
+    assert _stamp(ack) < signing_timestamp(clock.now) + FUTURE_WINDOW
+
+
+def test_sink_refuses_its_own_frames_reflected(clock: FakeClock) -> None:
+    """The sink's captured frames sent back to it: refused, counted, never an autopilot."""
+    autopilot_addr = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    autopilot_addr.bind(("127.0.0.1", 0))
+    port = autopilot_addr.getsockname()[1]
+    try:
+        with MavlinkSetpointSink(f"udpout:127.0.0.1:{port}", signing_key=KEY,
+                                 clock=clock) as sink:
+            for _ in range(5):
+                assert sink.send_setpoint(position=(0.0, 0.0, -1.0))
+            captured = []
+            while len(captured) < 6:  # its first HEARTBEAT and the five setpoints
+                ready, _, _ = select.select([autopilot_addr], [], [], DEADLINE)
+                assert ready
+                captured.append(autopilot_addr.recv(65_535))
+            for frame in captured:
+                autopilot_addr.sendto(frame, ("127.0.0.1", sink.local_port))
+            assert wait_until(lambda: sink.metrics()["reflected_refused"] == 6)
+            assert sink.metrics()["accepted"] == 0
+            assert sink.vehicle_heartbeat is None
+    finally:
+        autopilot_addr.close()
 
 
 def test_commands_for_another_system_are_not_answered(

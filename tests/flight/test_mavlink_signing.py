@@ -1,7 +1,8 @@
 """MAVLink 2 signing and the small pure helpers of skyseal.flight._mavlink_common (no sockets).
 
-Covers the receive rules of :class:`LinkSigning` (unsigned, bad signature, replay,
-stale new stream, and that a forgery changes no state), interop with pymavlink's own
+Covers the receive rules of :class:`LinkSigning` (unsigned, bad signature, our own
+frames reflected, far-future timestamps, replay per stream, stale new stream, and
+that no refused frame changes state or our own timestamp), interop with pymavlink's own
 signing in both directions, what pymavlink's own check does with the same attacks
 (why skyseal does not rely on it), PX4 custom_mode encoding, type masks and URLs.
 """
@@ -15,6 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from skyseal.errors import SkysealError
 from skyseal.flight._mavlink_common import (
+    FUTURE_WINDOW,
     SIGNING_EPOCH_US,
     VECTOR_IGNORE,
     YAW_IGNORE,
@@ -36,6 +38,7 @@ from tests.conftest import T0, FakeClock
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
 NAN = math.nan
+DAY_US = 86_400_000_000
 
 
 def _arm_msg() -> mavlink.MAVLink_command_long_message:
@@ -43,9 +46,15 @@ def _arm_msg() -> mavlink.MAVLink_command_long_message:
 
 
 def _frame(key: bytes | None, clock: FakeClock, *, system_id: int = 255,
-           link_id: int = 0) -> bytes:
+           component_id: int = 191, link_id: int = 0) -> bytes:
     signing = LinkSigning(key, link_id=link_id, clock=clock) if key is not None else None
-    return Channel(system_id=system_id, component_id=191, signing=signing).encode(_arm_msg())
+    return Channel(system_id=system_id, component_id=component_id,
+                   signing=signing).encode(_arm_msg())
+
+
+def _stamp(frame: bytes) -> int:
+    """The signing timestamp of a signed frame."""
+    return int.from_bytes(frame[-12:-6], "little")
 
 
 @pytest.fixture
@@ -125,12 +134,78 @@ class TestReceiveRules:
         assert receiver.timestamp == signing_timestamp(T0)
         assert receiver.check(_frame(KEY, clock)) is Verdict.ACCEPTED
 
-    def test_accepted_frame_lifts_the_local_timestamp(self, receiver: LinkSigning) -> None:
-        frame = _frame(KEY, FakeClock(T0 + 5_000_000))
-        stamp = int.from_bytes(frame[-12:-6], "little")
-        assert stamp > signing_timestamp(T0 + 5_000_000) - 1
+    def test_accepted_frame_does_not_move_the_local_timestamp(self,
+                                                              receiver: LinkSigning) -> None:
+        """A peer whose clock leads ours (within the bound) never drags our timestamps."""
+        frame = _frame(KEY, FakeClock(T0 + 30_000_000))
+        assert _stamp(frame) > signing_timestamp(T0 + 30_000_000) - 1
         assert receiver.check(frame) is Verdict.ACCEPTED
-        assert receiver.timestamp == stamp
+        assert receiver.timestamp == signing_timestamp(T0)
+        assert receiver.next_timestamp() == signing_timestamp(T0) + 1
+
+    def test_own_frames_are_reflected_on_every_link_and_change_nothing(
+            self, clock: FakeClock, receiver: LinkSigning) -> None:
+        for link_id in (0, 1, 255):
+            ours = _frame(KEY, clock, system_id=1, component_id=1, link_id=link_id)
+            assert receiver.check(ours, own=(1, 1)) is Verdict.REFLECTED
+            # nothing was recorded: the same frame is new to a check without ``own``
+            assert receiver.check(ours) is Verdict.ACCEPTED
+        other_component = _frame(KEY, clock, system_id=1, component_id=2)
+        assert receiver.check(other_component, own=(1, 1)) is Verdict.ACCEPTED
+
+    def test_signature_is_checked_before_reflection(self, clock: FakeClock,
+                                                    receiver: LinkSigning) -> None:
+        forged = _frame(OTHER_KEY, clock, system_id=1, component_id=1)
+        assert receiver.check(forged, own=(1, 1)) is Verdict.BAD_SIGNATURE
+        unsigned = _frame(None, clock, system_id=1, component_id=1)
+        assert receiver.check(unsigned, own=(1, 1)) is Verdict.UNSIGNED
+
+    def test_far_future_frame_is_refused_and_changes_nothing(self, clock: FakeClock,
+                                                             receiver: LinkSigning) -> None:
+        """A key holder whose clock is a day ahead, on the same stream as a correct peer."""
+        correct = Channel(system_id=255, component_id=191,
+                          signing=LinkSigning(KEY, clock=clock))
+        assert receiver.check(correct.encode(_arm_msg())) is Verdict.ACCEPTED
+        ahead = _frame(KEY, FakeClock(T0 + DAY_US))
+        assert receiver.check(ahead) is Verdict.FUTURE
+        assert receiver.timestamp == signing_timestamp(T0)  # our own timestamp not pushed
+        assert receiver.next_timestamp() == signing_timestamp(T0) + 1
+        assert receiver.check(correct.encode(_arm_msg())) is Verdict.ACCEPTED
+        assert receiver.check(_frame(KEY, clock, system_id=9)) is Verdict.ACCEPTED  # new stream
+
+    def test_future_bound_is_one_minute_ahead_of_the_local_clock(self,
+                                                                 receiver: LinkSigning) -> None:
+        local = signing_timestamp(T0)
+        edge = _frame(KEY, FakeClock(T0 + 60_000_000 - 10), system_id=1)
+        beyond = _frame(KEY, FakeClock(T0 + 60_000_000), system_id=2)
+        assert _stamp(edge) == local + FUTURE_WINDOW
+        assert _stamp(beyond) == local + FUTURE_WINDOW + 1
+        assert receiver.check(edge) is Verdict.ACCEPTED
+        assert receiver.check(beyond) is Verdict.FUTURE
+
+    def test_future_is_judged_by_the_clock_now(self, clock: FakeClock,
+                                               receiver: LinkSigning) -> None:
+        """Refused while too far ahead, accepted once the receiver's clock has caught up."""
+        ahead = _frame(KEY, FakeClock(T0 + 120_000_000))
+        assert receiver.check(ahead) is Verdict.FUTURE
+        clock.advance(61.0)
+        assert receiver.check(ahead) is Verdict.ACCEPTED
+
+    def test_one_streams_high_timestamp_never_affects_another_stream(
+            self, clock: FakeClock, receiver: LinkSigning) -> None:
+        """Replay and stale state are per (link, system, component) stream."""
+        stream_b = Channel(system_id=255, component_id=191,
+                           signing=LinkSigning(KEY, clock=clock))
+        assert receiver.check(stream_b.encode(_arm_msg())) is Verdict.ACCEPTED
+        high_a = _frame(KEY, FakeClock(T0 + 59_000_000), system_id=42, link_id=3)
+        assert receiver.check(high_a) is Verdict.ACCEPTED
+        # B's next frame is far below A's timestamp: still B's next, not a replay
+        assert receiver.check(stream_b.encode(_arm_msg())) is Verdict.ACCEPTED
+        # a new stream C whose clock lags ours by 2 s is judged against our clock, not A's
+        lagging_c = _frame(KEY, FakeClock(T0 - 2_000_000), system_id=43)
+        assert receiver.check(lagging_c) is Verdict.ACCEPTED
+        # and A's own replay rule still holds
+        assert receiver.check(high_a) is Verdict.REPLAYED
 
     def test_outgoing_timestamps_follow_the_clock_and_never_repeat(self, clock: FakeClock
                                                                    ) -> None:
@@ -213,6 +288,31 @@ class TestPymavlinkInterop:
             parser.decode(bytearray(forged))
         with pytest.raises(mavlink.MAVError, match="Invalid signature"):
             parser.decode(bytearray(_frame(KEY, clock)))
+
+    def test_pymavlink_own_check_is_locked_out_by_a_key_holder_far_ahead(
+            self, clock: FakeClock) -> None:
+        """Why the far-future rule (``test_far_future_frame_is_refused_and_changes_nothing``).
+
+        pymavlink 2.4.x accepts a validly signed frame a day ahead and lifts its
+        own timestamp to it; a correct-clock peer's new stream is then more than
+        a minute behind and refused. :class:`LinkSigning` refuses the frame as
+        ``FUTURE`` and changes nothing.
+        """
+        parser = mavlink.MAVLink(None)
+        parser.signing.secret_key = KEY
+        parser.signing.timestamp = signing_timestamp(clock.now)
+        ahead = _frame(KEY, FakeClock(T0 + DAY_US), system_id=77)
+        assert parser.decode(bytearray(ahead)).get_type() == "COMMAND_LONG"
+        assert parser.signing.timestamp == _stamp(ahead)
+        with pytest.raises(mavlink.MAVError, match="Invalid signature"):
+            parser.decode(bytearray(_frame(KEY, clock)))
+
+    def test_channel_decode_refuses_its_own_frames(self, clock: FakeClock) -> None:
+        signed = Channel(system_id=1, component_id=1, signing=LinkSigning(KEY, clock=clock))
+        assert [v for _, v in signed.decode(signed.encode(_arm_msg()))] == [Verdict.REFLECTED]
+        unsigned = Channel(system_id=1, component_id=1, signing=None)
+        assert [v for _, v in unsigned.decode(unsigned.encode(_arm_msg()))] == [
+            Verdict.REFLECTED]
 
     def test_channel_decode_yields_verdicts(self, clock: FakeClock) -> None:
         channel = Channel(system_id=1, component_id=1, signing=LinkSigning(KEY, clock=clock))
