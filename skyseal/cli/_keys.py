@@ -81,25 +81,12 @@ def _existing_keystore(args: argparse.Namespace) -> Keystore:
 
 
 def _passphrase(args: argparse.Namespace) -> bytes | None:
-    from skyseal.keyring._files import check_private_mode  # noqa: PLC0415
+    """``--passphrase-file FILE`` (the one reader every command uses), else the environment."""
+    from skyseal.keyring._files import read_passphrase  # noqa: PLC0415 - keep start-up light
 
     path = getattr(args, "passphrase_file", None)
     if path:
-        p = Path(path)
-        try:
-            st = p.stat()
-            if p.is_file():
-                check_private_mode(p, st)
-            data = p.read_bytes()
-        except OSError as exc:
-            raise CliError(f"cannot read passphrase file {p}: {exc.strerror}") from None
-        if data.endswith(b"\r\n"):
-            data = data[:-2]
-        elif data.endswith(b"\n"):
-            data = data[:-1]
-        if not data:
-            raise CliError(f"passphrase file {p} is empty")
-        return data
+        return read_passphrase(Path(path))
     env = os.environ.get("SKYSEAL_PASSPHRASE")
     return env.encode() if env else None
 
@@ -148,13 +135,10 @@ def _load_authority(ks: Keystore, args: argparse.Namespace) -> Authority:
 
 
 def _read_input(path: str, what: str) -> bytes:
-    p = Path(path)
-    try:
-        return p.read_bytes()
-    except FileNotFoundError:
-        raise CliError(f"{p}: no such {what}") from None
-    except OSError as exc:
-        raise CliError(f"cannot read {what} {p}: {exc.strerror}") from None
+    """A file named on the command line, under the public-file rule (docs/keystore.md §3)."""
+    from skyseal.keyring._files import read_public  # noqa: PLC0415 - keep start-up light
+
+    return read_public(Path(path), what=what)
 
 
 def _write_output(path: str, data: bytes) -> None:

@@ -88,16 +88,9 @@ def _session_config(args: argparse.Namespace) -> Any:
 
 
 def _passphrase(args: argparse.Namespace) -> bytes | None:
-    import os  # noqa: PLC0415
+    from skyseal.cli._keys import _passphrase as passphrase  # noqa: PLC0415 - one reader
 
-    if args.passphrase_file is not None:
-        try:
-            data: bytes = args.passphrase_file.read_bytes()
-            return data.rstrip(b"\r\n")
-        except OSError as exc:
-            raise CliError(f"{args.passphrase_file}: {exc.strerror}") from exc
-    env = os.environ.get("SKYSEAL_PASSPHRASE")
-    return env.encode() if env else None
+    return passphrase(args)
 
 
 @contextlib.contextmanager

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import datetime as dt
+import os
+import threading
 from collections.abc import Iterable
 from typing import Final
 
@@ -19,21 +21,48 @@ from skyseal.keyring._certs import (
 from skyseal.keyring._common import resolve_now, to_us, validate_name, validate_role
 from skyseal.keyring._policy import Grant, Policy
 from skyseal.keyring._revocation import Revocation, RevocationList
-from skyseal.keyring.errors import CertificateError, KeyringValueError
+from skyseal.keyring.errors import CertificateError, IssueRefusedError, KeyringValueError
 
 __all__ = [
     "DEFAULT_AUTHORITY_NAME",
     "DEFAULT_AUTHORITY_VALIDITY",
     "DEFAULT_CRL_INTERVAL",
     "DEFAULT_NODE_VALIDITY",
+    "SERIAL_BITS",
     "Authority",
     "NodeIdentity",
+    "new_serial",
+    "serial_reused",
 ]
 
 DEFAULT_AUTHORITY_NAME: Final = "skyseal-authority"
 DEFAULT_AUTHORITY_VALIDITY: Final = dt.timedelta(days=3650)
 DEFAULT_NODE_VALIDITY: Final = dt.timedelta(days=365)
 DEFAULT_CRL_INTERVAL: Final = dt.timedelta(days=30)
+SERIAL_BITS: Final = 159
+"""A node certificate serial is a positive integer below 2**159: at most 20 DER octets."""
+
+
+def new_serial(rng: Random | None = None) -> int:
+    """A fresh certificate serial: 159 random bits, never 0 (RFC 5280 §4.1.2.2: <= 20 octets).
+
+    Args:
+        rng: deterministic randomness, for tests only (default ``os.urandom``).
+    """
+    draw = rng or os.urandom
+    while True:
+        serial = int.from_bytes(draw(20), "big") >> (160 - SERIAL_BITS)
+        if serial:
+            return serial
+
+
+def serial_reused(serial: int, authority: str) -> IssueRefusedError:
+    """The one refusal of a serial that already names a certificate of this authority."""
+    return IssueRefusedError(
+        f"serial {serial:x} was already issued by authority {authority!r}; refusing to issue "
+        "a second certificate with it (revoking a serial revokes every certificate that "
+        "carries it): leave serial unset for a fresh random one"
+    )
 
 
 def _family(value: object) -> Family:
@@ -52,12 +81,24 @@ class Authority:
     Create one with :meth:`create`; the keystore loads one with the constructor.
     The authority issues node certificates from node requests, signs policies
     and revocation lists. Its private key is never printed.
+
+    Serials are unique by construction: each certificate gets 159 fresh random
+    bits unless one is given, and an object never issues the same serial twice
+    (it remembers every serial it issued, and those it was told of with
+    ``issued_serials``). A keystore also refuses a serial already recorded
+    under ``authority/issued`` (:meth:`Keystore.issue`, :meth:`Keystore.save_issued`).
     """
 
-    __slots__ = ("_certificate", "_key")
+    __slots__ = ("_certificate", "_key", "_lock", "_serials")
 
-    def __init__(self, key: SigningKey, certificate: AuthorityCertificate) -> None:
+    def __init__(self, key: SigningKey, certificate: AuthorityCertificate, *,
+                 issued_serials: Iterable[int] = ()) -> None:
         """Pair a signing key with its certificate.
+
+        Args:
+            key: the authority's private signing key.
+            certificate: its root certificate.
+            issued_serials: serials this authority issued before (refused by :meth:`issue`).
 
         Raises:
             KeyringValueError: the key is not the certificate's key.
@@ -66,6 +107,8 @@ class Authority:
             raise KeyringValueError("the authority key does not match the authority certificate")
         self._key = key
         self._certificate = certificate
+        self._serials: set[int] = set(issued_serials)
+        self._lock = threading.Lock()
 
     @classmethod
     def create(
@@ -133,11 +176,13 @@ class Authority:
             request: the node's request; its signature is checked again here.
             validity: how long the certificate is valid (clipped to the authority's).
             now: the issue time (default: now).
-            serial: the serial number (default: 159 random bits).
+            serial: the serial number (default: 159 fresh random bits, see
+                :func:`new_serial`); one this authority already issued is refused.
 
         Raises:
             CertificateError: the request's signature is invalid, or the authority
                 is not valid at ``now``.
+            IssueRefusedError: ``serial`` was already issued by this authority.
             KeyringValueError: bad validity or serial.
         """
         if not isinstance(request, NodeRequest):
@@ -148,11 +193,26 @@ class Authority:
             valid = False
         if not valid:  # pragma: no cover - NodeRequest already refuses this
             raise CertificateError("certificate request signature is invalid")
-        cert = build_node_certificate(
-            request, authority=self._certificate, key=self._key, validity=validity,
-            now=resolve_now(now), serial=serial,
-        )
+        if serial is not None and (isinstance(serial, bool) or not isinstance(serial, int)):
+            raise KeyringValueError("serial must be a positive integer below 2**159")
+        with self._lock:  # two threads of one key service never share a serial
+            if serial is None:
+                serial = new_serial()
+                while serial in self._serials:  # pragma: no cover - 2**-159 per issued serial
+                    serial = new_serial()
+            elif serial in self._serials:
+                raise serial_reused(serial, self.name)
+            cert = build_node_certificate(
+                request, authority=self._certificate, key=self._key, validity=validity,
+                now=resolve_now(now), serial=serial,
+            )
+            self._serials.add(serial)
         return NodeCertificate(cert)
+
+    def issued_serials(self) -> frozenset[int]:
+        """The serials this object issued or was told of (``issued_serials``)."""
+        with self._lock:
+            return frozenset(self._serials)
 
     def sign_policy(
         self, grants: Iterable[Grant], *, serial: int, now: dt.datetime | None = None

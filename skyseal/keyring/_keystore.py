@@ -27,6 +27,13 @@
 
 Private files are created ``O_WRONLY|O_CREAT|O_EXCL`` with mode 0600 and refused
 on load when group or others have any permission, or when they are symlinks.
+Every read also checks each directory from the root down to the file
+(:meth:`Keystore.check_dirs`): a real directory, not a symlink; ``authority/``,
+``authority/tokens/``, ``nodes/<name>/`` and ``mavlink/`` with no group or other
+bit (0700), the others (the root, ``nodes/``, ``peers/``, ``issued/``) not
+writable by group or others. Public files are refused when they are symlinks or
+writable by group or others. The rule and its messages are in
+:mod:`skyseal.keyring._files`.
 """
 
 from __future__ import annotations
@@ -35,7 +42,7 @@ import dataclasses
 import datetime as dt
 import os
 import re
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Final
 
@@ -48,6 +55,7 @@ from skyseal.keyring._authority import (
     DEFAULT_NODE_VALIDITY,
     Authority,
     NodeIdentity,
+    serial_reused,
 )
 from skyseal.keyring._certs import AuthorityCertificate, NodeCertificate, NodeRequest
 from skyseal.keyring._common import resolve_now, validate_name, validate_role
@@ -61,10 +69,11 @@ from skyseal.keyring._enroll import (
 )
 from skyseal.keyring._files import (
     PRIVATE_MODE,
+    check_dir,
     ensure_dir,
     locked,
-    read_file,
     read_private,
+    read_public,
     replace_file,
     write_new,
 )
@@ -83,6 +92,7 @@ from skyseal.keyring.errors import (
     ForeignFileError,
     IssueRefusedError,
     KeyringValueError,
+    KeystoreError,
     KeystoreExistsError,
     KeystoreNotFoundError,
     PassphraseError,
@@ -146,9 +156,8 @@ def _precheck_pem(path: Path, data: bytes, passphrase: bytes | None) -> list[obj
     return keys
 
 
-def _load_signing(path: Path, passphrase: bytes | None, expected: VerifyKey | None,
-                  owner: str) -> SigningKey:
-    data = read_private(path)
+def _load_signing(path: Path, data: bytes, passphrase: bytes | None,
+                  expected: VerifyKey | None, owner: str) -> SigningKey:
     _precheck_pem(path, data, passphrase)
     try:
         key = SigningKey.from_pem(data, passphrase)
@@ -164,9 +173,8 @@ def _load_signing(path: Path, passphrase: bytes | None, expected: VerifyKey | No
     return key
 
 
-def _load_decryption(path: Path, passphrase: bytes | None, expected_family: Family,
-                     expected_raw: bytes, owner: str) -> DecryptionKey:
-    data = read_private(path)
+def _load_decryption(path: Path, data: bytes, passphrase: bytes | None, *,
+                     expected_family: Family, expected_raw: bytes, owner: str) -> DecryptionKey:
     _precheck_pem(path, data, passphrase)
     try:
         key = DecryptionKey.from_pem(data, passphrase)
@@ -185,28 +193,33 @@ def _load_decryption(path: Path, passphrase: bytes | None, expected_family: Fami
 # --- public files -------------------------------------------------------------------
 
 
-def _read_authority(path: Path) -> AuthorityCertificate:
-    data = read_file(path, what="authority certificate")
+def _parse_authority(path: Path, data: bytes) -> AuthorityCertificate:
     try:
         return AuthorityCertificate.from_pem(data)
     except CertificateError as exc:
         raise CorruptFileError(f"{path}: {exc}") from None
 
 
-def _read_node_cert(path: Path) -> NodeCertificate:
-    data = read_file(path, what="certificate")
+def _parse_node_cert(path: Path, data: bytes) -> NodeCertificate:
     try:
         return NodeCertificate.from_pem(data)
     except CertificateError as exc:
         raise CorruptFileError(f"{path}: {exc}") from None
 
 
-def _read_request(path: Path) -> NodeRequest:
-    data = read_file(path, what="certificate request")
+def _parse_request(path: Path, data: bytes) -> NodeRequest:
     try:
         return NodeRequest.from_pem(data)
     except CertificateError as exc:
         raise CorruptFileError(f"{path}: {exc}") from None
+
+
+_PRIVATE_DIRS: Final = frozenset({("authority",), ("authority", "tokens"), ("mavlink",)})
+
+
+def _private_dir(parts: tuple[str, ...]) -> bool:
+    """Whether the keystore directory at ``parts`` (relative to the root) holds private files."""
+    return parts in _PRIVATE_DIRS or (len(parts) == 2 and parts[0] == "nodes")
 
 
 def _cert_file_name(cert: NodeCertificate) -> str:
@@ -218,13 +231,22 @@ class DiskTokenBook:
 
     ``<id>.json`` (0600) holds the record; consuming creates ``<id>.used`` with
     O_EXCL, which is atomic across processes: only one consumer can succeed.
+    ``directory`` is a private directory (0700, not a symlink), checked before
+    every read; a :class:`Keystore`'s book checks every directory from the
+    keystore root down.
     """
 
-    __slots__ = ("directory",)
+    __slots__ = ("_check", "directory")
 
-    def __init__(self, directory: Path) -> None:
-        """Records under ``directory``."""
+    def __init__(self, directory: Path, *,
+                 check_dirs: Callable[[Path], None] | None = None) -> None:
+        """Records under ``directory``; ``check_dirs(file)`` checks the directories above a file.
+
+        The default checks ``directory`` only (private: 0700, not a symlink).
+        """
         self.directory = directory
+        self._check: Callable[[Path], None] = check_dirs or (
+            lambda path: check_dir(path.parent, private=True, what="token directory"))
 
     def _path(self, token_id: bytes, suffix: str) -> Path:
         if not isinstance(token_id, bytes) or len(token_id) != 16:
@@ -237,7 +259,7 @@ class DiskTokenBook:
         Raises:
             KeystoreError: it cannot be written, or the id exists.
         """
-        ensure_dir(self.directory)
+        ensure_dir(self.directory, private=True)
         write_new(self._path(record.token_id, ".json"), record.to_json(), mode=PRIVATE_MODE)
 
     def get(self, token_id: bytes) -> TokenRecord | None:
@@ -248,20 +270,22 @@ class DiskTokenBook:
         """
         path = self._path(token_id, ".json")
         try:
+            self._check(path)
             data = read_private(path, what="token record")
         except KeystoreNotFoundError:
             return None
         record = TokenRecord.from_json(data)
         if record.token_id != token_id:
             raise EnrollmentError(f"{path}: token record does not match its file name")
-        if self._path(token_id, ".used").exists():
+        if os.path.lexists(self._path(token_id, ".used")):  # a symlinked marker counts too
             record = dataclasses.replace(record, used=True)
         return record
 
     def records(self) -> Iterator[TokenRecord]:
         """All records, oldest first."""
-        if not self.directory.is_dir():
+        if not os.path.lexists(self.directory):
             return iter(())
+        self._check(self.directory / "x.json")
         out = []
         for path in self.directory.glob("*.json"):
             try:
@@ -330,8 +354,60 @@ class Keystore:
         return self.nodes_dir / validate_name(name)
 
     def _require_root(self) -> None:
-        if not self.root.is_dir():
-            raise KeystoreNotFoundError(f"no keystore at {self.root}")
+        try:
+            check_dir(self.root, what="keystore directory")
+        except KeystoreNotFoundError:
+            raise KeystoreNotFoundError(f"no keystore at {self.root}") from None
+
+    def check_dirs(self, path: Path) -> None:
+        """Check every directory from the root down to ``path``'s own (the file rule).
+
+        Each is opened ``O_DIRECTORY|O_NOFOLLOW`` and refused if it is a symlink
+        or not a directory; ``authority/``, ``authority/tokens/``,
+        ``nodes/<name>/`` and ``mavlink/`` also if group or others have any bit
+        (they hold private files: 0700), every other one if group or others may
+        write it. With every directory above a file safe, nobody else can swap
+        the file between this check and its (descriptor-checked) read.
+
+        Raises:
+            KeystoreNotFoundError: the keystore (or a directory on the way) is missing.
+            KeyPermissionError: a directory's mode breaks the rule (the message has the fix).
+            KeystoreError: a symlink or not a directory; ``path`` is not in the keystore.
+        """
+        try:
+            parts = path.relative_to(self.root).parts[:-1]
+        except ValueError:
+            raise KeystoreError(f"{path} is not in the keystore {self.root}") from None
+        self._require_root()
+        d = self.root
+        for i, part in enumerate(parts):
+            d = d / part
+            check_dir(d, private=_private_dir(parts[:i + 1]))
+
+    def _public(self, path: Path, what: str) -> bytes:
+        self.check_dirs(path)
+        return read_public(path, what=what)
+
+    def _private(self, path: Path, what: str = "private key") -> bytes:
+        self.check_dirs(path)
+        return read_private(path, what=what)
+
+    def _present(self, path: Path) -> bool:
+        """Whether ``path`` exists (a dangling symlink too), after checking the dirs above it."""
+        try:
+            self.check_dirs(path)
+        except KeystoreNotFoundError:
+            return False
+        return os.path.lexists(path)
+
+    def _read_authority(self, path: Path) -> AuthorityCertificate:
+        return _parse_authority(path, self._public(path, "authority certificate"))
+
+    def _read_node_cert(self, path: Path) -> NodeCertificate:
+        return _parse_node_cert(path, self._public(path, "certificate"))
+
+    def _read_request(self, path: Path) -> NodeRequest:
+        return _parse_request(path, self._public(path, "certificate request"))
 
     # --- authority ----------------------------------------------------------------
 
@@ -373,14 +449,14 @@ class Keystore:
             if (d / name).exists():
                 raise KeystoreExistsError(f"{d / name} already exists; refusing to overwrite it")
         ensure_dir(self.root)
-        ensure_dir(d)
+        ensure_dir(d, private=True)
         write_new(d / "authority.key", authority.signing_key.to_pem(passphrase or None),
                   mode=PRIVATE_MODE)
         write_new(d / "authority.crt", authority.certificate.to_pem())
         crl = authority.revocation_list((), number=1, now=now)
         write_new(d / "crl.pem", crl.to_pem())
         ensure_dir(d / "issued")
-        ensure_dir(d / "tokens")
+        ensure_dir(d / "tokens", private=True)
         return d
 
     def authority_certificate(self) -> AuthorityCertificate:
@@ -392,9 +468,9 @@ class Keystore:
         """
         self._require_root()
         path = self.authority_dir / "authority.crt"
-        if not path.exists():
+        if not self._present(path):
             raise KeystoreNotFoundError(f"no fleet authority in {self.root} (no {path})")
-        return _read_authority(path)
+        return self._read_authority(path)
 
     def load_authority(self, *, passphrase: bytes | None = None) -> Authority:
         """The authority with its private key.
@@ -408,7 +484,8 @@ class Keystore:
         """
         cert = self.authority_certificate()
         path = self.authority_dir / "authority.key"
-        key = _load_signing(path, passphrase, cert.verify_key, f"authority {cert.name!r}")
+        key = _load_signing(path, self._private(path), passphrase, cert.verify_key,
+                            f"authority {cert.name!r}")
         return Authority(key, cert)
 
     def authority_key_protected(self) -> bool:
@@ -418,7 +495,7 @@ class Keystore:
             KeystoreNotFoundError: no authority key here.
             KeyPermissionError: the key file is group/world accessible.
         """
-        data = read_private(self.authority_dir / "authority.key")
+        data = self._private(self.authority_dir / "authority.key")
         return b"-----BEGIN ENCRYPTED PRIVATE KEY-----" in data
 
     def trusted_authority(self) -> AuthorityCertificate:
@@ -431,13 +508,13 @@ class Keystore:
         self._require_root()
         own = self.authority_dir / "authority.crt"
         pinned = self.peers_dir / "authority.crt"
-        if own.exists():
-            cert = _read_authority(own)
-            if pinned.exists() and _read_authority(pinned) != cert:
+        if self._present(own):
+            cert = self._read_authority(own)
+            if self._present(pinned) and self._read_authority(pinned) != cert:
                 raise ForeignFileError(f"{pinned} is another authority than {own}")
             return cert
-        if pinned.exists():
-            return _read_authority(pinned)
+        if self._present(pinned):
+            return self._read_authority(pinned)
         raise KeystoreNotFoundError(
             f"no authority certificate in {self.root}: create one (init-authority) or import "
             "the fleet's authority certificate"
@@ -478,16 +555,21 @@ class Keystore:
 
         Raises:
             ForeignFileError: not issued by this keystore's authority.
+            KeystoreExistsError: a certificate with its serial is recorded already
+                (the same one, or another: a serial names one certificate).
         """
         authority = self.authority_certificate()
         path = self.authority_dir / "issued" / _cert_file_name(cert)
         self._verify(authority, cert, path)
+        if any(c.serial == cert.serial for c in self.issued()):
+            raise KeystoreExistsError(str(serial_reused(cert.serial, authority.name)))
         ensure_dir(path.parent)
         return write_new(path, cert.to_pem())
 
     def issue(self, authority: Authority, request: NodeRequest, *, role: str,
               replace: bool = False, validity: dt.timedelta = DEFAULT_NODE_VALIDITY,
-              now: dt.datetime | None = None) -> tuple[NodeCertificate, Path]:
+              now: dt.datetime | None = None,
+              serial: int | None = None) -> tuple[NodeCertificate, Path]:
         """Issue a certificate for ``request`` and record it, refusing impersonation.
 
         A request says which name and role it wants; only the operator grants
@@ -499,7 +581,10 @@ class Keystore:
           unless ``replace``: then those certificates are revoked (reason
           ``superseded``, next CRL number) in the same locked step, before the
           new one is recorded. The same request offered twice is therefore
-          never two valid certificates.
+          never two valid certificates;
+        - ``serial`` is given and a certificate with it is recorded under
+          ``authority/issued`` already (live, expired or revoked: revoking a
+          serial revokes every certificate that carries it).
 
         Args:
             authority: the authority, with its key.
@@ -508,6 +593,7 @@ class Keystore:
             replace: revoke the name's valid certificates and issue anew.
             validity: how long the certificate is valid.
             now: the issue time (default: now).
+            serial: the serial (default: 159 fresh random bits, never one recorded here).
 
         Returns:
             The certificate and the file it was recorded in.
@@ -527,7 +613,12 @@ class Keystore:
                 f"granted is {granted!r}; refusing to issue a role that was not granted"
             )
         with locked(self.authority_dir / ".lock"):
-            live = self.live_certificates(now=when)
+            issued = self.issued()
+            crl = self.revocations()
+            live = [c for c in issued if when <= c.not_after
+                    and (crl is None or not crl.is_revoked(c.serial))]
+            if serial is not None and any(c.serial == serial for c in issued):
+                raise serial_reused(serial, authority.name)
             for c in live:
                 if c.verify_key == request.verify_key and c.name != request.name:
                     raise IssueRefusedError(
@@ -543,7 +634,9 @@ class Keystore:
                     f"role {c.role}, expires {c.not_after:%Y-%m-%d}); refusing to issue a second "
                     "one (--replace revokes it as superseded and issues the new one)"
                 )
-            cert = authority.issue(request, validity=validity, now=when)
+            cert = authority.issue(request, validity=validity, now=when, serial=serial)
+            while any(c.serial == cert.serial for c in issued):  # pragma: no cover - 2**-159
+                cert = authority.issue(request, validity=validity, now=when)
             if current:
                 self._revoke_locked(authority, [c.serial for c in current],
                                     reason=RevocationReason.SUPERSEDED, now=when,
@@ -572,9 +665,10 @@ class Keystore:
             CorruptFileError: a file cannot be read.
         """
         d = self.authority_dir / "issued"
-        if not d.is_dir():
+        if not self._present(d):
             return []
-        certs = [_read_node_cert(p) for p in sorted(d.glob("*.crt"))]
+        self.check_dirs(d / "x.crt")
+        certs = [self._read_node_cert(p) for p in sorted(d.glob("*.crt"))]
         return sorted(certs, key=lambda c: (c.name, c.not_before, c.serial))
 
     # --- policy and revocation ---------------------------------------------------
@@ -589,11 +683,11 @@ class Keystore:
             CorruptFileError: the file is not a valid policy of the trusted authority.
         """
         path = self._fleet_file("policy.bin")
-        if not path.exists():
+        if not self._present(path):
             return None
         authority = self.trusted_authority()
         try:
-            return Policy.load(read_file(path, what="policy"), authority=authority)
+            return Policy.load(self._public(path, "policy"), authority=authority)
         except PolicyError as exc:
             raise CorruptFileError(f"{path}: {exc}") from None
 
@@ -604,11 +698,11 @@ class Keystore:
             CorruptFileError: the file is not a valid CRL of the trusted authority.
         """
         path = self._fleet_file("crl.pem")
-        if not path.exists():
+        if not self._present(path):
             return None
         authority = self.trusted_authority()
         try:
-            return RevocationList.load(read_file(path, what="revocation list"),
+            return RevocationList.load(self._public(path, "revocation list"),
                                        authority=authority)
         except RevocationError as exc:
             raise CorruptFileError(f"{path}: {exc}") from None
@@ -697,7 +791,7 @@ class Keystore:
 
     def tokens(self) -> DiskTokenBook:
         """The authority's token records."""
-        return DiskTokenBook(self.authority_dir / "tokens")
+        return DiskTokenBook(self.authority_dir / "tokens", check_dirs=self.check_dirs)
 
     def new_token(self, *, name: str, role: str, ttl: dt.timedelta = DEFAULT_TOKEN_TTL,
                   now: dt.datetime | None = None, replace: bool = False,
@@ -743,9 +837,11 @@ class Keystore:
 
     def node_names(self) -> list[str]:
         """Names of the node identities kept here."""
-        if not self.nodes_dir.is_dir():
+        if not self._present(self.nodes_dir):
             return []
-        return sorted(p.name for p in self.nodes_dir.iterdir() if (p / "signing.key").exists())
+        self.check_dirs(self.nodes_dir / "x")
+        return sorted(p.name for p in self.nodes_dir.iterdir()
+                      if os.path.lexists(p / "signing.key"))
 
     def create_node(self, identity: NodeIdentity, *, passphrase: bytes | None = None) -> Path:
         """Store a node identity: keys (0600), request, and certificate if it has one.
@@ -764,7 +860,7 @@ class Keystore:
                 )
         ensure_dir(self.root)
         ensure_dir(self.nodes_dir)
-        ensure_dir(d)
+        ensure_dir(d, private=True)
         write_new(d / "signing.key", identity.signing_key.to_pem(passphrase or None),
                   mode=PRIVATE_MODE)
         write_new(d / "encryption.key", identity.decryption_key.to_pem(passphrase or None),
@@ -781,9 +877,9 @@ class Keystore:
             KeystoreNotFoundError: no such node here.
         """
         d = self.node_dir(name)
-        if not d.is_dir():
+        if not self._present(d):
             raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
-        return _read_request(d / "request.csr")
+        return self._read_request(d / "request.csr")
 
     def node_certificate(self, name: str) -> NodeCertificate | None:
         """The installed certificate of node ``name``, or ``None`` before it is issued.
@@ -792,10 +888,10 @@ class Keystore:
             KeystoreNotFoundError: no such node here.
         """
         d = self.node_dir(name)
-        if not d.is_dir():
+        if not self._present(d):
             raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
         path = d / "node.crt"
-        return _read_node_cert(path) if path.exists() else None
+        return self._read_node_cert(path) if self._present(path) else None
 
     def load_node(self, name: str, *, passphrase: bytes | None = None) -> NodeIdentity:
         """A node identity with its private keys (and certificate once installed).
@@ -815,9 +911,11 @@ class Keystore:
         ref_enc = cert.encryption_key if cert is not None else request.encryption_key
         if request.name != name or (cert is not None and cert.name != name):
             raise ForeignFileError(f"{d}: request or certificate is for another node")
-        signing = _load_signing(d / "signing.key", passphrase, ref_key, owner)
-        decryption = _load_decryption(d / "encryption.key", passphrase, ref_enc.family,
-                                      ref_enc.raw, owner)
+        signing = _load_signing(d / "signing.key", self._private(d / "signing.key"), passphrase,
+                                ref_key, owner)
+        decryption = _load_decryption(d / "encryption.key", self._private(d / "encryption.key"),
+                                      passphrase, expected_family=ref_enc.family,
+                                      expected_raw=ref_enc.raw, owner=owner)
         if cert is not None:
             try:
                 authority = self.trusted_authority()
@@ -890,7 +988,7 @@ class Keystore:
             # MAVLink reads an all-zero key as "signing off".
             raise KeyringValueError("a MAVLink signing key is 32 bytes, not all zero")
         ensure_dir(self.root)
-        ensure_dir(self.mavlink_dir)
+        ensure_dir(self.mavlink_dir, private=True)
         return write_new(path, key.hex().encode("ascii") + b"\n", mode=PRIVATE_MODE)
 
     def copy_mavlink_key(self, name: str, dest: str | os.PathLike[str]) -> Path:
@@ -902,7 +1000,7 @@ class Keystore:
             KeystoreExistsError: ``dest`` exists (never overwritten).
             KeystoreError: it cannot be read or written.
         """
-        data = read_private(self.mavlink_key_path(name), what="MAVLink signing key")
+        data = self._private(self.mavlink_key_path(name), "MAVLink signing key")
         return write_new(Path(dest).expanduser(), data, mode=PRIVATE_MODE)
 
     # --- peers ---------------------------------------------------------------------
@@ -915,29 +1013,34 @@ class Keystore:
         """
         path = self.peers_dir / _cert_file_name(cert)
         self._verify(self.trusted_authority(), cert, path)
-        if path.exists() and _read_node_cert(path) == cert:
+        if self._present(path) and self._read_node_cert(path) == cert:
             return path
         ensure_dir(self.peers_dir)
         return write_new(path, cert.to_pem())
 
     def peer_certificates(self) -> list[NodeCertificate]:
         """Certificates under ``peers/`` (other than the authority's)."""
-        if not self.peers_dir.is_dir():
+        if not self._present(self.peers_dir):
             return []
-        return [_read_node_cert(p) for p in sorted(self.peers_dir.glob("*.crt"))
+        self.check_dirs(self.peers_dir / "x.crt")
+        return [self._read_node_cert(p) for p in sorted(self.peers_dir.glob("*.crt"))
                 if p.name != "authority.crt"]
 
     def certificate_files(self) -> list[tuple[Path, NodeCertificate]]:
         """Every node certificate in the keystore with its file: issued, nodes, peers."""
         paths: list[Path] = []
+        for d in (self.authority_dir / "issued", self.nodes_dir, self.peers_dir):
+            if self._present(d):
+                self.check_dirs(d / "x")  # before listing it
         issued = self.authority_dir / "issued"
         if issued.is_dir():
             paths += sorted(issued.glob("*.crt"))
         if self.nodes_dir.is_dir():
+            # a symlinked node directory is listed, then refused when its file is read
             paths += sorted(p for p in self.nodes_dir.glob("*/node.crt"))
         if self.peers_dir.is_dir():
             paths += sorted(p for p in self.peers_dir.glob("*.crt") if p.name != "authority.crt")
-        return [(p, _read_node_cert(p)) for p in paths]
+        return [(p, self._read_node_cert(p)) for p in paths]
 
     # --- receiver hooks ----------------------------------------------------------
 
