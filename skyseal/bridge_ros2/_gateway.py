@@ -56,6 +56,7 @@ from skyseal.bridge_ros2._safety import (
     NOT_SENT,
     RATE_LIMITED,
     REJECTED_MALFORMED,
+    REJECTED_RANGE,
     REJECTED_STALE,
     SENT,
     WRONG_SENDER,
@@ -65,6 +66,7 @@ from skyseal.bridge_ros2._safety import (
     SetpointFilter,
     TokenBucket,
     is_stale,
+    timestamp_ok,
 )
 from skyseal.bridge_ros2._trace import StageTrace
 from skyseal.errors import SkysealError
@@ -288,6 +290,7 @@ def _store_setpoint(msg: Any, sp: Setpoint) -> None:
     msg.position = list(sp.position)
     msg.velocity = list(sp.velocity)
     msg.acceleration = list(sp.acceleration)
+    msg.yawspeed = sp.yawspeed
 
 
 # --- counters and alerts --------------------------------------------------------------
@@ -563,7 +566,8 @@ class Gateway:
             setpoints=(SetpointFilter(r.safety)
                        if r.type == SETPOINT_TYPE and r.safety is not None else None),
             commands=CommandFilter(r.allowed_commands, target_system=r.target_system,
-                                   allow_forced=r.allow_forced)
+                                   target_component=r.target_component,
+                                   forced_roles=r.allow_forced)
             if r.type == COMMAND_TYPE else None)
         if r.kind == "mavlink":
             # One sink per link: two sinks with one key and one link id would look like
@@ -696,16 +700,21 @@ class Gateway:
         if ib.setpoints is not None and ib.sink is None:
             fast = setpoint_cdr.decode(m.payload)
             if fast is not None:
+                if ib.stamp and fast[0] and not timestamp_ok(fast[0], self._ros_now_us()):
+                    return REJECTED_RANGE
                 return self._forward_setpoint(ib, m, *fast)
         try:
             msg = ib.mtype.deserialize(m.payload)
         except MessageError:
             return REJECTED_MALFORMED
+        if ib.stamp and (ts := int(msg.timestamp)) and not timestamp_ok(ts, self._ros_now_us()):
+            return REJECTED_RANGE
         decision = ACCEPTED
         flags: ControlFlags | None = None
         out: Any = m.payload  # unchanged CDR, unless a field is filled in below
         if ib.setpoints is not None:
-            verdict = ib.setpoints.check(_setpoint_of(msg), sent_us=m.timestamp_us)
+            verdict = ib.setpoints.check(_setpoint_of(msg), sent_us=m.timestamp_us,
+                                         arrived_us=time.monotonic_ns() // 1000)
             if verdict.setpoint is None:
                 return verdict.decision
             decision = verdict.decision
@@ -715,9 +724,12 @@ class Gateway:
             flags = _flags_of(sp)
             out = msg
         elif ib.commands is not None:
-            verdict_c = ib.commands.check(int(msg.command), m.role,
-                                          target_system=int(msg.target_system),
-                                          param2=float(msg.param2))
+            verdict_c = ib.commands.check(
+                int(msg.command), m.role, target_system=int(msg.target_system),
+                target_component=int(msg.target_component),
+                params=(float(msg.param1), float(msg.param2), float(msg.param3),
+                        float(msg.param4), float(msg.param5), float(msg.param6),
+                        float(msg.param7)))
             if verdict_c != ACCEPTED:
                 return verdict_c
             msg.from_external = True  # it came from off the vehicle, whatever it claims
@@ -751,7 +763,8 @@ class Gateway:
         and published as the verified bytes themselves unless the filter changed a
         field or the timestamp has to be filled in."""
         assert ib.setpoints is not None
-        verdict = ib.setpoints.check(sp, sent_us=m.timestamp_us)
+        verdict = ib.setpoints.check(sp, sent_us=m.timestamp_us,
+                                     arrived_us=time.monotonic_ns() // 1000)
         out = verdict.setpoint
         if out is None:
             return verdict.decision

@@ -64,6 +64,7 @@ _TOPIC: Final = re.compile(r"^(/[A-Za-z_][A-Za-z0-9_]*)+$")
 _ROS_NODE_NAME: Final = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _ROUTE_NAME: Final = re.compile(r"^[A-Za-z0-9_*][A-Za-z0-9_./:*-]{0,255}$")
 _MAX_DOMAIN_ID: Final = 232  # Fast DDS accepts 0..232
+_ARM_DISARM: Final = 400  # VehicleCommand.VEHICLE_CMD_COMPONENT_ARM_DISARM
 _UINT32: Final = 2**32 - 1
 
 
@@ -97,7 +98,9 @@ class SafetyConfig:
         max_speed: limit on the norm of the controlled velocity components, m/s.
         max_acceleration: limit on the norm of the controlled acceleration components, m/s².
         max_implied_speed: limit on the distance between consecutive position
-            setpoints over the time between their envelopes, m/s.
+            setpoints over the time between their arrivals, m/s (the senders'
+            timestamps may add at most 50 ms to that time).
+        max_yawspeed: limit on the magnitude of the yaw rate, rad/s.
         max_age_ms: oldest envelope timestamp forwarded (any message type).
         action: ``reject`` a setpoint that breaks a limit, or ``clamp`` it into the limit.
             Stale and malformed setpoints are rejected either way.
@@ -108,6 +111,7 @@ class SafetyConfig:
     max_speed: float | None = None
     max_acceleration: float | None = None
     max_implied_speed: float | None = None
+    max_yawspeed: float | None = None
     max_age_ms: float | None = None
     action: Action = "reject"
 
@@ -122,6 +126,7 @@ class SafetyConfig:
         _positive(self.max_speed, "max_speed")
         _positive(self.max_acceleration, "max_acceleration")
         _positive(self.max_implied_speed, "max_implied_speed")
+        _positive(self.max_yawspeed, "max_yawspeed")
         _positive(self.max_age_ms, "max_age_ms")
         if self.action not in ("reject", "clamp"):
             raise GatewayConfigError(f"action must be 'reject' or 'clamp', not {self.action!r}")
@@ -130,7 +135,8 @@ class SafetyConfig:
     def limits_setpoints(self) -> bool:
         """Whether any setpoint limit (beyond staleness) is set."""
         return any(v is not None for v in (self.geofence_min, self.max_speed,
-                                           self.max_acceleration, self.max_implied_speed))
+                                           self.max_acceleration, self.max_implied_speed,
+                                           self.max_yawspeed))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -157,9 +163,11 @@ class Route:
         allowed_commands: VehicleCommand routes: role → command ids allowed.
         target_system: VehicleCommand routes: the vehicle's MAVLink system id; a
             command with another ``target_system`` is ``rejected_target``.
-        allow_forced: VehicleCommand routes: let PX4's forced arm/disarm through
-            (ARM_DISARM with param2 = 21196: disarms in flight); default refused,
-            ``rejected_forced``.
+        target_component: VehicleCommand routes: the autopilot's component id; a
+            command for another (0 included) is ``rejected_target``.
+        allow_forced: VehicleCommand routes: the roles whose ARM_DISARM may be PX4's
+            forced arm/disarm (param2 = 21196: disarms in flight); for every other
+            role (by default all) it is ``rejected_forced``.
         url: MAVLink routes: the link (e.g. ``udpout:127.0.0.1:14540``).
         signing_key_file: MAVLink routes: the MAVLink 2 signing key (0600);
             required unless ``insecure``.
@@ -200,7 +208,8 @@ class Route:
     safety: SafetyConfig | None = None
     allowed_commands: Mapping[str, frozenset[int]] = field(default_factory=dict)
     target_system: int = 1
-    allow_forced: bool = False
+    target_component: int = 1
+    allow_forced: tuple[str, ...] = ()
     url: str | None = None
     signing_key_file: Path | None = None
     insecure: bool = False
@@ -220,6 +229,11 @@ class Route:
         if isinstance(self.target_system, bool) or not isinstance(self.target_system, int) \
                 or not 1 <= self.target_system <= 255:
             raise GatewayConfigError("target_system must be a MAVLink system id, 1 to 255")
+        if isinstance(self.target_component, bool) \
+                or not isinstance(self.target_component, int) \
+                or not 1 <= self.target_component <= 255:
+            raise GatewayConfigError(
+                "target_component must be a MAVLink component id, 1 to 255")
         if self.qos not in QOS_PROFILES:
             raise GatewayConfigError(
                 f"qos must be one of {', '.join(QOS_PROFILES)}, not {self.qos!r}")
@@ -323,8 +337,16 @@ class Route:
                     raise GatewayConfigError(
                         f"allowed_commands names role {extra[0]!r}, which the route's roles "
                         "do not accept")
+            unarmed = sorted(r for r in self.allow_forced
+                             if _ARM_DISARM not in self.allowed_commands.get(r, ()))
+            if unarmed:
+                raise GatewayConfigError(
+                    f"allow_forced names role {unarmed[0]!r}, which allowed_commands does "
+                    "not grant VEHICLE_CMD_COMPONENT_ARM_DISARM")
         elif self.allowed_commands:
             raise GatewayConfigError(f"allowed_commands apply to {COMMAND_TYPE} routes only")
+        if self.allow_forced and not (self.type == COMMAND_TYPE and inbound):
+            raise GatewayConfigError(f"allow_forced applies to inbound {COMMAND_TYPE} routes only")
 
     def bind(self, node_name: str) -> Route:
         """This route with ``${name}`` in its key expression replaced by ``node_name``."""
@@ -629,7 +651,7 @@ _SAFETY: Final = tuple(f.name for f in fields(SafetyConfig))
 _ROUTE: Final = ("name", "direction", "kind", "keyexpr", "type", "topic", "qos", "senders",
                  "roles", "suites", "suite", "rate_limit_hz", "rate_limit_burst", "safety",
                  "allowed_commands", "url", "signing_key_file", "insecure", "max_payload",
-                 "priority", "express", "target_system", "allow_forced",
+                 "priority", "express", "target_system", "target_component", "allow_forced",
                  "match_settle_ms", "match_hold_ms", "match_readers")
 _SESSION: Final = tuple(f.name for f in fields(SessionConfig))
 _TLS: Final = tuple(f.name for f in fields(TlsConfig))
@@ -831,7 +853,8 @@ class _Parser:
         kwargs: dict[str, Any] = {"action": action}
         for key in ("geofence_min", "geofence_max"):
             kwargs[key] = self._vec3(t, key, path)
-        for key in ("max_speed", "max_acceleration", "max_implied_speed", "max_age_ms"):
+        for key in ("max_speed", "max_acceleration", "max_implied_speed", "max_yawspeed",
+                    "max_age_ms"):
             value = self._number(t, key, path)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise self._error((*path, key), "must be a positive number")
@@ -914,8 +937,9 @@ class _Parser:
             insecure=self._bool(t, "insecure", path, False),
             max_payload=self._int(t, "max_payload", path),
             priority=self._str(t, "priority", path), express=self._bool(t, "express", path, True),
-            allow_forced=self._bool(t, "allow_forced", path, False),
-            **{k: ts for k in ("target_system",) if (ts := self._int(t, k, path)) is not None},
+            allow_forced=self._strings(t, "allow_forced", path) or (),
+            **{k: ts for k in ("target_system", "target_component")
+               if (ts := self._int(t, k, path)) is not None},
             **{k: v for k in ("match_settle_ms", "match_hold_ms")
                if (v := self._number(t, k, path)) is not None},
             **{k: v for k in ("match_readers",) if (v := self._int(t, k, path)) is not None})

@@ -14,7 +14,7 @@ import math
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Final
 
@@ -26,6 +26,7 @@ __all__ = [
     "DECISIONS",
     "ERROR",
     "HELD",
+    "JITTER_S",
     "NOT_MATCHED",
     "NOT_SENT",
     "NO_RECIPIENTS",
@@ -36,6 +37,7 @@ __all__ = [
     "REJECTED_GEOFENCE",
     "REJECTED_IMPLIED_SPEED",
     "REJECTED_MALFORMED",
+    "REJECTED_RANGE",
     "REJECTED_SPEED",
     "REJECTED_STALE",
     "REJECTED_TARGET",
@@ -48,6 +50,7 @@ __all__ = [
     "TokenBucket",
     "Verdict",
     "is_stale",
+    "timestamp_ok",
 ]
 
 ACCEPTED: Final = "accepted"                            # forwarded unchanged
@@ -57,9 +60,10 @@ WRONG_SENDER: Final = "wrong_sender"                    # verified, not a sender
 REJECTED_MALFORMED: Final = "rejected_malformed"        # not the type, inf, or controls nothing
 REJECTED_STALE: Final = "rejected_stale"                # envelope older than max_age_ms
 REJECTED_GEOFENCE: Final = "rejected_geofence"          # position outside the box
-REJECTED_SPEED: Final = "rejected_speed"                # velocity norm over max_speed
+REJECTED_SPEED: Final = "rejected_speed"                # velocity norm or yaw rate over its limit
 REJECTED_ACCELERATION: Final = "rejected_acceleration"  # acceleration norm over the limit
 REJECTED_IMPLIED_SPEED: Final = "rejected_implied_speed"  # position jump faster than the limit
+REJECTED_RANGE: Final = "rejected_range"                # a field past its absolute bound
 REJECTED_COMMAND: Final = "rejected_command"            # VehicleCommand id not allowed for the role
 REJECTED_TARGET: Final = "rejected_target"              # VehicleCommand for another system
 REJECTED_FORCED: Final = "rejected_forced"              # forced arm/disarm (PX4 magic 21196)
@@ -72,16 +76,38 @@ NOT_MATCHED: Final = "not_matched"  # held, then dropped: no reader matched in t
 
 DECISIONS: Final = (ACCEPTED, CLAMPED, RATE_LIMITED, WRONG_SENDER, REJECTED_MALFORMED,
                     REJECTED_STALE, REJECTED_GEOFENCE, REJECTED_SPEED, REJECTED_ACCELERATION,
-                    REJECTED_IMPLIED_SPEED, REJECTED_COMMAND, REJECTED_TARGET, REJECTED_FORCED,
+                    REJECTED_IMPLIED_SPEED, REJECTED_RANGE, REJECTED_COMMAND, REJECTED_TARGET,
+                    REJECTED_FORCED,
                     ERROR, NOT_SENT, SENT, NO_RECIPIENTS, HELD, NOT_MATCHED)
 """Every decision the gateway counts, per route and in total."""
 
 _MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed
+JITTER_S: Final = 0.05
+"""Implied speed: how much longer than their arrival interval the sender may say two
+setpoints were apart (a queue or the link bunched them), seconds."""
+
+# Absolute bounds on every forwarded number, whatever a route's limits say (or when it
+# sets none): finite values no vehicle can mean, which PX4 would otherwise act on.
+POSITION_BOUND_M: Final = 1.0e5         # |x|, |y|, |z| in the local frame: 100 km
+VELOCITY_BOUND: Final = 1.0e3           # m/s, each component
+ACCELERATION_BOUND: Final = 1.0e3       # m/s², each component
+JERK_BOUND: Final = 1.0e4               # m/s³, each component
+YAW_BOUND: Final = 2.0 * math.pi        # rad: PX4 takes -pi..pi and wraps; one turn either way
+YAWSPEED_BOUND: Final = 20.0            # rad/s (1,146 °/s)
+PARAM_BOUND: Final = 1.0e7              # VehicleCommand param1..param7 (lat/lon in degrees)
+TIMESTAMP_WINDOW_US: Final = 5_000_000  # a PX4 ``timestamp`` this far from the gateway's clock
 
 
 def is_stale(sent_us: int, now_us: int, max_age_ms: float | None) -> bool:
     """Whether an envelope stamped ``sent_us`` is older than ``max_age_ms`` at ``now_us``."""
     return max_age_ms is not None and now_us - sent_us > max_age_ms * 1000.0
+
+
+def timestamp_ok(stamp_us: int, now_us: int) -> bool:
+    """Whether a PX4 message's own ``timestamp`` may be forwarded: 0 (the gateway fills
+    it in) or within :data:`TIMESTAMP_WINDOW_US` of the gateway's clock ``now_us``
+    (2^64 - 1 would wrap PX4's age arithmetic)."""
+    return stamp_us == 0 or abs(stamp_us - now_us) <= TIMESTAMP_WINDOW_US
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -123,6 +149,17 @@ def _finite_or_nan(values: Iterable[float]) -> bool:
     return all(math.isfinite(v) or math.isnan(v) for v in values)
 
 
+def _within(values: Iterable[float], bound: float) -> bool:
+    """Every value NaN or at most ``bound`` in magnitude."""
+    return all(not abs(v) > bound for v in values)  # NaN compares false: in
+
+
+def _in_range(sp: Setpoint) -> bool:
+    return (_within(sp.position, POSITION_BOUND_M) and _within(sp.velocity, VELOCITY_BOUND)
+            and _within(sp.acceleration, ACCELERATION_BOUND) and _within(sp.jerk, JERK_BOUND)
+            and _within((sp.yaw,), YAW_BOUND) and _within((sp.yawspeed,), YAWSPEED_BOUND))
+
+
 def _norm(v: Vec3) -> float:
     return math.sqrt(sum(c * c for c in v if math.isfinite(c)))
 
@@ -137,16 +174,24 @@ def _scaled(v: Vec3, limit: float) -> Vec3:
 
 
 class SetpointFilter:
-    """Geofence, speed, acceleration and implied-speed limits on setpoints of one route.
+    """Geofence, speed, acceleration, yaw-rate and implied-speed limits on setpoints of
+    one route.
 
     Checks, in order: malformed (an infinity anywhere; nothing of position,
-    velocity, acceleration controlled), geofence on the controlled position
-    components, the norm of the controlled velocity components, the norm of the
-    controlled acceleration components, and the implied speed between this
-    and the last forwarded position (over the envelopes' timestamps). With
-    ``action = "reject"`` the first limit broken rejects; with ``"clamp"``
-    each is pulled into its limit (positions into the box, vectors scaled
-    down to the limit, a position jump shortened).
+    velocity, acceleration controlled), the absolute bounds (``rejected_range``,
+    whatever the route sets: :data:`POSITION_BOUND_M` and the others), geofence on
+    the controlled position components, the norm of the controlled velocity
+    components, the norm of the controlled acceleration components, the yaw rate,
+    and the implied speed between this and the last forwarded position. With
+    ``action = "reject"`` the first limit broken rejects; with ``"clamp"`` each
+    route limit is pulled in (positions into the box, vectors scaled down to the
+    limit, the yaw rate to its limit, a position jump shortened); malformed and
+    out-of-range setpoints are rejected either way.
+
+    The implied speed's time is the receiver's: the interval between the two
+    setpoints' *arrivals*, to which the senders' timestamps may add at most
+    :data:`JITTER_S` (setpoints a queue bunched together keep their spacing; a
+    sender's clock cannot stretch the interval to pass a jump).
 
     Not thread-safe: one route's messages are decided on one thread.
     """
@@ -155,10 +200,13 @@ class SetpointFilter:
 
     def __init__(self, safety: SafetyConfig) -> None:
         self._safety = safety
-        self._last: tuple[Vec3, int] | None = None  # last forwarded position, its envelope time
+        # last forwarded position, its envelope time and its arrival time (µs)
+        self._last: tuple[Vec3, int, int] | None = None
 
-    def check(self, sp: Setpoint, *, sent_us: int) -> Verdict:  # noqa: PLR0911 - per check
-        """Decide on ``sp``, sealed at ``sent_us`` (µs since the Unix epoch).
+    def check(self, sp: Setpoint, *, sent_us: int,  # noqa: PLR0911 - one return per check
+              arrived_us: int) -> Verdict:
+        """Decide on ``sp``, sealed at ``sent_us`` (µs since the Unix epoch, the sender's
+        clock) and arrived at ``arrived_us`` (µs of this process's monotonic clock).
 
         Returns:
             ``Verdict(ACCEPTED, sp)``, ``Verdict(CLAMPED, clamped)`` or
@@ -170,6 +218,8 @@ class SetpointFilter:
             return Verdict(REJECTED_MALFORMED)
         if not (sp.controls_position or sp.controls_velocity or sp.controls_acceleration):
             return Verdict(REJECTED_MALFORMED)
+        if not _in_range(sp):
+            return Verdict(REJECTED_RANGE)
         clamp = s.action == "clamp"
         out = sp
         changed = False
@@ -192,26 +242,33 @@ class SetpointFilter:
                 return Verdict(REJECTED_ACCELERATION)
             out = replace(out, acceleration=_scaled(out.acceleration, s.max_acceleration))
             changed = True
+        if s.max_yawspeed is not None and abs(out.yawspeed) > s.max_yawspeed:
+            if not clamp:
+                return Verdict(REJECTED_SPEED)
+            out = replace(out, yawspeed=math.copysign(s.max_yawspeed, out.yawspeed))
+            changed = True
         if s.max_implied_speed is not None and self._last is not None:
-            jumped = self._limit_jump(out, sent_us, s.max_implied_speed)
+            jumped = self._limit_jump(out, sent_us, arrived_us, s.max_implied_speed)
             if jumped is not out:
                 if not clamp:
                     return Verdict(REJECTED_IMPLIED_SPEED)
                 out, changed = jumped, True
         if out.controls_position:
-            self._last = (out.position, sent_us)
+            self._last = (out.position, sent_us, arrived_us)
         return Verdict(CLAMPED if changed else ACCEPTED, out)
 
-    def _limit_jump(self, sp: Setpoint, sent_us: int, limit: float) -> Setpoint:
+    def _limit_jump(self, sp: Setpoint, sent_us: int, arrived_us: int,
+                    limit: float) -> Setpoint:
         """``sp`` itself if its position is within ``limit`` m/s of the last, else shortened."""
         assert self._last is not None
-        last, last_us = self._last
+        last, last_sent, last_arrived = self._last
         axes = [i for i in range(3) if math.isfinite(sp.position[i]) and math.isfinite(last[i])]
         if not axes:
             return sp
         diff = [sp.position[i] - last[i] for i in axes]
         dist = math.sqrt(sum(d * d for d in diff))
-        dt = max((sent_us - last_us) / 1e6, _MIN_DT_S)
+        arrival_s = (arrived_us - last_arrived) / 1e6
+        dt = max(min((sent_us - last_sent) / 1e6, arrival_s + JITTER_S), _MIN_DT_S)
         step = limit * dt
         if dist <= step:
             return sp
@@ -228,34 +285,54 @@ FORCE_MAGIC: Final = 21196.0  # PX4: param2 of ARM_DISARM that skips the checks 
 
 class CommandFilter:
     """VehicleCommand allowlist: command ids per sender role (default deny), for this
-    vehicle only, and never PX4's forced arm/disarm unless the route allows it.
+    vehicle only, every parameter finite (or NaN, PX4's "unchanged") and within
+    :data:`PARAM_BOUND`, and never PX4's forced arm/disarm unless the sender's role
+    is granted it.
+
+    Every command that changes flight state (arm, disarm, mode, land, return,
+    termination, ...) is in the allowlist only if a role is granted its id; the
+    forced arm/disarm is a grant of its own on top of ARM_DISARM's.
 
     Args:
         allowed: role -> command ids.
         target_system: the vehicle's MAVLink system id; a command addressed to any
             other (0, "every system", included) is refused.
-        allow_forced: let ARM_DISARM with param2 = 21196 through (PX4 then arms
+        target_component: the autopilot's component id; a command for another
+            component (0, "every component", included) is refused.
+        forced_roles: roles whose ARM_DISARM may carry param2 = 21196 (PX4 then arms
             without its checks, or disarms in flight: the vehicle falls).
     """
 
-    __slots__ = ("_allow_forced", "_allowed", "_target")
+    __slots__ = ("_allowed", "_component", "_forced", "_target")
 
     def __init__(self, allowed: Mapping[str, Iterable[int]], *, target_system: int = 1,
-                 allow_forced: bool = False) -> None:
+                 target_component: int = 1, forced_roles: Iterable[str] = ()) -> None:
         self._allowed = {role: frozenset(ids) for role, ids in allowed.items()}
         self._target = target_system
-        self._allow_forced = allow_forced
+        self._component = target_component
+        self._forced = frozenset(forced_roles)
 
-    def check(self, command: int, role: str, *, target_system: int | None = None,
-              param2: float = 0.0) -> str:
+    def check(self, command: int, role: str, *,  # noqa: PLR0911 - one return per check
+              target_system: int | None = None, target_component: int | None = None,
+              params: Sequence[float] = ()) -> str:
         """``ACCEPTED``, or ``REJECTED_COMMAND`` (not allowed for ``role``),
-        ``REJECTED_TARGET`` (addressed to another system) or ``REJECTED_FORCED``.
-        ``target_system`` ``None``: the caller addresses the vehicle itself (MAVLink)."""
+        ``REJECTED_TARGET`` (addressed to another system or component),
+        ``REJECTED_MALFORMED`` (a parameter infinite), ``REJECTED_RANGE`` (a
+        parameter past :data:`PARAM_BOUND`) or ``REJECTED_FORCED``.
+        ``target_system``/``target_component`` ``None``: the caller addresses the
+        vehicle itself (MAVLink). ``params``: param1, param2, ... as sent."""
         if command not in self._allowed.get(role, frozenset()):
             return REJECTED_COMMAND
         if target_system is not None and target_system != self._target:
             return REJECTED_TARGET
-        if command == ARM_DISARM and param2 == FORCE_MAGIC and not self._allow_forced:
+        if target_component is not None and target_component != self._component:
+            return REJECTED_TARGET
+        if not _finite_or_nan(params):
+            return REJECTED_MALFORMED
+        if not _within(params, PARAM_BOUND):
+            return REJECTED_RANGE
+        if command == ARM_DISARM and len(params) > 1 and params[1] == FORCE_MAGIC \
+                and role not in self._forced:
             return REJECTED_FORCED
         return ACCEPTED
 

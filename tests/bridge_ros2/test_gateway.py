@@ -329,9 +329,33 @@ def test_sealed_setpoint_reaches_px4_topic_with_its_values(rig: Rig) -> None:
 def test_a_setpoint_with_a_timestamp_keeps_it(rig: Rig) -> None:
     yaw = rig.marker()
     pub = rig.pub("gcs1", SP_KEY)
-    sent = setpoint_cdr(position=[0, 0, -1], yaw=yaw, timestamp=123_456)
+    stamp = time.time_ns() // 1000 - 1_000_000  # the ground station's clock, 1 s ago
+    sent = setpoint_cdr(position=[0, 0, -1], yaw=yaw, timestamp=stamp)
     assert keep_sending(lambda: pub.put(sent), lambda: rig.px4.with_yaw(SP_TOPIC, yaw))
-    assert rig.px4.with_yaw(SP_TOPIC, yaw)[0].timestamp == 123_456
+    assert rig.px4.with_yaw(SP_TOPIC, yaw)[0].timestamp == stamp
+
+
+@pytest.mark.parametrize(("fields", "cdr"), [
+    ({"timestamp": 2**64 - 1}, "fast"),     # wraps PX4's age arithmetic
+    ({"timestamp": 1}, "fast"),             # 1970, not this gateway's clock
+    ({"yawspeed": 3e38}, "fast"),           # finite, absurd
+    ({"jerk": [0.0, -1e5, 0.0]}, "fast"),
+    ({"timestamp": 2**64 - 1}, "rclpy"),    # the same through rclpy's decoder
+    ({"yawspeed": 3e38}, "rclpy"),
+], ids=["ts-max", "ts-1970", "yawspeed", "jerk", "ts-max-rclpy", "yawspeed-rclpy"])
+def test_absurd_setpoint_fields_are_rejected_range(rig: Rig, fields: dict[str, Any],
+                                                  cdr: str) -> None:
+    yaw, ok = rig.marker(), rig.marker()
+    pub = rig.pub("gcs1", SP_KEY)
+    before = rig.gateway.count("setpoint", "rejected_range")
+    data = setpoint_cdr(position=[0, 0, -1], yaw=yaw, **fields)
+    if cdr == "rclpy":
+        data += b"\x00" * 4  # not the 68-byte layout: rclpy decodes it
+    pub.put(data)
+    assert wait_for(lambda: rig.gateway.count("setpoint", "rejected_range") == before + 1)
+    assert keep_sending(lambda: pub.put(setpoint_cdr(position=[0, 0, -1], yaw=ok)),
+                        lambda: rig.px4.with_yaw(SP_TOPIC, ok))
+    _never_arrived(rig, yaw)
 
 
 def test_setpoints_in_other_cdr_layouts_go_through_rclpy(rig: Rig) -> None:
@@ -482,7 +506,12 @@ def test_disallowed_vehicle_command_is_rejected(rig: Rig) -> None:
     ({"param2": 21196.0}, "rejected_forced"),  # PX4's forced disarm: the vehicle falls
     ({"target_system": 99}, "rejected_target"),
     ({"target_system": 0}, "rejected_target"),  # "every system" is not this one's order
-], ids=["forced", "other-system", "broadcast"])
+    ({"target_component": 0}, "rejected_target"),  # "every component"
+    ({"param4": math.inf}, "rejected_malformed"),
+    ({"param5": 3e38}, "rejected_range"),
+    ({"timestamp": 2**64 - 1}, "rejected_range"),
+], ids=["forced", "other-system", "broadcast", "all-components", "inf-param",
+        "absurd-param", "absurd-timestamp"])
 def test_an_allowed_command_with_forbidden_parameters_is_rejected(
         rig: Rig, fields: dict[str, float], decision: str) -> None:
     marker, ok = rig.marker(), rig.marker()

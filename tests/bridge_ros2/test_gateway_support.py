@@ -213,12 +213,12 @@ class Px4Side:
 
 
 class Markers:
-    """Distinct float32-exact marker values (multiples of 1/8 in -3..3)."""
+    """Distinct float32-exact marker values (multiples of 1/64 in -3..3, a valid yaw)."""
 
     def __init__(self) -> None:
         self._next = -3.0
 
     def __call__(self) -> float:
-        self._next += 0.125
+        self._next += 1 / 64
         assert self._next < 3.0, "out of markers"
         return self._next

@@ -307,6 +307,34 @@ def test_type_specific_rules() -> None:
         outbound.replace("/**", "/odom") + 'roles = ["gcs"]\n')
 
 
+def test_forced_arming_target_component_and_yaw_rate_keys() -> None:
+    cmd = """
+        [[route]]
+        direction = "inbound"
+        keyexpr = "fleet/uav1/cmd/vehicle_command"
+        topic = "/fmu/in/vehicle_command"
+        type = "px4_msgs/msg/VehicleCommand"
+        roles = ["gcs", "pilot"]
+        target_component = 1
+    """
+    grants = "[route.allowed_commands]\ngcs = [400, 176]\npilot = [400]\n"
+    route = parse(BASE + cmd + 'allow_forced = ["pilot"]\n' + grants).routes[1]
+    assert route.allow_forced == ("pilot",)
+    assert route.target_component == 1
+    assert parse(BASE + cmd + grants).routes[1].allow_forced == ()
+    # a forced grant needs the ARM_DISARM grant, and is a list of roles, not a switch
+    assert "does not grant VEHICLE_CMD_COMPONENT_ARM_DISARM" in error(
+        BASE + cmd + 'allow_forced = ["gcs"]\n[route.allowed_commands]\ngcs = [176]\n')
+    assert "must be a list" in error(BASE + cmd + "allow_forced = true\n" + grants)
+    assert "target_component must be" in error(
+        BASE + cmd.replace("target_component = 1", "target_component = 0") + grants)
+    assert "allow_forced applies to inbound" in error(
+        BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nallow_forced = ["gcs"]'))
+    sp = parse(BASE.replace("max_speed = 5", "max_speed = 5\nmax_yawspeed = 1.5"))
+    assert sp.routes[0].safety is not None
+    assert sp.routes[0].safety.max_yawspeed == 1.5
+
+
 def test_mavlink_routes() -> None:
     mav = """
         [[route]]

@@ -18,6 +18,7 @@ from skyseal.bridge_ros2._safety import (
     REJECTED_GEOFENCE,
     REJECTED_IMPLIED_SPEED,
     REJECTED_MALFORMED,
+    REJECTED_RANGE,
     REJECTED_SPEED,
     REJECTED_TARGET,
     CommandFilter,
@@ -26,6 +27,7 @@ from skyseal.bridge_ros2._safety import (
     SetpointFilter,
     TokenBucket,
     is_stale,
+    timestamp_ok,
 )
 
 NAN = math.nan
@@ -53,6 +55,11 @@ def same(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
 T = 1_800_000_000_000_000
 
 
+def at(t: int) -> dict[str, int]:
+    """A setpoint sealed at ``t`` and arriving ``t`` µs into the receiver's clock."""
+    return {"sent_us": t, "arrived_us": t}
+
+
 # --- reject -------------------------------------------------------------------------------
 
 
@@ -73,7 +80,7 @@ T = 1_800_000_000_000_000
     (sp(yaw=1.0), REJECTED_MALFORMED),                      # controls nothing
 ])
 def test_reject(setpoint: Setpoint, decision: str) -> None:
-    verdict = flt().check(setpoint, sent_us=T)
+    verdict = flt().check(setpoint, **at(T))
     assert verdict.decision == decision
     assert (verdict.setpoint is None) == decision.startswith("rejected_")
     if decision == ACCEPTED:
@@ -82,10 +89,10 @@ def test_reject(setpoint: Setpoint, decision: str) -> None:
 
 def test_acceleration_limit() -> None:
     f = flt(max_acceleration=2.0)
-    assert f.check(sp(acceleration=(2.0, 0.0, 0.0)), sent_us=T).decision == ACCEPTED
-    assert f.check(sp(acceleration=(0.0, 2.0, 1.0)), sent_us=T).decision == REJECTED_ACCELERATION
+    assert f.check(sp(acceleration=(2.0, 0.0, 0.0)), **at(T)).decision == ACCEPTED
+    assert f.check(sp(acceleration=(0.0, 2.0, 1.0)), **at(T)).decision == REJECTED_ACCELERATION
     clamped = flt("clamp", max_acceleration=2.0).check(sp(acceleration=(0.0, 3.0, 4.0)),
-                                                      sent_us=T)
+                                                      **at(T))
     assert clamped.decision == CLAMPED
     assert clamped.setpoint is not None
     assert same(clamped.setpoint.acceleration, (0.0, 1.2, 1.6))
@@ -96,7 +103,7 @@ def test_acceleration_limit() -> None:
 
 def test_clamp_pulls_position_into_the_box_and_scales_velocity() -> None:
     v = flt("clamp").check(sp(position=(50.0, -50.0, NAN), velocity=(6.0, 8.0, NAN), yaw=1.0),
-                           sent_us=T)
+                           **at(T))
     assert v.decision == CLAMPED
     assert v.setpoint is not None
     assert same(v.setpoint.position, (10.0, -10.0, NAN))
@@ -105,13 +112,13 @@ def test_clamp_pulls_position_into_the_box_and_scales_velocity() -> None:
 
 
 def test_clamp_still_rejects_malformed() -> None:
-    assert flt("clamp").check(sp(velocity=(NAN, math.inf, 0.0)), sent_us=T).decision == \
+    assert flt("clamp").check(sp(velocity=(NAN, math.inf, 0.0)), **at(T)).decision == \
         REJECTED_MALFORMED
 
 
 def test_clamp_leaves_good_setpoints_alone() -> None:
     s = sp(position=(1.0, 1.0, -1.0))
-    v = flt("clamp").check(s, sent_us=T)
+    v = flt("clamp").check(s, **at(T))
     assert v.decision == ACCEPTED
     assert v.setpoint is s
 
@@ -121,36 +128,106 @@ def test_clamp_leaves_good_setpoints_alone() -> None:
 
 def test_implied_speed_between_consecutive_positions() -> None:
     f = flt(max_implied_speed=2.0)
-    assert f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T).decision == ACCEPTED
+    assert f.check(sp(position=(0.0, 0.0, -5.0)), **at(T)).decision == ACCEPTED
     # 1 m in 0.5 s: 2 m/s, at the limit
-    assert f.check(sp(position=(1.0, 0.0, -5.0)), sent_us=T + 500_000).decision == ACCEPTED
+    assert f.check(sp(position=(1.0, 0.0, -5.0)), **at(T + 500_000)).decision == ACCEPTED
     # 3 m in 0.5 s: 6 m/s
-    assert f.check(sp(position=(4.0, 0.0, -5.0)), sent_us=T + 1_000_000).decision == \
+    assert f.check(sp(position=(4.0, 0.0, -5.0)), **at(T + 1_000_000)).decision == \
         REJECTED_IMPLIED_SPEED
     # the rejected one did not move the reference: 3 m in 1.5 s from (1, 0)
-    assert f.check(sp(position=(4.0, 0.0, -5.0)), sent_us=T + 2_000_000).decision == ACCEPTED
+    assert f.check(sp(position=(4.0, 0.0, -5.0)), **at(T + 2_000_000)).decision == ACCEPTED
     # same timestamp: a floor of 1 ms, so any real jump is too fast
-    assert f.check(sp(position=(4.1, 0.0, -5.0)), sent_us=T + 2_000_000).decision == \
+    assert f.check(sp(position=(4.1, 0.0, -5.0)), **at(T + 2_000_000)).decision == \
         REJECTED_IMPLIED_SPEED
 
 
 def test_implied_speed_clamp_shortens_the_jump() -> None:
     f = flt("clamp", max_implied_speed=2.0)
-    f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T)
-    v = f.check(sp(position=(6.0, 8.0, -5.0)), sent_us=T + 1_000_000)  # 10 m in 1 s
+    f.check(sp(position=(0.0, 0.0, -5.0)), **at(T))
+    v = f.check(sp(position=(6.0, 8.0, -5.0)), **at(T + 1_000_000))  # 10 m in 1 s
     assert v.decision == CLAMPED
     assert v.setpoint is not None
     assert same(v.setpoint.position, (1.2, 1.6, -5.0))
-    v = f.check(sp(position=(6.0, 8.0, -5.0)), sent_us=T + 2_000_000)  # from the clamped one
+    v = f.check(sp(position=(6.0, 8.0, -5.0)), **at(T + 2_000_000))  # from the clamped one
     assert v.setpoint is not None
     assert same(v.setpoint.position, (2.4, 3.2, -5.0))
 
 
 def test_implied_speed_ignores_uncontrolled_axes() -> None:
     f = flt(max_implied_speed=1.0)
-    f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=T)
-    assert f.check(sp(position=(NAN, NAN, -5.5)), sent_us=T + 1_000_000).decision == ACCEPTED
-    assert f.check(sp(velocity=(1.0, 0.0, 0.0)), sent_us=T + 1_000_001).decision == ACCEPTED
+    f.check(sp(position=(0.0, 0.0, -5.0)), **at(T))
+    assert f.check(sp(position=(NAN, NAN, -5.5)), **at(T + 1_000_000)).decision == ACCEPTED
+    assert f.check(sp(velocity=(1.0, 0.0, 0.0)), **at(T + 1_000_001)).decision == ACCEPTED
+
+
+def test_implied_speed_runs_on_arrival_time_not_the_senders_clock() -> None:
+    """The review's attack: A stamped now - 0.3 s, B stamped now + 0.49 s, B arriving
+    51 ms after A with an 8 m jump. Over the timestamps that is 10 m/s; over the
+    arrivals (plus the 50 ms the sender may claim) 80 m/s."""
+    f = flt(max_implied_speed=10.0)
+    now = T
+    assert f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=now - 300_000,
+                   arrived_us=0).decision == ACCEPTED
+    assert f.check(sp(position=(8.0, 0.0, -5.0)), sent_us=now + 490_000,
+                   arrived_us=51_000).decision == REJECTED_IMPLIED_SPEED
+    # clamp: shortened to what the receiver's time allows, 10 m/s x (51 + 50) ms
+    c = flt("clamp", max_implied_speed=10.0)
+    c.check(sp(position=(0.0, 0.0, -5.0)), sent_us=now - 300_000, arrived_us=0)
+    v = c.check(sp(position=(8.0, 0.0, -5.0)), sent_us=now + 490_000, arrived_us=51_000)
+    assert v.decision == CLAMPED
+    assert v.setpoint is not None
+    assert v.setpoint.position[0] == pytest.approx(1.01)
+
+
+def test_implied_speed_keeps_the_spacing_of_setpoints_a_queue_bunched() -> None:
+    """50 Hz setpoints 0.15 m apart (7.5 m/s) that a queue delivered 1 ms apart: the
+    senders' 20 ms spacing counts (it is within the jitter allowance), nothing is lost."""
+    f = flt(max_implied_speed=10.0)
+    for i in range(10):
+        v = f.check(sp(position=(0.15 * i, 0.0, -5.0)), sent_us=T + 20_000 * i,
+                    arrived_us=1_000 * i)
+        assert v.decision == ACCEPTED, i
+    # but a sender claiming less time than the arrivals show is held to its own claim
+    assert f.check(sp(position=(3.0, 0.0, -5.0)), sent_us=T + 180_000 + 1_000,
+                   arrived_us=500_000).decision == REJECTED_IMPLIED_SPEED
+
+
+@pytest.mark.parametrize(("setpoint", "decision"), [
+    (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
+              yaw=0.0, yawspeed=3e38), REJECTED_RANGE),
+    (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
+              yaw=7.0, yawspeed=NAN), REJECTED_RANGE),
+    (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3,
+              jerk=(0.0, 2e4, 0.0), yaw=0.0, yawspeed=NAN), REJECTED_RANGE),
+    (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=(0.0, 0.0, -2e3),
+              jerk=NONE3, yaw=0.0, yawspeed=NAN), REJECTED_RANGE),
+    (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
+              yaw=-3.0, yawspeed=19.0), ACCEPTED),
+])
+def test_absurd_finite_values_are_out_of_range(setpoint: Setpoint, decision: str) -> None:
+    """Whatever the route's limits (here none on acceleration, jerk or yaw), a finite
+    value no vehicle can mean is refused, in clamp mode too."""
+    assert flt().check(setpoint, **at(T)).decision == decision
+    assert flt("clamp").check(setpoint, **at(T)).decision == decision
+
+
+def test_yaw_rate_limit() -> None:
+    fast = Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3,
+                    jerk=NONE3, yaw=NAN, yawspeed=-2.0)
+    assert flt(max_yawspeed=1.5).check(fast, **at(T)).decision == REJECTED_SPEED
+    v = flt("clamp", max_yawspeed=1.5).check(fast, **at(T))
+    assert v.decision == CLAMPED
+    assert v.setpoint is not None
+    assert v.setpoint.yawspeed == -1.5
+
+
+def test_px4_timestamp_window() -> None:
+    assert timestamp_ok(0, T)                                    # the gateway fills it in
+    assert timestamp_ok(T - 5_000_000, T)
+    assert timestamp_ok(T + 5_000_000, T)
+    assert not timestamp_ok(T + 5_000_001, T)
+    assert not timestamp_ok(2**64 - 1, T)
+    assert not timestamp_ok(1, T)
 
 
 # --- properties -----------------------------------------------------------------------------
@@ -163,9 +240,12 @@ vec = st.tuples(component, component, component)
 def test_clamped_setpoints_are_within_every_limit(p: tuple[float, float, float],
                                                   v: tuple[float, float, float],
                                                   a: tuple[float, float, float]) -> None:
-    verdict = flt("clamp", max_acceleration=3.0).check(sp(p, v, a), sent_us=T)
+    verdict = flt("clamp", max_acceleration=3.0).check(sp(p, v, a), **at(T))
     if verdict.setpoint is None:
-        assert verdict.decision == REJECTED_MALFORMED
+        assert verdict.decision in (REJECTED_MALFORMED, REJECTED_RANGE)
+        if verdict.decision == REJECTED_RANGE:
+            assert any(abs(c) > 1e5 for c in p) or any(abs(c) > 1e3 for c in (*v, *a)), \
+                "only an absurd value is out of range"
         return
     out = verdict.setpoint
     for x, (lo, hi) in zip(out.position, zip(BOX["geofence_min"], BOX["geofence_max"],
@@ -184,7 +264,7 @@ def test_reject_forwards_only_what_is_within_every_limit(
         p: tuple[float, float, float], v: tuple[float, float, float],
         a: tuple[float, float, float]) -> None:
     s = sp(p, v, a)
-    verdict = flt().check(s, sent_us=T)
+    verdict = flt().check(s, **at(T))
     assert verdict.setpoint in (None, s)
     if verdict.setpoint is not None:
         assert all(math.isnan(x) or -20.0 <= x <= 10.0 for x in p)
@@ -203,18 +283,34 @@ def test_command_allowlist_per_role() -> None:
 
 def test_commands_for_another_system_or_forced_are_refused() -> None:
     """PX4 disarms in flight on ARM_DISARM with param1 = 0, param2 = 21196; a command
-    addressed to another system (or to all, 0) is not this vehicle's to take."""
-    f = CommandFilter({"gcs": [400, 176]}, target_system=1)
-    assert f.check(400, "gcs", target_system=1, param2=0.0) == ACCEPTED
+    addressed to another system or component (or to all, 0) is not this vehicle's to take."""
+    f = CommandFilter({"gcs": [400, 176], "pilot": [400]}, target_system=1,
+                      forced_roles=["pilot"])
+    assert f.check(400, "gcs", target_system=1, target_component=1,
+                   params=(0.0, 0.0)) == ACCEPTED
     assert f.check(400, "gcs", target_system=99) == REJECTED_TARGET
     assert f.check(400, "gcs", target_system=0) == REJECTED_TARGET
-    assert f.check(400, "gcs", target_system=1, param2=21196.0) == REJECTED_FORCED
-    assert f.check(176, "gcs", target_system=1, param2=21196.0) == ACCEPTED  # not ARM_DISARM
+    assert f.check(400, "gcs", target_system=1, target_component=0) == REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, target_component=2) == REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, params=(0.0, 21196.0)) == REJECTED_FORCED
+    assert f.check(400, "pilot", target_system=1, params=(0.0, 21196.0)) == ACCEPTED
+    assert f.check(176, "gcs", target_system=1, params=(1.0, 21196.0)) == ACCEPTED  # not ARM
     assert f.check(185, "gcs", target_system=99) == REJECTED_COMMAND  # the allowlist first
-    assert CommandFilter({"gcs": [400]}, allow_forced=True).check(
-        400, "gcs", target_system=1, param2=21196.0) == ACCEPTED
     assert CommandFilter({"gcs": [400]}, target_system=7).check(
         400, "gcs", target_system=7) == ACCEPTED
+
+
+@pytest.mark.parametrize(("params", "decision"), [
+    ((1.0, 0.0, math.nan, math.nan, 47.4, 8.5, 500.0), ACCEPTED),  # NaN: "unchanged"
+    ((1.0, math.inf), REJECTED_MALFORMED),
+    ((1.0, 0.0, 0.0, 0.0, -math.inf), REJECTED_MALFORMED),
+    ((1.0, 0.0, 0.0, 3e38), REJECTED_RANGE),
+    ((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0e8), REJECTED_RANGE),
+    ((1.0e7, -1.0e7), ACCEPTED),                                    # on the bound is in
+])
+def test_command_parameters_are_bounded(params: tuple[float, ...], decision: str) -> None:
+    assert CommandFilter({"gcs": [176]}).check(176, "gcs", target_system=1,
+                                               params=params) == decision
 
 
 def test_staleness() -> None:

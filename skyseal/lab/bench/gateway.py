@@ -17,15 +17,18 @@ the gateway, B's stdin closed; SIGKILL by pid for either still running 10 s late
 - **B**, the PX4 stand-in (``python -m skyseal.lab.bench.gateway``): one
   rclpy node, one ``SingleThreadedExecutor``, one subscription per path, PX4's
   ``/fmu/in`` reader QoS (best effort, volatile, depth 1). It records, first
-  thing in each callback, ``time.monotonic_ns()``.
+  thing in each callback, ``time.time_ns()``.
 
 Both paths carry the same message, a ``px4_msgs/TrajectorySetpoint``
 published with the same QoS (best effort, volatile, depth 1): ``timestamp`` is
-the sender's ``time.monotonic_ns()`` taken just before it serialises
-(``CLOCK_MONOTONIC`` is one clock for every process of a Linux host, so
-arrival minus timestamp is a valid one-way latency), ``yaw`` the sequence number
-and ``yawspeed`` a per-run marker (B ignores anything else on the topics).
-The gateway keeps a non-zero ``timestamp`` as sent. DDS is whatever rmw the
+the sender's ``time.time_ns()`` in µs taken just before it serialises (one
+clock for every process of the host, so arrival minus timestamp is a one-way
+latency; the gateway forwards only timestamps near its own clock, so it has
+to be the wall clock), ``jerk`` carries a per-run marker and the sequence
+number (x: marker, y and z: the sequence number's high and low 13 bits; PX4
+ignores jerk in offboard position control and the gateway bounds it at 1e4),
+and B ignores anything else on the topics. The gateway keeps a non-zero
+``timestamp`` as sent. DDS is whatever rmw the
 environment selects (Jazzy: Fast DDS), discovery confined to localhost, on a
 random domain id; both paths end with the same DDS hop.
 
@@ -203,9 +206,10 @@ def _receiver() -> int:
         append = records[cand].append
 
         def on_msg(msg: Any) -> None:
-            now = time.monotonic_ns()
-            if msg.yawspeed == marker:
-                append((now, int(msg.timestamp), int(msg.yaw)))
+            now = time.time_ns()
+            jerk = msg.jerk
+            if jerk[0] == marker:
+                append((now, int(msg.timestamp) * 1000, int(jerk[1]) * 8192 + int(jerk[2])))
                 counts[cand] += 1
         return on_msg
 
@@ -429,7 +433,7 @@ class _Driver:
         self.domain = random.SystemRandom().randint(1, 232)
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.marker = float(random.SystemRandom().randint(1, 2**23))
+        self.marker = float(random.SystemRandom().randint(1, 9999))  # within the jerk bound
         self.seq = 0
         self.stack = contextlib.ExitStack()
         self.children: dict[str, Child] = {}
@@ -488,9 +492,9 @@ class _Driver:
         msg.position = [1.0, 2.0, -5.0]
         msg.velocity = [nan] * 3
         msg.acceleration = [nan] * 3
-        msg.jerk = [nan] * 3
+        msg.jerk = [self.marker, 0.0, 0.0]
         msg.yaw = 0.0
-        msg.yawspeed = self.marker
+        msg.yawspeed = nan
         self.msg = msg
         ctx = ros_context(self.domain)
         self.stack.callback(ctx.try_shutdown)
@@ -521,18 +525,18 @@ class _Driver:
     # --- sending --------------------------------------------------------------------
 
     def _sender(self, cand: str) -> Callable[[], None]:
-        msg, mono = self.msg, time.monotonic_ns
+        msg, wall = self.msg, time.time_ns
         if cand == "baseline":
             publish = self.ros_pub.publish
 
             def send_ros() -> None:
-                msg.timestamp = mono()
+                msg.timestamp = wall() // 1000
                 publish(msg)
             return send_ros
         put, serialize = self.zpub.put, self.mtype.serialize
 
         def send_sealed() -> None:
-            msg.timestamp = mono()
+            msg.timestamp = wall() // 1000
             put(serialize(msg))
         return send_sealed
 
@@ -550,7 +554,7 @@ class _Driver:
             now = time.monotonic()
             if due > now:
                 time.sleep(due - now)
-            msg.yaw = float(self.seq)
+            msg.jerk = [self.marker, float(self.seq >> 13), float(self.seq & 8191)]
             send()
             self.seq += 1
             i += 1
@@ -773,7 +777,7 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
     mtype = message_type(SETPOINT)
     nan = math.nan
     msg = mtype.cls(position=[1.0, 2.0, -5.0], velocity=[nan] * 3, acceleration=[nan] * 3,
-                    jerk=[nan] * 3, yaw=0.0, yawspeed=1.0, timestamp=1)
+                    jerk=[nan] * 3, yaw=0.0, yawspeed=1.0, timestamp=0)  # stamped by the gateway
     payload = mtype.serialize(msg)
     suite = suite_by_name("ed25519")
 
