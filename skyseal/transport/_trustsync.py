@@ -1,11 +1,22 @@
 """Keep a node's trust store and policy current from the key service (node side).
 
-:class:`TrustSync` subscribes to ``@skyseal/ks/updates/**`` (the Zenoh callback
-only enqueues), applies each CRL, policy and certificate on a worker thread
-after verifying it against the pinned authority, and queries the service as
-a fallback: at start, then every ``refresh_interval``. Older serials never
-win: :class:`skyseal.keyring.RevocationStore` and
-:class:`skyseal.keyring.PolicyStore` refuse them, and the refusal is counted.
+:class:`TrustSync` subscribes to ``@skyseal/ks/updates/**``, applies each CRL,
+policy and certificate on a worker thread after verifying it against the
+pinned authority, and queries the service on its own schedule: at start, then
+every ``refresh_interval``. Older serials never win:
+:class:`skyseal.keyring.RevocationStore` and :class:`skyseal.keyring.PolicyStore`
+refuse them, and the refusal is counted.
+
+A flood on the update keys cannot withhold a revocation (docs/keyservice.md,
+"Trust sync"). The Zenoh callback screens every sample before anything is
+queued, with a hash and a header read and no signature check: a copy of the
+current document, a document that claims a number not above the newest
+verified one, and one already refused are dropped and counted there. What
+remains waits in one slot per kind (CRL, policy) that keeps only the newest
+claim, so the worker verifies the newest document first and never a backlog.
+The refresh runs when it is due whatever is pending, and :meth:`TrustSync.sync_age`
+counts from the last document actually verified as new or as the service's
+answer to a query, never from a copy that anyone could replay.
 
 :meth:`TrustSync.fetch_sender` is the ``on_unknown_sender`` hook of the secure
 subscriber: it fetches an unknown sender's certificate on demand, bounded so
@@ -19,14 +30,14 @@ on its own, for code that keeps trust stores without a node.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import queue
 import threading
 import time
 from collections import Counter, OrderedDict
 from types import TracebackType
 from typing import Final, Protocol
+
+from cryptography import x509
 
 from skyseal.keyring import (
     CertificateError,
@@ -69,6 +80,28 @@ class _Closable(Protocol):
 _KINDS: Final = {KE_UPDATE_CRL: "crl", KE_UPDATE_POLICY: "policy", KE_UPDATE_CERT: "cert"}
 _LIMITS: Final = {"crl": MAX_CRL, "policy": MAX_POLICY, "cert": MAX_CERT}
 _UNSYNCED_RETRY: Final = 0.5
+_KNOWN_MAX: Final = 256
+"""Digests remembered as not worth verifying (refused, older, or an applied certificate)."""
+_POLICY_MAGIC: Final = b"SKSP"
+_POLICY_SERIAL: Final = slice(8, 16)
+"""Where a signed policy document states its serial (big-endian; docs/keystore.md)."""
+
+
+def _claimed(kind: str, payload: bytes) -> int | None:
+    """The serial a CRL or policy *claims*, read without any signature check; ``None``: unreadable.
+
+    Only ever used to drop or to order documents before verification: a forged
+    claim cannot get anything accepted, the worker verifies whatever it takes.
+    """
+    if kind == "policy":
+        if len(payload) < _POLICY_SERIAL.stop or payload[:4] != _POLICY_MAGIC:
+            return None
+        return int.from_bytes(payload[_POLICY_SERIAL], "big")
+    try:  # DER, as the service publishes it; cryptography parses the extension, no signature
+        crl = x509.load_der_x509_crl(payload)
+        return crl.extensions.get_extension_for_class(x509.CRLNumber).value.crl_number
+    except (ValueError, x509.ExtensionNotFound):
+        return None
 
 
 class TrustSync:
@@ -78,15 +111,23 @@ class TrustSync:
     policy and CRL (one query each, up to ``query_timeout``) and starts the
     worker; leaving stops it. The session stays the caller's.
 
-    Counters (:meth:`counters`): ``<kind>_accepted``, ``<kind>_unchanged`` and
-    ``<kind>_refused`` for ``kind`` in ``crl``, ``policy``, ``cert`` (refused:
-    invalid, another authority's, or older than the current one); ``dropped``
-    (update queue full); ``fetch_ok``, ``fetch_failed``, ``fetch_limited``
-    (:meth:`fetch_sender` answered without a query), ``fetch_refused`` (a served
-    certificate did not verify or was for another sender); ``errors``.
+    Counters (:meth:`counters`), for ``kind`` in ``crl``, ``policy``, ``cert``:
+    ``<kind>_accepted``; ``<kind>_unchanged`` (the current document again);
+    ``<kind>_refused`` (invalid, another authority's, or older than the current
+    one); ``<kind>_prechecked`` (of the unchanged and refused, those decided on
+    Zenoh's callback thread from a hash or the claimed serial, never queued);
+    ``<kind>_coalesced`` (never verified because an identical or newer document
+    was pending or being verified: a copy of it, or the pending one a newer
+    claim replaced). Then ``dropped`` (certificates pending beyond
+    ``queue_size``); ``refreshes`` (periodic queries run); ``fetch_ok``,
+    ``fetch_failed``, ``fetch_limited`` (:meth:`fetch_sender` answered without
+    a query), ``fetch_refused`` (a served certificate did not verify or was for
+    another sender); ``errors``.
     """
 
     __slots__ = (
+        "_busy",
+        "_certs",
         "_count_lock",
         "_counts",
         "_failed",
@@ -95,10 +136,12 @@ class TrustSync:
         "_fetch_lock",
         "_inflight",
         "_keystore",
+        "_known",
         "_last_sync",
         "_max_failed",
+        "_pending",
         "_policies",
-        "_queue",
+        "_queue_size",
         "_recent",
         "_refresh_interval",
         "_session",
@@ -109,6 +152,7 @@ class TrustSync:
         "_thread",
         "_timeout",
         "_trust",
+        "_wake",
     )
 
     def __init__(
@@ -138,7 +182,9 @@ class TrustSync:
             max_failed_ids: at most this many distinct sender ids whose fetch failed are
                 remembered; while that many are, other unknown ids are not queried.
             failed_ttl: how long a failed id is remembered (and not queried again).
-            queue_size: updates waiting for the worker; more are dropped (and counted).
+            queue_size: new certificates waiting for the worker; more are dropped (and
+                counted). A CRL or policy never waits in a queue: one slot per kind holds
+                the newest claim.
             keystore: the node's keystore, to record each accepted CRL and policy.
 
         Raises:
@@ -160,7 +206,15 @@ class TrustSync:
         self._fetch_interval = float(fetch_interval)
         self._max_failed = int(max_failed_ids)
         self._failed_ttl = float(failed_ttl)
-        self._queue: queue.Queue[tuple[str, bytes] | None] = queue.Queue(queue_size)
+        self._queue_size = int(queue_size)
+        # Guarded by _wake: the newest pending CRL and policy, (claimed serial, digest,
+        # payload); the digest of the one each kind's worker verifies now; pending
+        # certificates by digest; digests not worth verifying (value: the outcome).
+        self._wake = threading.Condition()
+        self._pending: dict[str, tuple[int, bytes, bytes]] = {}
+        self._busy: dict[str, bytes] = {}
+        self._certs: OrderedDict[bytes, bytes] = OrderedDict()
+        self._known: OrderedDict[bytes, str] = OrderedDict()
         self._count_lock = threading.Lock()
         self._counts: Counter[str] = Counter()
         self._fetch_lock = threading.Lock()
@@ -194,8 +248,8 @@ class TrustSync:
         self._stop.set()
         if self._sub is not None:
             self._sub.close()
-        with contextlib.suppress(queue.Full):  # full: the worker sees _stop at its next item
-            self._queue.put_nowait(None)
+        with self._wake:
+            self._wake.notify_all()
         if self._thread is not None:
             self._thread.join(timeout=self._timeout + 5.0)
 
@@ -228,10 +282,17 @@ class TrustSync:
         return self._synced.wait(timeout)
 
     def sync_age(self) -> float | None:
-        """Seconds since a valid CRL or policy (new or current) last arrived; ``None``: never.
+        """Seconds since the key service was last heard from for sure; ``None``: never.
 
-        The service re-publishes every second or so: a growing age means updates
-        are not getting through (a revocation could be held back), worth an alert.
+        The clock restarts only when a CRL or policy is *verified* and is either
+        newer than the one held (from a publication or an answer) or the answer
+        to one of this node's own queries (the periodic refresh, every
+        ``refresh_interval``). A copy of the current document on the update keys
+        does not restart it: anyone on the path could replay one. So with the
+        service reachable the age stays below about ``refresh_interval`` plus two
+        ``query_timeout``; an age well beyond that (say twice ``refresh_interval``)
+        means the service is not getting through and a revocation could be held
+        back, worth an alert.
         """
         last = self._last_sync
         return None if last is None else time.monotonic() - last
@@ -248,36 +309,136 @@ class TrustSync:
     # --- updates -----------------------------------------------------------------------------
 
     def _on_update(self, keyexpr: str, payload: bytes) -> None:
-        # Zenoh callback: classify by key and hand off; never verify or block here.
+        # Zenoh callback: screen and hand off; never verify or block here.
         kind = _KINDS.get(keyexpr)
         if kind is None:
             return
-        if len(payload) > _LIMITS[kind]:
-            self._count(f"{kind}_refused")  # too large to queue
-            return
         try:
-            self._queue.put_nowait((kind, payload))
-        except queue.Full:
+            self._screen(kind, payload)
+        except Exception:  # noqa: BLE001 - outermost Zenoh callback boundary: count, drop the sample
+            self._count("errors")
+
+    def _current(self, kind: str) -> tuple[int, bytes] | None:
+        """The held document's ``(serial, digest)``: the newest verified one."""
+        if kind == "crl":
+            crl = self._trust.revocations.current
+            return None if crl is None else (crl.number, crl.digest)
+        policy = self._policies.current
+        return None if policy is None else (policy.serial, policy.digest)
+
+    def _remember(self, digest: bytes, outcome: str) -> None:
+        """Remember ``digest`` as not worth verifying again (caller holds ``_wake``)."""
+        self._known[digest] = outcome
+        self._known.move_to_end(digest)
+        while len(self._known) > _KNOWN_MAX:
+            self._known.popitem(last=False)
+
+    def _prechecked(self, kind: str, outcome: str) -> None:
+        self._count(f"{kind}_{outcome}")
+        self._count(f"{kind}_prechecked")
+
+    def _screen(self, kind: str, payload: bytes) -> None:
+        """Drop what cannot be new without verifying it; keep the newest claim pending.
+
+        Cheapest check first: size, then one SHA-256 (a copy of the current
+        document, or of one already refused), then the claimed serial (a header
+        read), then the pending slot. Nothing here trusts a claim with more than
+        a place in the slot: the worker verifies what it takes.
+        """
+        if len(payload) > _LIMITS[kind]:
+            self._prechecked(kind, "refused")
+            return
+        digest = hashlib.sha256(payload).digest()
+        if kind == "cert":
+            self._screen_cert(digest, payload)
+            return
+        current = self._current(kind)
+        if current is not None and digest == current[1]:
+            self._prechecked(kind, "unchanged")  # the periodic re-publication, or a replay
+            return
+        with self._wake:
+            known = self._known.get(digest)
+        if known is not None:
+            self._prechecked(kind, known)
+            return
+        claim = _claimed(kind, payload)
+        if claim is None or (current is not None and claim <= current[0]):
+            with self._wake:
+                self._remember(digest, "refused")
+            self._prechecked(kind, "refused")  # unreadable, or not newer than what is held
+            return
+        with self._wake:
+            pending = self._pending.get(kind)
+            if self._busy.get(kind) == digest or (pending is not None and (
+                    pending[1] == digest or pending[0] >= claim)):
+                coalesced = True  # a copy of what is pending, or not newer than it
+            else:
+                coalesced = pending is not None  # the pending one is superseded
+                self._pending[kind] = (claim, digest, payload)
+                self._wake.notify()
+        if coalesced:
+            self._count(f"{kind}_coalesced")
+
+    def _screen_cert(self, digest: bytes, payload: bytes) -> None:
+        with self._wake:
+            known = self._known.get(digest)
+            if known is None:
+                if digest in self._certs:
+                    outcome = "coalesced"
+                elif len(self._certs) >= self._queue_size:
+                    outcome = "dropped"
+                else:
+                    self._certs[digest] = payload
+                    self._wake.notify()
+                    return
+        if known is not None:
+            self._prechecked("cert", known)
+        elif outcome == "dropped":
             self._count("dropped")
+        else:
+            self._count("cert_coalesced")
+
+    def _take(self) -> tuple[str, bytes, bytes] | None:
+        """The next update to verify, newest CRL first (caller holds ``_wake``)."""
+        for kind in ("crl", "policy"):
+            pending = self._pending.pop(kind, None)
+            if pending is not None:
+                self._busy[kind] = pending[1]
+                return kind, pending[1], pending[2]
+        if self._certs:
+            digest, payload = self._certs.popitem(last=False)
+            self._busy["cert"] = digest
+            return "cert", digest, payload
+        return None
 
     def _loop(self) -> None:
+        # The refresh deadline is checked before every update, so however many
+        # arrive it runs on time, at most one verification late.
         next_refresh = time.monotonic() + self._next_interval()
         while not self._stop.is_set():
-            wait = max(0.0, next_refresh - time.monotonic())
-            try:
-                item = self._queue.get(timeout=wait)
-            except queue.Empty:
-                item = ("refresh", b"")
-            if item is None or self._stop.is_set():
-                return
-            try:
-                if item[0] == "refresh":
+            if time.monotonic() >= next_refresh:
+                self._count("refreshes")
+                try:
                     self.refresh()
-                    next_refresh = time.monotonic() + self._next_interval()
-                else:
-                    self.apply(*item)
+                except Exception:  # noqa: BLE001 - outermost loop of the thread: count, go on
+                    self._count("errors")
+                next_refresh = time.monotonic() + self._next_interval()
+                continue
+            with self._wake:
+                item = self._take()
+                if item is None:
+                    self._wake.wait(max(0.0, next_refresh - time.monotonic()))
+                    continue
+            kind, digest, payload = item
+            try:
+                outcome = self._apply(kind, payload)
             except Exception:  # noqa: BLE001 - outermost loop of the thread: count, go on
                 self._count("errors")
+                outcome = "error"
+            with self._wake:
+                self._busy.pop(kind, None)
+                if outcome == "refused" or (kind == "cert" and outcome == "unchanged"):
+                    self._remember(digest, outcome)
 
     def _next_interval(self) -> float:
         if self._synced.is_set():
@@ -293,8 +454,12 @@ class TrustSync:
         """
         return self._apply(kind, payload) == "accepted"
 
-    def _apply(self, kind: str, payload: bytes) -> str:
-        """``accepted``, ``unchanged`` or ``refused`` (and counted as ``<kind>_<outcome>``)."""
+    def _apply(self, kind: str, payload: bytes, *, answer: bool = False) -> str:
+        """``accepted``, ``unchanged`` or ``refused`` (and counted as ``<kind>_<outcome>``).
+
+        ``answer``: ``payload`` answers this node's own query, so a current
+        document verified again also restarts :meth:`sync_age`.
+        """
         if kind == "crl":
             outcome = self._apply_crl(payload)
         elif kind == "policy":
@@ -305,7 +470,8 @@ class TrustSync:
             raise ValueError(f"unknown update kind {kind!r}")
         self._count(f"{kind}_{outcome}")
         if outcome != "refused" and kind != "cert":
-            self._last_sync = time.monotonic()
+            if outcome == "accepted" or answer:
+                self._last_sync = time.monotonic()
             self._synced.set()
         return outcome
 
@@ -382,7 +548,7 @@ class TrustSync:
         for key, kind in ((KE_CRL, "crl"), (KE_POLICY, "policy")):
             try:
                 for payload in iter_replies(self._session, key, timeout=self._timeout):
-                    if self._apply(kind, payload) != "refused":
+                    if self._apply(kind, payload, answer=True) != "refused":
                         got = True
                         break
             except TransportError:
