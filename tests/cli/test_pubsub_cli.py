@@ -135,3 +135,66 @@ def test_pub_errors_are_one_line(keystore: Path) -> None:
                                "answered"), r.stderr
     assert r.stderr.rstrip().endswith("(here: --static-trust)")
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def _refusal(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    """Run ``skyseal ARGV`` in this process; it must fail in one line before any Zenoh I/O."""
+    from skyseal.cli import main  # noqa: PLC0415 - the command's own entry point
+
+    capsys.readouterr()
+    assert main(list(argv)) == 2
+    out, err = capsys.readouterr()
+    assert out == ""
+    assert err.startswith("skyseal: ")
+    assert len(err.strip().splitlines()) == 1, err
+    return err.strip()
+
+
+def test_unsafe_passphrase_file_is_refused_alike_by_pub_echo_and_keys(
+        keystore: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Issue 10: pub and echo took a 0644 or symlinked passphrase file that keys refused."""
+    loose = tmp_path / "loose.pass"
+    loose.write_text("a passphrase\n")
+    loose.chmod(0o644)
+    private = tmp_path / "private.pass"
+    private.write_text("a passphrase\n")
+    private.chmod(0o600)
+    linked = tmp_path / "linked.pass"
+    linked.symlink_to(private)
+    expected = {
+        loose: f"skyseal: {loose} is accessible by group or others (mode 0644); "
+               f"fix it with: chmod 600 {loose}",
+        linked: f"skyseal: {linked} is a symbolic link; a passphrase file must be a regular file",
+    }
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    for path, message in expected.items():
+        node = ["--keystore", str(keystore), "--node", "uav1", "--passphrase-file", str(path),
+                "--static-trust", "--listen", endpoint]
+        assert _refusal(capsys, "pub", "fleet/uav1/telemetry/x", "hi", *node) == message
+        assert _refusal(capsys, "echo", "fleet/uav1/cmd/**", *node) == message
+        assert _refusal(capsys, "keys", "new-node", "uav9", "--role", "uav", "--keystore",
+                        str(keystore), "--passphrase-file", str(path)) == message
+    assert not (keystore / "nodes" / "uav9").exists()
+
+
+@pytest.mark.parametrize("where", ["", "nodes"], ids=["root", "nodes"])
+def test_world_writable_keystore_directory_is_refused_by_pub_and_echo(
+        keystore: Path, capsys: pytest.CaptureFixture[str], where: str) -> None:
+    d = keystore / where if where else keystore
+    d.chmod(0o777)
+    message = (f"skyseal: {d} is writable by group or others (mode 0777); "
+               f"fix it with: chmod 700 {d}")
+    node = ["--keystore", str(keystore), "--node", "uav1", "--static-trust",
+            "--listen", f"tcp/127.0.0.1:{free_port()}"]
+    assert _refusal(capsys, "pub", "fleet/uav1/telemetry/x", "hi", *node) == message
+    assert _refusal(capsys, "echo", "fleet/uav1/cmd/**", *node) == message
+
+
+def test_symlinked_node_directory_is_refused_by_echo(
+        keystore: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    d = keystore / "nodes" / "uav1"
+    d.rename(tmp_path / "uav1-elsewhere")
+    d.symlink_to(tmp_path / "uav1-elsewhere", target_is_directory=True)
+    assert _refusal(capsys, "echo", "fleet/uav1/cmd/**", "--keystore", str(keystore), "--node",
+                    "uav1", "--static-trust", "--listen", f"tcp/127.0.0.1:{free_port()}") == (
+        f"skyseal: {d} is a symbolic link; a directory must be a real directory")
