@@ -242,6 +242,11 @@ def test_passphrase_and_environment(cli: Cli, tmp_path: Path) -> None:
     pw.chmod(0o644)
     cli.fails("issue", csr, "--role", "gcs", "--passphrase-file", str(pw), match="chmod 600")
     pw.chmod(0o600)
+    linked = tmp_path / "linked"
+    linked.symlink_to(pw)
+    err = cli.fails("issue", csr, "--role", "gcs", "--passphrase-file", str(linked),
+                    match="symbolic link")
+    assert err == f"skyseal: {linked} is a symbolic link; a passphrase file must be a regular file"
     cli("issue", csr, "--role", "gcs", env={"SKYSEAL_PASSPHRASE": "s3cret passphrase"})
     # the keystore directory from the environment, then the XDG/HOME default
     out = cli("list", keystore=False, env={"SKYSEAL_KEYSTORE": str(cli.ks)}).stdout
@@ -443,3 +448,29 @@ def test_passphrase_asked_on_a_terminal(cli: Cli) -> None:
                                keystore=cli.ks.parent / "other")
     assert code == 2
     assert "the two passphrases differ" in out
+
+
+def test_unsafe_keystore_directories_and_inputs_are_refused(fleet: Cli, tmp_path: Path) -> None:
+    """Issue 10: one rule for every directory and file the commands read (docs/keystore.md §3)."""
+    cli = fleet
+    for d in (cli.ks, cli.ks / "nodes", cli.ks / "authority/issued"):
+        d.chmod(0o777)
+        err = cli.fails("list", match="writable by group or others")
+        assert err == (f"skyseal: {d} is writable by group or others (mode 0777); "
+                       f"fix it with: chmod 700 {d}")
+        d.chmod(0o700)
+    node = cli.ks / "nodes/uav1"
+    node.rename(tmp_path / "uav1-real")
+    node.symlink_to(tmp_path / "uav1-real", target_is_directory=True)
+    cli.fails("list", match=f"{node} is a symbolic link; a directory must be a real directory")
+    node.unlink()
+    (tmp_path / "uav1-real").rename(node)
+    cli("list")
+    # a request named on the command line is read under the public-file rule: a group-writable
+    # one could have been swapped for another key's
+    csr = tmp_path / "uav1.csr"
+    csr.write_bytes((node / "request.csr").read_bytes())
+    csr.chmod(0o664)
+    cli.fails("issue", str(csr), "--role", "uav",
+              match=re.escape(f"{csr} is writable by group or others (mode 0664); "
+                              f"fix it with: chmod 644 {csr}"))
