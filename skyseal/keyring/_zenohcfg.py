@@ -43,13 +43,19 @@ subjects a link matches, any allow wins.
   with a declared publisher sends only where the router has told it of a
   matching subscriber);
 - subscribe on S: ``declare_subscriber`` ingress and ``put`` egress on S;
-- skyseal's shared infrastructure, key recovery ``@skyseal/key/**`` and the
-  key service ``@skyseal/ks/**`` (certificates, policy, CRL and enrollment,
-  all public and authority-signed, or wrapped for their recipients): ``put``,
-  ``declare_subscriber``, ``query``, ``reply``, ``declare_queryable``, ingress
-  and egress, for every node. A querier needs ``query`` ingress and ``reply``
-  egress; a queryable needs ``declare_queryable`` ingress, ``query`` egress
-  and ``reply`` ingress;
+- key recovery ``@skyseal/key/**`` (answers wrapped for the stream's
+  recipients): ``put``, ``declare_subscriber``, ``query``, ``reply``,
+  ``declare_queryable``, ingress and egress, for every node. A querier needs
+  ``query`` ingress and ``reply`` egress; a queryable needs
+  ``declare_queryable`` ingress, ``query`` egress and ``reply`` ingress;
+- the key service ``@skyseal/ks/**``: every node may ask (``query`` ingress,
+  ``reply`` egress) and follow the updates (``declare_subscriber`` both ways
+  and ``put`` egress on ``@skyseal/ks/updates/**``); only the key service's
+  links (``key_services=``, default: the nodes of role ``keyservice``) may
+  serve there (``declare_queryable`` and ``reply`` ingress, ``query`` egress)
+  and put updates (``put`` ingress on ``@skyseal/ks/updates/**``). So no
+  insider can flood the CRL channel or answer, or even see, an enrollment
+  query. ``delete`` is allowed to nobody;
 - alerts ``@skyseal/alerts/**`` and metrics ``@skyseal/metrics/**`` are not
   shared: like any key, only the grants open them (a node's own with a
   publish grant such as ``@skyseal/alerts/${name}/**``, everyone's to a role
@@ -59,9 +65,13 @@ subjects a link matches, any allow wins.
 With ``default_deny`` that whitelist is all there is. Otherwise the default
 permission is allow and each node gets a deny of ``put``/``delete`` ingress on
 every publish expression of the policy that none of its own publish grants
-intersects; an empty catch-all subject denies all of them to any link that is
-not a listed node. Zenoh checks a deny by inclusion, so a *wildcard* put
-(``fleet/**``) passes such a deny: only ``default_deny`` stops it.
+intersects, a deny of ``put`` egress on alerts and metrics unless a subscribe
+grant of its intersects them, and, unless it is the key service, a deny of
+``put``/``delete``/``declare_queryable``/``reply`` ingress and ``query``
+egress on ``@skyseal/ks/**``; an empty catch-all subject denies all of them to
+any link that is not a listed node. Zenoh checks a deny by inclusion, so a
+*wildcard* put (``fleet/**``, ``@skyseal/**``) passes an ingress deny: only
+``default_deny`` stops it.
 
 Pure: no Zenoh import (the keyring must not import Zenoh); :func:`write_zenoh_configs`
 writes files through the keystore's primitives (private keys 0600, O_EXCL).
@@ -99,6 +109,9 @@ from skyseal.keyring.errors import (
 
 __all__ = [
     "DEFAULT_LINK_VALIDITY",
+    "KEY_SERVICE_KEYEXPR",
+    "KEY_SERVICE_ROLE",
+    "KEY_SERVICE_UPDATES",
     "SKYSEAL_KEYEXPRS",
     "SKYSEAL_MESSAGES",
     "Endpoint",
@@ -116,11 +129,18 @@ __all__ = [
 ]
 
 DEFAULT_LINK_VALIDITY: Final = dt.timedelta(days=365)
-SKYSEAL_KEYEXPRS: Final = ("@skyseal/key/**", "@skyseal/ks/**")
-"""skyseal's shared key space: key recovery and the key service (not alerts or metrics,
-which only the grants open)."""
+SKYSEAL_KEYEXPRS: Final = ("@skyseal/key/**",)
+"""skyseal's shared key space: key recovery (not the key service's, which only its own
+identity serves, nor alerts or metrics, which only the grants open)."""
 SKYSEAL_MESSAGES: Final = ("put", "declare_subscriber", "query", "reply", "declare_queryable")
 """What every node may do in :data:`SKYSEAL_KEYEXPRS` (both flows)."""
+KEY_SERVICE_KEYEXPR: Final = "@skyseal/ks/**"
+"""Every key of the key service (``skyseal.transport._ksproto.KE_PREFIX``)."""
+KEY_SERVICE_UPDATES: Final = "@skyseal/ks/updates/**"
+"""The key service's publications: CRL, policy, certificates."""
+KEY_SERVICE_ROLE: Final = "keyservice"
+"""The role whose links are the key service's, unless ``key_services=`` names them."""
+_SEALED_INFRA: Final = ("@skyseal/alerts/**", "@skyseal/metrics/**")
 RESERVED_NAMES: Final = frozenset({"authority", "router"})
 """Node names whose files would collide with the generated ``authority.pem``/``router.json5``."""
 
@@ -422,17 +442,40 @@ def _rule(rule_id: str, messages: Sequence[str], flows: Sequence[str], permissio
             "permission": permission, "key_exprs": list(key_exprs)}
 
 
+def _key_service_names(nodes: Sequence[LinkNode], key_services: Sequence[str] | None
+                       ) -> frozenset[str]:
+    names = {n.name for n in nodes}
+    if key_services is None:
+        return frozenset(n.name for n in nodes if n.role == KEY_SERVICE_ROLE)
+    if isinstance(key_services, str):
+        raise KeyringValueError("key_services must be a sequence of node names, not a str")
+    unknown = [k for k in key_services if k not in names]
+    if unknown:
+        raise KeyringValueError(f"key service {unknown[0]!r} is not one of the listed nodes")
+    return frozenset(key_services)
+
+
 def access_control(
-    grants: Sequence[Grant], nodes: Sequence[LinkNode], *, default_deny: bool
+    grants: Sequence[Grant], nodes: Sequence[LinkNode], *, default_deny: bool,
+    key_services: Sequence[str] | None = None,
 ) -> dict[str, object]:
     """The ``access_control`` section for a router in front of ``nodes`` (module docstring).
 
+    Args:
+        grants: the policy's grants.
+        nodes: the links the router knows, by certificate CN.
+        default_deny: whitelist (``True``) or allow with deny rules.
+        key_services: the nodes whose links are the key service's: only they may
+            put on ``@skyseal/ks/updates/**`` and serve ``@skyseal/ks/**``
+            (default: every node of role :data:`KEY_SERVICE_ROLE`; none: nobody).
+
     Raises:
-        KeyringValueError: duplicate node names.
+        KeyringValueError: duplicate node names, a key service that is not a listed node.
     """
     names = [n.name for n in nodes]
     if len(set(names)) != len(names):
         raise KeyringValueError("duplicate node names")
+    services = _key_service_names(nodes, key_services)
     ordered = sorted(nodes, key=lambda n: n.name)
     pub = {n.name: _expand(grants, n, "publish") for n in ordered}
     sub = {n.name: _expand(grants, n, "subscribe") for n in ordered}
@@ -442,12 +485,44 @@ def access_control(
     all_pub = _minimal(every_pub)
     all_sub = _minimal(e for exprs in sub.values() for e in exprs)
 
-    rules = [_rule("skyseal", SKYSEAL_MESSAGES, ("ingress", "egress"), "allow",
-                   SKYSEAL_KEYEXPRS)]
+    # Every node: key recovery; ask the key service and follow its updates.
+    # Only the key service: serve its key expressions and publish its updates.
+    rules = [
+        _rule("skyseal", SKYSEAL_MESSAGES, ("ingress", "egress"), "allow", SKYSEAL_KEYEXPRS),
+        _rule("key-service/ask", ["query"], ["ingress"], "allow", [KEY_SERVICE_KEYEXPR]),
+        _rule("key-service/answers", ["reply"], ["egress"], "allow", [KEY_SERVICE_KEYEXPR]),
+        _rule("key-service/follow", ["declare_subscriber"], ["ingress", "egress"], "allow",
+              [KEY_SERVICE_UPDATES]),
+        _rule("key-service/updates", ["put"], ["egress"], "allow", [KEY_SERVICE_UPDATES]),
+    ]
+    shared = [str(r["id"]) for r in rules]
+    if services:
+        rules += [
+            _rule("key-service/serve", ["declare_queryable", "reply"], ["ingress"], "allow",
+                  [KEY_SERVICE_KEYEXPR]),
+            _rule("key-service/queries", ["query"], ["egress"], "allow", [KEY_SERVICE_KEYEXPR]),
+            _rule("key-service/publish", ["put"], ["ingress"], "allow", [KEY_SERVICE_UPDATES]),
+        ]
+    own = ["key-service/serve", "key-service/queries", "key-service/publish"]
+    not_service = ["not-key-service", "not-key-service/queries"]
+    if not default_deny:
+        # Denies for every link that is not the key service's (a deny is checked by
+        # inclusion: a wildcard such as @skyseal/** passes the ingress one; the
+        # egress one still keeps every concrete query from its queryable).
+        rules += [
+            _rule("not-key-service", ["put", "delete", "declare_queryable", "reply"],
+                  ["ingress"], "deny", [KEY_SERVICE_KEYEXPR]),
+            _rule("not-key-service/queries", ["query"], ["egress"], "deny",
+                  [KEY_SERVICE_KEYEXPR]),
+        ]
     subjects: list[dict[str, object]] = []
     policies: list[dict[str, object]] = []
     for n in ordered:
-        mine = ["skyseal"]
+        mine = list(shared)
+        if n.name in services:
+            mine += own
+        elif not default_deny:
+            mine += not_service
         p, s = pub[n.name], sub[n.name]
         if default_deny:
             if p:
@@ -467,17 +542,27 @@ def access_control(
                 rules.append(_rule(f"deny-publish/{n.name}", ["put", "delete"], ["ingress"],
                                    "deny", denied))
                 mine.append(f"deny-publish/{n.name}")
+            unread = [e for e in _SEALED_INFRA if not _any_intersects(s, e)]
+            if unread:
+                # Checked on the concrete key of each alert or metrics sample, so a
+                # wildcard subscription does not pass it.
+                rules.append(_rule(f"deny-read/{n.name}", ["put"], ["egress"], "deny", unread))
+                mine.append(f"deny-read/{n.name}")
         subjects.append({"id": f"node/{n.name}", "cert_common_names": [n.name]})
         policies.append({"id": f"node/{n.name}", "rules": mine, "subjects": [f"node/{n.name}"]})
-    if not default_deny and all_pub:
+    if not default_deny:
         # A link that is no listed node (another certificate of this authority)
         # matches only this subject; a listed node matches it too, but its own
         # subject's allow wins (any subject allowing is enough).
-        rules.append(_rule("deny-publish/unlisted", ["put", "delete"], ["ingress"], "deny",
-                           all_pub))
+        unlisted = [*not_service, "deny-read/unlisted"]
+        rules.append(_rule("deny-read/unlisted", ["put"], ["egress"], "deny",
+                           list(_SEALED_INFRA)))
+        if all_pub:
+            rules.append(_rule("deny-publish/unlisted", ["put", "delete"], ["ingress"], "deny",
+                               all_pub))
+            unlisted.append("deny-publish/unlisted")
         subjects.append({"id": "unlisted"})
-        policies.append({"id": "unlisted", "rules": ["deny-publish/unlisted"],
-                         "subjects": ["unlisted"]})
+        policies.append({"id": "unlisted", "rules": unlisted, "subjects": ["unlisted"]})
     return {
         "enabled": True,
         "default_permission": "deny" if default_deny else "allow",
@@ -594,6 +679,7 @@ def write_zenoh_configs(
     router_name: str = "router1",
     router_connect: Sequence[str] = (),
     default_deny: bool = True,
+    key_services: Sequence[str] | None = None,
     requests: Sequence[LinkRequest] = (),
     key_type: LinkKeyType = "p256",
     validity: dt.timedelta = DEFAULT_LINK_VALIDITY,
@@ -615,6 +701,9 @@ def write_zenoh_configs(
         default_deny: whitelist only what the grants allow (the default; ``False``
             allows by default and denies ungranted publish expressions, which cannot
             stop wildcard puts).
+        key_services: the nodes whose links are the key service's (default: every
+            node of role ``keyservice``); only they may publish its updates and
+            serve its key expressions.
         requests: link CSRs made on nodes (or the router) with their own keys;
             those get a certificate and no generated key.
         key_type: the type of generated link keys.
@@ -671,7 +760,7 @@ def write_zenoh_configs(
     if not base.is_absolute():
         raise KeyringValueError(f"install directory {str(base)!r} must be an absolute path")
     when = resolve_now(now)
-    acl = access_control(grants, nodes, default_deny=default_deny)
+    acl = access_control(grants, nodes, default_deny=default_deny, key_services=key_services)
 
     # Build everything in memory first, check no target exists, then write.
     writes: list[tuple[str, bytes, int]] = [

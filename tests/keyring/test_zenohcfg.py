@@ -31,6 +31,8 @@ from skyseal.keyring import (
     write_zenoh_configs,
 )
 from skyseal.keyring._zenohcfg import (
+    KEY_SERVICE_KEYEXPR,
+    KEY_SERVICE_UPDATES,
     SKYSEAL_KEYEXPRS,
     ZenohConfigSet,
     access_control,
@@ -372,6 +374,16 @@ def test_duplicate_nodes_refused(authority: Authority, tmp_path: Path) -> None:
 # --- access control ------------------------------------------------------------------
 
 
+SHARED = {
+    "skyseal": list(SKYSEAL_KEYEXPRS),
+    "key-service/ask": [KEY_SERVICE_KEYEXPR],
+    "key-service/answers": [KEY_SERVICE_KEYEXPR],
+    "key-service/follow": [KEY_SERVICE_UPDATES],
+    "key-service/updates": [KEY_SERVICE_UPDATES],
+}
+"""The rules every listed node gets, in both modes: id -> key expressions."""
+
+
 def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Path) -> None:
     generate(authority, tmp_path / "z", default_deny=True)
     acl = load_json5(tmp_path / "z" / "router.json5")["access_control"]
@@ -396,14 +408,14 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert all(r["permission"] == "allow" for r in rules.values())
 
     assert policy_of(acl, "gcs1") == {
-        "skyseal": list(SKYSEAL_KEYEXPRS),
+        **SHARED,
         "publish/gcs1": ["fleet/*/cmd/**"],
         "publish-matching/gcs1": ["**"],  # the logger's ** intersects it
         "subscribe/gcs1": ["fleet/*/telemetry/**"],
         "deliver/gcs1": ["fleet/*/telemetry/**"],
     }
     assert policy_of(acl, "uav1") == {
-        "skyseal": list(SKYSEAL_KEYEXPRS),
+        **SHARED,
         "publish/uav1": ["fleet/uav1/telemetry/**"],
         "publish-matching/uav1": ["**"],
         "subscribe/uav1": ["fleet/uav1/cmd/**"],
@@ -414,7 +426,7 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert insider["subscribe/insider"] == ["fleet/insider/cmd/**"]
     assert not any("uav1" in e for exprs in insider.values() for e in exprs)
     assert policy_of(acl, "logger") == {
-        "skyseal": list(SKYSEAL_KEYEXPRS),
+        **SHARED,
         "subscribe/logger": ["**"],  # canonical form of the grant's **/**
         "deliver/logger": ["**"],
     }
@@ -446,9 +458,11 @@ def test_default_allow_denies_what_each_node_lacks(authority: Authority, tmp_pat
     assert acl["default_permission"] == "allow"
     rules = {r["id"]: r for r in acl["rules"]}
     for rid, r in rules.items():
-        if rid != "skyseal":
+        if rid.startswith("deny-publish/"):
             assert (r["permission"], r["messages"], r["flows"]) == (
                 "deny", ["put", "delete"], ["ingress"])
+        elif rid not in SHARED:
+            assert r["permission"] == "deny", rid
     assert policy_of(acl, "insider")["deny-publish/insider"] == [
         "fleet/*/cmd/**", "fleet/uav1/telemetry/**"]
     assert policy_of(acl, "uav1")["deny-publish/uav1"] == [
@@ -482,7 +496,7 @@ def test_access_control_without_any_grant_is_still_valid(tmp_path: Path) -> None
     zenoh = pytest.importorskip("zenoh")
     for deny in (True, False):
         acl: Any = access_control((), [LinkNode("gcs1", "gcs")], default_deny=deny)
-        assert [r["id"] for r in acl["rules"]] == ["skyseal"]
+        assert [r["id"] for r in acl["rules"]][:len(SHARED)] == list(SHARED)
         conf = zenoh.Config()
         conf.insert_json5("access_control", json.dumps(acl))  # Zenoh accepts it
 
@@ -496,3 +510,96 @@ def test_generated_files_hold_no_envelope_secrets(authority: Authority, tmp_path
         if p.suffix != ".key":
             assert b"PRIVATE KEY" not in data, p
     assert os.listdir(tmp_path / "z")
+
+
+# --- the key service's key expressions (issue 10) ------------------------------------
+
+
+def _allowed(acl: Any, name: str, message: str, flow: str) -> list[str]:
+    """Key expressions node ``name``'s own rules allow for ``message`` on ``flow``."""
+    rules = {r["id"]: r for r in acl["rules"]}
+    (pol,) = [p for p in acl["policies"] if p["subjects"] == [f"node/{name}"]]
+    return sorted(e for rid in pol["rules"] for e in rules[rid]["key_exprs"]
+                  if rules[rid]["permission"] == "allow" and message in rules[rid]["messages"]
+                  and flow in rules[rid]["flows"])
+
+
+def _denied(acl: Any, policy: str, message: str, flow: str) -> list[str]:
+    rules = {r["id"]: r for r in acl["rules"]}
+    (pol,) = [p for p in acl["policies"] if p["id"] == policy]
+    return sorted(e for rid in pol["rules"] for e in rules[rid]["key_exprs"]
+                  if rules[rid]["permission"] == "deny" and message in rules[rid]["messages"]
+                  and flow in rules[rid]["flows"])
+
+
+KS_NODES = [*NODES, LinkNode("keyservice", "keyservice")]
+
+
+def test_default_deny_only_the_key_service_serves_and_publishes_updates() -> None:
+    acl: Any = access_control(GRANTS, KS_NODES, default_deny=True)
+    for name in ("gcs1", "uav1", "insider", "logger"):
+        # nothing under @skyseal/ks: not the updates, not a wildcard over them
+        assert not [e for e in _allowed(acl, name, "put", "ingress") if "@skyseal" in e
+                    and e not in SKYSEAL_KEYEXPRS], name
+        for message, flow in (("declare_queryable", "ingress"), ("reply", "ingress"),
+                              ("query", "egress")):
+            assert _allowed(acl, name, message, flow) == ["@skyseal/key/**"], (name, message)
+        assert _allowed(acl, name, "delete", "ingress") == []
+        # every node may still ask the service and follow its updates
+        assert KEY_SERVICE_KEYEXPR in _allowed(acl, name, "query", "ingress")
+        assert KEY_SERVICE_KEYEXPR in _allowed(acl, name, "reply", "egress")
+        assert KEY_SERVICE_UPDATES in _allowed(acl, name, "declare_subscriber", "ingress")
+        assert KEY_SERVICE_UPDATES in _allowed(acl, name, "put", "egress")
+    ks = "keyservice"
+    assert KEY_SERVICE_UPDATES in _allowed(acl, ks, "put", "ingress")
+    assert KEY_SERVICE_KEYEXPR not in _allowed(acl, ks, "put", "ingress")
+    for message, flow in (("declare_queryable", "ingress"), ("reply", "ingress"),
+                          ("query", "egress")):
+        assert KEY_SERVICE_KEYEXPR in _allowed(acl, ks, message, flow)
+    assert _allowed(acl, ks, "delete", "ingress") == []
+    assert {"id": "node/keyservice", "cert_common_names": ["keyservice"]} in acl["subjects"]
+
+
+def test_key_services_by_name_or_role_and_none_means_nobody() -> None:
+    named: Any = access_control(GRANTS, NODES, default_deny=True, key_services=["gcs1"])
+    assert KEY_SERVICE_UPDATES in _allowed(named, "gcs1", "put", "ingress")
+    assert KEY_SERVICE_KEYEXPR in _allowed(named, "gcs1", "declare_queryable", "ingress")
+    assert KEY_SERVICE_KEYEXPR not in _allowed(named, "uav1", "declare_queryable", "ingress")
+    nobody: Any = access_control(GRANTS, NODES, default_deny=True)  # no node of role keyservice
+    for n in NODES:
+        assert KEY_SERVICE_KEYEXPR not in _allowed(nobody, n.name, "declare_queryable",
+                                                   "ingress")
+        assert KEY_SERVICE_UPDATES not in _allowed(nobody, n.name, "put", "ingress")
+    with pytest.raises(KeyringValueError, match="key service 'ks9' is not one of the listed"):
+        access_control(GRANTS, NODES, default_deny=True, key_services=["ks9"])
+    with pytest.raises(KeyringValueError, match="not a str"):
+        access_control(GRANTS, NODES, default_deny=True, key_services="gcs1")
+
+
+def test_write_zenoh_configs_passes_key_services_through(authority: Authority,
+                                                         tmp_path: Path) -> None:
+    result = generate(authority, tmp_path / "z", key_services=["logger"])
+    acl = load_json5(result.router_config)["access_control"]
+    assert acl == result.acl
+    assert KEY_SERVICE_UPDATES in _allowed(acl, "logger", "put", "ingress")
+    assert KEY_SERVICE_UPDATES not in _allowed(acl, "gcs1", "put", "ingress")
+
+
+def test_default_allow_denies_the_key_service_space_and_unread_alerts() -> None:
+    acl: Any = access_control(GRANTS, KS_NODES, default_deny=False)
+    for policy in ("node/gcs1", "node/uav1", "node/insider", "node/logger", "unlisted"):
+        for message in ("put", "delete", "declare_queryable", "reply"):
+            assert KEY_SERVICE_KEYEXPR in _denied(acl, policy, message, "ingress"), policy
+        assert KEY_SERVICE_KEYEXPR in _denied(acl, policy, "query", "egress"), policy
+    assert _denied(acl, "node/keyservice", "declare_queryable", "ingress") == []
+    assert _denied(acl, "node/keyservice", "query", "egress") == []
+    assert KEY_SERVICE_KEYEXPR not in _denied(acl, "node/keyservice", "put", "ingress")
+    # alerts and metrics: no subscribe grant of these nodes intersects them, the logger's ** does
+    # not either (** does not match the verbatim @skyseal chunk)
+    for policy in ("node/gcs1", "node/uav1", "unlisted"):
+        assert _denied(acl, policy, "put", "egress") == ["@skyseal/alerts/**",
+                                                         "@skyseal/metrics/**"]
+    reader: Any = access_control(parse_grants(
+        '[[grant]]\nrole = "gcs"\nsubscribe = ["@skyseal/alerts/*"]\n'),
+        [LinkNode("gcs1", "gcs")], default_deny=False)
+    assert _denied(reader, "node/gcs1", "put", "egress") == ["@skyseal/metrics/**"]

@@ -4,7 +4,7 @@ Every test runs a real Zenoh router on 127.0.0.1 (in this process, or as
 ``python -m skyseal.cli._router``: the ``skyseal router`` command on its own)
 with clients opened from the generated configs. Deliveries are awaited on
 deadlines. That a sample was *dropped* is shown with a barrier: the same
-sender then puts on ``@skyseal/ks/`` (open to every node) to the same receiver.
+sender then puts on ``@skyseal/key/`` (open to every node) to the same receiver.
 Zenoh keeps one sender's samples to one receiver in order, and a
 :class:`Watch` runs its callbacks on Zenoh's own thread (``indirect=False``,
 not one Python thread per subscriber), so once the barrier arrives the
@@ -174,17 +174,17 @@ def open_session(stack: contextlib.ExitStack, config: SessionConfig) -> Session:
 def test_granted_put_arrives_insider_put_is_dropped(pki: Pki,
                                                     sessions: contextlib.ExitStack) -> None:
     sessions.enter_context(pki.router())
-    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/ks/probe/**").inbox
+    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/key/probe/**").inbox
     gcs1 = open_session(sessions, pki.config("gcs1"))
     publisher = gcs1.publisher("fleet/uav1/cmd/arm")
     until(lambda: publisher.put(b"gcs1"), inbox, b"gcs1")
 
     insider = open_session(sessions, pki.config("insider"))
-    until(lambda: insider.put("@skyseal/ks/probe/insider", b"insider-ready"), inbox,
+    until(lambda: insider.put("@skyseal/key/probe/insider", b"insider-ready"), inbox,
           b"insider-ready")
     insider.put("fleet/uav1/cmd/arm", b"insider-cmd")
     insider.put("fleet/uav1/cmd/disarm", b"insider-cmd")
-    insider.put("@skyseal/ks/probe/insider", b"barrier")
+    insider.put("@skyseal/key/probe/insider", b"barrier")
     assert inbox.wait_for(b"barrier")
     assert b"insider-cmd" not in inbox.payloads()
     # gcs1 still gets through afterwards.
@@ -214,15 +214,15 @@ def test_the_router_is_what_drops_the_insider(deny_pki: Pki, tmp_path: Path,
     config = tmp_path / f"router-{variant}.json5"
     config.write_text(json.dumps(doc))
     sessions.enter_context(Router.from_file(config))
-    inbox = Watch(sessions, deny_pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/ks/probe/**").inbox
+    inbox = Watch(sessions, deny_pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/key/probe/**").inbox
     insider = open_session(sessions, deny_pki.config("insider"))
     publisher = insider.publisher("fleet/uav1/cmd/arm")
-    until(lambda: insider.put("@skyseal/ks/probe/insider", b"insider-ready"), inbox,
+    until(lambda: insider.put("@skyseal/key/probe/insider", b"insider-ready"), inbox,
           b"insider-ready")
     publisher.put(b"insider-cmd")
     insider.put("fleet/uav1/cmd/arm", b"insider-cmd")
     insider.put("fleet/**", b"wild")
-    insider.put("@skyseal/ks/probe/insider", b"barrier")
+    insider.put("@skyseal/key/probe/insider", b"barrier")
     assert inbox.wait_for(b"barrier")
     got = set(inbox.payloads())
     if variant == "acl-off":
@@ -239,12 +239,12 @@ def test_wildcard_put_only_default_deny_stops(pki: Pki, sessions: contextlib.Exi
     This test pins that documented difference (docs/zenoh-hardening.md).
     """
     sessions.enter_context(pki.router())
-    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/ks/probe/**").inbox
+    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/key/probe/**").inbox
     insider = open_session(sessions, pki.config("insider"))
-    until(lambda: insider.put("@skyseal/ks/probe/i", b"ready"), inbox, b"ready")
+    until(lambda: insider.put("@skyseal/key/probe/i", b"ready"), inbox, b"ready")
     insider.put("fleet/**", b"wild")
     insider.put("fleet/*/cmd/**", b"wild")
-    insider.put("@skyseal/ks/probe/i", b"barrier")
+    insider.put("@skyseal/key/probe/i", b"barrier")
     assert inbox.wait_for(b"barrier")
     if pki.default_deny:
         assert b"wild" not in inbox.payloads()
@@ -256,15 +256,15 @@ def test_subscriptions_beyond_the_grants_get_nothing(deny_pki: Pki,
                                                      sessions: contextlib.ExitStack) -> None:
     sessions.enter_context(deny_pki.router())
     # Not its own commands: the subscription is refused at the router.
-    spy = Watch(sessions, deny_pki, "insider", "fleet/uav1/cmd/**", "@skyseal/ks/probe/**").inbox
+    spy = Watch(sessions, deny_pki, "insider", "fleet/uav1/cmd/**", "@skyseal/key/probe/**").inbox
     uav1 = open_session(sessions, deny_pki.config("uav1"))
     own = Inbox()
     uav1.subscribe("fleet/uav1/cmd/**", own)
     gcs1 = open_session(sessions, deny_pki.config("gcs1"))
     until(lambda: gcs1.put("fleet/uav1/cmd/arm", b"cmd"), own, b"cmd")
-    until(lambda: gcs1.put("@skyseal/ks/probe/g", b"ready"), spy, b"ready")
+    until(lambda: gcs1.put("@skyseal/key/probe/g", b"ready"), spy, b"ready")
     gcs1.put("fleet/uav1/cmd/arm", b"cmd2")
-    gcs1.put("@skyseal/ks/probe/g", b"barrier")
+    gcs1.put("@skyseal/key/probe/g", b"barrier")
     assert spy.wait_for(b"barrier")
     assert not {b"cmd", b"cmd2"} & set(spy.payloads())
 
@@ -284,12 +284,12 @@ def test_unlisted_certificate_cannot_publish_commands(tmp_path: Path,
     tls = TlsConfig(root_ca=pki.out / "authority.pem", certificate=tmp_path / "stranger.pem",
                     private_key=key)
     sessions.enter_context(pki.router())
-    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/ks/probe/**").inbox
+    inbox = Watch(sessions, pki, "uav1", "fleet/uav1/cmd/**", "@skyseal/key/probe/**").inbox
     stranger = open_session(sessions, SessionConfig(mode="client", connect=(pki.endpoint,),
                                                     tls=tls))
-    until(lambda: stranger.put("@skyseal/ks/probe/s", b"ready"), inbox, b"ready")
+    until(lambda: stranger.put("@skyseal/key/probe/s", b"ready"), inbox, b"ready")
     stranger.put("fleet/uav1/cmd/arm", b"stranger-cmd")
-    stranger.put("@skyseal/ks/probe/s", b"barrier")
+    stranger.put("@skyseal/key/probe/s", b"barrier")
     assert inbox.wait_for(b"barrier")
     assert b"stranger-cmd" not in inbox.payloads()
 
@@ -553,18 +553,18 @@ def test_alerts_and_metrics_reach_only_granted_readers(tmp_path: Path,
                         nodes=NODES, grants=ALERT_GRANTS)
     pki = Pki(out, port, authority, default_deny=True)
     sessions.enter_context(pki.router())
-    keys = ("@skyseal/alerts/**", "@skyseal/metrics/**", "@skyseal/ks/probe/**")
+    keys = ("@skyseal/alerts/**", "@skyseal/metrics/**", "@skyseal/key/probe/**")
     spy = Watch(sessions, pki, "insider", *keys).inbox
     ground = Watch(sessions, pki, "gcs1", *keys).inbox
     uav1 = open_session(sessions, pki.config("uav1"))
     insider = open_session(sessions, pki.config("insider"))
     until(lambda: uav1.put("@skyseal/alerts/uav1", b"alert"), ground, b"alert")
-    until(lambda: uav1.put("@skyseal/ks/probe/u", b"ready"), spy, b"ready")
+    until(lambda: uav1.put("@skyseal/key/probe/u", b"ready"), spy, b"ready")
     uav1.put("@skyseal/alerts/uav1/gateway", b"alert2")
     uav1.put("@skyseal/metrics/uav1", b"metrics")
     insider.put("@skyseal/alerts/uav1", b"forged-by-insider")
-    insider.put("@skyseal/ks/probe/i", b"insider-barrier")
-    uav1.put("@skyseal/ks/probe/u", b"barrier")
+    insider.put("@skyseal/key/probe/i", b"insider-barrier")
+    uav1.put("@skyseal/key/probe/u", b"barrier")
     assert ground.wait_for(b"metrics")
     assert ground.wait_for(b"insider-barrier")
     assert spy.wait_for(b"barrier")
