@@ -104,7 +104,8 @@ class Rig:
 
 
 @pytest.fixture
-def rig(tmp_path: Path) -> Iterator[Rig]:
+def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
+    default_deny = getattr(request, "param", True)
     fleet = Fleet.create()
     for name in ("uav1", "uav2", "rogue1"):
         fleet.enroll(name, role="uav")
@@ -114,7 +115,7 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
     port = free_port()
     out = tmp_path / "zenoh"
     write_zenoh_configs(fleet.authority, out=out, router_listen=[f"tls/127.0.0.1:{port}"],
-                        nodes=NODES, grants=grants)
+                        nodes=NODES, grants=grants, default_deny=default_deny)
     with contextlib.ExitStack() as stack:
         stack.enter_context(Router.from_file(out / "router.json5"))
         ks_session = stack.enter_context(Session(SessionConfig.from_file(out / "keyservice.toml")))
@@ -158,7 +159,10 @@ class Spy:
         q.reply(b"rogue")
 
 
+@pytest.mark.parametrize("rig", [True, False], ids=["default-deny", "default-allow"],
+                         indirect=True)
 def test_only_the_key_service_serves_its_key_expressions(rig: Rig) -> None:
+    """In both modes: in default-allow the query egress deny keeps every query from it."""
     insider = rig.session("insider")
     asker = rig.session("gcs1")
     spies = [Spy(insider, f"{KE_ENROLL}/*"), Spy(insider, KE_CRL), Spy(insider, "@skyseal/ks/**")]
