@@ -25,7 +25,6 @@ import importlib
 import json
 import logging
 import os
-import stat
 import threading
 import time
 from collections import OrderedDict
@@ -70,6 +69,8 @@ from skyseal.bridge_ros2._safety import (
 )
 from skyseal.bridge_ros2._trace import StageTrace
 from skyseal.errors import SkysealError
+from skyseal.keyring import KeystoreError
+from skyseal.keyring._files import read_passphrase, read_private
 from skyseal.transport import (
     ClosedError,
     Message,
@@ -171,19 +172,20 @@ SinkFactory = Callable[[Route], SetpointSink]
 
 
 def _read_secret(path: Path, what: str) -> bytes:
-    """A small secret file's bytes; refused if group or world may read it."""
+    """A small secret file's bytes, under the keystore's private-file rule.
+
+    Regular, not a symlink, no group or other bit (checked on the open descriptor);
+    the messages are the keystore's (docs/keystore.md §3).
+    """
     try:
-        st = path.stat()
-        if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise GatewayError(f"{path}: {what} is group/world accessible (chmod 600 it)")
-        return path.read_bytes()
-    except OSError as exc:
-        raise GatewayError(f"{path}: cannot read {what}: {exc.strerror}") from None
+        return read_private(path, what=what)
+    except KeystoreError as exc:
+        raise GatewayError(str(exc)) from None
 
 
 def _signing_key(path: Path) -> bytes:
     """A MAVLink 2 signing key: 32 raw bytes, or 64 hex digits."""
-    data = _read_secret(path, "the MAVLink signing key")
+    data = _read_secret(path, "MAVLink signing key")
     text = data.strip()
     if len(text) == 64:
         try:
@@ -467,7 +469,7 @@ class Gateway:
             raise GatewayConfigError("the gateway configuration needs [node] and [session]")
         nc = config.node
         if nc.passphrase_file is not None:
-            passphrase = _read_secret(nc.passphrase_file, "the passphrase file").rstrip(b"\r\n")
+            passphrase = read_passphrase(nc.passphrase_file)  # the one reader of every command
         with contextlib.ExitStack() as stack:
             ks = Keystore(nc.keystore)
             identity = ks.load_node(nc.name, passphrase=passphrase)

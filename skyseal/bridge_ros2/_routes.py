@@ -24,7 +24,15 @@ from typing import Any, Final, Literal, TypeVar
 
 from skyseal.bridge_ros2._messages import MessageError, message_type
 from skyseal.errors import SkysealError
-from skyseal.keyring import NAME_PLACEHOLDER, KeyringValueError, validate_key, validate_keyexpr
+from skyseal.keyring import (
+    NAME_PLACEHOLDER,
+    KeyringValueError,
+    KeystoreError,
+    KeystoreNotFoundError,
+    validate_key,
+    validate_keyexpr,
+)
+from skyseal.keyring._files import read_public
 from skyseal.transport import (
     PRIORITIES,
     NodeOptions,
@@ -496,10 +504,12 @@ class GatewayConfig:
                 the message is one line naming the file and the line.
         """
         p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise GatewayConfigError(f"{p}: cannot read: {exc.strerror}") from None
+        try:  # the keystore's rule for public files: regular, no symlink, not g/o writable
+            text = read_public(p, what="gateway configuration").decode("utf-8")
+        except KeystoreNotFoundError:
+            raise GatewayConfigError(f"{p}: cannot read: no such file") from None
+        except KeystoreError as exc:
+            raise GatewayConfigError(str(exc)) from None
         except UnicodeDecodeError:
             raise GatewayConfigError(f"{p}: not UTF-8 text") from None
         return cls.from_text(text, source=str(p), base=p.parent)

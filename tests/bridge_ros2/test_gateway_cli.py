@@ -214,7 +214,30 @@ def test_unsafe_passphrase_file_is_refused(setup: Setup) -> None:
     errors = [ln for ln in r.stderr.strip().splitlines()
               if not ln.startswith("skyseal gateway: warning:")]
     assert len(errors) == 1
-    assert "group/world accessible" in errors[0]
+    secret = setup.config.parent / "uav1.pass"
+    # the message every command gives for a passphrase file (skyseal.keyring._files)
+    assert errors[0] == (f"skyseal: {secret} is accessible by group or others (mode 0644); "
+                         f"fix it with: chmod 600 {secret}")
+
+
+def test_unsafe_route_file_is_refused(setup: Setup) -> None:
+    """The route file is a public file: not writable by group or others, not a symlink."""
+    setup.config.chmod(0o664)
+    r = subprocess.run([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                        str(setup.config)], capture_output=True, text=True, env=gateway_env(),
+                       timeout=120, check=False)
+    assert r.returncode == 2
+    assert r.stderr == (f"skyseal: {setup.config} is writable by group or others (mode 0664); "
+                        f"fix it with: chmod 644 {setup.config}\n")
+    setup.config.chmod(0o644)
+    linked = setup.config.with_name("linked.toml")
+    linked.symlink_to(setup.config)
+    r = subprocess.run([sys.executable, "-m", "skyseal.cli._gateway", "--config",
+                        str(linked)], capture_output=True, text=True, env=gateway_env(),
+                       timeout=120, check=False)
+    assert r.returncode == 2
+    assert r.stderr == (f"skyseal: {linked} is a symbolic link; a gateway configuration must "
+                        "be a regular file\n")
 
 
 def test_without_a_key_service_the_gateway_refuses_to_start(setup: Setup) -> None:
