@@ -8,7 +8,9 @@ there is one, the fix. No message contains key material::
         ├── KeystoreError              an on-disk keystore problem
         │   ├── KeystoreNotFoundError  a keystore directory or file is missing
         │   ├── KeystoreExistsError    refusing to overwrite an existing file
-        │   ├── KeyPermissionError     a private key file is group/world accessible
+        │   ├── KeyPermissionError     a file or directory mode breaks the file rule
+        │   │                          (a private file group/world accessible, a
+        │   │                          directory or public file group/world writable)
         │   ├── PassphraseError        passphrase missing or wrong
         │   ├── CorruptFileError       a file cannot be parsed
         │   └── ForeignFileError       a valid file that does not belong here
@@ -66,7 +68,13 @@ class KeystoreExistsError(KeystoreError):
 
 
 class KeyPermissionError(KeystoreError):
-    """A private key (or passphrase) file is readable or writable by group or others."""
+    """A file or directory mode breaks the file rule (docs/keystore.md §3).
+
+    A private file (key, token record, passphrase file) or private directory
+    that group or others may access, or a public file or other keystore
+    directory that group or others may write. The message ends with the
+    ``chmod`` that fixes it.
+    """
 
 
 class PassphraseError(KeystoreError):
