@@ -83,7 +83,7 @@ def make_pair(clock: FakeClock, family: Family = Family.ED25519, *, signed: bool
                     recipients=() if signed else [uav.decryption.public()])
     receiver = Receiver(trust=trust, authorize=receiver_kw.pop("authorize", allow_all),  # type: ignore[arg-type]  # test-only keyword pass-through
                         clock=clock, decryption_key=uav.decryption, suites=[suite],
-                        **receiver_kw)  # type: ignore[arg-type]  # test-only keyword pass-through
+                        **{"started_at_us": clock(), **receiver_kw})  # type: ignore[arg-type]  # test-only keyword pass-through
     return Pair(gcs, uav, trust, sender, receiver, clock)
 
 

@@ -553,7 +553,10 @@ class Receiver:
             signed-only suites.
         suites: the suites accepted; default only ``ed25519``. Pass a route's
             list per :meth:`open` call with ``suites=`` to narrow it further.
-        started_at_us: this receiver's start; default ``clock()`` now.
+        started_at_us: the first timestamp accepted; default ``max_skew_seconds``
+            after ``clock()`` now (spec §6: a sender whose clock runs ahead by up to
+            that much may have sealed an envelope stamped so before this receiver
+            started, and the replay windows of a previous run are gone).
         max_age_seconds: oldest timestamp accepted, relative to now.
         max_skew_seconds: furthest future timestamp accepted.
         max_payload: largest payload accepted (at most ``MAX_PAYLOAD_LIMIT``); an
@@ -623,9 +626,10 @@ class Receiver:
                 raise EnvelopeValueError(
                     f"a {decryption_key.family.value} decryption key cannot open suite {s.name}"
                 )
-        self.started_at_us = clock() if started_at_us is None else started_at_us
         self._max_age = int(max_age_seconds * _US)
         self._max_skew = int(max_skew_seconds * _US)
+        self.started_at_us = clock() + self._max_skew + 1 if started_at_us is None \
+            else started_at_us
         self._max_payload = _payload_cap(max_payload, "max_payload")
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
@@ -765,12 +769,14 @@ class Receiver:
                     break
             else:
                 raise Rejected(Reason.WRONG_RECIPIENT)
-        # 9. freshness: before our start or from the future is stale at once; over age
-        # is judged after the window and the grant (late or stale, spec §6.1)
+        # 9. freshness: before our start (a capture from before a restart) is stale at
+        # once; over age or from the future is judged after the window and the grant
+        # (late or stale, spec §6.1)
         ts = p.timestamp
-        if ts < self.started_at_us or ts > now + self._max_skew:
+        if ts < self.started_at_us:
             raise Rejected(Reason.STALE)
-        over_age = ts < now - self._max_age
+        future = ts > now + self._max_skew
+        over_age = future or ts < now - self._max_age
         # 10. replay window (read only)
         if self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts):
             raise Rejected(Reason.REPLAYED)
@@ -785,10 +791,11 @@ class Receiver:
         if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
             raise Rejected(Reason.BAD_SIGNATURE)
         if over_age:
-            # authentic, first copy, too old: recorded so a second copy is REPLAYED
-            # (and costs no second check); never unwrapped, decrypted or delivered
+            # authentic, first copy, too old or from the future: recorded so a second
+            # copy is REPLAYED (and costs no second check) whatever the clocks do later;
+            # never unwrapped, decrypted or delivered
             self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
-            raise Rejected(Reason.LATE)
+            raise Rejected(Reason.STALE if future else Reason.LATE)
         payload = b""
         if suite.encrypted:
             # 13. content key
@@ -855,7 +862,8 @@ class Receiver:
             The reason :meth:`open` would reject ``data`` with at one of these
             steps, or ``None`` when they pass. ``None`` is no promise: the
             signature, the content key or the body may still fail, and an
-            over-age envelope is left to :meth:`open` (``LATE`` or ``STALE``).
+            over-age or future envelope is left to :meth:`open` (``LATE`` or
+            ``STALE``, its replay state committed when it verifies).
 
         Raises:
             EnvelopeValueError: the caller's own arguments are wrong.
@@ -922,7 +930,7 @@ class Receiver:
                        for i in range(p.rcpt_count)):
                 return Reason.WRONG_RECIPIENT
         ts = p.timestamp
-        if ts < self.started_at_us or ts > now + self._max_skew:
+        if ts < self.started_at_us:
             return Reason.STALE
         if replay and self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts):
             return Reason.REPLAYED

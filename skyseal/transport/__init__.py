@@ -23,7 +23,14 @@ from skyseal.transport._enrollment import Enrollment, enroll
 from skyseal.transport._keyservice import KeyService, KeyServiceEvent
 from skyseal.transport._ksproto import KE_PREFIX, EnrollmentRefusedError, EnrollStatus
 from skyseal.transport._metrics import COUNTERS, Metrics
-from skyseal.transport._node import Message, NodeOptions, SecureNode, SecureSubscriber, Stamps
+from skyseal.transport._node import (
+    Message,
+    NodeOptions,
+    SecureNode,
+    SecureSubscriber,
+    Stamps,
+    SteadyClock,
+)
 from skyseal.transport._publisher import (
     ALERTS_PREFIX,
     KEY_PREFIX,
@@ -83,6 +90,7 @@ __all__ = [
     "Session",
     "SessionConfig",
     "Stamps",
+    "SteadyClock",
     "TlsConfig",
     "TransportConfigError",
     "TransportError",

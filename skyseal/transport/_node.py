@@ -101,6 +101,7 @@ __all__ = [
     "NodeOptions",
     "SecureNode",
     "SecureSubscriber",
+    "SteadyClock",
     "UnknownSenderHook",
 ]
 
@@ -126,8 +127,32 @@ MAX_PAYLOAD_LIMIT: Final = 2**30
 """The largest payload cap skyseal.crypto accepts."""
 
 
-def _wall_clock() -> int:
-    return time.time_ns() // 1000
+class SteadyClock:
+    """µs since the Unix epoch that never steps: the wall clock read once, at
+    construction, then advanced by ``CLOCK_MONOTONIC``.
+
+    A :class:`SecureNode`'s default clock (docs/envelope-v1.md §6, "Clock steps"):
+    freshness windows and the timestamps the node seals follow it, so a step of
+    the host's wall clock after the start (an operator's ``date``, NTP stepping,
+    a spoofed GNSS time) moves neither; an envelope refused ``stale`` during a
+    step cannot become fresh when the clock steps back. NTP's slewing still
+    reaches it (the kernel slews ``CLOCK_MONOTONIC`` too). Start nodes after the
+    host's time is synchronised (systemd: ``After=time-sync.target``);
+    :meth:`step_us` tells how far the wall clock has stepped away since.
+    """
+
+    __slots__ = ("_base_us", "_mono0_ns")
+
+    def __init__(self) -> None:
+        self._mono0_ns = time.monotonic_ns()
+        self._base_us = time.time_ns() // 1000
+
+    def __call__(self) -> int:
+        return self._base_us + (time.monotonic_ns() - self._mono0_ns) // 1000
+
+    def step_us(self) -> int:
+        """The wall clock minus this clock, µs: how far the host's clock stepped."""
+        return time.time_ns() // 1000 - self()
 
 
 def _is_payload_cap(value: object) -> bool:
@@ -237,6 +262,13 @@ class NodeOptions:
             (router, callback, queue, opened): for latency accounting (``skyseal
             gateway --trace``, ``skyseal bench flood``); costs a Zenoh timestamp
             lookup per sample.
+        start_guard: refuse (``stale``) every envelope stamped up to
+            ``max_skew_seconds`` after the node started (docs/envelope-v1.md §6,
+            the restart rule): a sender whose clock runs ahead within the skew may
+            have sealed it before a restart emptied the replay windows. It costs
+            the first ``max_skew_seconds`` of every sender's stream after a start.
+            ``False`` only where no sender's clock can run ahead (in-process
+            fleets, tests).
     """
 
     max_age_seconds: float = 2.0
@@ -257,6 +289,7 @@ class NodeOptions:
     inline_rate: float = 200.0
     realtime_keyexprs: tuple[str, ...] = ("fleet/*/cmd/**",)
     stage_stamps: bool = False
+    start_guard: bool = True
 
     def __post_init__(self) -> None:
         exprs = self.realtime_keyexprs
@@ -291,7 +324,7 @@ class NodeOptions:
             raise TransportConfigError("node option metrics_period must be >= 0 (0 disables)")
         if not isinstance(self.alerts, bool):
             raise TransportConfigError("node option alerts must be true or false")
-        for name in ("static_trust", "stage_stamps"):
+        for name in ("static_trust", "stage_stamps", "start_guard"):
             if not isinstance(getattr(self, name), bool):
                 raise TransportConfigError(f"node option {name} must be true or false")
 
@@ -478,7 +511,8 @@ class SecureNode:
             :class:`~skyseal.keyring.PolicyAuthorizer`).
         policies: the policy store; with a trust store that lists its peers,
             publishers resolve their recipients from it.
-        clock: µs since the Unix epoch; default the wall clock.
+        clock: µs since the Unix epoch; default a :class:`SteadyClock` (the wall
+            clock at the start, advanced by the monotonic clock: no steps).
         suites: suites the node's receiver accepts at all; default both suites
             of the identity's family (encrypting and signed-only).
             Subscriptions accept only the encrypting ones unless given ``suites=``.
@@ -522,7 +556,7 @@ class SecureNode:
         self.session = session
         self.identity = identity
         self.options = opts = options or NodeOptions()
-        self.clock: Clock = clock or _wall_clock
+        self.clock: Clock = clock or SteadyClock()
         self.metrics = Metrics()
         self._trust = trust
         self._policies = policies
@@ -534,6 +568,7 @@ class SecureNode:
             accepted = tuple(s if isinstance(s, Suite) else suite_by_name(s) for s in names)
             receiver = Receiver(
                 trust=trust, authorize=authorize, clock=self.clock,
+                started_at_us=None if opts.start_guard else self.clock(),
                 decryption_key=identity.decryption_key, suites=accepted,
                 max_age_seconds=opts.max_age_seconds, max_skew_seconds=opts.max_skew_seconds,
                 key_cache_size=opts.key_cache_size, max_payload=opts.max_payload,

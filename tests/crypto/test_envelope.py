@@ -374,7 +374,7 @@ def test_recipient_change_rotates(clock: FakeClock, pair: Pair) -> None:
     pair.sender.set_recipients([pair.uav.decryption.public(), other.decryption.public()])
     assert pair.sender.key_id == 2
     rcv2 = Receiver(trust=pair.trust, authorize=allow_all, clock=clock,
-                    decryption_key=other.decryption)
+                    decryption_key=other.decryption, started_at_us=clock())
     env = pair.sender.seal(b"both", keyexpr=KE)
     assert pair.receiver.open(env, keyexpr=KE).payload == b"both"
     assert rcv2.open(env, keyexpr=KE).payload == b"both"

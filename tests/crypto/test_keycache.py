@@ -69,7 +69,7 @@ def _fleet(n: int, clock: FakeClock, uav: Node, *, key_cache_size: int | None
     nodes = [make_node(f"n{i}", "uav") for i in range(n)]
     kw = {} if key_cache_size is None else {"key_cache_size": key_cache_size}
     rcv = Receiver(trust=StaticTrust(x.peer() for x in nodes), authorize=allow_all, clock=clock,
-                   decryption_key=uav.decryption, **kw)
+                   decryption_key=uav.decryption, started_at_us=clock(), **kw)
     senders = [Sender(x.signing, clock=clock, recipients=[uav.decryption.public()])
                for x in nodes]
     return senders, rcv

@@ -36,7 +36,8 @@ class World:
         stranger = make_node("x", "gcs")
         self.trust = StaticTrust([gcs.peer()])
         self.receiver = Receiver(trust=self.trust, authorize=_authorize, clock=self.clock,
-                                 decryption_key=uav.decryption, suites=["ed25519"])
+                                 decryption_key=uav.decryption, suites=["ed25519"],
+                                 started_at_us=self.clock())
         self.clock.now += 1_000
         rcpt = [uav.decryption.public()]
         self.known = Sender(gcs.signing, clock=self.clock, recipients=rcpt)
@@ -130,7 +131,8 @@ def test_each_cheap_step_gives_opens_reason(clock: FakeClock) -> None:
     gcs, uav = make_node("gcs1", "gcs"), make_node("uav1", "uav")
     trust = StaticTrust([gcs.peer()])
     rx = Receiver(trust=trust, authorize=_authorize, clock=clock,
-                  decryption_key=uav.decryption, suites=["ed25519"], max_age_seconds=2.0)
+                  decryption_key=uav.decryption, suites=["ed25519"], max_age_seconds=2.0,
+                  started_at_us=clock())
     clock.now += 1_000
     s = Sender(gcs.signing, clock=clock, recipients=[uav.decryption.public()])
     ok = s.seal(b"x" * 200, keyexpr=KE)
@@ -154,17 +156,22 @@ def test_each_cheap_step_gives_opens_reason(clock: FakeClock) -> None:
     assert rx.precheck(ok, keyexpr=KE, replay=False) is None  # fan-out copies judge it
     future = s.seal(b"f", keyexpr=KE)
     clock.now -= 10_000_000
-    assert rx.precheck(future, keyexpr=KE) is Reason.STALE
+    # from the future: open judges it (verified within the late budget, then committed)
+    assert rx.precheck(future, keyexpr=KE) is None
     clock.now += 20_000_000
     old = rx.precheck(future, keyexpr=KE)
     assert old is None  # over age: open judges it (late or stale), not the precheck
+    early = Sender(gcs.signing, clock=lambda: rx.started_at_us - 1,
+                   recipients=[uav.decryption.public()])
+    # stamped before the receiver's start: STALE at once, without a signature check
+    assert rx.precheck(early.seal(b"b", keyexpr=KE), keyexpr=KE) is Reason.STALE
 
 
 def test_precheck_changes_no_state_and_never_hashes(clock: FakeClock,
                                                      monkeypatch: pytest.MonkeyPatch) -> None:
     gcs, uav = make_node("gcs1", "gcs"), make_node("uav1", "uav")
     rx = Receiver(trust=StaticTrust([gcs.peer()]), authorize=_authorize, clock=clock,
-                  decryption_key=uav.decryption, suites=["ed25519"])
+                  decryption_key=uav.decryption, suites=["ed25519"], started_at_us=clock())
     clock.now += 1_000
     s = Sender(gcs.signing, clock=clock, recipients=[uav.decryption.public()])
     envs = [s.seal(b"%d" % i, keyexpr=KE) for i in range(5)]

@@ -93,13 +93,22 @@ def test_late_budget_arguments_are_checked(clock: FakeClock) -> None:
             make_pair(clock, **kw)
 
 
-def test_future_timestamp_is_stale(clock: FakeClock, pair: Pair) -> None:
+def test_future_timestamp_is_stale_and_stays_spent(clock: FakeClock, pair: Pair) -> None:
+    """An authentic envelope from beyond max_skew is STALE, and its replay state is
+    committed: once the receiver's clock reaches its timestamp (a sender ahead, or
+    the receiver's clock stepped back) a copy is REPLAYED, not a first delivery."""
     clock.advance(0.6)
     env = pair.sender.seal(b"x", keyexpr=KE)
     clock.advance(-0.6)
     assert reason(pair.receiver, env) is Reason.STALE
     clock.advance(0.2)  # now within max_skew (0.5 s)
-    assert pair.receiver.open(env, keyexpr=KE).payload == b"x"
+    assert reason(pair.receiver, env) is Reason.REPLAYED
+    # a forgery from the future is never committed: it is a bad signature
+    clock.advance(0.6)
+    forged = bytearray(pair.sender.seal(b"y", keyexpr=KE))
+    forged[-1] ^= 1
+    clock.advance(-0.6)
+    assert reason(pair.receiver, bytes(forged)) is Reason.BAD_SIGNATURE
 
 
 def test_replay_after_receiver_restart_is_rejected(clock: FakeClock, pair: Pair) -> None:
@@ -110,8 +119,31 @@ def test_replay_after_receiver_restart_is_rejected(clock: FakeClock, pair: Pair)
                          decryption_key=pair.uav.decryption)
     # its replay windows are empty, but the envelope predates its start
     assert reason(restarted, env) is Reason.STALE
+    clock.advance(0.51)  # the first max_skew after a start is refused (next test)
     fresh = pair.sender.seal(b"next", keyexpr=KE, include_key=True)
     assert restarted.open(fresh, keyexpr=KE).payload == b"next"
+
+
+def test_replay_after_restart_from_a_sender_ahead_within_skew(clock: FakeClock,
+                                                              pair: Pair) -> None:
+    """The review's case: a sender 0.4 s ahead (within max_skew 0.5 s) seals at real
+    time t, stamped t + 0.4; the receiver accepts it, restarts at t + 0.1 with empty
+    windows, and the capture comes back. Its timestamp is after the restart, so only a
+    start that refuses the first max_skew of timestamps stops it."""
+    clock.advance(0.4)
+    ahead = pair.sender.seal(b"land", keyexpr=KE, include_key=True)
+    clock.advance(-0.4)
+    assert pair.receiver.open(ahead, keyexpr=KE).payload == b"land"
+    clock.advance(0.1)
+    restarted = Receiver(trust=pair.trust, authorize=allow_all, clock=clock,
+                         decryption_key=pair.uav.decryption)
+    assert restarted.started_at_us == clock() + 500_001
+    assert reason(restarted, ahead) is Reason.STALE
+    clock.advance(0.45)  # the sender, still 0.4 s ahead, is accepted past the start
+    clock.advance(0.4)
+    later = pair.sender.seal(b"next", keyexpr=KE, include_key=True)
+    clock.advance(-0.4)
+    assert restarted.open(later, keyexpr=KE).payload == b"next"
 
 
 def test_reordering_inside_the_window_is_accepted(clock: FakeClock, pair: Pair) -> None:

@@ -69,7 +69,7 @@ def test_each_kind_gets_its_reason(kind: str, reason: Reason) -> None:
     clock = FakeClock()
     gcs, uav = make_node("gcs1", "gcs"), make_node("uav1", "uav")
     receiver = Receiver(trust=StaticTrust([gcs.peer()]), authorize=allow_all, clock=clock,
-                        decryption_key=uav.decryption)
+                        decryption_key=uav.decryption, started_at_us=clock())
     genuine = Sender(gcs.signing, clock=clock, recipients=[uav.decryption.public()])
     captured = [genuine.seal(b"setpoint", keyexpr=KEY, content_type=CT) for _ in range(3)]
     for env in captured:
@@ -90,7 +90,7 @@ def test_sequence_jumps_verify_and_cost_nothing_extra() -> None:
     clock = FakeClock()
     insider, uav = make_node("gcs2", "gcs"), make_node("uav1", "uav")
     receiver = Receiver(trust=StaticTrust([insider.peer()]), authorize=allow_all, clock=clock,
-                        decryption_key=uav.decryption)
+                        decryption_key=uav.decryption, started_at_us=clock())
     src = junk_source("seq_jump", keyexpr=KEY, content_type=CT, payload=b"x",
                       recipient=uav.decryption.public(), clock=clock, insider=insider.signing)
     tracemalloc.start()

@@ -92,6 +92,12 @@ class Nodes:
         """A node over the shared in-memory fleet. ``static``: it follows no key service
         (the explicit opt-out; the tests change the fleet's stores directly). Pass
         ``static=False`` for a node that must follow a key service."""
+        # senders here share this host's clock: no restart window to guard against,
+        # unless the test asks for the guard (start_guard=True)
+        options = kw.get("options") or NodeOptions()
+        assert isinstance(options, NodeOptions)
+        kw["options"] = dataclasses.replace(options,
+                                            start_guard=bool(kw.pop("start_guard", False)))
         if static:
             options = kw.get("options") or NodeOptions()
             assert isinstance(options, NodeOptions)

@@ -106,7 +106,7 @@ def make_rig(members: Members, *, look_up: bool = False,
     wall = WallClock()
     fleet = members.fleet
     store = trust if trust is not None else fleet.trust
-    receiver = Receiver(trust=store, authorize=fleet.authorizer, clock=wall,
+    receiver = Receiver(trust=store, authorize=fleet.authorizer, clock=wall, started_at_us=wall(),
                         decryption_key=members.uav.decryption_key,
                         suites=("ed25519", "ed25519-signed"))
     metrics = Metrics()
@@ -320,8 +320,6 @@ def junk_of_each_kind(rig: Rig, captured: bytes) -> dict[str, tuple[Reason, byte
     m = rig.members
     gcs = rig.sender()
     stranger = NodeIdentity.generate("stranger", role="gcs")  # valid keys, no certificate
-    future = bytearray(gcs.seal(b"f", keyexpr=CMD))
-    future[40:48] = (rig.wall.us + 60_000_000).to_bytes(8, "big")
     random_id = bytearray(gcs.seal(b"r", keyexpr=CMD))
     random_id[8:24] = os.urandom(16)
     other = Sender(m.gcs.signing_key, clock=rig.wall,
@@ -340,7 +338,8 @@ def junk_of_each_kind(rig: Rig, captured: bytes) -> dict[str, tuple[Reason, byte
         "insider without a grant": (Reason.NOT_AUTHORIZED,
                                     rig.sender(m.rogue).seal(b"n", keyexpr=CMD)),
         "for another recipient": (Reason.WRONG_RECIPIENT, other.seal(b"w", keyexpr=CMD)),
-        "from the future": (Reason.STALE, bytes(future)),
+        # (an envelope from the future or over age goes on to open: its signature is
+        # checked within the late budget and, if authentic, its replay state committed)
     }
 
 

@@ -267,7 +267,7 @@ def test_key_recovery_is_refused_to_a_revoked_recipient(side: Fleetside,
     # the revoked node as it sees itself: it still trusts gcs1 and holds its own keys
     stale = own_stores(members.fleet)
     receivers = {who.name: Receiver(trust=stale.trust, authorize=allow_all, clock=clock,
-                                    decryption_key=who.decryption_key)
+                                    decryption_key=who.decryption_key, started_at_us=clock())
                  for who in (members.uav, side.uav2)}
     side.service.revoke("uav2")
     wait_for(lambda: rcpt_id(side.uav2) not in recipient_ids(pub), timeout=2.0)

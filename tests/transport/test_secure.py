@@ -215,7 +215,7 @@ def test_round_trip_in_other_families(family: str, net: Net) -> None:
     fleet.set_policy(GRANTS)
     a, b = net.pair()
     made = []
-    static = NodeOptions(static_trust=True)  # one in-memory fleet, no key service
+    static = NodeOptions(static_trust=True, start_guard=False)  # one in-memory fleet, one clock
     try:
         gcs = SecureNode(a, gcs_id, fleet.trust, fleet.authorizer, policies=fleet.policies,
                          options=static)
@@ -471,6 +471,43 @@ def test_replay_of_captured_bytes_is_rejected(members: Members, net: Net,
         tap.close()
 
 
+@pytest.mark.parametrize("guard", [True, False], ids=["start-guard", "no-guard"])
+def test_replay_after_a_restart_from_a_sender_whose_clock_runs_ahead(
+        members: Members, net: Net, nodes: Nodes, guard: bool) -> None:
+    """gcs1's clock runs 1.9 s ahead, within uav1's max_skew (2 s here): uav1 accepts
+    its "arm", restarts (empty replay windows) and the capture comes back at once. Its
+    timestamp is after the restart; only the start guard (the default) refuses it."""
+    a, b = net.pair()
+    options = NodeOptions(max_skew_seconds=2.0)
+
+    def ahead() -> int:
+        return time.time_ns() // 1000 + 1_900_000
+
+    gcs = nodes.node(a, members.gcs, clock=ahead)
+    first = nodes.node(b, members.uav, options=options, start_guard=guard)
+    captured: list[bytes] = []
+    tap = b.subscribe(CMD, lambda _k, data: captured.append(data))
+    try:
+        sub = first.subscriber(CMD)
+        pub = gcs.publisher(CMD, block=True)
+        prime(pub, sub)
+        captured.clear()
+        pub.put(b"arm")
+        assert sub.recv(timeout=2.0).payload == b"arm"
+        assert wait_for(lambda: captured)
+        first.close()
+        restarted = nodes.node(b, members.uav, options=options, start_guard=guard)
+        again = restarted.subscriber(CMD)
+        inject(a, CMD, captured[0])
+        if guard:
+            assert wait_for(lambda: rejected(restarted, Reason.STALE) >= 1)
+            assert again.try_recv() is None
+        else:  # the hole the guard closes
+            assert again.recv(timeout=2.0).payload == b"arm"
+    finally:
+        tap.close()
+
+
 def test_junk_is_malformed_and_harmless(members: Members, net: Net, nodes: Nodes,
                                         inline: bool) -> None:
     a, b = net.pair()
@@ -654,7 +691,8 @@ def test_alerts_are_sealed_for_their_readers_rate_limited_and_carry_no_payload(
     tap = a.subscribe(key, lambda _k, data: raw.append(data))
     try:
         independent = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=gcs.clock,
-                               decryption_key=members.gcs.decryption_key)
+                               decryption_key=members.gcs.decryption_key,
+                               started_at_us=gcs.clock())
         # a fleet member the policy does not let read alerts cannot open them
         outsider = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=gcs.clock,
                             decryption_key=members.rogue.decryption_key)

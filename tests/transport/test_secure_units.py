@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from typing import TYPE_CHECKING
 
 import pytest
@@ -17,6 +18,7 @@ from skyseal.transport import (
     COUNTERS,
     Metrics,
     NodeOptions,
+    SteadyClock,
     TransportConfigError,
     alerts_keyexpr,
     key_keyexpr,
@@ -343,3 +345,24 @@ def test_key_cache_size_reaches_the_receiver(members: Members, net: Net, nodes: 
     node = nodes.node(session, members.uav, options=NodeOptions(
         key_cache_size=7, alerts=False, metrics_period=0))
     assert node._core.receiver._key_cache.size == 7
+
+
+# --- the node's clock ------------------------------------------------------------------
+
+
+def test_steady_clock_does_not_follow_wall_clock_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A spoofed GNSS time (or an operator's ``date``) steps the wall clock forward and
+    back: the node's clock, and so its freshness windows, do not move with it."""
+    wall = [1_800_000_000 * 10**9]
+    mono = [5 * 10**9]
+    monkeypatch.setattr(time, "time_ns", lambda: wall[0])
+    monkeypatch.setattr(time, "monotonic_ns", lambda: mono[0])
+    clock = SteadyClock()
+    assert clock() == 1_800_000_000 * 10**6
+    mono[0] += 1_500_000  # 1.5 ms pass
+    wall[0] += 1_500_000 + 5 * 10**9  # ... and the wall clock steps 5 s ahead
+    assert clock() == 1_800_000_000 * 10**6 + 1_500
+    assert clock.step_us() == 5_000_000
+    wall[0] -= 10 * 10**9  # then 5 s behind
+    assert clock() == 1_800_000_000 * 10**6 + 1_500
+    assert clock.step_us() == -5_000_000

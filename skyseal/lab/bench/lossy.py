@@ -100,7 +100,9 @@ def wireless(fleet: Any, gcs: Any, uav: Any, proto: str, out: Path, *, max_age: 
     from skyseal.keyring import Authority, LinkNode, parse_grants, write_zenoh_configs  # noqa: PLC0415 - heavy import, on first use
     from skyseal.transport import NodeOptions, Router, SecureNode, Session, SessionConfig  # noqa: PLC0415 - heavy import, on first use
 
-    options = NodeOptions(static_trust=True, max_age_seconds=max_age, metrics_period=0)
+    # both ends share this host's clock: no sender runs ahead, no restart to guard
+    options = NodeOptions(static_trust=True, max_age_seconds=max_age, metrics_period=0,
+                          start_guard=False)
     with contextlib.ExitStack() as stack:
         wire_port, local = free_port(udp=proto in ("udp", "quic")), free_port()
         proxy = stack.enter_context(proxy_for(proto, wire_port, impairment))
