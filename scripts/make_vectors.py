@@ -33,6 +33,7 @@ from skyseal.crypto._stream import envelope_overhead
 T0 = 1_800_000_000_000_000  # the vectors' clock, µs since the Unix epoch
 KE = "fleet/uav1/cmd/setpoint"
 CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
+P256_ORDER = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551  # n
 GRANTS = {"gcs1": ["fleet/uav1/cmd/setpoint", "fleet/uav1/cmd/land"]}
 
 
@@ -202,6 +203,14 @@ def build() -> dict[str, object]:
     add("stale-before-receiver-start", sender(gsk, label="pre").seal(b"x", keyexpr=KE),
         expect="stale", note="1 µs before the receiver started (replay after a restart)")
     clock.now = T0
+    # ECDSA malleability (§3): the twin (r, n - s) of a valid low-S p256 signature
+    (psk, _), _ = fams[Family.P256]
+    low = sender(psk, "p256-signed", label="high-s").seal(b"x", keyexpr=KE)
+    s_low = int.from_bytes(low[-32:], "big")
+    add("p256-high-s", low[:-32] + (P256_ORDER - s_low).to_bytes(32, "big"),
+        expect="bad_signature", receiver="uav1/p256", suites=["p256-signed"],
+        note="the (r, n - s) twin of a valid low-S signature: verifies in plain ECDSA, "
+        "refused here (one encoding per signature)")
     bad = bytearray(sender(gsk, label="mal").seal(b"x", keyexpr=KE))
     bad[FIXED_LEN + len(KE) + 8 + 40] ^= 0xFF
     add("decrypt-failed-wrap", resign(bytes(bad), gsk, 64), expect="decrypt_failed",

@@ -52,6 +52,7 @@ Random = Callable[[int], bytes]
 _SENDER_LABEL: Final = b"skyseal/v1/sender-id\x00"
 _RCPT_LABEL: Final = b"skyseal/v1/recipient-id\x00"
 _P256_ORDER: Final = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551
+_P256_HALF: Final = _P256_ORDER // 2  # low-S: 1 <= s <= n // 2 (envelope-v1 §3)
 _PEM_BLOCK = re.compile(rb"-----BEGIN [A-Z ]+-----.+?-----END [A-Z ]+-----\s*", re.DOTALL)
 
 _HPKE: Final = {
@@ -164,9 +165,13 @@ class VerifyKey:
             if isinstance(self._key, ec.EllipticCurvePublicKey):
                 if len(signature) != 64:
                     return False
-                der = encode_dss_signature(
-                    int.from_bytes(signature[:32], "big"), int.from_bytes(signature[32:], "big")
-                )
+                r = int.from_bytes(signature[:32], "big")
+                s = int.from_bytes(signature[32:], "big")
+                # (r, n - s) verifies too: only the low-S one of the pair is the signature,
+                # so an envelope has exactly one valid encoding (no malleability)
+                if not (0 < r < _P256_ORDER and 0 < s <= _P256_HALF):
+                    return False
+                der = encode_dss_signature(r, s)
                 self._key.verify(der, data, ec.ECDSA(hashes.SHA256()))
             elif isinstance(self._key, mldsa.MLDSA65PublicKey):
                 self._key.verify(signature, data)
@@ -248,6 +253,8 @@ class SigningKey:
         if isinstance(self._key, ec.EllipticCurvePrivateKey):
             der = self._key.sign(data, ec.ECDSA(hashes.SHA256(), deterministic_signing=True))
             r, s = decode_dss_signature(der)
+            if s > _P256_HALF:
+                s = _P256_ORDER - s  # low-S (the verifier refuses the other one)
             return r.to_bytes(32, "big") + s.to_bytes(32, "big")
         if isinstance(self._key, mldsa.MLDSA65PrivateKey):
             return self._key.sign(data)

@@ -17,6 +17,7 @@ from skyseal.crypto import (
     Receiver,
     Rejected,
     Sender,
+    SigningKey,
     StaticTrust,
     allow_all,
 )
@@ -449,3 +450,19 @@ def test_a_signed_key_expression_that_is_not_concrete_is_malformed_even_on_its_o
     env[-sig_len:] = pair.gcs.signing.sign(SIG_LABEL + digest)  # the insider's own signature
     assert reason_of(pair, bytes(env), keyexpr=bound) is Reason.MALFORMED
     assert pair.receiver.precheck(bytes(env), keyexpr=bound) is Reason.MALFORMED
+
+
+def test_p256_signatures_are_low_s_and_the_twin_is_refused() -> None:
+    """ECDSA's (r, n - s) verifies in plain ECDSA: a second valid encoding of every
+    p256 signature. skyseal signs low-S and refuses the high twin (envelope-v1 §3)."""
+    n = 0xFFFFFFFF00000000FFFFFFFFFFFFFFFFBCE6FAADA7179E84F3B9CAC2FC632551
+    key = SigningKey.generate(Family.P256)
+    for i in range(64):  # half of plain ECDSA's signatures would be high-S
+        data = b"message %d" % i
+        sig = key.sign(data)
+        s = int.from_bytes(sig[32:], "big")
+        assert 0 < s <= n // 2
+        assert key.public().verify(sig, data)
+        twin = sig[:32] + (n - s).to_bytes(32, "big")
+        assert not key.public().verify(twin, data)
+    assert not key.public().verify(bytes(32) + sig[32:], b"message 63")  # r = 0
