@@ -151,7 +151,7 @@ class VerifyKey:
         """The ``cryptography`` public key object (for X.509 building)."""
         return self._key
 
-    def verify(self, signature: bytes, data: bytes) -> bool:
+    def verify(self, signature: bytes, data: bytes) -> bool:  # noqa: PLR0911 - a refusal per check
         """``True`` when ``signature`` is valid for ``data``; never raises on a bad one."""
         if self.family is Family.ED25519:
             if len(signature) != 64:
