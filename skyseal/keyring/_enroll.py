@@ -7,21 +7,30 @@ token string to the new node out of band. The string is::
 
 where ``pin`` is the first 16 bytes, hex, of SHA-256 over the authority
 certificate's DER: the node learns which authority to trust from the token
-itself. The authority stores only a :class:`TokenRecord`: the id, a verifier
-``SHA-256("skyseal/v1/enroll-verifier" ‖ 0x00 ‖ id ‖ secret)``, name, role,
-creation and expiry time and a used flag, never the secret. A secret of 256
-random bits needs no slow hash.
+itself.
 
-Both sides can derive the token's MAC key (:attr:`EnrollmentToken.mac_key`,
-:attr:`TokenRecord.mac_key`)::
+**The proof key.** Id and secret determine an Ed25519 key pair, the token's
+*proof key* (:attr:`EnrollmentToken.proof_key`)::
 
-    K = HMAC-SHA256(key = verifier, msg = "skyseal/v1/enroll-mac" ‖ 0x00 ‖ id)
+    seed = HKDF-SHA256(ikm = id ‖ secret, salt = "" , info = "skyseal/v2/enroll-key" ‖ 0x00,
+                       length = 32)
+    proof key = the Ed25519 private key with that 32-byte seed (RFC 8032 §5.1.5)
 
-The enrollment protocol (docs/keyservice.md) proves possession of the token
-with ``K`` without sending the secret. ``K`` is derived one way from the
-verifier, and the verifier one way from the secret: a leaked record does not
-reveal the secret, but it does let its reader produce proofs for that token
-until it is used or expires (records are 0600 next to the authority key).
+The authority stores only a :class:`TokenRecord`: the id, the proof key's
+*public* half (32 bytes, RFC 8032 encoding), name, role, creation and expiry
+time and a used flag; never the secret, nor anything from which a proof can
+be made. The enrolling node signs its request with the private half
+(docs/keyservice.md, "Enrollment"); the service checks the signature with
+the record's public key (:attr:`TokenRecord.verify_key`). A leaked record
+therefore lets its reader do nothing but check proofs: it cannot enroll. A
+secret of 256 random bits needs no slow hash, so a record gives no offline
+guessing attack either.
+
+Records of the first format (a ``verifier`` from which the old MAC key was
+derived, so whoever read one could enroll) are refused with an
+:class:`EnrollmentError` that says so: such a record is as good as the token. There
+is no migration (the public key needs the secret, which the authority never
+had): delete the record and issue a new token.
 
 :meth:`TokenBook.consume` checks the record is unused and unexpired, runs the
 caller's proof check (the enrollment protocol decides what the proof is;
@@ -35,7 +44,6 @@ from __future__ import annotations
 import base64
 import dataclasses
 import datetime as dt
-import hashlib
 import hmac
 import json
 import os
@@ -44,7 +52,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Final, Protocol
 
-from skyseal.crypto import Random
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.asymmetric import ed25519
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
+
+from skyseal.crypto import Random, SigningKey, VerifyKey
 from skyseal.keyring._certs import AuthorityCertificate
 from skyseal.keyring._common import from_us, resolve_now, to_us, validate_name, validate_role
 from skyseal.keyring.errors import EnrollmentError, KeyringValueError
@@ -64,19 +76,37 @@ _PREFIX: Final = "sks1"
 _ID_LEN: Final = 16
 _SECRET_LEN: Final = 32
 _PIN_HEX: Final = 32
-_VERIFIER_LABEL: Final = b"skyseal/v1/enroll-verifier\x00"
-_MAC_LABEL: Final = b"skyseal/v1/enroll-mac\x00"
+_PROOF_KEY_LEN: Final = 32
+_KEY_INFO: Final = b"skyseal/v2/enroll-key\x00"
 
 ProofCheck = Callable[["TokenRecord"], bool]
 """``proof_check(record)``: does the enrolling node's proof hold for this record?"""
 
 
-def _verifier(token_id: bytes, secret: bytes) -> bytes:
-    return hashlib.sha256(_VERIFIER_LABEL + token_id + secret).digest()
+def _proof_key(token_id: bytes, secret: bytes) -> SigningKey:
+    seed = HKDF(algorithm=hashes.SHA256(), length=32, salt=None,
+                info=_KEY_INFO).derive(token_id + secret)
+    return SigningKey(ed25519.Ed25519PrivateKey.from_private_bytes(seed))
 
 
-def _mac_key(token_id: bytes, verifier: bytes) -> bytes:
-    return hmac.new(verifier, _MAC_LABEL + token_id, hashlib.sha256).digest()
+def _raw_public(key: SigningKey) -> bytes:
+    public = key.public().crypto_key
+    assert isinstance(public, ed25519.Ed25519PublicKey)
+    return public.public_bytes_raw()
+
+
+def _verify_key(raw: bytes) -> VerifyKey:
+    """The Ed25519 public key ``raw`` (32 bytes).
+
+    Raises:
+        KeyringValueError: not 32 bytes, or not a valid encoding.
+    """
+    if not isinstance(raw, bytes) or len(raw) != _PROOF_KEY_LEN:
+        raise KeyringValueError("token proof key must be 32 bytes")
+    try:
+        return VerifyKey(ed25519.Ed25519PublicKey.from_public_bytes(raw))
+    except ValueError:
+        raise KeyringValueError("token proof key is not an Ed25519 public key") from None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -136,18 +166,23 @@ class EnrollmentToken:
         return hmac.compare_digest(self.authority_pin, authority.pin)
 
     @property
-    def mac_key(self) -> bytes:
-        """The token's 32-byte enrollment MAC key (a secret; see the module docstring)."""
-        return _mac_key(self.token_id, _verifier(self.token_id, self.secret))
+    def proof_key(self) -> SigningKey:
+        """The token's Ed25519 proof key (a secret; see the module docstring)."""
+        return _proof_key(self.token_id, self.secret)
+
+    @property
+    def proof_public(self) -> bytes:
+        """The proof key's public half, 32 bytes: what the record holds."""
+        return _raw_public(self.proof_key)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class TokenRecord:
-    """What the authority keeps about a token: never the secret.
+    """What the authority keeps about a token: never the secret, nothing that makes a proof.
 
     Attributes:
         token_id: 16-byte id.
-        verifier: SHA-256 over label, id and secret.
+        proof_public: the token's Ed25519 proof key, public half (32 bytes).
         name: the node name the token enrolls.
         role: the role it gets.
         created_at: when the token was made.
@@ -156,7 +191,7 @@ class TokenRecord:
     """
 
     token_id: bytes
-    verifier: bytes = field(repr=False)
+    proof_public: bytes
     name: str
     role: str
     created_at: dt.datetime
@@ -166,8 +201,7 @@ class TokenRecord:
     def __post_init__(self) -> None:
         if not isinstance(self.token_id, bytes) or len(self.token_id) != _ID_LEN:
             raise KeyringValueError("token id must be 16 bytes")
-        if not isinstance(self.verifier, bytes) or len(self.verifier) != 32:
-            raise KeyringValueError("token verifier must be 32 bytes")
+        _verify_key(self.proof_public)
         validate_name(self.name)
         validate_role(self.role)
 
@@ -177,13 +211,16 @@ class TokenRecord:
         return self.token_id.hex()
 
     @property
-    def mac_key(self) -> bytes:
-        """The token's 32-byte enrollment MAC key, derived from the verifier (a secret)."""
-        return _mac_key(self.token_id, self.verifier)
+    def verify_key(self) -> VerifyKey:
+        """The proof key's public half as a :class:`skyseal.crypto.VerifyKey` (a new object)."""
+        return _verify_key(self.proof_public)
 
     def check_secret(self, secret: bytes) -> bool:
         """Whether ``secret`` is this token's secret (constant-time comparison)."""
-        return hmac.compare_digest(_verifier(self.token_id, bytes(secret)), self.verifier)
+        if not isinstance(secret, bytes | bytearray | memoryview) or len(secret) != _SECRET_LEN:
+            return False
+        got = _raw_public(_proof_key(self.token_id, bytes(secret)))
+        return hmac.compare_digest(got, self.proof_public)
 
     def expired(self, now: dt.datetime) -> bool:
         """Whether the token has expired at ``now``."""
@@ -193,7 +230,7 @@ class TokenRecord:
         """A JSON encoding for storage."""
         doc = {
             "id": self.token_id.hex(),
-            "verifier": self.verifier.hex(),
+            "proof_public": self.proof_public.hex(),
             "name": self.name,
             "role": self.role,
             "created_us": to_us(self.created_at),
@@ -207,20 +244,28 @@ class TokenRecord:
         """Decode :meth:`to_json`.
 
         Raises:
-            EnrollmentError: not a token record.
+            EnrollmentError: not a token record, or one of the first format (with a
+                ``verifier``; the message says to issue a new token).
         """
         try:
             doc = json.loads(data)
+            if isinstance(doc, dict) and "verifier" in doc:
+                ident = str(doc.get("id", "?"))[:32]
+                raise EnrollmentError(
+                    f"enrollment token record {ident} has the old format (a verifier from "
+                    "which proofs could be made: the record is as good as the token); it is "
+                    "refused: delete it and issue a new token (skyseal keys enroll-token)"
+                )
             return cls(
                 token_id=bytes.fromhex(doc["id"]),
-                verifier=bytes.fromhex(doc["verifier"]),
+                proof_public=bytes.fromhex(doc["proof_public"]),
                 name=doc["name"],
                 role=doc["role"],
                 created_at=from_us(int(doc["created_us"])),
                 expires_at=from_us(int(doc["expires_us"])),
                 used=bool(doc["used"]),
             )
-        except (ValueError, KeyError, TypeError):
+        except (ValueError, KeyError, TypeError, AttributeError):
             raise EnrollmentError("corrupt enrollment token record") from None
 
 
@@ -247,7 +292,7 @@ def new_token(
     token = EnrollmentToken(token_id=raw[:_ID_LEN], secret=raw[_ID_LEN:],
                             authority_pin=authority.pin)
     record = TokenRecord(
-        token_id=token.token_id, verifier=_verifier(token.token_id, token.secret), name=name,
+        token_id=token.token_id, proof_public=token.proof_public, name=name,
         role=role, created_at=when, expires_at=when + ttl,
     )
     return token, record

@@ -1,12 +1,13 @@
 """Enrollment over Zenoh, node side: a token and locally generated keys in, a certificate out.
 
 The node's private keys never leave it: only its certificate request (signed
-by its own key) is sent, with a proof of token possession that does not reveal
-the token's secret. The reply is accepted only if the authority certificate
-in it is the one the token pins, its MAC (keyed by the token) binds it to this
-very request, the node certificate verifies against that authority and is for
-the node's own keys, name and role, and policy and CRL verify too. Protocol:
-docs/keyservice.md, "Enrollment".
+by its own key) is sent, with a proof of token possession (a signature by the
+token's proof key) that does not reveal the token's secret. The reply is
+accepted only if the authority certificate in it is the one the token pins,
+it is signed by that authority for this very request, the node certificate
+verifies against that authority and is for the node's own keys, name and
+role, and policy and CRL verify too. Protocol: docs/keyservice.md,
+"Enrollment".
 """
 
 from __future__ import annotations
@@ -137,12 +138,16 @@ def _check_reply(data: bytes, *, request: bytes, token: EnrollmentToken,
             f"the answering key service's authority (pin {pin}) is not the one the token "
             f"pins ({token.authority_pin}); refusing it"
         )
-    # N3: the MAC: from the holder of the token record, for this request
-    if not reply.mac_ok(token.mac_key, request):
-        raise BadReplyError("the enrollment reply failed authentication (wrong MAC)")
-    # N4: the node certificate is the authority's, valid now, for our own keys, name, role
+    # N3: the authority certificate parses, and signed this reply for this request
     try:
         authority = AuthorityCertificate.from_pem(reply.authority_der)
+    except CertificateError as exc:
+        raise BadReplyError(f"the authority certificate does not verify: {exc}") from None
+    if not reply.signature_ok(authority.verify_key, request):
+        raise BadReplyError("the enrollment reply failed authentication (not signed by the "
+                            "authority for this request)")
+    # N4: the node certificate is the authority's, valid now, for our own keys, name, role
+    try:
         cert = NodeCertificate.from_pem(reply.cert_der)
         authority.verify(cert, now=now)
         certified = identity.with_certificate(cert)
@@ -211,6 +216,7 @@ def enroll(
         BadReplyError: a reply did not verify.
     """
     csr = identity.request().to_der()
+    proof_key = token.proof_key
     random = rng or os.urandom
     selector = f"{KE_ENROLL}/{token.id_hex}"
     deadline = time.monotonic() + timeout
@@ -222,7 +228,7 @@ def enroll(
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             raise last
-        request = encode_request(token_id=token.token_id, mac_key=token.mac_key,
+        request = encode_request(token_id=token.token_id, proof_key=proof_key,
                                  nonce=random(16), csr_der=csr)
         errors: list[KeyServiceError] = []
         for data in iter_replies(session, selector, payload=request,

@@ -10,9 +10,13 @@ verifies them against the authority it pinned. With an :class:`Authority` and
 a :class:`TokenBook` it also enrolls new nodes over Zenoh (docs/keyservice.md,
 "Enrollment"). Key expressions and formats: :mod:`skyseal.transport._ksproto`.
 
-Cheap look-ups are answered on Zenoh's callback thread; enrollment (disk reads,
-signature checks, issuing) runs on a worker thread, behind a global and a
-per-token rate limit.
+Cheap look-ups are answered on Zenoh's callback thread. An enrollment request's
+proof (one Ed25519 signature check against a token's public proof key, held in
+memory) is checked there too, before anything else is spent: only a request
+with a valid proof reaches the per-token and global rate limits and the worker
+thread that reads records, checks the CSR and issues. Junk therefore costs a
+parse, a dictionary look-up and at most one signature check, and can refuse no
+one else's enrollment.
 """
 
 from __future__ import annotations
@@ -22,16 +26,19 @@ import datetime as dt
 import os
 import queue
 import threading
-from collections import Counter
+import time
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Iterable
 from types import TracebackType
 from typing import Final, Protocol
 
+from skyseal.crypto import VerifyKey
 from skyseal.keyring import (
     DEFAULT_NODE_VALIDITY,
     Authority,
     AuthorityCertificate,
     CertificateError,
+    DiskTokenBook,
     EnrollmentError,
     Fleet,
     Grant,
@@ -87,6 +94,11 @@ class _Closable(Protocol):
 
 
 _QUEUE_MAX: Final = 16
+_NONCES_PER_TOKEN: Final = 64  # a node makes ~15 attempts in enroll()'s default 10 s
+_NONCE_TOKENS: Final = 4096
+_SETTLE_NS: Final = 2_000_000_000  # a directory mtime this recent may hide a newer change
+_REPORT_RATE: Final = 1.0  # refusal events before a valid proof: per second...
+_REPORT_BURST: Final = 10  # ...and burst; the rest are counted only (``unreported``)
 _HEX: Final = frozenset("0123456789abcdef")
 
 
@@ -102,6 +114,121 @@ def _hex_id(chunk: str) -> bytes | None:
     if len(chunk) != 32 or not set(chunk) <= _HEX:
         return None
     return bytes.fromhex(chunk)
+
+
+_Refusal = tuple[EnrollStatus, bytes | None]
+"""A refusal decided before the worker: the status to send, and the token id the request named."""
+
+
+class _ProofKeys:
+    """Token id -> the token's public proof key, in memory: no disk read per request.
+
+    A :class:`DiskTokenBook` is listed again only when its directory changed (or
+    changed so recently that the mtime may hide a newer change), and then only
+    the new records are read; a record that cannot be loaded (corrupt, the old
+    format, bad permissions) is reported once through ``on_bad`` and tried again
+    at the next change. Any other book is asked on a miss (it should answer from
+    memory, as :class:`skyseal.keyring.MemoryTokenBook` does). A proof key never
+    changes for a given id, so a cached key stays right; whether the token is
+    unused, unexpired and still there is read from the book after the proof.
+    """
+
+    __slots__ = ("_bad", "_book", "_keys", "_lock", "_on_bad", "_scanned", "_settled")
+
+    def __init__(self, book: TokenBook, on_bad: Callable[[bytes, str], None]) -> None:
+        self._book = book
+        self._on_bad = on_bad
+        self._keys: dict[bytes, VerifyKey] = {}
+        self._bad: dict[bytes, str] = {}
+        self._lock = threading.Lock()
+        self._scanned: tuple[int, int] | None = None  # the directory's stamp at the last scan
+        self._settled = False  # ...and whether its mtime was old enough then
+
+    def get(self, token_id: bytes) -> VerifyKey | None:
+        """The proof key of ``token_id``'s record, or ``None`` (unknown or unusable)."""
+        key = self._keys.get(token_id)
+        if key is not None:
+            return key
+        if isinstance(self._book, DiskTokenBook):
+            self._rescan(self._book)
+            return self._keys.get(token_id)
+        try:
+            record = self._book.get(token_id)
+        except (EnrollmentError, KeystoreError):
+            return None
+        if record is None:
+            return None
+        key = record.verify_key
+        self._keys[token_id] = key
+        return key
+
+    def is_bad(self, token_id: bytes) -> bool:
+        """Whether a record with this id exists but cannot be used (reported already)."""
+        return token_id in self._bad
+
+    def _rescan(self, book: DiskTokenBook) -> None:
+        try:
+            st = os.stat(book.directory)
+        except OSError:
+            return
+        stamp = (st.st_mtime_ns, st.st_ino)
+        if stamp == self._scanned and self._settled:
+            return
+        changed = stamp != self._scanned
+        with self._lock:
+            try:
+                names = os.listdir(book.directory)
+            except OSError:
+                return
+            fresh: list[tuple[bytes, str]] = []
+            for name in names:
+                stem, dot, ext = name.partition(".")
+                if ext != "json" or not dot or len(stem) != 32 or not set(stem) <= _HEX:
+                    continue
+                tid = bytes.fromhex(stem)
+                if tid in self._keys or (tid in self._bad and not changed):
+                    continue
+                try:
+                    record = book.get(tid)
+                except (EnrollmentError, KeystoreError) as exc:
+                    if self._bad.get(tid) != str(exc):
+                        fresh.append((tid, str(exc)))
+                    self._bad[tid] = str(exc)
+                    continue
+                if record is not None:
+                    self._keys[tid] = record.verify_key
+                    self._bad.pop(tid, None)
+            self._scanned = stamp
+            self._settled = time.time_ns() - st.st_mtime_ns > _SETTLE_NS
+        for tid, why in fresh:
+            self._on_bad(tid, why)
+
+
+class _Nonces:
+    """The nonces of requests with a valid proof, per token: a replayed request is not spent."""
+
+    __slots__ = ("_lock", "_seen")
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._seen: OrderedDict[bytes, OrderedDict[bytes, None]] = OrderedDict()
+
+    def fresh(self, token_id: bytes, nonce: bytes) -> bool:
+        """Record ``nonce`` for ``token_id``; ``False`` if it was seen already."""
+        with self._lock:
+            seen = self._seen.get(token_id)
+            if seen is None:
+                seen = self._seen[token_id] = OrderedDict()
+                while len(self._seen) > _NONCE_TOKENS:
+                    self._seen.popitem(last=False)
+            else:
+                self._seen.move_to_end(token_id)
+            if nonce in seen:
+                return False
+            seen[nonce] = None
+            while len(seen) > _NONCES_PER_TOKEN:
+                seen.popitem(last=False)
+            return True
 
 
 @dataclasses.dataclass(frozen=True, slots=True, kw_only=True)
@@ -162,7 +289,9 @@ class KeyService:
     Counters (:meth:`counters`): ``served`` (replies to look-ups), ``published``,
     ``enrolled``, ``resent``, ``refused_<status>`` per refusal reason (e.g.
     ``refused_refused``, ``refused_used``, ``refused_busy``), ``bad_proof``,
-    ``unknown_token``, ``errors``.
+    ``unknown_token``, ``bad_record`` (a record that cannot be used, e.g. the old
+    format), ``replayed`` (a valid request seen before), ``unreported`` (refusals
+    before a valid proof beyond the event rate), ``errors``.
     """
 
     __slots__ = (
@@ -180,11 +309,14 @@ class KeyService:
         "_keystore",
         "_keystore_stamp",
         "_lock",
+        "_nonces",
         "_on_event",
         "_per_token",
         "_policies",
+        "_proof_keys",
         "_pubs",
         "_queue",
+        "_report",
         "_session",
         "_started",
         "_stop",
@@ -230,11 +362,15 @@ class KeyService:
                 to it by other processes (``skyseal keys revoke``) are picked up.
             publish_interval: seconds between periodic publications of CRL and policy.
             node_validity: the validity of certificates issued by enrollment.
-            enroll_rate: enrollment requests per second, all tokens together...
+            enroll_rate: enrollment requests with a valid proof per second, all tokens
+                together...
             enroll_burst: ...with this burst.
-            token_rate: enrollment requests per second for one token id...
-            token_burst: ...with this burst.
-            on_event: called with each :class:`KeyServiceEvent` (from a worker thread).
+            token_rate: enrollment requests with a valid proof per second for one token...
+            token_burst: ...with this burst. Requests without a valid proof spend
+                neither limit (they are refused before it, at the cost of one
+                signature check at most).
+            on_event: called with each :class:`KeyServiceEvent` (from a worker thread, or
+                Zenoh's callback thread for a refusal before the proof: it must not block).
             clock: the current time (token expiry, issuing).
 
         Raises:
@@ -267,7 +403,10 @@ class KeyService:
         self._policies = PolicyStore(authority, policy)
         self._global = TokenBucket(enroll_rate, enroll_burst)
         self._per_token = KeyedLimiter(token_rate, token_burst, max_keys=1024)
-        self._queue: queue.Queue[Query | None] = queue.Queue(_QUEUE_MAX)
+        self._report = TokenBucket(_REPORT_RATE, _REPORT_BURST)
+        self._proof_keys = _ProofKeys(tokens, self._bad_record) if tokens is not None else None
+        self._nonces = _Nonces()
+        self._queue: queue.Queue[tuple[Query, EnrollRequest] | None] = queue.Queue(_QUEUE_MAX)
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._handles: list[_Closable] = []
@@ -659,80 +798,109 @@ class KeyService:
 
     # --- enrollment ----------------------------------------------------------------------------
 
+    def _bad_record(self, token_id: bytes, why: str) -> None:
+        self._count("errors")
+        self._event(KeyServiceEvent(kind="error", token=token_id.hex(), detail=why))
+
     def _on_enroll(self, q: Query) -> None:
-        # Zenoh callback: rate limit and hand off; the worker does the rest.
+        # Zenoh callback: memory only, at most one signature check; valid requests go on
         if self._stop.is_set():
             return
-        if not self._global.take():
-            self._answer(q, EnrollStatus.BUSY)
+        verdict = self._admit(q.keyexpr, q.payload)
+        if isinstance(verdict, EnrollRequest):
+            try:
+                self._queue.put_nowait((q, verdict))
+            except queue.Full:
+                self._answer(q, EnrollStatus.BUSY, token=verdict.token_id)
             return
+        status, tid = verdict
+        quiet = status is not EnrollStatus.BUSY and not self._report.take()
+        self._answer(q, status, token=tid, report=not quiet)
+
+    def _admit(self, keyexpr: str, payload: bytes) -> EnrollRequest | _Refusal:  # noqa: PLR0911 - one linear list of spec steps
+        """Steps S1-S4 of docs/keyservice.md, "Enrollment": cheapest first, in memory.
+
+        Returns the request to hand to the worker (its proof holds, it is not a
+        replay, and both rate limits had room), or the refusal to send and the
+        token id it names. Only a valid proof spends a rate limit.
+        """
+        keys = self._proof_keys
+        if keys is None:
+            return EnrollStatus.UNAVAILABLE, None
+        # S1: well-formed, and for the token named in the key expression
         try:
-            self._queue.put_nowait(q)
-        except queue.Full:
-            self._answer(q, EnrollStatus.BUSY)
+            req = decode_request(payload)
+        except ProtocolError:
+            return EnrollStatus.MALFORMED, None
+        tid = req.token_id
+        if _hex_id(_last_chunk(keyexpr)) != tid:
+            return EnrollStatus.MALFORMED, None
+        # S2: the proof, against the record's public proof key (in memory)
+        key = keys.get(tid)
+        if key is None:
+            self._count("bad_record" if keys.is_bad(tid) else "unknown_token")
+            return EnrollStatus.REFUSED, tid
+        if not req.proof_ok(key):
+            self._count("bad_proof")
+            return EnrollStatus.REFUSED, tid
+        # S3: a valid request seen before (captured and replayed) spends nothing either
+        if not self._nonces.fresh(tid, req.nonce):
+            self._count("replayed")
+            return EnrollStatus.REFUSED, tid
+        # S4: rate limits, per token first (one holder's retries cannot drain the global one)
+        if not self._per_token.take(tid) or not self._global.take():
+            return EnrollStatus.BUSY, tid
+        return req
 
     def _enroll_loop(self) -> None:
         while True:
-            q = self._queue.get()
-            if q is None or self._stop.is_set():
+            item = self._queue.get()
+            if item is None or self._stop.is_set():
                 return
+            q, req = item
             try:
-                self._enroll(q)
+                self._enroll(q, req)
             except Exception as exc:  # noqa: BLE001 - outermost boundary: count, report, drop
                 self._count("errors")
                 self._event(KeyServiceEvent(kind="error", detail=f"enrollment: "
                                             f"{type(exc).__name__}"))
                 self._answer(q, EnrollStatus.UNAVAILABLE)
             finally:
-                del q  # the last reference: dropping it finishes the Zenoh query
+                del q, item  # the last references: dropping them finishes the Zenoh query
 
     def _answer(self, q: Query, status: EnrollStatus, *, token: bytes | None = None,
                 name: str | None = None, role: str | None = None,
-                detail: str | None = None) -> None:
+                detail: str | None = None, report: bool = True) -> None:
         self._count(f"refused_{status.name.lower()}")
         if status is not EnrollStatus.BUSY:  # a flood must not flood the operator's screen
-            self._event(KeyServiceEvent(kind="refused", name=name, role=role,
-                                        token=token.hex() if token else None,
-                                        detail=detail or _REASON_TEXT[status]))
+            if report:
+                self._event(KeyServiceEvent(kind="refused", name=name, role=role,
+                                            token=token.hex() if token else None,
+                                            detail=detail or _REASON_TEXT[status]))
+            else:
+                self._count("unreported")
         try:
             q.reply(encode_status(status))
         except TransportError:
             self._count("errors")
 
-    def _enroll(self, q: Query) -> None:  # noqa: PLR0911 - one linear list of spec steps
-        """The service side of docs/keyservice.md, "Enrollment", steps S1-S9."""
+    def _enroll(self, q: Query, req: EnrollRequest) -> None:  # noqa: PLR0911 - one linear list of spec steps
+        """The service side of docs/keyservice.md, "Enrollment", steps S5-S11 (worker thread;
+        the proof holds)."""
         tokens, issuer = self._tokens, self._issuer
         assert tokens is not None
         assert issuer is not None
-        # S1: well-formed, and for the token named in the key expression
-        try:
-            req = decode_request(q.payload)
-        except ProtocolError:
-            self._answer(q, EnrollStatus.MALFORMED)
-            return
-        if _hex_id(_last_chunk(q.keyexpr)) != req.token_id:
-            self._answer(q, EnrollStatus.MALFORMED)
-            return
         tid = req.token_id
-        # S2: per-token rate limit (before any disk read or crypto)
-        if not self._per_token.take(tid):
-            self._answer(q, EnrollStatus.BUSY, token=tid)
-            return
-        # S3: the record, and the proof over the request
+        # S5: the record as it is now (used? still there?)
         try:
             record = tokens.get(tid)
         except (EnrollmentError, KeystoreError):
             record = None
-        if record is None:
-            self._count("unknown_token")
+        if record is None or not req.proof_ok(record.verify_key):
             self._answer(q, EnrollStatus.REFUSED, token=tid)
             return
-        if not req.proof_ok(record.mac_key):
-            self._count("bad_proof")
-            self._answer(q, EnrollStatus.REFUSED, token=tid, name=record.name)
-            return
         # From here on the requester holds the token: it may be told why it is refused.
-        # S4: a valid request for the token's name and role
+        # S6: a valid request for the token's name and role
         try:
             request = NodeRequest.from_pem(req.csr_der)
         except CertificateError:
@@ -741,16 +909,16 @@ class KeyService:
         if (request.name, request.role) != (record.name, record.role):
             self._answer(q, EnrollStatus.MISMATCH, token=tid, name=record.name)
             return
-        # S5: a used token: a retry of the same node gets its certificate again
+        # S7: a used token: a retry of the same node gets its certificate again
         if record.used:
             self._resend_or_refuse(q, req, record, request)
             return
-        # S6: expiry
+        # S8: expiry
         now = self._clock()
         if record.expired(now):
             self._answer(q, EnrollStatus.EXPIRED, token=tid, name=record.name)
             return
-        # S7: never a second live identity: the name must hold no valid certificate now
+        # S9: never a second live identity: the name must hold no valid certificate now
         # (one may have been issued since the token was made); then issue (no side effect
         # yet) and consume the token atomically
         self._reload()
@@ -769,7 +937,7 @@ class KeyService:
             self._answer(q, EnrollStatus.UNAVAILABLE, token=tid, name=record.name)
             return
         try:
-            tokens.consume(tid, lambda r: req.proof_ok(r.mac_key), now=now)
+            tokens.consume(tid, lambda r: req.proof_ok(r.verify_key), now=now)
         except (EnrollmentError, KeystoreError):
             again = tokens.get(tid)
             if again is not None and again.used:  # a concurrent request won the token
@@ -777,7 +945,7 @@ class KeyService:
             else:
                 self._answer(q, EnrollStatus.REFUSED, token=tid, name=record.name)
             return
-        # S8: record and announce the certificate
+        # S10: record and announce the certificate
         if self._keystore is not None:
             try:
                 self._keystore.save_issued(cert)
@@ -790,8 +958,8 @@ class KeyService:
         self._count("enrolled")
         self._event(KeyServiceEvent(kind="enrolled", name=cert.name, role=cert.role,
                                     serial=cert.serial_hex, token=tid.hex()))
-        # S9: the MAC'd reply
-        self._reply_ok(q, req, record, cert)
+        # S11: the reply, signed by the authority
+        self._reply_ok(q, req, cert)
 
     def _resend_or_refuse(self, q: Query, req: EnrollRequest, record: TokenRecord,
                           request: NodeRequest) -> None:
@@ -801,15 +969,16 @@ class KeyService:
             self._count("resent")
             self._event(KeyServiceEvent(kind="resent", name=cert.name, role=cert.role,
                                         serial=cert.serial_hex, token=record.id_hex))
-            self._reply_ok(q, req, record, cert)
+            self._reply_ok(q, req, cert)
         else:
             self._answer(q, EnrollStatus.USED, token=record.token_id, name=record.name)
 
-    def _reply_ok(self, q: Query, req: EnrollRequest, record: TokenRecord,
-                  cert: NodeCertificate) -> None:
+    def _reply_ok(self, q: Query, req: EnrollRequest, cert: NodeCertificate) -> None:
         policy, crl = self._policies.current, self._crls.current
+        issuer = self._issuer
+        assert issuer is not None
         payload = encode_reply(
-            mac_key=record.mac_key, request=req.raw, cert_der=cert.to_der(),
+            authority_key=issuer.signing_key, request=req.raw, cert_der=cert.to_der(),
             authority_der=self._authority.to_der(),
             policy=policy.to_bytes() if policy is not None else b"",
             crl_der=crl.to_der() if crl is not None else b"",

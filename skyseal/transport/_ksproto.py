@@ -8,33 +8,36 @@ Enrollment request (the payload of a query on ``@skyseal/ks/enroll/<id hex>``)::
 
     offset size  field
          0    4  magic "SKEQ"
-         4    1  version 0x01
+         4    1  version 0x02
          5   16  token id (must equal the id in the key expression)
         21   16  nonce (fresh random bytes per attempt)
         37    4  C = length of the CSR, big-endian, 1 ... 16384
         41    C  the node's PKCS#10 certificate request, DER
-      41+C   32  proof = HMAC-SHA256(K, "skyseal/v1/enroll-proof" ‖ 0x00 ‖ bytes 0 ... 41+C)
+      41+C   64  proof = Ed25519 signature by the token's proof key P over
+                 "skyseal/v2/enroll-proof" ‖ 0x00 ‖ bytes 0 ... 41+C
 
 Enrollment reply (a reply on the same key)::
 
          0    4  magic "SKEP"
-         4    1  version 0x01
+         4    1  version 0x02
          5    1  status (:class:`EnrollStatus`); anything but OK ends here (6 bytes)
          6    …  four fields, each a 4-byte big-endian length and that many bytes:
                  node certificate DER, authority certificate DER,
                  policy document (length 0: none), CRL DER (length 0: none)
-       end   32  MAC = HMAC-SHA256(K, "skyseal/v1/enroll-reply" ‖ 0x00 ‖
-                                      SHA-256(request) ‖ bytes 0 ... end)
+       end    4  S = signature length, big-endian, 1 ... 3309
+     end+4    S  signature by the authority key over
+                 "skyseal/v2/enroll-reply" ‖ 0x00 ‖ SHA-256(request) ‖ SHA-256(bytes 0 ... end)
 
-``K`` is the token's MAC key (:attr:`skyseal.keyring.EnrollmentToken.mac_key`),
-which the service derives from the stored :class:`skyseal.keyring.TokenRecord`.
+``P`` is the token's proof key (:attr:`skyseal.keyring.EnrollmentToken.proof_key`);
+the service holds only its public half (:class:`skyseal.keyring.TokenRecord`),
+which checks a proof but cannot make one. Version 1 (an HMAC proof under a key
+the record yielded) is refused as malformed.
 """
 
 from __future__ import annotations
 
 import enum
 import hashlib
-import hmac
 import math
 import struct
 import threading
@@ -44,6 +47,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Final
 
+from skyseal.crypto import SigningKey, VerifyKey
 from skyseal.transport._session import Session
 from skyseal.transport.errors import (
     BadReplyError,
@@ -104,20 +108,21 @@ MAX_CSR: Final = 16 << 10
 MAX_CERT: Final = 16 << 10
 MAX_POLICY: Final = (1 << 20) + 44 + 3309
 MAX_CRL: Final = 4 << 20
-MAX_REQUEST: Final = 41 + MAX_CSR + 32
-MAX_REPLY: Final = 6 + 16 + 2 * MAX_CERT + MAX_POLICY + MAX_CRL + 32
+MAX_SIGNATURE: Final = 3309  # ML-DSA-65; Ed25519 and P-256 (r ‖ s) are 64
+MAX_REQUEST: Final = 41 + MAX_CSR + 64
+MAX_REPLY: Final = 6 + 16 + 2 * MAX_CERT + MAX_POLICY + MAX_CRL + 4 + MAX_SIGNATURE
 
 _REQ_MAGIC: Final = b"SKEQ"
 _REP_MAGIC: Final = b"SKEP"
-_VERSION: Final = 1
+_VERSION: Final = 2
 _REQ_HEAD: Final = struct.Struct(">4sB16s16sI")
 _REP_HEAD: Final = struct.Struct(">4sBB")
 _LEN: Final = struct.Struct(">I")
-_MAC_LEN: Final = 32
+_PROOF_LEN: Final = 64
 _ID_LEN: Final = 16
 _NONCE_LEN: Final = 16
-_PROOF_LABEL: Final = b"skyseal/v1/enroll-proof\x00"
-_REPLY_LABEL: Final = b"skyseal/v1/enroll-reply\x00"
+_PROOF_LABEL: Final = b"skyseal/v2/enroll-proof\x00"
+_REPLY_LABEL: Final = b"skyseal/v2/enroll-reply\x00"
 
 
 # --- errors -------------------------------------------------------------------------
@@ -156,11 +161,9 @@ class EnrollStatus(enum.IntEnum):
     UNAVAILABLE = 7  # this service does not enroll, or failed to
 
 
-def _mac(key: bytes, label: bytes, *parts: bytes) -> bytes:
-    h = hmac.new(key, label, hashlib.sha256)
-    for part in parts:
-        h.update(part)
-    return h.digest()
+def _reply_digest(request: bytes, signed: bytes) -> bytes:
+    return (_REPLY_LABEL + hashlib.sha256(request).digest()
+            + hashlib.sha256(signed).digest())
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,37 +177,42 @@ class EnrollRequest:
     proof: bytes
     raw: bytes
 
-    def proof_ok(self, mac_key: bytes) -> bool:
-        """Whether the proof holds for ``mac_key`` (constant-time)."""
-        return hmac.compare_digest(_mac(mac_key, _PROOF_LABEL, self.signed), self.proof)
+    def proof_ok(self, proof_key: VerifyKey) -> bool:
+        """Whether the proof is ``proof_key``'s signature over this request (the token's public
+        proof key, from its record)."""
+        return proof_key.verify(self.proof, _PROOF_LABEL + self.signed)
 
 
-def encode_request(*, token_id: bytes, mac_key: bytes, nonce: bytes, csr_der: bytes) -> bytes:
-    """An enrollment request carrying ``csr_der`` and its proof.
+def encode_request(*, token_id: bytes, proof_key: SigningKey, nonce: bytes,
+                   csr_der: bytes) -> bytes:
+    """An enrollment request carrying ``csr_der``, signed with the token's ``proof_key``.
 
     Raises:
-        ValueError: wrong lengths.
+        ValueError: wrong lengths, or a proof key that is not Ed25519.
     """
     if len(token_id) != _ID_LEN or len(nonce) != _NONCE_LEN or not 0 < len(csr_der) <= MAX_CSR:
         raise ValueError("bad token id, nonce or CSR length")
     signed = _REQ_HEAD.pack(_REQ_MAGIC, _VERSION, token_id, nonce, len(csr_der)) + csr_der
-    return signed + _mac(mac_key, _PROOF_LABEL, signed)
+    proof = proof_key.sign(_PROOF_LABEL + signed)
+    if len(proof) != _PROOF_LEN:
+        raise ValueError("the proof key must be an Ed25519 key")
+    return signed + proof
 
 
 def decode_request(data: bytes) -> EnrollRequest:
     """Parse an enrollment request (exact lengths; no crypto).
 
     Raises:
-        ProtocolError: not a well-formed version-1 request.
+        ProtocolError: not a well-formed version-2 request.
     """
     data = bytes(data)
-    if len(data) < _REQ_HEAD.size + 1 + _MAC_LEN or len(data) > MAX_REQUEST:
+    if len(data) < _REQ_HEAD.size + 1 + _PROOF_LEN or len(data) > MAX_REQUEST:
         raise ProtocolError("bad length")
     magic, version, token_id, nonce, csr_len = _REQ_HEAD.unpack_from(data)
     if magic != _REQ_MAGIC or version != _VERSION:
         raise ProtocolError("bad magic or version")
     end = _REQ_HEAD.size + csr_len
-    if not 0 < csr_len <= MAX_CSR or len(data) != end + _MAC_LEN:
+    if not 0 < csr_len <= MAX_CSR or len(data) != end + _PROOF_LEN:
         raise ProtocolError("bad CSR length")
     return EnrollRequest(token_id=token_id, nonce=nonce, csr_der=data[_REQ_HEAD.size:end],
                          signed=data[:end], proof=data[end:], raw=data)
@@ -212,7 +220,7 @@ def decode_request(data: bytes) -> EnrollRequest:
 
 @dataclass(frozen=True, slots=True)
 class EnrollReply:
-    """A decoded enrollment reply (MAC not yet checked)."""
+    """A decoded enrollment reply (signature not yet checked)."""
 
     status: EnrollStatus
     cert_der: bytes = b""
@@ -220,14 +228,13 @@ class EnrollReply:
     policy: bytes = b""
     crl_der: bytes = b""
     signed: bytes = b""
-    mac: bytes = b""
+    signature: bytes = b""
 
-    def mac_ok(self, mac_key: bytes, request: bytes) -> bool:
-        """Whether the MAC holds for ``mac_key`` and this exact ``request`` (constant-time)."""
+    def signature_ok(self, authority_key: VerifyKey, request: bytes) -> bool:
+        """Whether the reply is signed by ``authority_key`` for this exact ``request``."""
         if self.status is not EnrollStatus.OK:
             return False
-        want = _mac(mac_key, _REPLY_LABEL, hashlib.sha256(request).digest(), self.signed)
-        return hmac.compare_digest(want, self.mac)
+        return authority_key.verify(self.signature, _reply_digest(request, self.signed))
 
 
 def encode_status(status: EnrollStatus) -> bytes:
@@ -237,14 +244,15 @@ def encode_status(status: EnrollStatus) -> bytes:
     return _REP_HEAD.pack(_REP_MAGIC, _VERSION, int(status))
 
 
-def encode_reply(*, mac_key: bytes, request: bytes, cert_der: bytes, authority_der: bytes,
-                 policy: bytes, crl_der: bytes) -> bytes:
-    """An OK reply, MAC'd with the token's key and bound to ``request``."""
+def encode_reply(*, authority_key: SigningKey, request: bytes, cert_der: bytes,
+                 authority_der: bytes, policy: bytes, crl_der: bytes) -> bytes:
+    """An OK reply, signed with the authority's key and bound to ``request``."""
     parts = [_REP_HEAD.pack(_REP_MAGIC, _VERSION, int(EnrollStatus.OK))]
     for field in (cert_der, authority_der, policy, crl_der):
         parts += [_LEN.pack(len(field)), field]
     signed = b"".join(parts)
-    return signed + _mac(mac_key, _REPLY_LABEL, hashlib.sha256(request).digest(), signed)
+    signature = authority_key.sign(_reply_digest(request, signed))
+    return signed + _LEN.pack(len(signature)) + signature
 
 
 _FIELD_MAX: Final = (MAX_CERT, MAX_CERT, MAX_POLICY, MAX_CRL)
@@ -254,7 +262,7 @@ def decode_reply(data: bytes) -> EnrollReply:
     """Parse an enrollment reply (exact lengths; no crypto).
 
     Raises:
-        ProtocolError: not a well-formed version-1 reply.
+        ProtocolError: not a well-formed version-2 reply.
     """
     data = bytes(data)
     if len(data) < _REP_HEAD.size or len(data) > MAX_REPLY:
@@ -272,7 +280,7 @@ def decode_reply(data: bytes) -> EnrollReply:
         return EnrollReply(status=status)
     pos = _REP_HEAD.size
     fields: list[bytes] = []
-    for limit in _FIELD_MAX:
+    for limit in (*_FIELD_MAX, MAX_SIGNATURE):
         if pos + _LEN.size > len(data):
             raise ProtocolError("truncated")
         (n,) = _LEN.unpack_from(data, pos)
@@ -281,10 +289,12 @@ def decode_reply(data: bytes) -> EnrollReply:
             raise ProtocolError("bad field length")
         fields.append(data[pos:pos + n])
         pos += n
-    if len(data) != pos + _MAC_LEN or not fields[0] or not fields[1]:
+    if len(data) != pos or not fields[0] or not fields[1] or not fields[4]:
         raise ProtocolError("bad length")
+    end = pos - _LEN.size - len(fields[4])
     return EnrollReply(status=status, cert_der=fields[0], authority_der=fields[1],
-                       policy=fields[2], crl_der=fields[3], signed=data[:pos], mac=data[pos:])
+                       policy=fields[2], crl_der=fields[3], signed=data[:end],
+                       signature=fields[4])
 
 
 # --- rate limiting -------------------------------------------------------------------

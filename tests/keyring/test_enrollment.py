@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
+import json
 import threading
 from pathlib import Path
 
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from keyring_support import NOW
 
+from skyseal.crypto import SigningKey
 from skyseal.keyring import (
     Authority,
     DiskTokenBook,
@@ -49,8 +53,46 @@ def test_secret_not_in_record_or_repr(authority: Authority) -> None:
     assert token.secret.hex() not in repr(token)
     assert token.secret.hex() not in record.to_json().decode()
     assert token.secret not in record.to_json()
-    assert "verifier" not in repr(record)
+    assert "verifier" not in record.to_json().decode()
     assert TokenRecord.from_json(record.to_json()) == record
+
+
+def test_the_record_holds_a_public_key_that_checks_but_cannot_make_a_proof(
+        authority: Authority) -> None:
+    """Issue 10: the record of the first format yielded the proof key itself."""
+    token, record = new_token(name="uav7", role="uav", authority=authority.certificate, now=NOW)
+    doc = json.loads(record.to_json())
+    assert set(doc) == {"id", "proof_public", "name", "role", "created_us", "expires_us", "used"}
+    assert bytes.fromhex(doc["proof_public"]) == token.proof_public
+    message = b"a request"
+    assert record.verify_key.verify(token.proof_key.sign(message), message)
+    # every 32-byte value the record holds, taken as a private seed, signs nothing it accepts
+    for value in doc.values():
+        if isinstance(value, str) and len(value) == 64:
+            forger = SigningKey(Ed25519PrivateKey.from_private_bytes(bytes.fromhex(value)))
+            assert not record.verify_key.verify(forger.sign(message), message)
+
+
+def test_a_record_of_the_first_format_is_refused_with_the_fix(authority: Authority) -> None:
+    _, record = new_token(name="uav7", role="uav", authority=authority.certificate, now=NOW)
+    doc = json.loads(record.to_json())
+    del doc["proof_public"]
+    doc["verifier"] = "ab" * 32
+    with pytest.raises(EnrollmentError, match=r"old format.*issue a new token"):
+        TokenRecord.from_json(json.dumps(doc).encode())
+
+
+@pytest.mark.parametrize("bad", [b"", b"[]", b'"verifier"', b"{}", b'{"id": 1}'])
+def test_corrupt_records(bad: bytes) -> None:
+    with pytest.raises(EnrollmentError, match="corrupt"):
+        TokenRecord.from_json(bad)
+
+
+def test_a_record_with_a_bad_proof_key_is_refused(authority: Authority) -> None:
+    _, record = new_token(name="uav7", role="uav", authority=authority.certificate, now=NOW)
+    for bad in (b"", b"\x00" * 31, b"\x00" * 33, "ab" * 16):
+        with pytest.raises(KeyringValueError):
+            dataclasses.replace(record, proof_public=bad)  # type: ignore[arg-type]  # wrong types on purpose
 
 
 @pytest.mark.parametrize(

@@ -4,15 +4,20 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
+import hashlib
+import json
 import os
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
+from skyseal.crypto import SigningKey
 from skyseal.keyring import (
     Authority,
     EnrollmentToken,
@@ -95,9 +100,9 @@ def service(setup: Setup) -> Iterator[KeyService]:
 
 
 def ask(session: Session, token: EnrollmentToken, identity: NodeIdentity, *,
-        mac_key: bytes | None = None) -> list[EnrollStatus]:
+        proof_key: SigningKey | None = None) -> list[EnrollStatus]:
     """One raw enrollment query; the statuses of the replies."""
-    request = encode_request(token_id=token.token_id, mac_key=mac_key or token.mac_key,
+    request = encode_request(token_id=token.token_id, proof_key=proof_key or token.proof_key,
                              nonce=os.urandom(16), csr_der=identity.request().to_der())
     replies = iter_replies(session, f"{KE_ENROLL}/{token.id_hex}", payload=request,
                            timeout=2.0)
@@ -237,33 +242,28 @@ def test_unknown_token_is_refused(setup: Setup, service: KeyService) -> None:
     assert service.counters()["unknown_token"] == 1
 
 
-def test_wrong_proofs_are_rate_limited_per_token_and_globally(setup: Setup, net: Net) -> None:
+def test_valid_requests_are_rate_limited_per_token_and_globally(setup: Setup, net: Net) -> None:
     fleet = setup.fleet
     token = fleet.new_token("uav7", role="uav")
     identity = NodeIdentity.generate("uav7", role="uav")
     with KeyService.from_fleet(setup.service_session, fleet, token_burst=3, token_rate=0.01,
-                               enroll_burst=8, enroll_rate=0.01) as service:
+                               enroll_burst=6, enroll_rate=0.01) as service:
         wait_services(setup.node_session, fleet)
-        statuses = [ask(setup.node_session, wrong_secret(token), identity)[0]
-                    for _ in range(4)]
-        assert statuses[:3] == [EnrollStatus.REFUSED] * 3
-        assert statuses[3:] == [EnrollStatus.BUSY]
-        # the right token for this id is now rate limited too, but it is not burned
-        assert ask(setup.node_session, token, identity) == [EnrollStatus.BUSY]
-        record = fleet.token_record(token)
-        assert record is not None
-        assert not record.used
-        # global: other tokens drain the shared bucket (probes + 5 so far; 8 in all)
-        others = [fleet.new_token(f"uav{i}", role="uav") for i in range(8)]
+        # one holder's requests: the first enrolls, retries get the certificate again, then busy
+        statuses = [ask(setup.node_session, token, identity)[0] for _ in range(4)]
+        assert statuses == [EnrollStatus.OK] * 3 + [EnrollStatus.BUSY]
+        # global: other tokens drain the shared bucket (3 spent so far, 6 in all)
+        others = [fleet.new_token(f"uav{i}", role="uav") for i in range(4)]
         got = [ask(setup.node_session, t, NodeIdentity.generate(f"uav{i}", role="uav"))[0]
                for i, t in enumerate(others)]
-        assert got[-1] is EnrollStatus.BUSY
+        assert got == [EnrollStatus.OK] * 3 + [EnrollStatus.BUSY]
         counts = service.counters()
-        assert counts["bad_proof"] == 3
-        assert counts["refused_busy"] >= 3
+        assert counts["enrolled"] == 4
+        assert counts["refused_busy"] == 2
         # the node side keeps retrying while busy, then reports it
         with pytest.raises(EnrollmentRefusedError, match="rate limiting") as info:
-            enroll(setup.node_session, identity, token, timeout=0.5)
+            enroll(setup.node_session, NodeIdentity.generate("uav3", role="uav"), others[3],
+                   timeout=0.5)
         assert info.value.status is EnrollStatus.BUSY
 
 
@@ -315,7 +315,7 @@ def test_malformed_requests(setup: Setup, service: KeyService) -> None:
         assert [decode_reply(r).status for r in replies] == [EnrollStatus.MALFORMED]
     # a request for one token id sent to another id's key
     other = setup.fleet.new_token("uav8", role="uav")
-    request = encode_request(token_id=token.token_id, mac_key=token.mac_key,
+    request = encode_request(token_id=token.token_id, proof_key=token.proof_key,
                              nonce=os.urandom(16), csr_der=identity.request().to_der())
     replies = list(iter_replies(setup.node_session, f"{KE_ENROLL}/{other.id_hex}",
                                 payload=request, timeout=2.0))
@@ -361,9 +361,10 @@ def test_rogue_services_cannot_hide_the_real_one(setup: Setup, net: Net) -> None
     s1 = net.connector(setup.endpoint, mode="client")
     s2 = net.connector(setup.endpoint, mode="client")
     s3 = net.connector(setup.endpoint, mode="client")
-    forged = encode_reply(mac_key=os.urandom(32), request=b"guess", cert_der=b"\x30\x00",
+    forged = encode_reply(authority_key=SigningKey.generate(), request=b"guess",
+                          cert_der=b"\x30\x00",
                           authority_der=fleet.authority.certificate.to_der(), policy=b"",
-                          crl_der=b"")  # the right pin, but no token: the MAC cannot be right
+                          crl_der=b"")  # the right pin, but not the authority's signature
 
     def fake_ok(q: Query) -> None:
         q.reply(forged)
@@ -378,14 +379,14 @@ def test_rogue_services_cannot_hide_the_real_one(setup: Setup, net: Net) -> None
         fleet.authority.certificate.verify(result.certificate)
 
 
-def test_a_reply_that_fails_its_mac_is_refused(setup: Setup, net: Net) -> None:
+def test_a_reply_signed_for_another_request_is_refused(setup: Setup, net: Net) -> None:
     fleet = setup.fleet
     token = fleet.new_token("uav7", role="uav")
     identity = NodeIdentity.generate("uav7", role="uav")
     # a genuine OK reply, captured from an earlier exchange with a sibling token
     sibling = fleet.new_token("uav7", role="uav")
     with KeyService.from_fleet(setup.service_session, fleet):
-        request = encode_request(token_id=sibling.token_id, mac_key=sibling.mac_key,
+        request = encode_request(token_id=sibling.token_id, proof_key=sibling.proof_key,
                                  nonce=os.urandom(16), csr_der=identity.request().to_der())
         wait_services(setup.node_session, fleet)
         captured = next(iter_replies(setup.node_session, f"{KE_ENROLL}/{sibling.id_hex}",
@@ -399,3 +400,142 @@ def test_a_reply_that_fails_its_mac_is_refused(setup: Setup, net: Net) -> None:
     record = fleet.token_record(token)
     assert record is not None
     assert not record.used
+
+
+# --- issue 10: a token record cannot enroll; junk cannot refuse an enrollment ---------------
+
+
+def test_the_token_record_alone_cannot_enroll(tmp_path: Path, net: Net) -> None:
+    """Whoever reads ``tokens/<id>.json`` (but not the token) makes no valid proof."""
+    ground = Keystore(tmp_path / "ground")
+    authority = Authority.create(name="fleet-ca")
+    ground.create_authority(authority, unprotected=True)
+    token, _ = ground.new_token(name="uav7", role="uav")
+    doc = json.loads((ground.authority_dir / "tokens" / f"{token.id_hex}.json").read_bytes())
+    service_session, endpoint = net.listener()
+    node_session = net.connector(endpoint, mode="client")
+    identity = NodeIdentity.generate("uav7", role="uav")
+    with KeyService.from_keystore(service_session, ground) as service:
+        wait_for(lambda: ask(node_session, token, identity,
+                             proof_key=SigningKey.generate()) != [])
+        # every key a reader of the record could make from its bytes, used as a proof key
+        candidates = [bytes.fromhex(v) for v in doc.values()
+                      if isinstance(v, str) and len(v) == 64]
+        assert candidates  # the public proof key at least
+        forgers = [SigningKey(Ed25519PrivateKey.from_private_bytes(c)) for c in candidates]
+        forgers += [SigningKey(Ed25519PrivateKey.from_private_bytes(
+            hashlib.sha256(token.token_id + c).digest())) for c in candidates]
+        before = service.counters()["bad_proof"]
+        for forger in forgers:
+            assert ask(node_session, token, identity, proof_key=forger) == [
+                EnrollStatus.REFUSED]
+        assert service.counters()["bad_proof"] - before == len(forgers)
+        stored = ground.tokens().get(token.token_id)
+        assert stored is not None
+        assert not stored.used
+        # the token itself enrolls
+        assert enroll(node_session, identity, token, timeout=5.0).certificate.name == "uav7"
+
+
+def test_a_record_of_the_first_format_is_refused_with_the_fix(tmp_path: Path, net: Net) -> None:
+    ground = Keystore(tmp_path / "ground")
+    authority = Authority.create(name="fleet-ca")
+    ground.create_authority(authority, unprotected=True)
+    token, _ = ground.new_token(name="uav7", role="uav")
+    path = ground.authority_dir / "tokens" / f"{token.id_hex}.json"
+    doc = json.loads(path.read_bytes())
+    del doc["proof_public"]
+    doc["verifier"] = "00" * 32
+    path.write_text(json.dumps(doc))
+    service_session, endpoint = net.listener()
+    node_session = net.connector(endpoint, mode="client")
+    events: list[KeyServiceEvent] = []
+    with KeyService.from_keystore(service_session, ground, on_event=events.append) as service:
+        with pytest.raises(EnrollmentRefusedError) as info:
+            enroll(node_session, NodeIdentity.generate("uav7", role="uav"), token, timeout=5.0)
+        assert info.value.status is EnrollStatus.REFUSED
+        assert service.counters()["bad_record"] >= 1
+    assert [e.detail for e in events if e.kind == "error"] == [
+        f"enrollment token record {token.id_hex} has the old format (a verifier from which "
+        "proofs could be made: the record is as good as the token); it is refused: delete "
+        "it and issue a new token (skyseal keys enroll-token)"]
+
+
+def test_a_token_made_while_the_service_runs_enrolls_at_once(tmp_path: Path, net: Net) -> None:
+    ground = Keystore(tmp_path / "ground")
+    authority = Authority.create(name="fleet-ca")
+    ground.create_authority(authority, unprotected=True)
+    ground.new_token(name="uav1", role="uav")
+    service_session, endpoint = net.listener()
+    node_session = net.connector(endpoint, mode="client")
+    with KeyService.from_keystore(service_session, ground):
+        probe_token = new_token(name="probe", role="uav", authority=authority.certificate)[0]
+        wait_for(lambda: ask(node_session, probe_token,
+                             NodeIdentity.generate("probe", role="uav")) != [])
+        for name in ("uav7", "uav8"):
+            token, _ = ground.new_token(name=name, role="uav")
+            identity = NodeIdentity.generate(name, role="uav")
+            assert enroll(node_session, identity, token, timeout=5.0).certificate.name == name
+
+
+class Flood:
+    """Junk enrollment requests from a thread of their own, as fast as they are answered.
+
+    Random token ids, and ``known``'s id with proofs by a stranger's key; bounded
+    in count and time, it stops by itself.
+    """
+
+    def __init__(self, session: Session, known: EnrollmentToken, *, limit: int = 20_000,
+                 seconds: float = 20.0) -> None:
+        self.session, self.known = session, known
+        self.limit, self.seconds = limit, seconds
+        self.sent = 0
+        self.statuses: Counter[EnrollStatus] = Counter()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="junk-flood", daemon=True)
+        csr = NodeIdentity.generate("uav7", role="uav").request().to_der()
+        stranger = SigningKey.generate()
+        self._payloads: list[tuple[str, bytes]] = []
+        for i in range(64):
+            tid = known.token_id if i % 2 else os.urandom(16)
+            self._payloads.append((f"{KE_ENROLL}/{tid.hex()}", encode_request(
+                token_id=tid, proof_key=stranger, nonce=os.urandom(16), csr_der=csr)))
+
+    def __enter__(self) -> Flood:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10.0)
+
+    def _run(self) -> None:
+        deadline = time.monotonic() + self.seconds
+        while not self._stop.is_set() and self.sent < self.limit \
+                and time.monotonic() < deadline:
+            selector, payload = self._payloads[self.sent % len(self._payloads)]
+            for data in iter_replies(self.session, selector, payload=payload, timeout=1.0):
+                self.statuses[decode_reply(data).status] += 1
+            self.sent += 1
+
+
+def test_a_junk_flood_does_not_refuse_a_legitimate_enrollment(setup: Setup, net: Net,
+                                                              service: KeyService) -> None:
+    """Issue 10: junk at far more than the buckets (5/s, burst 10; per token 0.2/s, burst 3)
+    spent them before the proof was checked, and the owner's enrollment timed out."""
+    token = setup.fleet.new_token("uav7", role="uav")
+    attacker = net.connector(setup.endpoint, mode="client")  # an uncredentialed client
+    wait_services(attacker, setup.fleet)
+    with Flood(attacker, token) as flood:
+        # well past every burst before the owner asks, and still flooding while it does
+        wait_for(lambda: flood.sent >= 600, timeout=15.0)
+        identity = NodeIdentity.generate("uav7", role="uav")
+        result = enroll(setup.node_session, identity, token, timeout=3.0)
+        junk_during = flood.sent
+    assert result.certificate.name == "uav7"
+    counts = service.counters()
+    assert counts["enrolled"] == 1
+    assert counts["bad_proof"] >= 300
+    assert counts["unknown_token"] >= 300
+    assert junk_during >= 600
+    assert set(flood.statuses) == {EnrollStatus.REFUSED}  # junk is refused, never "busy"

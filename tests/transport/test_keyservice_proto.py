@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
-import hmac
 
 import pytest
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.asymmetric import ed25519
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from skyseal.crypto import Family, SigningKey
 from skyseal.keyring import Authority, NodeIdentity, new_token
 from skyseal.transport._ksproto import (
     MAX_CSR,
@@ -25,7 +28,10 @@ from skyseal.transport._ksproto import (
 )
 
 NOW = dt.datetime(2026, 6, 1, 12, tzinfo=dt.UTC)
-KEY = bytes(range(32))
+KEY = SigningKey.generate(Family.ED25519, rng=lambda n: bytes(range(n)))
+PUB = KEY.public()
+OTHER = SigningKey.generate(Family.ED25519, rng=lambda n: b"\x01" * n).public()
+CA = Authority.create(now=NOW)
 TID = bytes(range(16))
 NONCE = b"\xaa" * 16
 CSR = b"\x30\x03\x02\x01\x01"  # any bytes: the codec does not parse the CSR
@@ -39,34 +45,45 @@ class Clock:
         return self.t
 
 
-def test_mac_key_is_shared_by_token_and_record_and_hides_the_secret() -> None:
+def test_proof_key_is_derived_from_the_token_and_the_record_holds_only_its_public_half() -> None:
     authority = Authority.create(now=NOW)
     token, record = new_token(name="uav7", role="uav", authority=authority.certificate, now=NOW)
-    assert token.mac_key == record.mac_key
-    assert len(token.mac_key) == 32
-    assert token.secret not in token.mac_key
-    # K = HMAC-SHA256(verifier, label || 0x00 || id), verifier = SHA-256(label || id || secret)
-    verifier = hashlib.sha256(b"skyseal/v1/enroll-verifier\x00" + token.token_id
-                              + token.secret).digest()
-    want = hmac.new(verifier, b"skyseal/v1/enroll-mac\x00" + token.token_id,
-                    hashlib.sha256).digest()
-    assert token.mac_key == want
+    # seed = HKDF-SHA256(ikm = id || secret, salt = "", info = label || 0x00), 32 bytes
+    seed = HKDF(algorithm=hashes.SHA256(), length=32, salt=None,
+                info=b"skyseal/v2/enroll-key\x00").derive(token.token_id + token.secret)
+    public = ed25519.Ed25519PrivateKey.from_private_bytes(seed).public_key().public_bytes_raw()
+    assert record.proof_public == token.proof_public == public
+    assert record.verify_key == token.proof_key.public()
+    # nothing in the record is the secret or the private seed
+    stored = record.to_json()
+    for secret in (token.secret, seed):
+        assert secret.hex().encode() not in stored
     other, _ = new_token(name="uav7", role="uav", authority=authority.certificate, now=NOW)
-    assert other.mac_key != token.mac_key
+    assert other.proof_public != token.proof_public
 
 
 def test_request_round_trip_and_proof() -> None:
-    data = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR)
-    assert data[:5] == b"SKEQ\x01"
-    assert len(data) == 41 + len(CSR) + 32
+    data = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
+    assert data[:5] == b"SKEQ\x02"
+    assert len(data) == 41 + len(CSR) + 64
     req = decode_request(data)
     assert (req.token_id, req.nonce, req.csr_der, req.raw) == (TID, NONCE, CSR, data)
-    assert req.proof_ok(KEY)
-    assert not req.proof_ok(b"\x00" * 32)
+    assert req.proof_ok(PUB)
+    assert not req.proof_ok(OTHER)
+    # the proof is an Ed25519 signature over label || the request up to it
+    raw = PUB.crypto_key
+    assert isinstance(raw, ed25519.Ed25519PublicKey)
+    raw.verify(req.proof, b"skyseal/v2/enroll-proof\x00" + data[:-64])
+
+
+def test_a_proof_key_of_another_family_is_refused() -> None:
+    with pytest.raises(ValueError, match="Ed25519"):
+        encode_request(token_id=TID, proof_key=SigningKey.generate(Family.PQ), nonce=NONCE,
+                       csr_der=CSR)
 
 
 def test_every_flipped_request_byte_breaks_it() -> None:
-    data = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR)
+    data = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
     for i in range(len(data)):
         bad = bytearray(data)
         bad[i] ^= 0x01
@@ -74,20 +91,20 @@ def test_every_flipped_request_byte_breaks_it() -> None:
             req = decode_request(bytes(bad))
         except ProtocolError:
             continue  # header fields: refused as malformed
-        assert not req.proof_ok(KEY), f"byte {i} is not covered by the proof"
+        assert not req.proof_ok(PUB), f"byte {i} is not covered by the proof"
 
 
 def test_proof_binds_the_csr() -> None:
     """A captured proof does not fit another request (another CSR, token or nonce)."""
-    data = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR)
-    proof = data[-32:]
-    other = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR + b"\x00")
-    assert not decode_request(other[:-32] + proof).proof_ok(KEY)
+    data = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
+    proof = data[-64:]
+    other = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR + b"\x00")
+    assert not decode_request(other[:-64] + proof).proof_ok(PUB)
 
 
-@pytest.mark.parametrize("cut", [0, 1, 5, 40, 41, 45, 46 + 31])
+@pytest.mark.parametrize("cut", [0, 1, 5, 40, 41, 45, 46 + 63])
 def test_truncated_requests_are_malformed(cut: int) -> None:
-    data = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR)
+    data = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
     with pytest.raises(ProtocolError):
         decode_request(data[:cut])
     with pytest.raises(ProtocolError):
@@ -96,32 +113,48 @@ def test_truncated_requests_are_malformed(cut: int) -> None:
 
 def test_request_limits() -> None:
     with pytest.raises(ValueError, match="length"):
-        encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=b"")
+        encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=b"")
     with pytest.raises(ValueError, match="length"):
-        encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=b"x" * (MAX_CSR + 1))
+        encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=b"x" * (MAX_CSR + 1))
     with pytest.raises(ValueError, match="length"):
-        encode_request(token_id=TID[:15], mac_key=KEY, nonce=NONCE, csr_der=CSR)
-    big = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=b"x" * MAX_CSR)
-    assert decode_request(big).proof_ok(KEY)
-    wrong_version = bytearray(big)
-    wrong_version[4] = 2
+        encode_request(token_id=TID[:15], proof_key=KEY, nonce=NONCE, csr_der=CSR)
+    big = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=b"x" * MAX_CSR)
+    assert decode_request(big).proof_ok(PUB)
+    for version in (1, 3):  # version 1 (an HMAC proof) is gone
+        wrong_version = bytearray(big)
+        wrong_version[4] = version
+        with pytest.raises(ProtocolError):
+            decode_request(bytes(wrong_version))
+
+
+def test_a_version_1_request_is_malformed() -> None:
+    """The first format: the same header with version 1 and a 32-byte HMAC proof."""
+    v1 = b"SKEQ\x01" + TID + NONCE + len(CSR).to_bytes(4, "big") + CSR + b"\x00" * 32
     with pytest.raises(ProtocolError):
-        decode_request(bytes(wrong_version))
+        decode_request(v1)
 
 
-def test_reply_round_trip_mac_bound_to_the_request() -> None:
-    request = encode_request(token_id=TID, mac_key=KEY, nonce=NONCE, csr_der=CSR)
-    data = encode_reply(mac_key=KEY, request=request, cert_der=b"cert", authority_der=b"ca",
-                        policy=b"", crl_der=b"crl")
+@pytest.mark.parametrize("family", ["ed25519", "p256", "pq"])
+def test_reply_round_trip_signed_by_the_authority_and_bound_to_the_request(family: str) -> None:
+    ca = CA if family == "ed25519" else Authority.create(family=family, now=NOW)
+    key = ca.certificate.verify_key
+    request = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
+    data = encode_reply(authority_key=ca.signing_key, request=request, cert_der=b"cert",
+                        authority_der=b"ca", policy=b"", crl_der=b"crl")
     reply = decode_reply(data)
     assert reply.status is EnrollStatus.OK
     assert (reply.cert_der, reply.authority_der, reply.policy, reply.crl_der) == (
         b"cert", b"ca", b"", b"crl")
-    assert reply.mac_ok(KEY, request)
-    assert not reply.mac_ok(b"\x01" * 32, request)
+    assert reply.signature_ok(key, request)
+    digest = (b"skyseal/v2/enroll-reply\x00" + hashlib.sha256(request).digest()
+              + hashlib.sha256(reply.signed).digest())
+    assert key.verify(reply.signature, digest)
+    assert not reply.signature_ok(Authority.create(now=NOW).certificate.verify_key, request)
     # a reply to an earlier attempt (other nonce) does not authenticate this one
-    again = encode_request(token_id=TID, mac_key=KEY, nonce=b"\xbb" * 16, csr_der=CSR)
-    assert not reply.mac_ok(KEY, again)
+    again = encode_request(token_id=TID, proof_key=KEY, nonce=b"\xbb" * 16, csr_der=CSR)
+    assert not reply.signature_ok(key, again)
+    if family == "pq":
+        return  # 3309-byte signatures: the flip loop below is for the short ones
     for i in range(len(data)):
         bad = bytearray(data)
         bad[i] ^= 0x80
@@ -129,26 +162,41 @@ def test_reply_round_trip_mac_bound_to_the_request() -> None:
             flipped = decode_reply(bytes(bad))
         except ProtocolError:
             continue
-        assert not flipped.mac_ok(KEY, request), f"byte {i} is not covered by the MAC"
+        assert not flipped.signature_ok(key, request), f"byte {i} is not covered"
 
 
 def test_status_replies() -> None:
+    key = CA.certificate.verify_key
     for status in EnrollStatus:
         if status is EnrollStatus.OK:
             with pytest.raises(ValueError, match="OK"):
                 encode_status(status)
             continue
         data = encode_status(status)
+        assert data[:5] == b"SKEP\x02"
         assert len(data) == 6
         reply = decode_reply(data)
         assert reply.status is status
-        assert not reply.mac_ok(KEY, b"anything")  # a refusal is never authenticated
+        assert not reply.signature_ok(key, b"anything")  # a refusal is never authenticated
         with pytest.raises(ProtocolError):
             decode_reply(data + b"\x00")
     with pytest.raises(ProtocolError):
-        decode_reply(b"SKEP\x01\x63")  # unknown status
+        decode_reply(b"SKEP\x02\x63")  # unknown status
     with pytest.raises(ProtocolError):
-        decode_reply(b"SKEP\x01\x00")  # OK without fields
+        decode_reply(b"SKEP\x02\x00")  # OK without fields
+    with pytest.raises(ProtocolError):
+        decode_reply(b"SKEP\x01\x01")  # version 1
+
+
+def test_an_ok_reply_without_a_signature_is_malformed() -> None:
+    request = encode_request(token_id=TID, proof_key=KEY, nonce=NONCE, csr_der=CSR)
+    data = encode_reply(authority_key=CA.signing_key, request=request, cert_der=b"cert",
+                        authority_der=b"ca", policy=b"", crl_der=b"")
+    unsigned = data[:-(4 + 64)] + b"\x00\x00\x00\x00"
+    with pytest.raises(ProtocolError):
+        decode_reply(unsigned)
+    with pytest.raises(ProtocolError):
+        decode_reply(data[:-1])
 
 
 @settings(max_examples=300, deadline=None)
@@ -164,10 +212,10 @@ def test_decoders_return_or_raise_protocol_error(data: bytes) -> None:
 @settings(max_examples=50, deadline=None)
 @given(st.binary(min_size=1, max_size=300), st.binary(min_size=16, max_size=16))
 def test_request_round_trip_any_csr(csr: bytes, nonce: bytes) -> None:
-    data = encode_request(token_id=TID, mac_key=KEY, nonce=nonce, csr_der=csr)
+    data = encode_request(token_id=TID, proof_key=KEY, nonce=nonce, csr_der=csr)
     req = decode_request(data)
     assert req.csr_der == csr
-    assert req.proof_ok(KEY)
+    assert req.proof_ok(PUB)
 
 
 def test_token_bucket() -> None:
