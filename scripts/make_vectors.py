@@ -215,6 +215,11 @@ def build() -> dict[str, object]:
     bad[FIXED_LEN + len(KE) + 8 + 40] ^= 0xFF
     add("decrypt-failed-wrap", resign(bytes(bad), gsk, 64), expect="decrypt_failed",
         note="validly signed by a member, but its wrapped key is damaged")
+    kc = bytearray(sender(gsk, label="kc").seal(b"x", keyexpr=KE))
+    kc[len(kc) - 64 - (32 + 1 + 16)] ^= 0x01  # the body's first byte: the key commitment
+    add("decrypt-failed-key-commitment", resign(bytes(kc), gsk, 64), expect="decrypt_failed",
+        note="validly signed by a member, its key block and ciphertext intact, but the "
+        "body's key commitment does not name the key the block wraps (§5)")
 
     # Sequence jumps (§6, the cost rule): a member that sets seq as it likes, re-signed.
     # Signed-only, so rewriting seq needs no re-encryption; the window is the same.
@@ -248,11 +253,11 @@ def build() -> dict[str, object]:
         suites=signed, before=["seq-max-first"], note="then 2^64-2: accepted")
 
     # Whole-envelope limit (§7, §8 step 1): judged on the length alone, before parsing.
-    limit = 1024 + envelope_overhead(suite_by_name("ed25519"))  # 1024 + 7065
+    limit = 1024 + envelope_overhead(suite_by_name("ed25519"))  # 1024 + 7097
     head = s.seal(b"x", keyexpr=KE, include_key=True)
     add("too-large-before-parse", head + bytes(limit + 1 - len(head)), expect="too_large",
         max_payload=1024, note="known sender id, trailing junk, one byte over max_payload + O "
-        "(O = 7065 for ed25519): too_large on its length, never parsed or hashed")
+        "(O = 7097 for ed25519): too_large on its length, never parsed or hashed")
     add("malformed-at-size-limit", head + bytes(limit - len(head)), expect="malformed",
         max_payload=1024, note="the same at exactly max_payload + O: parsed, trailing bytes")
     return {

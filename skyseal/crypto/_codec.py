@@ -198,7 +198,7 @@ def parse(data: bytes | memoryview, suites: dict[int, Suite]) -> Parsed:
     aad_end = off
     if off + body_len + suite.sig_len != n:
         raise _malformed()
-    if suite.encrypted and kind == KIND_DATA and body_len < 16:
+    if suite.encrypted and kind == KIND_DATA and body_len < 48:  # key commitment + GCM tag
         raise _malformed()
     if kind == KIND_KEY and body_len:
         raise _malformed()

@@ -48,7 +48,7 @@ from skyseal.crypto._replay import ReplayGuard
 from skyseal.crypto._suites import DEFAULT_SUITE, Suite, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, Reason, Rejected
 
-__all__ = ["Clock", "Opened", "Receiver", "Sender"]
+__all__ = ["COMMIT_LEN", "Clock", "Opened", "Receiver", "Sender", "key_commitment"]
 
 Clock = Callable[[], int]
 """Injected clock: microseconds since the Unix epoch (UTC)."""
@@ -63,9 +63,21 @@ DEFAULT_KEY_RETAIN_SECONDS: Final = 5.0
 DEFAULT_LATE_CHECKS_PER_SECOND: Final = 64.0
 DEFAULT_LATE_CHECKS_BURST: Final = 256
 _KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
+_COMMIT_LABEL: Final = b"skyseal/v1/key-commitment\x00"
+COMMIT_LEN: Final = 32
+"""Bytes of the key commitment that opens every encrypted DATA body (spec §5)."""
+_TAG_LEN: Final = 16
+_BODY_EXTRA: Final = COMMIT_LEN + _TAG_LEN  # an encrypted body beyond its plaintext
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
 _US: Final = 1_000_000
+
+
+def key_commitment(sender_id: bytes, epoch: int, key_id: int, content_key: bytes) -> bytes:
+    """The 32 bytes an encrypted DATA body starts with: a hash of its content key and
+    stream (spec §5, "Key commitment")."""
+    return hashlib.sha256(_COMMIT_LABEL + sender_id + epoch.to_bytes(8, "big")
+                          + key_id.to_bytes(4, "big") + content_key).digest()
 
 
 def _wrap_info(suite: Suite, sender_id: bytes, epoch: int, key_id: int, rcpt_id: bytes) -> bytes:
@@ -85,12 +97,12 @@ def envelope_overhead(suite: Suite) -> int:
     """The most bytes an envelope of ``suite`` can hold beyond its payload (spec §7).
 
     Fixed header, the longest key expression and content type, ``body_len``, the
-    signature and, for encrypting suites, the AES-GCM tag and 64 recipients each
-    with an id and a wrapped key.
+    signature and, for encrypting suites, the key commitment, the AES-GCM tag and
+    64 recipients each with an id and a wrapped key.
     """
     out = FIXED_LEN + MAX_KEYEXPR + MAX_CTYPE + 4 + suite.sig_len
     if suite.encrypted:
-        out += 16 + MAX_RECIPIENTS * (8 + suite.wrap_len)
+        out += _BODY_EXTRA + MAX_RECIPIENTS * (8 + suite.wrap_len)
     return out
 
 
@@ -184,6 +196,7 @@ class Sender:
         "_burst",
         "_burst_left",
         "_clock",
+        "_commit",
         "_key_id",
         "_key_sent_at",
         "_key_started_at",
@@ -252,6 +265,7 @@ class Sender:
         self._rcpt_bytes = b""
         self._keyblock = b""
         self._aead: AESGCM | None = None
+        self._commit = b""
         self._key_id = 0
         self._key_started_at = 0
         self._key_sent_at = 0
@@ -343,6 +357,7 @@ class Sender:
         if len(content_key) != 32:
             raise EnvelopeValueError("rng returned the wrong number of bytes")
         self._aead = AESGCM(content_key)
+        self._commit = key_commitment(self._sender_id, self.epoch, self._key_id, content_key)
         self._keyblock = b"".join(
             k.wrap(content_key, _wrap_info(self.suite, self._sender_id, self.epoch,
                                            self._key_id, k.rcpt_id))
@@ -392,7 +407,7 @@ class Sender:
         if nonce is None:
             return self._finish(header, data)
         assert self._aead is not None
-        return self._finish(header, self._aead.encrypt(nonce, data, header))
+        return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))
 
     def seal_into(
         self,
@@ -429,7 +444,7 @@ class Sender:
             raise EnvelopeValueError("out cannot be resized while a view of it exists") from None
         header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
         start = len(header)
-        end = start + len(data) + (0 if nonce is None else 16)
+        end = start + len(data) + (0 if nonce is None else _BODY_EXTRA)
         if len(out) < end:
             out.extend(bytes(end - len(out)))
         del out[end:]
@@ -439,7 +454,8 @@ class Sender:
                 view[start:end] = data
             else:
                 assert self._aead is not None
-                self._aead.encrypt_into(nonce, data, header, view[start:end])
+                view[start : start + COMMIT_LEN] = self._commit
+                self._aead.encrypt_into(nonce, data, header, view[start + COMMIT_LEN : end])
             digest = hashlib.sha256(view).digest()  # hashlib lets go of the GIL for large data
         out += self._signing_key.sign(SIG_LABEL + digest)
         return out
@@ -483,7 +499,7 @@ class Sender:
             sender_id=self._sender_id, epoch=self.epoch, seq=seq, timestamp=now,
             key_id=self._key_id, nonce=nonce, keyexpr=raw_key, ctype=raw_ctype,
             recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
-            keyblock=self._keyblock if with_key else b"", body_len=len(data) + 16,
+            keyblock=self._keyblock if with_key else b"", body_len=len(data) + _BODY_EXTRA,
         )
         self._messages_on_key += 1
         return header, data, nonce
@@ -634,7 +650,8 @@ class Receiver:
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
         try:
-            self._key_cache: KeyCache[AESGCM] = KeyCache(key_cache_size)
+            # (sender, epoch, key id) -> the content key's cipher and its commitment
+            self._key_cache: KeyCache[tuple[AESGCM, bytes]] = KeyCache(key_cache_size)
             self._replay = ReplayGuard(window=replay_window)
             self._late = LateBudget(rate=late_checks_per_second, burst=late_checks_burst)
         except ValueError as exc:
@@ -731,7 +748,7 @@ class Receiver:
         # 2-4. version, suite, structure
         p = parse(view, accepted)
         suite = p.suite
-        if p.body_len > cap + (16 if suite.encrypted else 0):
+        if p.body_len > cap + (_BODY_EXTRA if suite.encrypted else 0):
             raise Rejected(Reason.TOO_LARGE)
         # 5. bound key expression; concrete, even when it is the one the sample came on
         # (a Zenoh put on fleet/*/cmd/land reaches every matching subscriber with that key)
@@ -799,17 +816,20 @@ class Receiver:
         payload = b""
         if suite.encrypted:
             # 13. content key
-            aead = self._key_cache.get(p.sender_id, p.epoch, p.key_id)
-            if aead is None and p.keyblock_start >= 0:
-                aead = self._unwrap(view, p, my_index)
-            if aead is None:
+            entry = self._key_cache.get(p.sender_id, p.epoch, p.key_id)
+            if entry is None and p.keyblock_start >= 0:
+                entry = self._unwrap(view, p, my_index)
+            if entry is None:
                 raise Rejected(Reason.UNKNOWN_KEY)
-            # 14. body
+            # 14. body: the key commitment first (every recipient that accepts this
+            # envelope holds the one key it names), then AES-GCM
             if p.kind == KIND_DATA:
+                aead, commit = entry
+                body = p.aad_end + COMMIT_LEN
+                if view[p.aad_end : body] != commit:
+                    raise Rejected(Reason.DECRYPT_FAILED)
                 try:
-                    payload = aead.decrypt(
-                        p.nonce, view[p.aad_end : p.sig_start], view[: p.aad_end]
-                    )
+                    payload = aead.decrypt(p.nonce, view[body : p.sig_start], view[: p.aad_end])
                 except InvalidTag:
                     raise Rejected(Reason.DECRYPT_FAILED) from None
         else:
@@ -904,7 +924,7 @@ class Receiver:
         except Rejected as exc:
             return exc.reason
         suite = p.suite
-        if p.body_len > cap + (16 if suite.encrypted else 0):
+        if p.body_len > cap + (_BODY_EXTRA if suite.encrypted else 0):
             return Reason.TOO_LARGE
         if p.keyexpr != raw_keyexpr:
             return Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
@@ -943,7 +963,7 @@ class Receiver:
         view: bytes | memoryview,
         p: Parsed,
         index: int,
-    ) -> AESGCM:
+    ) -> tuple[AESGCM, bytes]:
         assert self._dkey is not None
         w = p.suite.wrap_len
         start = p.keyblock_start + index * w
@@ -952,7 +972,7 @@ class Receiver:
         key = self._dkey.unwrap(bytes(view[start : start + w]), info)
         if key is None:
             raise Rejected(Reason.DECRYPT_FAILED)
-        aead = AESGCM(key)
-        self._key_cache.put(p.sender_id, p.epoch, p.key_id, aead)
-        return aead
+        entry = (AESGCM(key), key_commitment(p.sender_id, p.epoch, p.key_id, key))
+        self._key_cache.put(p.sender_id, p.epoch, p.key_id, entry)
+        return entry
 

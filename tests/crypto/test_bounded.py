@@ -43,7 +43,13 @@ from skyseal.crypto._codec import (
     pack_header,
 )
 from skyseal.crypto._replay import ReplayGuard
-from skyseal.crypto._stream import MAX_PAYLOAD_LIMIT, _wrap_info, envelope_overhead
+from skyseal.crypto._stream import (
+    COMMIT_LEN,
+    MAX_PAYLOAD_LIMIT,
+    _wrap_info,
+    envelope_overhead,
+    key_commitment,
+)
 from tests.conftest import T0, FakeClock, Node, make_node, make_pair
 
 KE: Final = "fleet/uav1/cmd/setpoint"
@@ -72,9 +78,10 @@ def craft(node: Node, suite: Suite, *, epoch: int, seq: int, timestamp: int, key
             suite=suite, kind=KIND_DATA, flags=FLAG_KEYBLOCK if keyblock else 0, sender_id=sid,
             epoch=epoch, seq=seq, timestamp=timestamp, key_id=key_id, nonce=nonce,
             keyexpr=KE.encode(), ctype=b"", recipients=rcpt.rcpt_id, rcpt_count=1,
-            keyblock=wrapped if keyblock else b"", body_len=len(payload) + 16,
+            keyblock=wrapped if keyblock else b"", body_len=COMMIT_LEN + len(payload) + 16,
         )
-        body = AESGCM(CONTENT_KEY).encrypt(nonce, payload, header)
+        body = key_commitment(sid, epoch, key_id, CONTENT_KEY) \
+            + AESGCM(CONTENT_KEY).encrypt(nonce, payload, header)
     else:
         header = pack_header(
             suite=suite, kind=KIND_DATA, flags=0, sender_id=sid, epoch=epoch, seq=seq,

@@ -7,6 +7,7 @@ import struct
 from collections.abc import Callable
 
 import pytest
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from skyseal.crypto import (
     DecryptionKey,
@@ -20,9 +21,18 @@ from skyseal.crypto import (
     SigningKey,
     StaticTrust,
     allow_all,
+    suite_by_name,
 )
-from skyseal.crypto._codec import FIXED_LEN
-from tests.conftest import FakeClock, Pair, make_node, make_pair
+from skyseal.crypto._codec import (
+    FIXED_LEN,
+    FLAG_KEYBLOCK,
+    KIND_DATA,
+    SIG_LABEL,
+    nonce_for,
+    pack_header,
+)
+from skyseal.crypto._stream import COMMIT_LEN, _wrap_info, key_commitment
+from tests.conftest import FakeClock, Node, Pair, make_node, make_pair
 
 KE = "fleet/uav1/cmd/setpoint"
 CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
@@ -466,3 +476,57 @@ def test_p256_signatures_are_low_s_and_the_twin_is_refused() -> None:
         twin = sig[:32] + (n - s).to_bytes(32, "big")
         assert not key.public().verify(twin, data)
     assert not key.public().verify(bytes(32) + sig[32:], b"message 63")  # r = 0
+
+
+# --- key commitment (spec §5) -----------------------------------------------------------
+
+
+def _two_keys_envelope(clock: FakeClock, *, commit_to: int, encrypt_with: int) -> tuple[
+        bytes, list[Node], Node]:
+    """What a malicious sender (a member, signing validly) can build: one envelope whose
+    key block wraps a *different* content key for each of two recipients. The body is
+    encrypted under key ``encrypt_with`` and commits to key ``commit_to``."""
+    gcs = make_node("gcs1", "gcs")
+    rcpts = sorted((make_node("uav1", "uav"), make_node("uav2", "uav")),
+                   key=lambda n: n.decryption.public().rcpt_id)
+    keys = [bytes([1]) * 32, bytes([2]) * 32]
+    suite, sid, epoch, key_id, seq = suite_by_name("ed25519"), gcs.signing.public().sender_id, \
+        7, 1, 1
+    wraps = b"".join(
+        r.decryption.public().wrap(k, _wrap_info(suite, sid, epoch, key_id,
+                                                 r.decryption.public().rcpt_id))
+        for r, k in zip(rcpts, keys, strict=True))
+    nonce = nonce_for(key_id, seq)
+    payload = b"land"
+    header = pack_header(
+        suite=suite, kind=KIND_DATA, flags=FLAG_KEYBLOCK, sender_id=sid, epoch=epoch, seq=seq,
+        timestamp=clock(), key_id=key_id, nonce=nonce, keyexpr=KE.encode(), ctype=b"",
+        recipients=b"".join(r.decryption.public().rcpt_id for r in rcpts), rcpt_count=2,
+        keyblock=wraps, body_len=COMMIT_LEN + len(payload) + 16)
+    body = key_commitment(sid, epoch, key_id, keys[commit_to]) \
+        + AESGCM(keys[encrypt_with]).encrypt(nonce, payload, header)
+    env = header + body
+    return env + gcs.signing.sign(SIG_LABEL + hashlib.sha256(env).digest()), rcpts, gcs
+
+
+def _open_as(clock: FakeClock, env: bytes, me: Node, sender: Node) -> Reason | bytes:
+    rcv = Receiver(trust=StaticTrust([sender.peer()]), authorize=allow_all, clock=clock,
+                   decryption_key=me.decryption, started_at_us=clock())
+    try:
+        return rcv.open(env, keyexpr=KE).payload
+    except Rejected as exc:
+        return exc.reason
+
+
+def test_one_envelope_never_opens_under_a_key_it_does_not_commit_to(clock: FakeClock) -> None:
+    """AES-GCM alone does not commit to its key: a sender that wraps different content
+    keys for two recipients could (with a crafted ciphertext) show each a different
+    plaintext. The body's key commitment is signed with the envelope, so a recipient
+    whose unwrapped key is not the committed one refuses it, even when GCM would open."""
+    env, (first, second), gcs = _two_keys_envelope(clock, commit_to=0, encrypt_with=1)
+    # the second recipient's key opens the ciphertext, but it is not the committed key
+    assert _open_as(clock, env, second, gcs) is Reason.DECRYPT_FAILED
+    assert _open_as(clock, env, first, gcs) is Reason.DECRYPT_FAILED  # GCM fails for it
+    honest, (a, b), g = _two_keys_envelope(clock, commit_to=0, encrypt_with=0)
+    assert _open_as(clock, honest, a, g) == b"land"
+    assert _open_as(clock, honest, b, g) is Reason.DECRYPT_FAILED
