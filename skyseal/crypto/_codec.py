@@ -119,10 +119,12 @@ def _malformed() -> Rejected:
 def keyexpr_is_valid(raw: bytes) -> bool:
     """True when ``raw`` is a concrete Zenoh key expression envelope v1 may name: 1 to
     1024 bytes of UTF-8, no wildcard (``*``, ``$``, ``?``, ``#``), no control character
-    (NUL and the other C0 codes, DEL). Cached: a receiver asks for every sample, of the
-    few key expressions its routes carry."""
+    (NUL and the other C0 codes, DEL), no empty chunk (no leading or trailing ``/``, no
+    ``//``): Zenoh's canonical form of a key. Cached: a receiver asks for every sample,
+    of the few key expressions its routes carry."""
     if not raw or len(raw) > MAX_KEYEXPR or not _WILDCARDS.isdisjoint(raw) \
-            or not _CONTROL.isdisjoint(raw):
+            or not _CONTROL.isdisjoint(raw) or raw[:1] == b"/" or raw[-1:] == b"/" \
+            or b"//" in raw:
         return False
     try:
         raw.decode("utf-8")

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Final
 
 from skyseal.crypto import Opened, Reason, Receiver, Rejected, Suite, TrustStore
+from skyseal.crypto._codec import KIND_KEY
 from skyseal.keyring import KeyringValueError, matches
 from skyseal.transport._fanout import FanOut
 from skyseal.transport._hold import Held, HoldBook
@@ -70,6 +71,7 @@ __all__ = [
 ]
 
 _MAGIC: Final = b"SKSL"
+_KIND_AT: Final = 6  # offset of the envelope's kind byte (docs/envelope-v1.md §2.1)
 _MATCH_CACHE: Final = 1024
 _MAX_STREAMS: Final = 4096  # verified streams remembered (least recently verified go first)
 # samples kept per stream in the unverified class: a new publisher's first burst (before
@@ -820,6 +822,10 @@ class ReceiveCore:
         return self._reopen(self._holds.take_key(sender_id, keyexpr))
 
     def _on_key_reply(self, reply: _KeyReply) -> list[Action]:
+        if len(reply.envelope) <= _KIND_AT or reply.envelope[_KIND_AT] != KIND_KEY:
+            # only a KEY envelope answers a key query: an authentic DATA envelope opened
+            # here would spend its sequence number, and its real copy would be REPLAYED
+            return [Reject(None, reply.keyexpr, Reason.MALFORMED)]
         try:
             opened = self._receiver.open(reply.envelope, keyexpr=reply.keyexpr)
         except Rejected as exc:

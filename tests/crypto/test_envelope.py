@@ -442,7 +442,9 @@ def test_family_mismatch_receiver_config(clock: FakeClock) -> None:
 
 
 @pytest.mark.parametrize("bound", ["fleet/uav*/cmd/setpoint", "fleet/uav1/cmd/set#oint",
-                                   "fleet/uav1/cmd/setp\x00int", "fleet/uav1/cmd/setp\x7fint"])
+                                   "fleet/uav1/cmd/setp\x00int", "fleet/uav1/cmd/setp\x7fint",
+                                   "fleet/uav1/cmd//etpoint", "/leet/uav1/cmd/setpoint",
+                                   "fleet/uav1/cmd/setpoin/"])
 def test_a_signed_key_expression_that_is_not_concrete_is_malformed_even_on_its_own_key(
         pair: Pair, bound: str) -> None:
     """An insider signs an envelope bound to a wildcard (or control-character) key and

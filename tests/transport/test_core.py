@@ -189,6 +189,21 @@ def test_a_key_reply_releases_what_waited(rig: Rig) -> None:
     assert reasons(rig.drain()) == [Reason.MALFORMED]
 
 
+def test_a_data_envelope_as_a_key_reply_does_not_spend_its_sequence_number(rig: Rig) -> None:
+    """A rogue responder answers a key query with a genuine DATA envelope it captured
+    before it reached this receiver: opening it as a reply would commit its sequence
+    number, and the real copy would then be REPLAYED (a lost command)."""
+    sub = rig.sub(CMD)
+    s = rig.sender()
+    sid = rig.members.gcs.sender_id
+    rig.feed(sub, s.seal(b"held", keyexpr=CMD, include_key=False))
+    assert rig.drain() == [AskKey(sid, CMD)]
+    captured = s.seal(b"land", keyexpr=CMD, include_key=True)
+    rig.core.post_key_reply(sid, CMD, captured)
+    assert reasons(rig.drain()) == [Reason.MALFORMED]
+    assert payloads(rig.feed(sub, captured) + rig.drain()) == [b"held", b"land"]
+
+
 def test_a_sample_released_by_a_key_reply_is_not_overtaken_inline(rig: Rig) -> None:
     """The worker delivers released samples outside the node's lock: until it says done(),
     a newer sample of that stream must queue behind them, not open inline."""
