@@ -855,7 +855,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = _add(cmds, "enroll-token", _cmd_enroll_token,
              help_text="make a one-time enrollment token for a new node",
              epilog="The token (sks1-...) is printed once on stdout; the authority keeps only\n"
-                    "a hash of its secret. It also pins the authority for the new node. The\n"
+                    "a public key derived from its secret, which checks the node's proof but\n"
+                    "cannot make one. It also pins the authority for the new node. The\n"
                     "key service issues the name and role bound into the token, nothing else.\n"
                     "A name that already has a valid certificate is refused unless --replace,\n"
                     "which revokes that certificate (superseded) now; this needs the authority\n"
