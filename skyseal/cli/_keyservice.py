@@ -170,14 +170,15 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
 def _read_token(args: argparse.Namespace) -> str:
     if args.token is not None:
         return str(args.token)
+    from skyseal.keyring._files import read_private  # noqa: PLC0415 - the file rule
+
     path = str(args.token_file)
     if path == "-":
         return sys.stdin.readline().strip()
-    try:
-        return Path(path).read_text(encoding="ascii").strip()
-    except (OSError, UnicodeDecodeError) as exc:
-        why = exc.strerror if isinstance(exc, OSError) else "not a token file"
-        raise CliError(f"cannot read token file {path}: {why}") from None
+    try:  # a one-time secret: a private file (docs/keystore.md §3)
+        return read_private(Path(path), what="token file").decode("ascii").strip()
+    except UnicodeDecodeError:
+        raise CliError(f"cannot read token file {path}: not a token file") from None
 
 
 def _cmd_enroll(args: argparse.Namespace) -> int:

@@ -55,10 +55,13 @@ from skyseal.keyring._common import (
     validate_name,
     validate_role,
 )
+from skyseal.keyring._files import read_public
 from skyseal.keyring._keyexpr import Chunks, _includes, _intersects, _split
 from skyseal.keyring.errors import (
     KeyExprError,
     KeyringValueError,
+    KeystoreError,
+    KeystoreNotFoundError,
     PolicyError,
 )
 
@@ -210,11 +213,14 @@ def read_grants(path: str | Path) -> tuple[Grant, ...]:
         PolicyError: unreadable file, invalid TOML or an invalid grant.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) else "not UTF-8"
-        raise PolicyError(f"{p}: cannot read grants file: {reason}") from None
+    try:  # a public file (docs/keystore.md §3): regular, no symlink, not g/o writable
+        text = read_public(p, what="grants file").decode("utf-8")
+    except KeystoreNotFoundError:
+        raise PolicyError(f"{p}: cannot read grants file: no such file") from None
+    except KeystoreError as exc:
+        raise PolicyError(str(exc)) from None
+    except UnicodeDecodeError:
+        raise PolicyError(f"{p}: cannot read grants file: not UTF-8") from None
     return parse_grants(text, source=str(p))
 
 

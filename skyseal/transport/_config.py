@@ -301,11 +301,16 @@ class SessionConfig:
         Raises:
             TransportConfigError: unreadable file, bad TOML or bad values (with the file name).
         """
+        from skyseal.keyring import KeystoreError  # noqa: PLC0415 - the file rule
+        from skyseal.keyring._files import read_public  # noqa: PLC0415
+
         p = Path(path)
-        try:
-            doc = tomllib.loads(p.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise TransportConfigError(f"{p}: cannot read: {exc.strerror}") from exc
+        try:  # a public file (docs/keystore.md §3): regular, no symlink, not g/o writable
+            doc = tomllib.loads(read_public(p, what="session configuration").decode("utf-8"))
+        except KeystoreError as exc:
+            raise TransportConfigError(str(exc)) from None
+        except UnicodeDecodeError:
+            raise TransportConfigError(f"{p}: not UTF-8 text") from None
         except tomllib.TOMLDecodeError as exc:
             raise TransportConfigError(f"{p}: {exc}") from exc
         section = doc.get("session", doc)

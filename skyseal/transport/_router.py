@@ -133,9 +133,16 @@ class Router:
             TransportConfigError: unreadable or invalid file.
             ConnectError: a listen endpoint cannot be opened.
         """
+        from skyseal.keyring import KeystoreError, KeystoreNotFoundError  # noqa: PLC0415
+        from skyseal.keyring._files import read_public  # noqa: PLC0415 - the file rule
+
         p = Path(path)
-        if not p.is_file():
-            raise TransportConfigError(f"{p}: no such configuration file")
+        try:  # a public file (docs/keystore.md §3); zenoh then reads it by name
+            read_public(p, what="router configuration")
+        except KeystoreNotFoundError:
+            raise TransportConfigError(f"{p}: no such configuration file") from None
+        except KeystoreError as exc:
+            raise TransportConfigError(str(exc)) from None
         try:
             with translating():
                 conf = zenoh.Config.from_file(str(p))

@@ -92,6 +92,7 @@ def test_keyservice_and_enroll_processes(tmp_path: Path, ground: Keystore,
     token, _ = ground.new_token(name="uav7", role="uav")
     token_file = tmp_path / "uav7.token"
     token_file.write_text(token.to_string() + "\n")
+    token_file.chmod(0o600)  # a one-time secret: a private file (docs/keystore.md §3)
     node = Keystore(tmp_path / "drone")
 
     done = run("enroll", "uav7", "--role", "uav", "--token-file", str(token_file),
