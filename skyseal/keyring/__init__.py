@@ -73,6 +73,13 @@ from skyseal.keyring._revocation import (
     RevocationReason,
     RevocationStore,
 )
+from skyseal.keyring._rotation import (
+    DEFAULT_TRANSITION_WINDOW,
+    AnchoredPolicyStore,
+    AnchoredRevocationStore,
+    AuthorityTransition,
+    TrustAnchors,
+)
 from skyseal.keyring._trust import FleetTrust, PolicyAuthorizer
 from skyseal.keyring._zenohcfg import (
     LinkNode,
@@ -105,11 +112,15 @@ __all__ = [
     "DEFAULT_CRL_INTERVAL",
     "DEFAULT_NODE_VALIDITY",
     "DEFAULT_TOKEN_TTL",
+    "DEFAULT_TRANSITION_WINDOW",
     "NAME_PLACEHOLDER",
     "NODE_INFO_OID",
     "SKYSEAL_ARC",
+    "AnchoredPolicyStore",
+    "AnchoredRevocationStore",
     "Authority",
     "AuthorityCertificate",
+    "AuthorityTransition",
     "CertificateError",
     "CorruptFileError",
     "DiskTokenBook",
@@ -149,6 +160,7 @@ __all__ = [
     "Subscribers",
     "TokenBook",
     "TokenRecord",
+    "TrustAnchors",
     "ZenohConfigSet",
     "canonize",
     "default_root",

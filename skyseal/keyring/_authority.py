@@ -21,6 +21,7 @@ from skyseal.keyring._certs import (
 from skyseal.keyring._common import resolve_now, to_us, validate_name, validate_role
 from skyseal.keyring._policy import Grant, Policy
 from skyseal.keyring._revocation import Revocation, RevocationList
+from skyseal.keyring._rotation import DEFAULT_TRANSITION_WINDOW, AuthorityTransition
 from skyseal.keyring.errors import CertificateError, IssueRefusedError, KeyringValueError
 
 __all__ = [
@@ -161,6 +162,44 @@ class Authority:
     def family(self) -> Family:
         """The authority key's family."""
         return self._certificate.family
+
+    def rotate(
+        self,
+        *,
+        name: str | None = None,
+        family: Family | str | None = None,
+        validity: dt.timedelta = DEFAULT_AUTHORITY_VALIDITY,
+        window: dt.timedelta = DEFAULT_TRANSITION_WINDOW,
+        now: dt.datetime | None = None,
+        rng: Random | None = None,
+    ) -> tuple[Authority, AuthorityTransition]:
+        """A successor authority (fresh key) and the transition cross-signed by both.
+
+        This authority signs the successor's key (the *forward* certificate a
+        node that pins only this authority verifies) and the successor signs
+        this one's (the *backward* certificate); both are valid for ``window``
+        from ``now``, after which this authority is retired everywhere
+        (docs/keystore.md, "Authority rotation").
+
+        Args:
+            name: the successor's CN (default: this authority's).
+            family: its key family (default: this authority's).
+            validity: how long its root certificate is valid.
+            window: how long both authorities are accepted.
+            now: the start of the window (default: now).
+            rng: deterministic randomness, for test vectors only.
+
+        Raises:
+            KeyringValueError: bad name, family, validity or window.
+        """
+        when = resolve_now(now)
+        successor = Authority.create(name=self.name if name is None else name,
+                                     family=self.family if family is None else family,
+                                     validity=validity, now=when, rng=rng)
+        transition = AuthorityTransition.sign(self._certificate, self._key,
+                                              successor.certificate, successor.signing_key,
+                                              window=window, now=when)
+        return successor, transition
 
     def issue(
         self,

@@ -16,6 +16,7 @@
     fleet.trust.peer(gcs.sender_id)                         # -> Peer
     fleet.authorizer(fleet.trust.peer(gcs.sender_id), "fleet/uav1/cmd/setpoint")  # -> True
     fleet.revoke("uav1")                                    # next envelope: REVOKED
+    transition = fleet.rotate_authority()                   # new authority, old one in window
 """
 
 from __future__ import annotations
@@ -42,6 +43,11 @@ from skyseal.keyring._enroll import (
 )
 from skyseal.keyring._policy import Grant, Policy, PolicyStore, parse_grants
 from skyseal.keyring._revocation import Revocation, RevocationList, RevocationReason
+from skyseal.keyring._rotation import (
+    DEFAULT_TRANSITION_WINDOW,
+    AnchoredPolicyStore,
+    AuthorityTransition,
+)
 from skyseal.keyring._trust import FleetTrust, PolicyAuthorizer
 from skyseal.keyring.errors import KeyringValueError
 
@@ -61,7 +67,7 @@ class Fleet:
         """A fleet around an existing authority (nothing issued yet)."""
         self.authority = authority
         self.trust = FleetTrust(authority.certificate)
-        self.policies = PolicyStore(authority.certificate)
+        self.policies: PolicyStore = AnchoredPolicyStore(self.trust.anchors)
         self.authorizer = PolicyAuthorizer(self.policies)
         self.tokens = MemoryTokenBook()
 
@@ -85,7 +91,7 @@ class Fleet:
               now: dt.datetime | None = None) -> NodeCertificate:
         """Issue a certificate for a request and add it to the trust store."""
         cert = self.authority.issue(request, validity=validity, now=now)
-        self.trust.add(cert)
+        self.trust.add(cert, now=now)
         return cert
 
     def enroll(
@@ -142,6 +148,52 @@ class Fleet:
         entries = {e.serial: e for e in (current.entries if current else ())}
         for serial in serials:
             entries.setdefault(serial, Revocation(serial=serial, revoked_at=when, reason=reason))
+        number = 1 if current is None else current.number + 1
+        crl = self.authority.revocation_list(entries.values(), number=number, now=when)
+        self.trust.update_revocations(crl)
+        return crl
+
+    def rotate_authority(self, *, window: dt.timedelta = DEFAULT_TRANSITION_WINDOW,
+                         now: dt.datetime | None = None) -> AuthorityTransition:
+        """Replace the authority by a cross-signed successor (docs/keystore.md, rotation).
+
+        The successor issues from now on; the trust and policy stores learn the
+        transition, and the current CRL and policy are signed again by the
+        successor under the next number (a first CRL if there was none), so the
+        old authority signs nothing current any more.
+
+        Returns:
+            The transition (serve it to the fleet's nodes).
+        """
+        when = resolve_now(now)
+        successor, transition = self.authority.rotate(window=window, now=when)
+        self.trust.learn_transition(transition)
+        self.authority = successor
+        crl = self.trust.revocations.current
+        self.trust.update_revocations(successor.revocation_list(
+            () if crl is None else crl.entries, number=1 if crl is None else crl.number + 1,
+            now=when))
+        policy = self.policies.current
+        if policy is not None:
+            self.policies.update(successor.sign_policy(policy.grants, serial=policy.serial + 1,
+                                                       now=when))
+        return transition
+
+    def retire_authority(self, *, now: dt.datetime | None = None) -> RevocationList:
+        """Retire the old authority now: the successor's next CRL lists the backward certificate.
+
+        Raises:
+            KeyringValueError: no rotation is under way.
+        """
+        transition = self.trust.anchors.transition
+        if transition is None:
+            raise KeyringValueError("no authority rotation to retire")
+        when = resolve_now(now)
+        current = self.trust.revocations.current
+        entries = {e.serial: e for e in (current.entries if current else ())}
+        entries.setdefault(transition.backward_serial, Revocation(
+            serial=transition.backward_serial, revoked_at=when,
+            reason=RevocationReason.SUPERSEDED))
         number = 1 if current is None else current.number + 1
         crl = self.authority.revocation_list(entries.values(), number=number, now=when)
         self.trust.update_revocations(crl)

@@ -9,6 +9,7 @@ to the very next envelope.
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import threading
 from collections.abc import Iterable
 
@@ -16,7 +17,8 @@ from skyseal.crypto import Peer
 from skyseal.keyring._certs import AuthorityCertificate, NodeCertificate
 from skyseal.keyring._policy import PolicyStore
 from skyseal.keyring._revocation import RevocationList, RevocationStore
-from skyseal.keyring.errors import KeyringValueError
+from skyseal.keyring._rotation import AnchoredRevocationStore, AuthorityTransition, TrustAnchors
+from skyseal.keyring.errors import CertificateError, KeyringValueError
 
 __all__ = ["FleetTrust", "PolicyAuthorizer"]
 
@@ -26,6 +28,7 @@ class _Entry:
     cert: NodeCertificate
     peer: Peer
     revoked_peer: Peer
+    by_old: bool  # issued by the old authority of a rotation
 
 
 class FleetTrust:
@@ -35,9 +38,15 @@ class FleetTrust:
     signature), but not time-checked: the peer's validity window is handed to
     the receiver, which rejects an expired sender with ``EXPIRED`` rather than
     ``UNKNOWN_SENDER``.
+
+    During an authority rotation (:meth:`learn_transition`, docs/keystore.md,
+    "Authority rotation") certificates of both authorities are accepted; a
+    peer of the old one is valid until the window closes at most, and is
+    reported revoked once the old authority is retired early (the current CRL
+    lists the backward cross-certificate, or :meth:`TrustAnchors.retire`).
     """
 
-    __slots__ = ("_authority", "_by_id", "_lock", "_revocations")
+    __slots__ = ("_anchors", "_by_id", "_generation", "_lock", "_revocations")
 
     def __init__(
         self,
@@ -45,65 +54,141 @@ class FleetTrust:
         *,
         certificates: Iterable[NodeCertificate] = (),
         revocations: RevocationStore | RevocationList | None = None,
+        transition: AuthorityTransition | None = None,
     ) -> None:
         """Trust ``authority`` and the given node certificates.
 
         Args:
-            authority: the fleet's root certificate.
+            authority: the fleet's root certificate (the pin).
             certificates: node certificates to add (each verified).
             revocations: a store to share (so updates elsewhere apply here), or a
                 first list, or ``None``.
+            transition: an authority rotation to or from ``authority`` to learn
+                first (before ``revocations`` and ``certificates``).
 
         Raises:
-            CertificateError: a certificate is not from ``authority``.
+            CertificateError: a certificate is not from ``authority``, or
+                ``transition`` is not a rotation to or from it.
             RevocationError: the list is not from ``authority``.
             KeyringValueError: the store is another authority's.
         """
-        self._authority = authority
+        if isinstance(revocations, AnchoredRevocationStore):
+            self._anchors = revocations.anchors
+            if transition is not None:
+                self._anchors.learn(transition)
+        else:
+            self._anchors = TrustAnchors(authority, transition=transition)
         self._lock = threading.Lock()
         self._by_id: dict[bytes, _Entry] = {}
+        self._generation = self._anchors.generation
         if isinstance(revocations, RevocationStore):
-            if revocations.authority != authority:
+            if revocations.authority not in self._anchors.known():
                 raise KeyringValueError("revocation store belongs to another authority")
+            if (not isinstance(revocations, AnchoredRevocationStore)
+                    and self._anchors.transition is not None):
+                raise KeyringValueError("during a rotation the revocation store must share the "
+                                        "trust store's anchors (an AnchoredRevocationStore)")
             self._revocations = revocations
         else:
-            self._revocations = RevocationStore(authority, revocations)
+            self._revocations = AnchoredRevocationStore(self._anchors, revocations)
+        self._anchors.bind_revocations(self._revocations.is_revoked)
         for cert in certificates:
             self.add(cert)
 
     @property
     def authority(self) -> AuthorityCertificate:
-        """The fleet's root certificate."""
-        return self._authority
+        """The fleet's current root certificate (the successor, once a rotation is learned)."""
+        return self._anchors.current
+
+    @property
+    def anchors(self) -> TrustAnchors:
+        """The authorities trusted (share it with the :class:`PolicyStore`)."""
+        return self._anchors
 
     @property
     def revocations(self) -> RevocationStore:
         """The revocation store consulted on every look-up."""
         return self._revocations
 
-    def add(self, cert: NodeCertificate) -> Peer:
+    def learn_transition(self, transition: AuthorityTransition) -> bool:
+        """Learn an authority rotation (see :meth:`TrustAnchors.learn`).
+
+        Known certificates are checked again: a peer of the old authority is
+        then valid until the window closes at most; certificates of an
+        authority no longer known are dropped.
+
+        Returns:
+            ``True`` if it was new.
+
+        Raises:
+            CertificateError: not a rotation to or from the authority trusted now.
+            KeyringValueError: the revocation store was made without these anchors.
+        """
+        rev = self._revocations
+        if not isinstance(rev, AnchoredRevocationStore) or rev.anchors is not self._anchors:
+            raise KeyringValueError("this trust store's revocation store does not share its "
+                                    "anchors: it could not follow the rotation")
+        if not self._anchors.learn(transition):
+            return False
+        self._rebuild()
+        return True
+
+    def _rebuild(self) -> None:
+        with self._lock:
+            generation = self._anchors.generation
+            if generation == self._generation:
+                return
+            fresh: dict[bytes, _Entry] = {}
+            for sid, entry in self._by_id.items():
+                try:
+                    fresh[sid] = self._entry(entry.cert, check_retired=False)
+                except CertificateError:
+                    continue  # its authority is no longer known here
+            self._by_id = fresh
+            self._generation = generation
+
+    def _entry(self, cert: NodeCertificate, *, check_retired: bool,
+               now: dt.datetime | None = None) -> _Entry:
+        authority, peer = self._anchors.verify(cert, check_retired=check_retired, now=now)
+        t = self._anchors.transition
+        return _Entry(cert, peer, dataclasses.replace(peer, revoked=True),
+                      t is not None and authority == t.old)
+
+    def _view(self, entry: _Entry) -> Peer:
+        if self._revocations.is_revoked(entry.cert.serial) or (
+                entry.by_old and self._anchors.old_retired()):
+            return entry.revoked_peer
+        return entry.peer
+
+    def add(self, cert: NodeCertificate, *, now: dt.datetime | None = None) -> Peer:
         """Verify and add a node certificate; returns the node as a peer (current CRL).
 
         When a certificate for the same signing key is already known, the one
         issued later (later ``not_before``) is kept.
 
+        Args:
+            cert: the node certificate.
+            now: the time of the retirement check of an old authority (default: now).
+
         Raises:
-            CertificateError: not issued by this authority.
+            CertificateError: not issued by a trusted authority, or by an old
+                authority that is retired.
         """
-        peer = self._authority.verify(cert, check_time=False)
-        entry = _Entry(cert, peer, dataclasses.replace(peer, revoked=True))
+        if self._generation != self._anchors.generation:
+            self._rebuild()
+        entry = self._entry(cert, check_retired=True, now=now)
         with self._lock:
-            old = self._by_id.get(peer.sender_id)
+            old = self._by_id.get(entry.peer.sender_id)
             if old is None or old.cert.not_before <= cert.not_before:
-                self._by_id = {**self._by_id, peer.sender_id: entry}
-        return entry.revoked_peer if self._revocations.is_revoked(cert.serial) else entry.peer
+                self._by_id = {**self._by_id, entry.peer.sender_id: entry}
+        return self._view(entry)
 
     def peer(self, sender_id: bytes, /) -> Peer | None:
         """The peer with this sender id (revocation as of now), or ``None``."""
+        if self._generation != self._anchors.generation:
+            self._rebuild()
         entry = self._by_id.get(bytes(sender_id))
-        if entry is None:
-            return None
-        return entry.revoked_peer if self._revocations.is_revoked(entry.cert.serial) else entry.peer
+        return None if entry is None else self._view(entry)
 
     def certificate(self, sender_id: bytes) -> NodeCertificate | None:
         """The certificate behind a sender id, or ``None``."""
@@ -112,11 +197,10 @@ class FleetTrust:
 
     def peers(self) -> tuple[Peer, ...]:
         """Every known peer, sorted by name then sender id (revocation as of now)."""
+        if self._generation != self._anchors.generation:
+            self._rebuild()
         entries = sorted(self._by_id.values(), key=lambda e: (e.peer.name, e.peer.sender_id))
-        return tuple(
-            e.revoked_peer if self._revocations.is_revoked(e.cert.serial) else e.peer
-            for e in entries
-        )
+        return tuple(self._view(e) for e in entries)
 
     def by_name(self, name: str) -> tuple[Peer, ...]:
         """The peers called ``name`` (a re-keyed node can have several)."""
@@ -130,7 +214,7 @@ class FleetTrust:
         return len(self._by_id)
 
     def __repr__(self) -> str:
-        return f"FleetTrust(authority={self._authority.name!r}, peers={len(self._by_id)})"
+        return f"FleetTrust(authority={self.authority.name!r}, peers={len(self._by_id)})"
 
 
 class PolicyAuthorizer:
