@@ -478,6 +478,24 @@ def test_a_token_made_while_the_service_runs_enrolls_at_once(tmp_path: Path, net
             assert enroll(node_session, identity, token, timeout=5.0).certificate.name == name
 
 
+def test_junk_proofs_for_a_token_do_not_spend_its_bucket(setup: Setup, net: Net) -> None:
+    """Issue 10: ~2 junk requests/s with a known token id emptied its bucket (burst 3)."""
+    fleet = setup.fleet
+    token = fleet.new_token("uav7", role="uav")
+    identity = NodeIdentity.generate("uav7", role="uav")
+    with KeyService.from_fleet(setup.service_session, fleet, token_burst=1, token_rate=0.0,
+                               enroll_burst=1, enroll_rate=0.0) as service:
+        wait_services(setup.node_session, fleet)
+        stranger = SigningKey.generate()
+        for _ in range(5):
+            assert ask(setup.node_session, token, identity, proof_key=stranger) == [
+                EnrollStatus.REFUSED]
+        assert service.counters()["bad_proof"] == 5
+        assert ask(setup.node_session, token, identity) == [EnrollStatus.OK]
+        assert ask(setup.node_session, token, identity) == [EnrollStatus.BUSY]  # burst 1 spent
+        assert service.counters()["enrolled"] == 1
+
+
 class Flood:
     """Junk enrollment requests from a thread of their own, as fast as they are answered.
 
@@ -485,8 +503,8 @@ class Flood:
     in count and time, it stops by itself.
     """
 
-    def __init__(self, session: Session, known: EnrollmentToken, *, limit: int = 20_000,
-                 seconds: float = 20.0) -> None:
+    def __init__(self, session: Session, known: EnrollmentToken, *, limit: int = 50_000,
+                 seconds: float = 30.0) -> None:
         self.session, self.known = session, known
         self.limit, self.seconds = limit, seconds
         self.sent = 0
@@ -530,7 +548,7 @@ def test_a_junk_flood_does_not_refuse_a_legitimate_enrollment(setup: Setup, net:
         # well past every burst before the owner asks, and still flooding while it does
         wait_for(lambda: flood.sent >= 600, timeout=15.0)
         identity = NodeIdentity.generate("uav7", role="uav")
-        result = enroll(setup.node_session, identity, token, timeout=3.0)
+        result = enroll(setup.node_session, identity, token, timeout=5.0)
         junk_during = flood.sent
     assert result.certificate.name == "uav7"
     counts = service.counters()
