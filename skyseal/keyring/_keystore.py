@@ -13,6 +13,10 @@
         tokens/<id>.json          enrollment token records (0600; no secrets)
         tokens/<id>.used          marker created (O_EXCL) when a token is consumed
         .lock                     flock held while bumping policy/CRL serials
+        transition.pem            the authority rotation under way (docs/keystore.md, "Authority
+                                  rotation"): forward, backward, new root, old root (PEM)
+        retiring/                 0700, the old authority during a rotation
+          authority.crt, authority.key   its root and key (the key is deleted on retirement)
       nodes/<name>/               0700, one per node identity kept here
         signing.key               node signing key (0600)
         encryption.key            node HPKE key (0600)
@@ -22,6 +26,7 @@
         authority.crt             the pinned authority (on nodes without the authority)
         <name>-<serial>.crt       other nodes' certificates
         policy.bin, crl.pem       the fleet's policy and CRL, as last imported
+        transition.pem            an authority rotation learned from the pinned authority
       mavlink/                    0700
         <name>.key                a MAVLink 2 signing key (0600; 64 hex digits and a newline)
 
@@ -82,7 +87,13 @@ from skyseal.keyring._revocation import (
     Revocation,
     RevocationList,
     RevocationReason,
-    RevocationStore,
+)
+from skyseal.keyring._rotation import (
+    DEFAULT_TRANSITION_WINDOW,
+    AnchoredPolicyStore,
+    AnchoredRevocationStore,
+    AuthorityTransition,
+    TrustAnchors,
 )
 from skyseal.keyring._trust import FleetTrust, PolicyAuthorizer
 from skyseal.keyring.errors import (
@@ -214,7 +225,8 @@ def _parse_request(path: Path, data: bytes) -> NodeRequest:
         raise CorruptFileError(f"{path}: {exc}") from None
 
 
-_PRIVATE_DIRS: Final = frozenset({("authority",), ("authority", "tokens"), ("mavlink",)})
+_PRIVATE_DIRS: Final = frozenset({("authority",), ("authority", "tokens"),
+                                  ("authority", "retiring"), ("mavlink",)})
 
 
 def _private_dir(parts: tuple[str, ...]) -> bool:
@@ -543,10 +555,177 @@ class Keystore:
         ensure_dir(self.peers_dir)
         return write_new(self.peers_dir / "authority.crt", cert.to_pem())
 
-    def _verify(self, authority: AuthorityCertificate, cert: NodeCertificate, path: Path
-                ) -> None:
+    # --- authority rotation (docs/keystore.md, "Authority rotation") ----------------
+
+    def transition(self) -> AuthorityTransition | None:
+        """The rotation kept here (``authority/`` or ``peers/transition.pem``), or ``None``.
+
+        Raises:
+            CorruptFileError: the file is not a valid transition.
+        """
+        self._require_root()
+        path = self._fleet_file("transition.pem")
+        if not self._present(path):
+            return None
         try:
-            authority.verify(cert, check_time=False)
+            return AuthorityTransition.from_pem(self._public(path, "authority transition"))
+        except CertificateError as exc:
+            raise CorruptFileError(f"{path}: {exc}") from None
+
+    def anchors(self) -> TrustAnchors:
+        """The authorities trusted here: the own or pinned one, and the rotation kept here.
+
+        Raises:
+            KeystoreNotFoundError: no trusted authority.
+            ForeignFileError: the kept transition does not start or end at it.
+        """
+        pinned = self.trusted_authority()
+        transition = self.transition()
+        try:
+            return TrustAnchors(pinned, transition=transition)
+        except CertificateError as exc:
+            raise ForeignFileError(f"{self._fleet_file('transition.pem')}: {exc}") from None
+
+    def learn_transition(self, transition: AuthorityTransition) -> bool:
+        """Keep a rotation learned from the key service (on a node: ``peers/transition.pem``).
+
+        It must start or end at the authority trusted here (checked by
+        :meth:`TrustAnchors.learn`). A second rotation moves the pin: the first
+        one's successor becomes ``peers/authority.crt``.
+
+        Returns:
+            ``True`` if it was new.
+
+        Raises:
+            ForeignFileError: not a rotation to or from the authority trusted here.
+            KeystoreError: this keystore holds the authority (it makes rotations), or
+                files cannot be written.
+        """
+        if self.has_authority():
+            raise KeystoreError(f"{self.root} holds the authority: rotate it with "
+                                "rotate_authority, not learn_transition")
+        anchors = self.anchors()
+        held = anchors.transition
+        try:
+            if not anchors.learn(transition):
+                return False
+        except CertificateError as exc:
+            raise ForeignFileError(str(exc)) from None
+        ensure_dir(self.peers_dir)
+        if held is not None and transition.old == held.new:
+            replace_file(self.peers_dir / "authority.crt", held.new.to_pem())
+        replace_file(self.peers_dir / "transition.pem", transition.to_pem())
+        return True
+
+    def rotate_authority(self, old: Authority, *, passphrase: bytes | None = None,
+                         unprotected: bool = False,
+                         window: dt.timedelta = DEFAULT_TRANSITION_WINDOW,
+                         name: str | None = None,
+                         now: dt.datetime | None = None) -> tuple[Authority, AuthorityTransition]:
+        """Replace this keystore's authority by a cross-signed successor.
+
+        Under ``authority/.lock``: the old key and root move to
+        ``authority/retiring/``; the successor's key (passphrase-protected as for
+        :meth:`create_authority`) and root become ``authority.key`` and
+        ``authority.crt``; ``transition.pem`` is written; the current CRL and
+        policy are signed again by the successor under the next number, so the
+        old authority signs nothing current. Certificates under ``issued/`` stay
+        (the old authority's are accepted until the window closes).
+
+        Returns:
+            The successor (with its key) and the transition.
+
+        Raises:
+            KeystoreExistsError: a rotation is under way already (retire it first).
+            KeyringValueError: ``old`` is not this keystore's authority, bad passphrase
+                arguments, name or window.
+            KeystoreError: files cannot be written.
+        """
+        if not passphrase and not unprotected:
+            raise KeyringValueError("the new authority key needs a passphrase (or "
+                                    "unprotected=True to store it without one)")
+        if passphrase and unprotected:
+            raise KeyringValueError("give a passphrase or unprotected=True, not both")
+        if old.certificate != self.authority_certificate():
+            raise KeyringValueError("rotate_authority needs this keystore's own authority")
+        when = resolve_now(now)
+        d = self.authority_dir
+        retiring = d / "retiring"
+        with locked(d / ".lock"):
+            if self._present(d / "transition.pem") or self._present(retiring / "authority.crt"):
+                raise KeystoreExistsError(
+                    f"{d} has an authority rotation under way already; retire the old "
+                    "authority first (retire_authority)")
+            crl, policy = self.revocations(), self.policy()
+            new, transition = old.rotate(name=name, window=window, now=when)
+            key_pem = self._private(d / "authority.key")
+            ensure_dir(retiring, private=True)
+            write_new(retiring / "authority.key", key_pem, mode=PRIVATE_MODE)
+            write_new(retiring / "authority.crt", old.certificate.to_pem())
+            write_new(d / "transition.pem", transition.to_pem())
+            replace_file(d / "authority.key", new.signing_key.to_pem(passphrase or None),
+                         mode=PRIVATE_MODE)
+            replace_file(d / "authority.crt", new.certificate.to_pem())
+            replace_file(d / "crl.pem", new.revocation_list(
+                () if crl is None else crl.entries,
+                number=1 if crl is None else crl.number + 1, now=when).to_pem())
+            if policy is not None:
+                replace_file(d / "policy.bin", new.sign_policy(
+                    policy.grants, serial=policy.serial + 1, now=when).to_bytes())
+        return new, transition
+
+    def retire_authority(self, current: Authority, *, compromised: bool = False,
+                         now: dt.datetime | None = None) -> RevocationList | None:
+        """End the rotation: destroy the old authority's key, stop accepting it.
+
+        When the window is still open (or ``compromised``), the successor's next
+        CRL lists the backward cross-certificate (reason ``superseded``, or
+        ``key-compromise``): every node that has it stops accepting the old
+        authority at once. ``transition.pem`` and ``retiring/authority.crt``
+        stay, so that a node that was offline still learns the successor.
+
+        Returns:
+            The new CRL, or ``None`` when the window had closed already.
+
+        Raises:
+            KeystoreNotFoundError: no rotation under way.
+            KeyringValueError: ``current`` is not this keystore's authority.
+            KeystoreError: files cannot be written.
+        """
+        transition = self.transition()
+        if transition is None:
+            raise KeystoreNotFoundError(f"no authority rotation in {self.authority_dir}")
+        if current.certificate != self.authority_certificate() or \
+                current.certificate != transition.new:
+            raise KeyringValueError("retire_authority needs this keystore's (new) authority")
+        when = resolve_now(now)
+        crl = None
+        if compromised or when <= transition.retire_at:
+            reason = (RevocationReason.KEY_COMPROMISE if compromised
+                      else RevocationReason.SUPERSEDED)
+            with locked(self.authority_dir / ".lock"):
+                crl = self._revoke_locked(current, [transition.backward_serial], reason=reason,
+                                          now=when, next_update=DEFAULT_CRL_INTERVAL)
+        key = self.authority_dir / "retiring" / "authority.key"
+        if self._present(key):
+            try:
+                size = key.stat().st_size
+                with key.open("r+b") as f:  # overwrite before unlinking (best effort: the
+                    f.write(b"\0" * size)   # file system may keep old blocks elsewhere)
+                    f.flush()
+                    os.fsync(f.fileno())
+                key.unlink()
+            except OSError as exc:
+                raise KeystoreError(f"cannot delete {key}: {exc.strerror}") from None
+        return crl
+
+    def _verify(self, authority: AuthorityCertificate | TrustAnchors, cert: NodeCertificate,
+                path: Path) -> None:
+        try:
+            if isinstance(authority, TrustAnchors):
+                authority.verify(cert, check_retired=False)
+            else:
+                authority.verify(cert, check_time=False)
         except CertificateError as exc:
             raise ForeignFileError(f"{path}: {exc}") from None
 
@@ -685,9 +864,9 @@ class Keystore:
         path = self._fleet_file("policy.bin")
         if not self._present(path):
             return None
-        authority = self.trusted_authority()
+        anchors = self.anchors()
         try:
-            return Policy.load(self._public(path, "policy"), authority=authority)
+            return anchors.load_policy(self._public(path, "policy"), offered=False)
         except PolicyError as exc:
             raise CorruptFileError(f"{path}: {exc}") from None
 
@@ -700,10 +879,9 @@ class Keystore:
         path = self._fleet_file("crl.pem")
         if not self._present(path):
             return None
-        authority = self.trusted_authority()
+        anchors = self.anchors()
         try:
-            return RevocationList.load(self._public(path, "revocation list"),
-                                       authority=authority)
+            return anchors.load_crl(self._public(path, "revocation list"), offered=False)
         except RevocationError as exc:
             raise CorruptFileError(f"{path}: {exc}") from None
 
@@ -763,7 +941,7 @@ class Keystore:
             RollbackError: older than (or conflicting with) the stored one.
             PolicyError: not from the trusted authority.
         """
-        store = PolicyStore(self.trusted_authority(), self.policy())
+        store = AnchoredPolicyStore(self.anchors(), self.policy())
         if not store.update(policy):
             return False
         ensure_dir(self.peers_dir)
@@ -780,7 +958,7 @@ class Keystore:
             RollbackError: older than (or conflicting with) the stored one.
             RevocationError: not from the trusted authority.
         """
-        store = RevocationStore(self.trusted_authority(), self.revocations())
+        store = AnchoredRevocationStore(self.anchors(), self.revocations())
         if not store.update(crl):
             return False
         ensure_dir(self.peers_dir)
@@ -922,7 +1100,7 @@ class Keystore:
             except KeystoreNotFoundError:
                 authority = None
             if authority is not None:
-                self._verify(authority, cert, d / "node.crt")
+                self._verify(self.anchors(), cert, d / "node.crt")
         role = cert.role if cert is not None else request.role
         try:
             return NodeIdentity(name=name, role=role, signing_key=signing,
@@ -941,7 +1119,7 @@ class Keystore:
         """
         request = self.node_request(cert.name)
         path = self.node_dir(cert.name) / "node.crt"
-        self._verify(self.trusted_authority(), cert, path)
+        self._verify(self.anchors(), cert, path)
         if cert.verify_key != request.verify_key or cert.encryption_key != request.encryption_key:
             raise ForeignFileError(
                 f"certificate of {cert.name!r} (serial {cert.serial_hex}) is for other keys "
@@ -1012,7 +1190,7 @@ class Keystore:
             ForeignFileError: not from the trusted authority.
         """
         path = self.peers_dir / _cert_file_name(cert)
-        self._verify(self.trusted_authority(), cert, path)
+        self._verify(self.anchors(), cert, path)
         if self._present(path) and self._read_node_cert(path) == cert:
             return path
         ensure_dir(self.peers_dir)
@@ -1044,27 +1222,34 @@ class Keystore:
 
     # --- receiver hooks ----------------------------------------------------------
 
-    def trust(self) -> FleetTrust:
+    def trust(self, *, now: dt.datetime | None = None) -> FleetTrust:
         """A trust store over every certificate here and the current CRL.
+
+        During an authority rotation, certificates of the old authority are left
+        out once it is retired at ``now`` (default: now).
 
         Raises:
             KeystoreNotFoundError: no trusted authority.
             ForeignFileError: a certificate here is not from the trusted authority.
         """
-        authority = self.trusted_authority()
-        trust = FleetTrust(authority, revocations=self.revocations())
+        anchors = self.anchors()
+        trust = FleetTrust(anchors.pinned, transition=anchors.transition,
+                           revocations=self.revocations())
         seen: set[str] = set()
         for path, cert in self.certificate_files():
             if cert.fingerprint in seen:
                 continue
             seen.add(cert.fingerprint)
-            self._verify(authority, cert, path)
-            trust.add(cert)
+            self._verify(trust.anchors, cert, path)
+            try:
+                trust.add(cert, now=now)
+            except CertificateError:
+                continue  # of an old authority now retired: not a peer any more
         return trust
 
     def policies(self) -> PolicyStore:
-        """A policy store holding the current policy."""
-        return PolicyStore(self.trusted_authority(), self.policy())
+        """A policy store holding the current policy (it follows an authority rotation)."""
+        return AnchoredPolicyStore(self.anchors(), self.policy())
 
     def authorizer(self) -> PolicyAuthorizer:
         """An authorizer over :meth:`policies`."""
