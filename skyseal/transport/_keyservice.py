@@ -35,8 +35,11 @@ from typing import Final, Protocol
 from skyseal.crypto import VerifyKey
 from skyseal.keyring import (
     DEFAULT_NODE_VALIDITY,
+    AnchoredPolicyStore,
+    AnchoredRevocationStore,
     Authority,
     AuthorityCertificate,
+    AuthorityTransition,
     CertificateError,
     DiskTokenBook,
     EnrollmentError,
@@ -59,6 +62,7 @@ from skyseal.keyring import (
     RollbackError,
     TokenBook,
     TokenRecord,
+    TrustAnchors,
     parse_grants,
 )
 from skyseal.transport._ksproto import (
@@ -82,6 +86,7 @@ from skyseal.transport._ksproto import (
     encode_status,
 )
 from skyseal.transport._session import Publisher, Query, Session
+from skyseal.transport._trustsync import KE_TRANSITION, KE_UPDATE_TRANSITION
 from skyseal.transport.errors import TransportError
 
 __all__ = ["KeyService", "KeyServiceEvent"]
@@ -295,6 +300,7 @@ class KeyService:
     """
 
     __slots__ = (
+        "_anchors",
         "_authority",
         "_by_id",
         "_by_name",
@@ -344,6 +350,7 @@ class KeyService:
         token_burst: int = 3,
         on_event: Callable[[KeyServiceEvent], None] | None = None,
         clock: Callable[[], dt.datetime] = _utcnow,
+        transition: AuthorityTransition | None = None,
     ) -> None:
         """A service for ``authority``'s fleet (not started yet).
 
@@ -372,6 +379,10 @@ class KeyService:
             on_event: called with each :class:`KeyServiceEvent` (from a worker thread, or
                 Zenoh's callback thread for a refusal before the proof: it must not block).
             clock: the current time (token expiry, issuing).
+            transition: the authority rotation to ``authority`` under way, if any
+                (docs/keystore.md, "Authority rotation"): served on
+                ``@skyseal/ks/transition`` and published with the CRL and policy;
+                certificates of its old authority are served too.
 
         Raises:
             CertificateError: a certificate is not from ``authority``.
@@ -399,8 +410,11 @@ class KeyService:
         self._counts: Counter[str] = Counter()
         self._by_id: dict[bytes, NodeCertificate] = {}
         self._by_name: dict[str, dict[int, NodeCertificate]] = {}
-        self._crls = RevocationStore(authority, revocations)
-        self._policies = PolicyStore(authority, policy)
+        self._anchors = TrustAnchors(authority, transition=transition)
+        if self._anchors.current != authority:
+            raise KeyringValueError("the transition served must lead to the service's authority")
+        self._crls: RevocationStore = AnchoredRevocationStore(self._anchors, revocations)
+        self._policies: PolicyStore = AnchoredPolicyStore(self._anchors, policy)
         self._global = TokenBucket(enroll_rate, enroll_burst)
         self._per_token = KeyedLimiter(token_rate, token_burst, max_keys=1024)
         self._report = TokenBucket(_REPORT_RATE, _REPORT_BURST)
@@ -433,7 +447,8 @@ class KeyService:
         return cls(
             session, issuer.certificate, certificates=keystore.issued(),
             policy=keystore.policy(), revocations=keystore.revocations(), issuer=issuer,
-            tokens=keystore.tokens(), keystore=keystore, **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
+            tokens=keystore.tokens(), keystore=keystore, transition=keystore.transition(),
+            **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
         )
 
     @classmethod
@@ -444,7 +459,9 @@ class KeyService:
         return cls(
             session, fleet.authority.certificate, certificates=certs,
             policy=fleet.policies.current, revocations=fleet.trust.revocations.current,
-            issuer=fleet.authority, tokens=fleet.tokens, **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
+            issuer=fleet.authority, tokens=fleet.tokens,
+            transition=fleet.trust.anchors.transition,
+            **options,  # type: ignore[arg-type]  # forwarded as is; __init__ checks them
         )
 
     # --- life cycle ----------------------------------------------------------------------
@@ -456,7 +473,8 @@ class KeyService:
                 return self
             s = self._session
             try:
-                for key in (KE_UPDATE_CRL, KE_UPDATE_POLICY, KE_UPDATE_CERT):
+                for key in (KE_UPDATE_CRL, KE_UPDATE_POLICY, KE_UPDATE_CERT,
+                            KE_UPDATE_TRANSITION):
                     self._pubs[key] = s.publisher(key)
                 self._handles += [
                     s.serve(f"{KE_CERT_ID}/*", self._on_cert_id),
@@ -464,6 +482,7 @@ class KeyService:
                     s.serve(KE_AUTHORITY, self._on_authority),
                     s.serve(KE_POLICY, self._on_policy),
                     s.serve(KE_CRL, self._on_crl),
+                    s.serve(KE_TRANSITION, self._on_transition),
                 ]
                 if self._tokens is not None:
                     self._handles.append(s.serve(f"{KE_ENROLL}/*", self._on_enroll))
@@ -532,6 +551,11 @@ class KeyService:
         return self._authority
 
     @property
+    def transition(self) -> AuthorityTransition | None:
+        """The authority rotation served, if any."""
+        return self._anchors.transition
+
+    @property
     def revocations(self) -> RevocationList | None:
         """The current CRL."""
         return self._crls.current
@@ -565,7 +589,7 @@ class KeyService:
             self._count("errors")
 
     def _add(self, cert: NodeCertificate) -> bool:
-        self._authority.verify(cert, check_time=False)
+        self._anchors.verify(cert, check_retired=False)  # the old authority's too, in a rotation
         with self._lock:  # copy on write: the Zenoh callbacks read without the lock
             by_serial = self._by_name.get(cert.name, {})
             if cert.serial in by_serial:
@@ -708,7 +732,14 @@ class KeyService:
             self._count("errors")
 
     def publish(self) -> None:
-        """Publish the current CRL and policy now (also done every ``publish_interval``)."""
+        """Publish the current CRL and policy now (also done every ``publish_interval``).
+
+        The transition under way, if any, goes first: a node that pins the old
+        authority needs it to verify the new authority's CRL and policy.
+        """
+        transition = self._anchors.transition
+        if transition is not None:
+            self._put(KE_UPDATE_TRANSITION, transition.to_pem())
         crl, policy = self._crls.current, self._policies.current
         if crl is not None:
             self._put(KE_UPDATE_CRL, crl.to_der())
@@ -785,6 +816,11 @@ class KeyService:
 
     def _on_authority(self, q: Query) -> None:
         self._reply(q, self._authority.to_der())
+
+    def _on_transition(self, q: Query) -> None:
+        transition = self._anchors.transition
+        if transition is not None:
+            self._reply(q, transition.to_pem())
 
     def _on_policy(self, q: Query) -> None:
         policy = self._policies.current

@@ -40,8 +40,11 @@ from typing import Final, Protocol
 from cryptography import x509
 
 from skyseal.keyring import (
+    AnchoredPolicyStore,
+    AuthorityTransition,
     CertificateError,
     FleetTrust,
+    KeyringValueError,
     Keystore,
     KeystoreError,
     NodeCertificate,
@@ -56,6 +59,7 @@ from skyseal.transport._ksproto import (
     KE_CERT_NAME,
     KE_CRL,
     KE_POLICY,
+    KE_PREFIX,
     KE_UPDATE_CERT,
     KE_UPDATE_CRL,
     KE_UPDATE_POLICY,
@@ -68,7 +72,12 @@ from skyseal.transport._ksproto import (
 from skyseal.transport._session import Session
 from skyseal.transport.errors import TransportConfigError, TransportError
 
-__all__ = ["TrustSync"]
+__all__ = ["KE_TRANSITION", "KE_UPDATE_TRANSITION", "MAX_TRANSITION", "TrustSync"]
+
+KE_TRANSITION: Final = f"{KE_PREFIX}/transition"
+"""The key service's authority rotation under way (docs/keyservice.md), PEM."""
+KE_UPDATE_TRANSITION: Final = f"{KE_UPDATES}/transition"
+MAX_TRANSITION: Final = 64 << 10
 
 
 class _Closable(Protocol):
@@ -77,8 +86,10 @@ class _Closable(Protocol):
     def close(self) -> None: ...
 
 
-_KINDS: Final = {KE_UPDATE_CRL: "crl", KE_UPDATE_POLICY: "policy", KE_UPDATE_CERT: "cert"}
-_LIMITS: Final = {"crl": MAX_CRL, "policy": MAX_POLICY, "cert": MAX_CERT}
+_KINDS: Final = {KE_UPDATE_CRL: "crl", KE_UPDATE_POLICY: "policy", KE_UPDATE_CERT: "cert",
+                  KE_UPDATE_TRANSITION: "transition"}
+_LIMITS: Final = {"crl": MAX_CRL, "policy": MAX_POLICY, "cert": MAX_CERT,
+                  "transition": MAX_TRANSITION}
 _UNSYNCED_RETRY: Final = 0.5
 _KNOWN_MAX: Final = 256
 """Digests remembered as not worth verifying (refused, older, or an applied certificate)."""
@@ -111,7 +122,8 @@ class TrustSync:
     policy and CRL (one query each, up to ``query_timeout``) and starts the
     worker; leaving stops it. The session stays the caller's.
 
-    Counters (:meth:`counters`), for ``kind`` in ``crl``, ``policy``, ``cert``:
+    Counters (:meth:`counters`), for ``kind`` in ``crl``, ``policy``, ``cert``,
+    ``transition`` (an authority rotation, learned before the CRL and policy):
     ``<kind>_accepted``; ``<kind>_unchanged`` (the current document again);
     ``<kind>_refused`` (invalid, another authority's, or older than the current
     one); ``<kind>_prechecked`` (of the unchanged and refused, those decided on
@@ -352,6 +364,9 @@ class TrustSync:
         if kind == "cert":
             self._screen_cert(digest, payload)
             return
+        if kind == "transition":
+            self._screen_transition(digest, payload)
+            return
         current = self._current(kind)
         if current is not None and digest == current[1]:
             self._prechecked(kind, "unchanged")  # the periodic re-publication, or a replay
@@ -379,6 +394,24 @@ class TrustSync:
         if coalesced:
             self._count(f"{kind}_coalesced")
 
+    def _screen_transition(self, digest: bytes, payload: bytes) -> None:
+        held = self._trust.anchors.transition
+        if held is not None and held.digest == digest:
+            self._prechecked("transition", "unchanged")
+            return
+        with self._wake:
+            known = self._known.get(digest)
+            if known is None:
+                pending = self._pending.get("transition")
+                coalesced = self._busy.get("transition") == digest or pending is not None
+                if pending is None or pending[1] != digest:
+                    self._pending["transition"] = (0, digest, payload)
+                    self._wake.notify()
+        if known is not None:
+            self._prechecked("transition", known)
+        elif coalesced:
+            self._count("transition_coalesced")
+
     def _screen_cert(self, digest: bytes, payload: bytes) -> None:
         with self._wake:
             known = self._known.get(digest)
@@ -400,7 +433,7 @@ class TrustSync:
 
     def _take(self) -> tuple[str, bytes, bytes] | None:
         """The next update to verify, newest CRL first (caller holds ``_wake``)."""
-        for kind in ("crl", "policy"):
+        for kind in ("transition", "crl", "policy"):
             pending = self._pending.pop(kind, None)
             if pending is not None:
                 self._busy[kind] = pending[1]
@@ -466,10 +499,12 @@ class TrustSync:
             outcome = self._apply_policy(payload)
         elif kind == "cert":
             outcome = self._apply_cert(payload)
+        elif kind == "transition":
+            outcome = self._apply_transition(payload)
         else:
             raise ValueError(f"unknown update kind {kind!r}")
         self._count(f"{kind}_{outcome}")
-        if outcome != "refused" and kind != "cert":
+        if outcome != "refused" and kind not in ("cert", "transition"):
             if outcome == "accepted" or answer:
                 self._last_sync = time.monotonic()
             self._synced.set()
@@ -513,6 +548,30 @@ class TrustSync:
                 self._count("errors")
         return "accepted"
 
+    def _apply_transition(self, payload: bytes) -> str:
+        """Learn an authority rotation (verified against the authority trusted now)."""
+        if len(payload) > MAX_TRANSITION:
+            return "refused"
+        try:
+            transition = AuthorityTransition.from_pem(payload)
+            policies = self._policies
+            if (isinstance(policies, AnchoredPolicyStore)
+                    and policies.anchors is not self._trust.anchors):
+                policies.anchors.learn(transition)
+            learned = self._trust.learn_transition(transition)
+        except (CertificateError, KeyringValueError):
+            return "refused"
+        if not learned:
+            return "unchanged"
+        with self._wake:  # documents of the new authority refused before are worth a look now
+            self._known.clear()
+        if self._keystore is not None:
+            try:
+                self._keystore.learn_transition(transition)
+            except KeystoreError:
+                self._count("errors")
+        return "accepted"
+
     def _add_cert(self, payload: bytes, sender_id: bytes | None = None
                   ) -> tuple[NodeCertificate, bool] | None:
         """Verify a served certificate and add it: ``(cert, new)``, or ``None`` if refused."""
@@ -544,6 +603,12 @@ class TrustSync:
         Returns:
             Whether a valid CRL or policy came back (current or new).
         """
+        try:  # first: the new authority's CRL and policy verify only once it is known
+            for payload in iter_replies(self._session, KE_TRANSITION, timeout=self._timeout):
+                if self._apply("transition", payload) != "refused":
+                    break
+        except TransportError:
+            self._count("errors")
         got = False
         for key, kind in ((KE_CRL, "crl"), (KE_POLICY, "policy")):
             try:
