@@ -31,8 +31,9 @@ from skyseal.keyring import (
     parse_grants,
     write_zenoh_configs,
 )
+from skyseal.keyring._files import replace_file
 
-__all__ = ["KeystoreFleet", "keystore_fleet", "link_configs"]
+__all__ = ["KeystoreFleet", "keystore_fleet", "link_configs", "write_config"]
 
 _COMPROMISED_RULE: Final = "compromised-router"
 
@@ -55,6 +56,12 @@ class KeystoreFleet:
     grants: tuple[Grant, ...]
     identities: Mapping[str, NodeIdentity]
 
+
+
+def write_config(path: Path, text: str) -> Path:
+    """Write a configuration file a skyseal command reads (0644 whatever the umask: the
+    commands refuse group- or world-writable files, docs/keystore.md §3)."""
+    return replace_file(path, text.encode("utf-8"))
 
 def keystore_fleet(root: Path, nodes: Iterable[tuple[str, str]], *, grants: str,
                    passphrases: Mapping[str, bytes] | None = None,
@@ -127,6 +134,6 @@ def link_configs(fleet: KeystoreFleet, out: Path, *, endpoint: str,
         for policy in acl["policies"]:
             if policy["id"] == f"node/{compromised}":
                 policy["rules"].append(_COMPROMISED_RULE)
-        path.write_text(header + f"\n// {note}: + the attackers' compromised-router rule\n"
-                        + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        write_config(path, header + f"\n// {note}: + the attackers' compromised-router rule\n"
+                     + json.dumps(doc, indent=2) + "\n")
     return written.directory

@@ -50,7 +50,7 @@ from typing import Any
 
 from skyseal.lab._attacks import ATTACKS, Attackers
 from skyseal.lab._baseline import TOPIC as BASELINE_TOPIC
-from skyseal.lab._fleet import keystore_fleet, link_configs
+from skyseal.lab._fleet import keystore_fleet, link_configs, write_config
 from skyseal.lab._flight_report import failsafe, plot, rejections, tracking
 from skyseal.lab._net import free_port
 from skyseal.lab._procs import ProcessGroup
@@ -177,13 +177,13 @@ class _Flight:
         del message_type
         path = self.out / "gateway.toml"
         template = _GATEWAY_MAVLINK_TOML if self.opts.mavlink else _GATEWAY_TOML
-        path.write_text(template.format(
+        write_config(path, template.format(
             keystore=self.ks_dir, node=UAV, endpoint=self.endpoint, domain=self.domain,
             zenoh=self.zenoh_dir,
             setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE,
             url=f"udpout:127.0.0.1:{getattr(self, 'mav_port', 0)}",
             key=getattr(self, "mav_key", ""),
-        ), encoding="utf-8")
+        ))
         return path
 
     # --- run ----------------------------------------------------------------------

@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from skyseal.lab._fleet import keystore_fleet, link_configs
+from skyseal.lab._fleet import keystore_fleet, link_configs, write_config
 
 # the demo's fleet, key expressions and grants: one definition, in skyseal.lab._flight
 from skyseal.lab._flight import (
@@ -234,10 +234,9 @@ def run_flood(opts: FloodOptions) -> dict[str, Any]:
     from skyseal.lab._flight import _GATEWAY_TOML  # noqa: PLC0415 - the demo's gateway routes
 
     gw_toml = out / "gateway.toml"
-    gw_toml.write_text(_GATEWAY_TOML.format(
+    write_config(gw_toml, _GATEWAY_TOML.format(
         keystore=fleet.root, node=UAV, endpoint=endpoint, domain=domain, zenoh=zdir,
-        setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE),
-        encoding="utf-8")
+        setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE))
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")

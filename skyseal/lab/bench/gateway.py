@@ -76,7 +76,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
-from skyseal.lab._fleet import keystore_fleet
+from skyseal.lab._fleet import keystore_fleet, write_config
 from skyseal.lab._net import free_port
 from skyseal.lab._procs import Child, ProcessGroup, cpu_seconds
 from skyseal.lab._ros import RosSpinner, ros_context, ros_env, ros_node, ros_qos
@@ -451,10 +451,10 @@ class _Driver:
         self.identities = dict(fleet.identities)
         self.keystore = fleet.keystore
         toml = self.tmp / "gateway.toml"
-        toml.write_text(_GATEWAY_TOML.format(
+        write_config(toml, _GATEWAY_TOML.format(
             keystore=ks_dir, uav=UAV, endpoint=self.endpoint, domain=self.domain,
             metrics_period=METRICS_PERIOD_S, topic=GATEWAY_TOPIC, setpoint=SETPOINT, gcs=GCS,
-            rate=ROUTE_RATE_HZ, burst=ROUTE_BURST), encoding="utf-8")
+            rate=ROUTE_RATE_HZ, burst=ROUTE_BURST))
         return toml
 
     def start(self) -> None:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
+from skyseal.lab._fleet import write_config
 from skyseal.lab._impair import Impairment, proxy_for
 from skyseal.lab._net import free_port
 from skyseal.lab._stats import pct
@@ -119,7 +120,7 @@ def wireless(fleet: Any, gcs: Any, uav: Any, proto: str, out: Path, *, max_age: 
             doc = json.loads((zdir / "router.json5").read_text().split("\n", 1)[1])
             doc["listen"]["endpoints"].append(f"tcp/127.0.0.1:{local}")
             doc["access_control"]["enabled"] = False  # the loopback link has no certificate
-            (zdir / "router-bench.json5").write_text(json.dumps(doc))
+            write_config(zdir / "router-bench.json5", json.dumps(doc))
             stack.enter_context(Router.from_file(zdir / "router-bench.json5"))
             gcs_config = SessionConfig.from_file(zdir / f"{gcs.name}.toml")
         else:
