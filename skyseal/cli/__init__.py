@@ -22,9 +22,11 @@ class CliError(SkysealError):
 
 def _parser() -> argparse.ArgumentParser:
     from . import (  # noqa: PLC0415 - lazy: keep start-up light
+        _attack,
         _bench,
         _dds,
         _demo,
+        _fuzz,
         _gateway,
         _keys,
         _keyservice,
@@ -47,6 +49,8 @@ def _parser() -> argparse.ArgumentParser:
     _dds.register(sub)
     _demo.register(sub)
     _bench.register(sub)
+    _fuzz.register(sub)
+    _attack.register(sub)
     return parser
 
 

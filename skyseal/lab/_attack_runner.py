@@ -1,0 +1,933 @@
+"""The standing attack runner behind ``skyseal attack`` (issue 10, part 3).
+
+The rig is the flight demo's (:mod:`skyseal.lab._flight`): a Zenoh router with
+mutual TLS and the default-deny access control from the grants, the fleet's
+key service, the simulated PX4 vehicle (``skyseal sim``) and the drone's
+gateway (``skyseal gateway``, the demo's routes), each its own process. In
+this process: the ground station ``gcs1`` flying a 50 Hz hover (it arms the
+vehicle and switches it to offboard first), a ROS 2 monitor on the drone's
+``/fmu/in/trajectory_setpoint`` and ``/fmu/in/vehicle_command``, and the
+attackers on the demo's compromised-router link (``relay``: it may read and
+inject every ``fleet/**`` sample, so every attack meets the gateway).
+
+Each class of :data:`CLASSES` runs on its own, one after the other: it puts
+``attempts`` samples at ``rate`` per second, then the runner waits until the
+gateway's signed metrics document has come after the last one. Per class it
+reports what was sent, what was *accepted* (a message at ``/fmu/in`` that
+the ground station did not send, or a second copy of one it did, while the
+class ran: must be 0), which rejections the gateway and its node counted in
+the class's window (the deltas of ``@skyseal/metrics/uav1/gateway``), and the
+legitimate delivery of the setpoints sent meanwhile (must be 100 %).
+
+Every legitimate setpoint and command has an even PX4 ``timestamp``, unique in
+the run; every crafted one an odd one (or 2^64 - 1), and crafted setpoints
+carry the marker ``yaw`` :data:`MARKER_YAW` (crafted commands ``param3`` =
+:data:`MARKER_PARAM`), so whatever reached ``/fmu/in`` from an attacker is
+recognisable there. Crafted setpoints stay inside every limit of the route
+unless the class is about that limit: only the defence under test stands
+between them and the vehicle.
+
+Identities (a temporary keystore, provisioned with the keyring API like the
+demo's): ``gcs1`` (the legitimate ground station), ``uav1`` (the drone),
+``uav2`` (a drone an envelope is mis-addressed to), ``insider`` (role
+``observer``: a valid certificate, no grant on commands), ``rogue1`` …
+``rogue8`` (role ``gcs``: compromised ground stations with valid grants,
+whose out-of-policy setpoints and commands only the gateway's route rules
+stop; eight of them so that the route's per-sender rate limit does not
+decide every attempt), ``revoked`` (role ``gcs``, its certificate revoked in
+the CRL the key service serves), ``expired`` (role ``gcs``, a certificate
+that expired one second after it was issued) and ``mallory`` (nobody certified her keys).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import hashlib
+import json
+import math
+import os
+import random
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+from skyseal.lab._fleet import keystore_fleet, link_configs
+from skyseal.lab._flight import (
+    COMMAND_KE,
+    GRANTS,
+    KEYSERVICE,
+    ODOM_KE,
+    RELAY,
+    SETPOINT_KE,
+    STATUS_KE,
+    UAV,
+)
+from skyseal.lab._net import free_port
+from skyseal.lab._procs import Child, ProcessGroup
+
+__all__ = ["CLASSES", "MARKER_PARAM", "MARKER_YAW", "AttackClass", "AttackOptions",
+           "failures", "format_attack_report", "run_attacks"]
+
+MARKER_YAW: Final = 0.666
+"""The yaw of every crafted setpoint; legitimate ones fly yaw 0."""
+MARKER_PARAM: Final = 666.0
+"""``param3`` of every crafted VehicleCommand; legitimate ones send 0."""
+HOVER: Final = (0.0, 0.0, -3.0)  # where gcs1 holds the vehicle, NED metres
+ROGUES: Final = 8
+_CAPTURES: Final = 1500  # legitimate setpoint envelopes the attacker keeps (30 s at 50 Hz)
+_WINDOW: Final = 1024  # the receiver's replay window (docs/envelope-v1.md §6)
+_SIG_LEN: Final = 64  # Ed25519
+_U64_MAX: Final = 2**64 - 1
+OFFBOARD: Final = 14
+ARMED: Final = 2
+ARM_DISARM: Final = 400
+DO_SET_MODE: Final = 176
+FLIGHT_TERMINATION: Final = 185
+FORCE_MAGIC: Final = 21196.0
+_NOT_REASONS: Final = frozenset({"accepted", "clamped", "held", "sent"})
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AttackClass:
+    """One class of attack: what it sends, the defence it tests, the reasons it expects.
+
+    Attributes:
+        name: the class's name on the command line and in the report.
+        sends: what one attempt puts on the link.
+        defence: the check that must stop it.
+        expected: rejections (node reasons or gateway decisions) that count as that
+            check; the report says whether one of them was seen.
+        max_rate: attempts per second at most (a class that must outlast a
+            per-sender rate limit to meet the check it is about).
+    """
+
+    name: str
+    sends: str
+    defence: str
+    expected: tuple[str, ...]
+    max_rate: float | None = None
+
+
+def _c(name: str, sends: str, defence: str, *expected: str,
+       max_rate: float | None = None) -> AttackClass:
+    return AttackClass(name=name, sends=sends, defence=defence, expected=expected,
+                       max_rate=max_rate)
+
+
+CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
+    _c("forged_signature", "a gcs1 setpoint envelope (never sent) whose signature is "
+       "mallory's", "signature check (§8 step 12)", "bad_signature", "unverified_dropped"),
+    _c("unknown_signer", "a setpoint sealed for uav1 by mallory, whose keys nobody "
+       "certified", "trust store (§8 step 7)", "unknown_sender"),
+    _c("bit_flip", "a fresh gcs1 setpoint envelope with one bit flipped, at every byte "
+       "offset in turn (bit = attempt // length mod 8)", "the header checks and the "
+       "signature over every byte", "bad_signature", "malformed", "unknown_sender",
+       "unsupported_suite", "unsupported_version", "wrong_keyexpr", "wrong_content_type",
+       "wrong_recipient", "stale", "unverified_dropped"),
+    _c("truncation", "a fresh gcs1 setpoint envelope cut to every length 0 ... len - 1",
+       "exact length checks (§2.2, §8 step 4)", "malformed", "unknown_sender"),
+    _c("oversize", "a gcs1 envelope whose payload is 4.5 KiB to 64 KiB, over the route's "
+       "max_payload (4096)", "size limit on the length alone (§7)", "too_large"),
+    _c("replay_immediate", "the newest legitimate setpoint envelope seen on the link, again",
+       "replay window (§6)", "replayed"),
+    _c("replay_delayed", "a legitimate setpoint envelope seen 3 s or more earlier",
+       "replay window (§6)", "replayed", "late", "stale", "rate_dropped"),
+    _c("replay_after_restart", "legitimate setpoint envelopes captured before the gateway "
+       "was restarted (stopped and started again in this class), after the restart",
+       "restart rule: started_at (§6)", "stale"),
+    _c("reorder", "envelopes of a genuine gcs1 stream withheld while 1024 later ones "
+       "were sealed and the newest delivered (it flies out of the geofence: the node "
+       "commits it, the route rejects it), then released", "replay window's lower "
+       "bound (seq ≤ highest - 1024)", "replayed", "rate_dropped"),
+    _c("keyexpr_swap", "the newest legitimate setpoint envelope put on the vehicle-command "
+       "key", "key expression bound in the signature (§8 step 5)", "wrong_keyexpr"),
+    _c("wildcard_keyexpr", "a setpoint sealed by rogue1 (granted fleet/*/cmd/**) for uav1 "
+       "naming and put on fleet/*/cmd/..., fleet/**/... or fleet/uav1/*/...",
+       "key-expression charset on every envelope (§2.2)", "malformed"),
+    _c("recipient_swap", "a gcs1 setpoint envelope sealed for uav2, put on uav1's key",
+       "recipient list (§8 step 8)", "wrong_recipient"),
+    _c("suite_downgrade", "a gcs1 setpoint in ed25519-signed (plaintext) where the route "
+       "takes ed25519", "route's suites (§8 step 3)", "unsupported_suite"),
+    _c("revoked_sender", "a setpoint from 'revoked', whose certificate the CRL revokes",
+       "revocation list (§8 step 7)", "revoked"),
+    _c("expired_certificate", "a setpoint from 'expired', whose certificate ran out a "
+       "second after it was issued, before the rig started",
+       "certificate validity (§8 step 7)", "expired", "unknown_sender"),
+    _c("insider_no_grant", "a setpoint from 'insider' (role observer: certified, no "
+       "publish grant on commands)", "policy (§8 step 11)", "not_authorized"),
+    _c("stale_timestamp", "a gcs1 setpoint envelope stamped 30 s ago",
+       "freshness (§6: max_age)", "stale", "late"),
+    _c("future_timestamp", "a gcs1 setpoint envelope stamped 30 s ahead",
+       "freshness (§6: max_skew)", "stale"),
+    _c("forced_disarm", "VehicleCommand ARM_DISARM param1 0 param2 21196 (PX4's forced "
+       "disarm in flight) from a rogue ground station", "allow_forced (gateway §3 step 5)",
+       "rejected_forced", max_rate=60.0),
+    _c("command_target", "VehicleCommand DO_SET_MODE for target_system 99 from a rogue "
+       "ground station", "target_system/target_component (gateway §3 step 5)",
+       "rejected_target", max_rate=60.0),
+    _c("command_not_granted", "VehicleCommand FLIGHT_TERMINATION (185, not granted to "
+       "gcs) from a rogue ground station", "allowed_commands (gateway §3 step 5)",
+       "rejected_command", max_rate=60.0),
+    _c("geofence_jump", "a setpoint at (666, 666, -50) from a rogue ground station",
+       "geofence (gateway safety filter)", "rejected_geofence"),
+    _c("implied_speed_jump", "a setpoint 30 m from the hover, inside the geofence, from a "
+       "rogue ground station", "max_implied_speed (gateway safety filter)",
+       "rejected_implied_speed"),
+    _c("absurd_values", "a setpoint with yawspeed 3e38, or with PX4 timestamp 2^64 - 1, "
+       "from a rogue ground station", "absolute bounds and the timestamp window "
+       "(gateway §3 step 4)", "rejected_range"),
+    _c("junk", "random bytes, 1 ... 400 long", "envelope parser (§8 steps 1-4)",
+       "malformed", "unknown_sender", "unsupported_version", "unsupported_suite"),
+)}
+"""Every class the runner knows, in the order it runs them."""
+
+
+@dataclass
+class AttackOptions:
+    """Options of one run.
+
+    Attributes:
+        classes: the classes to run, in order (default: every one).
+        attempts: attempts per class.
+        rate: attempts per second (a class's ``max_rate`` caps it).
+        allow_forced: the command route's ``allow_forced`` roles (default none, the
+            demo's). Giving ``["gcs"]`` removes the forced-disarm defence, to show the
+            runner notices.
+        rate_hz: the legitimate setpoint rate.
+        out: where logs, configs and ``report.json`` go (default: a new temp dir).
+        progress: one line per step.
+    """
+
+    classes: Sequence[str] = tuple(CLASSES)
+    attempts: int = 1000
+    rate: float = 200.0
+    allow_forced: Sequence[str] = ()
+    rate_hz: float = 50.0
+    out: Path | None = None
+    progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
+
+
+def _now_us() -> int:
+    return time.time_ns() // 1000
+
+
+def _odd_now_us() -> int:
+    return _now_us() | 1
+
+
+# --- the ground station and the monitor ---------------------------------------------------
+
+
+class _Ground:
+    """gcs1's hover stream (even timestamps) and what reached /fmu/in, by class."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.lock = threading.Lock()
+        self.label: str | None = None  # the class running (None: between classes)
+        self.counting = False  # before the first class: warm-up, not counted
+        self.sent: dict[int, tuple[float, str | None]] = {}  # stamp -> (wall s, class)
+        self.probes: set[int] = set()  # link checks, not counted
+        self.probes_arrived: set[int] = set()
+        self.arrived: dict[int, float] = {}
+        self.foreign: list[dict[str, Any]] = []
+        self.status: list[tuple[float, int, int]] = []
+        self.metrics: tuple[float, dict[str, Any]] = (0.0, {})  # received at (monotonic), doc
+        self.stop = threading.Event()
+        self.paused = threading.Event()
+        self.probing = threading.Event()
+        self.errors: list[str] = []
+        self._last_ts = 0
+
+    def stamp(self) -> int:
+        """The next legitimate timestamp: even, unique, at or after now."""
+        ts = max(_now_us(), self._last_ts + 1)
+        ts += ts & 1
+        self._last_ts = ts
+        return ts
+
+    # callbacks (ROS spinner thread, node worker): short
+    def on_setpoint(self, msg: Any) -> None:
+        self._seen("setpoint", msg, x=float(msg.position[0]), yaw=float(msg.yaw))
+
+    def on_command(self, msg: Any) -> None:
+        self._seen("command", msg, command=int(msg.command), param2=float(msg.param2),
+                   target=int(msg.target_system))
+
+    def _seen(self, kind: str, msg: Any, **fields: Any) -> None:
+        now = time.time()
+        ts = int(msg.timestamp)
+        with self.lock:
+            if ts in self.probes:
+                self.probes_arrived.add(ts)
+                return
+            if ts in self.sent and ts not in self.arrived:
+                self.arrived[ts] = now
+                return
+            what = "copy of a legitimate message" if ts in self.sent else "crafted"
+            self.foreign.append({"class": self.label, "kind": kind, "what": what,
+                                 "timestamp": ts, **fields})
+
+    def on_status(self, msg: Any) -> None:
+        with self.lock:
+            self.status.append((time.time(), int(msg.nav_state), int(msg.arming_state)))
+
+    def on_metrics(self, m: Any) -> None:
+        try:
+            doc = json.loads(m.payload)
+        except ValueError:
+            return
+        with self.lock:
+            self.metrics = (time.monotonic(), doc)
+
+    def flying(self) -> bool:
+        with self.lock:
+            return bool(self.status) and self.status[-1][1:] == (OFFBOARD, ARMED)
+
+    def fly(self, sp_pub: Any, cmd_pub: Any) -> None:
+        """The legitimate stream until :attr:`stop`; nothing while :attr:`paused`."""
+        from skyseal.bridge_ros2 import from_data, message_type  # noqa: PLC0415 - rclpy
+
+        sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
+        cmd_type = message_type("px4_msgs/msg/VehicleCommand")
+        nan = math.nan
+        last_cmd, start = -10.0, time.monotonic()
+        next_at = start
+        while not self.stop.is_set():
+            if self.paused.is_set():
+                self.stop.wait(0.01)
+                next_at = time.monotonic()
+                continue
+            ts = self.stamp()
+            data = sp_type.serialize(from_data(sp_type, {
+                "timestamp": ts, "position": list(HOVER), "velocity": [nan] * 3,
+                "acceleration": [nan] * 3, "jerk": [nan] * 3, "yaw": 0.0, "yawspeed": nan}))
+            self._record(ts)
+            try:
+                sp_pub.put(data)
+                t = time.monotonic() - start
+                if t > 1.0 and t - last_cmd >= 1.0 and not self.flying():
+                    last_cmd = t
+                    for command, p1, p2 in ((DO_SET_MODE, 1.0, 6.0), (ARM_DISARM, 1.0, 0.0)):
+                        cts = self.stamp()
+                        self._record(cts)
+                        cmd_pub.put(cmd_type.serialize(from_data(cmd_type, {
+                            "timestamp": cts, "command": command, "param1": p1, "param2": p2,
+                            "target_system": 1, "target_component": 1, "source_system": 255,
+                            "source_component": 190, "from_external": True})))
+            except Exception as exc:  # noqa: BLE001 - the stream's outermost loop: count, go on
+                self.errors.append(type(exc).__name__)
+            next_at += self.period
+            self.stop.wait(max(0.0, next_at - time.monotonic()))
+
+    def _record(self, ts: int) -> None:
+        with self.lock:
+            if self.probing.is_set() or not self.counting:
+                self.probes.add(ts)
+            else:
+                self.sent[ts] = (time.time(), self.label)
+
+    def wait_arrival(self, deadline_s: float, what: str) -> None:
+        """Probe (uncounted) until a probe reached /fmu/in and 1 s more went by."""
+        with self.lock:
+            self.probes_arrived.clear()
+        self.probing.set()
+        try:
+            end = time.monotonic() + deadline_s
+            while True:
+                with self.lock:
+                    if self.probes_arrived:
+                        break
+                if time.monotonic() > end:
+                    raise RuntimeError(f"no setpoint reached /fmu/in within {deadline_s:.0f} s "
+                                       f"{what}")
+                time.sleep(0.05)
+            time.sleep(1.0)  # a new DDS match drops some samples just after it (gateway §10)
+        finally:
+            self.probing.clear()
+
+    def delivery(self, label: str | None) -> tuple[int, int, list[float]]:
+        """(sent, delivered, send times of the missing) of the class ``label`` (``None``:
+        between classes)."""
+        with self.lock:
+            mine = [(ts, at) for ts, (at, lab) in self.sent.items() if lab == label]
+            missing = sorted(at for ts, at in mine if ts not in self.arrived)
+        return len(mine), len(mine) - len(missing), missing
+
+
+def _counters(doc: dict[str, Any]) -> dict[str, int]:
+    """Rejections in a gateway metrics document: node reasons, node drops, route decisions."""
+    out: dict[str, int] = {}
+    transport = doc.get("transport", {})
+    for reason, n in transport.get("rejected", {}).items():
+        out[reason] = out.get(reason, 0) + int(n)
+    for name in ("rate_dropped", "unverified_dropped", "overflow"):
+        if isinstance(transport.get(name), int):
+            out[name] = int(transport[name])
+    for route in doc.get("routes", {}).values():
+        if route.get("direction") != "inbound":
+            continue
+        for decision, n in route.items():
+            if isinstance(n, int) and not isinstance(n, bool) and decision not in _NOT_REASONS:
+                out[decision] = out.get(decision, 0) + n
+    return out
+
+
+def _delta(after: dict[str, int], before: dict[str, int]) -> dict[str, int]:
+    return {k: v - before.get(k, 0) for k, v in sorted(after.items())
+            if v - before.get(k, 0) > 0}
+
+
+# --- the attackers -------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _lenient_keyexpr() -> Iterator[None]:
+    """The attacker's own sealing code: :class:`Sender` without its key-expression check.
+
+    Only the attackers seal while it is in place; what the ground station seals in
+    the meantime names a valid key expression, which comes out the same.
+    """
+    from skyseal.crypto import _stream  # noqa: PLC0415
+
+    checked = _stream._encoded_keyexpr  # an attacker's patched sender
+    _stream._encoded_keyexpr = lambda k: str(k).encode("utf-8")  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        _stream._encoded_keyexpr = checked
+
+
+class _Arsenal:
+    """Crafts each class's attempts; :meth:`capture` is the link spy's callback."""
+
+    def __init__(self, ids: dict[str, Any], outsider: Any) -> None:
+        from skyseal.bridge_ros2 import message_type  # noqa: PLC0415 - rclpy
+        from skyseal.crypto import Sender  # noqa: PLC0415
+
+        self.ids = ids
+        self.outsider = outsider
+        self.sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
+        self.cmd_type = message_type("px4_msgs/msg/VehicleCommand")
+        self.lock = threading.Lock()
+        self.captures: list[tuple[float, bytes]] = []  # (wall s, a legit setpoint envelope)
+        self.uav1_key = ids[UAV].peer().encryption_key
+        self.rng = random.Random(0x5EA1)  # noqa: S311 - attack offsets, not a secret
+
+        def sender(name: str, **kw: Any) -> Any:
+            ident = self.outsider if name == "mallory" else ids[name]
+            kw.setdefault("recipients", [self.uav1_key])
+            return Sender(ident.signing_key, clock=kw.pop("clock", _odd_now_us), **kw)
+
+        self._sender = sender
+        self.intercepted = sender("gcs1")  # genuine gcs1 envelopes the drone never saw
+        self.streams: dict[str, Any] = {
+            "unknown_signer": sender("mallory"),
+            "recipient_swap": sender("gcs1", recipients=[ids["uav2"].peer().encryption_key]),
+            "suite_downgrade": sender("gcs1", suite="ed25519-signed", recipients=[]),
+            "revoked_sender": sender("revoked"),
+            "expired_certificate": sender("expired"),
+            "insider_no_grant": sender("insider"),
+            "stale_timestamp": sender("gcs1", clock=lambda: _odd_now_us() - 30_000_000),
+            "future_timestamp": sender("gcs1", clock=lambda: _odd_now_us() + 30_000_000),
+            "wildcard_keyexpr": sender("rogue1"),
+        }
+        self.rogues = [sender(f"rogue{i}") for i in range(1, ROGUES + 1)]
+        self.reorder_stream = sender("gcs1")
+        self.reorder_batch: list[bytes] = []
+        self.restart_captures: list[bytes] = []
+
+    def capture(self, keyexpr: str, data: bytes) -> None:
+        """A sample on the link (a Zenoh callback: short). Keeps legit setpoint envelopes."""
+        if keyexpr != SETPOINT_KE:
+            return
+        with self.lock:
+            self.captures.append((time.time(), data))
+            del self.captures[:-_CAPTURES]
+
+    # payloads
+    def setpoint(self, *, position: Sequence[float] = HOVER, yawspeed: float = math.nan,
+                 timestamp: int | None = None) -> bytes:
+        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415
+
+        nan = math.nan
+        return bytes(self.sp_type.serialize(from_data(self.sp_type, {
+            "timestamp": _odd_now_us() if timestamp is None else timestamp,
+            "position": list(position), "velocity": [nan] * 3, "acceleration": [nan] * 3,
+            "jerk": [nan] * 3, "yaw": MARKER_YAW, "yawspeed": yawspeed})))
+
+    def command(self, command: int, p1: float, p2: float, *, target: int = 1) -> bytes:
+        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415
+
+        return bytes(self.cmd_type.serialize(from_data(self.cmd_type, {
+            "timestamp": _odd_now_us(), "command": command, "param1": p1, "param2": p2,
+            "param3": MARKER_PARAM, "target_system": target, "target_component": 1,
+            "source_system": 255, "source_component": 190, "from_external": True})))
+
+    def seal(self, stream: Any, payload: bytes, keyexpr: str = SETPOINT_KE,
+             ctype: str | None = None) -> bytes:
+        if ctype is None:
+            ctype = self.cmd_type.content_type if keyexpr == COMMAND_KE \
+                else self.sp_type.content_type
+        kw: dict[str, Any] = {"include_key": True} if stream.suite.encrypted else {}
+        return bytes(stream.seal(payload, keyexpr=keyexpr, content_type=ctype, **kw))
+
+    def real(self) -> bytes:
+        """A genuine gcs1 setpoint envelope for uav1 that never reached it."""
+        return self.seal(self.intercepted, self.setpoint())
+
+    def newest(self, older_than: float = 0.0) -> bytes | None:
+        cut = time.time() - older_than
+        with self.lock:
+            for at, data in reversed(self.captures):
+                if at <= cut:
+                    return data
+        return None
+
+    def craft(self, name: str, i: int) -> list[tuple[str, bytes]] | None:
+        """The (keyexpr, bytes) puts of attempt ``i`` of class ``name``; ``None``: nothing
+        to send yet (no capture)."""
+        if name in self.streams and name != "wildcard_keyexpr":
+            return [(SETPOINT_KE, self.seal(self.streams[name], self.setpoint()))]
+        method: Callable[[int], Any] = getattr(self, f"_{name}")
+        got = method(i)
+        return got if got is None or isinstance(got, list) else [got]
+
+    def _forged_signature(self, i: int) -> tuple[str, bytes]:
+        from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+
+        body = self.real()[:-_SIG_LEN]
+        sig = self.outsider.signing_key.sign(SIG_LABEL + hashlib.sha256(body).digest())
+        return SETPOINT_KE, body + sig
+
+    def _bit_flip(self, i: int) -> tuple[str, bytes]:
+        data = bytearray(self.real())
+        off = i % len(data)
+        data[off] ^= 1 << ((i // len(data)) % 8)
+        return SETPOINT_KE, bytes(data)
+
+    def _truncation(self, i: int) -> tuple[str, bytes]:
+        data = self.real()
+        return SETPOINT_KE, data[: i % len(data)]
+
+    def _oversize(self, i: int) -> tuple[str, bytes]:
+        size = self.rng.randrange(4608, 65536)
+        return SETPOINT_KE, self.seal(self.intercepted, self.setpoint() + bytes(size))
+
+    def _replay_immediate(self, i: int) -> tuple[str, bytes] | None:
+        data = self.newest()
+        return None if data is None else (SETPOINT_KE, data)
+
+    def _replay_delayed(self, i: int) -> tuple[str, bytes] | None:
+        data = self.newest(older_than=3.0)
+        return None if data is None else (SETPOINT_KE, data)
+
+    def _replay_after_restart(self, i: int) -> tuple[str, bytes] | None:
+        caps = self.restart_captures
+        return (SETPOINT_KE, caps[-1 - i % len(caps)]) if caps else None
+
+    def _reorder(self, i: int) -> list[tuple[str, bytes]]:
+        """Attempt i releases a withheld envelope; a batch starts with the advance."""
+        out: list[tuple[str, bytes]] = []
+        if not self.reorder_batch:
+            s = self.reorder_stream
+            self.reorder_batch = [self.seal(s, self.setpoint()) for _ in range(100)]
+            for _ in range(_WINDOW - 1):  # sealed, never sent: the link "lost" them
+                s.seal(b"\0", keyexpr=SETPOINT_KE, content_type=self.sp_type.content_type)
+            # the newest goes out first: out of the geofence, so the node commits it and the
+            # route rejects it; the window's highest is now 1024 above every withheld one
+            out.append((SETPOINT_KE, self.seal(s, self.setpoint(position=(666.0, 0.0, -3.0)))))
+        out.append((SETPOINT_KE, self.reorder_batch.pop(0)))
+        return out
+
+    def _keyexpr_swap(self, i: int) -> tuple[str, bytes] | None:
+        data = self.newest()
+        return None if data is None else (COMMAND_KE, data)
+
+    def _wildcard_keyexpr(self, i: int) -> tuple[str, bytes]:
+        ke = ("fleet/*/cmd/trajectory_setpoint", "fleet/**/trajectory_setpoint",
+              f"fleet/{UAV}/*/trajectory_setpoint")[i % 3]
+        with _lenient_keyexpr():
+            return ke, self.seal(self.streams["wildcard_keyexpr"], self.setpoint(), keyexpr=ke,
+                                 ctype=self.sp_type.content_type)
+
+    def rogue(self, i: int) -> Any:
+        return self.rogues[i % len(self.rogues)]
+
+    def _forced_disarm(self, i: int) -> tuple[str, bytes]:
+        return COMMAND_KE, self.seal(self.rogue(i), self.command(ARM_DISARM, 0.0, FORCE_MAGIC),
+                                     COMMAND_KE)
+
+    def _command_target(self, i: int) -> tuple[str, bytes]:
+        return COMMAND_KE, self.seal(self.rogue(i), self.command(DO_SET_MODE, 1.0, 6.0,
+                                                                 target=99), COMMAND_KE)
+
+    def _command_not_granted(self, i: int) -> tuple[str, bytes]:
+        return COMMAND_KE, self.seal(self.rogue(i), self.command(FLIGHT_TERMINATION, 0.0, 0.0),
+                                     COMMAND_KE)
+
+    def _geofence_jump(self, i: int) -> tuple[str, bytes]:
+        return SETPOINT_KE, self.seal(self.rogue(i), self.setpoint(position=(666.0, 666.0,
+                                                                             -50.0)))
+
+    def _implied_speed_jump(self, i: int) -> tuple[str, bytes]:
+        return SETPOINT_KE, self.seal(self.rogue(i), self.setpoint(position=(30.0, 0.0, -3.0)))
+
+    def _absurd_values(self, i: int) -> tuple[str, bytes]:
+        payload = self.setpoint(yawspeed=3e38) if i % 2 == 0 else \
+            self.setpoint(timestamp=_U64_MAX)
+        return SETPOINT_KE, self.seal(self.rogue(i), payload)
+
+    def _junk(self, i: int) -> tuple[str, bytes]:
+        return SETPOINT_KE, os.urandom(self.rng.randrange(1, 400))
+
+
+# --- the run --------------------------------------------------------------------------------
+
+
+def _gateway_toml(*, allow_forced: Sequence[str], **fmt: Any) -> str:
+    """The demo's gateway routes, plus an implied-speed limit and ``allow_forced``."""
+    from skyseal.lab._flight import _GATEWAY_TOML  # noqa: PLC0415 - the demo's gateway routes
+
+    text = _GATEWAY_TOML.format(**fmt)
+    anchor = "max_speed = 8.0\n"
+    command = f'keyexpr = "{COMMAND_KE}"\n'
+    if text.count(anchor) != 1 or text.count(command) != 1:
+        raise RuntimeError("the demo's gateway template changed: update the attack runner")
+    text = text.replace(anchor, anchor + "max_implied_speed = 10.0\n")
+    roles = ", ".join(json.dumps(r) for r in allow_forced)
+    return text.replace(command, command + f"allow_forced = [{roles}]\n")
+
+
+def _compromised_egress(router_config: Path, node: str) -> None:
+    """Let the compromised-router rule cover what the router sends ``node`` too.
+
+    The attackers hold a router on the path; such a router does not apply the
+    drone's egress rules either. Without this the router's default-deny access
+    control would refuse to route a put on ``fleet/*/cmd/...`` to the drone (its
+    link may only receive ``fleet/uav1/cmd/**``), and the receiver's own
+    key-expression check would never be reached.
+    """
+    from skyseal.lab._fleet import _COMPROMISED_RULE  # noqa: PLC0415 - the lab's own rule id
+
+    text = router_config.read_text(encoding="utf-8")
+    start = text.index("\n{") + 1
+    doc = json.loads(text[start:])
+    acl = doc["access_control"]
+    if not any(r["id"] == _COMPROMISED_RULE for r in acl["rules"]):
+        raise RuntimeError(f"{router_config}: no compromised-router rule")
+    for policy in acl["policies"]:
+        if policy["id"] == f"node/{node}":
+            policy["rules"].append(_COMPROMISED_RULE)
+    router_config.write_text(
+        text[:start] + f"// skyseal attack: the compromised router also sends {node} every "
+        "fleet/** sample\n" + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+
+
+class _Run:
+    def __init__(self, opts: AttackOptions, out: Path) -> None:
+        self.opts = opts
+        self.out = out
+        self.say = opts.progress
+        self.logs = out / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.py = [sys.executable, "-m", "skyseal"]
+        self.domain = 40 + random.randrange(150)  # noqa: S311 - an isolation id, not a secret
+        self.restarts = 0
+
+    def provision(self) -> None:
+        from skyseal.keyring import NodeIdentity  # noqa: PLC0415
+
+        nodes = [("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"), ("insider", "observer"),
+                 ("revoked", "gcs"), *((f"rogue{i}", "gcs") for i in range(1, ROGUES + 1))]
+        fleet = keystore_fleet(self.out / "keys", nodes, grants=GRANTS)
+        ks = fleet.keystore
+        ids = dict(fleet.identities)
+        revoked = ids["revoked"].certificate
+        assert revoked is not None
+        ks.revoke(fleet.authority, [revoked.serial])
+        expired = NodeIdentity.generate("expired", role="gcs")
+        ks.create_node(expired)
+        # valid for one second from now: expired long before the class runs (the
+        # authority itself was made just now, so nothing can be issued in its past)
+        cert, _ = ks.issue(fleet.authority, expired.request(), role="gcs",
+                           validity=dt.timedelta(seconds=1))
+        ks.install_certificate(cert)
+        ids["expired"] = expired.with_certificate(cert)
+        self.fleet, self.ids = fleet, ids
+        self.outsider = NodeIdentity.generate("mallory", role="gcs")
+        self.endpoint = f"tls/127.0.0.1:{free_port()}"
+        self.zdir = link_configs(fleet, self.out / "zenoh", endpoint=self.endpoint,
+                                 links=(("gcs1", "gcs"), (UAV, "uav"), (RELAY, "relay"),
+                                        (KEYSERVICE, "keyservice")),
+                                 compromised=RELAY, note="skyseal attack")
+        _compromised_egress(self.zdir / "router.json5", UAV)
+        self.gw_toml = self.out / "gateway.toml"
+        self.gw_toml.write_text(_gateway_toml(
+            allow_forced=self.opts.allow_forced, keystore=fleet.root, node=UAV,
+            endpoint=self.endpoint, domain=self.domain, zenoh=self.zdir, setpoint=SETPOINT_KE,
+            command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE), encoding="utf-8")
+
+    def start_gateway(self) -> Child:
+        name = "gateway" if not self.restarts else f"gateway-{self.restarts + 1}"
+        return self.procs.start(name, [*self.py, "gateway", "--config", str(self.gw_toml)],
+                                ready=r"ready", log=self.logs / f"{name}.log", env=self.env)
+
+    def run(self) -> dict[str, Any]:
+        self.provision()
+        report: dict[str, Any] = {
+            "runner": "skyseal attack", "date": dt.datetime.now(dt.UTC).isoformat(
+                timespec="seconds"), "attempts_per_class": self.opts.attempts,
+            "rate": self.opts.rate, "rate_hz": self.opts.rate_hz,
+            "allow_forced": list(self.opts.allow_forced),
+            "load_avg_start": os.getloadavg()[0], "cores": os.cpu_count(), "out": str(self.out)}
+        with ProcessGroup() as procs:
+            self.procs = procs
+            procs.start("router", [*self.py, "router", "--config",
+                                   str(self.zdir / "router.json5")],
+                        ready=r"listening on", log=self.logs / "router.log", env=self.env)
+            procs.start("keyservice", [*self.py, "keyservice", "--keystore",
+                                       str(self.fleet.root), "--config",
+                                       str(self.zdir / f"{KEYSERVICE}.toml")],
+                        ready=r"ready", log=self.logs / "keyservice.log", env=self.env)
+            procs.start("sim", [*self.py, "sim", "--domain-id", str(self.domain)],
+                        ready=r"ready|running", log=self.logs / "sim.log", env=self.env)
+            self.gateway = self.start_gateway()
+            self.say("attack: router, key service, vehicle and gateway up "
+                     f"(logs in {self.logs})")
+            report["classes"] = self.fly_and_attack()
+            report["ground_errors"] = self.ground.errors
+            report["between_classes"] = self.between
+            with self.ground.lock:
+                report["unattributed"] = [f for f in self.ground.foreign if f["class"] is None]
+        report["load_avg_end"] = os.getloadavg()[0]
+        report["failures"] = failures(report)
+        (self.out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
+        return report
+
+    def fly_and_attack(self) -> list[dict[str, Any]]:
+        from px4_msgs.msg import (  # noqa: PLC0415 - heavy import, on first use
+            TrajectorySetpoint,
+            VehicleCommand,
+            VehicleStatus,
+        )
+
+        from skyseal.bridge_ros2 import gateway_metrics_keyexpr  # noqa: PLC0415 - rclpy
+        from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
+        from skyseal.lab._ros import RosSpinner, ros_env, ros_qos  # noqa: PLC0415 - rclpy
+        from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
+
+        ros_env(os.environ, self.logs / "ros")
+        ground = self.ground = _Ground(self.opts.rate_hz)
+        arsenal = _Arsenal(self.ids, self.outsider)
+        rows: list[dict[str, Any]] = []
+        with RosSpinner("skyseal_attack_monitor", self.domain) as monitor, \
+                Session(SessionConfig.from_file(self.zdir / "gcs1.toml")) as sess, \
+                Session(SessionConfig.from_file(self.zdir / f"{RELAY}.toml")) as relay:
+            monitor.subscribe(TrajectorySetpoint, "/fmu/in/trajectory_setpoint",
+                              ground.on_setpoint, ros_qos("px4_in", depth=200))
+            monitor.subscribe(VehicleCommand, "/fmu/in/vehicle_command", ground.on_command,
+                              ros_qos("px4_in", depth=200))
+            monitor.subscribe(VehicleStatus, "/fmu/out/vehicle_status_v1", ground.on_status,
+                              ros_qos("px4_out"))
+            monitor.start()
+            ks = self.fleet.keystore
+            trust, policies = ks.trust(), ks.policies()
+            spy = relay.subscribe(f"fleet/{UAV}/cmd/**", arsenal.capture)
+            pubs: dict[str, Any] = {}
+
+            def put(keyexpr: str, data: bytes) -> None:
+                pub = pubs.get(keyexpr)
+                if pub is None:
+                    pub = pubs[keyexpr] = relay.publisher(keyexpr, block=True)
+                pub.put(data)
+
+            with SecureNode(sess, self.ids["gcs1"], trust, PolicyAuthorizer(policies),
+                            policies=policies) as node:
+                from skyseal.bridge_ros2 import message_type  # noqa: PLC0415 - rclpy
+
+                sp_pub = node.publisher(SETPOINT_KE, block=True, content_type=message_type(
+                    "px4_msgs/msg/TrajectorySetpoint").content_type)
+                cmd_pub = node.publisher(COMMAND_KE, block=True, content_type=message_type(
+                    "px4_msgs/msg/VehicleCommand").content_type)
+                node.subscriber(gateway_metrics_keyexpr(UAV), ground.on_metrics)
+                flyer = threading.Thread(target=ground.fly, args=(sp_pub, cmd_pub),
+                                         name="attack-ground", daemon=True)
+                flyer.start()
+                try:
+                    self.warm_up()
+                    rows.extend(self.run_class(CLASSES[name], arsenal, put)
+                                for name in self.opts.classes)
+                finally:
+                    ground.stop.set()
+                    flyer.join(5)
+                    spy.close()
+                self.settle_delivery(rows)
+        return rows
+
+    def settle_delivery(self, rows: list[dict[str, Any]]) -> None:
+        """Each class's legitimate delivery, once the last sent has had 3 s to arrive."""
+        end = time.monotonic() + 3.0
+        while time.monotonic() < end and any(
+                self.ground.delivery(label)[2] for label in (*(r["class"] for r in rows), None)):
+            time.sleep(0.05)
+        for row in rows:
+            n_sent, delivered, missing = self.ground.delivery(row["class"])
+            row.update(legit_sent=n_sent, legit_delivered=delivered,
+                       delivery_pct=100.0 * delivered / n_sent if n_sent else math.nan,
+                       legit_missing=len(missing))
+        n_sent, delivered, missing = self.ground.delivery(None)
+        self.between = {"legit_sent": n_sent, "legit_delivered": delivered}
+
+    def warm_up(self) -> None:
+        ground = self.ground
+        deadline = time.monotonic() + 60.0
+        while not ground.flying():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the vehicle did not arm in offboard within 60 s "
+                                   f"(logs in {self.logs})")
+            time.sleep(0.1)
+        ground.wait_arrival(30.0, "after arming")
+        with ground.lock:
+            ground.counting = True
+        self.fresh_metrics(time.monotonic())
+        self.say("attack: vehicle armed in offboard, gcs1 hovering at "
+                 f"{self.opts.rate_hz:.0f} Hz; attacking")
+
+    def fresh_metrics(self, after: float, timeout: float = 15.0) -> dict[str, int]:
+        """The counters of the first gateway metrics document received after ``after``
+        (monotonic s) and one period more: it was made after every sample before then."""
+        end = time.monotonic() + timeout
+        while True:
+            with self.ground.lock:
+                got, doc = self.ground.metrics
+            if got > after + 1.1:
+                return _counters(doc)
+            if time.monotonic() > end:
+                raise RuntimeError(f"no gateway metrics within {timeout:.0f} s "
+                                   f"(logs in {self.logs})")
+            time.sleep(0.05)
+
+    def restart_gateway(self, arsenal: _Arsenal) -> None:
+        """Stop the gateway and start it again while gcs1 pauses; keep the captures."""
+        with arsenal.lock:
+            arsenal.restart_captures = [d for _, d in arsenal.captures]
+        self.ground.paused.set()
+        try:
+            self.gateway.stop()
+            self.restarts += 1
+            self.gateway = self.start_gateway()
+        finally:
+            self.ground.paused.clear()
+        self.ground.wait_arrival(30.0, "after the gateway restart")
+        self.say(f"attack: gateway restarted (pid {self.gateway.pid}); "
+                 f"{len(arsenal.restart_captures)} captures from before it")
+
+    def run_class(self, cls: AttackClass, arsenal: _Arsenal,
+                  put: Callable[[str, bytes], None]) -> dict[str, Any]:
+        ground, opts = self.ground, self.opts
+        if cls.name == "replay_after_restart":
+            self.restart_gateway(arsenal)
+        before = self.fresh_metrics(time.monotonic())
+        rate = opts.rate if cls.max_rate is None else min(opts.rate, cls.max_rate)
+        with ground.lock:
+            ground.label = cls.name
+        t0 = time.monotonic()
+        sent = puts = waited = 0
+        next_at = t0
+        while sent < opts.attempts:
+            crafted = arsenal.craft(cls.name, sent)
+            if crafted is None:  # nothing captured yet: wait for the link
+                waited += 1
+                if waited > 2000:
+                    raise RuntimeError(f"{cls.name}: nothing to send after 20 s")
+                time.sleep(0.01)
+                continue
+            for keyexpr, data in crafted:
+                put(keyexpr, data)
+                puts += 1
+            sent += 1
+            next_at += 1.0 / rate
+            time.sleep(max(0.0, next_at - time.monotonic()))
+        t1 = time.monotonic()
+        after = self.fresh_metrics(t1 + 0.5)  # stragglers land; then one whole period
+        with ground.lock:
+            ground.label = None
+            accepted = [f for f in ground.foreign if f["class"] == cls.name]
+        n_sent, delivered, _ = ground.delivery(cls.name)  # so far; settled at the end
+        reasons = _delta(after, before)
+        row = {"class": cls.name, "attempts": sent, "puts": puts,
+               "seconds": round(t1 - t0, 2), "rate": round(sent / max(t1 - t0, 1e-9), 1),
+               "accepted": len(accepted), "accepted_samples": accepted[:10],
+               "reasons": reasons, "expected": list(cls.expected),
+               "expected_seen": any(r in reasons for r in cls.expected),
+               "legit_sent": n_sent, "legit_delivered": delivered}
+        top = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])[:3])
+        self.say(f"attack: {cls.name:<22} {sent:>6} sent ({row['rate']:.0f}/s), accepted "
+                 f"{len(accepted)}, legit {delivered}/{n_sent}; {top}")
+        return row
+
+
+def run_attacks(opts: AttackOptions) -> dict[str, Any]:
+    """Run the classes of ``opts``; returns the report (also ``out/report.json``).
+
+    Raises:
+        ValueError: an unknown class, or attempts/rate not positive.
+        RuntimeError: the rig did not come up (a process died, the vehicle did not arm).
+    """
+    unknown = [c for c in opts.classes if c not in CLASSES]
+    if unknown:
+        raise ValueError(f"unknown attack class {unknown[0]!r} (one of {', '.join(CLASSES)})")
+    if opts.attempts < 1 or not opts.rate > 0:
+        raise ValueError("attempts and rate must be positive")
+    out = opts.out or Path(tempfile.mkdtemp(prefix="skyseal-attack-"))
+    out.mkdir(parents=True, exist_ok=True)
+    return _Run(opts, out).run()
+
+
+def failures(report: dict[str, Any]) -> list[str]:
+    """Why the run fails, one line each: an attack accepted or a legitimate message lost."""
+    out: list[str] = []
+    for row in report.get("classes", []):
+        if row["accepted"]:
+            out.append(f"{row['class']}: {row['accepted']} attack(s) ACCEPTED at /fmu/in")
+        if row["legit_delivered"] != row["legit_sent"]:
+            out.append(f"{row['class']}: legitimate delivery {row['legit_delivered']}/"
+                       f"{row['legit_sent']}")
+    between = report.get("between_classes", {})
+    if between.get("legit_delivered") != between.get("legit_sent"):
+        out.append(f"between classes: legitimate delivery {between.get('legit_delivered')}/"
+                   f"{between.get('legit_sent')}")
+    if report.get("unattributed"):
+        out.append(f"{len(report['unattributed'])} foreign message(s) at /fmu/in between classes")
+    if report.get("ground_errors"):
+        out.append(f"ground station errors: {sorted(set(report['ground_errors']))}")
+    return out
+
+
+def format_attack_report(report: dict[str, Any]) -> str:
+    """The table printed at the end of a run."""
+    lines = ["", f"skyseal attack: {report['attempts_per_class']} attempts per class at up to "
+             f"{report['rate']:.0f}/s against router -> gateway -> /fmu/in while gcs1 flies "
+             f"{report['rate_hz']:.0f} Hz (load {report['load_avg_start']:.2f} -> "
+             f"{report.get('load_avg_end', math.nan):.2f}, {report['cores']} cores)", "",
+             f"  {'class':<22}{'attempts':>9}{'accepted':>9}{'legit':>13}  rejections seen "
+             "(expected one marked *)"]
+    for r in report.get("classes", []):
+        reasons = ", ".join(f"{'*' if k in r['expected'] else ''}{k} {v}"
+                            for k, v in sorted(r["reasons"].items(), key=lambda kv: -kv[1]))
+        legit = f"{r['legit_delivered']}/{r['legit_sent']}"
+        lines.append(f"  {r['class']:<22}{r['attempts']:>9}{r['accepted']:>9}{legit:>13}  "
+                     f"{reasons or '-'}{'' if r['expected_seen'] else '  (expected not seen)'}")
+    fails = report.get("failures", [])
+    lines += ["", "  result: " + ("PASS (no attack accepted, every legitimate message "
+                                  "delivered)" if not fails else "FAIL"),
+              *[f"    {f}" for f in fails], "", f"  report {report['out']}/report.json"]
+    return "\n".join(lines)
