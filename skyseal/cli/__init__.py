@@ -26,6 +26,7 @@ def _parser() -> argparse.ArgumentParser:
         _bench,
         _dds,
         _demo,
+        _fuzz,
         _gateway,
         _keys,
         _keyservice,
@@ -48,6 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     _dds.register(sub)
     _demo.register(sub)
     _bench.register(sub)
+    _fuzz.register(sub)
     _attack.register(sub)
     return parser
 

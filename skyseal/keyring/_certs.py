@@ -147,14 +147,30 @@ def _load_cert(data: bytes, what: str) -> x509.Certificate:
                 raise CertificateError(f"{what}: expected exactly one PEM certificate")
             return x509.load_pem_x509_certificate(data)
         return x509.load_der_x509_certificate(data)
-    except ValueError:
+    except (ValueError, x509.InvalidVersion):  # InvalidVersion is no ValueError
         raise CertificateError(f"{what}: not an X.509 certificate") from None
+
+
+def _subject_of(obj: x509.Certificate | x509.CertificateSigningRequest, what: str) -> x509.Name:
+    """The subject name (parsed on first use, like the issuer's)."""
+    try:
+        return obj.subject
+    except ValueError:
+        raise CertificateError(f"{what} has a malformed subject name") from None
+
+
+def _issuer(cert: x509.Certificate, what: str) -> x509.Name:
+    """The issuer name (``cryptography`` parses it on first use, and raises ValueError)."""
+    try:
+        return cert.issuer
+    except ValueError:
+        raise CertificateError(f"{what} has a malformed issuer name") from None
 
 
 def _exts(obj: x509.Certificate | x509.CertificateSigningRequest, what: str) -> x509.Extensions:
     try:
         return obj.extensions
-    except ValueError:
+    except (ValueError, x509.DuplicateExtension):  # DuplicateExtension is no ValueError
         raise CertificateError(f"{what} has malformed or duplicate extensions") from None
 
 
@@ -219,7 +235,7 @@ class NodeRequest:
             raise CertificateError(
                 "certificate request signature is invalid (tampered, or not signed by its key)"
             )
-        self.name = _cn(csr.subject, what)
+        self.name = _cn(_subject_of(csr, what), what)
         what = f"certificate request of {self.name!r}"
         self.verify_key = _public_key(csr, what)
         role, family, raw = _node_info(_exts(csr, what), what)
@@ -269,7 +285,7 @@ class NodeRequest:
                 csr = x509.load_pem_x509_csr(data)
             else:
                 csr = x509.load_der_x509_csr(data)
-        except ValueError:
+        except (ValueError, x509.InvalidVersion):  # InvalidVersion is no ValueError
             raise CertificateError("not a certificate request (PKCS#10 CSR)") from None
         return cls(csr)
 
@@ -322,7 +338,7 @@ class NodeCertificate:
             CertificateError: not a skyseal node certificate.
         """
         what = "node certificate"
-        self.name = _cn(cert.subject, what)
+        self.name = _cn(_subject_of(cert, what), what)
         what = f"certificate of {self.name!r}"
         if _basic_constraints(cert, what).ca:
             raise CertificateError(f"{what} is a CA certificate, not a node certificate")
@@ -336,6 +352,7 @@ class NodeCertificate:
         self.family = family
         self.encryption_key = _encryption_key(family, raw, what)
         self.authority_key_id = _aki(cert, what)
+        _issuer(cert, what)  # parsed now: issued() compares it
         self.serial: int = cert.serial_number
         self.not_before: dt.datetime = cert.not_valid_before_utc
         self.not_after: dt.datetime = cert.not_valid_after_utc
@@ -404,13 +421,13 @@ class AuthorityCertificate:
             CertificateError: not a self-signed skyseal authority certificate.
         """
         what = "authority certificate"
-        self.name = _cn(cert.subject, what)
+        self.name = _cn(_subject_of(cert, what), what)
         what = f"authority certificate {self.name!r}"
         bc = _basic_constraints(cert, what)
         usage = _key_usage(cert, what)
         if not bc.ca or not usage.key_cert_sign or not usage.crl_sign:
             raise CertificateError(f"{what} is not a CA certificate with keyCertSign and cRLSign")
-        if cert.issuer != cert.subject:
+        if _issuer(cert, what) != cert.subject:
             raise CertificateError(f"{what} is not self-signed")
         self.verify_key = _public_key(cert, what)
         self.family = self.verify_key.family

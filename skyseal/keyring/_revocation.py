@@ -96,13 +96,17 @@ class RevocationList:
         Raises:
             RevocationError: another issuer, a bad signature, no CRL number, bad entries.
         """
-        if crl.issuer != authority.x509.subject:
+        try:
+            issuer = crl.issuer  # parsed on first use
+        except ValueError:
+            raise RevocationError("revocation list has a malformed issuer name") from None
+        if issuer != authority.x509.subject:
             raise RevocationError(f"revocation list was not issued by authority {authority.name!r}")
         try:
             exts = crl.extensions
             aki = exts.get_extension_for_class(x509.AuthorityKeyIdentifier).value.key_identifier
             number = exts.get_extension_for_class(x509.CRLNumber).value.crl_number
-        except (ValueError, x509.ExtensionNotFound):
+        except (ValueError, x509.ExtensionNotFound, x509.DuplicateExtension):
             raise RevocationError("revocation list lacks a CRL number or key identifier") from None
         if aki != authority.key_id:
             raise RevocationError(f"revocation list was not issued by authority {authority.name!r}")
@@ -121,7 +125,7 @@ class RevocationList:
                 )
                 for entry in crl
             ]
-        except (ValueError, KeyringValueError):
+        except (ValueError, KeyringValueError, x509.DuplicateExtension):
             raise RevocationError("revocation list has a malformed entry") from None
         self._crl = crl
         self._der = crl.public_bytes(serialization.Encoding.DER)
@@ -147,7 +151,7 @@ class RevocationList:
                 crl = x509.load_pem_x509_crl(data)
             else:
                 crl = x509.load_der_x509_crl(data)
-        except ValueError:
+        except (ValueError, x509.InvalidVersion):  # InvalidVersion is no ValueError
             raise RevocationError("not an X.509 revocation list") from None
         return cls(crl, authority)
 
