@@ -60,9 +60,9 @@ CLI_LINE_BUDGET = 400
 CLI_EXEMPT = {
     # it holds eleven `skyseal keys` subcommands (init-authority, new-node, issue, policy,
     # revoke, list, show, export-public, enroll-token, mavlink-key, import; zenoh-config
-    # is _zenoh_config.py's), each a short
-    # handler over skyseal.keyring with its parser, help text and examples; its size is
-    # the count of subcommands, not logic. It has its own, larger ceiling.
+    # is _zenoh_config.py's, rotate-authority and retire-authority _keys_rotation.py's),
+    # each a short handler over skyseal.keyring with its parser, help text and examples;
+    # its size is the count of subcommands, not logic. It has its own, larger ceiling.
     "_keys.py": 1000,
 }
 
