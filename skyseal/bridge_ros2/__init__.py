@@ -11,11 +11,13 @@
   anything else on the drone's ROS 2 side (the harness's monitors and benches).
 - :class:`StageTrace` / :func:`read_trace`: the gateway's per-message stage
   times (``skyseal gateway --trace``), for latency accounting.
+- :class:`Decision`: what the gateway decided on a message (the counters' names).
+
+Errors are in :mod:`skyseal.bridge_ros2.errors` (re-exported here).
 """
 
 from skyseal.bridge_ros2._gateway import (
     Gateway,
-    GatewayError,
     SetpointSink,
     SinkFactory,
     confine_discovery,
@@ -26,7 +28,6 @@ from skyseal.bridge_ros2._gateway import (
     ros_context,
 )
 from skyseal.bridge_ros2._messages import (
-    MessageError,
     MessageType,
     from_data,
     message_type,
@@ -35,20 +36,20 @@ from skyseal.bridge_ros2._messages import (
 from skyseal.bridge_ros2._routes import (
     QOS_PROFILES,
     GatewayConfig,
-    GatewayConfigError,
     HeartbeatConfig,
     NodeConfig,
     RosConfig,
     Route,
     SafetyConfig,
 )
-from skyseal.bridge_ros2._safety import DECISIONS
+from skyseal.bridge_ros2._safety import Decision
 from skyseal.bridge_ros2._trace import TRACE_COLUMNS, StageTrace, read_trace
+from skyseal.bridge_ros2.errors import GatewayConfigError, GatewayError, MessageError
 
 __all__ = [
-    "DECISIONS",
     "QOS_PROFILES",
     "TRACE_COLUMNS",
+    "Decision",
     "Gateway",
     "GatewayConfig",
     "GatewayConfigError",

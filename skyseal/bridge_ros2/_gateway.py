@@ -11,6 +11,12 @@ Threads (besides the secure node's own, docs/transport.md §2):
 * ``skyseal-gw-ros-<name>``: spins the gateway's ROS node for the outbound
   subscriptions (raw CDR), seals and puts each sample (rate-limited).
 * ``skyseal-gw-ticker-<name>``: the gateway's metrics document and alerts.
+* ``skyseal-gw-cmd-<n>``: one per MAVLink link that carries commands: hands the
+  sink its commands from a bounded queue (``send_command`` waits for the ack).
+
+Each inbound message is decided (:meth:`Gateway._decide`: a :class:`Decision`
+that refuses it, or an :class:`_Emit` of what to forward) and then acted on in
+one place (:meth:`Gateway._emit`: publish, sink or command worker, heartbeat).
 
 Everything rclpy hands back is ``Any`` and stays in this module; rclpy and
 px4_msgs are imported when a gateway is built, not when the package is.
@@ -18,6 +24,7 @@ px4_msgs are imported when a gateway is built, not when the package is.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
@@ -27,12 +34,11 @@ import logging
 import os
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Iterator, MutableMapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Final, Protocol
+from typing import Any, Final, NamedTuple, Protocol
 
 from skyseal.bridge_ros2 import _setpoint_cdr as setpoint_cdr
 from skyseal.bridge_ros2._heartbeat import ControlFlags, OffboardHeartbeat
@@ -42,24 +48,12 @@ from skyseal.bridge_ros2._routes import (
     COMMAND_TYPE,
     SETPOINT_TYPE,
     GatewayConfig,
-    GatewayConfigError,
     Route,
     Vec3,
 )
 from skyseal.bridge_ros2._safety import (
-    ACCEPTED,
-    CLAMPED,
-    DECISIONS,
-    ERROR,
-    NO_RECIPIENTS,
-    NOT_SENT,
-    RATE_LIMITED,
-    REJECTED_MALFORMED,
-    REJECTED_RANGE,
-    REJECTED_STALE,
-    SENT,
-    WRONG_SENDER,
     CommandFilter,
+    Decision,
     SenderBuckets,
     Setpoint,
     SetpointFilter,
@@ -68,7 +62,7 @@ from skyseal.bridge_ros2._safety import (
     timestamp_ok,
 )
 from skyseal.bridge_ros2._trace import StageTrace
-from skyseal.errors import SkysealError
+from skyseal.bridge_ros2.errors import GatewayConfigError, GatewayError
 from skyseal.keyring import KeystoreError
 from skyseal.keyring._files import read_passphrase, read_private
 from skyseal.transport import (
@@ -82,6 +76,7 @@ from skyseal.transport import (
     alerts_keyexpr,
     metrics_keyexpr,
 )
+from skyseal.transport._metrics import AlertBuffer  # the node's own: same rules, one copy
 
 __all__ = [
     "GATEWAY_SUFFIX",
@@ -104,15 +99,16 @@ _JSON: Final = "application/json"
 _TICK_S: Final = 0.2
 _JOIN_S: Final = 2.0
 _SPIN_S: Final = 0.5
-_INBOUND_COUNTERS: Final = tuple(d for d in DECISIONS if d not in (SENT, NO_RECIPIENTS))
-_OUTBOUND_COUNTERS: Final = (SENT, RATE_LIMITED, NO_RECIPIENTS, ERROR)
-_ALERTED: Final = frozenset(d for d in DECISIONS if d.startswith("rejected_")) | {
-    WRONG_SENDER, RATE_LIMITED}
+_INBOUND_COUNTERS: Final = tuple(d for d in Decision
+                                  if d not in (Decision.SENT, Decision.NO_RECIPIENTS))
+_OUTBOUND_COUNTERS: Final = (Decision.SENT, Decision.RATE_LIMITED, Decision.NO_RECIPIENTS,
+                             Decision.ERROR)
+_ALERTED: Final = frozenset(d for d in Decision if d.rejected) | {
+    Decision.WRONG_SENDER, Decision.RATE_LIMITED}
 _MAX_PENDING_ALERTS: Final = 256
-
-
-class GatewayError(SkysealError):
-    """The gateway could not start: ROS 2 refused, a sink is unavailable, a secret is unsafe."""
+COMMAND_QUEUE: Final = 16
+"""Commands a MAVLink sink's worker holds while it waits for an acknowledgement; one
+more is dropped (``queue_full``)."""
 
 
 def gateway_alerts_keyexpr(name: str) -> str:
@@ -295,53 +291,123 @@ def _store_setpoint(msg: Any, sp: Setpoint) -> None:
     msg.yawspeed = sp.yawspeed
 
 
-# --- counters and alerts --------------------------------------------------------------
+# --- counters, alerts, command workers -------------------------------------------------
 
 
 class _Counters:
-    """Decision counts of every route and in total; thread-safe."""
+    """Decision counts of every route and in total; thread-safe.
+
+    Not :class:`skyseal.transport.Metrics`: that one counts a fixed set of node
+    counters and a reject reason each, where these are per route, keyed by
+    :class:`Decision` (the metrics document's ``routes`` and ``totals``).
+    """
+
+    __slots__ = ("_lock", "_routes", "_totals")
 
     def __init__(self, routes: tuple[Route, ...]) -> None:
         self._lock = threading.Lock()
         self._routes = {r.name: dict.fromkeys(_INBOUND_COUNTERS if r.direction == "inbound"
                                               else _OUTBOUND_COUNTERS, 0) for r in routes}
-        self._totals = dict.fromkeys(DECISIONS, 0)
+        self._totals = dict.fromkeys(Decision, 0)
 
-    def add(self, route: str, decision: str) -> None:
+    def add(self, route: str, decision: Decision) -> None:
         with self._lock:
             self._routes[route][decision] += 1
             self._totals[decision] += 1
 
     def get(self, route: str, decision: str) -> int:
+        try:
+            d = Decision(decision)
+        except ValueError:
+            return 0
         with self._lock:
-            return self._routes[route].get(decision, 0)
+            return self._routes[route].get(d, 0)
 
     def snapshot(self) -> tuple[dict[str, dict[str, int]], dict[str, int]]:
         with self._lock:
-            return {k: dict(v) for k, v in self._routes.items()}, dict(self._totals)
+            return ({k: {d.value: n for d, n in v.items()} for k, v in self._routes.items()},
+                    {d.value: n for d, n in self._totals.items()})
 
 
-class _Alerts:
-    """Gateway decisions worth an alert, aggregated per (decision, key); bounded."""
+@dataclass(frozen=True, slots=True)
+class _Command:
+    route: str
+    command: int
+    params: tuple[float, ...]
 
-    def __init__(self, rate: float) -> None:
-        self._lock = threading.Lock()
-        self._pending: OrderedDict[tuple[str, str], int] = OrderedDict()
-        self._bucket = TokenBucket(rate, max(1, int(rate)))
 
-    def add(self, decision: str, keyexpr: str) -> None:
-        with self._lock:
-            key = (decision, keyexpr)
-            if key in self._pending or len(self._pending) < _MAX_PENDING_ALERTS:
-                self._pending[key] = self._pending.get(key, 0) + 1
+class _CommandWorker:
+    """The one thread that hands a MAVLink sink its commands, in order, from a bounded queue.
 
-    def take(self) -> list[dict[str, object]]:
-        out: list[dict[str, object]] = []
-        with self._lock:
-            while self._pending and self._bucket.allow():
-                (decision, keyexpr), count = self._pending.popitem(last=False)
-                out.append({"count": count, "keyexpr": keyexpr, "reason": decision})
-        return out
+    ``send_command`` waits for the autopilot's acknowledgement (retransmitting), so
+    it does not run on the node's receive worker; a command that finds the queue
+    full is dropped and counted (``queue_full``): a flood of allowed commands
+    cannot grow threads or memory. A failed send is counted ``not_sent`` on its
+    route through ``count``.
+
+    Args:
+        sink: the link.
+        name: the thread's name.
+        count: ``count(route, decision)``, the gateway's counters.
+        capacity: commands queued at most (the one being sent not included).
+    """
+
+    __slots__ = ("_capacity", "_closed", "_cond", "_count", "_queue", "_sink", "_thread",
+                 "dropped")
+
+    def __init__(self, sink: SetpointSink, *, name: str,
+                 count: Callable[[str, Decision], None], capacity: int = COMMAND_QUEUE) -> None:
+        if capacity < 1:
+            raise ValueError("capacity must be at least 1")
+        self._sink = sink
+        self._count = count
+        self._capacity = capacity
+        self._cond = threading.Condition(threading.Lock())
+        self._queue: collections.deque[_Command] = collections.deque()
+        self._closed = False
+        self.dropped = 0
+        """Commands refused because the queue was full."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, cmd: _Command) -> bool:
+        """Queue ``cmd``; ``False`` (and counted in :attr:`dropped`) if the queue is full
+        or the worker is closed."""
+        with self._cond:
+            if self._closed or len(self._queue) >= self._capacity:
+                self.dropped += 1
+                return False
+            self._queue.append(cmd)
+            self._cond.notify()
+            return True
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._queue and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                cmd = self._queue.popleft()
+            try:
+                result = self._sink.send_command(cmd.command, cmd.params)
+            except Exception as exc:  # noqa: BLE001 - outermost boundary of this thread
+                self._count(cmd.route, Decision.NOT_SENT)
+                _log.warning("route %r: command %d not acknowledged: %s", cmd.route,
+                             cmd.command, type(exc).__name__)
+                continue
+            _log.info("route %r: command %d acknowledged: %s", cmd.route, cmd.command, result)
+
+    def close(self, timeout: float) -> None:
+        """Stop taking commands, drop the queued ones, wait ``timeout`` for the one in
+        flight (its acknowledgement wait is the sink's)."""
+        with self._cond:
+            self._closed = True
+            self._queue.clear()
+            self._cond.notify_all()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            _log.warning("gateway thread %s did not stop in %.0f s", self._thread.name, timeout)
 
 
 def _canonical(doc: object) -> bytes:
@@ -361,12 +427,32 @@ class _Inbound:
     commands: CommandFilter | None
     publisher: Any = None                # rclpy publisher (kind ros)
     sink: SetpointSink | None = None     # kind mavlink
+    worker: _CommandWorker | None = None  # kind mavlink, VehicleCommand: the sink's one thread
     subscriber: SecureSubscriber | None = None
     gate: MatchGate | None = None        # kind ros: publish once PX4's reader has matched
+    heartbeat: OffboardHeartbeat | None = None  # kind ros, setpoints: what the emit step feeds
 
     def admits(self, m: Message) -> bool:
         r = self.route
         return (not r.senders or m.sender in r.senders) and (not r.roles or m.role in r.roles)
+
+
+class _Emit(NamedTuple):
+    """What :meth:`Gateway._decide` lets through, for :meth:`Gateway._emit` to act on.
+
+    ROS routes publish ``out``, or ``make()`` when the message is made as it is
+    published (its timestamp filled in, or a clamped setpoint encoded); MAVLink
+    routes send ``setpoint`` or queue ``command``. ``setpoint`` also feeds the
+    offboard heartbeat (what it controls); ``stamp`` is the message's PX4
+    ``timestamp`` as received (the trace; the sink's timestamp, 0: its clock).
+    """
+
+    decision: Decision                   # accepted or clamped
+    out: Any = None
+    make: Callable[[], Any] | None = None
+    setpoint: Setpoint | None = None
+    command: _Command | None = None
+    stamp: int = 0
 
 
 @dataclass(slots=True)
@@ -410,7 +496,9 @@ class Gateway:
         self._clock = node.clock
         self._routes = tuple(r.bind(node.name) for r in config.routes)
         self._counters = _Counters(self._routes)
-        self._alerts = _Alerts(config.alert_rate) if config.alerts else None
+        self._alerts = AlertBuffer(rate=config.alert_rate, burst=max(1, int(config.alert_rate)),
+                                   max_keys=_MAX_PENDING_ALERTS) if config.alerts else None
+        self._workers: dict[tuple[str | None, str], _CommandWorker] = {}
         self._lock = threading.Lock()
         self._closing = False
         self._closed = False
@@ -583,6 +671,13 @@ class Gateway:
                                  "the autopilot", r.name, r.url)
                 sink = self._sinks[link] = self._sink_factory(r)
             ib.sink = sink
+            if r.type == COMMAND_TYPE:  # one worker per link, whatever its command routes
+                worker = self._workers.get(link)
+                if worker is None:
+                    worker = self._workers[link] = _CommandWorker(
+                        sink, name=f"skyseal-gw-cmd-{len(self._workers)}",
+                        count=self._counters.add)
+                ib.worker = worker
         else:
             assert r.topic is not None
             pub = ros_pubs.get(r.topic)
@@ -591,6 +686,8 @@ class Gateway:
                     pub = ros_pubs[r.topic] = self._ros_node.create_publisher(
                         mtype.cls, r.topic, qos_profile(r.qos))
             ib.publisher = pub
+            if r.type == SETPOINT_TYPE:
+                ib.heartbeat = self._heartbeat
             if r.match_settle_ms > 0 or r.match_hold_ms > 0:
                 # PX4 reads /fmu/in with KEEP_LAST 1: of a burst released at once it keeps
                 # the last, so a setpoint route holds only its newest setpoint (the others
@@ -671,15 +768,17 @@ class Gateway:
             "transport": self._node.metrics.snapshot(),
         }
 
-    # --- inbound --------------------------------------------------------------------
+    # --- inbound: decide, then emit -------------------------------------------------
 
     def _on_message(self, ib: _Inbound, m: Message) -> None:
         """The node's handler for one verified message of an inbound route (Zenoh's thread
-        for a ROS route, the node's worker for a MAVLink one or a sample it had to hold)."""
+        for a ROS route, the node's worker for a MAVLink one or a sample it had to hold):
+        :meth:`_decide`, then :meth:`_emit` what it let through, then count."""
         try:
-            decision = self._inbound_decision(ib, m)
+            verdict = self._decide(ib, m)
+            decision = verdict if isinstance(verdict, Decision) else self._emit(ib, verdict, m)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of the handler
-            decision = ERROR
+            decision = Decision.ERROR
             _log.error("route %r: %s while forwarding", ib.route.name, type(exc).__name__)
         if decision is None:
             return
@@ -687,146 +786,134 @@ class Gateway:
         if decision in _ALERTED:
             _log.debug("route %r: %s from %s", ib.route.name, decision, m.sender)
             if self._alerts is not None:
-                self._alerts.add(decision, m.keyexpr)
+                self._alerts.add(decision, m.keyexpr, fold=ib.route.keyexpr)
 
-    def _inbound_decision(  # noqa: PLR0911 - one return per decision, in check order
-            self, ib: _Inbound, m: Message) -> str | None:
+    def _decide(  # noqa: PLR0911 - one return per decision, in check order
+            self, ib: _Inbound, m: Message) -> Decision | _Emit:
+        """What to do with ``m``: a refusal (:class:`Decision`), or what to emit. Changes
+        nothing but the route's rate limiter and safety filter state."""
         r = ib.route
         if not ib.admits(m):
-            return WRONG_SENDER
+            return Decision.WRONG_SENDER
         if r.safety is not None and is_stale(m.timestamp_us, self._clock(),
                                              r.safety.max_age_ms):
-            return REJECTED_STALE
+            return Decision.REJECTED_STALE
         if ib.bucket is not None and not ib.bucket.allow(m.sender_id):
-            return RATE_LIMITED
+            return Decision.RATE_LIMITED
         if ib.setpoints is not None and ib.sink is None:
             fast = setpoint_cdr.decode(m.payload)
-            if fast is not None:
-                if ib.stamp and fast[0] and not timestamp_ok(fast[0], self._ros_now_us()):
-                    return REJECTED_RANGE
-                return self._forward_setpoint(ib, m, *fast)
+            if fast is not None:  # rclpy's own CDR layout: checked without rclpy's decoder
+                return self._decide_setpoint(ib, m, *fast)
         try:
             msg = ib.mtype.deserialize(m.payload)
         except MessageError:
-            return REJECTED_MALFORMED
-        if ib.stamp and (ts := int(msg.timestamp)) and not timestamp_ok(ts, self._ros_now_us()):
-            return REJECTED_RANGE
-        decision = ACCEPTED
-        flags: ControlFlags | None = None
-        out: Any = m.payload  # unchanged CDR, unless a field is filled in below
+            return Decision.REJECTED_MALFORMED
+        stamp = int(msg.timestamp) if ib.stamp else 0
+        if stamp and not timestamp_ok(stamp, self._ros_now_us()):
+            return Decision.REJECTED_RANGE
+        decision = Decision.ACCEPTED
+        sp: Setpoint | None = None
         if ib.setpoints is not None:
             verdict = ib.setpoints.check(_setpoint_of(msg), sent_us=m.timestamp_us,
                                          arrived_us=time.monotonic_ns() // 1000)
             if verdict.setpoint is None:
                 return verdict.decision
-            decision = verdict.decision
-            sp = verdict.setpoint
-            if decision == CLAMPED:
+            decision, sp = verdict.decision, verdict.setpoint
+            if decision is Decision.CLAMPED:
                 _store_setpoint(msg, sp)
-            flags = _flags_of(sp)
-            out = msg
         elif ib.commands is not None:
-            verdict_c = ib.commands.check(
+            refused = ib.commands.check(
                 int(msg.command), m.role, target_system=int(msg.target_system),
                 target_component=int(msg.target_component),
                 params=(float(msg.param1), float(msg.param2), float(msg.param3),
                         float(msg.param4), float(msg.param5), float(msg.param6),
                         float(msg.param7)))
-            if verdict_c != ACCEPTED:
-                return verdict_c
+            if refused is not Decision.ACCEPTED:
+                return refused
             msg.from_external = True  # it came from off the vehicle, whatever it claims
-            out = msg
-        if ib.sink is None:
-            if ib.stamp and int(msg.timestamp) == 0:
-                def stamped() -> Any:  # stamped when it is published (it may be held)
-                    msg.timestamp = self._ros_now_us()
-                    return msg
-                return self._to_ros(ib, stamped, flags, decision, m=m, stamp=0)
-            return self._to_ros(ib, lambda: out, flags, decision, m=m,
-                                stamp=int(getattr(msg, "timestamp", 0)))
-        with self._lock:
-            if self._closing:
-                return None
-            if ib.commands is not None:
-                self._send_command(ib, msg)
-            else:
-                sp = _setpoint_of(msg)
-                stamp = int(msg.timestamp)
-                if not ib.sink.send_setpoint(position=sp.position, velocity=sp.velocity,
-                                             acceleration=sp.acceleration, yaw=sp.yaw,
-                                             yawspeed=sp.yawspeed,
-                                             timestamp_us=stamp or None):
-                    return NOT_SENT
-        return decision
+            if ib.sink is not None:
+                return _Emit(decision, command=_Command(
+                    r.name, int(msg.command),
+                    tuple(float(getattr(msg, f"param{i}")) for i in range(1, 8))))
+        if ib.sink is not None:  # a MAVLink setpoint
+            return _Emit(decision, setpoint=_setpoint_of(msg), stamp=stamp)
+        if ib.stamp and stamp == 0:
+            def stamped() -> Any:  # stamped when it is published (it may be held)
+                msg.timestamp = self._ros_now_us()
+                return msg
+            return _Emit(decision, make=stamped, setpoint=sp)
+        changed = sp is not None or ib.commands is not None  # the decoded message is sent
+        return _Emit(decision, out=msg if changed else m.payload, setpoint=sp,
+                     stamp=int(getattr(msg, "timestamp", 0)))
 
-    def _forward_setpoint(self, ib: _Inbound, m: Message, stamp: int,
-                          sp: Setpoint) -> str | None:
-        """A setpoint in rclpy's own CDR layout, to ROS: checked without rclpy's decoder,
-        and published as the verified bytes themselves unless the filter changed a
-        field or the timestamp has to be filled in."""
+    def _decide_setpoint(self, ib: _Inbound, m: Message, stamp: int,
+                         sp: Setpoint) -> Decision | _Emit:
+        """The fast path's decision on a setpoint read from its CDR: the verified bytes
+        themselves are emitted, unless the filter changed a field or the timestamp has
+        to be filled in (then it is encoded when published)."""
         assert ib.setpoints is not None
+        if ib.stamp and stamp and not timestamp_ok(stamp, self._ros_now_us()):
+            return Decision.REJECTED_RANGE
         verdict = ib.setpoints.check(sp, sent_us=m.timestamp_us,
                                      arrived_us=time.monotonic_ns() // 1000)
         out = verdict.setpoint
         if out is None:
             return verdict.decision
-        if verdict.decision == CLAMPED or (ib.stamp and stamp == 0):
-            def encoded() -> bytes:  # stamped when it is published (it may be held)
-                return setpoint_cdr.encode(stamp or self._ros_now_us(), out)
-            return self._to_ros(ib, encoded, _flags_of(out), verdict.decision, m=m,
-                                stamp=stamp)
-        return self._to_ros(ib, lambda: m.payload, _flags_of(out), verdict.decision, m=m,
-                            stamp=stamp)
+        if verdict.decision is Decision.CLAMPED or (ib.stamp and stamp == 0):
+            return _Emit(verdict.decision, make=functools.partial(self._encode, stamp, out),
+                         setpoint=out, stamp=stamp)
+        return _Emit(verdict.decision, out=m.payload, setpoint=out, stamp=stamp)
 
-    def _to_ros(self, ib: _Inbound, make: Callable[[], Any], flags: ControlFlags | None,
-                decision: str, *, m: Message, stamp: int) -> str | None:
-        """Publish ``make()`` on the route's topic and feed the heartbeat; or, while the
-        route's writer has no settled reader, hold it (:class:`MatchGate`). Returns the
-        decision of this message (``held`` while it waits); those of held messages
-        that ended now are counted here. ``m`` and its ``stamp`` (the ROS message's
-        timestamp field) go to the trace, when there is one."""
-        def send() -> str | None:
-            data = make()
-            with self._lock:
-                if self._closing:
-                    return None
-                ib.publisher.publish(data)
-            if self._trace is not None:
-                self._trace.row(ib.route.name, stamp, m, time.time())
-            if flags is not None and self._heartbeat is not None:
-                self._heartbeat.feed(flags)
-            return decision
+    def _encode(self, stamp: int, sp: Setpoint) -> bytes:
+        return setpoint_cdr.encode(stamp or self._ros_now_us(), sp)
 
+    def _emit(self, ib: _Inbound, e: _Emit, m: Message) -> Decision | None:
+        """Act on a decision that lets ``m`` through: the one place that publishes to ROS
+        (now, or through the route's :class:`MatchGate`), calls the MAVLink sink or its
+        command worker, and feeds the offboard heartbeat. Returns the decision to
+        count (``held`` while the gate holds it; ``None``: the gateway is closing);
+        those of held messages that ended now are counted here."""
+        if ib.sink is not None:
+            return self._to_sink(ib, e)
         if ib.gate is None:
-            return send()
-        *ended, current = ib.gate.submit(send)
+            return self._publish(ib, e, m)
+        *ended, current = ib.gate.submit(functools.partial(self._publish, ib, e, m))
         self._count_ended(ib, ended)
         return current
 
-    def _count_ended(self, ib: _Inbound, decisions: Sequence[str | None]) -> None:
+    def _publish(self, ib: _Inbound, e: _Emit, m: Message) -> Decision | None:
+        data = e.out if e.make is None else e.make()
+        with self._lock:
+            if self._closing:
+                return None
+            ib.publisher.publish(data)
+        if self._trace is not None:
+            self._trace.row(ib.route.name, e.stamp, m, time.time())
+        if ib.heartbeat is not None and e.setpoint is not None:
+            ib.heartbeat.feed(_flags_of(e.setpoint))
+        return e.decision
+
+    def _to_sink(self, ib: _Inbound, e: _Emit) -> Decision | None:
+        sink = ib.sink
+        assert sink is not None
+        with self._lock:
+            if self._closing:
+                return None
+            if e.command is not None:
+                assert ib.worker is not None
+                return e.decision if ib.worker.submit(e.command) else Decision.QUEUE_FULL
+            sp = e.setpoint
+            assert sp is not None
+            if not sink.send_setpoint(position=sp.position, velocity=sp.velocity,
+                                      acceleration=sp.acceleration, yaw=sp.yaw,
+                                      yawspeed=sp.yawspeed, timestamp_us=e.stamp or None):
+                return Decision.NOT_SENT
+        return e.decision
+
+    def _count_ended(self, ib: _Inbound, decisions: Sequence[Decision | None]) -> None:
         for d in decisions:
             if d is not None:
                 self._counters.add(ib.route.name, d)
-
-    def _send_command(self, ib: _Inbound, msg: Any) -> None:
-        """Hand a verified, allowed command to the MAVLink link on its own thread: the
-        command protocol waits for an acknowledgement, the receive worker must not."""
-        sink = ib.sink
-        assert sink is not None
-        params = [float(getattr(msg, f"param{i}")) for i in range(1, 8)]
-        command = int(msg.command)
-
-        def run() -> None:
-            try:
-                result = sink.send_command(command, params)
-            except Exception as exc:  # noqa: BLE001 - outermost boundary of this thread
-                self._counters.add(ib.route.name, NOT_SENT)
-                _log.warning("route %r: command %d not acknowledged: %s", ib.route.name,
-                             command, type(exc).__name__)
-                return
-            _log.info("route %r: command %d acknowledged: %s", ib.route.name, command, result)
-
-        threading.Thread(target=run, name=f"skyseal-gw-cmd-{command}", daemon=True).start()
 
     def _ros_now_us(self) -> int:
         return int(self._ros_node.get_clock().now().nanoseconds) // 1000
@@ -842,16 +929,16 @@ class Gateway:
         """A raw CDR sample of an outbound route's topic (ROS spinner thread)."""
         try:
             if ob.bucket is not None and not ob.bucket.allow():
-                decision = RATE_LIMITED
+                decision = Decision.RATE_LIMITED
             else:
                 ob.publisher.put(bytes(data))
-                decision = SENT
+                decision = Decision.SENT
         except NoRecipientsError:
-            decision = NO_RECIPIENTS
+            decision = Decision.NO_RECIPIENTS
         except ClosedError:
             return
         except Exception as exc:  # noqa: BLE001 - outermost boundary of an rclpy callback
-            decision = ERROR
+            decision = Decision.ERROR
             _log.error("route %r: %s while publishing", ob.route.name, type(exc).__name__)
         self._counters.add(ob.route.name, decision)
 
@@ -876,7 +963,7 @@ class Gateway:
                 self._poll_gates()
                 if alerts_pub is not None and self._alerts is not None:
                     for alert in self._alerts.take():
-                        _put_unless_unread(alerts_pub, _canonical(alert))
+                        _put_unless_unread(alerts_pub, _canonical(alert.to_json_dict()))
                 if metrics_pub is not None and time.monotonic() >= next_metrics:
                     next_metrics = time.monotonic() + period
                     _put_unless_unread(metrics_pub, _canonical(self.snapshot()))
@@ -895,7 +982,7 @@ class Gateway:
                 try:
                     self._count_ended(ib, ib.gate.poll())
                 except Exception as exc:  # noqa: BLE001 - a held publish failed: count it
-                    self._counters.add(ib.route.name, ERROR)
+                    self._counters.add(ib.route.name, Decision.ERROR)
                     _log.error("route %r: %s while releasing", ib.route.name,
                                type(exc).__name__)
 
@@ -928,6 +1015,8 @@ class Gateway:
         if self._executor is not None:
             with contextlib.suppress(Exception):
                 self._executor.shutdown(timeout_sec=_JOIN_S)
+        for worker in self._workers.values():
+            worker.close(_JOIN_S)
         for ob in self._outbound:
             ob.publisher.close()
         for pub in self._gw_pubs.values():

@@ -34,11 +34,11 @@ import time
 from collections import deque
 from collections.abc import Callable
 
-from skyseal.bridge_ros2._safety import HELD, NOT_MATCHED
+from skyseal.bridge_ros2._safety import Decision
 
 __all__ = ["MatchGate"]
 
-Send = Callable[[], "str | None"]
+Send = Callable[[], "Decision | None"]
 """Publish one message; returns the decision to count (``None``: the gateway is closing)."""
 
 
@@ -98,7 +98,7 @@ class MatchGate:
             self._since = now
         return now - self._since >= self._settle
 
-    def submit(self, send: Send) -> list[str | None]:
+    def submit(self, send: Send) -> list[Decision | None]:
         """Send now (after whatever is held) if the gate is open, else hold.
 
         Returns:
@@ -117,11 +117,11 @@ class MatchGate:
             self.held_total += 1
             if len(self._held) > self._capacity:
                 self._held.popleft()
-                out.append(NOT_MATCHED)
-            out.append(HELD)
+                out.append(Decision.NOT_MATCHED)
+            out.append(Decision.HELD)
             return out
 
-    def poll(self) -> list[str | None]:
+    def poll(self) -> list[Decision | None]:
         """Release what is held if the gate is open, else drop what is too old
         (the gateway's ticker calls this, so a stream that stopped is not held forever).
 
@@ -135,22 +135,22 @@ class MatchGate:
                 return []
             return self._release(now) if self._is_open(now) else self._expire(now)
 
-    def _release(self, now: float) -> list[str | None]:
-        out: list[str | None] = []
+    def _release(self, now: float) -> list[Decision | None]:
+        out: list[Decision | None] = []
         while self._held:
             since, send = self._held.popleft()
-            out.append(NOT_MATCHED if now - since > self._hold else send())
+            out.append(Decision.NOT_MATCHED if now - since > self._hold else send())
         return out
 
-    def _expire(self, now: float) -> list[str | None]:
-        out: list[str | None] = []
+    def _expire(self, now: float) -> list[Decision | None]:
+        out: list[Decision | None] = []
         while self._held and now - self._held[0][0] > self._hold:
             self._held.popleft()
-            out.append(NOT_MATCHED)
+            out.append(Decision.NOT_MATCHED)
         return out
 
-    def _drop_all(self) -> list[str | None]:
-        out: list[str | None] = [NOT_MATCHED] * len(self._held)
+    def _drop_all(self) -> list[Decision | None]:
+        out: list[Decision | None] = [Decision.NOT_MATCHED] * len(self._held)
         self._held.clear()
         return out
 

@@ -24,7 +24,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from skyseal.errors import SkysealError
+from skyseal.bridge_ros2.errors import MessageError
 
 __all__ = ["MessageError", "MessageType", "from_data", "message_type", "to_data"]
 
@@ -38,10 +38,6 @@ _INT_RANGES = {
 _FLOATS = {"float", "double", "float32", "float64"}
 _ARRAY = re.compile(r"^(.+?)\[(\d*)\]$")
 _BOUNDED_SEQ = re.compile(r"^sequence<(.+?)(?:, (\d+))?>$")
-
-
-class MessageError(ValueError, SkysealError):
-    """A ROS message type or value that cannot be used."""
 
 
 @dataclass(frozen=True, slots=True)

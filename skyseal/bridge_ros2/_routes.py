@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Final, Literal, TypeVar
 
 from skyseal.bridge_ros2._messages import MessageError, message_type
-from skyseal.errors import SkysealError
+from skyseal.bridge_ros2.errors import GatewayConfigError
 from skyseal.keyring import (
     NAME_PLACEHOLDER,
     KeyringValueError,
@@ -84,16 +84,35 @@ _FIXED_FIELD: Final = re.compile(
     r"(boolean|bool|byte|char|octet|u?int(8|16|32|64)|float(32|64)?|double)(\[\d+\])?")
 
 
-class GatewayConfigError(ValueError, SkysealError):
-    """A gateway configuration that cannot be used (one line, with file and line when read)."""
+# --- rules ----------------------------------------------------------------------------
+#
+# Each rule is checked in one place: the value object's ``__post_init__`` (a route's
+# set in GatewayConfig's). The parser checks only what TOML types a key takes and
+# reports a rule's error at the line of the key the error names (``field``).
+
+
+def _value_error(field: str, detail: str) -> GatewayConfigError:
+    """The value of ``field`` alone is outside what the key takes."""
+    return GatewayConfigError(f"{field} {detail}", field=field, detail=detail)
+
+
+def _positive(value: float | None, field: str) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise _value_error(field, "must be a positive number")
+
+
+def _one_of(value: object, choices: tuple[str, ...], field: str) -> None:
+    if value not in choices:
+        allowed = (f"{choices[0]!r} or {choices[1]!r}" if len(choices) == 2
+                   else f"one of {', '.join(choices)}")
+        raise _value_error(field, f"must be {allowed}, not {value!r}")
+
+
+def _int_in(value: object, lo: int, hi: int) -> bool:
+    return not isinstance(value, bool) and isinstance(value, int) and lo <= value <= hi
 
 
 # --- value objects ------------------------------------------------------------------
-
-
-def _positive(value: float | None, what: str) -> None:
-    if value is not None and not (math.isfinite(value) and value > 0):
-        raise GatewayConfigError(f"{what} must be a positive number")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -125,19 +144,18 @@ class SafetyConfig:
 
     def __post_init__(self) -> None:
         if (self.geofence_min is None) != (self.geofence_max is None):
-            raise GatewayConfigError("geofence_min and geofence_max go together")
+            raise GatewayConfigError("geofence_min and geofence_max go together",
+                                     field="geofence_min")
         if self.geofence_min is not None and self.geofence_max is not None:
             for lo, hi in zip(self.geofence_min, self.geofence_max, strict=True):
                 if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
                     raise GatewayConfigError(
-                        "geofence_min must be below geofence_max on every axis (finite numbers)")
-        _positive(self.max_speed, "max_speed")
-        _positive(self.max_acceleration, "max_acceleration")
-        _positive(self.max_implied_speed, "max_implied_speed")
-        _positive(self.max_yawspeed, "max_yawspeed")
-        _positive(self.max_age_ms, "max_age_ms")
-        if self.action not in ("reject", "clamp"):
-            raise GatewayConfigError(f"action must be 'reject' or 'clamp', not {self.action!r}")
+                        "geofence_min must be below geofence_max on every axis (finite numbers)",
+                        field="geofence_min")
+        for name in ("max_speed", "max_acceleration", "max_implied_speed", "max_yawspeed",
+                     "max_age_ms"):
+            _positive(getattr(self, name), name)
+        _one_of(self.action, ("reject", "clamp"), "action")
 
     @property
     def limits_setpoints(self) -> bool:
@@ -229,86 +247,98 @@ class Route:
     match_readers: int = 1
 
     def __post_init__(self) -> None:
-        if self.direction not in ("inbound", "outbound"):
+        _one_of(self.direction, ("inbound", "outbound"), "direction")
+        _one_of(self.kind, ("ros", "mavlink"), "kind")
+        if not _int_in(self.target_system, 1, 255):
+            raise GatewayConfigError("target_system must be a MAVLink system id, 1 to 255",
+                                     field="target_system")
+        if not _int_in(self.target_component, 1, 255):
             raise GatewayConfigError(
-                f"direction must be 'inbound' or 'outbound', not {self.direction!r}")
-        if self.kind not in ("ros", "mavlink"):
-            raise GatewayConfigError(f"kind must be 'ros' or 'mavlink', not {self.kind!r}")
-        if isinstance(self.target_system, bool) or not isinstance(self.target_system, int) \
-                or not 1 <= self.target_system <= 255:
-            raise GatewayConfigError("target_system must be a MAVLink system id, 1 to 255")
-        if isinstance(self.target_component, bool) \
-                or not isinstance(self.target_component, int) \
-                or not 1 <= self.target_component <= 255:
-            raise GatewayConfigError(
-                "target_component must be a MAVLink component id, 1 to 255")
-        if self.qos not in QOS_PROFILES:
-            raise GatewayConfigError(
-                f"qos must be one of {', '.join(QOS_PROFILES)}, not {self.qos!r}")
+                "target_component must be a MAVLink component id, 1 to 255",
+                field="target_component")
+        _one_of(self.qos, QOS_PROFILES, "qos")
         probe = self.keyexpr.replace(NAME_PLACEHOLDER, "x")
         try:
             (validate_key if self.direction == "outbound" else validate_keyexpr)(probe)
         except KeyringValueError as exc:
-            raise GatewayConfigError(f"keyexpr: {exc}") from None
+            raise GatewayConfigError(f"keyexpr: {exc}", field="keyexpr") from None
         _positive(self.rate_limit_hz, "rate_limit_hz")
         if self.rate_limit_burst is not None:
             if self.rate_limit_hz is None:
-                raise GatewayConfigError("rate_limit_burst needs rate_limit_hz")
+                raise GatewayConfigError("rate_limit_burst needs rate_limit_hz",
+                                         field="rate_limit_burst")
             if self.rate_limit_burst < 1:
-                raise GatewayConfigError("rate_limit_burst must be at least 1")
+                raise GatewayConfigError("rate_limit_burst must be at least 1",
+                                         field="rate_limit_burst")
         if self.kind == "ros":
-            if self.topic is None or not _TOPIC.match(self.topic):
-                raise GatewayConfigError(
-                    f"topic must be an absolute ROS topic name, not {self.topic!r}")
-            if self.url is not None or self.signing_key_file is not None or self.insecure:
-                raise GatewayConfigError(
-                    "url, signing_key_file and insecure are for kind = 'mavlink'")
+            self._check_ros_rules()
         else:
-            if self.direction != "inbound":
-                raise GatewayConfigError("kind = 'mavlink' routes are inbound")
-            if self.topic is not None:
-                raise GatewayConfigError("a MAVLink route has no topic")
-            if self.type not in (SETPOINT_TYPE, COMMAND_TYPE):
-                raise GatewayConfigError(
-                    f"a MAVLink route carries {SETPOINT_TYPE} or {COMMAND_TYPE}")
-            if not self.url:
-                raise GatewayConfigError("a MAVLink route needs url")
-            if self.signing_key_file is None and not self.insecure:
-                raise GatewayConfigError(
-                    "a MAVLink route needs signing_key_file (make one with `skyseal keys "
-                    "mavlink-key NAME`), or insecure = true to send unsigned")
-            if self.signing_key_file is not None and self.insecure:
-                raise GatewayConfigError("signing_key_file and insecure = true exclude each other")
+            self._check_mavlink_rules()
         if self.max_payload is not None and not 1 <= self.max_payload <= 2**30:
-            raise GatewayConfigError("max_payload must be an integer in 1..2**30")
+            raise GatewayConfigError("max_payload must be an integer in 1..2**30",
+                                     field="max_payload")
         if self.priority is not None and self.priority not in PRIORITIES:
             raise GatewayConfigError(
-                f"priority must be one of {', '.join(PRIORITIES)}, not {self.priority!r}")
+                f"priority must be one of {', '.join(PRIORITIES)}, not {self.priority!r}",
+                field="priority")
         for what, ms in (("match_settle_ms", self.match_settle_ms),
                          ("match_hold_ms", self.match_hold_ms)):
             if not (math.isfinite(ms) and 0 <= ms <= 60_000):
-                raise GatewayConfigError(f"{what} must be between 0 and 60000")
-        if isinstance(self.match_readers, bool) or not isinstance(self.match_readers, int) \
-                or not 1 <= self.match_readers <= 1000:
-            raise GatewayConfigError("match_readers must be an integer in 1..1000")
+                raise GatewayConfigError(f"{what} must be between 0 and 60000", field=what)
+        if not _int_in(self.match_readers, 1, 1000):
+            raise GatewayConfigError("match_readers must be an integer in 1..1000",
+                                     field="match_readers")
         if self.direction == "outbound":
-            for key, value in (("senders", self.senders), ("roles", self.roles),
-                               ("suites", self.suites), ("safety", self.safety),
-                               ("max_payload", self.max_payload),
-                               ("allowed_commands", self.allowed_commands or None)):
-                if value:
-                    raise GatewayConfigError(f"{key} is for inbound routes")
+            self._check_outbound_rules()
         else:
-            if self.suite is not None:
-                raise GatewayConfigError("suite is for outbound routes (inbound: suites)")
-            if self.priority is not None or not self.express:
-                raise GatewayConfigError("priority and express are for outbound routes (an "
-                                         "inbound route's are its publisher's)")
-            if not self.senders and not self.roles:
-                raise GatewayConfigError("an inbound route names its senders and/or roles")
-            if self.suites is not None and not self.suites:
-                raise GatewayConfigError("suites must name at least one suite")
+            self._check_inbound_rules()
         self._check_type_rules()
+
+    def _check_ros_rules(self) -> None:
+        if self.topic is None or not _TOPIC.match(self.topic):
+            raise GatewayConfigError(
+                f"topic must be an absolute ROS topic name, not {self.topic!r}", field="topic")
+        if self.url is not None or self.signing_key_file is not None or self.insecure:
+            raise GatewayConfigError(
+                "url, signing_key_file and insecure are for kind = 'mavlink'")
+
+    def _check_mavlink_rules(self) -> None:
+        if self.direction != "inbound":
+            raise GatewayConfigError("kind = 'mavlink' routes are inbound", field="kind")
+        if self.topic is not None:
+            raise GatewayConfigError("a MAVLink route has no topic")
+        if self.type not in (SETPOINT_TYPE, COMMAND_TYPE):
+            raise GatewayConfigError(
+                f"a MAVLink route carries {SETPOINT_TYPE} or {COMMAND_TYPE}")
+        if not self.url:
+            raise GatewayConfigError("a MAVLink route needs url")
+        if self.signing_key_file is None and not self.insecure:
+            raise GatewayConfigError(
+                "a MAVLink route needs signing_key_file (make one with `skyseal keys "
+                "mavlink-key NAME`), or insecure = true to send unsigned")
+        if self.signing_key_file is not None and self.insecure:
+            raise GatewayConfigError("signing_key_file and insecure = true exclude each other",
+                                     field="signing_key_file")
+
+    def _check_outbound_rules(self) -> None:
+        for key, value in (("senders", self.senders), ("roles", self.roles),
+                           ("suites", self.suites), ("safety", self.safety),
+                           ("max_payload", self.max_payload),
+                           ("allowed_commands", self.allowed_commands or None)):
+            if value:
+                raise GatewayConfigError(f"{key} is for inbound routes", field=key)
+
+    def _check_inbound_rules(self) -> None:
+        if self.suite is not None:
+            raise GatewayConfigError("suite is for outbound routes (inbound: suites)",
+                                     field="suite")
+        if self.priority is not None or not self.express:
+            raise GatewayConfigError("priority and express are for outbound routes (an "
+                                     "inbound route's are its publisher's)", field="priority")
+        if not self.senders and not self.roles:
+            raise GatewayConfigError("an inbound route names its senders and/or roles")
+        if self.suites is not None and not self.suites:
+            raise GatewayConfigError("suites must name at least one suite", field="suites")
 
     @property
     def payload_cap(self) -> int:
@@ -334,27 +364,31 @@ class Route:
         elif self.safety is not None and (self.safety.limits_setpoints
                                           or self.safety.action != "reject"):
             raise GatewayConfigError(
-                f"safety limits other than max_age_ms apply to {SETPOINT_TYPE} routes only")
+                f"safety limits other than max_age_ms apply to {SETPOINT_TYPE} routes only",
+                field="safety")
         if self.type == COMMAND_TYPE and inbound:
             if not self.allowed_commands:
                 raise GatewayConfigError(
-                    "a VehicleCommand route needs [route.allowed_commands] (role = [ids])")
+                    "a VehicleCommand route needs [route.allowed_commands] (role = [ids])",
+                    field="allowed_commands")
             if self.roles:
                 extra = sorted(set(self.allowed_commands) - set(self.roles))
                 if extra:
                     raise GatewayConfigError(
                         f"allowed_commands names role {extra[0]!r}, which the route's roles "
-                        "do not accept")
+                        "do not accept", field="allowed_commands")
             unarmed = sorted(r for r in self.allow_forced
                              if _ARM_DISARM not in self.allowed_commands.get(r, ()))
             if unarmed:
                 raise GatewayConfigError(
                     f"allow_forced names role {unarmed[0]!r}, which allowed_commands does "
-                    "not grant VEHICLE_CMD_COMPONENT_ARM_DISARM")
+                    "not grant VEHICLE_CMD_COMPONENT_ARM_DISARM", field="allow_forced")
         elif self.allowed_commands:
-            raise GatewayConfigError(f"allowed_commands apply to {COMMAND_TYPE} routes only")
+            raise GatewayConfigError(f"allowed_commands apply to {COMMAND_TYPE} routes only",
+                                     field="allowed_commands")
         if self.allow_forced and not (self.type == COMMAND_TYPE and inbound):
-            raise GatewayConfigError(f"allow_forced applies to inbound {COMMAND_TYPE} routes only")
+            raise GatewayConfigError(f"allow_forced applies to inbound {COMMAND_TYPE} routes only",
+                                     field="allow_forced")
 
     def bind(self, node_name: str) -> Route:
         """This route with ``${name}`` in its key expression replaced by ``node_name``."""
@@ -405,11 +439,12 @@ class RosConfig:
     node_name: str = "skyseal_gateway"
 
     def __post_init__(self) -> None:
-        if isinstance(self.domain_id, bool) or not isinstance(self.domain_id, int) \
-                or not 0 <= self.domain_id <= _MAX_DOMAIN_ID:
-            raise GatewayConfigError(f"domain_id must be an integer 0..{_MAX_DOMAIN_ID}")
+        if not _int_in(self.domain_id, 0, _MAX_DOMAIN_ID):
+            raise GatewayConfigError(f"domain_id must be an integer 0..{_MAX_DOMAIN_ID}",
+                                     field="domain_id")
         if not _ROS_NODE_NAME.match(self.node_name):
-            raise GatewayConfigError(f"node_name {self.node_name!r} is not a ROS node name")
+            raise GatewayConfigError(f"node_name {self.node_name!r} is not a ROS node name",
+                                     field="node_name")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -430,13 +465,16 @@ class HeartbeatConfig:
 
     def __post_init__(self) -> None:
         if not _TOPIC.match(self.topic):
-            raise GatewayConfigError(f"topic must be an absolute ROS topic name: {self.topic!r}")
+            raise GatewayConfigError(f"topic must be an absolute ROS topic name: {self.topic!r}",
+                                     field="topic")
         if not (math.isfinite(self.rate_hz) and 10 <= self.rate_hz <= 1000):
-            raise GatewayConfigError("rate_hz must be between 10 and 1000")
+            raise GatewayConfigError("rate_hz must be between 10 and 1000", field="rate_hz")
         if not (math.isfinite(self.timeout_ms) and 0 < self.timeout_ms <= 1000):
-            raise GatewayConfigError("timeout_ms must be above 0 and at most 1000")
+            raise GatewayConfigError("timeout_ms must be above 0 and at most 1000",
+                                     field="timeout_ms")
         if self.timeout_ms < 1000 / self.rate_hz:
-            raise GatewayConfigError("timeout_ms must be at least one heartbeat period")
+            raise GatewayConfigError("timeout_ms must be at least one heartbeat period",
+                                     field="timeout_ms")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -465,19 +503,23 @@ class GatewayConfig:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.metrics_period_s) and self.metrics_period_s >= 0):
-            raise GatewayConfigError("metrics_period_s must be >= 0 (0 disables)")
+            raise GatewayConfigError("metrics_period_s must be >= 0 (0 disables)",
+                                     field="metrics_period_s")
         _positive(self.alert_rate, "alert_rate")
         if not self.routes:
             raise GatewayConfigError("no [[route]]: a gateway needs at least one route")
         problem = _route_set_problem(self.routes, self.heartbeat)
         if problem is not None:
-            raise GatewayConfigError(f"route #{problem[0] + 1}: {problem[1]}")
+            i, detail = problem
+            raise GatewayConfigError(f"route #{i + 1}: {detail}", field="routes", index=i,
+                                     detail=detail)
         exposed = self.exposed_listeners()
         if exposed and not (self.session is not None and self.session.allow_insecure):
             raise GatewayConfigError(
                 f"session: the gateway listens on {exposed[0]}, which takes links around the "
                 "router's access control; make it a client of the drone's router (mode = "
-                '"client") or listen on loopback only, or set allow_insecure = true')
+                '"client") or listen on loopback only, or set allow_insecure = true',
+                field="session")
 
     def exposed_listeners(self) -> tuple[str, ...]:
         """Listen endpoints of a peer or router gateway on an address other than loopback."""
@@ -638,10 +680,6 @@ class _Lines:
                     self._at.setdefault((*current, *parts, *_parts(inner.group(1))), n)
             depth = max(0, _brackets(value))
 
-    def find(self, path: PathKey) -> int | None:
-        """The line of exactly ``path``, if the scan saw it."""
-        return self._at.get(path)
-
     def line(self, path: PathKey) -> int:
         """The line of ``path``, else of its nearest ancestor found, else 1."""
         for i in range(len(path), 0, -1):
@@ -676,6 +714,19 @@ def _where(path: PathKey) -> str:
         else:
             out.append(p)
     return " ".join(out) if out else "top level"
+
+
+_CONFIG_TABLES: Final = ("node", "session", "ros", "heartbeat")
+
+
+def _config_key(exc: GatewayConfigError) -> PathKey:
+    """Where the key a :class:`GatewayConfig` error names is in the TOML document."""
+    assert exc.field is not None
+    if exc.field == "routes":
+        return ("route",) if exc.index is None else ("route", exc.index)
+    if exc.field in _CONFIG_TABLES:
+        return (exc.field,)
+    return ("gateway", exc.field)  # metrics_period_s, alerts, alert_rate
 
 
 class _Parser:
@@ -767,19 +818,24 @@ class _Parser:
         x, y, z = (float(v) for v in value)
         return (x, y, z)
 
-    def _build(self, path: PathKey, make: Callable[..., _T], **kwargs: Any) -> _T:
-        """``make(**kwargs)``; its error is reported at the line of the key it names first
-        (``"topic must be ..."``), else at ``path``'s line."""
+    def _build(self, path: PathKey, make: Callable[..., _T],
+               key_of: Callable[[GatewayConfigError], PathKey] | None = None, /,
+               **kwargs: Any) -> _T:
+        """``make(**kwargs)``, the value object at ``path``; a rule's error is reported at
+        the line of the key its ``field`` names (``key_of(error)``, by default ``path``
+        and the field), else at ``path``'s line. Nothing is read from the message."""
         try:
             return make(**kwargs)
-        except (GatewayConfigError, TransportConfigError) as exc:
-            message = str(exc)
-            first = re.split(r"[\s:]", message, maxsplit=1)[0]
-            if first in kwargs and self._lines.find((*path, first)) is not None:
-                line = self._lines.line((*path, first))
-                raise GatewayConfigError(
-                    f"{self._source}:{line}: {_where(path)}: {message}") from None
-            raise self._error(path, message) from None
+        except GatewayConfigError as exc:
+            key = path if exc.field is None else (
+                key_of(exc) if key_of is not None else (*path, exc.field))
+            line = self._lines.line(key)
+            text = (f"{_where(key)}: {exc.detail}" if exc.detail is not None
+                    else f"{_where(path)}: {exc}")
+            raise GatewayConfigError(f"{self._source}:{line}: {text}", field=exc.field,
+                                     index=exc.index, detail=exc.detail) from None
+        except TransportConfigError as exc:  # NodeOptions: per key first (see _node)
+            raise self._error(path, str(exc)) from None
 
     # sections
 
@@ -796,13 +852,10 @@ class _Parser:
         if not isinstance(raw_routes, list) or not all(isinstance(r, dict) for r in raw_routes):
             raise self._error(("route",), "routes are [[route]] tables")
         routes = tuple(self._route(r, ("route", i)) for i, r in enumerate(raw_routes))
-        problem = _route_set_problem(routes, heartbeat) if routes else None
-        if problem is not None:
-            raise self._error(("route", problem[0]), problem[1])
         period = self._number(gw, "metrics_period_s", ("gateway",))
         rate = self._number(gw, "alert_rate", ("gateway",))
         return self._build(
-            ("gateway",) if "gateway" in doc else (), GatewayConfig,
+            ("gateway",) if "gateway" in doc else (), GatewayConfig, _config_key,
             node=node, session=session, ros=ros, heartbeat=heartbeat,
             metrics_period_s=5.0 if period is None else period,
             alerts=self._bool(gw, "alerts", ("gateway",), True),
@@ -857,18 +910,12 @@ class _Parser:
 
     def _safety(self, t: dict[str, Any], path: PathKey) -> SafetyConfig:
         self._known(t, path, _SAFETY)
-        action = self._str(t, "action", path, default="reject")
-        if action not in ("reject", "clamp"):
-            raise self._error((*path, "action"), f"must be 'reject' or 'clamp', not {action!r}")
-        kwargs: dict[str, Any] = {"action": action}
+        kwargs: dict[str, Any] = {"action": self._str(t, "action", path, default="reject")}
         for key in ("geofence_min", "geofence_max"):
             kwargs[key] = self._vec3(t, key, path)
         for key in ("max_speed", "max_acceleration", "max_implied_speed", "max_yawspeed",
                     "max_age_ms"):
-            value = self._number(t, key, path)
-            if value is not None and not (math.isfinite(value) and value > 0):
-                raise self._error((*path, key), "must be a positive number")
-            kwargs[key] = value
+            kwargs[key] = self._number(t, key, path)
         return self._build(path, SafetyConfig, **kwargs)
 
     def _commands(self, t: dict[str, Any], path: PathKey, type_name: str
@@ -900,12 +947,7 @@ class _Parser:
     def _route(self, t: dict[str, Any], path: PathKey) -> Route:
         self._known(t, path, _ROUTE)
         direction = self._str(t, "direction", path, required=True)
-        if direction not in ("inbound", "outbound"):
-            raise self._error((*path, "direction"),
-                              f"must be 'inbound' or 'outbound', not {direction!r}")
         kind = self._str(t, "kind", path, default="ros")
-        if kind not in ("ros", "mavlink"):
-            raise self._error((*path, "kind"), f"must be 'ros' or 'mavlink', not {kind!r}")
         keyexpr = self._str(t, "keyexpr", path, required=True)
         assert keyexpr is not None
         type_name = self._str(t, "type", path, required=True)
@@ -921,9 +963,6 @@ class _Parser:
         elif topic is not None and topic.startswith("/fmu/out/"):
             default_qos = "px4_out"
         qos = self._str(t, "qos", path, default=default_qos)
-        if qos not in QOS_PROFILES:
-            raise self._error((*path, "qos"),
-                              f"must be one of {', '.join(QOS_PROFILES)}, not {qos!r}")
         name = self._str(t, "name", path, default=keyexpr)
         assert name is not None
         if not _ROUTE_NAME.match(name.replace(NAME_PLACEHOLDER, "x")):

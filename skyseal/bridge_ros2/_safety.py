@@ -10,6 +10,7 @@ as in ``px4_msgs/msg/TrajectorySetpoint``.
 
 from __future__ import annotations
 
+import enum
 import math
 import threading
 import time
@@ -21,29 +22,9 @@ from typing import Final
 from skyseal.bridge_ros2._routes import SafetyConfig, Vec3
 
 __all__ = [
-    "ACCEPTED",
-    "CLAMPED",
-    "DECISIONS",
-    "ERROR",
-    "HELD",
     "JITTER_S",
-    "NOT_MATCHED",
-    "NOT_SENT",
-    "NO_RECIPIENTS",
-    "RATE_LIMITED",
-    "REJECTED_ACCELERATION",
-    "REJECTED_COMMAND",
-    "REJECTED_FORCED",
-    "REJECTED_GEOFENCE",
-    "REJECTED_IMPLIED_SPEED",
-    "REJECTED_MALFORMED",
-    "REJECTED_RANGE",
-    "REJECTED_SPEED",
-    "REJECTED_STALE",
-    "REJECTED_TARGET",
-    "SENT",
-    "WRONG_SENDER",
     "CommandFilter",
+    "Decision",
     "SenderBuckets",
     "Setpoint",
     "SetpointFilter",
@@ -53,33 +34,41 @@ __all__ = [
     "timestamp_ok",
 ]
 
-ACCEPTED: Final = "accepted"                            # forwarded unchanged
-CLAMPED: Final = "clamped"                              # forwarded, pulled into the limits
-RATE_LIMITED: Final = "rate_limited"                    # over the route's rate
-WRONG_SENDER: Final = "wrong_sender"                    # verified, not a sender/role of the route
-REJECTED_MALFORMED: Final = "rejected_malformed"        # not the type, inf, or controls nothing
-REJECTED_STALE: Final = "rejected_stale"                # envelope older than max_age_ms
-REJECTED_GEOFENCE: Final = "rejected_geofence"          # position outside the box
-REJECTED_SPEED: Final = "rejected_speed"                # velocity norm or yaw rate over its limit
-REJECTED_ACCELERATION: Final = "rejected_acceleration"  # acceleration norm over the limit
-REJECTED_IMPLIED_SPEED: Final = "rejected_implied_speed"  # position jump faster than the limit
-REJECTED_RANGE: Final = "rejected_range"                # a field past its absolute bound
-REJECTED_COMMAND: Final = "rejected_command"            # VehicleCommand id not allowed for the role
-REJECTED_TARGET: Final = "rejected_target"              # VehicleCommand for another system
-REJECTED_FORCED: Final = "rejected_forced"              # forced arm/disarm (PX4 magic 21196)
-ERROR: Final = "error"                                  # could not publish / send (logged by type)
-SENT: Final = "sent"                                    # outbound: sealed and put
-NO_RECIPIENTS: Final = "no_recipients"                  # outbound: the policy names no reader
-NOT_SENT: Final = "not_sent"                            # MAVLink: the sink had nobody to send to
-HELD: Final = "held"                # waited for the ROS writer to match (then counted again)
-NOT_MATCHED: Final = "not_matched"  # held, then dropped: no reader matched in time
+class Decision(enum.StrEnum):
+    """What the gateway decided on one message; the value is the counter's name.
 
-DECISIONS: Final = (ACCEPTED, CLAMPED, RATE_LIMITED, WRONG_SENDER, REJECTED_MALFORMED,
-                    REJECTED_STALE, REJECTED_GEOFENCE, REJECTED_SPEED, REJECTED_ACCELERATION,
-                    REJECTED_IMPLIED_SPEED, REJECTED_RANGE, REJECTED_COMMAND, REJECTED_TARGET,
-                    REJECTED_FORCED,
-                    ERROR, NOT_SENT, SENT, NO_RECIPIENTS, HELD, NOT_MATCHED)
-"""Every decision the gateway counts, per route and in total."""
+    A :class:`enum.StrEnum` (like :class:`skyseal.crypto.Reason`): each member
+    equals its string (``Decision.REJECTED_FORCED == "rejected_forced"``), so the
+    metrics document, the alerts and :meth:`Gateway.count` keep their names.
+    The order is the order of the counters in the metrics document.
+    """
+
+    ACCEPTED = "accepted"                            # forwarded unchanged
+    CLAMPED = "clamped"                              # forwarded, pulled into the limits
+    RATE_LIMITED = "rate_limited"                    # over the route's rate
+    WRONG_SENDER = "wrong_sender"                    # verified, not a sender/role of the route
+    REJECTED_MALFORMED = "rejected_malformed"        # not the type, inf, or controls nothing
+    REJECTED_STALE = "rejected_stale"                # envelope older than max_age_ms
+    REJECTED_GEOFENCE = "rejected_geofence"          # position outside the box
+    REJECTED_SPEED = "rejected_speed"                # velocity norm or yaw rate over its limit
+    REJECTED_ACCELERATION = "rejected_acceleration"  # acceleration norm over the limit
+    REJECTED_IMPLIED_SPEED = "rejected_implied_speed"  # position jump faster than the limit
+    REJECTED_RANGE = "rejected_range"                # a field past its absolute bound
+    REJECTED_COMMAND = "rejected_command"            # VehicleCommand id not allowed for the role
+    REJECTED_TARGET = "rejected_target"              # VehicleCommand for another system
+    REJECTED_FORCED = "rejected_forced"              # forced arm/disarm (PX4 magic 21196)
+    ERROR = "error"                                  # could not publish / send (logged by type)
+    NOT_SENT = "not_sent"                            # MAVLink: the sink had nobody to send to
+    QUEUE_FULL = "queue_full"                        # MAVLink: the command worker's queue was full
+    SENT = "sent"                                    # outbound: sealed and put
+    NO_RECIPIENTS = "no_recipients"                  # outbound: the policy names no reader
+    HELD = "held"                # waited for the ROS writer to match (then counted again)
+    NOT_MATCHED = "not_matched"  # held, then dropped: no reader matched in time
+
+    @property
+    def rejected(self) -> bool:
+        """A ``rejected_*`` decision (the safety filter or the allowlist refused)."""
+        return self.value.startswith("rejected_")
 
 _MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed
 JITTER_S: Final = 0.05
@@ -141,7 +130,7 @@ class Setpoint:
 class Verdict:
     """A decision, and the setpoint to forward (``None`` when rejected)."""
 
-    decision: str
+    decision: Decision
     setpoint: Setpoint | None = None
 
 
@@ -209,17 +198,17 @@ class SetpointFilter:
         clock) and arrived at ``arrived_us`` (µs of this process's monotonic clock).
 
         Returns:
-            ``Verdict(ACCEPTED, sp)``, ``Verdict(CLAMPED, clamped)`` or
+            ``Verdict(Decision.ACCEPTED, sp)``, ``Verdict(Decision.CLAMPED, clamped)`` or
             ``Verdict(REJECTED_..., None)``.
         """
         s = self._safety
         if not _finite_or_nan((*sp.position, *sp.velocity, *sp.acceleration, *sp.jerk,
                                sp.yaw, sp.yawspeed)):
-            return Verdict(REJECTED_MALFORMED)
+            return Verdict(Decision.REJECTED_MALFORMED)
         if not (sp.controls_position or sp.controls_velocity or sp.controls_acceleration):
-            return Verdict(REJECTED_MALFORMED)
+            return Verdict(Decision.REJECTED_MALFORMED)
         if not _in_range(sp):
-            return Verdict(REJECTED_RANGE)
+            return Verdict(Decision.REJECTED_RANGE)
         clamp = s.action == "clamp"
         out = sp
         changed = False
@@ -229,33 +218,33 @@ class SetpointFilter:
                          for p, (lo, hi) in zip(sp.position, box, strict=True))
             if not inside:
                 if not clamp:
-                    return Verdict(REJECTED_GEOFENCE)
+                    return Verdict(Decision.REJECTED_GEOFENCE)
                 x, y, z = (min(max(p, lo), hi) if math.isfinite(p) else p
                            for p, (lo, hi) in zip(sp.position, box, strict=True))
                 out, changed = replace(out, position=(x, y, z)), True
         if s.max_speed is not None and _norm(out.velocity) > s.max_speed:
             if not clamp:
-                return Verdict(REJECTED_SPEED)
+                return Verdict(Decision.REJECTED_SPEED)
             out, changed = replace(out, velocity=_scaled(out.velocity, s.max_speed)), True
         if s.max_acceleration is not None and _norm(out.acceleration) > s.max_acceleration:
             if not clamp:
-                return Verdict(REJECTED_ACCELERATION)
+                return Verdict(Decision.REJECTED_ACCELERATION)
             out = replace(out, acceleration=_scaled(out.acceleration, s.max_acceleration))
             changed = True
         if s.max_yawspeed is not None and abs(out.yawspeed) > s.max_yawspeed:
             if not clamp:
-                return Verdict(REJECTED_SPEED)
+                return Verdict(Decision.REJECTED_SPEED)
             out = replace(out, yawspeed=math.copysign(s.max_yawspeed, out.yawspeed))
             changed = True
         if s.max_implied_speed is not None and self._last is not None:
             jumped = self._limit_jump(out, sent_us, arrived_us, s.max_implied_speed)
             if jumped is not out:
                 if not clamp:
-                    return Verdict(REJECTED_IMPLIED_SPEED)
+                    return Verdict(Decision.REJECTED_IMPLIED_SPEED)
                 out, changed = jumped, True
         if out.controls_position:
             self._last = (out.position, sent_us, arrived_us)
-        return Verdict(CLAMPED if changed else ACCEPTED, out)
+        return Verdict(Decision.CLAMPED if changed else Decision.ACCEPTED, out)
 
     def _limit_jump(self, sp: Setpoint, sent_us: int, arrived_us: int,
                     limit: float) -> Setpoint:
@@ -314,7 +303,7 @@ class CommandFilter:
 
     def check(self, command: int, role: str, *,  # noqa: PLR0911 - one return per check
               target_system: int | None = None, target_component: int | None = None,
-              params: Sequence[float] = ()) -> str:
+              params: Sequence[float] = ()) -> Decision:
         """``ACCEPTED``, or ``REJECTED_COMMAND`` (not allowed for ``role``),
         ``REJECTED_TARGET`` (addressed to another system or component),
         ``REJECTED_MALFORMED`` (a parameter infinite), ``REJECTED_RANGE`` (a
@@ -322,19 +311,19 @@ class CommandFilter:
         ``target_system``/``target_component`` ``None``: the caller addresses the
         vehicle itself (MAVLink). ``params``: param1, param2, ... as sent."""
         if command not in self._allowed.get(role, frozenset()):
-            return REJECTED_COMMAND
+            return Decision.REJECTED_COMMAND
         if target_system is not None and target_system != self._target:
-            return REJECTED_TARGET
+            return Decision.REJECTED_TARGET
         if target_component is not None and target_component != self._component:
-            return REJECTED_TARGET
+            return Decision.REJECTED_TARGET
         if not _finite_or_nan(params):
-            return REJECTED_MALFORMED
+            return Decision.REJECTED_MALFORMED
         if not _within(params, PARAM_BOUND):
-            return REJECTED_RANGE
+            return Decision.REJECTED_RANGE
         if command == ARM_DISARM and len(params) > 1 and params[1] == FORCE_MAGIC \
                 and role not in self._forced:
-            return REJECTED_FORCED
-        return ACCEPTED
+            return Decision.REJECTED_FORCED
+        return Decision.ACCEPTED
 
 
 class TokenBucket:

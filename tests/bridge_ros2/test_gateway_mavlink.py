@@ -147,7 +147,7 @@ def test_key_file_must_be_private(tmp_path: Path) -> None:
     key_file.write_bytes(secrets.token_bytes(32))
     key_file.chmod(0o644)
     (route,) = GatewayConfig.from_text(config(9, key_file)).routes
-    with pytest.raises(GatewayError, match="accessible by group or others .* chmod 600"):
+    with pytest.raises(GatewayError, match=r"accessible by group or others .* chmod 600"):
         mavlink_sink(route)
     key_file.chmod(0o600)
     key_file.write_bytes(b"short")

@@ -10,7 +10,7 @@ import pytest
 
 from skyseal.bridge_ros2 import GatewayConfig, GatewayConfigError, Route
 from skyseal.bridge_ros2._matchgate import MatchGate
-from skyseal.bridge_ros2._safety import ACCEPTED, CLAMPED, HELD, NOT_MATCHED
+from skyseal.bridge_ros2._safety import Decision
 
 
 class Rig:
@@ -22,7 +22,7 @@ class Rig:
         self.gate = MatchGate(lambda: self.matched, hold_s=hold_s, settle_s=settle_s,
                               capacity=capacity, clock=lambda: self.now)
 
-    def send(self, i: int, decision: str = ACCEPTED) -> list[str | None]:
+    def send(self, i: int, decision: str = Decision.ACCEPTED) -> list[str | None]:
         def publish() -> str | None:
             self.sent.append(i)
             return decision
@@ -31,7 +31,7 @@ class Rig:
 
 def test_nothing_is_published_before_a_reader_and_everything_is_held() -> None:
     r = Rig()
-    assert [r.send(i) for i in range(3)] == [[HELD]] * 3
+    assert [r.send(i) for i in range(3)] == [[Decision.HELD]] * 3
     assert r.sent == []
     assert r.gate.holding == 3
     assert r.gate.held_total == 3
@@ -42,16 +42,18 @@ def test_a_reader_must_settle_then_the_held_go_first_in_order() -> None:
     r = Rig()
     r.send(0)
     r.now += 0.1
-    r.send(1, CLAMPED)
+    r.send(1, Decision.CLAMPED)
     r.matched = True
-    assert r.send(2) == [HELD]  # matched just now: not settled (Fast DDS loses samples here)
+    # matched just now: not settled (Fast DDS loses samples here)
+    assert r.send(2) == [Decision.HELD]
     r.now += 0.2
-    assert r.send(3) == [HELD]
+    assert r.send(3) == [Decision.HELD]
     r.now += 0.31  # matched for 0.51 s; entry 0 waited 0.61 s (> hold), 1 0.51, 2 0.51
-    assert r.send(4) == [NOT_MATCHED, NOT_MATCHED, NOT_MATCHED, ACCEPTED, ACCEPTED]
+    assert r.send(4) == [Decision.NOT_MATCHED, Decision.NOT_MATCHED, Decision.NOT_MATCHED,
+                         Decision.ACCEPTED, Decision.ACCEPTED]
     assert r.sent == [3, 4]
     assert r.gate.holding == 0
-    assert r.send(5) == [ACCEPTED]  # open now: straight through
+    assert r.send(5) == [Decision.ACCEPTED]  # open now: straight through
     assert r.sent == [3, 4, 5]
 
 
@@ -59,41 +61,41 @@ def test_the_ticker_releases_or_expires_without_new_messages() -> None:
     r = Rig()
     r.send(0)
     r.now += 0.6
-    assert r.gate.poll() == [NOT_MATCHED]  # nobody matched within hold_s
+    assert r.gate.poll() == [Decision.NOT_MATCHED]  # nobody matched within hold_s
     r.send(1)
     r.matched = True
     assert r.gate.poll() == []  # matched now, settling
     r.now += 0.5
-    assert r.gate.poll() == [ACCEPTED]
+    assert r.gate.poll() == [Decision.ACCEPTED]
     assert r.sent == [1]
 
 
 def test_a_reader_that_goes_away_closes_the_gate_again() -> None:
     r = Rig(settle_s=0.25)
     r.matched = True
-    assert r.send(0) == [HELD]  # the first sight of the reader starts the settle clock
+    assert r.send(0) == [Decision.HELD]  # the first sight of the reader starts the settle clock
     r.now += 0.25
-    assert r.send(1) == [ACCEPTED, ACCEPTED]
+    assert r.send(1) == [Decision.ACCEPTED, Decision.ACCEPTED]
     r.matched = False  # the vehicle's participant went away
-    assert r.send(2) == [HELD]
+    assert r.send(2) == [Decision.HELD]
     r.matched = True
     assert r.gate.poll() == []  # seen again: settling from the start
     r.now += 0.125
-    assert r.send(3) == [HELD]
+    assert r.send(3) == [Decision.HELD]
     r.now += 0.125
-    assert r.send(4) == [ACCEPTED, ACCEPTED, ACCEPTED]
+    assert r.send(4) == [Decision.ACCEPTED, Decision.ACCEPTED, Decision.ACCEPTED]
     assert r.sent == [0, 1, 2, 3, 4]
 
 
 def test_the_hold_is_bounded_oldest_first() -> None:
     r = Rig(capacity=2, settle_s=0.4)
-    assert r.send(0) == [HELD]
-    assert r.send(1) == [HELD]
-    assert r.send(2) == [NOT_MATCHED, HELD]
+    assert r.send(0) == [Decision.HELD]
+    assert r.send(1) == [Decision.HELD]
+    assert r.send(2) == [Decision.NOT_MATCHED, Decision.HELD]
     r.matched = True
     assert r.gate.poll() == []  # seen matched (the ticker looks every 0.2 s), settling
     r.now += 0.45
-    assert r.send(3) == [ACCEPTED, ACCEPTED, ACCEPTED]
+    assert r.send(3) == [Decision.ACCEPTED, Decision.ACCEPTED, Decision.ACCEPTED]
     assert r.sent == [1, 2, 3]
 
 
@@ -109,7 +111,7 @@ def test_closing_sends_count_nothing_and_drop_all_forgets() -> None:
 def test_without_settle_a_matched_reader_is_enough() -> None:
     r = Rig(settle_s=0.0)
     r.matched = True
-    assert r.send(0) == [ACCEPTED]
+    assert r.send(0) == [Decision.ACCEPTED]
 
 
 @pytest.mark.parametrize("kw", [{"hold_s": -1.0}, {"settle_s": -0.1}, {"capacity": 0}])
@@ -125,20 +127,21 @@ def test_latest_only_holds_the_newest_and_a_new_one_supersedes_it() -> None:
     r = Rig(settle_s=0.25)
     r.gate = MatchGate(lambda: r.matched, hold_s=0.5, settle_s=0.25, latest_only=True,
                        clock=lambda: r.now)
-    assert r.send(0) == [HELD]
-    assert r.send(1) == [NOT_MATCHED, HELD]  # 0 superseded by 1
+    assert r.send(0) == [Decision.HELD]
+    assert r.send(1) == [Decision.NOT_MATCHED, Decision.HELD]  # 0 superseded by 1
     r.matched = True
     assert r.gate.poll() == []
     r.now += 0.25
-    assert r.send(2) == [NOT_MATCHED, ACCEPTED]  # 1 superseded by 2: never a burst
+    # 1 superseded by 2: never a burst
+    assert r.send(2) == [Decision.NOT_MATCHED, Decision.ACCEPTED]
     assert r.sent == [2]
-    assert r.send(3) == [ACCEPTED]
+    assert r.send(3) == [Decision.ACCEPTED]
     r.matched = False
-    assert r.send(4) == [HELD]
+    assert r.send(4) == [Decision.HELD]
     r.matched = True
     assert r.gate.poll() == []
     r.now += 0.25
-    assert r.gate.poll() == [ACCEPTED]  # no newer one came: the held one goes out
+    assert r.gate.poll() == [Decision.ACCEPTED]  # no newer one came: the held one goes out
     assert r.sent[-1] == 4
 
 

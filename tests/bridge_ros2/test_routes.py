@@ -441,3 +441,62 @@ def test_priority_and_express_are_outbound_route_keys() -> None:
     """)
     assert "for outbound routes" in error(
         BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\npriority = "real_time"'))
+
+
+# --- GatewayConfigError.field: the key at fault, and the line found from it ----------------
+
+
+def test_errors_name_their_field() -> None:
+    with pytest.raises(GatewayConfigError) as info:
+        Route(name="x", direction="inbound", keyexpr="a/b", type="std_msgs/msg/String",
+              topic="/a", roles=("gcs",), qos="fast")
+    assert (info.value.field, info.value.index) == ("qos", None)
+    assert info.value.detail == "must be one of default, px4_in, px4_out, sensor_data, not 'fast'"
+    assert str(info.value) == "qos " + info.value.detail
+    with pytest.raises(GatewayConfigError) as info:
+        SafetyConfig(max_speed=-1.0)
+    assert info.value.field == "max_speed"
+    with pytest.raises(GatewayConfigError) as info:
+        Route(name="x", direction="inbound", keyexpr="a/b", type="std_msgs/msg/String",
+              topic="fmu", roles=("gcs",))
+    assert (info.value.field, info.value.detail) == ("topic", None)
+    with pytest.raises(GatewayConfigError) as info:
+        Route(name="x", direction="inbound", keyexpr="a/b", type="std_msgs/msg/String",
+              topic="/a")
+    assert info.value.field is None  # the route as a whole: it names no sender
+    route = parse(BASE).routes[0]
+    with pytest.raises(GatewayConfigError) as info:
+        GatewayConfig(routes=(route, route))
+    assert (info.value.field, info.value.index) == ("routes", 1)
+    assert str(info.value).startswith("route #2: two routes are named")
+    with pytest.raises(GatewayConfigError) as info:  # what the parser raises keeps them
+        parse(BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nqos = "fast"'))
+    assert (info.value.field, str(info.value)[:27]) == ("qos", "gw.toml:15: route #1 qos: m")
+
+
+def test_the_line_comes_from_the_field_not_the_message() -> None:
+    # the message starts with "a", the field is the (empty) table's: its line
+    cmd = BASE + """
+        [[route]]
+        direction = "inbound"
+        keyexpr = "fleet/uav1/cmd/vehicle_command"
+        topic = "/fmu/in/vehicle_command"
+        type = "px4_msgs/msg/VehicleCommand"
+        roles = ["gcs"]
+        [route.allowed_commands]
+    """
+    assert error(cmd).startswith("gw.toml:26: route #2: a VehicleCommand route needs ")
+    # a GatewayConfig rule about [session]: its line, wherever [gateway] is
+    exposed = BASE.replace("tcp/127.0.0.1:7447", "tls/10.0.0.1:7447") + (
+        "\n[gateway]\nmetrics_period_s = 1\n")
+    assert error(exposed).startswith("gw.toml:5: gateway: session: the gateway listens on")
+
+
+def test_a_message_naming_another_key_first_does_not_move_the_line(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(self: Route) -> None:
+        raise GatewayConfigError("topic and keyexpr look fine; qos is the problem", field="qos")
+
+    monkeypatch.setattr(Route, "__post_init__", refuse)
+    got = error(BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nqos = "px4_in"'))
+    assert got.startswith("gw.toml:15: route #1: topic and keyexpr look fine"), got

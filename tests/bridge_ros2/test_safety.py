@@ -10,18 +10,8 @@ from hypothesis import strategies as st
 
 from skyseal.bridge_ros2 import SafetyConfig
 from skyseal.bridge_ros2._safety import (
-    ACCEPTED,
-    CLAMPED,
-    REJECTED_ACCELERATION,
-    REJECTED_COMMAND,
-    REJECTED_FORCED,
-    REJECTED_GEOFENCE,
-    REJECTED_IMPLIED_SPEED,
-    REJECTED_MALFORMED,
-    REJECTED_RANGE,
-    REJECTED_SPEED,
-    REJECTED_TARGET,
     CommandFilter,
+    Decision,
     SenderBuckets,
     Setpoint,
     SetpointFilter,
@@ -64,36 +54,37 @@ def at(t: int) -> dict[str, int]:
 
 
 @pytest.mark.parametrize(("setpoint", "decision"), [
-    (sp(position=(1.0, 2.0, -3.0)), ACCEPTED),
-    (sp(position=(10.0, -10.0, 0.0)), ACCEPTED),            # on the fence is inside
-    (sp(position=(NAN, NAN, -19.0)), ACCEPTED),             # altitude only
-    (sp(position=(10.5, 0.0, -3.0)), REJECTED_GEOFENCE),
-    (sp(position=(NAN, NAN, -25.0)), REJECTED_GEOFENCE),    # too high (NED: z down)
-    (sp(position=(0.0, 0.0, 1.0)), REJECTED_GEOFENCE),      # below ground
-    (sp(velocity=(3.0, 4.0, 0.0)), ACCEPTED),               # norm 5: at the limit
-    (sp(velocity=(3.0, 4.0, 0.1)), REJECTED_SPEED),
-    (sp(velocity=(NAN, 5.5, NAN)), REJECTED_SPEED),         # norm over controlled parts
-    (sp(position=(0.0, 0.0, -1.0), velocity=(6.0, 0.0, 0.0)), REJECTED_SPEED),
-    (sp(acceleration=(0.0, 0.0, 1.0)), ACCEPTED),
-    (sp(position=(0.0, math.inf, -1.0)), REJECTED_MALFORMED),
-    (sp(position=(0.0, 0.0, -1.0), yaw=-math.inf), REJECTED_MALFORMED),
-    (sp(yaw=1.0), REJECTED_MALFORMED),                      # controls nothing
+    (sp(position=(1.0, 2.0, -3.0)), Decision.ACCEPTED),
+    (sp(position=(10.0, -10.0, 0.0)), Decision.ACCEPTED),            # on the fence is inside
+    (sp(position=(NAN, NAN, -19.0)), Decision.ACCEPTED),             # altitude only
+    (sp(position=(10.5, 0.0, -3.0)), Decision.REJECTED_GEOFENCE),
+    (sp(position=(NAN, NAN, -25.0)), Decision.REJECTED_GEOFENCE),    # too high (NED: z down)
+    (sp(position=(0.0, 0.0, 1.0)), Decision.REJECTED_GEOFENCE),      # below ground
+    (sp(velocity=(3.0, 4.0, 0.0)), Decision.ACCEPTED),               # norm 5: at the limit
+    (sp(velocity=(3.0, 4.0, 0.1)), Decision.REJECTED_SPEED),
+    (sp(velocity=(NAN, 5.5, NAN)), Decision.REJECTED_SPEED),         # norm over controlled parts
+    (sp(position=(0.0, 0.0, -1.0), velocity=(6.0, 0.0, 0.0)), Decision.REJECTED_SPEED),
+    (sp(acceleration=(0.0, 0.0, 1.0)), Decision.ACCEPTED),
+    (sp(position=(0.0, math.inf, -1.0)), Decision.REJECTED_MALFORMED),
+    (sp(position=(0.0, 0.0, -1.0), yaw=-math.inf), Decision.REJECTED_MALFORMED),
+    (sp(yaw=1.0), Decision.REJECTED_MALFORMED),                      # controls nothing
 ])
 def test_reject(setpoint: Setpoint, decision: str) -> None:
     verdict = flt().check(setpoint, **at(T))
     assert verdict.decision == decision
     assert (verdict.setpoint is None) == decision.startswith("rejected_")
-    if decision == ACCEPTED:
+    if decision == Decision.ACCEPTED:
         assert verdict.setpoint is setpoint
 
 
 def test_acceleration_limit() -> None:
     f = flt(max_acceleration=2.0)
-    assert f.check(sp(acceleration=(2.0, 0.0, 0.0)), **at(T)).decision == ACCEPTED
-    assert f.check(sp(acceleration=(0.0, 2.0, 1.0)), **at(T)).decision == REJECTED_ACCELERATION
+    assert f.check(sp(acceleration=(2.0, 0.0, 0.0)), **at(T)).decision == Decision.ACCEPTED
+    assert f.check(sp(acceleration=(0.0, 2.0, 1.0)),
+                   **at(T)).decision == Decision.REJECTED_ACCELERATION
     clamped = flt("clamp", max_acceleration=2.0).check(sp(acceleration=(0.0, 3.0, 4.0)),
                                                       **at(T))
-    assert clamped.decision == CLAMPED
+    assert clamped.decision == Decision.CLAMPED
     assert clamped.setpoint is not None
     assert same(clamped.setpoint.acceleration, (0.0, 1.2, 1.6))
 
@@ -104,7 +95,7 @@ def test_acceleration_limit() -> None:
 def test_clamp_pulls_position_into_the_box_and_scales_velocity() -> None:
     v = flt("clamp").check(sp(position=(50.0, -50.0, NAN), velocity=(6.0, 8.0, NAN), yaw=1.0),
                            **at(T))
-    assert v.decision == CLAMPED
+    assert v.decision == Decision.CLAMPED
     assert v.setpoint is not None
     assert same(v.setpoint.position, (10.0, -10.0, NAN))
     assert same(v.setpoint.velocity, (3.0, 4.0, NAN))
@@ -113,13 +104,13 @@ def test_clamp_pulls_position_into_the_box_and_scales_velocity() -> None:
 
 def test_clamp_still_rejects_malformed() -> None:
     assert flt("clamp").check(sp(velocity=(NAN, math.inf, 0.0)), **at(T)).decision == \
-        REJECTED_MALFORMED
+        Decision.REJECTED_MALFORMED
 
 
 def test_clamp_leaves_good_setpoints_alone() -> None:
     s = sp(position=(1.0, 1.0, -1.0))
     v = flt("clamp").check(s, **at(T))
-    assert v.decision == ACCEPTED
+    assert v.decision == Decision.ACCEPTED
     assert v.setpoint is s
 
 
@@ -128,24 +119,24 @@ def test_clamp_leaves_good_setpoints_alone() -> None:
 
 def test_implied_speed_between_consecutive_positions() -> None:
     f = flt(max_implied_speed=2.0)
-    assert f.check(sp(position=(0.0, 0.0, -5.0)), **at(T)).decision == ACCEPTED
+    assert f.check(sp(position=(0.0, 0.0, -5.0)), **at(T)).decision == Decision.ACCEPTED
     # 1 m in 0.5 s: 2 m/s, at the limit
-    assert f.check(sp(position=(1.0, 0.0, -5.0)), **at(T + 500_000)).decision == ACCEPTED
+    assert f.check(sp(position=(1.0, 0.0, -5.0)), **at(T + 500_000)).decision == Decision.ACCEPTED
     # 3 m in 0.5 s: 6 m/s
     assert f.check(sp(position=(4.0, 0.0, -5.0)), **at(T + 1_000_000)).decision == \
-        REJECTED_IMPLIED_SPEED
+        Decision.REJECTED_IMPLIED_SPEED
     # the rejected one did not move the reference: 3 m in 1.5 s from (1, 0)
-    assert f.check(sp(position=(4.0, 0.0, -5.0)), **at(T + 2_000_000)).decision == ACCEPTED
+    assert f.check(sp(position=(4.0, 0.0, -5.0)), **at(T + 2_000_000)).decision == Decision.ACCEPTED
     # same timestamp: a floor of 1 ms, so any real jump is too fast
     assert f.check(sp(position=(4.1, 0.0, -5.0)), **at(T + 2_000_000)).decision == \
-        REJECTED_IMPLIED_SPEED
+        Decision.REJECTED_IMPLIED_SPEED
 
 
 def test_implied_speed_clamp_shortens_the_jump() -> None:
     f = flt("clamp", max_implied_speed=2.0)
     f.check(sp(position=(0.0, 0.0, -5.0)), **at(T))
     v = f.check(sp(position=(6.0, 8.0, -5.0)), **at(T + 1_000_000))  # 10 m in 1 s
-    assert v.decision == CLAMPED
+    assert v.decision == Decision.CLAMPED
     assert v.setpoint is not None
     assert same(v.setpoint.position, (1.2, 1.6, -5.0))
     v = f.check(sp(position=(6.0, 8.0, -5.0)), **at(T + 2_000_000))  # from the clamped one
@@ -156,8 +147,8 @@ def test_implied_speed_clamp_shortens_the_jump() -> None:
 def test_implied_speed_ignores_uncontrolled_axes() -> None:
     f = flt(max_implied_speed=1.0)
     f.check(sp(position=(0.0, 0.0, -5.0)), **at(T))
-    assert f.check(sp(position=(NAN, NAN, -5.5)), **at(T + 1_000_000)).decision == ACCEPTED
-    assert f.check(sp(velocity=(1.0, 0.0, 0.0)), **at(T + 1_000_001)).decision == ACCEPTED
+    assert f.check(sp(position=(NAN, NAN, -5.5)), **at(T + 1_000_000)).decision == Decision.ACCEPTED
+    assert f.check(sp(velocity=(1.0, 0.0, 0.0)), **at(T + 1_000_001)).decision == Decision.ACCEPTED
 
 
 def test_implied_speed_runs_on_arrival_time_not_the_senders_clock() -> None:
@@ -167,14 +158,14 @@ def test_implied_speed_runs_on_arrival_time_not_the_senders_clock() -> None:
     f = flt(max_implied_speed=10.0)
     now = T
     assert f.check(sp(position=(0.0, 0.0, -5.0)), sent_us=now - 300_000,
-                   arrived_us=0).decision == ACCEPTED
+                   arrived_us=0).decision == Decision.ACCEPTED
     assert f.check(sp(position=(8.0, 0.0, -5.0)), sent_us=now + 490_000,
-                   arrived_us=51_000).decision == REJECTED_IMPLIED_SPEED
+                   arrived_us=51_000).decision == Decision.REJECTED_IMPLIED_SPEED
     # clamp: shortened to what the receiver's time allows, 10 m/s x (51 + 50) ms
     c = flt("clamp", max_implied_speed=10.0)
     c.check(sp(position=(0.0, 0.0, -5.0)), sent_us=now - 300_000, arrived_us=0)
     v = c.check(sp(position=(8.0, 0.0, -5.0)), sent_us=now + 490_000, arrived_us=51_000)
-    assert v.decision == CLAMPED
+    assert v.decision == Decision.CLAMPED
     assert v.setpoint is not None
     assert v.setpoint.position[0] == pytest.approx(1.01)
 
@@ -186,23 +177,23 @@ def test_implied_speed_keeps_the_spacing_of_setpoints_a_queue_bunched() -> None:
     for i in range(10):
         v = f.check(sp(position=(0.15 * i, 0.0, -5.0)), sent_us=T + 20_000 * i,
                     arrived_us=1_000 * i)
-        assert v.decision == ACCEPTED, i
+        assert v.decision == Decision.ACCEPTED, i
     # but a sender claiming less time than the arrivals show is held to its own claim
     assert f.check(sp(position=(3.0, 0.0, -5.0)), sent_us=T + 180_000 + 1_000,
-                   arrived_us=500_000).decision == REJECTED_IMPLIED_SPEED
+                   arrived_us=500_000).decision == Decision.REJECTED_IMPLIED_SPEED
 
 
 @pytest.mark.parametrize(("setpoint", "decision"), [
     (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
-              yaw=0.0, yawspeed=3e38), REJECTED_RANGE),
+              yaw=0.0, yawspeed=3e38), Decision.REJECTED_RANGE),
     (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
-              yaw=7.0, yawspeed=NAN), REJECTED_RANGE),
+              yaw=7.0, yawspeed=NAN), Decision.REJECTED_RANGE),
     (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3,
-              jerk=(0.0, 2e4, 0.0), yaw=0.0, yawspeed=NAN), REJECTED_RANGE),
+              jerk=(0.0, 2e4, 0.0), yaw=0.0, yawspeed=NAN), Decision.REJECTED_RANGE),
     (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=(0.0, 0.0, -2e3),
-              jerk=NONE3, yaw=0.0, yawspeed=NAN), REJECTED_RANGE),
+              jerk=NONE3, yaw=0.0, yawspeed=NAN), Decision.REJECTED_RANGE),
     (Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3, jerk=NONE3,
-              yaw=-3.0, yawspeed=19.0), ACCEPTED),
+              yaw=-3.0, yawspeed=19.0), Decision.ACCEPTED),
 ])
 def test_absurd_finite_values_are_out_of_range(setpoint: Setpoint, decision: str) -> None:
     """Whatever the route's limits (here none on acceleration, jerk or yaw), a finite
@@ -214,9 +205,9 @@ def test_absurd_finite_values_are_out_of_range(setpoint: Setpoint, decision: str
 def test_yaw_rate_limit() -> None:
     fast = Setpoint(position=(0.0, 0.0, -1.0), velocity=NONE3, acceleration=NONE3,
                     jerk=NONE3, yaw=NAN, yawspeed=-2.0)
-    assert flt(max_yawspeed=1.5).check(fast, **at(T)).decision == REJECTED_SPEED
+    assert flt(max_yawspeed=1.5).check(fast, **at(T)).decision == Decision.REJECTED_SPEED
     v = flt("clamp", max_yawspeed=1.5).check(fast, **at(T))
-    assert v.decision == CLAMPED
+    assert v.decision == Decision.CLAMPED
     assert v.setpoint is not None
     assert v.setpoint.yawspeed == -1.5
 
@@ -242,8 +233,8 @@ def test_clamped_setpoints_are_within_every_limit(p: tuple[float, float, float],
                                                   a: tuple[float, float, float]) -> None:
     verdict = flt("clamp", max_acceleration=3.0).check(sp(p, v, a), **at(T))
     if verdict.setpoint is None:
-        assert verdict.decision in (REJECTED_MALFORMED, REJECTED_RANGE)
-        if verdict.decision == REJECTED_RANGE:
+        assert verdict.decision in (Decision.REJECTED_MALFORMED, Decision.REJECTED_RANGE)
+        if verdict.decision == Decision.REJECTED_RANGE:
             assert any(abs(c) > 1e5 for c in p) or any(abs(c) > 1e3 for c in (*v, *a)), \
                 "only an absurd value is out of range"
         return
@@ -275,10 +266,10 @@ def test_reject_forwards_only_what_is_within_every_limit(
 
 def test_command_allowlist_per_role() -> None:
     f = CommandFilter({"gcs": [400, 176], "observer": []})
-    assert f.check(400, "gcs") == ACCEPTED
-    assert f.check(185, "gcs") == REJECTED_COMMAND
-    assert f.check(400, "observer") == REJECTED_COMMAND
-    assert f.check(400, "uav") == REJECTED_COMMAND  # roles not named: nothing allowed
+    assert f.check(400, "gcs") == Decision.ACCEPTED
+    assert f.check(185, "gcs") == Decision.REJECTED_COMMAND
+    assert f.check(400, "observer") == Decision.REJECTED_COMMAND
+    assert f.check(400, "uav") == Decision.REJECTED_COMMAND  # roles not named: nothing allowed
 
 
 def test_commands_for_another_system_or_forced_are_refused() -> None:
@@ -287,26 +278,27 @@ def test_commands_for_another_system_or_forced_are_refused() -> None:
     f = CommandFilter({"gcs": [400, 176], "pilot": [400]}, target_system=1,
                       forced_roles=["pilot"])
     assert f.check(400, "gcs", target_system=1, target_component=1,
-                   params=(0.0, 0.0)) == ACCEPTED
-    assert f.check(400, "gcs", target_system=99) == REJECTED_TARGET
-    assert f.check(400, "gcs", target_system=0) == REJECTED_TARGET
-    assert f.check(400, "gcs", target_system=1, target_component=0) == REJECTED_TARGET
-    assert f.check(400, "gcs", target_system=1, target_component=2) == REJECTED_TARGET
-    assert f.check(400, "gcs", target_system=1, params=(0.0, 21196.0)) == REJECTED_FORCED
-    assert f.check(400, "pilot", target_system=1, params=(0.0, 21196.0)) == ACCEPTED
-    assert f.check(176, "gcs", target_system=1, params=(1.0, 21196.0)) == ACCEPTED  # not ARM
-    assert f.check(185, "gcs", target_system=99) == REJECTED_COMMAND  # the allowlist first
+                   params=(0.0, 0.0)) == Decision.ACCEPTED
+    assert f.check(400, "gcs", target_system=99) == Decision.REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=0) == Decision.REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, target_component=0) == Decision.REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, target_component=2) == Decision.REJECTED_TARGET
+    assert f.check(400, "gcs", target_system=1, params=(0.0, 21196.0)) == Decision.REJECTED_FORCED
+    assert f.check(400, "pilot", target_system=1, params=(0.0, 21196.0)) == Decision.ACCEPTED
+    # not ARM_DISARM
+    assert f.check(176, "gcs", target_system=1, params=(1.0, 21196.0)) == Decision.ACCEPTED
+    assert f.check(185, "gcs", target_system=99) == Decision.REJECTED_COMMAND  # the allowlist first
     assert CommandFilter({"gcs": [400]}, target_system=7).check(
-        400, "gcs", target_system=7) == ACCEPTED
+        400, "gcs", target_system=7) == Decision.ACCEPTED
 
 
 @pytest.mark.parametrize(("params", "decision"), [
-    ((1.0, 0.0, math.nan, math.nan, 47.4, 8.5, 500.0), ACCEPTED),  # NaN: "unchanged"
-    ((1.0, math.inf), REJECTED_MALFORMED),
-    ((1.0, 0.0, 0.0, 0.0, -math.inf), REJECTED_MALFORMED),
-    ((1.0, 0.0, 0.0, 3e38), REJECTED_RANGE),
-    ((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0e8), REJECTED_RANGE),
-    ((1.0e7, -1.0e7), ACCEPTED),                                    # on the bound is in
+    ((1.0, 0.0, math.nan, math.nan, 47.4, 8.5, 500.0), Decision.ACCEPTED),  # NaN: "unchanged"
+    ((1.0, math.inf), Decision.REJECTED_MALFORMED),
+    ((1.0, 0.0, 0.0, 0.0, -math.inf), Decision.REJECTED_MALFORMED),
+    ((1.0, 0.0, 0.0, 3e38), Decision.REJECTED_RANGE),
+    ((1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0e8), Decision.REJECTED_RANGE),
+    ((1.0e7, -1.0e7), Decision.ACCEPTED),                                    # on the bound is in
 ])
 def test_command_parameters_are_bounded(params: tuple[float, ...], decision: str) -> None:
     assert CommandFilter({"gcs": [176]}).check(176, "gcs", target_system=1,
