@@ -8,6 +8,9 @@ same vehicle's MAVLink face and :class:`MavlinkSetpointSink` a signed MAVLink 2
 link for autopilots reached over MAVLink (docs/mavlink.md); pymavlink also loads
 on first use. :func:`confine_dds` keeps every DDS participant of the process on
 this host (the gateway's too; docs/gateway.md). See ``docs/flight.md``.
+
+Errors are in :mod:`skyseal.flight.errors` (re-exported here; importing them
+loads neither rclpy nor pymavlink).
 """
 
 from __future__ import annotations
@@ -15,7 +18,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from skyseal.flight._dds import (
-    DdsConfinementError,
     confine_dds,
     confinement_check,
     profile_xml,
@@ -34,14 +36,15 @@ from skyseal.flight._model import (
     nav_state_for_custom_mode,
     px4_custom_mode,
 )
+from skyseal.flight.errors import (
+    DdsConfinementError,
+    MavlinkConfigError,
+    MavlinkError,
+    NoAckError,
+)
 
 if TYPE_CHECKING:
-    from skyseal.flight._mavlink_common import (
-        MavlinkConfigError,
-        MavlinkError,
-        MavResult,
-        NoAckError,
-    )
+    from skyseal.flight._mavlink_common import MavResult
     from skyseal.flight._mavlink_face import FACE_COUNTERS, MavlinkVehicle
     from skyseal.flight._mavlink_sink import SINK_COUNTERS, MavlinkSetpointSink
     from skyseal.flight._ros_vehicle import Px4Topics, SimVehicle
@@ -83,9 +86,6 @@ _LAZY = {
     "MavlinkSetpointSink": "_mavlink_sink",
     "SINK_COUNTERS": "_mavlink_sink",
     "MavResult": "_mavlink_common",
-    "MavlinkError": "_mavlink_common",
-    "MavlinkConfigError": "_mavlink_common",
-    "NoAckError": "_mavlink_common",
 }
 
 

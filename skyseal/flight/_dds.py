@@ -66,7 +66,7 @@ import threading
 from collections.abc import Iterator, MutableMapping
 from pathlib import Path
 
-from skyseal.errors import SkysealError
+from skyseal.flight.errors import DdsConfinementError
 
 __all__ = [
     "PROFILE_ENV",
@@ -131,10 +131,6 @@ _XML = f"""\
   </profiles>
 </dds>
 """
-
-
-class DdsConfinementError(SkysealError):
-    """DDS cannot be confined to this host, or a participant is not: it must not run."""
 
 
 def profile_xml() -> str:

@@ -43,7 +43,7 @@ from typing import Any, Final
 
 from pymavlink.dialects.v20 import common as _mav
 
-from skyseal.errors import SkysealError
+from skyseal.flight.errors import MavlinkConfigError, MavlinkError, NoAckError
 
 __all__ = [
     "PX4_MAIN_MODE",
@@ -88,16 +88,8 @@ _MAX_DATAGRAM: Final = 65_535
 # --------------------------------------------------------------------------- errors
 
 
-class MavlinkError(SkysealError):
-    """A MAVLink link could not do what was asked."""
-
-
-class MavlinkConfigError(ValueError, MavlinkError):
-    """A URL, key or option the MAVLink face or sink does not accept (caller misuse)."""
-
-
-class NoAckError(MavlinkError):
-    """No COMMAND_ACK for a command arrived in time (after every retransmission)."""
+# MavlinkError, MavlinkConfigError and NoAckError live in skyseal.flight.errors
+# (imported above; re-exported here for the face and the sink).
 
 
 # --------------------------------------------------------------------------- results
