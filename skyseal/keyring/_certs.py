@@ -155,15 +155,16 @@ def _subject_of(obj: x509.Certificate | x509.CertificateSigningRequest, what: st
     """The subject name (parsed on first use, like the issuer's)."""
     try:
         return obj.subject
-    except ValueError:
+    except (ValueError, TypeError):  # TypeError: a BitString attribute of another OID
         raise CertificateError(f"{what} has a malformed subject name") from None
 
 
 def _issuer(cert: x509.Certificate, what: str) -> x509.Name:
-    """The issuer name (``cryptography`` parses it on first use, and raises ValueError)."""
+    """The issuer name (``cryptography`` parses it on first use, and raises ValueError,
+    or TypeError for a BitString attribute of another OID)."""
     try:
         return cert.issuer
-    except ValueError:
+    except (ValueError, TypeError):
         raise CertificateError(f"{what} has a malformed issuer name") from None
 
 

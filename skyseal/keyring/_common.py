@@ -77,8 +77,15 @@ def to_us(when: dt.datetime) -> int:
 
 
 def from_us(us: int) -> dt.datetime:
-    """The aware UTC datetime of microseconds since the Unix epoch."""
-    return _EPOCH + dt.timedelta(microseconds=us)
+    """The aware UTC datetime of microseconds since the Unix epoch.
+
+    Raises:
+        ValueError: outside the years 1 to 9999 (a peer's or a file's number).
+    """
+    try:
+        return _EPOCH + dt.timedelta(microseconds=us)
+    except OverflowError:
+        raise ValueError(f"timestamp {us} µs is out of range") from None
 
 
 _DURATION_RE: Final = re.compile(r"(\d+)\s*([smhd]?)\Z")

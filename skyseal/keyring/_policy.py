@@ -390,7 +390,11 @@ class Policy:
             raise PolicyError(f"invalid grant in policy body: {exc}") from None
         if _body(grants) != body:
             raise PolicyError("policy body is not in canonical form")
-        return cls(data=data, serial=serial, issued_at=from_us(issued_us), authority_pin=pin,
+        try:
+            issued_at = from_us(issued_us)
+        except ValueError:
+            raise PolicyError("policy document issue time is out of range") from None
+        return cls(data=data, serial=serial, issued_at=issued_at, authority_pin=pin,
                    grants=grants)
 
     def to_bytes(self) -> bytes:

@@ -98,7 +98,7 @@ class RevocationList:
         """
         try:
             issuer = crl.issuer  # parsed on first use
-        except ValueError:
+        except (ValueError, TypeError):  # TypeError: a BitString attribute of another OID
             raise RevocationError("revocation list has a malformed issuer name") from None
         if issuer != authority.x509.subject:
             raise RevocationError(f"revocation list was not issued by authority {authority.name!r}")

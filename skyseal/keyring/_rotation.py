@@ -49,9 +49,11 @@ from skyseal.keyring._certs import (
     NodeCertificate,
     _aki,
     _basic_constraints,
+    _issuer,
     _key_usage,
     _public_key,
     _ski,
+    _subject_of,
     hash_for,
 )
 from skyseal.keyring._common import moves_forward, resolve_now, to_us
@@ -123,14 +125,15 @@ def build_cross_certificate(
 def _check_cross(cert: x509.Certificate, *, issuer: AuthorityCertificate,
                  subject: AuthorityCertificate, what: str) -> None:
     """``cert`` is ``issuer``'s signature over ``subject``'s key, as a CA certificate."""
-    if cert.issuer != issuer.x509.subject or _aki(cert, what) != issuer.key_id:
+    if _issuer(cert, what) != issuer.x509.subject or _aki(cert, what) != issuer.key_id:
         raise CertificateError(f"{what} was not issued by authority {issuer.name!r}")
     try:
         cert.verify_directly_issued_by(issuer.x509)
     except (ValueError, TypeError, InvalidSignature, UnsupportedAlgorithm):
         raise CertificateError(f"{what} has an invalid signature (not signed by authority "
                                f"{issuer.name!r})") from None
-    if (cert.subject != subject.x509.subject or _public_key(cert, what) != subject.verify_key
+    if (_subject_of(cert, what) != subject.x509.subject
+            or _public_key(cert, what) != subject.verify_key
             or _ski(cert, what) != subject.key_id):
         raise CertificateError(f"{what} is not for authority {subject.name!r}'s key")
     bc = _basic_constraints(cert, what)

@@ -280,7 +280,11 @@ class LinkRequest:
             valid = False
         if not valid:
             raise CertificateError("link certificate request signature is invalid")
-        attrs = csr.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        try:
+            attrs = csr.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+        except (ValueError, TypeError):  # parsed on first use
+            raise CertificateError("link certificate request has a malformed subject name"
+                                   ) from None
         value = attrs[0].value if len(attrs) == 1 else None
         if not isinstance(value, str):
             raise CertificateError("link certificate request must have exactly one CN")

@@ -70,3 +70,29 @@ def test_enrollment_request_with_a_csr_of_an_unknown_version_is_refused() -> Non
 @pytest.mark.parametrize("path", sorted(FINDINGS.iterdir()), ids=lambda p: p.name)
 def test_every_finding_holds_the_fuzz_invariant(path: Path) -> None:
     build(path.name.split("-", 1)[0])(path.read_bytes())
+
+
+@pytest.mark.parametrize(("target", "name"), [
+    # was: TypeError "oid must be X500_UNIQUE_IDENTIFIER for BitString type" from a
+    # subject or issuer name parsed on first use
+    ("cert", "cert-name-bitstring.bin"),
+    ("crl", "crl-name-bitstring.bin"),
+    # was: OverflowError from from_us for a time past the year 9999
+    ("enroll", "enroll-record-year-overflow.bin"),
+    ("policy", "policy-issued-year-overflow.bin"),
+])
+def test_the_harness_holds_its_invariant_on_a_finding(target: str, name: str) -> None:
+    """The fuzz target itself on the saved input: a clear rejection or a result, nothing
+    else escapes (the harness raises on any other exception)."""
+    from skyseal.lab.fuzz._targets import TARGETS  # noqa: PLC0415 - the harness, built here
+
+    TARGETS[target].make()((FINDINGS / name).read_bytes())
+
+
+def test_times_out_of_range_are_value_errors() -> None:
+    from skyseal.keyring._common import from_us  # noqa: PLC0415 - the unit itself
+
+    with pytest.raises(ValueError, match="out of range"):
+        from_us(2**62)
+    with pytest.raises(ValueError, match="out of range"):
+        from_us(-(2**62))

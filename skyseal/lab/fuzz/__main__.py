@@ -2,4 +2,5 @@
 
 from skyseal.lab.fuzz._child import main
 
-main()
+if __name__ == "__main__":  # imported (e.g. by a package walk) it must not run
+    main()
