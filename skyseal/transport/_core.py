@@ -240,6 +240,10 @@ class _Bucket:
             return True
         return False
 
+    def give_back(self) -> None:
+        """Return a token :meth:`take` gave (the sample turned out not to need it)."""
+        self.tokens = min(self.burst, self.tokens + 1.0)
+
     def ready_at(self, now: float) -> float:
         """When a token will be there (``now`` if one is)."""
         self._fill(now)
@@ -403,7 +407,7 @@ class ReceiveCore:
 
     # --- the Zenoh side -------------------------------------------------------------
 
-    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,
+    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - per verdict
              source: float = math.nan) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
@@ -441,9 +445,13 @@ class ReceiveCore:
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
+            if not self._rate_take(route, verified, now):
+                return []
             out = self._process(route, keyexpr, data, now, source=source)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
+                if verified.rate is not None:
+                    verified.rate.give_back()  # a replay or a moved copy spends no budget
             return out
         # a key several subscriptions match arrives once per subscription: the copies
         # after the first are judged by the fan-out, not by the window (replay=False)
@@ -452,6 +460,8 @@ class ReceiveCore:
                                          replay=single)
         if reason is not None:
             return self._filtered(route, keyexpr, data, now, reason)
+        if verified is not None and not self._rate_take(route, verified, now):
+            return []
         key = _stream_of(data)
         stream = self._streams.get(key)
         if stream is None:
@@ -459,6 +469,20 @@ class ReceiveCore:
             return []
         self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
         return []
+
+    def _rate_take(self, route: Route, verified: _Stream, now: float) -> bool:
+        """A token of ``verified``'s bucket on ``route`` (a stream faster than its route
+        takes, an insider's genuine flood: what the route would refuse after the signature
+        check goes before it). Only samples that passed the cheap checks spend one: copies
+        of the stream's own envelopes (replays, moved, stale) cannot use its budget up."""
+        if route.max_rate is None:
+            return True
+        if verified.rate is None:
+            verified.rate = _Bucket(route.max_rate, route.max_burst, now)
+        if verified.rate.take(now):
+            return True
+        self._metrics.add("rate_dropped")
+        return False
 
     def _pregate(self, route: Route, keyexpr: str, data: bytes, now: float, *,
                  claimed: StreamKey | None, verified: _Stream | None) -> list[Action] | None:
@@ -473,14 +497,6 @@ class ReceiveCore:
             if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                 self._metrics.add("filtered")
                 return [Reject(sub, keyexpr, Reason.REPLAYED)]
-            if route.max_rate is not None:
-                # a stream faster than its route takes (an insider's genuine flood): what
-                # the route would refuse after the signature check goes before it
-                if verified.rate is None:
-                    verified.rate = _Bucket(route.max_rate, route.max_burst, now)
-                if not verified.rate.take(now):
-                    self._metrics.add("rate_dropped")
-                    return []
         elif claimed is not None and self._trust.peer(claimed[0]) is None \
                 and data[5] in route.suite_ids:
             # nobody the trust store knows, in a suite the route takes: one lookup at the

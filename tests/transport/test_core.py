@@ -735,6 +735,39 @@ def test_an_unknown_sender_is_rejected_by_its_id_without_parsing(
     assert rig.core.idle()
 
 
+@pytest.mark.parametrize("inline", [True, False], ids=["inline", "worker"])
+def test_copies_of_a_streams_envelopes_do_not_spend_its_rate_budget(rig: Rig,
+                                                                     inline: bool) -> None:
+    """The attack runner's finding: delayed replays, copies moved to another key and
+    copies from before a restart charged the genuine stream's bucket before their cheap
+    rejection, so 200/s of them (no key needed) made gcs1's next setpoints rate_dropped."""
+    route = Route(id=next(rig.ids), keyexpr="fleet/uav1/cmd/**", content_type=None,
+                  suites=(suite_by_name("ed25519"),), queue_size=256, inline=inline,
+                  max_rate=100.0, max_burst=10.0)
+    rig.core.add(route)
+    gcs = rig.sender()
+    captured = [gcs.seal(b"c %d" % i, keyexpr=CMD) for i in range(5)]
+    for env in captured:
+        rig.feed(route.id, env)
+    assert payloads(rig.drain()) == [b"c %d" % i for i in range(5)]
+    rig.now += 1.0  # 10 tokens again, whatever the five took
+    rig.wall.us += 1_000_000
+    got: list[Action] = []
+    for i in range(300):  # 1000/s of copies: replays, and copies put on another key
+        env = captured[i % 5]
+        got += rig.feed(route.id, env, keyexpr=OTHER if i % 2 else CMD)
+    got += rig.drain()
+    assert payloads(got) == []
+    assert {r for r in reasons(got)} <= {Reason.REPLAYED, Reason.WRONG_KEYEXPR}
+    fresh = [gcs.seal(b"f %d" % i, keyexpr=CMD) for i in range(10)]
+    out: list[Action] = []
+    for env in fresh:
+        out += rig.feed(route.id, env)
+    out += rig.drain()
+    assert payloads(out) == [b"f %d" % i for i in range(10)]
+    assert rig.metrics.get("rate_dropped") == 0
+
+
 def test_a_verified_stream_over_its_routes_max_rate_is_dropped_before_any_open(
         rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
     route = Route(id=next(rig.ids), keyexpr=CMD, content_type=None,
