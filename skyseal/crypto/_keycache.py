@@ -15,6 +15,7 @@ so the largest holder is found without a scan.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Generic, TypeVar
 
 __all__ = ["KeyCache"]
@@ -83,6 +84,30 @@ class KeyCache(Generic[V]):
         keys[(epoch, key_id)] = value
         self._move(sender, count, count + 1)
         self._len += 1
+
+    def discard_where(self, predicate: Callable[[V], bool]) -> int:
+        """Drop every key whose value ``predicate`` holds for; returns how many.
+
+        O(keys held): for rare events (a receiver destroying a decryption key),
+        not for the per-envelope path.
+        """
+        dropped = 0
+        for sender in list(self._by_sender):
+            keys = self._by_sender[sender]
+            gone = [k for k, v in keys.items() if predicate(v)]
+            if not gone:
+                continue
+            count = len(keys)
+            for k in gone:
+                del keys[k]
+            dropped += len(gone)
+            self._len -= len(gone)
+            self._move(sender, count, len(keys))
+            if not keys:
+                del self._by_sender[sender]
+        if dropped:
+            self._max = max(self._buckets, default=0)  # _move tracks single steps only
+        return dropped
 
     def _evict_one(self, sender: bytes) -> None:
         keys = self._by_sender[sender]

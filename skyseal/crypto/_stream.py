@@ -559,14 +559,20 @@ class Sender:
 
 
 class Receiver:
-    """Opens envelopes for one node (one decryption key), across all its routes.
+    """Opens envelopes for one node, across all its routes.
+
+    The node may hold several decryption keys: its certificate's and the
+    short-lived epoch keys it rotates (docs/envelope-v1.md §5.1). Step 8 finds
+    the first recipient entry whose id is one of theirs and unwraps it with
+    that key; :meth:`add_decryption_key` and :meth:`remove_decryption_key`
+    change the set.
 
     Args:
         trust: who the senders are (``TrustStore``).
         authorize: may a peer publish on a key expression (``Authorizer``).
         clock: µs since the Unix epoch.
-        decryption_key: this node's HPKE private key; ``None`` accepts only
-            signed-only suites.
+        decryption_key: this node's HPKE private key (its certificate's); ``None``
+            accepts only signed-only suites.
         suites: the suites accepted; default only ``ed25519``. Pass a route's
             list per :meth:`open` call with ``suites=`` to narrow it further.
         started_at_us: the first timestamp accepted; default ``max_skew_seconds``
@@ -596,14 +602,14 @@ class Receiver:
         "_accepted_cache",
         "_authorize",
         "_clock",
-        "_dkey",
+        "_dkeys",
+        "_family",
         "_key_cache",
         "_late",
         "_max_age",
         "_max_payload",
         "_max_skew",
         "_overhead",
-        "_rcpt_id",
         "_replay",
         "_suites",
         "_trust",
@@ -631,8 +637,14 @@ class Receiver:
         self._trust = trust
         self._authorize = authorize
         self._clock = clock
-        self._dkey = decryption_key
-        self._rcpt_id = decryption_key.public().rcpt_id if decryption_key else b""
+        # rcpt_id -> key: the certificate key and any epoch keys (add/remove_decryption_key);
+        # replaced, never changed in place, so a reader holds one consistent set
+        self._dkeys: dict[bytes, DecryptionKey] = {}
+        if decryption_key is not None:
+            if not isinstance(decryption_key, DecryptionKey):
+                raise EnvelopeValueError("decryption_key must be a DecryptionKey or None")
+            self._dkeys = {decryption_key.public().rcpt_id: decryption_key}
+        self._family = None if decryption_key is None else decryption_key.family
         self._suites = self._suite_map(suites)
         self._accepted_cache: dict[tuple[Suite | str, ...], dict[int, Suite]] = {}
         for s in self._suites.values():
@@ -650,14 +662,61 @@ class Receiver:
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
         try:
-            # (sender, epoch, key id) -> the content key's cipher and its commitment
-            self._key_cache: KeyCache[tuple[AESGCM, bytes]] = KeyCache(key_cache_size)
+            # (sender, epoch, key id) -> the content key's cipher, its commitment and
+            # the recipient id of the decryption key that unwrapped it
+            self._key_cache: KeyCache[tuple[AESGCM, bytes, bytes]] = KeyCache(key_cache_size)
             self._replay = ReplayGuard(window=replay_window)
             self._late = LateBudget(rate=late_checks_per_second, burst=late_checks_burst)
         except ValueError as exc:
             raise EnvelopeValueError(str(exc)) from None
         self.unwraps = 0
         """HPKE unwraps performed so far (at most one per sender key rotation)."""
+
+    @property
+    def rcpt_ids(self) -> tuple[bytes, ...]:
+        """The recipient ids of the decryption keys held now (spec §4.2)."""
+        return tuple(self._dkeys)
+
+    def add_decryption_key(self, key: DecryptionKey) -> None:
+        """Hold one more decryption key (e.g. an epoch key, docs/envelope-v1.md §5.1).
+
+        An envelope listing its recipient id is unwrapped with it from the next
+        :meth:`open` on. Adding a key already held changes nothing.
+
+        Raises:
+            EnvelopeValueError: not a :class:`DecryptionKey`, or of another family
+                than the receiver's encrypting suites.
+        """
+        if not isinstance(key, DecryptionKey):
+            raise EnvelopeValueError("key must be a DecryptionKey")
+        family = self._family
+        if family is None:
+            family = next((s.family for s in self._suites.values() if s.encrypted), None)
+        if family is None or key.family is not family:
+            raise EnvelopeValueError(
+                f"a {key.family.value} decryption key cannot open this receiver's suites")
+        self._family = family
+        rid = key.public().rcpt_id
+        if rid not in self._dkeys:
+            self._dkeys = {**self._dkeys, rid: key}
+
+    def remove_decryption_key(self, rcpt_id: bytes) -> bool:
+        """Stop holding the decryption key with this recipient id, and forget every
+        content key unwrapped with it.
+
+        From then on an envelope addressed only to that id is ``WRONG_RECIPIENT``,
+        and no content key that came through it stays in the key cache (so no
+        stream it opened can be read with what this receiver keeps).
+
+        Returns:
+            ``True`` if such a key was held.
+        """
+        rid = _as_bytes(rcpt_id, "rcpt_id")
+        if rid not in self._dkeys:
+            return False
+        self._dkeys = {k: v for k, v in self._dkeys.items() if k != rid}
+        self._key_cache.discard_where(lambda entry: entry[2] == rid)
+        return True
 
     def _accepted(self, suites: Iterable[Suite | str]) -> dict[int, Suite]:
         """The suites of this receiver that ``suites`` names, by id (a route's tuple of
@@ -776,13 +835,14 @@ class Receiver:
             raise Rejected(Reason.EXPIRED)
         if peer.family is not suite.family:
             raise Rejected(Reason.UNSUPPORTED_SUITE)
-        # 8. recipient
-        my_index = -1
+        # 8. recipient: the first entry naming one of our keys (certificate or epoch)
+        my_index, my_rid, dkeys = -1, b"", self._dkeys
         if suite.encrypted:
-            start, rid = p.rcpt_start, self._rcpt_id
+            start = p.rcpt_start
             for i in range(p.rcpt_count):
-                if view[start + 8 * i : start + 8 * i + 8] == rid:
-                    my_index = i
+                rid = bytes(view[start + 8 * i : start + 8 * i + 8])
+                if rid in dkeys:
+                    my_index, my_rid = i, rid
                     break
             else:
                 raise Rejected(Reason.WRONG_RECIPIENT)
@@ -818,13 +878,13 @@ class Receiver:
             # 13. content key
             entry = self._key_cache.get(p.sender_id, p.epoch, p.key_id)
             if entry is None and p.keyblock_start >= 0:
-                entry = self._unwrap(view, p, my_index)
+                entry = self._unwrap(view, p, my_index, my_rid, dkeys[my_rid])
             if entry is None:
                 raise Rejected(Reason.UNKNOWN_KEY)
             # 14. body: the key commitment first (every recipient that accepts this
             # envelope holds the one key it names), then AES-GCM
             if p.kind == KIND_DATA:
-                aead, commit = entry
+                aead, commit, _ = entry
                 body = p.aad_end + COMMIT_LEN
                 if view[p.aad_end : body] != commit:
                     raise Rejected(Reason.DECRYPT_FAILED)
@@ -945,8 +1005,8 @@ class Receiver:
         if peer.family is not suite.family:
             return Reason.UNSUPPORTED_SUITE
         if suite.encrypted:
-            start, rid = p.rcpt_start, self._rcpt_id
-            if not any(view[start + 8 * i : start + 8 * i + 8] == rid
+            start, dkeys = p.rcpt_start, self._dkeys
+            if not any(bytes(view[start + 8 * i : start + 8 * i + 8]) in dkeys
                        for i in range(p.rcpt_count)):
                 return Reason.WRONG_RECIPIENT
         ts = p.timestamp
@@ -963,16 +1023,18 @@ class Receiver:
         view: bytes | memoryview,
         p: Parsed,
         index: int,
-    ) -> tuple[AESGCM, bytes]:
-        assert self._dkey is not None
+        rcpt_id: bytes,
+        dkey: DecryptionKey,
+    ) -> tuple[AESGCM, bytes, bytes]:
         w = p.suite.wrap_len
         start = p.keyblock_start + index * w
-        info = _wrap_info(p.suite, p.sender_id, p.epoch, p.key_id, self._rcpt_id)
+        info = _wrap_info(p.suite, p.sender_id, p.epoch, p.key_id, rcpt_id)
         self.unwraps += 1
-        key = self._dkey.unwrap(bytes(view[start : start + w]), info)
+        key = dkey.unwrap(bytes(view[start : start + w]), info)
         if key is None:
             raise Rejected(Reason.DECRYPT_FAILED)
-        entry = (AESGCM(key), key_commitment(p.sender_id, p.epoch, p.key_id, key))
+        # the recipient id it came through: remove_decryption_key forgets it with its key
+        entry = (AESGCM(key), key_commitment(p.sender_id, p.epoch, p.key_id, key), rcpt_id)
         self._key_cache.put(p.sender_id, p.epoch, p.key_id, entry)
         return entry
 

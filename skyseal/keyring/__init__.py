@@ -48,6 +48,14 @@ from skyseal.keyring._enroll import (
     new_token,
 )
 from skyseal.keyring._fleet import Fleet
+from skyseal.keyring._kem_epoch import (
+    EpochChange,
+    EpochDirectory,
+    EpochKeyring,
+    KemEpoch,
+    sign_epoch,
+    verify_epoch,
+)
 from skyseal.keyring._keyexpr import (
     canonize,
     includes,
@@ -126,11 +134,15 @@ __all__ = [
     "DiskTokenBook",
     "EnrollmentError",
     "EnrollmentToken",
+    "EpochChange",
+    "EpochDirectory",
+    "EpochKeyring",
     "Fleet",
     "FleetTrust",
     "ForeignFileError",
     "Grant",
     "IssueRefusedError",
+    "KemEpoch",
     "KeyExprError",
     "KeyPermissionError",
     "KeyringError",
@@ -172,9 +184,11 @@ __all__ = [
     "parse_duration",
     "parse_grants",
     "read_grants",
+    "sign_epoch",
     "validate_key",
     "validate_keyexpr",
     "validate_name",
     "validate_role",
+    "verify_epoch",
     "write_zenoh_configs",
 ]

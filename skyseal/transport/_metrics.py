@@ -36,6 +36,10 @@ COUNTERS: Final = (
     "hook_errors",     # on_unknown_sender raised
     "published",       # envelopes put by this node's publishers
     "alerts",          # alert envelopes published
+    "kem_rotations",   # epoch KEM keys made by this node (docs/envelope-v1.md §5.1)
+    "kem_destroyed",   # epoch KEM keys destroyed after their grace
+    "kem_accepted",    # epoch documents of other nodes verified and newer than held
+    "kem_refused",     # epoch documents refused (forged, unknown or revoked sender, ...)
     "internal_error",  # an unexpected error in the node's own threads (a bug)
 )
 """The counter names of :meth:`Metrics.snapshot`, besides ``rejected``."""

@@ -75,6 +75,7 @@ from skyseal.transport._core import (
     Route,
     sender_id_of,
 )
+from skyseal.transport._kem import KemKeys
 from skyseal.transport._ksproto import iter_replies
 from skyseal.transport._metrics import AlertBuffer, Metrics
 from skyseal.transport._publisher import (
@@ -269,6 +270,14 @@ class NodeOptions:
             the first ``max_skew_seconds`` of every sender's stream after a start.
             ``False`` only where no sender's clock can run ahead (in-process
             fleets, tests).
+        kem_rotate_seconds: make a new epoch KEM key this often and publish it
+            signed on ``@skyseal/kem/<name>`` (docs/envelope-v1.md §5.1); senders
+            that know it wrap for it instead of the certificate's key. 0: off
+            (every sender wraps for the certificate's key, as without rotation).
+        kem_grace_seconds: destroy an epoch key this long after it stopped being
+            current (senders stop wrapping for it half as long after that); it
+            covers late and held envelopes, key queries and senders that
+            missed the successor's document.
     """
 
     max_age_seconds: float = 2.0
@@ -290,6 +299,8 @@ class NodeOptions:
     realtime_keyexprs: tuple[str, ...] = ("fleet/*/cmd/**",)
     stage_stamps: bool = False
     start_guard: bool = True
+    kem_rotate_seconds: float = 0.0
+    kem_grace_seconds: float = 60.0
 
     def __post_init__(self) -> None:
         exprs = self.realtime_keyexprs
@@ -324,6 +335,12 @@ class NodeOptions:
             raise TransportConfigError("node option metrics_period must be >= 0 (0 disables)")
         if not isinstance(self.alerts, bool):
             raise TransportConfigError("node option alerts must be true or false")
+        for name, off in (("kem_rotate_seconds", True), ("kem_grace_seconds", False)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not (value >= 0 if off else value > 0) or value == float("inf"):
+                raise TransportConfigError(f"node option {name} must be a finite number "
+                                           + (">= 0 (0 disables)" if off else "> 0"))
         for name in ("static_trust", "stage_stamps", "start_guard"):
             if not isinstance(getattr(self, name), bool):
                 raise TransportConfigError(f"node option {name} must be true or false")
@@ -593,7 +610,8 @@ class SecureNode:
         self._stop = threading.Event()
         self._alert_out: JsonOut | None = None
         self._metrics_out: JsonOut | None = None
-        self._seen_version: tuple[int, int, int] | None = None  # the ticker's, see _tick
+        self._seen_version: tuple[int, ...] | None = None  # the ticker's, see _tick
+        self._kem: KemKeys | None = None
         self._sync: TrustSync | None = None
         self._own_sync = False
         try:
@@ -616,6 +634,17 @@ class SecureNode:
                                  unverified_rate=opts.unverified_rate,
                                  unverified_queue=opts.unverified_queue,
                                  inline_rate=opts.inline_rate)
+        if encrypting:
+            try:
+                self._kem = KemKeys(self, rotate_seconds=opts.kem_rotate_seconds,
+                                    grace_seconds=opts.kem_grace_seconds)
+                self._kem.tick()  # the first epoch key, published before anyone can need it
+            except BaseException:
+                if self._kem is not None:
+                    self._kem.close()
+                self._close_outputs()
+                self._close_sync()
+                raise
         name = identity.name
         self._threads = [
             threading.Thread(target=self._work, name=f"skyseal-rx-{name}", daemon=True),
@@ -815,13 +844,19 @@ class SecureNode:
         except EnvelopeValueError as exc:
             raise TransportConfigError(str(exc)) from exc
 
-    def _trust_version(self) -> tuple[int, int, int]:
-        """Cheap per-put check: policy serial, number of peers, CRL number."""
+    def _trust_version(self) -> tuple[int, ...]:
+        """Cheap per-put check: policy serial, number of peers, CRL number, epoch
+        documents learned (a recipient's new KEM key re-keys the stream)."""
         policy = self._policies.current if self._policies is not None else None
         trust = self._trust
-        count = len(trust) if isinstance(trust, Sized) else -1
         crl = trust.revocations.current if isinstance(trust, FleetTrust) else None
-        return (0 if policy is None else policy.serial, count, 0 if crl is None else crl.number)
+        kem = 0 if self._kem is None else self._kem.directory.version
+        return (0 if policy is None else policy.serial, self._peer_count(),
+                0 if crl is None else crl.number, kem)
+
+    def _peer_count(self) -> int:
+        trust = self._trust
+        return len(trust) if isinstance(trust, Sized) else -1
 
     def _unrevoked(self, keys: tuple[EncryptionKey, ...]) -> tuple[EncryptionKey, ...]:
         """Fixed recipients minus those of peers the trust store lists as revoked."""
@@ -850,12 +885,17 @@ class SecureNode:
         policy = self._policies.current if self._policies is not None else None
         if policy is None or not isinstance(self._trust, Directory):
             return ()
+        now = self.clock()
         try:
-            peers = policy.recipients(keyexpr, self._trust.peers(), now_us=self.clock(),
+            peers = policy.recipients(keyexpr, self._trust.peers(), now_us=now,
                                       family=suite.family)
         except KeyringValueError:
             return ()
-        return tuple(p.encryption_key for p in peers if p.encryption_key is not None)
+        if self._kem is None:
+            keys = (p.encryption_key for p in peers)
+        else:  # each peer's newest verified epoch key, else its certificate's
+            keys = (self._kem.directory.key_for(p, now) for p in peers)
+        return tuple(k for k in keys if k is not None)
 
     # --- subscribing --------------------------------------------------------------
 
@@ -1175,6 +1215,8 @@ class SecureNode:
         next_metrics = time.monotonic() + period if self._metrics_out is not None else None
         while not self._stop.wait(_TICK_S):
             try:
+                if self._kem is not None:
+                    self._kem.tick()
                 self._follow_trust()
                 if self._alert_out is not None:
                     self._flush_alerts(self._alert_out)
@@ -1260,4 +1302,6 @@ class SecureNode:
                     _log.warning("node %r: thread %s did not stop in %.0f s (a slow hook?)",
                                  self.name, t.name, _JOIN_S)
         self._close_outputs()
+        if self._kem is not None:
+            self._kem.close()
         self._close_sync()

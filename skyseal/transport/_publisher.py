@@ -190,7 +190,7 @@ class SecurePublisher:
         self._closed = False
         self._sender: Sender | None = None
         self._empty = False
-        self._fingerprint: tuple[int, int, int] | None = None
+        self._fingerprint: tuple[int, ...] | None = None
         self._refresh_at = 0.0
         self._key_cache: tuple[int, tuple[int, ...], float, tuple[bytes, ...]] | None = None
         self._buffer = bytearray()  # large envelopes are built here, under _wire
