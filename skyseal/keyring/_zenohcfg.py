@@ -56,6 +56,10 @@ subjects a link matches, any allow wins.
   and put updates (``put`` ingress on ``@skyseal/ks/updates/**``). So no
   insider can flood the CRL channel or answer, or even see, an enrollment
   query. ``delete`` is allowed to nobody;
+- epoch KEM documents ``@skyseal/kem/**`` (docs/envelope-v1.md §5.1): every node
+  follows and asks (``declare_subscriber`` both ways, ``query`` both ways,
+  ``reply`` and ``put`` egress); each node puts and serves only its own
+  ``@skyseal/kem/<name>`` (``put``, ``declare_queryable``, ``reply`` ingress);
 - alerts ``@skyseal/alerts/**`` and metrics ``@skyseal/metrics/**`` are not
   shared: like any key, only the grants open them (a node's own with a
   publish grant such as ``@skyseal/alerts/${name}/**``, everyone's to a role
@@ -138,6 +142,9 @@ KEY_SERVICE_KEYEXPR: Final = "@skyseal/ks/**"
 """Every key of the key service (``skyseal.transport._ksproto.KE_PREFIX``)."""
 KEY_SERVICE_UPDATES: Final = "@skyseal/ks/updates/**"
 """The key service's publications: CRL, policy, certificates."""
+KEM_KEYEXPR: Final = "@skyseal/kem/**"
+"""Every node's signed epoch KEM documents (``skyseal.transport._kem.KEM_PREFIX``): each
+node puts and serves only its own ``@skyseal/kem/<name>``, every node may follow all."""
 KEY_SERVICE_ROLE: Final = "keyservice"
 """The role whose links are the key service's, unless ``key_services=`` names them."""
 _SEALED_INFRA: Final = ("@skyseal/alerts/**", "@skyseal/metrics/**")
@@ -498,6 +505,13 @@ def access_control(
         _rule("key-service/follow", ["declare_subscriber"], ["ingress", "egress"], "allow",
               [KEY_SERVICE_UPDATES]),
         _rule("key-service/updates", ["put"], ["egress"], "allow", [KEY_SERVICE_UPDATES]),
+        # epoch KEM documents: everyone follows and asks; each node speaks only on its own
+        # key (its rule below); a query reaches only queryables declared on their own key
+        _rule("kem/follow", ["declare_subscriber"], ["ingress", "egress"], "allow",
+              [KEM_KEYEXPR]),
+        _rule("kem/ask", ["query"], ["ingress", "egress"], "allow", [KEM_KEYEXPR]),
+        _rule("kem/answers", ["reply"], ["egress"], "allow", [KEM_KEYEXPR]),
+        _rule("kem/deliver", ["put"], ["egress"], "allow", [KEM_KEYEXPR]),
     ]
     shared = [str(r["id"]) for r in rules]
     if services:
@@ -522,7 +536,14 @@ def access_control(
     subjects: list[dict[str, object]] = []
     policies: list[dict[str, object]] = []
     for n in ordered:
-        mine = list(shared)
+        rules.append(_rule(f"kem/{n.name}", ["put", "declare_queryable", "reply"], ["ingress"],
+                           "allow", [f"{KEM_KEYEXPR[:-3]}/{n.name}"]))
+        mine = [*shared, f"kem/{n.name}"]
+        others = [f"{KEM_KEYEXPR[:-3]}/{o.name}" for o in ordered if o.name != n.name]
+        if not default_deny and others:
+            rules.append(_rule(f"deny-kem/{n.name}", ["put", "delete", "declare_queryable",
+                                                      "reply"], ["ingress"], "deny", others))
+            mine.append(f"deny-kem/{n.name}")
         if n.name in services:
             mine += own
         elif not default_deny:
@@ -558,7 +579,9 @@ def access_control(
         # A link that is no listed node (another certificate of this authority)
         # matches only this subject; a listed node matches it too, but its own
         # subject's allow wins (any subject allowing is enough).
-        unlisted = [*not_service, "deny-read/unlisted"]
+        unlisted = [*not_service, "deny-read/unlisted", "deny-kem/unlisted"]
+        rules.append(_rule("deny-kem/unlisted", ["put", "delete", "declare_queryable", "reply"],
+                           ["ingress"], "deny", [KEM_KEYEXPR]))
         rules.append(_rule("deny-read/unlisted", ["put"], ["egress"], "deny",
                            list(_SEALED_INFRA)))
         if all_pub:

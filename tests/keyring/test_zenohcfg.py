@@ -31,6 +31,7 @@ from skyseal.keyring import (
     write_zenoh_configs,
 )
 from skyseal.keyring._zenohcfg import (
+    KEM_KEYEXPR,
     KEY_SERVICE_KEYEXPR,
     KEY_SERVICE_UPDATES,
     SKYSEAL_KEYEXPRS,
@@ -380,8 +381,17 @@ SHARED = {
     "key-service/answers": [KEY_SERVICE_KEYEXPR],
     "key-service/follow": [KEY_SERVICE_UPDATES],
     "key-service/updates": [KEY_SERVICE_UPDATES],
+    "kem/follow": [KEM_KEYEXPR],
+    "kem/ask": [KEM_KEYEXPR],
+    "kem/answers": [KEM_KEYEXPR],
+    "kem/deliver": [KEM_KEYEXPR],
 }
 """The rules every listed node gets, in both modes: id -> key expressions."""
+
+
+def own_kem(name: str) -> dict[str, list[str]]:
+    """The rule that lets node ``name`` put and serve its own epoch KEM document."""
+    return {f"kem/{name}": [f"@skyseal/kem/{name}"]}
 
 
 def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Path) -> None:
@@ -408,14 +418,14 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert all(r["permission"] == "allow" for r in rules.values())
 
     assert policy_of(acl, "gcs1") == {
-        **SHARED,
+        **SHARED, **own_kem("gcs1"),
         "publish/gcs1": ["fleet/*/cmd/**"],
         "publish-matching/gcs1": ["**"],  # the logger's ** intersects it
         "subscribe/gcs1": ["fleet/*/telemetry/**"],
         "deliver/gcs1": ["fleet/*/telemetry/**"],
     }
     assert policy_of(acl, "uav1") == {
-        **SHARED,
+        **SHARED, **own_kem("uav1"),
         "publish/uav1": ["fleet/uav1/telemetry/**"],
         "publish-matching/uav1": ["**"],
         "subscribe/uav1": ["fleet/uav1/cmd/**"],
@@ -426,7 +436,7 @@ def test_default_deny_rules_mirror_the_grants(authority: Authority, tmp_path: Pa
     assert insider["subscribe/insider"] == ["fleet/insider/cmd/**"]
     assert not any("uav1" in e for exprs in insider.values() for e in exprs)
     assert policy_of(acl, "logger") == {
-        **SHARED,
+        **SHARED, **own_kem("logger"),
         "subscribe/logger": ["**"],  # canonical form of the grant's **/**
         "deliver/logger": ["**"],
     }
@@ -461,7 +471,7 @@ def test_default_allow_denies_what_each_node_lacks(authority: Authority, tmp_pat
         if rid.startswith("deny-publish/"):
             assert (r["permission"], r["messages"], r["flows"]) == (
                 "deny", ["put", "delete"], ["ingress"])
-        elif rid not in SHARED:
+        elif rid not in SHARED and not (rid.startswith("kem/") and r["permission"] == "allow"):
             assert r["permission"] == "deny", rid
     assert policy_of(acl, "insider")["deny-publish/insider"] == [
         "fleet/*/cmd/**", "fleet/uav1/telemetry/**"]
@@ -540,10 +550,12 @@ def test_default_deny_only_the_key_service_serves_and_publishes_updates() -> Non
     for name in ("gcs1", "uav1", "insider", "logger"):
         # nothing under @skyseal/ks: not the updates, not a wildcard over them
         assert not [e for e in _allowed(acl, name, "put", "ingress") if "@skyseal" in e
-                    and e not in SKYSEAL_KEYEXPRS], name
-        for message, flow in (("declare_queryable", "ingress"), ("reply", "ingress"),
-                              ("query", "egress")):
-            assert _allowed(acl, name, message, flow) == ["@skyseal/key/**"], (name, message)
+                    and e not in (*SKYSEAL_KEYEXPRS, f"@skyseal/kem/{name}")], name
+        # serve: key recovery, and its own epoch KEM document, nothing of the key service
+        for message in ("declare_queryable", "reply"):
+            assert _allowed(acl, name, message, "ingress") == [
+                f"@skyseal/kem/{name}", "@skyseal/key/**"], (name, message)
+        assert _allowed(acl, name, "query", "egress") == [KEM_KEYEXPR, "@skyseal/key/**"]
         assert _allowed(acl, name, "delete", "ingress") == []
         # every node may still ask the service and follow its updates
         assert KEY_SERVICE_KEYEXPR in _allowed(acl, name, "query", "ingress")
@@ -591,7 +603,9 @@ def test_default_allow_denies_the_key_service_space_and_unread_alerts() -> None:
         for message in ("put", "delete", "declare_queryable", "reply"):
             assert KEY_SERVICE_KEYEXPR in _denied(acl, policy, message, "ingress"), policy
         assert KEY_SERVICE_KEYEXPR in _denied(acl, policy, "query", "egress"), policy
-    assert _denied(acl, "node/keyservice", "declare_queryable", "ingress") == []
+    # the key service may serve its space (its only denies: the other nodes' KEM keys)
+    assert [e for e in _denied(acl, "node/keyservice", "declare_queryable", "ingress")
+            if not e.startswith("@skyseal/kem/")] == []
     assert _denied(acl, "node/keyservice", "query", "egress") == []
     assert KEY_SERVICE_KEYEXPR not in _denied(acl, "node/keyservice", "put", "ingress")
     # alerts and metrics: no subscribe grant of these nodes intersects them, the logger's ** does
@@ -603,3 +617,22 @@ def test_default_allow_denies_the_key_service_space_and_unread_alerts() -> None:
         '[[grant]]\nrole = "gcs"\nsubscribe = ["@skyseal/alerts/*"]\n'),
         [LinkNode("gcs1", "gcs")], default_deny=False)
     assert _denied(reader, "node/gcs1", "put", "egress") == ["@skyseal/metrics/**"]
+
+
+def test_each_node_speaks_only_on_its_own_epoch_kem_key() -> None:
+    """Epoch KEM documents (docs/envelope-v1.md §5.1): every node follows and asks for all
+    of them; only uav1 may put, serve and answer on @skyseal/kem/uav1."""
+    deny: Any = access_control(GRANTS, KS_NODES, default_deny=True)
+    allow: Any = access_control(GRANTS, KS_NODES, default_deny=False)
+    for n in KS_NODES:
+        for message in ("put", "declare_queryable", "reply"):
+            assert [e for e in _allowed(deny, n.name, message, "ingress")
+                    if e.startswith("@skyseal/kem")] == [f"@skyseal/kem/{n.name}"], n.name
+            others = sorted(f"@skyseal/kem/{o.name}" for o in KS_NODES if o.name != n.name)
+            assert [e for e in _denied(allow, f"node/{n.name}", message, "ingress")
+                    if e.startswith("@skyseal/kem")] == others, n.name
+        for acl in (deny, allow):
+            assert KEM_KEYEXPR in _allowed(acl, n.name, "declare_subscriber", "ingress")
+            assert KEM_KEYEXPR in _allowed(acl, n.name, "query", "ingress")
+            assert KEM_KEYEXPR in _allowed(acl, n.name, "put", "egress")
+    assert KEM_KEYEXPR in _denied(allow, "unlisted", "put", "ingress")

@@ -31,6 +31,7 @@ from skyseal.keyring import (
     Fleet,
     FleetTrust,
     LinkNode,
+    NodeIdentity,
     PolicyStore,
     parse_grants,
     write_zenoh_configs,
@@ -89,6 +90,7 @@ class Rig:
     fleet: Fleet
     stack: contextlib.ExitStack
     service: KeyService
+    ids: dict[str, NodeIdentity]
 
     def session(self, name: str) -> Session:
         return self.stack.enter_context(Session(SessionConfig.from_file(self.out / f"{name}.toml")))
@@ -107,8 +109,7 @@ class Rig:
 def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
     default_deny = getattr(request, "param", True)
     fleet = Fleet.create()
-    for name in ("uav1", "uav2", "rogue1"):
-        fleet.enroll(name, role="uav")
+    ids = {name: fleet.enroll(name, role="uav") for name in ("uav1", "uav2", "rogue1")}
     fleet.revoke("rogue1")  # CRL number 1
     grants = parse_grants(GRANTS)
     fleet.set_policy(grants)
@@ -121,7 +122,7 @@ def rig(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Rig]:
         ks_session = stack.enter_context(Session(SessionConfig.from_file(out / "keyservice.toml")))
         service = stack.enter_context(KeyService.from_fleet(ks_session, fleet,
                                                             publish_interval=0.2))
-        yield Rig(out, fleet, stack, service)
+        yield Rig(out, fleet, stack, service, ids)
 
 
 def test_only_the_key_service_puts_updates(rig: Rig) -> None:
@@ -192,3 +193,34 @@ def test_a_revocation_reaches_a_node_under_the_generated_acl(rig: Rig) -> None:
         rig.service.revoke("uav2")
         wait_for(lambda: trust.peer(target.sender_id).revoked)  # type: ignore[union-attr]  # added above
         assert policies.current is not None
+
+
+def test_epoch_kem_documents_pass_the_generated_acl(rig: Rig) -> None:
+    """With rotating KEM keys on (docs/envelope-v1.md §5.1), uav1's epoch document reaches
+    gcs1 through the generated default-deny router: gcs1 then wraps for uav1's epoch
+    key, not the certificate key. Without the router's @skyseal/kem rules the document
+    never arrives and gcs1 keeps wrapping for the certificate key."""
+    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415 - this test's own needs
+    from skyseal.transport import NodeOptions, SecureNode  # noqa: PLC0415
+
+    fleet = rig.fleet
+    gcs_id, uav_id = fleet.enroll("gcs1", role="gcs"), rig.ids["uav1"]
+    static = NodeOptions(static_trust=True, start_guard=False)
+    gcs = rig.stack.enter_context(SecureNode(
+        rig.session("gcs1"), gcs_id, fleet.trust, PolicyAuthorizer(fleet.policies),
+        policies=fleet.policies, options=static))
+    uav = rig.stack.enter_context(SecureNode(
+        rig.session("uav1"), uav_id, fleet.trust, PolicyAuthorizer(fleet.policies),
+        policies=fleet.policies,
+        options=NodeOptions(static_trust=True, start_guard=False, kem_rotate_seconds=3600)))
+    kem = uav._kem
+    assert kem is not None
+    pub = gcs.publisher("fleet/uav1/cmd/land", block=True)
+
+    def wraps_for_epoch() -> bool:
+        doc = kem.directory.current(uav.sender_id, uav.clock())
+        pub.put(b"\x00probe")  # a put re-resolves the recipients
+        return doc is not None and [k.rcpt_id for k in pub.recipients] == [
+            doc.encryption_key.rcpt_id]
+
+    wait_for(wraps_for_epoch)
