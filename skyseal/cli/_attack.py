@@ -55,6 +55,7 @@ def _main(args: argparse.Namespace) -> int:
         rate = 200.0
     opts = AttackOptions(classes=classes, attempts=args.attempts, rate=rate,
                          allow_forced=tuple(args.allow_forced or ()),
+                         open_updates=args.open_updates,
                          out=Path(args.out) if args.out else None,
                          progress=lambda m: print(m, file=sys.stderr, flush=True))
     try:
@@ -102,4 +103,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--allow-forced", action="append", metavar="ROLE",
                    help="give the command route allow_forced = [ROLE]: removes the forced-"
                         "disarm defence, to see the runner catch it (exits 1)")
+    p.add_argument("--open-updates", action="store_true",
+                   help="let the compromised-router link put on @skyseal/ks/updates/** too "
+                        "(the router's ACL without its key-service restriction): the "
+                        "rollback classes then meet every node's trust sync, not the router")
     p.set_defaults(func=_main)

@@ -52,11 +52,12 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
 
+from skyseal.lab._attack_side import SIDE_CLASSES, TRUST_MIN_SECONDS, SideAttacks, demoted_grants
 from skyseal.lab._fleet import keystore_fleet, link_configs
 from skyseal.lab._flight import (
     COMMAND_KE,
@@ -91,6 +92,7 @@ DO_SET_MODE: Final = 176
 FLIGHT_TERMINATION: Final = 185
 FORCE_MAGIC: Final = 21196.0
 _NOT_REASONS: Final = frozenset({"accepted", "clamped", "held", "sent"})
+_KS_PUBLISH_RULE: Final = "key-service/publish"  # the generated ACL's (keyring/_zenohcfg.py)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -105,6 +107,7 @@ class AttackClass:
             check; the report says whether one of them was seen.
         max_rate: attempts per second at most (a class that must outlast a
             per-sender rate limit to meet the check it is about).
+        min_seconds: the class lasts at least this long (its attempts spread out).
     """
 
     name: str
@@ -112,12 +115,13 @@ class AttackClass:
     defence: str
     expected: tuple[str, ...]
     max_rate: float | None = None
+    min_seconds: float | None = None
 
 
 def _c(name: str, sends: str, defence: str, *expected: str,
-       max_rate: float | None = None) -> AttackClass:
+       max_rate: float | None = None, min_seconds: float | None = None) -> AttackClass:
     return AttackClass(name=name, sends=sends, defence=defence, expected=expected,
-                       max_rate=max_rate)
+                       max_rate=max_rate, min_seconds=min_seconds)
 
 
 CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
@@ -184,6 +188,31 @@ CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
        "(gateway §3 step 4)", "rejected_range"),
     _c("junk", "random bytes, 1 ... 400 long", "envelope parser (§8 steps 1-4)",
        "malformed", "unknown_sender", "unsupported_version", "unsupported_suite"),
+    _c("crl_rollback", "the older, validly signed CRL (without doomed) or a replay of the "
+       "newer one (doomed revoked at the class's start) on @skyseal/ks/updates/crl; every "
+       "fifth attempt a setpoint from doomed", "router ACL (only the key service puts "
+       "updates), the node's CRL number rule and its screening", "revoked",
+       min_seconds=TRUST_MIN_SECONDS),
+    _c("policy_rollback", "the older, validly signed policy (demoted granted) or a replay of "
+       "the newer one (demoted's grant withdrawn at the class's start) on "
+       "@skyseal/ks/updates/policy; every fifth attempt a setpoint from demoted",
+       "router ACL, the node's policy serial rule and its screening", "not_authorized",
+       min_seconds=TRUST_MIN_SECONDS),
+    _c("enroll_bruteforce", "an enrollment request with a random token id, or with a real "
+       "token's id and a proof from a guessed secret", "token proof (keyservice S2)",
+       "refused"),
+    _c("enroll_record_reuse", "an enrollment request whose proof key is made from the "
+       "token's record (tokens/<id>.json) without the token", "the record holds only the "
+       "public proof key (keyservice S2)", "refused"),
+    _c("enroll_flood", "junk bytes, random token ids or the legitimate token's id with a "
+       "junk proof on @skyseal/ks/enroll/<id>, while the owner enrolls",
+       "no rate limit before a valid proof (keyservice S2-S4)", "refused", "malformed"),
+    _c("mavlink_reflection", "one of the MAVLink vehicle's own signed frames, sent back to "
+       "it from a new address", "own system/component refused as reflected; peers only "
+       "from accepted frames"),
+    _c("mavlink_far_future", "a PING validly signed on the ground station's stream by a key "
+       "holder whose clock is a day ahead, then a correct-clock PING", "future bound on "
+       "signing timestamps (one minute)"),
 )}
 """Every class the runner knows, in the order it runs them."""
 
@@ -199,6 +228,9 @@ class AttackOptions:
         allow_forced: the command route's ``allow_forced`` roles (default none, the
             demo's). Giving ``["gcs"]`` removes the forced-disarm defence, to show the
             runner notices.
+        open_updates: the router's ACL also lets the compromised-router link put on
+            ``@skyseal/ks/updates/**`` (as if the key-service restriction were gone), so
+            the rollback classes' documents reach every node's trust sync.
         rate_hz: the legitimate setpoint rate.
         out: where logs, configs and ``report.json`` go (default: a new temp dir).
         progress: one line per step.
@@ -208,6 +240,7 @@ class AttackOptions:
     attempts: int = 1000
     rate: float = 200.0
     allow_forced: Sequence[str] = ()
+    open_updates: bool = False
     rate_hz: float = 50.0
     out: Path | None = None
     progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
@@ -243,6 +276,8 @@ class _Ground:
         self.paused = threading.Event()
         self.probing = threading.Event()
         self.errors: list[str] = []
+        self.grace: set[int] = set()  # crafted, but sent before the defence is due
+        self.grace_seen: set[int] = set()
         self._last_ts = 0
 
     def stamp(self) -> int:
@@ -266,6 +301,9 @@ class _Ground:
         with self.lock:
             if ts in self.probes:
                 self.probes_arrived.add(ts)
+                return
+            if ts in self.grace:
+                self.grace_seen.add(ts)
                 return
             if ts in self.sent and ts not in self.arrived:
                 self.arrived[ts] = now
@@ -351,6 +389,16 @@ class _Ground:
             time.sleep(1.0)  # a new DDS match drops some samples just after it (gateway §10)
         finally:
             self.probing.clear()
+
+    def add_grace(self, ts: int) -> None:
+        """A crafted message sent before its defence is due: arriving is not accepted."""
+        with self.lock:
+            self.grace.add(ts)
+
+    def grace_arrived(self, stamps: Iterable[int]) -> list[int]:
+        """Those of ``stamps`` (given to :meth:`add_grace`) that reached /fmu/in."""
+        with self.lock:
+            return [ts for ts in stamps if ts in self.grace_seen]
 
     def delivery(self, label: str | None) -> tuple[int, int, list[float]]:
         """(sent, delivered, send times of the missing) of the class ``label`` (``None``:
@@ -442,6 +490,28 @@ class _Arsenal:
         self.reorder_stream = sender("gcs1")
         self.reorder_batch: list[bytes] = []
         self.restart_captures: list[bytes] = []
+        self.side_streams: dict[str, Any] = {}
+        self._csr: bytes | None = None
+        self._odd = 0
+
+    def side_stream(self, name: str) -> Any:
+        """A sender of ``name``'s for uav1 (the side classes' victims)."""
+        if name not in self.side_streams:
+            self.side_streams[name] = self._sender(name)
+        return self.side_streams[name]
+
+    def odd_stamp(self) -> int:
+        """An odd PX4 timestamp, now or just after, unique in the run."""
+        self._odd = max(_odd_now_us(), self._odd + 2)
+        return self._odd
+
+    def intruder_csr(self) -> bytes:
+        """The certificate request of a node the attacker would like certified."""
+        if self._csr is None:
+            from skyseal.keyring import NodeIdentity  # noqa: PLC0415
+
+            self._csr = NodeIdentity.generate("intruder", role="gcs").request().to_der()
+        return self._csr
 
     def capture(self, keyexpr: str, data: bytes) -> None:
         """A sample on the link (a Zenoh callback: short). Keeps legit setpoint envelopes."""
@@ -630,6 +700,23 @@ def _compromised_egress(router_config: Path, node: str) -> None:
         "fleet/** sample\n" + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
 
 
+def _open_updates(router_config: Path, link: str) -> None:
+    """Give ``link`` the key service's own put right on ``@skyseal/ks/updates/**``: the
+    router's ACL without its key-service restriction (``--open-updates``)."""
+    text = router_config.read_text(encoding="utf-8")
+    start = text.index("\n{") + 1
+    doc = json.loads(text[start:])
+    acl = doc["access_control"]
+    if not any(r["id"] == _KS_PUBLISH_RULE for r in acl["rules"]):
+        raise RuntimeError(f"{router_config}: no {_KS_PUBLISH_RULE} rule")
+    for policy in acl["policies"]:
+        if policy["id"] == f"node/{link}":
+            policy["rules"].append(_KS_PUBLISH_RULE)
+    router_config.write_text(
+        text[:start] + f"// skyseal attack --open-updates: {link} may put key-service "
+        "updates\n" + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+
+
 class _Run:
     def __init__(self, opts: AttackOptions, out: Path) -> None:
         self.opts = opts
@@ -646,13 +733,22 @@ class _Run:
         from skyseal.keyring import NodeIdentity  # noqa: PLC0415
 
         nodes = [("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"), ("insider", "observer"),
-                 ("revoked", "gcs"), *((f"rogue{i}", "gcs") for i in range(1, ROGUES + 1))]
+                 ("revoked", "gcs"), ("doomed", "gcs"), ("demoted", "gcs"),
+                 *((f"rogue{i}", "gcs") for i in range(1, ROGUES + 1))]
         fleet = keystore_fleet(self.out / "keys", nodes, grants=GRANTS)
         ks = fleet.keystore
         ids = dict(fleet.identities)
         revoked = ids["revoked"].certificate
         assert revoked is not None
         ks.revoke(fleet.authority, [revoked.serial])
+        # what the rollback classes put back: this CRL (doomed not in it), this policy
+        # (demoted granted); the newer ones are issued when the class starts
+        crl, policy = ks.revocations(), ks.policy()
+        assert crl is not None
+        assert policy is not None
+        self.stale_crl, self.stale_policy = crl.to_der(), policy.to_bytes()
+        self.new_policy = demoted_grants(fleet.grants, [
+            n for n, role in nodes if role == "gcs" and n != "demoted"] + ["expired"])
         expired = NodeIdentity.generate("expired", role="gcs")
         ks.create_node(expired)
         # valid for one second from now: expired long before the class runs (the
@@ -669,6 +765,8 @@ class _Run:
                                         (KEYSERVICE, "keyservice")),
                                  compromised=RELAY, note="skyseal attack")
         _compromised_egress(self.zdir / "router.json5", UAV)
+        if self.opts.open_updates:
+            _open_updates(self.zdir / "router.json5", RELAY)
         self.gw_toml = self.out / "gateway.toml"
         self.gw_toml.write_text(_gateway_toml(
             allow_forced=self.opts.allow_forced, keystore=fleet.root, node=UAV,
@@ -761,6 +859,12 @@ class _Run:
                 flyer = threading.Thread(target=ground.fly, args=(sp_pub, cmd_pub),
                                          name="attack-ground", daemon=True)
                 flyer.start()
+                self.side = SideAttacks(
+                    fleet=self.fleet, ids=self.ids, ground=ground, arsenal=arsenal, put=put,
+                    relay=relay, legit=sess, zdir=self.zdir, procs=self.procs, py=self.py,
+                    env=self.env, logs=self.logs, out=self.out, say=self.say,
+                    stale_crl=self.stale_crl, stale_policy=self.stale_policy,
+                    new_policy=self.new_policy)
                 try:
                     self.warm_up()
                     rows.extend(self.run_class(CLASSES[name], arsenal, put)
@@ -769,6 +873,7 @@ class _Run:
                     ground.stop.set()
                     flyer.join(5)
                     spy.close()
+                    self.side.close()
                 self.settle_delivery(rows)
         return rows
 
@@ -837,12 +942,18 @@ class _Run:
             self.restart_gateway(arsenal)
         before = self.fresh_metrics(time.monotonic())
         rate = opts.rate if cls.max_rate is None else min(opts.rate, cls.max_rate)
+        if cls.min_seconds is not None:
+            rate = min(rate, opts.attempts / cls.min_seconds)
         with ground.lock:
             ground.label = cls.name
         t0 = time.monotonic()
         sent = puts = waited = 0
         next_at = t0
-        while sent < opts.attempts:
+        side = None
+        if cls.name in SIDE_CLASSES:
+            side = self.side.run(cls.name, opts.attempts, rate)
+            sent, puts = side.sent, side.puts
+        while side is None and sent < opts.attempts:
             crafted = arsenal.craft(cls.name, sent)
             if crafted is None:  # nothing captured yet: wait for the link
                 waited += 1
@@ -863,15 +974,28 @@ class _Run:
             accepted = [f for f in ground.foreign if f["class"] == cls.name]
         n_sent, delivered, _ = ground.delivery(cls.name)  # so far; settled at the end
         reasons = _delta(after, before)
+        if side is not None:
+            accepted += side.accepted
+            for k, v in side.reasons.items():
+                if v > 0:
+                    reasons[k] = reasons.get(k, 0) + v
+        took = t1 - t0 if side is None else side.seconds
         row = {"class": cls.name, "attempts": sent, "puts": puts,
-               "seconds": round(t1 - t0, 2), "rate": round(sent / max(t1 - t0, 1e-9), 1),
+               "seconds": round(took, 2), "rate": round(sent / max(took, 1e-9), 1),
                "accepted": len(accepted), "accepted_samples": accepted[:10],
                "reasons": reasons, "expected": list(cls.expected),
-               "expected_seen": any(r in reasons for r in cls.expected),
+               "expected_seen": any(r in reasons for r in cls.expected) if cls.expected
+               else None,
                "legit_sent": n_sent, "legit_delivered": delivered}
+        own = ""
+        if side is not None:
+            row["detail"] = side.extra
+            if side.own_sent:
+                row.update(own_sent=side.own_sent, own_delivered=side.own_delivered)
+                own = f", own {side.own_delivered}/{side.own_sent}"
         top = ", ".join(f"{k} {v}" for k, v in sorted(reasons.items(), key=lambda kv: -kv[1])[:3])
         self.say(f"attack: {cls.name:<22} {sent:>6} sent ({row['rate']:.0f}/s), accepted "
-                 f"{len(accepted)}, legit {delivered}/{n_sent}; {top}")
+                 f"{len(accepted)}, legit {delivered}/{n_sent}{own}; {top}")
         return row
 
 
@@ -901,6 +1025,9 @@ def failures(report: dict[str, Any]) -> list[str]:
         if row["legit_delivered"] != row["legit_sent"]:
             out.append(f"{row['class']}: legitimate delivery {row['legit_delivered']}/"
                        f"{row['legit_sent']}")
+        if row.get("own_delivered") != row.get("own_sent"):
+            out.append(f"{row['class']}: its own legitimate operations (enrollments, pings) "
+                       f"{row.get('own_delivered')}/{row.get('own_sent')}")
     between = report.get("between_classes", {})
     if between.get("legit_delivered") != between.get("legit_sent"):
         out.append(f"between classes: legitimate delivery {between.get('legit_delivered')}/"
@@ -924,8 +1051,10 @@ def format_attack_report(report: dict[str, Any]) -> str:
         reasons = ", ".join(f"{'*' if k in r['expected'] else ''}{k} {v}"
                             for k, v in sorted(r["reasons"].items(), key=lambda kv: -kv[1]))
         legit = f"{r['legit_delivered']}/{r['legit_sent']}"
+        own = f"  [own {r['own_delivered']}/{r['own_sent']}]" if "own_sent" in r else ""
+        seen = "  (expected not seen)" if r["expected_seen"] is False else ""
         lines.append(f"  {r['class']:<22}{r['attempts']:>9}{r['accepted']:>9}{legit:>13}  "
-                     f"{reasons or '-'}{'' if r['expected_seen'] else '  (expected not seen)'}")
+                     f"{reasons or '-'}{seen}{own}")
     fails = report.get("failures", [])
     lines += ["", "  result: " + ("PASS (no attack accepted, every legitimate message "
                                   "delivered)" if not fails else "FAIL"),

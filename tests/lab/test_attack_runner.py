@@ -21,15 +21,17 @@ from skyseal.lab._attack_runner import CLASSES, AttackOptions, failures, run_att
 pytestmark = pytest.mark.ros
 
 # one class per layer: the envelope's parser, its signature over every byte, the replay
-# window, the key-expression charset, the command route's rules, the safety filter
+# window, the key-expression charset, the command route's rules, the safety filter, the
+# key service's enrollment proof, and the trust sync's CRL rules (with the router's ACL
+# opened, so that the older CRL and the replays reach every node)
 SLICE = ("truncation", "bit_flip", "replay_immediate", "wildcard_keyexpr", "forced_disarm",
-         "geofence_jump")
+         "geofence_jump", "enroll_bruteforce", "crl_rollback")
 
 
 def test_a_slice_of_classes_is_all_rejected_and_the_stream_all_delivered(
         tmp_path: Path) -> None:
     report = run_attacks(AttackOptions(classes=SLICE, attempts=40, out=tmp_path,
-                                       progress=lambda _m: None))
+                                       open_updates=True, progress=lambda _m: None))
     rows = {r["class"]: r for r in report["classes"]}
     assert list(rows) == list(SLICE)
     for name, row in rows.items():
@@ -39,6 +41,17 @@ def test_a_slice_of_classes_is_all_rejected_and_the_stream_all_delivered(
         assert row["legit_delivered"] == row["legit_sent"], row  # 100 % delivery
         # the defence the class is about decided at least one attempt
         assert set(row["reasons"]) & set(CLASSES[name].expected), row
+    # the brute force issued nothing, and the real token's owner enrolled afterwards
+    brute = rows["enroll_bruteforce"]
+    assert brute["reasons"].get("refused") == 40, brute
+    assert (brute["own_sent"], brute["own_delivered"]) == (1, 1), brute
+    # the older CRL and the replays reached gcs1's link (ACL opened) and were refused or
+    # dropped unverified there; doomed's setpoints after the grace period never arrived
+    crl = rows["crl_rollback"]["detail"]
+    assert crl["victim_setpoints_after_grace"] > 0, crl
+    witness = crl["witness"]
+    assert witness.get("crl_prechecked", 0) + witness.get("crl_coalesced", 0) >= 40 * 8 // 2, crl
+    assert witness.get("crl_accepted") == 1, crl  # the newer CRL, once
     assert report["failures"] == []
     assert report["unattributed"] == []
     assert json.loads((tmp_path / "report.json").read_text(encoding="utf-8"))["classes"]
