@@ -106,6 +106,7 @@ _OUTBOUND_COUNTERS: Final = (Decision.SENT, Decision.RATE_LIMITED, Decision.NO_R
 _ALERTED: Final = frozenset(d for d in Decision if d.rejected) | {
     Decision.WRONG_SENDER, Decision.RATE_LIMITED}
 _MAX_PENDING_ALERTS: Final = 256
+_CLAMPED: Final = Decision.CLAMPED  # bound once: a member lookup costs ~0.2 µs on 3.11
 COMMAND_QUEUE: Final = 16
 """Commands a MAVLink sink's worker holds while it waits for an acknowledgement; one
 more is dropped (``queue_full``)."""
@@ -449,10 +450,10 @@ class _Emit(NamedTuple):
 
     decision: Decision                   # accepted or clamped
     out: Any = None
-    make: Callable[[], Any] | None = None
     setpoint: Setpoint | None = None
-    command: _Command | None = None
     stamp: int = 0
+    make: Callable[[], Any] | None = None
+    command: _Command | None = None
 
 
 @dataclass(slots=True)
@@ -859,10 +860,10 @@ class Gateway:
         out = verdict.setpoint
         if out is None:
             return verdict.decision
-        if verdict.decision is Decision.CLAMPED or (ib.stamp and stamp == 0):
-            return _Emit(verdict.decision, make=functools.partial(self._encode, stamp, out),
-                         setpoint=out, stamp=stamp)
-        return _Emit(verdict.decision, out=m.payload, setpoint=out, stamp=stamp)
+        if verdict.decision is _CLAMPED or (ib.stamp and stamp == 0):
+            return _Emit(verdict.decision, setpoint=out, stamp=stamp,
+                         make=functools.partial(self._encode, stamp, out))
+        return _Emit(verdict.decision, m.payload, out, stamp)  # positional: the fast path
 
     def _encode(self, stamp: int, sp: Setpoint) -> bytes:
         return setpoint_cdr.encode(stamp or self._ros_now_us(), sp)

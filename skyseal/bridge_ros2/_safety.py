@@ -70,6 +70,12 @@ class Decision(enum.StrEnum):
         """A ``rejected_*`` decision (the safety filter or the allowlist refused)."""
         return self.value.startswith("rejected_")
 
+
+# The members the per-setpoint path returns, bound once: on Python 3.11 a member lookup on
+# the class (``Decision.CLAMPED``) costs about 0.2 µs, a module global a tenth of that.
+_ACCEPTED: Final = Decision.ACCEPTED
+_CLAMPED: Final = Decision.CLAMPED
+
 _MIN_DT_S: Final = 1e-3  # floor on the time between two setpoints for the implied speed
 JITTER_S: Final = 0.05
 """Implied speed: how much longer than their arrival interval the sender may say two
@@ -244,7 +250,7 @@ class SetpointFilter:
                 out, changed = jumped, True
         if out.controls_position:
             self._last = (out.position, sent_us, arrived_us)
-        return Verdict(Decision.CLAMPED if changed else Decision.ACCEPTED, out)
+        return Verdict(_CLAMPED if changed else _ACCEPTED, out)
 
     def _limit_jump(self, sp: Setpoint, sent_us: int, arrived_us: int,
                     limit: float) -> Setpoint:

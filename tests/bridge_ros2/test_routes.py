@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import textwrap
 from pathlib import Path
 
@@ -469,6 +470,9 @@ def test_errors_name_their_field() -> None:
         GatewayConfig(routes=(route, route))
     assert (info.value.field, info.value.index) == ("routes", 1)
     assert str(info.value).startswith("route #2: two routes are named")
+    again = pickle.loads(pickle.dumps(info.value))  # noqa: S301 - our own bytes
+    assert (str(again), again.field, again.index, again.detail) == (
+        str(info.value), "routes", 1, info.value.detail)
     with pytest.raises(GatewayConfigError) as info:  # what the parser raises keeps them
         parse(BASE.replace('roles = ["gcs"]', 'roles = ["gcs"]\nqos = "fast"'))
     assert (info.value.field, str(info.value)[:27]) == ("qos", "gw.toml:15: route #1 qos: m")
