@@ -36,7 +36,11 @@ whose out-of-policy setpoints and commands only the gateway's route rules
 stop; eight of them so that the route's per-sender rate limit does not
 decide every attempt), ``revoked`` (role ``gcs``, its certificate revoked in
 the CRL the key service serves), ``expired`` (role ``gcs``, a certificate
-that expired one second after it was issued) and ``mallory`` (nobody certified her keys).
+that expired one second after it was issued), ``mallory`` (nobody certified her keys),
+``doomed`` and ``demoted`` (role ``gcs``, the victims of the rollback classes).
+
+The classes of :data:`SIDE_CLASSES` (policy/CRL rollback, enrollment, MAVLink) drive
+their own targets: :mod:`skyseal.lab._attack_side`.
 """
 
 from __future__ import annotations
@@ -990,6 +994,7 @@ class _Run:
         own = ""
         if side is not None:
             row["detail"] = side.extra
+            row["class_errors"] = side.errors
             if side.own_sent:
                 row.update(own_sent=side.own_sent, own_delivered=side.own_delivered)
                 own = f", own {side.own_delivered}/{side.own_sent}"
@@ -1025,6 +1030,7 @@ def failures(report: dict[str, Any]) -> list[str]:
         if row["legit_delivered"] != row["legit_sent"]:
             out.append(f"{row['class']}: legitimate delivery {row['legit_delivered']}/"
                        f"{row['legit_sent']}")
+        out.extend(f"{row['class']}: {e}" for e in row.get("class_errors", []))
         if row.get("own_delivered") != row.get("own_sent"):
             out.append(f"{row['class']}: its own legitimate operations (enrollments, pings) "
                        f"{row.get('own_delivered')}/{row.get('own_sent')}")

@@ -73,6 +73,7 @@ class SideResult:
         own_sent: the class's own legitimate operations (enrollments, pings).
         own_delivered: of those, the ones that succeeded.
         seconds: how long the attempts took (their rate is ``sent / seconds``).
+        errors: why the class could not test its defence (the run fails on any).
         extra: more fields for the report row.
     """
 
@@ -84,6 +85,7 @@ class SideResult:
     own_delivered: int = 0
     seconds: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    errors: list[str] = field(default_factory=list)
 
 
 def _paced(attempts: int, rate: float) -> Iterator[int]:
@@ -163,6 +165,7 @@ class SideAttacks:
         ks, authority = self.fleet.keystore, self.fleet.authority
         victim = "doomed" if kind == "crl" else "demoted"
         stream = self.arsenal.side_stream(victim)
+        control = self._control(stream)  # the victim reaches /fmu/in before the change
         t_change = time.monotonic()
         if kind == "crl":
             serials = [c.serial for c in (self.ids["revoked"].certificate,
@@ -196,16 +199,37 @@ class SideAttacks:
         arrived = self.ground.grace_arrived(probes)
         got = witness.counters()
         res.extra = {
-            "victim": victim, "grace_s": GRACE,
+            "victim": victim, "grace_s": GRACE, "control_arrived": control,
             "victim_setpoints_in_grace": len(probes), "in_grace_arrived": len(arrived),
             "in_force_after_s": round(max((probes[t] for t in arrived), default=0.0), 2),
             "victim_setpoints_after_grace": after_grace,
             "witness": {k: got.get(k, 0) - before.get(k, 0) for k in sorted(got)
                         if got.get(k, 0) != before.get(k, 0)},
         }
-        if after_grace == 0:  # nothing tested the bound: the run must say so, not pass
-            res.accepted.append({"class_error": "no setpoint sent after the grace period"})
+        if not control:
+            res.errors.append(f"{victim}'s setpoints did not reach /fmu/in before the change: "
+                              "the class cannot see an acceptance")
+        if after_grace == 0:
+            res.errors.append("no setpoint sent after the grace period: the bound was not "
+                              "tested")
         return res
+
+    def _control(self, stream: Any, deadline: float = 5.0) -> bool:
+        """The positive control: one of the victim's setpoints, sent while it is still in
+        good standing, arrives at /fmu/in (not counted as accepted)."""
+        sent: list[int] = []
+        end = time.monotonic() + deadline
+        while time.monotonic() < end:
+            ts = self.arsenal.odd_stamp()
+            self.ground.add_grace(ts)
+            sent.append(ts)
+            self.put(SETPOINT_KE, self.arsenal.seal(stream, self.arsenal.setpoint(timestamp=ts)))
+            wait = time.monotonic() + 0.3
+            while time.monotonic() < wait:
+                if self.ground.grace_arrived(sent):
+                    return True
+                time.sleep(0.02)
+        return False
 
     # --- key service: enrollment ---------------------------------------------------------
 

@@ -48,6 +48,7 @@ def test_a_slice_of_classes_is_all_rejected_and_the_stream_all_delivered(
     # the older CRL and the replays reached gcs1's link (ACL opened) and were refused or
     # dropped unverified there; doomed's setpoints after the grace period never arrived
     crl = rows["crl_rollback"]["detail"]
+    assert crl["control_arrived"], crl  # doomed's setpoints arrived before its revocation
     assert crl["victim_setpoints_after_grace"] > 0, crl
     witness = crl["witness"]
     assert witness.get("crl_prechecked", 0) + witness.get("crl_coalesced", 0) >= 40 * 8 // 2, crl
