@@ -107,7 +107,8 @@ def run_local_demo() -> list[Case]:
 
     uav1_key, uav2_key = encryption_key(uav1), encryption_key(uav2)
     drone = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=clock,
-                     decryption_key=uav1.decryption_key)
+                     decryption_key=uav1.decryption_key,
+                     started_at_us=clock())  # one process, one clock: no start guard
     ground = Sender(gcs.signing_key, clock=clock, recipients=[uav1_key])
     cdr, describe = _setpoint()
     cases: list[Case] = []

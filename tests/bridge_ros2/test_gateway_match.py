@@ -69,7 +69,8 @@ max_speed = 5.0
 
 @dataclass
 class Stream:
-    """gcs1 putting numbered setpoints (yaw = its number) at 50 Hz on a thread."""
+    """gcs1 putting numbered setpoints (yaw = its number / 1000, a valid yaw) at 50 Hz on
+    a thread."""
 
     pub: SecurePublisher
     sent: int = 0
@@ -78,7 +79,7 @@ class Stream:
     def run(self) -> None:
         start = time.monotonic()
         while not self.stop.is_set():
-            self.pub.put(setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=float(self.sent)))
+            self.pub.put(setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=self.sent / 1000))
             self.sent += 1
             self.stop.wait(max(0.0, start + self.sent / 50 - time.monotonic()))
 
@@ -147,7 +148,7 @@ def fly(tmp: Path, match: str, *, reader_after_s: float) -> Run:
         counts = {k: v for k, v in gateway.snapshot()["routes"]["setpoint"].items()
                   if isinstance(v, int)}
         counts["verified"] = gateway.node.metrics.get("accepted")
-        received = [int(m.yaw) for _, m in px4.messages(SP_TOPIC)]
+        received = [round(m.yaw * 1000) for _, m in px4.messages(SP_TOPIC)]
         heartbeats = len(px4.messages(HB_TOPIC))
     return Run(counts=counts, received=received, heartbeats=heartbeats)
 

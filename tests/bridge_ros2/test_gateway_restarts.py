@@ -3,7 +3,8 @@
 The drone's router listens on loopback; the gateway is its client (as in
 examples/gateway.toml), the simulated PX4 reads ``/fmu/in`` on the test's own
 DDS domain, and the test process is the ground station (a SecureNode client of
-the router, a 50 Hz setpoint stream whose yaw numbers each setpoint) and a
+the router, a 50 Hz setpoint stream whose yaw numbers each setpoint, in
+thousandths of a radian) and a
 ROS recorder with PX4's reader QoS.
 
 - Gateway ``kill -9`` and restart while the stream goes on: every setpoint the
@@ -158,7 +159,7 @@ class Ground:
         i = 0
         while not self.stop.is_set():
             with contextlib.suppress(Exception):  # the router is away: a drop, as on a radio
-                self.sp.put(setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=float(i)))
+                self.sp.put(setpoint_cdr(position=[1.0, -1.0, -2.0], yaw=i / 1000))
             self.sent.append((i, time.monotonic()))
             i += 1
             self.stop.wait(max(0.0, start + i / 50 - time.monotonic()))
@@ -204,7 +205,7 @@ class Drone:
 
     def setpoints_after(self, t: float) -> list[int]:
         assert self.recorder is not None
-        return [int(m.yaw) for at, m in self.recorder.messages(SP_TOPIC) if at > t]
+        return [round(m.yaw * 1000) for at, m in self.recorder.messages(SP_TOPIC) if at > t]
 
 
 def stopped_totals(stderr: str) -> dict[str, int]:

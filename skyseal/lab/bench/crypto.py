@@ -150,7 +150,8 @@ class _Case:
         trust = StaticTrust([Peer(name="gcs", role="gcs", verify_key=self.gcs_sk.public())])
         self.receiver = Receiver(trust=trust, authorize=allow_all, clock=_clock,
                                  decryption_key=self.uav_dk, suites=[self.suite],
-                                 max_age_seconds=600, max_payload=2 * 1024 * 1024)
+                                 max_age_seconds=600, max_payload=2 * 1024 * 1024,
+                                 started_at_us=_clock())  # one process: no start guard
         self.aead = AESGCM(b"\x01" * 32)
         self.nonce = b"\x00" * 12
         self.aad = b"\x00" * 120

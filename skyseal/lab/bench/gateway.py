@@ -791,7 +791,8 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
     receiver = Receiver(trust=StaticTrust([Peer(name=GCS, role="gcs",
                                                 verify_key=gcs.signing_key.public())]),
                         authorize=allow_all, clock=clock, decryption_key=uav.decryption_key,
-                        suites=[suite], max_age_seconds=600)
+                        suites=[suite], max_age_seconds=600,
+                        started_at_us=clock())  # one process, one clock: no start guard
     receiver.open(feed.seal(payload, keyexpr=SETPOINT_KE), keyexpr=SETPOINT_KE)  # key unwrap
     text = _GATEWAY_TOML.format(keystore="unused", uav=UAV, endpoint="tcp/127.0.0.1:1",
                                 domain=domain, metrics_period=0, topic=GATEWAY_TOPIC,

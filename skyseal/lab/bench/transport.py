@@ -657,7 +657,8 @@ def _pacing(p: str, base: bytes, *, count: int, rounds: int, say: Callable[[str]
     sender = Sender(sk, clock=clock, suite=suite, recipients=[dk.public()])
     receiver = Receiver(trust=StaticTrust([Peer(name="a", role="a", verify_key=vk)]),
                         authorize=allow_all, clock=clock, decryption_key=dk, suites=[suite],
-                        max_payload=2 * 1024 * 1024)
+                        max_payload=2 * 1024 * 1024,
+                        started_at_us=clock())  # one process, one clock: no start guard
     ke = _ke(DEFAULT_SUITE, "ping")
     receiver.open(sender.seal(base, keyexpr=ke), keyexpr=ke)  # the one unwrap
     digest = os.urandom(48)
