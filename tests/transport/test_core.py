@@ -758,7 +758,7 @@ def test_copies_of_a_streams_envelopes_do_not_spend_its_rate_budget(rig: Rig,
         got += rig.feed(route.id, env, keyexpr=OTHER if i % 2 else CMD)
     got += rig.drain()
     assert payloads(got) == []
-    assert {r for r in reasons(got)} <= {Reason.REPLAYED, Reason.WRONG_KEYEXPR}
+    assert set(reasons(got)) <= {Reason.REPLAYED, Reason.WRONG_KEYEXPR}
     fresh = [gcs.seal(b"f %d" % i, keyexpr=CMD) for i in range(10)]
     out: list[Action] = []
     for env in fresh:
