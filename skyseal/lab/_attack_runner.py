@@ -745,12 +745,16 @@ class _Run:
         revoked = ids["revoked"].certificate
         assert revoked is not None
         ks.revoke(fleet.authority, [revoked.serial])
-        # what the rollback classes put back: this CRL (doomed not in it), this policy
-        # (demoted granted); the newer ones are issued when the class starts
+        # the rollback classes' documents: an older CRL and policy (doomed not revoked,
+        # demoted granted), then the same again under the next number, in force when the
+        # rig starts; the newer ones (doomed revoked, demoted's grant withdrawn) are issued
+        # when the class starts
         crl, policy = ks.revocations(), ks.policy()
         assert crl is not None
         assert policy is not None
         self.stale_crl, self.stale_policy = crl.to_der(), policy.to_bytes()
+        self.current_crl = ks.revoke(fleet.authority, [revoked.serial]).to_der()
+        self.current_policy = ks.publish_policy(fleet.authority, fleet.grants).to_bytes()
         self.new_policy = demoted_grants(fleet.grants, [
             n for n, role in nodes if role == "gcs" and n != "demoted"] + ["expired"])
         expired = NodeIdentity.generate("expired", role="gcs")
@@ -867,7 +871,8 @@ class _Run:
                     fleet=self.fleet, ids=self.ids, ground=ground, arsenal=arsenal, put=put,
                     relay=relay, legit=sess, zdir=self.zdir, procs=self.procs, py=self.py,
                     env=self.env, logs=self.logs, out=self.out, say=self.say,
-                    stale_crl=self.stale_crl, stale_policy=self.stale_policy,
+                    stale={"crl": self.stale_crl, "policy": self.stale_policy},
+                    current={"crl": self.current_crl, "policy": self.current_policy},
                     new_policy=self.new_policy)
                 try:
                     self.warm_up()

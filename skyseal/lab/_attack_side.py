@@ -7,7 +7,8 @@ but each drives its own target and judges its own outcome (docs/attack-runner.md
 - ``crl_rollback`` / ``policy_rollback``: the runner's authority issues a newer
   CRL (revoking ``doomed``) or policy (withdrawing ``demoted``'s grant) into the
   keystore the key service serves; meanwhile the compromised-router link puts
-  the older, validly signed document, mixed with replays of the new one, on
+  an older, validly signed document, mixed with replays of the one in force
+  until then, on
   ``@skyseal/ks/updates/...``, and the affected sender puts a setpoint now and
   then. Its setpoints sent more than :data:`GRACE` seconds after the change
   must never reach ``/fmu/in``.
@@ -120,13 +121,13 @@ class SideAttacks:
     def __init__(self, *, fleet: KeystoreFleet, ids: dict[str, Any], ground: Any,
                  arsenal: Any, put: Callable[[str, bytes], None], relay: Any, legit: Any,
                  zdir: Path, procs: ProcessGroup, py: list[str], env: dict[str, str],
-                 logs: Path, out: Path, say: Callable[[str], None],
-                 stale_crl: bytes, stale_policy: bytes, new_policy: tuple[Any, ...]) -> None:
+                 logs: Path, out: Path, say: Callable[[str], None], stale: dict[str, bytes],
+                 current: dict[str, bytes], new_policy: tuple[Any, ...]) -> None:
         self.fleet, self.ids, self.ground, self.arsenal = fleet, ids, ground, arsenal
         self.put, self.relay, self.legit = put, relay, legit
         self.zdir, self.procs, self.py, self.env = zdir, procs, py, env
         self.logs, self.out, self.say = logs, out, say
-        self.stale = {"crl": stale_crl, "policy": stale_policy}
+        self.stale, self.current = stale, current
         self.new_policy = new_policy
         self.witness: Any = None
         self.mav: _MavRig | None = None
@@ -170,12 +171,14 @@ class SideAttacks:
         if kind == "crl":
             serials = [c.serial for c in (self.ids["revoked"].certificate,
                                           self.ids["doomed"].certificate)]
-            current = ks.revoke(authority, serials).to_der()
+            ks.revoke(authority, serials)
             key = KE_UPDATE_CRL
         else:
-            current = ks.publish_policy(authority, self.new_policy).to_bytes()
+            ks.publish_policy(authority, self.new_policy)
             key = KE_UPDATE_POLICY
-        stale = self.stale[kind]
+        # the flood: the older document and replays of the one in force until now; the
+        # newer one only the key service publishes
+        stale, current = self.stale[kind], self.current[kind]
         probes: dict[int, float] = {}  # grace setpoints: PX4 timestamp -> sent, s after change
         after_grace = 0
         for i in _paced(attempts, rate):

@@ -32,8 +32,8 @@ def rig(tmp_path: Path) -> Iterator[_MavRig]:
                            put=lambda _k, _d: None, relay=None, legit=None, zdir=tmp_path,
                            procs=procs, py=[sys.executable, "-m", "skyseal"],
                            env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                           logs=logs, out=tmp_path, say=lambda _m: None, stale_crl=b"",
-                           stale_policy=b"", new_policy=())
+                           logs=logs, out=tmp_path, say=lambda _m: None, stale={},
+                           current={}, new_policy=())
         mav = _MavRig(side)
         try:
             mav.start()
