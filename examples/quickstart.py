@@ -26,8 +26,11 @@ def main() -> None:
     assert uav_peer is not None
     assert uav_peer.encryption_key is not None
     sender = Sender(gcs.signing_key, clock=clock, recipients=[uav_peer.encryption_key])
+    # started_at_us: by default a Receiver refuses what is stamped up to max_skew (0.5 s)
+    # after its start, since a sender whose clock runs ahead may have sealed it before a
+    # restart (docs/envelope-v1.md §6); here both ends share one process and one clock
     receiver = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=clock,
-                        decryption_key=uav.decryption_key)
+                        decryption_key=uav.decryption_key, started_at_us=clock())
 
     envelope = sender.seal(b"land now", keyexpr="fleet/uav1/cmd/land")
     opened = receiver.open(envelope, keyexpr="fleet/uav1/cmd/land")

@@ -219,14 +219,26 @@ def _echo(args: argparse.Namespace) -> int:
         except MessageError as exc:
             raise CliError(str(exc)) from exc
         ctype = mtype.content_type
-    signal.signal(signal.SIGTERM, _on_sigterm)
     received = 0
     done = threading.Event()
+    listening = threading.Event()
+
+    def stop(signum: int, frame: object) -> None:
+        # Ctrl-C or SIGTERM: while listening, end the loop and close in order (raised
+        # at an arbitrary point, e.g. inside the node's close, a KeyboardInterrupt could
+        # leave Zenoh's threads running and the process hanging); before, stop at once
+        done.set()
+        if not listening.is_set():
+            raise _Stop
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
     suites = tuple(s for s in args.suites.split(",") if s) if args.suites else None
     rejected: dict[str, int] = {}
     try:
         with _open_node(args) as n:
             sub = n.node.subscriber(args.keyexpr, content_type=ctype, suites=suites)
+            listening.set()
             print(f"skyseal echo: {n.name} listening on {args.keyexpr}", file=sys.stderr,
                   flush=True)
             try:

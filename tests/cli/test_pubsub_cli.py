@@ -80,7 +80,7 @@ def test_setpoint_from_pub_reaches_echo(keystore: Path) -> None:
     finally:
         if echo.poll() is None:
             echo.kill()
-            echo.wait()
+            echo.communicate()  # reaps it and closes its pipes
     assert echo.returncode == 0, err
     assert out.count("from gcs1 (gcs)") == 3
     assert "position: [1.0, 2.0, -5.0]" in out
@@ -103,7 +103,7 @@ def test_unauthorized_publisher_is_rejected_and_summarised(keystore: Path) -> No
     finally:
         if echo.poll() is None:
             echo.kill()
-            echo.wait()
+            echo.communicate()  # reaps it and closes its pipes
     assert "land now" not in out
     assert "0 verified" in err
     assert "not_authorized 3" in err
