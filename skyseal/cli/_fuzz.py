@@ -61,7 +61,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from skyseal.lab import fuzz  # noqa: PLC0415
+    from skyseal.lab import fuzz  # noqa: PLC0415 - the harness loads only when the command runs
 
     targets = list(args.targets) or fuzz.default_targets()
     unknown = [t for t in targets if t not in fuzz.TARGETS]

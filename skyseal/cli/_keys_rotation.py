@@ -31,7 +31,7 @@ def _cmd_rotate_authority(args: argparse.Namespace) -> int:
         if args.new_passphrase_file:
             raise CliError("give --new-passphrase-file FILE or --no-passphrase, not both")
     elif args.new_passphrase_file:
-        from skyseal.keyring._files import read_passphrase  # noqa: PLC0415
+        from skyseal.keyring._files import read_passphrase  # noqa: PLC0415 - only --new-passphrase-file needs it
 
         passphrase = read_passphrase(Path(args.new_passphrase_file))
     else:

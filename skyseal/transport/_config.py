@@ -302,7 +302,7 @@ class SessionConfig:
             TransportConfigError: unreadable file, bad TOML or bad values (with the file name).
         """
         from skyseal.keyring import KeystoreError  # noqa: PLC0415 - the file rule
-        from skyseal.keyring._files import read_public  # noqa: PLC0415
+        from skyseal.keyring._files import read_public  # noqa: PLC0415 - the file rule
 
         p = Path(path)
         try:  # a public file (docs/keystore.md §3): regular, no symlink, not g/o writable

@@ -62,7 +62,7 @@ def _endpoints(conf: Any) -> tuple[str, ...]:  # conf: zenoh.Config
 
 def _check_key_files(conf: Any, source: str) -> None:  # conf: zenoh.Config
     from skyseal.keyring._files import read_private  # noqa: PLC0415 - only for TLS configs
-    from skyseal.keyring.errors import KeystoreError  # noqa: PLC0415
+    from skyseal.keyring.errors import KeystoreError  # noqa: PLC0415 - only for TLS configs
 
     for key in _KEY_PATHS:
         value = _get(conf, key)
@@ -133,7 +133,7 @@ class Router:
             TransportConfigError: unreadable or invalid file.
             ConnectError: a listen endpoint cannot be opened.
         """
-        from skyseal.keyring import KeystoreError, KeystoreNotFoundError  # noqa: PLC0415
+        from skyseal.keyring import KeystoreError, KeystoreNotFoundError  # noqa: PLC0415 - the file rule
         from skyseal.keyring._files import read_public  # noqa: PLC0415 - the file rule
 
         p = Path(path)

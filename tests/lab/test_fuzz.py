@@ -49,15 +49,17 @@ def test_receive_seeds_open_with_the_harness_keys() -> None:
 
 
 def test_key_seed_releases_the_held_sample() -> None:
-    seen: list[list[object]] = []
-    one = _make_key(observe=seen.append)  # type: ignore[arg-type]
+    seen: list[object] = []
+    one = _make_key(observe=seen.append)
     one(_seed("key", "key-reply"))
-    delivered = [a for a in seen[0] if isinstance(a, Deliver)]
+    actions = seen[0]
+    assert isinstance(actions, list)
+    delivered = [a for a in actions if isinstance(a, Deliver)]
     assert [d.opened.payload for d in delivered] == [b"held for its key"]
 
 
 def test_guard_judges_each_kind_of_failure() -> None:
-    from skyseal.keyring import PolicyError  # noqa: PLC0415
+    from skyseal.keyring import PolicyError  # noqa: PLC0415 - only this test needs it
 
     def rejects(data: bytes) -> None:
         raise PolicyError("refused")  # a documented rejection is the harness's to catch

@@ -201,7 +201,7 @@ def test_epoch_kem_documents_pass_the_generated_acl(rig: Rig) -> None:
     key, not the certificate key. Without the router's @skyseal/kem rules the document
     never arrives and gcs1 keeps wrapping for the certificate key."""
     from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415 - this test's own needs
-    from skyseal.transport import NodeOptions, SecureNode  # noqa: PLC0415
+    from skyseal.transport import NodeOptions, SecureNode  # noqa: PLC0415 - this test's own needs
 
     fleet = rig.fleet
     gcs_id, uav_id = fleet.enroll("gcs1", role="gcs"), rig.ids["uav1"]

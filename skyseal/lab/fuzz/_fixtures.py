@@ -100,7 +100,7 @@ def fleet() -> Fleet:
         signing[name, family] = sk
         decryption[name, family] = dk
         trust.add(Peer(name=name, role=role, verify_key=sk.public(),
-                       encryption_key=dk.public(), **extra))  # type: ignore[arg-type]
+                       encryption_key=dk.public(), **extra))  # type: ignore[arg-type]  # Peer's optional fields, passed through
 
     for fam in Family:
         add("gcs1", "gcs", fam)

@@ -18,6 +18,7 @@ import datetime as dt
 import json
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from skyseal.lab.fuzz._targets import (
     _ANY_CTYPE,
@@ -30,6 +31,10 @@ from skyseal.lab.fuzz._targets import (
     TARGETS,
     pack_chunks,
 )
+
+if TYPE_CHECKING:
+    from skyseal.crypto import SigningKey
+    from skyseal.keyring import AuthorityCertificate
 
 __all__ = ["seeds", "write_seeds"]
 
@@ -55,7 +60,9 @@ def _receive_seeds() -> Iterator[Seed]:
     vectors = {str(v["name"]): v for v in _vectors()}
     for name, v in vectors.items():
         env = bytes.fromhex(str(v["envelope"]))
-        before = [bytes.fromhex(str(vectors[b]["envelope"])) for b in v.get("before", [])]  # type: ignore[attr-defined]
+        names = v.get("before")
+        before = [bytes.fromhex(str(vectors[str(b)]["envelope"]))
+                  for b in (names if isinstance(names, list) else [])]
         if before:
             yield name, bytes([_SEQUENCE | _PRECHECK]) + pack_chunks([*before, env])
         else:
@@ -65,9 +72,9 @@ def _receive_seeds() -> Iterator[Seed]:
 
 
 def _key_seeds() -> Iterator[Seed]:
-    from skyseal.crypto import Sender  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import CT, KE, T0, derive, fleet  # noqa: PLC0415
-    from skyseal.lab.fuzz._targets import key_stream_sender  # noqa: PLC0415
+    from skyseal.crypto import Sender  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import CT, KE, T0, derive, fleet  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._targets import key_stream_sender  # noqa: PLC0415 - seeds are made on demand, not at import
 
     sender = key_stream_sender(Sender, derive, fleet(), T0)
     # seq 1 is the sample the harness holds; the KEY envelope is seq 2 of the same stream
@@ -82,9 +89,9 @@ def _key_seeds() -> Iterator[Seed]:
     yield "data-with-key-block", bytes([_OWN_KEYEXPR]) + data
 
 
-def _keyring() -> tuple[object, object]:
-    from skyseal.keyring import AuthorityCertificate  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import keyring_fleet  # noqa: PLC0415
+def _keyring() -> tuple[AuthorityCertificate, SigningKey]:
+    from skyseal.keyring import AuthorityCertificate  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import keyring_fleet  # noqa: PLC0415 - seeds are made on demand, not at import
 
     kf = keyring_fleet()
     return AuthorityCertificate(kf.certificate), kf.key
@@ -108,34 +115,34 @@ publish = ["fleet/uav1/cmd/setpoint"]
 
 
 def _policy_seeds() -> Iterator[Seed]:
-    from skyseal.keyring import Policy, parse_grants  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT  # noqa: PLC0415
+    from skyseal.keyring import Policy, parse_grants  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import T0_DT  # noqa: PLC0415 - seeds are made on demand, not at import
 
     authority, key = _keyring()
     grants = parse_grants(_GRANTS_TOML)
-    doc = Policy.sign(grants, authority=authority, key=key, serial=7,  # type: ignore[arg-type]
+    doc = Policy.sign(grants, authority=authority, key=key, serial=7,
                       now=T0_DT).to_bytes()
     yield "policy", bytes([0]) + doc
     yield "policy-signed-part", bytes([0x07]) + doc[:-64]
-    empty = Policy.sign((), authority=authority, key=key, serial=1, now=T0_DT)  # type: ignore[arg-type]
+    empty = Policy.sign((), authority=authority, key=key, serial=1, now=T0_DT)
     yield "policy-empty-signed-part", bytes([0x07]) + empty.to_bytes()[:-64]
     yield "grants", bytes([0x80]) + _GRANTS_TOML.encode()
     yield "grants-empty", bytes([0x80])
 
 
 def _crl_seeds() -> Iterator[Seed]:
-    from skyseal.keyring import Revocation, RevocationList, RevocationReason  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT  # noqa: PLC0415
+    from skyseal.keyring import Revocation, RevocationList, RevocationReason  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import T0_DT  # noqa: PLC0415 - seeds are made on demand, not at import
 
     authority, key = _keyring()
     entries = [Revocation(serial=s, revoked_at=T0_DT, reason=r)
                for s, r in ((0x1234, RevocationReason.KEY_COMPROMISE),
                             (2**158 + 5, RevocationReason.UNSPECIFIED))]
-    crl = RevocationList.sign(entries, authority=authority, key=key, number=3,  # type: ignore[arg-type]
+    crl = RevocationList.sign(entries, authority=authority, key=key, number=3,
                               now=T0_DT, next_update=dt.timedelta(days=1))
     yield "crl-der", bytes([0]) + crl.to_der()
     yield "crl-pem", bytes([0]) + crl.to_pem()
-    empty = RevocationList.sign((), authority=authority, key=key, number=1,  # type: ignore[arg-type]
+    empty = RevocationList.sign((), authority=authority, key=key, number=1,
                                 now=T0_DT, next_update=dt.timedelta(hours=1))
     yield "crl-empty-der", bytes([0]) + empty.to_der()
     # built from fields: flags, dates, number, entries (see the crl harness)
@@ -148,20 +155,20 @@ def _crl_seeds() -> Iterator[Seed]:
 
 
 def _cert_seeds() -> Iterator[Seed]:
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415 - seeds are made on demand, not at import
 
-    from skyseal.crypto import Family  # noqa: PLC0415
-    from skyseal.keyring import NodeRequest  # noqa: PLC0415
-    from skyseal.keyring._certs import build_node_certificate  # noqa: PLC0415
-    from skyseal.keyring._der import encode_node_info  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.keyring import NodeRequest  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.keyring._certs import build_node_certificate  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.keyring._der import encode_node_info  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415 - seeds are made on demand, not at import
 
     authority, key = _keyring()
     f = fleet()
     for fam in Family:
         req = NodeRequest.create(name="uav1", role="uav", signing_key=f.signing["uav1", fam],
                                  encryption_key=f.decryption["uav1", fam].public())
-        cert = build_node_certificate(req, authority=authority, key=key,  # type: ignore[arg-type]
+        cert = build_node_certificate(req, authority=authority, key=key,
                                       validity=dt.timedelta(days=30), now=T0_DT, serial=0x77)
         der = cert.public_bytes(serialization.Encoding.DER)
         yield f"node-cert-{fam.value}", bytes([0]) + der
@@ -172,15 +179,15 @@ def _cert_seeds() -> Iterator[Seed]:
         if fam is Family.ED25519:
             yield "node-cert-pem", bytes([0]) + cert.public_bytes(serialization.Encoding.PEM)
             yield "request-built", bytes([4]) + pack_chunks([b"uav1", info])
-    yield "authority-der", bytes([1]) + authority.to_der()  # type: ignore[attr-defined]
-    yield "authority-pem", bytes([1]) + authority.to_pem()  # type: ignore[attr-defined]
+    yield "authority-der", bytes([1]) + authority.to_der()
+    yield "authority-pem", bytes([1]) + authority.to_pem()
 
 
 def _enroll_seeds() -> Iterator[Seed]:
-    from skyseal.crypto import Family  # noqa: PLC0415
-    from skyseal.keyring import EnrollmentToken, NodeRequest, TokenRecord  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415
-    from skyseal.transport._ksproto import (  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.keyring import EnrollmentToken, NodeRequest, TokenRecord  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415 - seeds are made on demand, not at import
+    from skyseal.transport._ksproto import (  # noqa: PLC0415 - seeds are made on demand, not at import
         EnrollStatus,
         encode_reply,
         encode_request,
@@ -190,15 +197,15 @@ def _enroll_seeds() -> Iterator[Seed]:
     authority, key = _keyring()
     f = fleet()
     token = EnrollmentToken(token_id=bytes(range(16)), secret=bytes(32),
-                            authority_pin=authority.pin)  # type: ignore[attr-defined]
+                            authority_pin=authority.pin)
     req = NodeRequest.create(name="uav1", role="uav",
                              signing_key=f.signing["uav1", Family.ED25519],
                              encryption_key=f.decryption["uav1", Family.ED25519].public())
     request = encode_request(token_id=token.token_id, proof_key=token.proof_key,
                              nonce=bytes(16), csr_der=req.to_der())
     yield "request", bytes([0]) + request
-    reply = encode_reply(authority_key=key, request=request, cert_der=b"\x30\x03\x02\x01\x01",  # type: ignore[arg-type]
-                         authority_der=authority.to_der(), policy=b"", crl_der=b"")  # type: ignore[attr-defined]
+    reply = encode_reply(authority_key=key, request=request, cert_der=b"\x30\x03\x02\x01\x01",
+                         authority_der=authority.to_der(), policy=b"", crl_der=b"")
     yield "reply-ok", bytes([1]) + reply
     yield "reply-busy", bytes([1]) + encode_status(EnrollStatus.BUSY)
     yield "token", bytes([2]) + token.to_string().encode()
@@ -208,9 +215,9 @@ def _enroll_seeds() -> Iterator[Seed]:
 
 
 def _cdr_seeds() -> Iterator[Seed]:
-    from rclpy.serialization import serialize_message  # noqa: PLC0415
+    from rclpy.serialization import serialize_message  # noqa: PLC0415 - seeds are made on demand, not at import
 
-    from skyseal.bridge_ros2._messages import from_data, message_type  # noqa: PLC0415
+    from skyseal.bridge_ros2._messages import from_data, message_type  # noqa: PLC0415 - seeds are made on demand, not at import
 
     filled: dict[str, dict[str, object]] = {
         "px4_msgs/msg/TrajectorySetpoint": {

@@ -135,8 +135,8 @@ def _envelope_tools() -> tuple[Callable[[bytes], bytes], Callable[[bytes], str |
     suite, else the bytes unchanged) and ``own_keyexpr(envelope)`` (the key expression
     its header carries, when it decodes)."""
     from skyseal.crypto import SUITES  # noqa: PLC0415 - instrumented by the runner
-    from skyseal.crypto._codec import FIXED_LEN, SIG_LABEL  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import fleet  # noqa: PLC0415
+    from skyseal.crypto._codec import FIXED_LEN, SIG_LABEL  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     by_id = {(sk.public().sender_id, fam): sk for (_, fam), sk in fleet().signing.items()}
 
@@ -164,8 +164,8 @@ def _envelope_tools() -> tuple[Callable[[bytes], bytes], Callable[[bytes], str |
 
 def _receiver(family: Any) -> Any:
     """A fresh uav1 receiver of ``family`` (every suite of that family) on the fixed clock."""
-    from skyseal.crypto import SUITES, Receiver  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import STARTED_AT_US, T0, fleet  # noqa: PLC0415
+    from skyseal.crypto import SUITES, Receiver  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import STARTED_AT_US, T0, fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     f = fleet()
     return Receiver(trust=f.trust, authorize=f.authorize, clock=lambda: T0,
@@ -176,13 +176,13 @@ def _receiver(family: Any) -> Any:
 
 def _make_envelope() -> Harness:
     """The decoder alone: ``parse`` over every suite, and ``precheck`` (no crypto)."""
-    from skyseal.crypto import SUITES, Family, Rejected  # noqa: PLC0415
-    from skyseal.crypto._codec import (  # noqa: PLC0415
+    from skyseal.crypto import SUITES, Family, Rejected  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.crypto._codec import (  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
         ctype_is_valid,
         keyexpr_is_valid,
         parse,
     )
-    from skyseal.lab.fuzz._fixtures import KE  # noqa: PLC0415
+    from skyseal.lab.fuzz._fixtures import KE  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     _, own_keyexpr = _envelope_tools()
     receivers = {fam: _receiver(fam) for fam in Family}
@@ -218,8 +218,8 @@ Observer = Callable[[object], None]
 
 def _make_receive(observe: Observer | None = None) -> Harness:
     """``Receiver.open`` after ``precheck``: one to four envelopes on one fresh receiver."""
-    from skyseal.crypto import SUITES, Family, Opened, Rejected  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import CT, KE  # noqa: PLC0415
+    from skyseal.crypto import SUITES, Family, Opened, Rejected  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import CT, KE  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     resign, own_keyexpr = _envelope_tools()
     _receiver(Family.ED25519)  # keys made now, not on the first input
@@ -264,9 +264,9 @@ def _make_receive(observe: Observer | None = None) -> Harness:
 def _make_key(observe: Observer | None = None) -> Harness:
     """KEY announcements: query replies handed to the receive core, which holds a sample
     for its key; the same bytes fed as a sample on the stream's key expression."""
-    from skyseal.crypto import SUITES, Family, Sender  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import CT, KE, T0, derive, fleet  # noqa: PLC0415
-    from skyseal.transport._core import (  # noqa: PLC0415
+    from skyseal.crypto import SUITES, Family, Sender  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import CT, KE, T0, derive, fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.transport._core import (  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
         AskKey,
         AskSender,
         Deliver,
@@ -275,7 +275,7 @@ def _make_key(observe: Observer | None = None) -> Harness:
         Route,
         sender_id_of,
     )
-    from skyseal.transport._metrics import Metrics  # noqa: PLC0415
+    from skyseal.transport._metrics import Metrics  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     resign, _ = _envelope_tools()
     f = fleet()
@@ -330,7 +330,7 @@ def _make_key(observe: Observer | None = None) -> Harness:
 def key_stream_sender(sender_cls: Any, derive: Any, f: Any, t0: int) -> Any:
     """The gcs1 stream whose KEY envelopes the ``key`` target's seeds carry (fixed epoch
     and content key: the same on every run)."""
-    from skyseal.crypto import Family  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     return sender_cls(f.signing["gcs1", Family.ED25519], clock=lambda: t0, suite="ed25519",
                       recipients=[f.decryption["uav1", Family.ED25519].public()],
@@ -341,8 +341,8 @@ def key_stream_sender(sender_cls: Any, derive: Any, f: Any, t0: int) -> Any:
 
 
 def _authority() -> Any:
-    from skyseal.keyring import AuthorityCertificate  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import keyring_fleet  # noqa: PLC0415
+    from skyseal.keyring import AuthorityCertificate  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import keyring_fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     return AuthorityCertificate(keyring_fleet().certificate)
 
@@ -353,9 +353,9 @@ _POLICY_LABEL: Final = b"skyseal/v1/policy\x00"
 def _make_policy() -> Harness:
     """Signed policy documents (``Policy.load``; mutated, or re-signed with lengths and pin
     fixed up so the body's JSON and grants are reached) and grants files (``parse_grants``)."""
-    from skyseal.crypto import Peer  # noqa: PLC0415
-    from skyseal.keyring import KeyExprError, Policy, PolicyError, parse_grants  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import fleet, keyring_fleet  # noqa: PLC0415
+    from skyseal.crypto import Peer  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.keyring import KeyExprError, Policy, PolicyError, parse_grants  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import fleet, keyring_fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     authority = _authority()
     key = keyring_fleet().key
@@ -401,13 +401,13 @@ def _make_crl() -> Harness:
     """Revocation lists: mutated PEM/DER (``RevocationList.load``), and lists built from
     fuzzed fields and signed by the authority (or another key) to reach the checks after
     the signature."""
-    import datetime as dt  # noqa: PLC0415
+    import datetime as dt  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
-    from cryptography import x509  # noqa: PLC0415
-    from cryptography.x509.oid import NameOID  # noqa: PLC0415
+    from cryptography import x509  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from cryptography.x509.oid import NameOID  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
-    from skyseal.keyring import RevocationError, RevocationList  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT, keyring_fleet  # noqa: PLC0415
+    from skyseal.keyring import RevocationError, RevocationList  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import T0_DT, keyring_fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     authority = _authority()
     kf = keyring_fleet()
@@ -441,7 +441,7 @@ def _make_crl() -> Harness:
             crl = b.sign(key.crypto_key, None)
         except (ValueError, TypeError):  # the builder refuses what it cannot encode
             return None
-        from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
+        from cryptography.hazmat.primitives import serialization  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
         return crl.public_bytes(serialization.Encoding.DER)
 
@@ -474,21 +474,21 @@ def _make_cert() -> Harness:
     ``AuthorityCertificate.verify``), node requests (mutated, or built with a fuzzed name
     and node-info extension and signed, to reach the checks after the signature) and the
     node-info DER alone."""
-    from cryptography import x509  # noqa: PLC0415
-    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415
-    from cryptography.x509.oid import NameOID  # noqa: PLC0415
+    from cryptography import x509  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from cryptography.hazmat.primitives import serialization  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from cryptography.x509.oid import NameOID  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
-    from skyseal.crypto import Family  # noqa: PLC0415
-    from skyseal.keyring import (  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.keyring import (  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
         AuthorityCertificate,
         CertificateError,
         KeyringValueError,
         NodeCertificate,
         NodeRequest,
     )
-    from skyseal.keyring._certs import NODE_INFO_OID  # noqa: PLC0415
-    from skyseal.keyring._der import DerError, decode_node_info  # noqa: PLC0415
-    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415
+    from skyseal.keyring._certs import NODE_INFO_OID  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.keyring._der import DerError, decode_node_info  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.lab.fuzz._fixtures import T0_DT, fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     authority = _authority()
     node_key = fleet().signing["uav1", Family.ED25519]
@@ -534,16 +534,16 @@ def _make_enroll() -> Harness:
     """Enrollment: the key service's request and reply messages, token strings and token
     records (``decode_request``, ``decode_reply``, ``EnrollmentToken.parse``,
     ``TokenRecord.from_json``), and the checks a decoded message goes on to."""
-    from skyseal.crypto import Family  # noqa: PLC0415
-    from skyseal.keyring import (  # noqa: PLC0415
+    from skyseal.crypto import Family  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.keyring import (  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
         CertificateError,
         EnrollmentError,
         EnrollmentToken,
         NodeRequest,
         TokenRecord,
     )
-    from skyseal.lab.fuzz._fixtures import fleet  # noqa: PLC0415
-    from skyseal.transport._ksproto import ProtocolError, decode_reply, decode_request  # noqa: PLC0415
+    from skyseal.lab.fuzz._fixtures import fleet  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.transport._ksproto import ProtocolError, decode_reply, decode_request  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     verify = fleet().signing["gcs1", Family.ED25519].public()
 
@@ -594,8 +594,8 @@ def _make_cdr() -> Harness:
     """The gateway's CDR ingress: the TrajectorySetpoint fast path (``_setpoint_cdr.decode``),
     cross-checked against rclpy's deserializer, and ``MessageType.deserialize`` of every
     routed type, then ``to_data`` of what it returned."""
-    from skyseal.bridge_ros2 import _setpoint_cdr  # noqa: PLC0415
-    from skyseal.bridge_ros2._messages import MessageError, message_type, to_data  # noqa: PLC0415
+    from skyseal.bridge_ros2 import _setpoint_cdr  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
+    from skyseal.bridge_ros2._messages import MessageError, message_type, to_data  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     types = [message_type(n) for n in CDR_TYPES]
 
@@ -629,7 +629,7 @@ def _make_cdr() -> Harness:
 
 def _make_routes() -> Harness:
     """The route file: ``GatewayConfig.from_text`` over TOML text."""
-    from skyseal.bridge_ros2._routes import GatewayConfig, GatewayConfigError  # noqa: PLC0415
+    from skyseal.bridge_ros2._routes import GatewayConfig, GatewayConfigError  # noqa: PLC0415 - imported when the harness is built, under atheris's instrument_imports
 
     base = Path("/nonexistent/skyseal-fuzz")  # relative paths resolve here; nothing is read
 
