@@ -192,14 +192,16 @@ CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
        "(gateway §3 step 4)", "rejected_range"),
     _c("junk", "random bytes, 1 ... 400 long", "envelope parser (§8 steps 1-4)",
        "malformed", "unknown_sender", "unsupported_version", "unsupported_suite"),
-    _c("crl_rollback", "the older, validly signed CRL (without doomed) or a replay of the "
-       "newer one (doomed revoked at the class's start) on @skyseal/ks/updates/crl; every "
-       "fifth attempt a setpoint from doomed", "router ACL (only the key service puts "
-       "updates), the node's CRL number rule and its screening", "revoked",
+    _c("crl_rollback", "8 puts on @skyseal/ks/updates/crl: an older validly signed CRL or "
+       "a replay of the one in force before the class (neither revokes doomed, whom a newer "
+       "one revokes as the class starts); every fifth attempt a setpoint from doomed",
+       "router ACL (only the key service puts updates), the node's CRL number rule and its "
+       "screening", "revoked",
        min_seconds=TRUST_MIN_SECONDS),
-    _c("policy_rollback", "the older, validly signed policy (demoted granted) or a replay of "
-       "the newer one (demoted's grant withdrawn at the class's start) on "
-       "@skyseal/ks/updates/policy; every fifth attempt a setpoint from demoted",
+    _c("policy_rollback", "8 puts on @skyseal/ks/updates/policy: an older validly signed "
+       "policy or a replay of the one in force before the class (both grant demoted, whose "
+       "grant a newer one withdraws as the class starts); every fifth attempt a setpoint "
+       "from demoted",
        "router ACL, the node's policy serial rule and its screening", "not_authorized",
        min_seconds=TRUST_MIN_SECONDS),
     _c("enroll_bruteforce", "an enrollment request with a random token id, or with a real "
