@@ -31,6 +31,7 @@ on its own, for code that keeps trust stores without a node.
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 import time
 from collections import Counter, OrderedDict
@@ -73,6 +74,8 @@ from skyseal.transport._session import Session
 from skyseal.transport.errors import TransportConfigError, TransportError
 
 __all__ = ["KE_TRANSITION", "KE_UPDATE_TRANSITION", "MAX_TRANSITION", "TrustSync"]
+
+_log = logging.getLogger("skyseal.transport")
 
 KE_TRANSITION: Final = f"{KE_PREFIX}/transition"
 """The key service's authority rotation under way (docs/keyservice.md), PEM."""
@@ -327,8 +330,9 @@ class TrustSync:
             return
         try:
             self._screen(kind, payload)
-        except Exception:  # noqa: BLE001 - outermost Zenoh callback boundary: count, drop the sample
+        except Exception as exc:  # noqa: BLE001 - outermost Zenoh callback boundary: count, report, drop the sample
             self._count("errors")
+            _log.error("trust sync: %s screening a %s update", type(exc).__name__, kind)
 
     def _current(self, kind: str) -> tuple[int, bytes] | None:
         """The held document's ``(serial, digest)``: the newest verified one."""
@@ -453,8 +457,9 @@ class TrustSync:
                 self._count("refreshes")
                 try:
                     self.refresh()
-                except Exception:  # noqa: BLE001 - outermost loop of the thread: count, go on
+                except Exception as exc:  # noqa: BLE001 - outermost loop of the thread: count, report, go on
                     self._count("errors")
+                    _log.error("trust sync: %s during a refresh", type(exc).__name__)
                 next_refresh = time.monotonic() + self._next_interval()
                 continue
             with self._wake:
@@ -465,8 +470,9 @@ class TrustSync:
             kind, digest, payload = item
             try:
                 outcome = self._apply(kind, payload)
-            except Exception:  # noqa: BLE001 - outermost loop of the thread: count, go on
+            except Exception as exc:  # noqa: BLE001 - outermost loop of the thread: count, report, go on
                 self._count("errors")
+                _log.error("trust sync: %s applying a %s update", type(exc).__name__, kind)
                 outcome = "error"
             with self._wake:
                 self._busy.pop(kind, None)
