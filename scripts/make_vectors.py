@@ -215,6 +215,20 @@ def build() -> dict[str, object]:
     bad[FIXED_LEN + len(KE) + 8 + 40] ^= 0xFF
     add("decrypt-failed-wrap", resign(bytes(bad), gsk, 64), expect="decrypt_failed",
         note="validly signed by a member, but its wrapped key is damaged")
+    # Key-expression form (§2.2, §10): a member signs an envelope bound to a key that is
+    # not concrete and puts it on that very key; MALFORMED whatever it arrived on
+    signed_only = sender(gsk, "ed25519-signed", label="kexpr")
+    for name, bound in (("wildcard", "fleet/uav*/cmd/setpoint"),
+                        ("nul", "fleet/uav1/cmd/setp\x00int"),
+                        ("empty-chunk", "fleet/uav1/cmd//etpoint"),
+                        ("trailing-slash", "fleet/uav1/cmd/setpoin/")):
+        assert len(bound) == len(KE)
+        raw = bytearray(signed_only.seal(b"land", keyexpr=KE))
+        raw[FIXED_LEN:FIXED_LEN + len(KE)] = bound.encode()
+        add(f"malformed-keyexpr-{name}", resign(bytes(raw), gsk, 64), expect="malformed",
+            keyexpr=bound, suites=["ed25519-signed"],
+            note="validly signed by a member, bound to a key that is not concrete and "
+            "put on that very key: MALFORMED even though it equals the arrival key")
     kc = bytearray(sender(gsk, label="kc").seal(b"x", keyexpr=KE))
     kc[len(kc) - 64 - (32 + 1 + 16)] ^= 0x01  # the body's first byte: the key commitment
     add("decrypt-failed-key-commitment", resign(bytes(kc), gsk, 64), expect="decrypt_failed",
