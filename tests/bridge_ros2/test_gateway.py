@@ -558,8 +558,11 @@ def _reached(rig: Rig, route: str, decision: str, target: int) -> bool:
 
 def test_stale_setpoint_is_rejected(rig: Rig) -> None:
     """gcs3's envelopes are 0.6 s old: within the node's 2 s, beyond the route's 300 ms."""
-    # the node rejects anything older than its own start: let the rig be old enough
-    assert wait_for(lambda: time.monotonic() - rig.started > LAG_US / 1e6 + 0.2)
+    # the node rejects anything stamped before its start plus max_skew (the start guard,
+    # envelope-v1 §6): let the rig be old enough
+    guard_s = NodeOptions().max_skew_seconds
+    assert wait_for(lambda: time.monotonic() - rig.started > LAG_US / 1e6 + guard_s + 0.2,
+                    timeout=LAG_US / 1e6 + guard_s + 5.0)
     yaw = rig.marker()
     before = rig.gateway.count("setpoint", "rejected_stale")
     rig.pub("gcs3", SP_KEY).put(setpoint_cdr(position=[1, 1, -1], yaw=yaw))
