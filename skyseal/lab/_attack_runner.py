@@ -62,7 +62,7 @@ from pathlib import Path
 from typing import Any, Final
 
 from skyseal.lab._attack_side import SIDE_CLASSES, TRUST_MIN_SECONDS, SideAttacks, demoted_grants
-from skyseal.lab._fleet import keystore_fleet, link_configs
+from skyseal.lab._fleet import keystore_fleet, link_configs, write_config
 from skyseal.lab._flight import (
     COMMAND_KE,
     GRANTS,
@@ -448,10 +448,10 @@ def _lenient_keyexpr() -> Iterator[None]:
     Only the attackers seal while it is in place; what the ground station seals in
     the meantime names a valid key expression, which comes out the same.
     """
-    from skyseal.crypto import _stream  # noqa: PLC0415
+    from skyseal.crypto import _stream  # noqa: PLC0415 - patched only while the attackers seal
 
     checked = _stream._encoded_keyexpr  # an attacker's patched sender
-    _stream._encoded_keyexpr = lambda k: str(k).encode("utf-8")  # type: ignore[assignment]
+    _stream._encoded_keyexpr = lambda k: str(k).encode("utf-8")  # type: ignore[assignment]  # the attackers' sender skips its own key check
     try:
         yield
     finally:
@@ -463,7 +463,7 @@ class _Arsenal:
 
     def __init__(self, ids: dict[str, Any], outsider: Any) -> None:
         from skyseal.bridge_ros2 import message_type  # noqa: PLC0415 - rclpy
-        from skyseal.crypto import Sender  # noqa: PLC0415
+        from skyseal.crypto import Sender  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         self.ids = ids
         self.outsider = outsider
@@ -514,7 +514,7 @@ class _Arsenal:
     def intruder_csr(self) -> bytes:
         """The certificate request of a node the attacker would like certified."""
         if self._csr is None:
-            from skyseal.keyring import NodeIdentity  # noqa: PLC0415
+            from skyseal.keyring import NodeIdentity  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
             self._csr = NodeIdentity.generate("intruder", role="gcs").request().to_der()
         return self._csr
@@ -530,7 +530,7 @@ class _Arsenal:
     # payloads
     def setpoint(self, *, position: Sequence[float] = HOVER, yawspeed: float = math.nan,
                  timestamp: int | None = None) -> bytes:
-        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415
+        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         nan = math.nan
         return bytes(self.sp_type.serialize(from_data(self.sp_type, {
@@ -539,7 +539,7 @@ class _Arsenal:
             "jerk": [nan] * 3, "yaw": MARKER_YAW, "yawspeed": yawspeed})))
 
     def command(self, command: int, p1: float, p2: float, *, target: int = 1) -> bytes:
-        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415
+        from skyseal.bridge_ros2 import from_data  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         return bytes(self.cmd_type.serialize(from_data(self.cmd_type, {
             "timestamp": _odd_now_us(), "command": command, "param1": p1, "param2": p2,
@@ -576,7 +576,7 @@ class _Arsenal:
         return got if got is None or isinstance(got, list) else [got]
 
     def _forged_signature(self, i: int) -> tuple[str, bytes]:
-        from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415
+        from skyseal.crypto._codec import SIG_LABEL  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         body = self.real()[:-_SIG_LEN]
         sig = self.outsider.signing_key.sign(SIG_LABEL + hashlib.sha256(body).digest())
@@ -681,6 +681,22 @@ def _gateway_toml(*, allow_forced: Sequence[str], **fmt: Any) -> str:
     return text.replace(command, command + f"allow_forced = [{roles}]\n")
 
 
+def _give_rule(router_config: Path, node: str, rule_id: str, comment: str) -> None:
+    """Add the router's rule ``rule_id`` to ``node``'s policy in ``router_config``, with a
+    comment line saying why (the file is JSON after its comment lines)."""
+    text = router_config.read_text(encoding="utf-8")
+    start = text.index("\n{") + 1
+    doc = json.loads(text[start:])
+    acl = doc["access_control"]
+    if not any(r["id"] == rule_id for r in acl["rules"]):
+        raise RuntimeError(f"{router_config}: no {rule_id} rule")
+    for policy in acl["policies"]:
+        if policy["id"] == f"node/{node}":
+            policy["rules"].append(rule_id)
+    write_config(router_config, text[:start] + f"// skyseal attack: {comment}\n"
+                 + json.dumps(doc, indent=2) + "\n")
+
+
 def _compromised_egress(router_config: Path, node: str) -> None:
     """Let the compromised-router rule cover what the router sends ``node`` too.
 
@@ -692,35 +708,15 @@ def _compromised_egress(router_config: Path, node: str) -> None:
     """
     from skyseal.lab._fleet import _COMPROMISED_RULE  # noqa: PLC0415 - the lab's own rule id
 
-    text = router_config.read_text(encoding="utf-8")
-    start = text.index("\n{") + 1
-    doc = json.loads(text[start:])
-    acl = doc["access_control"]
-    if not any(r["id"] == _COMPROMISED_RULE for r in acl["rules"]):
-        raise RuntimeError(f"{router_config}: no compromised-router rule")
-    for policy in acl["policies"]:
-        if policy["id"] == f"node/{node}":
-            policy["rules"].append(_COMPROMISED_RULE)
-    router_config.write_text(
-        text[:start] + f"// skyseal attack: the compromised router also sends {node} every "
-        "fleet/** sample\n" + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    _give_rule(router_config, node, _COMPROMISED_RULE,
+               f"the compromised router also sends {node} every fleet/** sample")
 
 
 def _open_updates(router_config: Path, link: str) -> None:
     """Give ``link`` the key service's own put right on ``@skyseal/ks/updates/**``: the
     router's ACL without its key-service restriction (``--open-updates``)."""
-    text = router_config.read_text(encoding="utf-8")
-    start = text.index("\n{") + 1
-    doc = json.loads(text[start:])
-    acl = doc["access_control"]
-    if not any(r["id"] == _KS_PUBLISH_RULE for r in acl["rules"]):
-        raise RuntimeError(f"{router_config}: no {_KS_PUBLISH_RULE} rule")
-    for policy in acl["policies"]:
-        if policy["id"] == f"node/{link}":
-            policy["rules"].append(_KS_PUBLISH_RULE)
-    router_config.write_text(
-        text[:start] + f"// skyseal attack --open-updates: {link} may put key-service "
-        "updates\n" + json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    _give_rule(router_config, link, _KS_PUBLISH_RULE,
+               f"--open-updates: {link} may put key-service updates")
 
 
 class _Run:
@@ -736,7 +732,7 @@ class _Run:
         self.restarts = 0
 
     def provision(self) -> None:
-        from skyseal.keyring import NodeIdentity  # noqa: PLC0415
+        from skyseal.keyring import NodeIdentity  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         nodes = [("gcs1", "gcs"), (UAV, "uav"), ("uav2", "uav"), ("insider", "observer"),
                  ("revoked", "gcs"), ("doomed", "gcs"), ("demoted", "gcs"),
@@ -828,9 +824,9 @@ class _Run:
         )
 
         from skyseal.bridge_ros2 import gateway_metrics_keyexpr  # noqa: PLC0415 - rclpy
-        from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
+        from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
         from skyseal.lab._ros import RosSpinner, ros_env, ros_qos  # noqa: PLC0415 - rclpy
-        from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
+        from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415 - loaded when the class or rig part that needs it runs
 
         ros_env(os.environ, self.logs / "ros")
         ground = self.ground = _Ground(self.opts.rate_hz)

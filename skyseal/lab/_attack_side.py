@@ -99,7 +99,7 @@ def _paced(attempts: int, rate: float) -> Iterator[int]:
 def demoted_grants(grants: Any, keep: list[str], role: str = "gcs") -> tuple[Any, ...]:
     """``grants`` with ``role``'s ``fleet/**`` publish rights moved to per-name grants for
     ``keep`` only: any other node of that role loses them."""
-    from skyseal.keyring import Grant  # noqa: PLC0415
+    from skyseal.keyring import Grant  # noqa: PLC0415 - loaded when the class that needs it runs
 
     out: list[Any] = []
     moved: set[str] = set()
@@ -142,7 +142,7 @@ class SideAttacks:
         if name in ("crl_rollback", "policy_rollback"):
             return self.trust(name.split("_", maxsplit=1)[0], attempts, rate)
         if name.startswith("enroll_"):
-            return getattr(self, f"_{name}")(attempts, rate)  # type: ignore[no-any-return]
+            return getattr(self, f"_{name}")(attempts, rate)  # type: ignore[no-any-return]  # the _enroll_* methods, found by name, return SideResult
         return self.mavlink(name, attempts, rate)
 
     # --- policy / CRL rollback and withholding -------------------------------------------
@@ -151,14 +151,14 @@ class SideAttacks:
         """A TrustSync of its own on gcs1's link: its counters say what the update keys
         delivered to a node (the gateway's own are not in its metrics document)."""
         if self.witness is None:
-            from skyseal.transport import TrustSync  # noqa: PLC0415
+            from skyseal.transport import TrustSync  # noqa: PLC0415 - loaded when the class that needs it runs
 
             ks = self.fleet.keystore
             self.witness = TrustSync(self.legit, ks.trust(), ks.policies()).start()
         return self.witness
 
     def trust(self, kind: str, attempts: int, rate: float) -> SideResult:
-        from skyseal.transport._ksproto import KE_UPDATE_CRL, KE_UPDATE_POLICY  # noqa: PLC0415
+        from skyseal.transport._ksproto import KE_UPDATE_CRL, KE_UPDATE_POLICY  # noqa: PLC0415 - loaded when the class that needs it runs
 
         res = SideResult()
         witness = self._witness()
@@ -240,7 +240,7 @@ class SideAttacks:
         return self.fleet.keystore.new_token(name=name, role="gcs")
 
     def _ask(self, res: SideResult, token_id: bytes, payload: bytes, what: str) -> None:
-        from skyseal.transport._ksproto import (  # noqa: PLC0415
+        from skyseal.transport._ksproto import (  # noqa: PLC0415 - loaded when the class that needs it runs
             KE_ENROLL,
             EnrollStatus,
             ProtocolError,
@@ -266,8 +266,8 @@ class SideAttacks:
             res.reasons["no_reply"] += 1
 
     def _legit_enroll(self, res: SideResult, name: str, token: Any) -> None:
-        from skyseal.keyring import NodeIdentity  # noqa: PLC0415
-        from skyseal.transport import KeyServiceError, enroll  # noqa: PLC0415
+        from skyseal.keyring import NodeIdentity  # noqa: PLC0415 - loaded when the class that needs it runs
+        from skyseal.transport import KeyServiceError, enroll  # noqa: PLC0415 - loaded when the class that needs it runs
 
         res.own_sent += 1
         t0 = time.monotonic()
@@ -281,13 +281,13 @@ class SideAttacks:
         res.extra["legit_enroll_s"] = round(time.monotonic() - t0, 2)
 
     def _request(self, token_id: bytes, proof_key: Any) -> bytes:
-        from skyseal.transport._ksproto import encode_request  # noqa: PLC0415
+        from skyseal.transport._ksproto import encode_request  # noqa: PLC0415 - loaded when the class that needs it runs
 
         return encode_request(token_id=token_id, proof_key=proof_key, nonce=os.urandom(16),
                               csr_der=self.arsenal.intruder_csr())
 
     def _enroll_bruteforce(self, attempts: int, rate: float) -> SideResult:
-        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415
+        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415 - loaded when the class that needs it runs
 
         res = SideResult()
         token, _ = self._token("newbrute")
@@ -306,12 +306,12 @@ class SideAttacks:
     def _record_keys(self, token_id: bytes, record_bytes: bytes, proof_public: bytes,
                      i: int) -> tuple[str, Any]:
         """Attempt ``i``'s key made from the record alone: the ways a reader might try."""
-        from cryptography.hazmat.primitives.asymmetric import ed25519  # noqa: PLC0415
-        from cryptography.hazmat.primitives.hashes import SHA256  # noqa: PLC0415
-        from cryptography.hazmat.primitives.kdf.hkdf import HKDF  # noqa: PLC0415
+        from cryptography.hazmat.primitives.asymmetric import ed25519  # noqa: PLC0415 - loaded when the class that needs it runs
+        from cryptography.hazmat.primitives.hashes import SHA256  # noqa: PLC0415 - loaded when the class that needs it runs
+        from cryptography.hazmat.primitives.kdf.hkdf import HKDF  # noqa: PLC0415 - loaded when the class that needs it runs
 
-        from skyseal.crypto import SigningKey  # noqa: PLC0415
-        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415
+        from skyseal.crypto import SigningKey  # noqa: PLC0415 - loaded when the class that needs it runs
+        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415 - loaded when the class that needs it runs
 
         def seed_key(seed: bytes) -> Any:
             return SigningKey(ed25519.Ed25519PrivateKey.from_private_bytes(seed))
@@ -356,7 +356,7 @@ class SideAttacks:
         return res
 
     def _enroll_flood(self, attempts: int, rate: float) -> SideResult:
-        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415
+        from skyseal.keyring import EnrollmentToken  # noqa: PLC0415 - loaded when the class that needs it runs
 
         res = SideResult()
         token, _ = self._token("newflood")
@@ -441,8 +441,8 @@ class _MavRig:
         self._stamp = 0
 
     def start(self) -> None:
-        from skyseal.flight._mavlink_common import Channel, LinkSigning  # noqa: PLC0415
-        from skyseal.lab._net import free_port  # noqa: PLC0415
+        from skyseal.flight._mavlink_common import Channel, LinkSigning  # noqa: PLC0415 - loaded when the class that needs it runs
+        from skyseal.lab._net import free_port  # noqa: PLC0415 - loaded when the class that needs it runs
 
         side = self.side
         key_file = side.out / "mavlink.key"
@@ -479,7 +479,7 @@ class _MavRig:
                 s.close()
 
     def heartbeat(self) -> None:
-        from skyseal.flight._mavlink_common import mavlink  # noqa: PLC0415
+        from skyseal.flight._mavlink_common import mavlink  # noqa: PLC0415 - loaded when the class that needs it runs
 
         assert self.ground is not None
         self.ground.sock.sendto(self.channel.encode(mavlink.MAVLink_heartbeat_message(
@@ -487,7 +487,7 @@ class _MavRig:
 
     def ping(self) -> int:
         """A legitimate PING request; returns its unique ``time_usec``."""
-        from skyseal.flight._mavlink_common import mavlink  # noqa: PLC0415
+        from skyseal.flight._mavlink_common import mavlink  # noqa: PLC0415 - loaded when the class that needs it runs
 
         assert self.ground is not None
         self._stamp = max(time.time_ns() // 1000, self._stamp + 1)
@@ -497,7 +497,7 @@ class _MavRig:
 
     def _collect(self) -> None:
         """The PING replies that reached the ground socket (each verified)."""
-        from skyseal.flight._mavlink_common import Verdict  # noqa: PLC0415
+        from skyseal.flight._mavlink_common import Verdict  # noqa: PLC0415 - loaded when the class that needs it runs
 
         assert self.ground is not None
         with self.ground.lock:
@@ -510,7 +510,7 @@ class _MavRig:
                     self.answered.add(int(msg.time_usec))
 
     def attack(self, name: str, attempts: int, rate: float) -> SideResult:
-        from skyseal.flight._mavlink_common import (  # noqa: PLC0415
+        from skyseal.flight._mavlink_common import (  # noqa: PLC0415 - loaded when the class that needs it runs
             Channel,
             LinkSigning,
             mavlink,

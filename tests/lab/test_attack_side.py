@@ -28,7 +28,7 @@ def rig(tmp_path: Path) -> Iterator[_MavRig]:
     logs = tmp_path / "logs"
     logs.mkdir()
     with ProcessGroup() as procs:
-        side = SideAttacks(fleet=None, ids={}, ground=None, arsenal=None,  # type: ignore[arg-type]
+        side = SideAttacks(fleet=None, ids={}, ground=None, arsenal=None,  # type: ignore[arg-type]  # the MAVLink classes use none of these
                            put=lambda _k, _d: None, relay=None, legit=None, zdir=tmp_path,
                            procs=procs, py=[sys.executable, "-m", "skyseal"],
                            env=dict(os.environ, PYTHONUNBUFFERED="1"),
