@@ -553,19 +553,19 @@ def _window(now: dt.datetime, validity: dt.timedelta) -> tuple[dt.datetime, dt.d
     return start - _BACKDATE, start + validity
 
 
-def build_authority_certificate(
-    key: SigningKey, *, name: str, validity: dt.timedelta, now: dt.datetime
+def build_ca_certificate(
+    *, subject: x509.Name, subject_key: VerifyKey, subject_key_id: bytes, issuer: x509.Name,
+    issuer_key_id: bytes, signing_key: SigningKey, not_before: dt.datetime,
+    not_after: dt.datetime,
 ) -> x509.Certificate:
-    """A self-signed authority certificate for ``key`` (see the module docstring)."""
-    subject = _subject(validate_name(name))
-    public = key.public().crypto_key
-    ski = x509.SubjectKeyIdentifier.from_public_key(public)
-    not_before, not_after = _window(now, validity)
+    """An authority's CA certificate (keyCertSign, cRLSign, path length 0) for
+    ``subject_key``, signed by ``signing_key``: self-signed, or an authority's
+    cross-certificate for another (docs/keystore.md §7.1)."""
     return (
         x509.CertificateBuilder()
         .subject_name(subject)
-        .issuer_name(subject)
-        .public_key(public)
+        .issuer_name(issuer)
+        .public_key(subject_key.crypto_key)
         .serial_number(x509.random_serial_number())
         .not_valid_before(not_before)
         .not_valid_after(not_after)
@@ -578,11 +578,28 @@ def build_authority_certificate(
             ),
             critical=True,
         )
-        .add_extension(ski, critical=False)
-        .add_extension(x509.AuthorityKeyIdentifier.from_issuer_subject_key_identifier(ski),
-                       critical=False)
-        .sign(key.crypto_key, hash_for(key.family))
+        .add_extension(x509.SubjectKeyIdentifier(subject_key_id), critical=False)
+        .add_extension(
+            x509.AuthorityKeyIdentifier(
+                key_identifier=issuer_key_id, authority_cert_issuer=None,
+                authority_cert_serial_number=None,
+            ),
+            critical=False,
+        )
+        .sign(signing_key.crypto_key, hash_for(signing_key.family))
     )
+
+
+def build_authority_certificate(
+    key: SigningKey, *, name: str, validity: dt.timedelta, now: dt.datetime
+) -> x509.Certificate:
+    """A self-signed authority certificate for ``key`` (see the module docstring)."""
+    subject = _subject(validate_name(name))
+    ski = x509.SubjectKeyIdentifier.from_public_key(key.public().crypto_key).digest
+    not_before, not_after = _window(now, validity)
+    return build_ca_certificate(subject=subject, subject_key=key.public(), subject_key_id=ski,
+                                issuer=subject, issuer_key_id=ski, signing_key=key,
+                                not_before=not_before, not_after=not_after)
 
 
 def build_node_certificate(

@@ -54,7 +54,7 @@ from skyseal.keyring._certs import (
     _public_key,
     _ski,
     _subject_of,
-    hash_for,
+    build_ca_certificate,
 )
 from skyseal.keyring._common import moves_forward, resolve_now, to_us
 from skyseal.keyring._policy import Policy, PolicyStore
@@ -92,34 +92,10 @@ def build_cross_certificate(
         raise KeyringValueError("the cross-signing key is not the issuing authority's key")
     if not not_before < not_after:
         raise KeyringValueError("a cross-certificate needs a positive validity window")
-    public = subject.verify_key.crypto_key
-    return (
-        x509.CertificateBuilder()
-        .subject_name(subject.x509.subject)
-        .issuer_name(issuer.x509.subject)
-        .public_key(public)
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(not_before)
-        .not_valid_after(not_after)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-        .add_extension(
-            x509.KeyUsage(
-                digital_signature=False, content_commitment=False, key_encipherment=False,
-                data_encipherment=False, key_agreement=False, key_cert_sign=True,
-                crl_sign=True, encipher_only=False, decipher_only=False,
-            ),
-            critical=True,
-        )
-        .add_extension(x509.SubjectKeyIdentifier(subject.key_id), critical=False)
-        .add_extension(
-            x509.AuthorityKeyIdentifier(
-                key_identifier=issuer.key_id, authority_cert_issuer=None,
-                authority_cert_serial_number=None,
-            ),
-            critical=False,
-        )
-        .sign(issuer_key.crypto_key, hash_for(issuer_key.family))
-    )
+    return build_ca_certificate(
+        subject=subject.x509.subject, subject_key=subject.verify_key,
+        subject_key_id=subject.key_id, issuer=issuer.x509.subject, issuer_key_id=issuer.key_id,
+        signing_key=issuer_key, not_before=not_before, not_after=not_after)
 
 
 def _check_cross(cert: x509.Certificate, *, issuer: AuthorityCertificate,
