@@ -12,7 +12,7 @@ import struct
 from dataclasses import dataclass
 from typing import Final
 
-from skyseal.crypto._suites import Suite
+from skyseal.crypto._suites import MAC_LEN, Suite
 from skyseal.crypto.errors import Reason, Rejected
 
 __all__ = [
@@ -42,6 +42,9 @@ MAX_CTYPE: Final = 255
 MAX_RECIPIENTS: Final = 64
 SIG_LABEL: Final = b"skyseal/v1/signature\x00"
 ZERO_NONCE: Final = bytes(12)
+COMMIT_LEN: Final = 32
+"""The key commitment: the start of an encrypted DATA body, the whole body of a
+stream-authenticated suite's KEY envelope (spec §5)."""
 
 # magic, version, suite, kind, flags, sender_id, epoch, seq, timestamp, key_id,
 # nonce, keyexpr_len, ctype_len, rcpt_count, reserved
@@ -82,7 +85,7 @@ class Parsed:
     keyblock_start: int  # -1 without a key block
     aad_end: int  # also the start of the body
     body_len: int
-    sig_start: int
+    sig_start: int  # the trailer: the signature, or a stream DATA envelope's MACs
 
 
 def pack_header(
@@ -180,6 +183,8 @@ def parse(data: bytes | memoryview, suites: dict[int, Suite]) -> Parsed:
             raise _malformed()
         if kind == KIND_KEY and not has_keyblock:
             raise _malformed()
+        if suite.stream and kind == KIND_DATA and has_keyblock:
+            raise _malformed()  # unsigned: a key block here would be nobody's word
     elif rcount or key_id or flags or kind != KIND_DATA or nonce != ZERO_NONCE:
         raise _malformed()
     off = FIXED_LEN
@@ -198,11 +203,18 @@ def parse(data: bytes | memoryview, suites: dict[int, Suite]) -> Parsed:
     (body_len,) = _U32.unpack_from(data, off)
     off += 4
     aad_end = off
-    if off + body_len + suite.sig_len != n:
+    stream_data = suite.stream and kind == KIND_DATA
+    # the trailer: the signature, or (stream DATA) one MAC per recipient when there are two
+    # or more, and nothing for one recipient
+    trailer = (MAC_LEN * rcount if rcount > 1 else 0) if stream_data else suite.sig_len
+    if off + body_len + trailer != n:
         raise _malformed()
-    if suite.encrypted and kind == KIND_DATA and body_len < 48:  # key commitment + GCM tag
+    if stream_data:
+        if body_len < 16:  # GCM tag
+            raise _malformed()
+    elif suite.encrypted and kind == KIND_DATA and body_len < 48:  # key commitment + GCM tag
         raise _malformed()
-    if kind == KIND_KEY and body_len:
+    if kind == KIND_KEY and body_len != (COMMIT_LEN if suite.stream else 0):
         raise _malformed()
     if rcount > 1:
         prev = b""

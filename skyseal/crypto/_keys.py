@@ -305,7 +305,8 @@ class EncryptionKey:
         return cls(family, key, raw)
 
     def wrap(self, content_key: bytes, info: bytes) -> bytes:
-        """HPKE base-mode single-shot encryption of ``content_key`` bound to ``info``."""
+        """HPKE base-mode single-shot encryption of ``content_key`` (the key material)
+        bound to ``info``."""
         return _HPKE[self.family].encrypt(content_key, self._key, info=info)
 
     def __eq__(self, other: object) -> bool:
@@ -406,13 +407,15 @@ class DecryptionKey:
         """The public half."""
         return self._public
 
-    def unwrap(self, wrapped: bytes, info: bytes) -> bytes | None:
-        """The 32-byte content key, or ``None`` when the wrap is not valid for this key."""
+    def unwrap(self, wrapped: bytes, info: bytes, size: int = 32) -> bytes | None:
+        """The ``size``-byte key material (a 32-byte content key; stream-authenticated
+        suites: content key and MAC key, 64), or ``None`` when the wrap is not valid for
+        this key or holds another length."""
         try:
             key = _HPKE[self.family].decrypt(bytes(wrapped), self._key, info=info)
         except (InvalidTag, ValueError):
             return None
-        return key if len(key) == 32 else None
+        return key if len(key) == size else None
 
     def __repr__(self) -> str:
         return f"DecryptionKey({self.family.value}, id={self._public.rcpt_id.hex()})"

@@ -13,6 +13,7 @@ each thread its own, or lock around calls.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from skyseal.crypto._budget import LateBudget
 from skyseal.crypto._codec import (
+    COMMIT_LEN,
     FIXED_LEN,
     FLAG_KEYBLOCK,
     KIND_DATA,
@@ -45,7 +47,7 @@ from skyseal.crypto._keycache import KeyCache
 from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey
 from skyseal.crypto._peer import Authorizer, Peer, TrustStore
 from skyseal.crypto._replay import ReplayGuard
-from skyseal.crypto._suites import DEFAULT_SUITE, Suite, suite_by_name
+from skyseal.crypto._suites import DEFAULT_SUITE, MAC_LEN, Suite, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, Reason, Rejected
 
 __all__ = ["COMMIT_LEN", "Clock", "Opened", "Receiver", "Sender", "key_commitment"]
@@ -64,8 +66,7 @@ DEFAULT_LATE_CHECKS_PER_SECOND: Final = 64.0
 DEFAULT_LATE_CHECKS_BURST: Final = 256
 _KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
 _COMMIT_LABEL: Final = b"skyseal/v1/key-commitment\x00"
-COMMIT_LEN: Final = 32
-"""Bytes of the key commitment that opens every encrypted DATA body (spec §5)."""
+_MAC_LABEL: Final = b"skyseal/v1/receiver-mac\x00"
 _TAG_LEN: Final = 16
 _BODY_EXTRA: Final = COMMIT_LEN + _TAG_LEN  # an encrypted body beyond its plaintext
 _U64_MAX: Final = 2**64 - 1
@@ -78,6 +79,45 @@ def key_commitment(sender_id: bytes, epoch: int, key_id: int, content_key: bytes
     stream (spec §5, "Key commitment")."""
     return hashlib.sha256(_COMMIT_LABEL + sender_id + epoch.to_bytes(8, "big")
                           + key_id.to_bytes(4, "big") + content_key).digest()
+
+
+def _mac_digest(header: bytes | memoryview, body: bytes | memoryview) -> bytes:
+    """What every receiver-specific MAC of a stream DATA envelope is computed over: a hash of
+    the envelope before its MACs (spec §3.3), so R recipients cost one pass over it."""
+    h = hashlib.sha256(_MAC_LABEL)
+    h.update(header)
+    h.update(body)
+    return h.digest()
+
+
+def receiver_mac(mac_key: bytes, digest: bytes) -> bytes:
+    """One receiver-specific MAC: HMAC-SHA256 under the recipient's MAC key, first 16 bytes."""
+    return hmac.digest(mac_key, digest, "sha256")[:MAC_LEN]
+
+
+class _Key:
+    """A content key a receiver holds for (sender, epoch, key id), with what it is bound to.
+
+    For a stream-authenticated suite, the signed KEY envelope it came in binds it to one
+    key expression, content type and recipient list, and gives this recipient a MAC key
+    and a position in that list; a DATA envelope under the key must match all of them.
+    """
+
+    __slots__ = ("aead", "commit", "ctype", "keyexpr", "mac_index", "mac_key", "rcpt_bytes",
+                 "rcpt_id", "suite_id")
+
+    def __init__(self, aead: AESGCM, commit: bytes, rcpt_id: bytes, suite_id: int, *,
+                 mac_key: bytes = b"", mac_index: int = 0, rcpt_bytes: bytes = b"",
+                 keyexpr: bytes = b"", ctype: bytes = b"") -> None:
+        self.aead = aead
+        self.commit = commit
+        self.rcpt_id = rcpt_id  # the decryption key it came through (remove_decryption_key)
+        self.suite_id = suite_id
+        self.mac_key = mac_key
+        self.mac_index = mac_index
+        self.rcpt_bytes = rcpt_bytes
+        self.keyexpr = keyexpr
+        self.ctype = ctype
 
 
 def _wrap_info(suite: Suite, sender_id: bytes, epoch: int, key_id: int, rcpt_id: bytes) -> bytes:
@@ -101,9 +141,19 @@ def envelope_overhead(suite: Suite) -> int:
     64 recipients each with an id and a wrapped key.
     """
     out = FIXED_LEN + MAX_KEYEXPR + MAX_CTYPE + 4 + suite.sig_len
-    if suite.encrypted:
+    if suite.stream:  # the KEY envelope is the larger: its body is the commitment
+        out += COMMIT_LEN + MAX_RECIPIENTS * (8 + suite.wrap_len)
+    elif suite.encrypted:
         out += _BODY_EXTRA + MAX_RECIPIENTS * (8 + suite.wrap_len)
     return out
+
+
+def _body_extra(suite: Suite) -> int:
+    """A DATA body's bytes beyond its payload: the key commitment and the GCM tag (stream
+    suites: the tag only; signed-only suites: none)."""
+    if suite.stream:
+        return _TAG_LEN
+    return _BODY_EXTRA if suite.encrypted else 0
 
 
 def _payload_cap(value: object, what: str) -> int:
@@ -201,6 +251,7 @@ class Sender:
         "_key_sent_at",
         "_key_started_at",
         "_keyblock",
+        "_mac_keys",
         "_max_payload",
         "_messages_on_key",
         "_previous",
@@ -258,14 +309,15 @@ class Sender:
         self._burst = key_burst
         self._burst_left = 0
         self._retain_us = int(key_retain_seconds * _US)
-        # (key id, key block, retained until µs) of the key before the current one
-        self._previous: tuple[int, bytes, int] | None = None
+        # (key id, key block, retained until µs, commitment) of the key before the current one
+        self._previous: tuple[int, bytes, int, bytes] | None = None
         self._max_payload = _payload_cap(max_payload, "max_payload")
         self._recipients: tuple[EncryptionKey, ...] = ()
         self._rcpt_bytes = b""
         self._keyblock = b""
         self._aead: AESGCM | None = None
         self._commit = b""
+        self._mac_keys: tuple[bytes, ...] = ()  # stream suites, 2+ recipients: one each
         self._key_id = 0
         self._key_started_at = 0
         self._key_sent_at = 0
@@ -349,7 +401,8 @@ class Sender:
         now = self._clock()
         self._previous = None
         if retain and self._key_id > 0 and self._retain_us > 0:
-            self._previous = (self._key_id, self._keyblock, now + self._retain_us)
+            self._previous = (self._key_id, self._keyblock, now + self._retain_us,
+                              self._commit)
         if self._key_id >= _U32_MAX:
             self._new_epoch()
         self._key_id += 1
@@ -358,10 +411,18 @@ class Sender:
             raise EnvelopeValueError("rng returned the wrong number of bytes")
         self._aead = AESGCM(content_key)
         self._commit = key_commitment(self._sender_id, self.epoch, self._key_id, content_key)
+        if self.suite.stream:
+            # each recipient's own MAC key travels in its wrap only (spec §3.3)
+            self._mac_keys = tuple(self._rng(32) for _ in self._recipients)
+            if any(len(k) != 32 for k in self._mac_keys):
+                raise EnvelopeValueError("rng returned the wrong number of bytes")
+            material = [content_key + m for m in self._mac_keys]
+        else:
+            material = [content_key] * len(self._recipients)
         self._keyblock = b"".join(
-            k.wrap(content_key, _wrap_info(self.suite, self._sender_id, self.epoch,
-                                           self._key_id, k.rcpt_id))
-            for k in self._recipients
+            k.wrap(m, _wrap_info(self.suite, self._sender_id, self.epoch, self._key_id,
+                                 k.rcpt_id))
+            for k, m in zip(self._recipients, material, strict=True)
         )
         self._key_started_at = now
         self._key_sent_at = -(2**62)  # send the key block with the next envelope
@@ -407,7 +468,18 @@ class Sender:
         if nonce is None:
             return self._finish(header, data)
         assert self._aead is not None
+        if self.suite.stream:
+            body = self._aead.encrypt(nonce, data, header)
+            return b"".join((header, body, self._macs(header, body)))
         return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))
+
+    def _macs(self, header: bytes | memoryview, body: bytes | memoryview) -> bytes:
+        """A stream DATA envelope's trailer: nothing for one recipient (the stream key is
+        the sender's and its only recipient's), else one MAC per recipient, in order."""
+        if len(self._mac_keys) < 2:
+            return b""
+        digest = _mac_digest(header, body)
+        return b"".join(receiver_mac(k, digest) for k in self._mac_keys)
 
     def seal_into(
         self,
@@ -443,8 +515,10 @@ class Sender:
         except BufferError:
             raise EnvelopeValueError("out cannot be resized while a view of it exists") from None
         header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
+        stream = self.suite.stream
         start = len(header)
-        end = start + len(data) + (0 if nonce is None else _BODY_EXTRA)
+        lead = 0 if nonce is None or stream else COMMIT_LEN  # the key commitment
+        end = start + len(data) + (0 if nonce is None else lead + _TAG_LEN)
         if len(out) < end:
             out.extend(bytes(end - len(out)))
         del out[end:]
@@ -454,10 +528,13 @@ class Sender:
                 view[start:end] = data
             else:
                 assert self._aead is not None
-                view[start : start + COMMIT_LEN] = self._commit
-                self._aead.encrypt_into(nonce, data, header, view[start + COMMIT_LEN : end])
-            digest = hashlib.sha256(view).digest()  # hashlib lets go of the GIL for large data
-        out += self._signing_key.sign(SIG_LABEL + digest)
+                view[start : start + lead] = self._commit[:lead]
+                self._aead.encrypt_into(nonce, data, header, view[start + lead : end])
+            if stream:
+                trailer = self._macs(view[:start], view[start:end])
+            else:  # hashlib lets go of the GIL for large data
+                trailer = self._signing_key.sign(SIG_LABEL + hashlib.sha256(view).digest())
+        out += trailer
         return out
 
     def _data_header(
@@ -486,6 +563,20 @@ class Sender:
                 body_len=len(data),
             )
             return header, data, None
+        if self.suite.stream:
+            # never a key block in an unsigned envelope: KEY envelopes carry it (announce())
+            if include_key:
+                raise EnvelopeValueError(
+                    f"suite {self.suite.name} announces keys in KEY envelopes only")
+            nonce = nonce_for(self._key_id, seq)
+            header = pack_header(
+                suite=self.suite, kind=KIND_DATA, flags=0, sender_id=self._sender_id,
+                epoch=self.epoch, seq=seq, timestamp=now, key_id=self._key_id, nonce=nonce,
+                keyexpr=raw_key, ctype=raw_ctype, recipients=self._rcpt_bytes,
+                rcpt_count=len(self._recipients), keyblock=b"", body_len=len(data) + _TAG_LEN,
+            )
+            self._messages_on_key += 1
+            return header, data, nonce
         with_key = include_key if include_key is not None else (
             self._burst_left > 0 or now - self._key_sent_at >= self._repeat_us
         )
@@ -527,20 +618,53 @@ class Sender:
             raise EnvelopeValueError("key_id must be an int or None")
         now = self._clock()
         seq = self._next(now)  # may rotate (or start an epoch): judge key_id after it
-        kid, keyblock = self._key_id, self._keyblock
+        kid, keyblock, commit = self._key_id, self._keyblock, self._commit
         if key_id is not None and key_id != kid:
             prev = self._previous
             if prev is None or prev[0] != key_id or now >= prev[2]:
                 raise EnvelopeValueError(f"key id {key_id} is not announceable")
-            kid, keyblock = prev[0], prev[1]
+            kid, keyblock, commit = prev[0], prev[1], prev[3]
+        # a stream suite's KEY body is the key's commitment (spec §3.3); otherwise empty
+        body = commit if self.suite.stream else b""
         header = pack_header(
             suite=self.suite, kind=KIND_KEY, flags=FLAG_KEYBLOCK, sender_id=self._sender_id,
             epoch=self.epoch, seq=seq, timestamp=now, key_id=kid,
             nonce=nonce_for(kid, seq), keyexpr=raw_key, ctype=raw_ctype,
             recipients=self._rcpt_bytes, rcpt_count=len(self._recipients),
-            keyblock=keyblock, body_len=0,
+            keyblock=keyblock, body_len=len(body),
         )
-        return self._finish(header, b"")
+        return self._finish(header, body)
+
+    def announce(self, *, keyexpr: str, content_type: str = "", first: bool) -> bytes | None:
+        """The KEY envelope a stream-authenticated stream must publish now, if any.
+
+        Their DATA envelopes never carry the key block (spec §3.3), so a publisher
+        asks twice per message: ``first=True`` just before :meth:`seal` (rotates
+        the key when it is due, and returns the announcement of a key not yet
+        announced, so it reaches receivers before the first envelope under it),
+        and ``first=False`` once that envelope is on its way (returns one while
+        the rotation's ``key_burst`` is not complete, or when
+        ``key_repeat_seconds`` passed since the last one, for receivers that
+        joined late or lost it). Put each on the same key expression as the data.
+
+        Returns:
+            The KEY envelope, or ``None`` (always ``None`` for other suites).
+        """
+        if not self.suite.stream:
+            return None
+        now = self._clock()
+        if first:
+            if self._messages_on_key >= self._rotate_messages \
+                    or now - self._key_started_at >= self._rotate_us:
+                self.rotate()
+            if self._burst_left < self._burst:
+                return None  # announced already
+        elif self._burst_left <= 0 and now - self._key_sent_at < self._repeat_us:
+            return None
+        envelope = self.key_envelope(keyexpr=keyexpr, content_type=content_type)
+        self._key_sent_at = now
+        self._burst_left = max(0, self._burst_left - 1)
+        return envelope
 
     @staticmethod
     def _encoded_ctype(content_type: object) -> bytes:
@@ -662,9 +786,9 @@ class Receiver:
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
         try:
-            # (sender, epoch, key id) -> the content key's cipher, its commitment and
-            # the recipient id of the decryption key that unwrapped it
-            self._key_cache: KeyCache[tuple[AESGCM, bytes, bytes]] = KeyCache(key_cache_size)
+            # (sender, epoch, key id) -> the content key's cipher, its commitment, the
+            # recipient id of the decryption key that unwrapped it and its bindings
+            self._key_cache: KeyCache[_Key] = KeyCache(key_cache_size)
             self._replay = ReplayGuard(window=replay_window)
             self._late = LateBudget(rate=late_checks_per_second, burst=late_checks_burst)
         except ValueError as exc:
@@ -715,8 +839,13 @@ class Receiver:
         if rid not in self._dkeys:
             return False
         self._dkeys = {k: v for k, v in self._dkeys.items() if k != rid}
-        self._key_cache.discard_where(lambda entry: entry[2] == rid)
+        self._key_cache.discard_where(lambda entry: entry.rcpt_id == rid)
         return True
+
+    def has_key(self, sender_id: bytes, epoch: int, key_id: int) -> bool:
+        """Whether the content key of (sender, epoch, key id) is held: a KEY envelope for it
+        would change nothing (a transport may drop such repeats before opening them)."""
+        return self._key_cache.get(bytes(sender_id), epoch, key_id) is not None
 
     def _accepted(self, suites: Iterable[Suite | str]) -> dict[int, Suite]:
         """The suites of this receiver that ``suites`` names, by id (a route's tuple of
@@ -807,7 +936,8 @@ class Receiver:
         # 2-4. version, suite, structure
         p = parse(view, accepted)
         suite = p.suite
-        if p.body_len > cap + (_BODY_EXTRA if suite.encrypted else 0):
+        stream_data = suite.stream and p.kind == KIND_DATA
+        if p.kind == KIND_DATA and p.body_len > cap + _body_extra(suite):
             raise Rejected(Reason.TOO_LARGE)
         # 5. bound key expression; concrete, even when it is the one the sample came on
         # (a Zenoh put on fleet/*/cmd/land reaches every matching subscriber with that key)
@@ -861,12 +991,21 @@ class Receiver:
         # 11. authorization
         if not self._authorize(peer, keyexpr_str):
             raise Rejected(Reason.NOT_AUTHORIZED)
+        if over_age and stream_data:
+            # no signature to spend: the stream key authenticates it, when it is held
+            entry = self._key_cache.get(p.sender_id, p.epoch, p.key_id)
+            if entry is None:
+                raise Rejected(Reason.STALE)
+            self._stream_body(view, p, entry)
+            self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
+            raise Rejected(Reason.STALE if future else Reason.LATE)
         if over_age and not self._late.take(p.sender_id, now):
             raise Rejected(Reason.STALE)  # no signature spent on it
-        # 12. signature over the whole envelope
-        digest = hashlib.sha256(view[: p.sig_start]).digest()
-        if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
-            raise Rejected(Reason.BAD_SIGNATURE)
+        # 12. signature over the whole envelope (a stream DATA envelope has none: step 14)
+        if not stream_data:
+            digest = hashlib.sha256(view[: p.sig_start]).digest()
+            if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
+                raise Rejected(Reason.BAD_SIGNATURE)
         if over_age:
             # authentic, first copy, too old or from the future: recorded so a second
             # copy is REPLAYED (and costs no second check) whatever the clocks do later;
@@ -881,17 +1020,24 @@ class Receiver:
                 entry = self._unwrap(view, p, my_index, my_rid, dkeys[my_rid])
             if entry is None:
                 raise Rejected(Reason.UNKNOWN_KEY)
+            if entry.suite_id != suite.id:  # a key serves the suite that announced it only
+                raise Rejected(Reason.DECRYPT_FAILED)
             # 14. body: the key commitment first (every recipient that accepts this
             # envelope holds the one key it names), then AES-GCM
-            if p.kind == KIND_DATA:
-                aead, commit, _ = entry
+            if stream_data:
+                payload = self._stream_body(view, p, entry)
+            elif p.kind == KIND_DATA:
                 body = p.aad_end + COMMIT_LEN
-                if view[p.aad_end : body] != commit:
+                if view[p.aad_end : body] != entry.commit:
                     raise Rejected(Reason.DECRYPT_FAILED)
                 try:
-                    payload = aead.decrypt(p.nonce, view[body : p.sig_start], view[: p.aad_end])
+                    payload = entry.aead.decrypt(p.nonce, view[body : p.sig_start],
+                                                 view[: p.aad_end])
                 except InvalidTag:
                     raise Rejected(Reason.DECRYPT_FAILED) from None
+            elif suite.stream and not self._binds(view, p, entry):
+                # a KEY envelope for a held key: the same key, bound the same way
+                raise Rejected(Reason.DECRYPT_FAILED)
         else:
             payload = bytes(view[p.aad_end : p.sig_start])
         # 15. accept
@@ -984,7 +1130,7 @@ class Receiver:
         except Rejected as exc:
             return exc.reason
         suite = p.suite
-        if p.body_len > cap + (_BODY_EXTRA if suite.encrypted else 0):
+        if p.kind == KIND_DATA and p.body_len > cap + _body_extra(suite):
             return Reason.TOO_LARGE
         if p.keyexpr != raw_keyexpr:
             return Reason.WRONG_KEYEXPR if keyexpr_is_valid(p.keyexpr) else Reason.MALFORMED
@@ -1025,16 +1171,54 @@ class Receiver:
         index: int,
         rcpt_id: bytes,
         dkey: DecryptionKey,
-    ) -> tuple[AESGCM, bytes, bytes]:
-        w = p.suite.wrap_len
+    ) -> _Key:
+        suite = p.suite
+        w = suite.wrap_len
         start = p.keyblock_start + index * w
-        info = _wrap_info(p.suite, p.sender_id, p.epoch, p.key_id, rcpt_id)
+        info = _wrap_info(suite, p.sender_id, p.epoch, p.key_id, rcpt_id)
         self.unwraps += 1
-        key = dkey.unwrap(bytes(view[start : start + w]), info)
+        key = dkey.unwrap(bytes(view[start : start + w]), info, 64 if suite.stream else 32)
         if key is None:
             raise Rejected(Reason.DECRYPT_FAILED)
-        # the recipient id it came through: remove_decryption_key forgets it with its key
-        entry = (AESGCM(key), key_commitment(p.sender_id, p.epoch, p.key_id, key), rcpt_id)
+        content = key[:32]
+        commit = key_commitment(p.sender_id, p.epoch, p.key_id, content)
+        if suite.stream:
+            # only a KEY envelope carries a stream key (parse() refuses a key block in
+            # DATA): its body is the commitment, and what it binds, every DATA under it
+            if view[p.aad_end : p.aad_end + COMMIT_LEN] != commit:
+                raise Rejected(Reason.DECRYPT_FAILED)
+            r0 = p.rcpt_start
+            entry = _Key(AESGCM(content), commit, rcpt_id, suite.id, mac_key=key[32:],
+                         mac_index=index, rcpt_bytes=bytes(view[r0 : r0 + 8 * p.rcpt_count]),
+                         keyexpr=p.keyexpr, ctype=p.ctype)
+        else:
+            entry = _Key(AESGCM(content), commit, rcpt_id, suite.id)
         self._key_cache.put(p.sender_id, p.epoch, p.key_id, entry)
         return entry
+
+    @staticmethod
+    def _binds(view: bytes | memoryview, p: Parsed, entry: _Key) -> bool:
+        """Whether ``p`` (of a stream suite) names the key expression, content type and
+        recipients the KEY envelope of ``entry``'s key bound it to."""
+        r0 = p.rcpt_start
+        return p.keyexpr == entry.keyexpr and p.ctype == entry.ctype \
+            and view[r0 : r0 + 8 * p.rcpt_count] == entry.rcpt_bytes \
+            and (p.kind == KIND_DATA or view[p.aad_end : p.aad_end + COMMIT_LEN] == entry.commit)
+
+    def _stream_body(self, view: bytes | memoryview, p: Parsed, entry: _Key) -> bytes:
+        """Authenticate and decrypt a stream DATA envelope under its held key (spec §3.3):
+        bound as its KEY envelope said, this receiver's MAC when it has one, then
+        AES-256-GCM. Raises ``DECRYPT_FAILED`` for any of them."""
+        if entry.suite_id != p.suite.id or not self._binds(view, p, entry):
+            raise Rejected(Reason.DECRYPT_FAILED)
+        if p.rcpt_count > 1:
+            digest = _mac_digest(view[: p.aad_end], view[p.aad_end : p.sig_start])
+            at = p.sig_start + MAC_LEN * entry.mac_index
+            if not hmac.compare_digest(receiver_mac(entry.mac_key, digest),
+                                       view[at : at + MAC_LEN]):
+                raise Rejected(Reason.DECRYPT_FAILED)
+        try:
+            return entry.aead.decrypt(p.nonce, view[p.aad_end : p.sig_start], view[: p.aad_end])
+        except InvalidTag:
+            raise Rejected(Reason.DECRYPT_FAILED) from None
 

@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Final
 
 from skyseal.crypto.errors import EnvelopeValueError
 
-__all__ = ["SUITES", "Family", "Suite", "suite_by_id", "suite_by_name"]
+__all__ = ["MAC_LEN", "SUITES", "Family", "Suite", "suite_by_id", "suite_by_name"]
 
 
 class Family(enum.StrEnum):
@@ -29,22 +30,33 @@ class Suite:
     name: str
     family: Family
     encrypted: bool
-    sig_len: int
-    wrap_len: int  # HPKE enc + 32-byte content key + 16-byte tag; 0 when not encrypted
+    sig_len: int  # of every envelope, or (stream-authenticated suites) of KEY envelopes only
+    wrap_len: int  # HPKE enc + the wrapped key material + 16-byte tag; 0 when not encrypted
+    stream: bool = False
+    """Stream-authenticated (spec §3.3): a signed KEY envelope announces the stream key; DATA
+    envelopes carry no signature, only AES-256-GCM under it (and, with two or more
+    recipients, one receiver-specific MAC each)."""
 
 
 _SIG_LEN = {Family.ED25519: 64, Family.P256: 64, Family.PQ: 3309}
-_WRAP_LEN = {Family.ED25519: 32 + 48, Family.P256: 65 + 48, Family.PQ: 1120 + 48}
+_ENC_LEN = {Family.ED25519: 32, Family.P256: 65, Family.PQ: 1120}  # HPKE enc
+MAC_LEN: Final = 16
+"""Bytes of one receiver-specific MAC of a stream-authenticated DATA envelope."""
 
 
-def _row(suite_id: int, family: Family, *, encrypted: bool) -> Suite:
+def _row(suite_id: int, family: Family, *, encrypted: bool, stream: bool = False) -> Suite:
+    # the wrap carries the 32-byte content key, and for stream suites the recipient's
+    # 32-byte MAC key after it; + the HPKE AEAD tag
+    wrapped = 64 if stream else 32
+    suffix = "-stream" if stream else "" if encrypted else "-signed"
     return Suite(
         id=suite_id,
-        name=family.value if encrypted else f"{family.value}-signed",
+        name=family.value + suffix,
         family=family,
         encrypted=encrypted,
         sig_len=_SIG_LEN[family],
-        wrap_len=_WRAP_LEN[family] if encrypted else 0,
+        wrap_len=_ENC_LEN[family] + wrapped + 16 if encrypted else 0,
+        stream=stream,
     )
 
 
@@ -57,6 +69,9 @@ SUITES: dict[int, Suite] = {
         _row(0x41, Family.ED25519, encrypted=False),
         _row(0x42, Family.P256, encrypted=False),
         _row(0x43, Family.PQ, encrypted=False),
+        _row(0x81, Family.ED25519, encrypted=True, stream=True),
+        _row(0x82, Family.P256, encrypted=True, stream=True),
+        _row(0x83, Family.PQ, encrypted=True, stream=True),
     )
 }
 _BY_NAME = {s.name: s for s in SUITES.values()}

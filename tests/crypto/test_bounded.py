@@ -316,6 +316,13 @@ def test_overhead_covers_the_largest_envelope_a_sender_makes() -> None:
         rcpts = [] if not suite.encrypted else [
             make_node(f"r{i}", "uav", suite.family).decryption.public() for i in range(64)]
         s = Sender(node.signing, clock=lambda: T0, suite=suite, recipients=rcpts)
+        if suite.stream:
+            # the largest is the KEY envelope (no payload); DATA, with its 64 MACs, is smaller
+            env = s.key_envelope(keyexpr="k" * 1024, content_type="c" * 255)
+            assert len(env) == envelope_overhead(suite), suite.name
+            env = s.seal(b"p" * 10, keyexpr="k" * 1024, content_type="c" * 255)
+            assert len(env) == 10 + 70 + 1024 + 255 + 4 + 16 + 64 * (8 + 16), suite.name
+            continue
         env = s.seal(b"p" * 10, keyexpr="k" * 1024, content_type="c" * 255,
                      include_key=suite.encrypted)
         assert len(env) == 10 + envelope_overhead(suite), suite.name
