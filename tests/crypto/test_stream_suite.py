@@ -1,0 +1,365 @@
+"""Stream-authenticated suites (docs/envelope-v1.md §3.3): signed KEY, AEAD-only DATA.
+
+What they must keep: a DATA envelope is accepted only under a key that a signed
+KEY envelope of its sender announced, bound as that KEY envelope says (key
+expression, content type, recipients, suite); with two or more recipients no
+recipient can forge to another (receiver-specific MACs); replay, freshness and
+the cheap checks stay as for every suite. What they give up is stated and
+tested too: a recipient can forge messages to itself.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable
+
+import pytest
+
+from skyseal.crypto import (
+    Family,
+    Opened,
+    Reason,
+    Receiver,
+    Rejected,
+    Sender,
+    StaticTrust,
+    allow_all,
+    envelope_overhead,
+    suite_by_name,
+)
+from skyseal.crypto._codec import (
+    FIXED_LEN,
+    FLAG_KEYBLOCK,
+    KIND_DATA,
+    SIG_LABEL,
+    nonce_for,
+    pack_header,
+    parse,
+)
+from skyseal.crypto._stream import _mac_digest, receiver_mac
+from skyseal.crypto._suites import SUITES
+from tests.conftest import FakeClock, Node, make_node
+
+KE = "fleet/uav1/cmd/setpoint"
+OTHER_KE = "fleet/uav1/cmd/land"
+CT = "ros2:px4_msgs/msg/TrajectorySetpoint"
+
+
+class Fleet:
+    """A ground sender and ``n`` receivers of one stream-suite stream."""
+
+    def __init__(self, clock: FakeClock, n: int, family: Family = Family.ED25519,
+                 **receiver_kw: object) -> None:
+        self.clock = clock
+        self.suite = suite_by_name(f"{family.value}-stream")
+        self.gcs = make_node("gcs1", "gcs", family)
+        self.uavs = [make_node(f"uav{i}", "uav", family) for i in range(n)]
+        self.trust = StaticTrust([self.gcs.peer(), *(u.peer() for u in self.uavs)])
+        self.sender = Sender(self.gcs.signing, clock=clock, suite=self.suite,
+                             recipients=[u.decryption.public() for u in self.uavs])
+        self.receivers = [self.receiver(u, **receiver_kw) for u in self.uavs]
+
+    def receiver(self, node: Node, **kw: object) -> Receiver:
+        return Receiver(trust=self.trust, authorize=allow_all, clock=self.clock,
+                        decryption_key=node.decryption,
+                        suites=[self.suite, suite_by_name(self.suite.family.value)],
+                        **{"started_at_us": self.clock(), **kw})  # type: ignore[arg-type]  # test-only keyword pass-through
+
+    def key(self, keyexpr: str = KE) -> bytes:
+        env = self.sender.announce(keyexpr=keyexpr, content_type=CT, first=True)
+        assert env is not None
+        return env
+
+    def seal(self, payload: bytes, keyexpr: str = KE) -> bytes:
+        return self.sender.seal(payload, keyexpr=keyexpr, content_type=CT)
+
+
+def reason(rcv: Receiver, env: bytes, keyexpr: str = KE) -> Reason | Opened:
+    try:
+        return rcv.open(env, keyexpr=keyexpr, content_type=CT)
+    except Rejected as exc:
+        return exc.reason
+
+
+def forge(holder: Receiver, template: bytes, payload: bytes, *, sender: Node,
+          keyexpr: str = KE, recipients: bytes | None = None, seq_add: int = 1) -> bytes:
+    """What a recipient can build with the stream key it holds: a DATA envelope with a valid
+    AES-GCM tag under it, and (2+ recipients) the MAC of its own slot; the others random."""
+    p = parse(template, {s.id: s for s in SUITES.values()})
+    entry = holder._key_cache.get(p.sender_id, p.epoch, p.key_id)
+    assert entry is not None, "the holder must hold the key"
+    rcpts = bytes(template[p.rcpt_start : p.rcpt_start + 8 * p.rcpt_count]) \
+        if recipients is None else recipients
+    count = len(rcpts) // 8
+    seq = p.seq + seq_add
+    nonce = nonce_for(p.key_id, seq)
+    header = pack_header(suite=p.suite, kind=KIND_DATA, flags=0, sender_id=p.sender_id,
+                         epoch=p.epoch, seq=seq, timestamp=p.timestamp, key_id=p.key_id,
+                         nonce=nonce, keyexpr=keyexpr.encode(), ctype=p.ctype,
+                         recipients=rcpts, rcpt_count=count, keyblock=b"",
+                         body_len=len(payload) + 16)
+    body = entry.aead.encrypt(nonce, payload, header)
+    macs = b""
+    if count > 1:
+        digest = _mac_digest(header, body)
+        macs = b"".join(receiver_mac(entry.mac_key, digest) if i == entry.mac_index
+                        else os.urandom(16) for i in range(count))
+    del sender  # the sender's signing key is NOT needed: that is the point
+    return header + body + macs
+
+
+# --- the round trip -----------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_every_recipient_opens_after_the_key(clock: FakeClock, family: Family, n: int) -> None:
+    f = Fleet(clock, n, family)
+    key, data = f.key(), f.seal(b"setpoint")
+    for rcv in f.receivers:
+        assert reason(rcv, data) is Reason.UNKNOWN_KEY  # no key yet, and nothing spent
+        opened = reason(rcv, key)
+        assert isinstance(opened, Opened)
+        assert opened.is_key
+        got = reason(rcv, data)  # what waited for its key (a transport holds it) opens
+        assert isinstance(got, Opened)
+        assert got.payload == b"setpoint"
+    data2 = f.seal(b"next")
+    for rcv in f.receivers:
+        opened = reason(rcv, data2)
+        assert isinstance(opened, Opened)
+        assert opened.payload == b"next"
+        assert not opened.is_key
+
+
+def test_data_has_no_signature_and_one_mac_per_recipient_from_two(clock: FakeClock) -> None:
+    one, three = Fleet(clock, 1), Fleet(clock, 3)
+    payload = b"p" * 100
+    # header + key expression + content type + recipients + body_len + payload + GCM tag
+    base = FIXED_LEN + len(KE) + len(CT) + 4 + len(payload) + 16
+    assert len(one.seal(payload)) == base + 8
+    assert len(three.seal(payload)) == base + 3 * 8 + 3 * 16
+    # smaller than the per-message-signed suite's envelope by signature and commitment
+    signed = Sender(one.gcs.signing, clock=clock, suite="ed25519",
+                    recipients=[one.uavs[0].decryption.public()])
+    without_key = signed.seal(payload, keyexpr=KE, content_type=CT, include_key=False)
+    assert len(without_key) == base + 8 + 64 + 32
+
+
+def test_a_key_block_in_data_is_refused(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    with pytest.raises(Exception, match="KEY envelopes only"):
+        f.sender.seal(b"x", keyexpr=KE, content_type=CT, include_key=True)
+    rcv = f.receivers[0]
+    reason(rcv, f.key())
+    data = bytearray(f.seal(b"x"))
+    data[7] = FLAG_KEYBLOCK  # claims a key block it does not carry: structure first
+    assert reason(rcv, bytes(data)) is Reason.MALFORMED
+
+
+def test_a_signature_where_the_macs_go_is_malformed(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    reason(rcv, f.key())
+    data = f.seal(b"x")
+    signed = data + f.gcs.signing.sign(SIG_LABEL + hashlib.sha256(data).digest())
+    assert reason(rcv, signed) is Reason.MALFORMED
+
+
+# --- what a recipient cannot do ------------------------------------------------
+
+
+def test_a_recipient_cannot_forge_to_another(clock: FakeClock) -> None:
+    f = Fleet(clock, 3)
+    key, data = f.key(), f.seal(b"genuine")
+    for rcv in f.receivers:
+        reason(rcv, key)
+        assert isinstance(reason(rcv, data), Opened)
+    insider, victims = f.receivers[0], f.receivers[1:]
+    forged = forge(insider, data, b"land now", sender=f.gcs)
+    for rcv in victims:
+        assert reason(rcv, forged) is Reason.DECRYPT_FAILED
+    # what is given up, stated in the spec: a recipient can forge messages to itself
+    got = reason(insider, forged)
+    assert isinstance(got, Opened)
+    assert got.payload == b"land now"
+    # the forgery advanced no window: the sender's next envelope is accepted everywhere
+    nxt = f.seal(b"after")
+    for rcv in victims:
+        assert isinstance(reason(rcv, nxt), Opened)
+
+
+def test_dropping_the_other_recipients_does_not_drop_the_macs(clock: FakeClock) -> None:
+    """The recipient list is the one the signed KEY envelope bound: an insider cannot
+    re-address a DATA envelope to the victim alone, where no MAC would be checked."""
+    f = Fleet(clock, 2)
+    key, data = f.key(), f.seal(b"genuine")
+    for rcv in f.receivers:
+        reason(rcv, key)
+        reason(rcv, data)
+    insider, victim = f.receivers
+    forged = forge(insider, data, b"land now", sender=f.gcs,
+                   recipients=f.uavs[1].decryption.public().rcpt_id)
+    assert reason(victim, forged) is Reason.DECRYPT_FAILED
+
+
+def test_the_key_expression_is_the_one_the_key_envelope_bound(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    key, data = f.key(), f.seal(b"setpoint")
+    reason(rcv, key)
+    assert isinstance(reason(rcv, data), Opened)
+    # a holder of the key re-binds it to another key the sender may also publish on
+    moved = forge(rcv, data, b"land", sender=f.gcs, keyexpr=OTHER_KE)
+    assert reason(rcv, moved, keyexpr=OTHER_KE) is Reason.DECRYPT_FAILED
+
+
+def test_a_key_serves_only_the_suite_that_announced_it(clock: FakeClock) -> None:
+    """Same sender, epoch, key id and content key, announced by the per-message-signed
+    suite (no MAC keys, nothing bound): a stream DATA envelope under it is refused."""
+    seed = os.urandom(32)
+
+    def rng() -> Callable[[int], bytes]:
+        state = {"n": 0}
+
+        def draw(k: int) -> bytes:
+            out = b""
+            while len(out) < k:
+                out += hashlib.sha256(seed + state["n"].to_bytes(4, "big")).digest()
+                state["n"] += 1
+            return out[:k]
+        return draw
+
+    f = Fleet(clock, 1)
+    uav = f.uavs[0]
+    signed = Sender(f.gcs.signing, clock=clock, suite="ed25519",
+                    recipients=[uav.decryption.public()], rng=rng())
+    stream = Sender(f.gcs.signing, clock=clock, suite=f.suite,
+                    recipients=[uav.decryption.public()], rng=rng())
+    assert (signed.epoch, signed.key_id) == (stream.epoch, stream.key_id)
+    rcv = f.receivers[0]
+    assert isinstance(reason(rcv, signed.seal(b"a", keyexpr=KE, content_type=CT)), Opened)
+    stream.seal(b"b", keyexpr=KE, content_type=CT)  # seq 1 was the signed one's
+    assert reason(rcv, stream.seal(b"c", keyexpr=KE, content_type=CT)) is Reason.DECRYPT_FAILED
+
+
+def test_a_key_envelope_with_a_wrong_commitment_is_not_cached(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    key = bytearray(f.key())
+    sig = f.suite.sig_len
+    key[-sig - 1] ^= 1  # the last byte of the body: the commitment
+    body = bytes(key[:-sig])
+    resigned = body + f.gcs.signing.sign(SIG_LABEL + hashlib.sha256(body).digest())
+    assert reason(rcv, resigned) is Reason.DECRYPT_FAILED
+    assert reason(rcv, f.seal(b"x")) is Reason.UNKNOWN_KEY
+    assert rcv.unwraps == 1
+
+
+@pytest.mark.parametrize("where", ["timestamp", "ciphertext", "tag"])
+def test_tampering_fails_the_tag(clock: FakeClock, where: str) -> None:
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    reason(rcv, f.key())
+    data = bytearray(f.seal(b"payload bytes"))
+    at = {"timestamp": 45, "ciphertext": len(data) - 20,
+          "tag": len(data) - 1}[where]
+    data[at] ^= 1
+    assert reason(rcv, bytes(data)) is Reason.DECRYPT_FAILED
+
+
+# --- freshness and replay --------------------------------------------------------
+
+
+def test_replay_and_over_age_judged_without_a_signature(clock: FakeClock) -> None:
+    f = Fleet(clock, 1, late_checks_burst=0)  # no signature budget at all
+    rcv = f.receivers[0]
+    reason(rcv, f.key())
+    data = f.seal(b"x")
+    assert isinstance(reason(rcv, data), Opened)
+    assert reason(rcv, data) is Reason.REPLAYED
+    late = f.seal(b"late")
+    clock.advance(3)  # max_age is 2 s
+    # the stream key authenticates it: LATE (authentic, first copy), then REPLAYED
+    assert reason(rcv, late) is Reason.LATE
+    assert reason(rcv, late) is Reason.REPLAYED
+    # an over-age one under a key the receiver does not hold: STALE, unauthenticated
+    other = Fleet(clock, 1, late_checks_burst=0)
+    other.key()
+    old = other.seal(b"old")
+    clock.advance(3)
+    fresh_receiver = other.receiver(other.uavs[0], started_at_us=clock() - 10_000_000)
+    assert reason(fresh_receiver, old) is Reason.STALE
+
+
+def test_a_forged_high_sequence_number_does_not_move_the_window(clock: FakeClock) -> None:
+    f = Fleet(clock, 2)
+    key, data = f.key(), f.seal(b"a")
+    for rcv in f.receivers:
+        reason(rcv, key)
+        reason(rcv, data)
+    insider, victim = f.receivers
+    forged = forge(insider, data, b"jump", sender=f.gcs, seq_add=5000)
+    assert reason(victim, forged) is Reason.DECRYPT_FAILED
+    assert isinstance(reason(victim, f.seal(b"b")), Opened)
+
+
+# --- the announcement schedule -------------------------------------------------------
+
+
+def test_announce_schedule(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    s = f.sender
+    kw = {"keyexpr": KE, "content_type": CT}
+    assert s.announce(first=True, **kw) is not None  # a new key: before the first DATA
+    assert s.announce(first=True, **kw) is None      # ... once
+    s.seal(b"1", keyexpr=KE, content_type=CT)
+    # the burst: two more after the data (key_burst 3 in all)
+    assert s.announce(first=False, **kw) is not None
+    assert s.announce(first=False, **kw) is not None
+    assert s.announce(first=False, **kw) is None
+    clock.advance(0.25)  # key_repeat_seconds
+    assert s.announce(first=False, **kw) is not None
+    assert s.announce(first=False, **kw) is None
+    clock.advance(600)  # rotate_after_seconds: the next first=True rotates and announces
+    kid = s.key_id
+    assert s.announce(first=True, **kw) is not None
+    assert s.key_id == kid + 1
+    # other suites never announce this way
+    signed = Sender(f.gcs.signing, clock=clock, suite="ed25519",
+                    recipients=[f.uavs[0].decryption.public()])
+    assert signed.announce(first=True, **kw) is None
+
+
+def test_a_rotation_delivers_across_the_boundary(clock: FakeClock) -> None:
+    f = Fleet(clock, 3)
+    got: list[list[bytes]] = [[] for _ in f.receivers]
+    for i in range(6):
+        if i == 3:
+            clock.advance(601)
+        envs = []
+        pre = f.sender.announce(keyexpr=KE, content_type=CT, first=True)
+        if pre is not None:
+            envs.append(pre)
+        envs.append(f.seal(b"%d" % i))
+        post = f.sender.announce(keyexpr=KE, content_type=CT, first=False)
+        if post is not None:
+            envs.append(post)
+        for rcv, out in zip(f.receivers, got, strict=True):
+            for env in envs:
+                opened = reason(rcv, env)
+                assert isinstance(opened, Opened), opened
+                if not opened.is_key:
+                    out.append(opened.payload)
+    assert all(out == [b"%d" % i for i in range(6)] for out in got)
+    assert all(rcv.unwraps == 2 for rcv in f.receivers)
+    assert all(rcv.has_key(f.gcs.signing.public().sender_id, f.sender.epoch, f.sender.key_id)
+               for rcv in f.receivers)
+
+
+def test_overhead_of_the_stream_suites() -> None:
+    # the KEY envelope is the larger: the signature, the commitment, 64 wraps of 64 bytes
+    assert envelope_overhead(suite_by_name("ed25519-stream")) == \
+        70 + 1024 + 255 + 4 + 64 + 32 + 64 * (8 + 32 + 64 + 16)
+    assert {s.name for s in SUITES.values() if s.stream} == \
+        {"ed25519-stream", "p256-stream", "pq-stream"}
