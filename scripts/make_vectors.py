@@ -18,6 +18,7 @@ import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from skyseal.crypto import (
     DecryptionKey,
@@ -27,8 +28,17 @@ from skyseal.crypto import (
     SigningKey,
     suite_by_name,
 )
-from skyseal.crypto._codec import FIXED_LEN, SIG_LABEL
-from skyseal.crypto._stream import envelope_overhead
+from skyseal.crypto._codec import (
+    FIXED_LEN,
+    FLAG_KEYBLOCK,
+    KIND_DATA,
+    SIG_LABEL,
+    nonce_for,
+    pack_header,
+    parse,
+)
+from skyseal.crypto._stream import _mac_digest, envelope_overhead, receiver_mac
+from skyseal.crypto._suites import SUITES
 
 T0 = 1_800_000_000_000_000  # the vectors' clock, µs since the Unix epoch
 KE = "fleet/uav1/cmd/setpoint"
@@ -274,6 +284,7 @@ def build() -> dict[str, object]:
         "(O = 7097 for ed25519): too_large on its length, never parsed or hashed")
     add("malformed-at-size-limit", head + bytes(limit - len(head)), expect="malformed",
         max_payload=1024, note="the same at exactly max_payload + O: parsed, trailing bytes")
+    stream_vectors(add, fams, gsk, udk=udk, u2dk=u2dk, clock=clock)
     return {
         "spec": "docs/envelope-v1.md",
         "clock_us": T0,
@@ -285,6 +296,89 @@ def build() -> dict[str, object]:
         "keys": keys,
         "vectors": vectors,
     }
+
+
+def stream_vectors(add: Callable[..., None], fams: dict[Family, Any], gsk: SigningKey, *,
+                   udk: DecryptionKey, u2dk: DecryptionKey, clock: Clock) -> None:
+    """The stream-authenticated suites (spec §3.3): signed KEY, AEAD-only DATA."""
+    clock.now = T0
+    for fam in Family:
+        (sk, _), (_, dk) = fams[fam]
+        suite = f"{fam.value}-stream"
+        s = Sender(sk, clock=clock, suite=suite, recipients=[dk.public()],
+                   rng=derive(f"valid/{suite}"))
+        key = s.announce(keyexpr=KE, content_type=CT, first=True)
+        assert key is not None
+        payload = f"setpoint via {suite}".encode()
+        rcv = f"uav1/{fam.value}"
+        add(f"key-{suite}", key, expect="ok", receiver=rcv, payload=b"", suites=[suite],
+            note="the signed KEY envelope: key block, and the key commitment as its body")
+        add(f"valid-{suite}", s.seal(payload, keyexpr=KE, content_type=CT), expect="ok",
+            receiver=rcv, payload=payload, content_type=CT, suites=[suite],
+            before=[f"key-{suite}"], note="AES-256-GCM only: no signature, one recipient")
+    st = ["ed25519-stream"]
+    # two recipients: receiver-specific MACs
+    two = Sender(gsk, clock=clock, suite="ed25519-stream",
+                 recipients=[udk.public(), u2dk.public()], rng=derive("stream/two"))
+    key2 = two.announce(keyexpr=KE, content_type=CT, first=True)
+    assert key2 is not None
+    add("key-stream-two", key2, expect="ok", payload=b"", suites=st)
+    data2 = two.seal(b"to both", keyexpr=KE, content_type=CT)
+    add("valid-stream-two", data2, expect="ok", payload=b"to both", content_type=CT,
+        suites=st, before=["key-stream-two"], note="two recipients: two 16-byte MACs")
+    add("stream-unknown-key", two.seal(b"x", keyexpr=KE, content_type=CT),
+        expect="unknown_key", suites=st, note="no KEY envelope seen: nothing authenticated")
+
+    def forge(payload: bytes, *, recipients: bytes | None = None, keyexpr: str = KE,
+              seq: int = 50) -> bytes:
+        """What uav2, a recipient that holds the stream key and its own MAC key, can make."""
+        p = parse(data2, {x.id: x for x in SUITES.values()})
+        rc = bytes(data2[p.rcpt_start : p.rcpt_start + 16]) if recipients is None \
+            else recipients
+        nonce = nonce_for(p.key_id, seq)
+        header = pack_header(suite=p.suite, kind=KIND_DATA, flags=0, sender_id=p.sender_id,
+                             epoch=p.epoch, seq=seq, timestamp=p.timestamp, key_id=p.key_id,
+                             nonce=nonce, keyexpr=keyexpr.encode(), ctype=p.ctype,
+                             recipients=rc, rcpt_count=len(rc) // 8, keyblock=b"",
+                             body_len=len(payload) + 16)
+        aead = two._aead
+        assert aead is not None
+        body = aead.encrypt(nonce, payload, header)
+        if len(rc) == 8:
+            return header + body
+        digest = _mac_digest(header, body)
+        mine = next(i for i in range(2) if rc[8 * i : 8 * i + 8] == u2dk.public().rcpt_id)
+        macs = b"".join(receiver_mac(two._mac_keys[i], digest) if i == mine
+                        else hashlib.sha256(b"guess").digest()[:16] for i in range(2))
+        return header + body + macs
+
+    add("stream-forged-by-recipient", forge(b"land now"), expect="decrypt_failed",
+        suites=st, before=["key-stream-two"],
+        note="made by the other recipient with the stream key: its own MAC right, ours not")
+    add("stream-readdressed", forge(b"land now", recipients=udk.public().rcpt_id),
+        expect="decrypt_failed", suites=st, before=["key-stream-two"],
+        note="the other recipient drops itself from the list (R = 1, no MACs): the list is "
+        "not the one the KEY envelope bound")
+    add("stream-moved-keyexpr", forge(b"land", keyexpr="fleet/uav1/cmd/land"),
+        expect="decrypt_failed", keyexpr="fleet/uav1/cmd/land", suites=st,
+        before=["key-stream-two"], note="valid tag and MACs under the key, on another key "
+        "expression than the KEY envelope bound")
+    flagged = bytearray(data2)
+    flagged[7] = FLAG_KEYBLOCK
+    add("stream-keyblock-in-data", bytes(flagged), expect="malformed", suites=st,
+        note="a stream DATA envelope may never carry a key block")
+    bad_key = bytearray(key2)
+    bad_key[-65] ^= 1  # the last byte of the body: the commitment
+    add("stream-key-bad-commitment", resign(bytes(bad_key), gsk, 64), expect="decrypt_failed",
+        suites=st, note="signed by the sender, but its body is not the commitment of the key "
+        "it wraps: nothing is cached")
+    clock.now = T0 - 3_000_000
+    late = two.seal(b"late", keyexpr=KE, content_type=CT)
+    add("stream-late", late, expect="late", suites=st, before=["key-stream-two"],
+        late_checks_burst=0, started_at_us=T0 - 10_000_000,
+        note="3 s old, authenticated by the held stream key: LATE without a signature "
+        "check (no late budget needed)")
+    clock.now = T0
 
 
 def main() -> int:
