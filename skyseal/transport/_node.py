@@ -171,12 +171,20 @@ class Stamps:
         received: when Zenoh handed the sample to the node's callback.
         taken: when its opening began (after any wait in its stream's queue).
         handed: when it was opened (verified, decrypted) and handed to the handler.
+        received_ns: ``received`` as ``CLOCK_MONOTONIC`` ns (:func:`time.monotonic_ns`),
+            comparable with any process's monotonic stamps on the same host (0 when
+            not recorded).
+        taken_ns: ``taken`` likewise.
+        handed_ns: ``handed`` likewise.
     """
 
     source: float
     received: float
     taken: float
     handed: float
+    received_ns: int = 0
+    taken_ns: int = 0
+    handed_ns: int = 0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -1008,11 +1016,12 @@ class SecureNode:
                    source: float = math.nan) -> None:
         """Zenoh callback: feed the core, run what it says. Never blocks on the network."""
         try:
+            now = time.monotonic_ns() / 1e9
             with self._cond:
                 if st.closed:
                     return
                 before = self._core.wakeups
-                actions = self._core.feed(st.id, keyexpr, data, time.monotonic(), source)
+                actions = self._core.feed(st.id, keyexpr, data, now, source)
                 if self._core.wakeups != before:  # queued or held: the worker has work
                     self._cond.notify()
             if actions:
@@ -1096,8 +1105,10 @@ class SecureNode:
         stamps = None
         if action is not None and self.options.stage_stamps:
             off = self._wall_offset
+            handed = time.monotonic_ns()
             stamps = Stamps(action.source, action.received + off, action.taken + off,
-                            time.monotonic() + off)
+                            handed / 1e9 + off, round(action.received * 1e9),
+                            round(action.taken * 1e9), handed)
         message = Message._from(opened, stamps)
         if st.handler is not None:
             with st.delivering:

@@ -165,7 +165,8 @@ class SecurePublisher:
 
     __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
                  "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
-                 "_sender_options", "_wire", "express", "keyexpr", "priority", "suite")
+                 "_sender_options", "_stamped", "_wire", "express", "keyexpr", "priority",
+                 "stamps", "suite")
 
     def __init__(self, node: SecureNode, keyexpr: str, *, content_type: str, suite: Suite,
                  recipients: tuple[EncryptionKey, ...] | None,
@@ -194,6 +195,12 @@ class SecurePublisher:
         self._refresh_at = 0.0
         self._key_cache: tuple[int, tuple[int, ...], float, tuple[bytes, ...]] | None = None
         self._buffer = bytearray()  # large envelopes are built here, under _wire
+        self._stamped = node.options.stage_stamps
+        self.stamps: tuple[int, int] | None = None
+        """With ``NodeOptions(stage_stamps=True)``: ``(sealed, put)`` of the last
+        :meth:`put`, ``CLOCK_MONOTONIC`` ns (:func:`time.monotonic_ns`) when the
+        envelope was sealed and when Zenoh's put returned; else ``None``. For
+        latency accounting from the thread that put (``skyseal bench transport``)."""
         if not suite.encrypted or recipients is not None:
             self._sender = self._new_sender(recipients or ())  # fails early on bad options
         self._pub: Publisher = node.session.publisher(keyexpr, block=block, priority=priority,
@@ -301,7 +308,12 @@ class SecurePublisher:
                     envelope = sender.seal(payload, keyexpr=self.keyexpr,
                                            content_type=self._content_type)
                 seq = sender.seq
-            self._pub.put(envelope)
+            if self._stamped:
+                sealed = time.monotonic_ns()
+                self._pub.put(envelope)
+                self.stamps = (sealed, time.monotonic_ns())
+            else:
+                self._pub.put(envelope)
         self._node.metrics.add("published")
         return seq
 

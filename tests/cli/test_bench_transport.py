@@ -72,9 +72,12 @@ def test_bench_transport_json_has_every_comparison() -> None:
         assert all(0 < p50 <= p99 for p50, p99 in pacing[mode].values())
     assert len(report["config"]["load_before"]) == 3
     targets = [t["target"] for t in report["targets"]]
-    # no 1 MiB payload: that target is not evaluated; the others once per receive mode
-    assert len(targets) == 5
-    assert sum("ed25519+inline" in t for t in targets) == 2
+    # no 1 MiB payload: that target is not evaluated; the others once per receive mode;
+    # one-way against the signed floor for each signed suite, receiver throughput ed25519
+    assert len(targets) == 10
+    assert sum("ed25519+inline" in t for t in targets) == 4
+    assert {r["candidate"] for r in report["oneway"]} == {
+        "zenoh", "zenoh+sign", "zenoh+aead", "ed25519", "ed25519+inline", "ed25519-signed"}
     assert any("latency" in t for t in targets)
     assert any("recipients" in t for t in targets)
     assert all(isinstance(t["met"], bool) for t in report["targets"])

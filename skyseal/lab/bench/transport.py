@@ -92,6 +92,15 @@ _WAIT_S: Final = 10.0               # longest wait for one acknowledgement or ec
 _READY_S: Final = 60.0
 _WINDOW_BYTES: Final = 8 * 1024 * 1024
 _MAX_WINDOW: Final = 192            # < NodeOptions.queue_size (256): no drop at the receiver
+_OW: Final = struct.Struct("<QQQQQ")  # one-way report: seq, deliver, callback, taken, opened
+_SIGNED_LEN: Final = 53             # the bare-signature floor signs this many bytes
+FLOORS: Final = ("zenoh+sign", "zenoh+aead")
+"""One-way floors on the baseline's sessions: a bare Ed25519 signature (driver) and
+verification (responder callback) of 53 bytes; AES-256-GCM with a key set once."""
+STAGES: Final = ("seal", "put", "callback", "taken", "open", "deliver")
+"""One-way stages, ns after the driver's stamp just before ``put()``: sealed, Zenoh's
+put returned (driver); the node's callback entered, its opening began (after any
+queue), it was opened, the handler entered (responder)."""
 
 
 def _ke(cand: str, leaf: str) -> str:
@@ -149,12 +158,12 @@ def _family(cand: str) -> str | None:
 _GRANTS: Final = """
 [[grant]]
 role = "bench-a"
-publish = ["bench/*/ping", "bench/*/d/*"]
+publish = ["bench/*/ping", "bench/*/d/*", "bench/*/ow"]
 subscribe = ["bench/*/pong"]
 [[grant]]
 role = "bench-b"
 publish = ["bench/*/pong"]
-subscribe = ["bench/*/ping", "bench/*/d/*"]
+subscribe = ["bench/*/ping", "bench/*/d/*", "bench/*/ow"]
 """
 
 
@@ -235,7 +244,7 @@ def _responder_node(cand: str, session: Any, ident: Any, *, trust: Any, store: A
 
     # a throwaway in-memory fleet and no key service: trust is static, said so explicitly
     node = SecureNode(session, ident, trust, authorizer, policies=store,
-                      options=NodeOptions(static_trust=True))
+                      options=NodeOptions(static_trust=True, stage_stamps=True))
     ack = session.publisher(_ke(cand, "ack"), block=True)
 
     def bad() -> int:
@@ -252,7 +261,51 @@ def _responder_node(cand: str, session: Any, ident: Any, *, trust: Any, store: A
 
     node.subscriber(_ke(cand, "ping"), echo, suites=[suite], inline=inline)
     node.subscriber(_ke(cand, "d/*"), lambda m: sink(m.payload), suites=[suite], inline=inline)
+    report = session.publisher(_ke(cand, "owr"), block=True)
+
+    def arrived(m: Any) -> None:
+        t = time.monotonic_ns()  # the handler's entry: "deliver"
+        st = m.stamps
+        report.put(_OW.pack(_seq_of(m.payload), t, st.received_ns, st.taken_ns, st.handed_ns))
+
+    node.subscriber(_ke(cand, "ow"), arrived, suites=[suite], inline=inline)
     return node
+
+
+def _raw_oneway(session: Any, oneway: dict[str, str]) -> None:
+    """The one-way floors on the baseline session: plain, bare verify, AES-GCM open.
+
+    Each callback stamps the arrival once its work is done (the sample is then
+    what a handler could use) and reports it on ``bench/zenoh/owr``.
+    """
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415
+
+    from skyseal.crypto import SigningKey  # noqa: PLC0415
+
+    report = session.publisher(_ke(BASELINE, "owr"), block=True)
+    vk = SigningKey.from_pem(oneway["sk"].encode()).public()
+    aead = AESGCM(bytes.fromhex(oneway["aead"]))
+
+    def plain(_k: str, data: bytes) -> None:
+        t = time.monotonic_ns()
+        report.put(_OW.pack(_seq_of(data), t, t, t, t))
+
+    def signed(_k: str, data: bytes) -> None:
+        t0 = time.monotonic_ns()
+        body, sig = data[:-64], data[-64:]
+        if vk.verify(sig, body[:_SIGNED_LEN]):
+            t = time.monotonic_ns()
+            report.put(_OW.pack(_seq_of(body), t, t0, t0, t))
+
+    def sealed(_k: str, data: bytes) -> None:
+        t0 = time.monotonic_ns()
+        body = aead.decrypt(data[:12], data[12:], None)
+        t = time.monotonic_ns()
+        report.put(_OW.pack(_seq_of(body), t, t0, t0, t))
+
+    session.subscribe(_ke(BASELINE, "ow"), plain)
+    session.subscribe(_ke(BASELINE, "ow-sign"), signed)
+    session.subscribe(_ke(BASELINE, "ow-aead"), sealed)
 
 
 def _raw_echo(pong: Any) -> Callable[[str, bytes], None]:
@@ -311,6 +364,8 @@ def _responder() -> int:
                 sink = _Sink(ack, lambda: 0)
                 session.subscribe(_ke(cand, "ping"), _raw_echo(pong))
                 session.subscribe(_ke(cand, "d/*"), _raw_sink(sink))
+                if cand == BASELINE:
+                    _raw_oneway(session, doc["oneway"])
             else:
                 nodes.append(_responder_node(cand, session, idents[fam], trust=trust,
                                              store=store, authorizer=authorizer))
@@ -376,6 +431,25 @@ class _Pongs:
             return None
 
 
+class _Reports:
+    """The latest one-way report of one candidate's responder (seq → its stamps)."""
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.last: tuple[int, ...] = (-1, 0, 0, 0, 0)
+
+    def on_report(self, data: bytes) -> None:
+        with self.cond:
+            self.last = _OW.unpack(data)
+            self.cond.notify_all()
+
+    def wait_for(self, seq: int, timeout: float) -> tuple[int, ...] | None:
+        with self.cond:
+            if self.cond.wait_for(lambda: self.last[0] == seq, timeout):
+                return self.last
+            return None
+
+
 @dataclass
 class _Cand:
     """The driver side of one candidate."""
@@ -384,6 +458,8 @@ class _Cand:
     session: Any
     ping: Any  # .put(bytes)
     data: dict[str, Any]  # tag -> publisher (.put(bytes))
+    ow: dict[str, Any] = field(default_factory=dict)  # one-way candidate -> publisher
+    reports: _Reports = field(default_factory=_Reports)
     acks: _Acks = field(default_factory=_Acks)
     pongs: _Pongs = field(default_factory=_Pongs)
     node: Any = None
@@ -422,15 +498,22 @@ def _declare_driver(c: _Cand, ident: Any, fleet: Any, dummies: Sequence[Any]) ->
 
     cand, session = c.name, c.session
     session.subscribe(_ke(cand, "ack"), lambda _k, d: c.acks.on_ack(d))
+    session.subscribe(_ke(cand, "owr"), lambda _k, d: c.reports.on_report(d))
     if ident is None:
         c.ping = session.publisher(_ke(cand, "ping"))
         c.data["data"] = session.publisher(_ke(cand, "d/data"), block=True)
         session.subscribe(_ke(cand, "pong"), lambda _k, d: c.pongs.on_pong(d))
+        if cand == BASELINE:
+            for name, leaf in ((BASELINE, "ow"), (FLOORS[0], "ow-sign"),
+                               (FLOORS[1], "ow-aead")):
+                c.ow[name] = session.publisher(_ke(cand, leaf))
         return
+    # no key service; stage stamps for the one-way table (both ends)
     node = c.node = SecureNode(session, ident, fleet.trust, fleet.authorizer,
                                policies=fleet.policies,
-                               options=NodeOptions(static_trust=True))  # no key service
+                               options=NodeOptions(static_trust=True, stage_stamps=True))
     suite = _suite(cand)
+    c.ow[cand] = node.publisher(_ke(cand, "ow"), suite=suite)
     c.ping = node.publisher(_ke(cand, "ping"), suite=suite)
     c.data["data"] = node.publisher(_ke(cand, "d/data"), suite=suite, block=True)
     node.subscriber(_ke(cand, "pong"), lambda m: c.pongs.on_pong(m.payload), suites=[suite],
@@ -509,6 +592,34 @@ class PacingRow:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class OneWayRow:
+    """One-way latency of one candidate, µs: the responder's handler entry minus the
+    driver's stamp just before ``put()`` (one ``CLOCK_MONOTONIC`` for both processes),
+    at 50 Hz and back to back; added = minus zenoh's, same payload, same run.
+
+    ``stages``: per :data:`STAGES` name, ``(p50, p99)`` µs after the same stamp at
+    50 Hz; ``stages_b2b`` back to back (SecureNode candidates; the floors have
+    ``put``, ``callback``, ``open`` and ``deliver``, plain zenoh ``put`` and ``deliver``).
+    """
+
+    payload: str
+    size: int
+    candidate: str
+    samples: int
+    lost: int
+    p50_us: float
+    p99_us: float
+    added_p50_us: float
+    added_p99_us: float
+    b2b_p50_us: float
+    b2b_p99_us: float
+    added_b2b_p50_us: float
+    added_b2b_p99_us: float
+    stages: dict[str, tuple[float, float]]
+    stages_b2b: dict[str, tuple[float, float]]
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Report:
     """Everything ``skyseal bench transport`` measured."""
 
@@ -517,10 +628,12 @@ class Report:
     recipients: tuple[ThroughputRow, ...]
     pacing: tuple[PacingRow, ...]
     config: dict[str, Any]
+    oneway: tuple[OneWayRow, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         return {"config": self.config,
                 "latency": [asdict(r) for r in self.latency],
+                "oneway": [asdict(r) for r in self.oneway],
                 "throughput": [asdict(r) for r in self.throughput],
                 "recipients": [asdict(r) for r in self.recipients],
                 "pacing": [asdict(r) for r in self.pacing]}
@@ -565,6 +678,149 @@ def _ping_round(c: _Cand, base: bytes, n: int, rtts: list[float], *, paced: bool
         else:
             rtts.append((t1 - t0) / 1000)
     return lost
+
+
+@dataclass
+class _OneWay:
+    """The driver side of one one-way candidate: how it sends, where it is reported."""
+
+    name: str
+    cand: _Cand
+    send: Callable[[bytes], tuple[int, int, int]]  # payload -> (t0, sealed, put) ns
+    paced: list[tuple[int, ...]] = field(default_factory=list)
+    b2b: list[tuple[int, ...]] = field(default_factory=list)
+    lost: int = 0
+
+
+def _oneway_senders(drivers: Sequence[_Cand], oneway: dict[str, str]) -> list[_OneWay]:
+    """Plain zenoh, the two floors, then every SecureNode candidate, in that order."""
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415
+
+    from skyseal.crypto import SigningKey  # noqa: PLC0415
+
+    ns = time.monotonic_ns
+    out: list[_OneWay] = []
+    base = next(d for d in drivers if d.name == BASELINE)
+    sk = SigningKey.from_pem(oneway["sk"].encode())
+    aead = AESGCM(bytes.fromhex(oneway["aead"]))
+    nonce = iter(range(1, 2**63))
+
+    def plain(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
+        def send(data: bytes) -> tuple[int, int, int]:
+            t0 = ns()
+            pub.put(data)
+            t1 = ns()
+            return t0, t1, t1
+        return send
+
+    def signed(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
+        def send(data: bytes) -> tuple[int, int, int]:
+            t0 = ns()
+            env = data + sk.sign(data[:_SIGNED_LEN])
+            t1 = ns()
+            pub.put(env)
+            return t0, t1, ns()
+        return send
+
+    def sealed(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
+        def send(data: bytes) -> tuple[int, int, int]:
+            t0 = ns()
+            iv = next(nonce).to_bytes(12, "big")
+            env = iv + aead.encrypt(iv, data, None)
+            t1 = ns()
+            pub.put(env)
+            return t0, t1, ns()
+        return send
+
+    def secure(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
+        def send(data: bytes) -> tuple[int, int, int]:
+            t0 = ns()
+            pub.put(data)
+            sealed_at, put_at = pub.stamps
+            return t0, sealed_at, put_at
+        return send
+
+    out.append(_OneWay(BASELINE, base, plain(base.ow[BASELINE])))
+    out.append(_OneWay(FLOORS[0], base, signed(base.ow[FLOORS[0]])))
+    out.append(_OneWay(FLOORS[1], base, sealed(base.ow[FLOORS[1]])))
+    out.extend(_OneWay(d.name, d, secure(d.ow[d.name])) for d in drivers if d.node is not None)
+    return out
+
+
+def _oneway_round(o: _OneWay, base: bytes, n: int, *, paced: bool) -> None:
+    """``n`` samples (at 50 Hz if ``paced``), each once the last one was reported."""
+    period = 1.0 / RATE_HZ
+    due = time.perf_counter()
+    into = o.paced if paced else o.b2b
+    for _ in range(n):
+        if paced:
+            due += period
+            delay = due - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                due = time.perf_counter()
+        seq = o.cand.next_seq()
+        t0, sealed, put = o.send(_stamp(base, seq, 0))
+        rep = o.cand.reports.wait_for(seq, 1.0)
+        if rep is None:
+            o.cand.check_alive()
+            o.lost += 1
+            continue
+        _seq, deliver, callback, taken, opened = rep
+        into.append((t0, sealed, put, callback, taken, opened, deliver))
+
+
+def _oneway(p: str, base: bytes, drivers: Sequence[_Cand], oneway: dict[str, str], *,
+            count: int, block: int, say: Callable[[str], None]) -> list[OneWayRow]:
+    """One-way latency and its stages for every one-way candidate, interleaved."""
+    ows = _oneway_senders(drivers, oneway)
+    for o in ows:  # until one is reported (declarations propagated, keys known)
+        deadline = time.monotonic() + _READY_S / 2
+        while True:
+            seq = o.cand.next_seq()
+            o.send(_stamp(base, seq, 0))
+            if o.cand.reports.wait_for(seq, 0.2) is not None:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"candidate {o.name}: no one-way report from the responder")
+    per_round = max(1, min(block, count))
+    rounds = math.ceil(count / per_round)
+    for r in range(rounds):
+        if r % 10 == 0:
+            say(f"bench transport: one-way {p} ({len(base)} B), round {r + 1}/{rounds}")
+        for o in _turn(ows, r):
+            _oneway_round(o, base, per_round, paced=True)
+            _oneway_round(o, base, per_round, paced=False)
+
+    def e2e(rows: list[tuple[int, ...]]) -> list[float]:
+        return [(x[6] - x[0]) / 1000 for x in rows]
+
+    def stages(rows: list[tuple[int, ...]], secure: bool, floor: bool
+               ) -> dict[str, tuple[float, float]]:
+        names = STAGES if secure else (("put", "callback", "open", "deliver") if floor
+                                       else ("put", "deliver"))
+        out = {}
+        for name in names:
+            i = STAGES.index(name) + 1
+            v = [(x[i] - x[0]) / 1000 for x in rows]
+            out[name] = (pct(v, 50), pct(v, 99))
+        return out
+
+    z = e2e(ows[0].paced)
+    zb = e2e(ows[0].b2b)
+    z50, z99, zb50, zb99 = pct(z, 50), pct(z, 99), pct(zb, 50), pct(zb, 99)
+    rows = []
+    for o in ows:
+        v, vb = e2e(o.paced), e2e(o.b2b)
+        secure, floor = o.cand.node is not None, o.name in FLOORS
+        rows.append(OneWayRow(
+            payload=p, size=len(base), candidate=o.name, samples=len(v), lost=o.lost,
+            p50_us=pct(v, 50), p99_us=pct(v, 99), added_p50_us=pct(v, 50) - z50,
+            added_p99_us=pct(v, 99) - z99, b2b_p50_us=pct(vb, 50), b2b_p99_us=pct(vb, 99),
+            added_b2b_p50_us=pct(vb, 50) - zb50, added_b2b_p99_us=pct(vb, 99) - zb99,
+            stages=stages(o.paced, secure, floor), stages_b2b=stages(o.b2b, secure, floor)))
+    return rows
 
 
 def _blast(c: _Cand, tag: str, base: bytes, *, seconds: float, acc: _Acc, rnd: int) -> None:
@@ -767,6 +1023,7 @@ def run(
     seconds: float = 0.5,
     rounds: int = 4,
     recipient_rounds: int = 12,
+    oneway: int | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> Report:
     """Measure every candidate on every payload, interleaved round by round.
@@ -783,12 +1040,15 @@ def run(
         rounds: throughput rounds.
         recipient_rounds: rounds of the receiver-cost series, ``seconds / 2``
             each (0: skip it); it needs the default suite and the setpoint.
+        oneway: one-way samples per candidate at 50 Hz (as many again back to
+            back), on the setpoint (else the first payload); default twice the
+            setpoint's pings; 0 skips the one-way series.
         progress: called with progress lines.
 
     Raises:
         RuntimeError: the responder process failed or a candidate never answered.
     """
-    from skyseal.crypto import DecryptionKey, Family  # noqa: PLC0415
+    from skyseal.crypto import DecryptionKey, Family, SigningKey  # noqa: PLC0415
     from skyseal.lab.bench.crypto import PAYLOADS as BODIES  # noqa: PLC0415
 
     say = progress or (lambda _m: None)
@@ -805,10 +1065,16 @@ def run(
     throughput: list[ThroughputRow] = []
     rcpt_rows: list[ThroughputRow] = []
     pacing: list[PacingRow] = []
+    ow_rows: list[OneWayRow] = []
+    ow_payload = "setpoint" if "setpoint" in bodies else next(iter(bodies), None)
+    ow_count = 2 * counts.get("setpoint", 300) if oneway is None else oneway
     try:
         say(f"bench transport: keys and link certificates for {', '.join(cands)}")
         fleet, mine, doc = _material(cands, tmp / "tls", ports)
         doc["ports"] = ports
+        # the floors' throwaway keys (the responder verifies and decrypts with them)
+        doc["oneway"] = {"sk": SigningKey.generate(Family.ED25519).to_pem().decode(),
+                         "aead": os.urandom(32).hex()}
         dummies = [DecryptionKey.generate(Family.ED25519).public()
                    for _ in range(max(RECIPIENTS) - 1)]
         responder = _start_responder(doc)
@@ -825,6 +1091,9 @@ def run(
                                         dummies=dummies))
             drivers[-1].alive = responder.alive
         say("bench transport: sessions connected; warming up")
+        if ow_payload is not None and ow_count > 0:
+            ow_rows = _oneway(ow_payload, bodies[ow_payload], drivers, doc["oneway"],
+                              count=ow_count, block=ping_block, say=say)
         for p in payloads:
             latency.extend(_latency(p, bodies[p], drivers, count=counts[p],
                                     ping_block=ping_block, say=say))
@@ -850,6 +1119,7 @@ def run(
         shutil.rmtree(tmp, ignore_errors=True)
     config = {
         "rate_hz": RATE_HZ, "pings": counts, "ping_block": ping_block,
+        "oneway": {"payload": ow_payload, "samples": ow_count},
         "throughput_seconds": seconds, "rounds": rounds, "recipient_rounds": recipient_rounds,
         "windows": {p: dict(zip(("window", "ack_every"), _window(len(b)), strict=True))
                     for p, b in bodies.items()},
@@ -860,7 +1130,8 @@ def run(
         "cpus": os.cpu_count(),
     }
     return Report(latency=tuple(latency), throughput=tuple(throughput),
-                  recipients=tuple(rcpt_rows), pacing=tuple(pacing), config=config)
+                  recipients=tuple(rcpt_rows), pacing=tuple(pacing), config=config,
+                  oneway=tuple(ow_rows))
 
 
 def _latency(p: str, base: bytes, drivers: Sequence[_Cand], *, count: int, ping_block: int,
@@ -956,6 +1227,28 @@ def format_report(rep: Report) -> str:
         f"{r.added_p50_us:>7.0f}{r.added_p99_us:>7.0f} | {r.oneway_b2b_p50_us:>8.0f}"
         f"{r.oneway_b2b_p99_us:>8.0f}{r.added_b2b_p50_us:>7.0f}{r.added_b2b_p99_us:>7.0f}"
         for r in rep.latency)
+    if rep.oneway:
+        r0 = rep.oneway[0]
+        head = (f"{'candidate':<22}{'n':>4}{'lost':>5} | {'p50':>7}{'p99':>7}{'+p50':>7}"
+                f"{'+p99':>7} | {'b2b p50':>8}{'p99':>7}{'+p50':>7}{'+p99':>7}")
+        out += ["", f"one-way latency, µs ({r0.payload}, {r0.size} B): the responder's handler "
+                    "entry minus the driver's stamp before put(), one CLOCK_MONOTONIC; "
+                    f"{RATE_HZ:.0f} Hz and back to back, interleaved; + = minus zenoh's",
+                head, "-" * len(head)]
+        out.extend(
+            f"{w.candidate:<22}{w.samples:>4}{w.lost:>5} | {w.p50_us:>7.0f}{w.p99_us:>7.0f}"
+            f"{w.added_p50_us:>7.0f}{w.added_p99_us:>7.0f} | {w.b2b_p50_us:>8.0f}"
+            f"{w.b2b_p99_us:>7.0f}{w.added_b2b_p50_us:>7.0f}{w.added_b2b_p99_us:>7.0f}"
+            for w in rep.oneway)
+        head = f"{'candidate':<22}{'':<9}" + "".join(f"{k:>10}" for k in STAGES)
+        out += ["", "one-way stages, µs after the driver's stamp (same samples): seal, put "
+                    "returned, node callback, opening began, opened, handler entered",
+                head, "-" * len(head)]
+        for w in rep.oneway:
+            for label, d, i in (("50Hz p50", w.stages, 0), ("50Hz p99", w.stages, 1),
+                                ("b2b p50", w.stages_b2b, 0)):
+                out.append(f"{w.candidate:<22}{label:<9}" + "".join(
+                    f"{d[k][i]:>10.0f}" if k in d else f"{'':>10}" for k in STAGES))
     head = (f"{'payload':<11}{'candidate':<15}{'samples/s':>10}{'MB/s':>8}{'×zenoh':>7} |"
             f" {'rx µs':>7}{'tx µs':>7}{'rx csw':>7} | {'sent':>7}{'lost':>5}")
     out += ["", "throughput without loss: BLOCK, flow-controlled, counted at the receiver "
@@ -1017,12 +1310,58 @@ def targets(rep: Report) -> list[tuple[str, bool, str]]:
             out.append((f"1 MiB frames ≥0.5× zenoh throughput, no loss ({cand})",
                         t.ratio >= 0.5 and _clean(t),
                         f"{t.ratio:.2f}× ({t.mb_per_s:.0f} MB/s)"))
+    out += _oneway_targets(rep)
+    for cand in thr_cands(rep):
+        t = thr[("setpoint", cand)]
+        need = 0.5 if _is_stream(cand) else 0.25
+        out.append((f"receiver throughput ≥{need}× zenoh's, no loss (setpoint, {cand})",
+                    t.ratio >= need and _clean(t), f"{t.ratio:.2f}× ({t.samples_per_s:,.0f}/s)"))
     if rep.recipients:
         last = rep.recipients[-1]
         out.append((f"receiver cost flat: {last.recipients} recipients ≤1.2× 1 recipient",
                     last.ratio <= 1.2 and all(_clean(x) for x in rep.recipients),
                     f"{last.ratio:.2f}× ({rep.recipients[0].rx_cpu_us:.1f} → "
                     f"{last.rx_cpu_us:.1f} µs)"))
+    return out
+
+
+def _is_stream(cand: str) -> bool:
+    from skyseal.crypto import suite_by_name  # noqa: PLC0415
+
+    suite = suite_of(cand)
+    return suite is not None and bool(getattr(suite_by_name(suite), "stream", False))
+
+
+def thr_cands(rep: Report) -> list[str]:
+    """The candidates with a setpoint throughput target: ed25519 and the stream suite of
+    the family, each receive mode that was measured."""
+    have = {r.candidate for r in rep.throughput if r.payload == "setpoint"}
+    return [c for c in have if (suite_of(c) == DEFAULT_SUITE or _is_stream(c))
+            and suite_of(c) is not None]
+
+
+def _oneway_targets(rep: Report) -> list[tuple[str, bool, str]]:
+    """Issue 11's one-way goals, on this run's one-way rows."""
+    out: list[tuple[str, bool, str]] = []
+    ow = {r.candidate: r for r in rep.oneway}
+    floor = ow.get(FLOORS[0])
+    for name, r in ow.items():
+        if suite_of(name) is None:
+            continue
+        if _is_stream(name):
+            out.append((f"stream-authenticated one-way added ≤+150 µs p50, ≤+250 µs p99 at "
+                        f"{RATE_HZ:.0f} Hz ({name})",
+                        r.added_p50_us <= 150 and max(r.added_p99_us, r.added_p50_us) <= 250
+                        and r.lost == 0,
+                        f"+{r.added_p50_us:.0f} / +{r.added_p99_us:.0f} µs"))
+            out.append((f"stream-authenticated one-way added ≤+60 µs p50 back to back ({name})",
+                        r.added_b2b_p50_us <= 60 and r.lost == 0,
+                        f"+{r.added_b2b_p50_us:.0f} µs"))
+        elif floor is not None:
+            out.append((f"signed one-way added ≤ bare sign+verify floor +100 µs p50 at "
+                        f"{RATE_HZ:.0f} Hz ({name})",
+                        r.added_p50_us <= floor.added_p50_us + 100 and r.lost == 0,
+                        f"+{r.added_p50_us:.0f} µs (floor +{floor.added_p50_us:.0f})"))
     return out
 
 
