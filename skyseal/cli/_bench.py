@@ -30,6 +30,7 @@ examples:
   skyseal bench gateway                     full run (about 1.5 minutes on 2 cores)
   skyseal bench gateway --quick --json      shorter rounds (about 30 s)
   skyseal bench gateway --rates 50,500 --check
+  skyseal bench gateway --quick --suite ed25519,ed25519-stream
 """
 
 _EPILOG_FLOOD = """\
@@ -92,11 +93,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="exit 1 when a target of the transport issue is missed")
     t.set_defaults(func=_transport)
     g = bsub.add_parser(
-        "gateway", help="Zenoh → gateway → ROS 2 latency and zero-loss rate vs plain rclpy",
+        "gateway", help="Zenoh → gateway → ROS 2 latency and zero-loss rate vs a plain "
+                        "Zenoh → ROS 2 relay",
         description="One-way latency at 50 Hz and the highest rate with zero loss of a "
                     "TrajectorySetpoint sealed on Zenoh, verified and filtered by "
-                    "'skyseal gateway' and published on /fmu/in, side by side with a plain "
-                    "rclpy publisher of the same message and QoS; three processes, loopback.",
+                    "'skyseal gateway' and published on /fmu/in, side by side with the same "
+                    "bytes unsealed through a plain Zenoh → rclpy relay process (the same "
+                    "Zenoh topology, no checks: the headline difference) and a plain rclpy "
+                    "publisher (no Zenoh hop, for information); same message and QoS; four "
+                    "processes, loopback.",
         epilog=_EPILOG_GATEWAY, formatter_class=argparse.RawDescriptionHelpFormatter)
     g.add_argument("--rounds", type=int, default=None,
                    help="interleaved latency rounds (default 10; --quick 5)")
@@ -107,6 +112,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "2000,5000,10000)")
     g.add_argument("--quick", action="store_true",
                    help="shorter latency rounds, one 0.5 s round per rate step")
+    g.add_argument("--suite", default=None, metavar="NAME[,NAME]",
+                   help="the secured path's suite (default ed25519), e.g. ed25519-stream; "
+                        "several, comma-separated, are measured side by side in one run "
+                        "(one gateway route each)")
     g.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     g.add_argument("--check", action="store_true",
                    help="exit 1 when the gateway issue's latency target is missed")
@@ -249,6 +258,24 @@ def _transport(args: argparse.Namespace) -> int:
                    heading="targets (default suite)")
 
 
+def _suites(text: str | None, default: str) -> tuple[str, ...]:
+    """``--suite``: one suite name or several, comma-separated, each known and encrypting."""
+    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415
+
+    names = tuple(dict.fromkeys(n.strip() for n in (text or default).split(",") if n.strip()))
+    if not names:
+        raise CliError("--suite must name a suite")
+    for name in names:
+        try:
+            suite = suite_by_name(name)
+        except EnvelopeValueError:
+            raise CliError(f"--suite: unknown suite {name!r}") from None
+        if not suite.encrypted:
+            raise CliError(f"--suite: {name} does not encrypt (a gateway route's setpoints "
+                           "are sealed)")
+    return names
+
+
 def _gateway(args: argparse.Namespace) -> int:
     from skyseal.lab.bench import gateway as bg  # noqa: PLC0415 - loads zenoh, rclpy
 
@@ -265,6 +292,7 @@ def _gateway(args: argparse.Namespace) -> int:
         raise CliError("--rounds must be at least 1")
     if not seconds > 0:
         raise CliError("--seconds must be positive")
+    suites = _suites(args.suite, bg.SUITE)
     try:
         from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
 
@@ -276,14 +304,15 @@ def _gateway(args: argparse.Namespace) -> int:
                      rate_seconds=0.5 if args.quick else 1.0,
                      rate_rounds=1 if args.quick else 2, rates=rates,
                      drain_s=0.2 if args.quick else 0.3,
-                     pacing_samples=50 if args.quick else 150,
+                     pacing_samples=50 if args.quick else 150, suites=suites,
                      progress=lambda m: print(m, file=sys.stderr))
     except RuntimeError as exc:
         raise CliError(f"bench gateway: {exc}") from exc
     return _finish(args, rep.as_dict(), bg.targets(rep),
                    unit="µs (one-way latency), messages/s, % of one core",
-                   text=lambda: _load_line(rep.config, "three") + bg.format_report(rep),
-                   heading="target (gateway issue)")
+                   text=lambda: _load_line(rep.config, "four") + bg.format_report(rep),
+                   heading="targets (issue 11, over the plain relay; the first gateway "
+                           "issue's, over rclpy)")
 
 
 def _flood(args: argparse.Namespace) -> int:

@@ -46,7 +46,7 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     assert len(cfg["load_before"]) == len(cfg["load_after"]) == 3
 
     rows = {r["candidate"]: r for r in report["latency"]}
-    assert set(rows) == {"baseline", "skyseal"}
+    assert set(rows) == {"baseline", "relay", "skyseal"}
     for r in rows.values():
         assert r["sent"] == 10  # 0.2 s at 50 Hz, one round
         assert 0 <= r["received"] <= r["sent"]
@@ -63,7 +63,7 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     for s in steps:
         assert s["rounds"] == 1
         assert s["lost"] == s["sent"] - s["received"]
-        assert set(s["cpu_pct_of_one_core"]) == {"A", "B", "C"}
+        assert set(s["cpu_pct_of_one_core"]) == {"A", "B", "C", "R"}
     sky = [s for s in steps if s["candidate"] == "skyseal"]
     assert sky
     assert all(s["gateway"] is None or "node_delivered" in s["gateway"] for s in sky)
@@ -73,9 +73,10 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     assert all(p["warm_us"] > 0 and p["paced_us"] > 0 for p in report["pacing"])
 
     targets = report["targets"]
-    assert len(targets) == 1
-    assert "p99 added latency" in targets[0]["target"]
-    assert out.returncode == (0 if targets[0]["met"] else 1)  # --check follows the target
+    assert len(targets) == 4  # over the relay: p50, p99, zero-loss rate; over rclpy: p99
+    assert "over the plain relay" in targets[0]["target"]
+    assert "p99 added latency over plain rclpy" in targets[3]["target"]
+    assert out.returncode == (0 if all(t["met"] for t in targets) else 1)  # --check
     assert _processes_of(tmp_path) == []  # the gateway and the PX4 stand-in were killed
 
 
@@ -95,14 +96,16 @@ def test_report_sustained_rate_stops_at_the_first_loss_and_target_is_checked() -
         config={"latency_rounds": 1, "latency_seconds": 1, "rate_rounds": 1,
                 "rate_seconds": 1, "drain_s": 0.3, "route_rate_limit_hz": 1,
                 "route_rate_limit_burst": 1},
-        latency=[_row("baseline", 500.0, 800.0), _row("skyseal", 900.0, 1700.0)],
+        latency=[_row("baseline", 500.0, 800.0), _row("relay", 700.0, 1200.0),
+                 _row("skyseal", 900.0, 1700.0)],
         steps=[_step("baseline", 50, 0), _step("baseline", 100, 0), _step("baseline", 200, 3),
                _step("skyseal", 50, 0), _step("skyseal", 100, 1), _step("skyseal", 200, 0)],
         pacing=[bg.PacingRow(item=i, warm_us=10.0, paced_us=100.0) for i in bg.PACING_ITEMS])
-    assert rep.added_us() == (400.0, 900.0)
+    assert rep.added_us() == (200.0, 500.0)  # over the relay
+    assert rep.added_us(over="baseline") == (400.0, 900.0)
     assert rep.sustained_hz("baseline")[0] == 100
     assert rep.sustained_hz("skyseal")[0] == 50  # 200 Hz passing after a loss does not count
-    [(_name, met, value)] = bg.targets(rep)
+    *_relay, (_name, met, value) = bg.targets(rep)
     assert met
     assert value == "0.900 ms"
     text = bg.format_report(rep)
@@ -112,7 +115,7 @@ def test_report_sustained_rate_stops_at_the_first_loss_and_target_is_checked() -
 
     late = bg.Report(config=rep.config, latency=[_row("baseline", 500.0, 800.0),
                                                  _row("skyseal", 900.0, 1900.0)], steps=[])
-    assert not bg.targets(late)[0][1]
+    assert not bg.targets(late)[-1][1]
 
 
 def test_bench_gateway_rejects_bad_rates() -> None:

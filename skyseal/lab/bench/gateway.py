@@ -85,17 +85,30 @@ from skyseal.lab._stats import nan_to_none, pct
 __all__ = [
     "CANDIDATES",
     "RATES",
+    "SUITE",
     "LatencyRow",
     "RateStep",
     "Report",
+    "Secured",
+    "candidates",
     "format_report",
+    "gateway_toml",
     "run",
+    "secured",
     "targets",
+    "topics",
 ]
 
-CANDIDATES: Final = ("baseline", "skyseal")
+SUITE: Final = "ed25519"
+"""The secured path's default suite (``--suite``)."""
+CANDIDATES: Final = ("baseline", "relay", "skyseal")
+"""The candidates of a run with one suite (:func:`candidates` for several)."""
 RATES: Final = (50, 100, 200, 500, 1000, 2000, 5000, 10000)
 TARGET_P99_ADDED_US: Final = 1000.0
+"""The first gateway issue's target: p99 added over plain rclpy (kept, as information)."""
+TARGET_P50_OVER_RELAY_US: Final = 250.0
+TARGET_P99_OVER_RELAY_US: Final = 500.0
+"""Issue 11's goals: the gateway (stream-authenticated suite) over the plain relay."""
 STOP_LOSS: Final = 0.01
 """A candidate keeps stepping up while it loses at most this fraction (or nothing)."""
 
@@ -105,10 +118,58 @@ SETPOINT: Final = "px4_msgs/msg/TrajectorySetpoint"
 SETPOINT_KE: Final = f"fleet/{UAV}/cmd/trajectory_setpoint"
 GATEWAY_TOPIC: Final = "/fmu/in/trajectory_setpoint"
 BASELINE_TOPIC: Final = "/skyseal_bench/baseline/trajectory_setpoint"
-TOPICS: Final = {"baseline": BASELINE_TOPIC, "skyseal": GATEWAY_TOPIC}
+RELAY_KE: Final = f"bench/relay/{UAV}/trajectory_setpoint"
+RELAY_TOPIC: Final = "/skyseal_bench/relay/fmu/in/trajectory_setpoint"
 ROUTE_RATE_HZ: Final = 100_000
 ROUTE_BURST: Final = 25_000
 METRICS_PERIOD_S: Final = 0.5
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Secured:
+    """One secured candidate: a suite, its gateway route, key expression and topic."""
+
+    candidate: str
+    suite: str
+    route: str
+    keyexpr: str
+    topic: str
+
+    @property
+    def stream(self) -> bool:
+        """Whether its suite is stream-authenticated (signed KEY, unsigned DATA)."""
+        from skyseal.crypto import suite_by_name  # noqa: PLC0415 - pure, but only when asked
+
+        return suite_by_name(self.suite).stream
+
+
+def secured(suites: Sequence[str]) -> tuple[Secured, ...]:
+    """The secured candidates of ``suites``: the first is ``skyseal`` on the deployed route
+    (``/fmu/in/trajectory_setpoint``), each further one ``skyseal:<suite>`` on a route,
+    key and ``/fmu/in``-like topic of its own, through the same gateway process."""
+    out = []
+    for i, suite in enumerate(dict.fromkeys(suites)):
+        if i == 0:
+            out.append(Secured(candidate="skyseal", suite=suite, route="setpoint",
+                               keyexpr=SETPOINT_KE, topic=GATEWAY_TOPIC))
+            continue
+        tag = suite.replace("-", "_")
+        out.append(Secured(candidate=f"skyseal:{suite}", suite=suite, route=f"setpoint-{suite}",
+                           keyexpr=f"{SETPOINT_KE}_{tag}",
+                           topic=f"/skyseal_bench/{tag}/fmu/in/trajectory_setpoint"))
+    return tuple(out)
+
+
+def candidates(suites: Sequence[str] = (SUITE,)) -> tuple[str, ...]:
+    """Every candidate of a run with ``suites``: plain rclpy, the plain relay, the secured."""
+    return ("baseline", "relay", *(s.candidate for s in secured(suites)))
+
+
+def topics(suites: Sequence[str] = (SUITE,)) -> dict[str, str]:
+    """The ROS 2 topic each candidate ends on (the PX4 stand-in subscribes to each)."""
+    return {"baseline": BASELINE_TOPIC, "relay": RELAY_TOPIC,
+            **{s.candidate: s.topic for s in secured(suites)}}
+
 
 _TAG: Final = "@@skyseal-bench-gateway "
 _READY_S: Final = 60.0
@@ -129,7 +190,7 @@ publish = ["@skyseal/alerts/${name}/**", "@skyseal/metrics/${name}/**",
            "@skyseal/alerts/${name}", "@skyseal/metrics/${name}"]
 """
 
-_GATEWAY_TOML: Final = """\
+_GATEWAY_HEAD: Final = """\
 # written by skyseal bench gateway (format: docs/gateway.md)
 [node]
 keystore = "{keystore}"
@@ -157,16 +218,18 @@ timeout_ms = 100
 
 [gateway]
 metrics_period_s = {metrics_period}
+"""
 
+_GATEWAY_ROUTE: Final = """
 [[route]]
-name = "setpoint"
+name = "{name}"
 direction = "inbound"
-keyexpr = "fleet/${{name}}/cmd/trajectory_setpoint"
+keyexpr = "{keyexpr}"
 topic = "{topic}"
 type = "{setpoint}"
 senders = ["{gcs}"]
 roles = ["gcs"]
-suites = ["ed25519"]
+suites = ["{suite}"]
 qos = "px4_in"
 # far above every step of the bench, so that the token bucket never decides
 rate_limit_hz = {rate}
@@ -179,6 +242,20 @@ max_speed = 8.0
 max_age_ms = 500
 action = "reject"
 """
+
+
+def gateway_toml(*, keystore: str | Path, endpoint: str, domain: int, metrics_period: float,
+                 suites: Sequence[str] = (SUITE,)) -> str:
+    """The gateway's TOML: the deployed setpoint route, one more route per further suite."""
+    text = _GATEWAY_HEAD.format(keystore=keystore, uav=UAV, endpoint=endpoint, domain=domain,
+                                metrics_period=metrics_period)
+    for sec in secured(suites):
+        # the key expression as the node binds it: ${name} is the node's own name
+        keyexpr = sec.keyexpr.replace(f"/{UAV}/", "/${name}/", 1)
+        text += _GATEWAY_ROUTE.format(name=sec.route, keyexpr=keyexpr, topic=sec.topic,
+                                      setpoint=SETPOINT, gcs=GCS, suite=sec.suite,
+                                      rate=ROUTE_RATE_HZ, burst=ROUTE_BURST)
+    return text
 
 
 # --- helpers ------------------------------------------------------------------------------
@@ -199,8 +276,9 @@ def _receiver() -> int:
     marker = float(doc["marker"])
     cls = message_type(SETPOINT).cls
     ros = RosSpinner("skyseal_bench_px4", int(doc["domain"]), spin_timeout=0.1)
-    records: dict[str, list[tuple[int, int, int]]] = {c: [] for c in CANDIDATES}
-    counts = dict.fromkeys(CANDIDATES, 0)
+    where: dict[str, str] = {str(c): str(t) for c, t in doc["topics"].items()}
+    records: dict[str, list[tuple[int, int, int]]] = {c: [] for c in where}
+    counts = dict.fromkeys(where, 0)
 
     def callback(cand: str) -> Callable[[Any], None]:
         append = records[cand].append
@@ -213,7 +291,7 @@ def _receiver() -> int:
                 counts[cand] += 1
         return on_msg
 
-    for cand, topic in TOPICS.items():
+    for cand, topic in where.items():
         ros.subscribe(cls, topic, callback(cand), ros_qos("px4_in"))
     ros.start()
     out = sys.stdout
@@ -340,7 +418,11 @@ class PacingRow:
 
 @dataclass(slots=True, kw_only=True)
 class Report:
-    """Everything one run measured."""
+    """Everything one run measured.
+
+    ``config["candidates"]`` lists the secured candidates (``candidate``, ``suite``,
+    ``stream``); a report without it has one, ``skyseal``, on ``config["suite"]``.
+    """
 
     config: dict[str, Any]
     latency: list[LatencyRow]
@@ -350,9 +432,35 @@ class Report:
     def row(self, cand: str) -> LatencyRow | None:
         return next((r for r in self.latency if r.candidate == cand), None)
 
-    def added_us(self) -> tuple[float, float]:
-        """skyseal minus baseline at (p50, p99), µs."""
-        b, s = self.row("baseline"), self.row("skyseal")
+    def names(self) -> list[str]:
+        """Every candidate measured, in the order of the latency table (then the steps')."""
+        seen = [r.candidate for r in self.latency]
+        return seen + [c for c in dict.fromkeys(s.candidate for s in self.steps)
+                       if c not in seen]
+
+    def secured(self) -> list[dict[str, Any]]:
+        """The secured candidates: ``{"candidate", "suite", "stream"}`` each."""
+        listed = self.config.get("candidates")
+        if listed:
+            return [dict(c) for c in listed]
+        suite = str(self.config.get("suite", SUITE))
+        return [{"candidate": c, "suite": suite, "stream": suite.endswith("-stream")}
+                for c in self.names() if c.startswith("skyseal")]
+
+    def headline(self) -> str | None:
+        """The candidate the goals are stated for: the first on a stream-authenticated
+        suite, else the first secured one (``None``: none measured)."""
+        sec = self.secured()
+        pick = next((c for c in sec if c.get("stream")), sec[0] if sec else None)
+        return None if pick is None else str(pick["candidate"])
+
+    def suite_of(self, cand: str) -> str:
+        return next((str(c["suite"]) for c in self.secured() if c["candidate"] == cand), "?")
+
+    def added_us(self, cand: str | None = None, *, over: str = "relay") -> tuple[float, float]:
+        """``cand`` (default :meth:`headline`) minus ``over`` at (p50, p99), µs, same run."""
+        cand = cand or self.headline()
+        b, s = self.row(over), self.row(cand) if cand else None
         if b is None or s is None:
             return math.nan, math.nan
         return s.p50_us - b.p50_us, s.p99_us - b.p99_us
@@ -368,14 +476,26 @@ class Report:
         return best, None
 
     def as_dict(self) -> dict[str, Any]:
-        p50, p99 = self.added_us()
+        def pair(v: tuple[float, float]) -> dict[str, float | None]:
+            return {"p50": nan_to_none(v[0]), "p99": nan_to_none(v[1])}
+
         sustained = {}
-        for c in CANDIDATES:
+        for c in self.names():
             hz, fail = self.sustained_hz(c)
             sustained[c] = {"rate_hz": hz, "first_failed_hz": fail.rate_hz if fail else None,
                             "untested_above": fail is None}
         return {"config": self.config, "latency": [r.as_dict() for r in self.latency],
-                "added_us": {"p50": nan_to_none(p50), "p99": nan_to_none(p99)},
+                # the headline: the gateway over the plain Zenoh -> rclpy relay
+                "headline_candidate": self.headline(),
+                "added_us": pair(self.added_us()),
+                # information: over a plain rclpy publisher, which has no Zenoh hop
+                "added_us_over_rclpy": pair(self.added_us(over="baseline")),
+                "added_by_candidate": {
+                    c["candidate"]: {"suite": c["suite"],
+                                     "over_relay": pair(self.added_us(c["candidate"])),
+                                     "over_rclpy": pair(self.added_us(c["candidate"],
+                                                                      over="baseline"))}
+                    for c in self.secured()},
                 "steps": [s.as_dict() for s in self.steps], "sustained": sustained,
                 "pacing": [p.as_dict() for p in self.pacing]}
 
@@ -407,10 +527,12 @@ class _Metrics:
             return self.doc if self.at > t else None
 
 
-def _gateway_counters(doc: dict[str, Any] | None) -> dict[str, int]:
+def _gateway_counters(doc: dict[str, Any] | None, route_name: str = "setpoint"
+                      ) -> dict[str, int]:
+    """The counters of the gateway's route ``route_name`` and its node (all routes')."""
     if doc is None:
         return {}
-    route = doc.get("routes", {}).get("setpoint", {})
+    route = doc.get("routes", {}).get(route_name, {})
     tr = doc.get("transport", {})
     return {
         "node_delivered": int(tr.get("accepted", 0)),
@@ -425,14 +547,19 @@ def _gateway_counters(doc: dict[str, Any] | None) -> dict[str, int]:
 
 
 class _Driver:
-    """Process A: both senders, the two children, the measurements."""
+    """Process A: every sender, the children, the measurements."""
 
-    def __init__(self, tmp: Path, say: Callable[[str], None]) -> None:
+    def __init__(self, tmp: Path, say: Callable[[str], None],
+                 suites: Sequence[str] = (SUITE,)) -> None:
         self.tmp = tmp
         self.say = say
+        self.suites = tuple(dict.fromkeys(suites))
+        self.secured = secured(self.suites)
+        self.candidates = candidates(self.suites)
         self.domain = random.SystemRandom().randint(1, 232)
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.relay_endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.marker = float(random.SystemRandom().randint(1, 9999))  # within the jerk bound
         self.seq = 0
         self.stack = contextlib.ExitStack()
@@ -441,7 +568,8 @@ class _Driver:
         self.msg: Any = None
         self.mtype: Any = None
         self.ros_pub: Any = None
-        self.zpub: Any = None
+        self.zpubs: dict[str, Any] = {}
+        self.relay_pub: Any = None
 
     # --- set-up ---------------------------------------------------------------------
 
@@ -451,10 +579,9 @@ class _Driver:
         self.identities = dict(fleet.identities)
         self.keystore = fleet.keystore
         toml = self.tmp / "gateway.toml"
-        write_config(toml, _GATEWAY_TOML.format(
-            keystore=ks_dir, uav=UAV, endpoint=self.endpoint, domain=self.domain,
-            metrics_period=METRICS_PERIOD_S, topic=GATEWAY_TOPIC, setpoint=SETPOINT, gcs=GCS,
-            rate=ROUTE_RATE_HZ, burst=ROUTE_BURST))
+        write_config(toml, gateway_toml(keystore=ks_dir, endpoint=self.endpoint,
+                                        domain=self.domain, metrics_period=METRICS_PERIOD_S,
+                                        suites=self.suites))
         return toml
 
     def start(self) -> None:
@@ -466,20 +593,29 @@ class _Driver:
         env.setdefault("RUST_LOG", "error")
         env["PYTHONUNBUFFERED"] = "1"
         py = [sys.executable, "-m"]
-        self.say(f"bench gateway: ROS 2 domain {self.domain}, Zenoh {self.endpoint}; "
-                 "starting the gateway (C) and the PX4 stand-in (B)")
-        # ended by pid when the driver closes: SIGTERM to the gateway, B's stdin closed
+        self.say(f"bench gateway: ROS 2 domain {self.domain}, Zenoh {self.endpoint} (gateway) "
+                 f"and {self.relay_endpoint} (plain relay); starting the gateway (C), the "
+                 "plain relay (R) and the PX4 stand-in (B)")
+        # ended by pid when the driver closes: SIGTERM to the gateway and the relay, B's
+        # stdin closed
         procs = self.stack.enter_context(ProcessGroup())
         c = procs.start("gateway", [*py, "skyseal", "gateway", "--config", str(toml)], env=env,
                         log=log_dir / "gateway.log", tag=_TAG)
         self.children["gateway"] = c
+        r = procs.start("relay", [*py, "skyseal.lab._plain_relay", "--domain-id",
+                                  str(self.domain), "--keyexpr", RELAY_KE, "--topic",
+                                  RELAY_TOPIC, "--listen", self.relay_endpoint],
+                        env=env, log=log_dir / "relay.log")
+        self.children["relay"] = r
         b = procs.start("px4-standin", [*py, "skyseal.lab.bench.gateway"], env=env,
                         log=log_dir / "px4-standin.log", stdin=True, tag=_TAG, stop_signal=None)
         self.children["px4"] = b
-        b.send(json.dumps({"domain": self.domain, "marker": self.marker}))
+        b.send(json.dumps({"domain": self.domain, "marker": self.marker,
+                           "topics": topics(self.suites)}))
         self._open_senders()
         c.wait_line(lambda _t, s: s.startswith("skyseal gateway:") and "ready" in s, _READY_S,
                     "ready line")
+        r.wait_ready(r"^ready$", _READY_S)
         b.wait_line(lambda t, s: t and s == '"ready"', _READY_S, "ready line")
         self._open_ground()
 
@@ -520,7 +656,15 @@ class _Driver:
             options=NodeOptions(alerts=False, metrics_period=0, static_trust=True)))
         ground.subscriber(gateway_metrics_keyexpr(UAV), self.metrics)
         # the default publisher (congestion: drop), as a ground station streams setpoints
-        self.zpub = ground.publisher(SETPOINT_KE, content_type=self.mtype.content_type)
+        for sec in self.secured:
+            self.zpubs[sec.candidate] = ground.publisher(
+                sec.keyexpr, content_type=self.mtype.content_type, suite=sec.suite)
+        # the plain relay's sender: the same kind of session (a peer connecting to the
+        # process that turns Zenoh into ROS 2), the ground publisher's options
+        # (express, congestion drop, real_time priority: what the node gives fleet/*/cmd/**)
+        plain = self.stack.enter_context(Session(SessionConfig(
+            mode="peer", connect=(self.relay_endpoint,), gossip=False, zenoh=dict(_ZENOH))))
+        self.relay_pub = plain.publisher(RELAY_KE, priority="real_time")
 
     # --- sending --------------------------------------------------------------------
 
@@ -533,12 +677,13 @@ class _Driver:
                 msg.timestamp = wall() // 1000
                 publish(msg)
             return send_ros
-        put, serialize = self.zpub.put, self.mtype.serialize
+        serialize = self.mtype.serialize
+        put = self.relay_pub.put if cand == "relay" else self.zpubs[cand].put
 
-        def send_sealed() -> None:
+        def send_zenoh() -> None:  # sealed by the SecurePublisher, or plain for the relay
             msg.timestamp = wall() // 1000
             put(serialize(msg))
-        return send_sealed
+        return send_zenoh
 
     def stream(self, cand: str, rate: float, seconds: float) -> tuple[int, int, float]:
         """Send at ``rate`` for ``seconds``: (first seq, count, seconds from first to last)."""
@@ -572,13 +717,14 @@ class _Driver:
     def cpu(self) -> dict[str, float]:
         return {"A": time.process_time(),
                 "B": cpu_seconds(self.children["px4"].pid),
-                "C": cpu_seconds(self.children["gateway"].pid)}
+                "C": cpu_seconds(self.children["gateway"].pid),
+                "R": cpu_seconds(self.children["relay"].pid)}
 
     def warm_up(self) -> None:
-        """Stream at 50 Hz until B has heard both paths (DDS matching, Zenoh routes, keys)."""
+        """Stream at 50 Hz until B has heard every path (DDS matching, Zenoh routes, keys)."""
         b = self.children["px4"]
         deadline = time.monotonic() + _WARM_S
-        for cand in CANDIDATES:
+        for cand in self.candidates:
             while b.ask("count", _REPLY_S)[cand] < 10:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"{cand}: nothing reached the PX4 stand-in within "
@@ -588,16 +734,18 @@ class _Driver:
             time.sleep(0.2)
             b.ask(f"take {cand}", _REPLY_S)
 
+    def turn(self, r: int) -> tuple[str, ...]:
+        """Round ``r``'s order of the candidates: rotated by one each round, so that each
+        candidate takes each place (and follows each other one) as often as the others."""
+        k = r % len(self.candidates)
+        return self.candidates[k:] + self.candidates[:k]
+
     def close(self) -> None:
         self.stack.close()
 
 
 def _latency_us(records: Sequence[tuple[int, int, int]]) -> list[float]:
     return [(r - s) / 1000.0 for r, s, _ in records]
-
-
-def _turn(r: int) -> tuple[str, ...]:
-    return CANDIDATES if r % 2 == 0 else CANDIDATES[::-1]
 
 
 def run(
@@ -609,32 +757,42 @@ def run(
     rates: Sequence[int] = RATES,
     drain_s: float = 0.3,
     pacing_samples: int = 150,
+    suites: Sequence[str] = (SUITE,),
     progress: Callable[[str], None] | None = None,
 ) -> Report:
     """Run the whole bench; every child process is killed by pid before returning.
 
     Args:
         latency_seconds: length of one 50 Hz latency round of one candidate.
-        latency_rounds: latency rounds (the order of the candidates alternates).
+        latency_rounds: latency rounds (the order of the candidates rotates).
         rate_seconds: length of one round of one candidate at one rate step.
         rate_rounds: rounds per rate step.
         rates: the rate steps, ascending (Hz).
         drain_s: wait after the last message of a round before counting.
         pacing_samples: paced calls per step of the per-step CPU table (0: skip it).
+        suites: the secured path's suites, one candidate each (:func:`secured`).
+        progress: called with each progress line.
 
     Raises:
         RuntimeError: a child process failed to start or answer; nothing got through.
+        ValueError: no suite, or an unknown one.
     """
+    from skyseal.crypto import suite_by_name  # noqa: PLC0415
+
+    if not suites:
+        raise ValueError("at least one suite")
+    for name in suites:
+        suite_by_name(name)  # EnvelopeValueError is a ValueError
     say = progress or (lambda _m: None)
     started = time.monotonic()
     load_before = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="skyseal-bench-gw-"))
-    driver = _Driver(tmp, say)
+    driver = _Driver(tmp, say, suites)
     ok = False
     try:
         try:
             driver.start()
-            say("bench gateway: all up; warming up both paths")
+            say(f"bench gateway: all up; warming up every path ({', '.join(driver.candidates)})")
             driver.warm_up()
             latency = _latency(driver, seconds=latency_seconds, rounds=latency_rounds,
                                drain_s=drain_s, say=say)
@@ -642,8 +800,10 @@ def run(
                                 drain_s=drain_s, say=say)
         finally:
             driver.close()  # the children first: the per-step table runs on a quiet host
+        headline = next((c for c in driver.secured if c.stream), driver.secured[0])
         pacing = (_pacing(driver.keystore, driver.identities, driver.domain,
-                          samples=pacing_samples, say=say) if pacing_samples > 0 else [])
+                          samples=pacing_samples, say=say, suite=headline.suite)
+                  if pacing_samples > 0 else [])
         ok = True
     finally:
         if ok:
@@ -663,20 +823,29 @@ def run(
         "route_rate_limit_hz": ROUTE_RATE_HZ, "route_rate_limit_burst": ROUTE_BURST,
         "qos": "best effort, volatile, keep last 1 (writers and readers)",
         "zenoh": "tcp/127.0.0.1, peer, scouting and gossip off, shared memory off",
-        "suite": "ed25519", "processes": "A: senders (this process); B: PX4 stand-in "
-                                         "(rclpy subscriber); C: skyseal gateway",
+        "suite": driver.suites[0], "suites": list(driver.suites),
+        "candidates": [{"candidate": c.candidate, "suite": c.suite, "stream": c.stream,
+                        "route": c.route, "keyexpr": c.keyexpr, "topic": c.topic}
+                       for c in driver.secured],
+        "pacing_suite": headline.suite,
+        "relay": {"keyexpr": RELAY_KE, "topic": RELAY_TOPIC,
+                  "what": "plain Zenoh peer -> python -m skyseal.lab._plain_relay (a Zenoh "
+                          "subscriber publishing the raw CDR on ROS 2; no checks)"},
+        "processes": "A: senders (this process); B: PX4 stand-in (rclpy subscriber); "
+                     "C: skyseal gateway; R: plain Zenoh -> rclpy relay",
     }
     return Report(config=config, latency=latency, steps=steps, pacing=pacing)
 
 
 def _latency(driver: _Driver, *, seconds: float, rounds: int, drain_s: float,
              say: Callable[[str], None]) -> list[LatencyRow]:
-    lat: dict[str, list[float]] = {c: [] for c in CANDIDATES}
-    sent = dict.fromkeys(CANDIDATES, 0)
-    round_p50: dict[str, list[float]] = {c: [] for c in CANDIDATES}
+    cands = driver.candidates
+    lat: dict[str, list[float]] = {c: [] for c in cands}
+    sent = dict.fromkeys(cands, 0)
+    round_p50: dict[str, list[float]] = {c: [] for c in cands}
     say(f"bench gateway: latency, 50 Hz, {rounds} rounds × {seconds:g} s per candidate")
     for r in range(rounds):
-        for cand in _turn(r):
+        for cand in driver.turn(r):
             first, n, _ = driver.stream(cand, 50, seconds)
             time.sleep(drain_s)
             got = _latency_us(driver.take(cand, first, n))
@@ -686,15 +855,15 @@ def _latency(driver: _Driver, *, seconds: float, rounds: int, drain_s: float,
     return [LatencyRow(candidate=c, sent=sent[c], received=len(lat[c]),
                        p50_us=pct(lat[c], 50), p90_us=pct(lat[c], 90),
                        p99_us=pct(lat[c], 99), max_us=max(lat[c], default=math.nan),
-                       round_p50_us=tuple(round_p50[c])) for c in CANDIDATES]
+                       round_p50_us=tuple(round_p50[c])) for c in cands]
 
 
 def _rate_steps(driver: _Driver, *, rates: Sequence[int], seconds: float, rounds: int,
                 drain_s: float, say: Callable[[str], None]) -> list[RateStep]:
     steps: list[RateStep] = []
-    active = list(CANDIDATES)
-    before = _gateway_counters(driver.metrics.after(time.monotonic(),
-                                                    timeout=2 * METRICS_PERIOD_S + 1))
+    active = list(driver.candidates)
+    doc = driver.metrics.after(time.monotonic(), timeout=2 * METRICS_PERIOD_S + 1)
+    before = {sec.candidate: _gateway_counters(doc, sec.route) for sec in driver.secured}
     for rate in rates:
         if not active:
             break
@@ -702,7 +871,7 @@ def _rate_steps(driver: _Driver, *, rates: Sequence[int], seconds: float, rounds
             f"({', '.join(active)})")
         now = {c: RateStep(candidate=c, rate_hz=rate) for c in active}
         for r in range(rounds):
-            for cand in _turn(r):
+            for cand in driver.turn(r):
                 if cand not in now:
                     continue
                 st = now[cand]
@@ -721,12 +890,14 @@ def _rate_steps(driver: _Driver, *, rates: Sequence[int], seconds: float, rounds
                 st.latencies_us.extend(_latency_us(got))
                 for k in cpu1:
                     st.cpu_s[k] = st.cpu_s.get(k, 0.0) + cpu1[k] - cpu0[k]
-        if "skyseal" in now:
-            after = _gateway_counters(driver.metrics.after(time.monotonic(),
-                                                           timeout=2 * METRICS_PERIOD_S + 1))
-            if before and after:
-                now["skyseal"].gateway = {k: after[k] - before.get(k, 0) for k in after}
-            before = after or before
+        if any(sec.candidate in now for sec in driver.secured):
+            doc = driver.metrics.after(time.monotonic(), timeout=2 * METRICS_PERIOD_S + 1)
+            for sec in driver.secured:
+                after = _gateway_counters(doc, sec.route)
+                was = before.get(sec.candidate, {})
+                if sec.candidate in now and was and after:
+                    now[sec.candidate].gateway = {k: after[k] - was.get(k, 0) for k in after}
+                before[sec.candidate] = after or was
         for cand, st in now.items():
             steps.append(st)
             if st.sender_limited or st.lost > STOP_LOSS * st.sent:
@@ -737,15 +908,19 @@ def _rate_steps(driver: _Driver, *, rates: Sequence[int], seconds: float, rounds
 # --- pacing: each step's CPU, warm vs one every 20 ms ---------------------------------------
 
 
-PACING_ITEMS: Final = ("baseline publish", "skyseal seal", "skyseal open", "skyseal gateway")
+PACING_ITEMS: Final = ("baseline publish", "relay publish", "skyseal seal", "skyseal open",
+                        "skyseal gateway")
 
 
 def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: int,
-            say: Callable[[str], None]) -> list[PacingRow]:
-    """Each per-message step of both paths, in this process, without network.
+            say: Callable[[str], None], suite: str = SUITE) -> list[PacingRow]:
+    """Each per-message step of the paths, in this process, without network.
 
     ``baseline publish`` is the rclpy publish of process A (no reader matched);
-    ``skyseal seal`` the CDR serialisation and seal of process A; ``skyseal open``
+    ``relay publish`` the relay's rclpy publish of the raw CDR bytes (its whole work
+    per message besides Zenoh's); ``skyseal seal`` the CDR serialisation and seal of
+    process A on ``suite`` (with a stream-authenticated suite, the publisher's two
+    announcement checks around it); ``skyseal open``
     what the gateway's node does to an envelope (:class:`~skyseal.crypto.Receiver`);
     ``skyseal gateway`` the gateway's handler on the verified message (route
     checks, the setpoint's fields read from its CDR, safety filter, rclpy publish
@@ -779,25 +954,27 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
     msg = mtype.cls(position=[1.0, 2.0, -5.0], velocity=[nan] * 3, acceleration=[nan] * 3,
                     jerk=[nan] * 3, yaw=0.0, yawspeed=1.0, timestamp=0)  # stamped by the gateway
     payload = mtype.serialize(msg)
-    suite = suite_by_name("ed25519")
+    chosen = suite_by_name(suite)
+    ctype = mtype.content_type
 
     def clock() -> int:
         return time.time_ns() // 1000
 
-    sender = Sender(gcs.signing_key, clock=clock, suite=suite,
+    sender = Sender(gcs.signing_key, clock=clock, suite=chosen,
                     recipients=[uav.decryption_key.public()])
-    feed = Sender(gcs.signing_key, clock=clock, suite=suite,
+    feed = Sender(gcs.signing_key, clock=clock, suite=chosen,
                   recipients=[uav.decryption_key.public()])
     receiver = Receiver(trust=StaticTrust([Peer(name=GCS, role="gcs",
                                                 verify_key=gcs.signing_key.public())]),
                         authorize=allow_all, clock=clock, decryption_key=uav.decryption_key,
-                        suites=[suite], max_age_seconds=600,
+                        suites=[chosen], max_age_seconds=600,
                         started_at_us=clock())  # one process, one clock: no start guard
-    receiver.open(feed.seal(payload, keyexpr=SETPOINT_KE), keyexpr=SETPOINT_KE)  # key unwrap
-    text = _GATEWAY_TOML.format(keystore="unused", uav=UAV, endpoint="tcp/127.0.0.1:1",
-                                domain=domain, metrics_period=0, topic=GATEWAY_TOPIC,
-                                setpoint=SETPOINT, gcs=GCS, rate=ROUTE_RATE_HZ,
-                                burst=ROUTE_BURST)
+    # the key: a stream suite's KEY envelope, or the first envelope's key block
+    announced = feed.announce(keyexpr=SETPOINT_KE, content_type=ctype, first=True)
+    receiver.open(announced or feed.seal(payload, keyexpr=SETPOINT_KE, content_type=ctype),
+                  keyexpr=SETPOINT_KE)
+    text = gateway_toml(keystore="unused", endpoint="tcp/127.0.0.1:1", domain=domain,
+                        metrics_period=0, suites=(suite,))
     config = GatewayConfig.from_text(text, source="bench")
     with contextlib.ExitStack() as stack:
         ctx = ros_context(domain)
@@ -806,6 +983,8 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
         stack.callback(node.destroy_node)
         ros_pub = node.create_publisher(mtype.cls, "/skyseal_bench/pacing/trajectory_setpoint",
                                         ros_qos("px4_in"))
+        relay_pub = node.create_publisher(mtype.cls, "/skyseal_bench/pacing/relay",
+                                          ros_qos("px4_in"))
         sess = stack.enter_context(Session(SessionConfig(mode="peer", zenoh=dict(_ZENOH))))
         policies = keystore.policies()
         gw_node = stack.enter_context(SecureNode(
@@ -820,12 +999,25 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
         def verified() -> Any:
             return Message(payload=payload, keyexpr=SETPOINT_KE, sender=GCS, role="gcs",
                            sender_id=b"\0" * 16, seq=1, epoch=1, timestamp_us=clock(),
-                           content_type=mtype.content_type, suite="ed25519")
+                           content_type=ctype, suite=suite)
+
+        announce = sender.announce
+
+        def seal() -> bytes:  # what a SecurePublisher's put does to the bytes, no Zenoh
+            announce(keyexpr=SETPOINT_KE, content_type=ctype, first=True)
+            env = sender.seal(mtype.serialize(msg), keyexpr=SETPOINT_KE, content_type=ctype)
+            announce(keyexpr=SETPOINT_KE, content_type=ctype, first=False)
+            return env
+
+        def sealed(n: int) -> list[bytes]:
+            return [feed.seal(payload, keyexpr=SETPOINT_KE, content_type=ctype)
+                    for _ in range(n)]
 
         envelopes: collections.deque[bytes] = collections.deque()
         calls: dict[str, Callable[[], object]] = {
             "baseline publish": lambda: ros_pub.publish(msg),
-            "skyseal seal": lambda: sender.seal(mtype.serialize(msg), keyexpr=SETPOINT_KE),
+            "relay publish": lambda: relay_pub.publish(payload),
+            "skyseal seal": seal,
             "skyseal open": lambda: receiver.open(envelopes.popleft(), keyexpr=SETPOINT_KE),
             "skyseal gateway": lambda: handle(route, verified()),
         }
@@ -834,12 +1026,12 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
         batch = 200
         for _ in range(3):
             for item, fn in calls.items():
-                envelopes.extend(feed.seal(payload, keyexpr=SETPOINT_KE) for _ in range(batch))
+                envelopes.extend(sealed(batch))
                 t = time.thread_time_ns()
                 for _ in range(batch):
                     fn()
                 warm[item].append((time.thread_time_ns() - t) / batch / 1000)
-        envelopes.extend(feed.seal(payload, keyexpr=SETPOINT_KE) for _ in range(samples))
+        envelopes.extend(sealed(samples))
         next_at = time.monotonic()
         for i in range(samples * len(calls)):
             item = PACING_ITEMS[i % len(calls)]
@@ -862,24 +1054,34 @@ def _f(v: float, spec: str = ".0f") -> str:
 def format_report(rep: Report) -> str:
     """The human tables printed by ``skyseal bench gateway``."""
     cfg = rep.config
+    names = rep.names()
+    width = max(10, *(len(c) + 2 for c in names))
     lines = [f"latency at 50 Hz, one-way publish → PX4 stand-in callback, µs "
              f"({cfg['latency_rounds']} interleaved rounds × {cfg['latency_seconds']:g} s "
              "per candidate)"]
-    head = (f"{'candidate':<10}{'sent':>7}{'recv':>7}{'lost':>6}{'p50':>9}{'p90':>9}"
+    head = (f"{'candidate':<{width}}{'sent':>7}{'recv':>7}{'lost':>6}{'p50':>9}{'p90':>9}"
             f"{'p99':>9}{'max':>9}")
     lines += [head, "-" * len(head)]
-    lines += [f"{r.candidate:<10}{r.sent:>7}{r.received:>7}{r.lost:>6}{_f(r.p50_us):>9}"
+    lines += [f"{r.candidate:<{width}}{r.sent:>7}{r.received:>7}{r.lost:>6}{_f(r.p50_us):>9}"
               f"{_f(r.p90_us):>9}{_f(r.p99_us):>9}{_f(r.max_us):>9}" for r in rep.latency]
-    p50, p99 = rep.added_us()
-    lines.append(f"{'added':<10}{'':>20}{_f(p50):>9}{'':>9}{_f(p99):>9}   "
-                 "(skyseal − baseline, same run)")
+    lines.append("baseline: plain rclpy publisher (no Zenoh hop); relay: plain Zenoh → "
+                 "rclpy relay process (same Zenoh topology as the gateway, no checks)")
+    head_cand = rep.headline()
+    for sec in rep.secured():
+        cand = sec["candidate"]
+        p50, p99 = rep.added_us(cand)
+        b50, b99 = rep.added_us(cand, over="baseline")
+        mark = " (headline)" if cand == head_cand and len(rep.secured()) > 1 else ""
+        lines.append(f"added by the gateway, {cand} ({sec['suite']}) over the relay{mark}: "
+                     f"p50 {_f(p50, '+.0f')} µs, p99 {_f(p99, '+.0f')} µs; over plain rclpy "
+                     f"(information): p50 {_f(b50, '+.0f')} µs, p99 {_f(b99, '+.0f')} µs")
     lines.append("")
     lines.append(f"sustained rate: {cfg['rate_rounds']} rounds × {cfg['rate_seconds']:g} s per "
                  f"candidate and step, counted after a {cfg['drain_s']:g} s drain; a candidate "
                  f"steps up while it loses ≤ {STOP_LOSS:.0%}; CPU in % of one core (A senders, "
-                 "B PX4 stand-in, C gateway)")
-    head = (f"{'rate Hz':>8} {'candidate':<10}{'sent/s':>9}{'lost':>7}{'p50 µs':>9}"
-            f"{'p99 µs':>9}{'A %':>6}{'B %':>6}{'C %':>6}  result")
+                 "B PX4 stand-in, C gateway, R relay)")
+    head = (f"{'rate Hz':>8} {'candidate':<{width}}{'sent/s':>9}{'lost':>7}{'p50 µs':>9}"
+            f"{'p99 µs':>9}{'A %':>6}{'B %':>6}{'C %':>6}{'R %':>6}  result")
     lines += [head, "-" * (len(head) + 20)]
     for st in rep.steps:
         why = "ok" if st.passed else ("sender short of the rate" if st.sender_limited
@@ -889,12 +1091,13 @@ def format_report(rep: Report) -> str:
             g = st.gateway
             why += (f" (gateway: {g['node_delivered']} verified, {g['node_overflow']} queue "
                     f"overflow, {g['node_rejected']} rejected, {g['published']} published)")
-        lines.append(f"{st.rate_hz:>8} {st.candidate:<10}{st.achieved_hz:>9.0f}{st.lost:>7}"
-                     f"{_f(pct(st.latencies_us, 50)):>9}{_f(pct(st.latencies_us, 99)):>9}"
-                     f"{_f(st.cpupct('A')):>6}{_f(st.cpupct('B')):>6}"
-                     f"{_f(st.cpupct('C')):>6}  {why}")
+        lines.append(f"{st.rate_hz:>8} {st.candidate:<{width}}{st.achieved_hz:>9.0f}"
+                     f"{st.lost:>7}{_f(pct(st.latencies_us, 50)):>9}"
+                     f"{_f(pct(st.latencies_us, 99)):>9}{_f(st.cpupct('A')):>6}"
+                     f"{_f(st.cpupct('B')):>6}{_f(st.cpupct('C')):>6}"
+                     f"{_f(st.cpupct('R')):>6}  {why}")
     lines.append("")
-    for c in CANDIDATES:
+    for c in names:
         hz, fail = rep.sustained_hz(c)
         top = "none" if hz is None else f"{hz} Hz"
         tail = (f" (first loss at {fail.rate_hz} Hz)" if fail is not None and not
@@ -906,26 +1109,55 @@ def format_report(rep: Report) -> str:
     if rep.pacing:
         lines.append("")
         lines.append("per-message CPU of each step, in one process without network (µs of "
-                     "thread CPU, median): back to back vs one every 20 ms")
+                     f"thread CPU, median; suite {cfg.get('pacing_suite', SUITE)}): back to "
+                     "back vs one every 20 ms")
         head = f"{'step':<18}{'warm':>9}{'50 Hz':>9}{'×':>7}"
         lines += [head, "-" * len(head)]
         lines += [f"{p.item:<18}{p.warm_us:>9.1f}{p.paced_us:>9.1f}{p.factor:>7.1f}"
                   for p in rep.pacing]
         sky = [p for p in rep.pacing if p.item.startswith("skyseal")]
-        base = [p for p in rep.pacing if p.item.startswith("baseline")]
-        lines.append(f"{'skyseal − baseline':<18}"
-                     f"{sum(p.warm_us for p in sky) - sum(p.warm_us for p in base):>9.1f}"
-                     f"{sum(p.paced_us for p in sky) - sum(p.paced_us for p in base):>9.1f}")
+        for other in ("relay", "baseline"):
+            base = [p for p in rep.pacing if p.item.startswith(other)]
+            if not base:
+                continue
+            lines.append(f"{'skyseal − ' + other:<18}"
+                         f"{sum(p.warm_us for p in sky) - sum(p.warm_us for p in base):>9.1f}"
+                         f"{sum(p.paced_us for p in sky) - sum(p.paced_us for p in base):>9.1f}")
     return "\n".join(lines)
 
 
 def targets(rep: Report) -> list[tuple[str, bool, str]]:
-    """The issue's target, evaluated on this run."""
-    _, p99 = rep.added_us()
-    if math.isnan(p99):
+    """Issue 11's goals on this run, for :meth:`Report.headline` (the stream-authenticated
+    suite when one was measured), then the first gateway issue's target (over plain rclpy).
+
+    Over the plain relay: p50 ≤ +250 µs, p99 ≤ +500 µs at 50 Hz, and zero loss at
+    every rate step the relay held without loss. Missing rows give no target.
+    """
+    cand = rep.headline()
+    if cand is None:
         return []
-    return [(f"p99 added latency ≤ {TARGET_P99_ADDED_US / 1000:g} ms at 50 Hz",
-             p99 <= TARGET_P99_ADDED_US, f"{p99 / 1000:.3f} ms")]
+    suite = rep.suite_of(cand)
+    out: list[tuple[str, bool, str]] = []
+    p50, p99 = rep.added_us(cand)
+    if not math.isnan(p50):
+        out.append((f"gateway ({suite}) p50 added over the plain relay ≤ "
+                    f"+{TARGET_P50_OVER_RELAY_US:g} µs at 50 Hz",
+                    p50 <= TARGET_P50_OVER_RELAY_US, f"{p50:+.0f} µs"))
+        out.append((f"gateway ({suite}) p99 added over the plain relay ≤ "
+                    f"+{TARGET_P99_OVER_RELAY_US:g} µs at 50 Hz",
+                    p99 <= TARGET_P99_OVER_RELAY_US, f"{p99:+.0f} µs"))
+    if any(s.candidate == "relay" for s in rep.steps):
+        relay_hz, _ = rep.sustained_hz("relay")
+        gw_hz, _ = rep.sustained_hz(cand)
+        out.append((f"gateway ({suite}) zero loss up to the relay's highest zero-loss rate",
+                    (gw_hz or 0) >= (relay_hz or 0),
+                    f"{gw_hz or 0} Hz (relay {relay_hz or 0} Hz)"))
+    _, b99 = rep.added_us(cand, over="baseline")
+    if not math.isnan(b99):
+        out.append((f"p99 added latency over plain rclpy ≤ {TARGET_P99_ADDED_US / 1000:g} ms "
+                    f"at 50 Hz ({suite}; the first gateway issue's)",
+                    b99 <= TARGET_P99_ADDED_US, f"{b99 / 1000:.3f} ms"))
+    return out
 
 
 if __name__ == "__main__":
