@@ -77,3 +77,22 @@ def test_relay_forwards_the_zenoh_bytes_to_the_ros_topic(tmp_path: Path) -> None
     relayed = [line for line in final.splitlines() if line.startswith("relayed ")]
     assert relayed, final  # its last line: what it published and what it refused
     assert int(relayed[-1].split()[1].rstrip(",")) >= 2 * len(seen)  # the garbage went too
+
+
+@pytest.mark.ros
+def test_the_gateway_takes_routes_on_the_stream_suite(tmp_path: Path) -> None:
+    """``bench gateway --suite ed25519,ed25519-stream``'s gateway starts: its node's receiver
+    accepts the suites its routes name (it refused the stream suite as not the node's)."""
+    from skyseal.bridge_ros2 import Gateway, GatewayConfig
+    from skyseal.lab._fleet import keystore_fleet
+
+    fleet = keystore_fleet(tmp_path / "keys", ((bg.GCS, "gcs"), (bg.UAV, "uav")),
+                           grants=bg._GRANTS)
+    text = bg.gateway_toml(keystore=fleet.root, endpoint=f"tcp/127.0.0.1:{free_port()}",
+                           domain=random.SystemRandom().randint(150, 232), metrics_period=0,
+                           suites=("ed25519", "ed25519-stream"))
+    ros_env(os.environ, tmp_path)
+    with Gateway.open(GatewayConfig.from_text(text, source="test")) as gw:
+        assert {s.name for s in gw.node.suites} >= {"ed25519", "ed25519-stream"}
+        subs = {ib.route.name: ib.subscriber.suites for ib in gw._inbound}
+    assert subs == {"setpoint": ("ed25519",), "setpoint-ed25519-stream": ("ed25519-stream",)}
