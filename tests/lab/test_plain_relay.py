@@ -18,7 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from skyseal.bridge_ros2 import message_type
+from skyseal.bridge_ros2 import Gateway, GatewayConfig, message_type
+from skyseal.lab._fleet import keystore_fleet
 from skyseal.lab._net import free_port
 from skyseal.lab._procs import ProcessGroup
 from skyseal.lab._ros import RosSpinner, ros_env, ros_qos
@@ -83,9 +84,6 @@ def test_relay_forwards_the_zenoh_bytes_to_the_ros_topic(tmp_path: Path) -> None
 def test_the_gateway_takes_routes_on_the_stream_suite(tmp_path: Path) -> None:
     """``bench gateway --suite ed25519,ed25519-stream``'s gateway starts: its node's receiver
     accepts the suites its routes name (it refused the stream suite as not the node's)."""
-    from skyseal.bridge_ros2 import Gateway, GatewayConfig
-    from skyseal.lab._fleet import keystore_fleet
-
     fleet = keystore_fleet(tmp_path / "keys", ((bg.GCS, "gcs"), (bg.UAV, "uav")),
                            grants=bg._GRANTS)
     text = bg.gateway_toml(keystore=fleet.root, endpoint=f"tcp/127.0.0.1:{free_port()}",
