@@ -12,8 +12,12 @@ import argparse
 import json
 import sys
 from dataclasses import asdict
+from typing import TYPE_CHECKING
 
 from skyseal.cli import CliError
+
+if TYPE_CHECKING:
+    from skyseal.lab import FlightDemo
 
 __all__ = ["register"]
 
@@ -49,17 +53,36 @@ def _main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _flight(args: argparse.Namespace) -> int:
+def _options(args: argparse.Namespace) -> FlightDemo:
+    """The flight demo's options from the command line.
+
+    Raises:
+        CliError: a duration under 10 s; ``--suite`` not an encrypting ed25519 suite.
+    """
     from pathlib import Path  # noqa: PLC0415
 
-    from skyseal.lab import FlightDemo, format_flight_report, run_flight_demo  # noqa: PLC0415
+    from skyseal.crypto import EnvelopeValueError, Family, suite_by_name  # noqa: PLC0415
+    from skyseal.lab import FlightDemo  # noqa: PLC0415
 
     if args.duration < 10:
         raise CliError("--duration must be at least 10 s (climb, then the square)")
+    try:
+        suite = suite_by_name(args.suite)
+    except EnvelopeValueError:
+        raise CliError(f"--suite: unknown suite {args.suite!r}") from None
+    if not suite.encrypted or suite.family is not Family.ED25519:
+        # the demo's fleet has ed25519 identities; its setpoints are sealed
+        raise CliError(f"--suite must be ed25519 or ed25519-stream, not {suite.name}")
     quiet = args.json
-    opts = FlightDemo(duration=args.duration, out=Path(args.out) if args.out else None,
-                      mavlink=args.mavlink,
+    return FlightDemo(duration=args.duration, out=Path(args.out) if args.out else None,
+                      mavlink=args.mavlink, suite=suite.name,
                       progress=(lambda m: None) if quiet else (lambda m: print(m, flush=True)))
+
+
+def _flight(args: argparse.Namespace) -> int:
+    from skyseal.lab import format_flight_report, run_flight_demo  # noqa: PLC0415
+
+    opts = _options(args)
     report = run_flight_demo(opts)
     if args.json:
         print(json.dumps(report, indent=1))
@@ -83,6 +106,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "to --out. Exits 1 if any attack reached /fmu/in or a legitimate command "
                     "did not. --local runs the quick in-process round trip instead.",
         epilog="examples:\n  skyseal demo\n  skyseal demo --duration 15 --out /tmp/demo\n"
+               "  skyseal demo --suite ed25519-stream\n"
                "  skyseal demo --local --json\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
@@ -93,6 +117,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--mavlink", action="store_true",
                    help="fly the vehicle's MAVLink face through the gateway's signed MAVLink "
                         "route instead of ROS 2")
+    p.add_argument("--suite", default="ed25519", metavar="NAME",
+                   help="the setpoint route's and the ground publisher's suite: ed25519 "
+                        "(default) or ed25519-stream (stream-authenticated)")
     p.add_argument("--local", action="store_true",
                    help="only the in-process envelope round trip with eleven attacks (seconds)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")

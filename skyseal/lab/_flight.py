@@ -9,7 +9,11 @@ key expressions; and an outsider whose keys nobody certified.
 Processes: a Zenoh router (``skyseal router``), the fleet's key service
 (``skyseal keyservice``: certificates, policy and revocations, which every
 node follows), the drone's gateway (``skyseal gateway``) and the simulated
-PX4 vehicle (``skyseal sim``), each its own OS process; the ground station,
+PX4 vehicle (``skyseal sim``), each its own OS process, and the two baselines
+of the added latency (:mod:`skyseal.lab._baseline`: a plain rclpy publisher,
+which also puts the same setpoints unsealed on Zenoh through the router, and
+:mod:`skyseal.lab._plain_relay`, a plain Zenoh → rclpy relay behind the router
+as the gateway is; the headline difference is over the relay); the ground station,
 the attackers (:mod:`skyseal.lab._attacks`) and a ROS 2 monitor of the drone's
 ``/fmu/in`` topics run in this one. The report's evaluation and the plot are
 :mod:`skyseal.lab._flight_report`.
@@ -49,6 +53,8 @@ from pathlib import Path
 from typing import Any
 
 from skyseal.lab._attacks import ATTACKS, Attackers
+from skyseal.lab._baseline import RELAY_KEYEXPR
+from skyseal.lab._baseline import RELAY_TOPIC as PLAIN_RELAY_TOPIC
 from skyseal.lab._baseline import TOPIC as BASELINE_TOPIC
 from skyseal.lab._fleet import keystore_fleet, link_configs, write_config
 from skyseal.lab._flight_report import failsafe, plot, rejections, tracking
@@ -56,7 +62,7 @@ from skyseal.lab._net import free_port
 from skyseal.lab._procs import ProcessGroup
 from skyseal.lab._stats import nan_to_none, pct
 
-__all__ = ["FlightDemo", "commanded", "run_flight_demo"]
+__all__ = ["FlightDemo", "commanded", "run_flight_demo", "with_suite"]
 
 UAV = "uav1"
 CMD = f"fleet/{UAV}/cmd"
@@ -67,6 +73,8 @@ ODOM_KE = f"{TEL}/vehicle_odometry"
 STATUS_KE = f"{TEL}/vehicle_status"
 RELAY = "relay"  # the attackers' foothold: a compromised router's link (module docstring)
 KEYSERVICE = "keyservice"  # the key service's link: certificates, policy and CRL to every node
+PLAIN = "plainrelay"  # the plain relay's link (its source and the relay share it)
+SUITE = "ed25519"
 
 GRANTS = """
 [[grant]]
@@ -84,6 +92,15 @@ publish = ["fleet/${name}/telemetry/**", "@skyseal/alerts/${name}/**",
 role = "observer"
 subscribe = ["fleet/*/telemetry/**"]
 """
+
+PLAIN_GRANT = f"""
+[[grant]]
+role = "{PLAIN}"
+publish = ["demo/plain/**"]
+subscribe = ["demo/plain/**"]
+"""
+"""The plain relay's link: the router's access control lets it put and read its unsealed
+key (and nothing else), as zenoh-bridge-ros2dds would be given its topics."""
 
 
 def _now_us() -> int:
@@ -112,6 +129,8 @@ class FlightDemo:
     out: Path | None = None
     mavlink: bool = False
     rate_hz: float = 50.0
+    suite: str = SUITE
+    """The setpoint route's suite and the ground publisher's (``ed25519-stream`` too)."""
     progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
 
 
@@ -138,6 +157,7 @@ class _Flight:
         self.legit_cmds: set[int] = set()
         self.arrived: dict[int, float] = {}  # legit timestamp -> arrival at /fmu/in (wall s)
         self.baseline_ms: list[float] = []  # plain rclpy setpoints: stamp -> monitor, ms
+        self.relay_ms: list[float] = []  # plain Zenoh -> relay setpoints: stamp -> monitor, ms
         self.flying_window = (math.inf, -math.inf)  # wall s: the mission's setpoint stream
         self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
         self.attempts: dict[str, int] = dict.fromkeys(ATTACKS, 0)
@@ -156,7 +176,7 @@ class _Flight:
 
         fleet = keystore_fleet(self.out / "keys", (("gcs1", "gcs"), (UAV, "uav"),
                                                    ("uav2", "uav"), ("insider", "observer")),
-                               grants=GRANTS)
+                               grants=GRANTS + PLAIN_GRANT)
         self.ks_dir = fleet.root
         self.identities = dict(fleet.identities)
         self.outsider = NodeIdentity.generate("mallory", role="gcs")  # certified by nobody
@@ -165,7 +185,8 @@ class _Flight:
         # link (module docstring)
         self.zenoh_dir = link_configs(
             fleet, self.out / "zenoh", endpoint=self.endpoint,
-            links=(("gcs1", "gcs"), (UAV, "uav"), (RELAY, "relay"), (KEYSERVICE, "keyservice")),
+            links=(("gcs1", "gcs"), (UAV, "uav"), (RELAY, "relay"), (KEYSERVICE, "keyservice"),
+                   (PLAIN, PLAIN)),
             compromised=RELAY, note="skyseal demo")
         self.say(f"demo: fleet provisioned in {self.ks_dir} (authority, gcs1, uav1, uav2, "
                  "insider; outsider uncertified); mTLS link certificates and the router's "
@@ -177,13 +198,13 @@ class _Flight:
         del message_type
         path = self.out / "gateway.toml"
         template = _GATEWAY_MAVLINK_TOML if self.opts.mavlink else _GATEWAY_TOML
-        write_config(path, template.format(
+        write_config(path, with_suite(template.format(
             keystore=self.ks_dir, node=UAV, endpoint=self.endpoint, domain=self.domain,
             zenoh=self.zenoh_dir,
             setpoint=SETPOINT_KE, command=COMMAND_KE, odom=ODOM_KE, status=STATUS_KE,
             url=f"udpout:127.0.0.1:{getattr(self, 'mav_port', 0)}",
             key=getattr(self, "mav_key", ""),
-        ))
+        ), self.opts.suite))
         return path
 
     # --- run ----------------------------------------------------------------------
@@ -224,11 +245,19 @@ class _Flight:
             procs.start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
                         ready=r"ready", log=logs / "gateway.log", env=env)
             if not self.opts.mavlink:
+                plain = str(self.zenoh_dir / f"{PLAIN}.toml")
+                procs.start("relay", [
+                    sys.executable, "-m", "skyseal.lab._plain_relay",
+                    "--domain-id", str(self.domain), "--keyexpr", RELAY_KEYEXPR,
+                    "--topic", PLAIN_RELAY_TOPIC, "--session", plain],
+                    ready=r"^ready$", log=logs / "relay.log", env=env)
                 procs.start("baseline", [
                     sys.executable, "-m", "skyseal.lab._baseline",
-                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
+                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz),
+                    "--zenoh-session", plain, "--zenoh-keyexpr", RELAY_KEYEXPR],
                     ready=r"ready", log=logs / "baseline.log", env=env)
-                self.say("demo: plain rclpy baseline publisher up (for the added latency)")
+                self.say("demo: baselines up (for the added latency): a plain Zenoh -> rclpy "
+                         "relay through the same router, and a plain rclpy publisher")
             self.say("demo: gateway up (Zenoh -> verify -> "
                      + ("signed MAVLink 2)" if self.opts.mavlink else "ROS 2 /fmu/in)"))
             self.fly()
@@ -273,7 +302,8 @@ class _Flight:
 
         sp_type = message_type("px4_msgs/msg/TrajectorySetpoint")
         cmd_type = message_type("px4_msgs/msg/VehicleCommand")
-        sp_pub = ground.publisher(SETPOINT_KE, content_type=sp_type.content_type, block=True)
+        sp_pub = ground.publisher(SETPOINT_KE, content_type=sp_type.content_type, block=True,
+                                  suite=self.opts.suite)
         cmd_pub = ground.publisher(COMMAND_KE, content_type=cmd_type.content_type, block=True)
         ground.subscriber(ODOM_KE, self.on_odometry)
         ground.subscriber(STATUS_KE, self.on_status)
@@ -429,6 +459,7 @@ class _Flight:
             sp_lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000
                             for ts in self.arrived if ts not in self.legit_cmds)
             base = sorted(self.baseline_ms)
+            relay = sorted(self.relay_ms)
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
             # the gateway's document (every second) carries its node's counters too; the
             # node's own metrics document comes only every 5 s
@@ -491,14 +522,24 @@ class _Flight:
             "rejected_at_gateway": rejected,
             "gateway_decisions": gateway_doc,
             "latency_ms": {"p50": q(50), "p99": q(99), "max": lat[-1] if lat else None},
-            # the same hop into the same monitor from a plain rclpy publisher, same run
+            "suite": self.opts.suite,
+            # the same Zenoh topology (a router link in, a client out to ROS 2) into the same
+            # monitor, unsealed and unchecked: a plain Zenoh -> rclpy relay, same run
+            "relay_latency_ms": {"p50": q(50, relay), "p99": q(99, relay),
+                                 "samples": len(relay)},
+            # the last DDS hop alone into the same monitor: a plain rclpy publisher, same run
             "baseline_latency_ms": {"p50": q(50, base), "p99": q(99, base),
                                     "samples": len(base)},
-            # a difference of percentiles (not a percentile of differences): noisy at p99
-            "added_latency_ms": {"p50": minus(q(50, sp_lat), q(50, base)),
-                                 "p99": minus(q(99, sp_lat), q(99, base)),
+            # what skyseal adds, over the plain relay; a difference of percentiles (not a
+            # percentile of differences): noisy at p99
+            "added_latency_ms": {"over": "plain Zenoh -> rclpy relay",
+                                 "p50": minus(q(50, sp_lat), q(50, relay)),
+                                 "p99": minus(q(99, sp_lat), q(99, relay)),
                                  "setpoint_p50": q(50, sp_lat),
                                  "setpoint_p99": q(99, sp_lat)},
+            # information: over plain rclpy, which has no Zenoh hop (router and link)
+            "added_over_rclpy_ms": {"p50": minus(q(50, sp_lat), q(50, base)),
+                                    "p99": minus(q(99, sp_lat), q(99, base))},
             "tracking_error_m": errors,
             "failsafe": failsafe(status, self.opts.duration),
             "vehicle_log": str(getattr(self, "sim_log", "")),
@@ -536,7 +577,10 @@ class _Monitor:
                           lambda m: self._seen("setpoint", m), profile)
             ros.subscribe(VehicleCommand, "/fmu/in/vehicle_command",
                           lambda m: self._seen("command", m), profile)
-            ros.subscribe(TrajectorySetpoint, BASELINE_TOPIC, self._baseline, profile)
+            ros.subscribe(TrajectorySetpoint, BASELINE_TOPIC,
+                          lambda m: self._baseline(self.f.baseline_ms, m), profile)
+            ros.subscribe(TrajectorySetpoint, PLAIN_RELAY_TOPIC,
+                          lambda m: self._baseline(self.f.relay_ms, m), profile)
             ros.start()
         except BaseException:
             ros.close()
@@ -548,13 +592,14 @@ class _Monitor:
         if self._ros is not None:
             self._ros.close()
 
-    def _baseline(self, msg: Any) -> None:
-        """A plain rclpy setpoint: its one-way latency, while the mission flies."""
+    def _baseline(self, into: list[float], msg: Any) -> None:
+        """A baseline's setpoint (plain rclpy, or the plain relay): its one-way latency,
+        while the mission flies."""
         now = time.time()
         start, end = self.f.flying_window
         if start <= now <= end:
             with self.f.lock:
-                self.f.baseline_ms.append((now - int(msg.timestamp) / 1e6) * 1000)
+                into.append((now - int(msg.timestamp) / 1e6) * 1000)
 
     def _seen(self, kind: str, msg: Any) -> None:
         ts = int(msg.timestamp)
@@ -566,6 +611,18 @@ class _Monitor:
                 x = float(msg.position[0]) if kind == "setpoint" else math.nan
                 self.f.foreign.append({"kind": kind, "timestamp": ts, "x": x,
                                        "t": round(now - self.f.t0, 3)})
+
+
+def with_suite(text: str, suite: str) -> str:
+    """A demo gateway TOML with its setpoint route on ``suite`` (the templates say ed25519).
+
+    Raises:
+        RuntimeError: the template does not have exactly one ``suites`` line.
+    """
+    line = 'suites = ["ed25519"]\n'
+    if text.count(line) != 1:
+        raise RuntimeError("the demo's gateway template changed: update with_suite")
+    return text.replace(line, f"suites = [{json.dumps(suite)}]\n")
 
 
 def _SIM_ARGS(domain: int) -> list[str]:  # noqa: N802 - a constant-like argv builder

@@ -90,6 +90,8 @@ def format_flight_report(r: dict[str, Any]) -> str:
     """The table printed at the end of the demo."""
     lat, trk, fs = r["latency_ms"], r["tracking_error_m"], r["failsafe"]
     added, base = r["added_latency_ms"], r["baseline_latency_ms"]
+    relay = r.get("relay_latency_ms") or {"p50": None, "p99": None}
+    over_rclpy = r.get("added_over_rclpy_ms") or {"p50": None, "p99": None}
 
     def num(v: object, fmt: str) -> str:
         return format(v, fmt) if isinstance(v, int | float) else "n/a"
@@ -109,11 +111,16 @@ def format_flight_report(r: dict[str, Any]) -> str:
         f"{r.get('outsider_links_refused', 0)} of 3",
         f"  end-to-end latency (ground -> {to})   p50 {num(lat['p50'], '.2f')} ms   "
         f"p99 {num(lat['p99'], '.2f')} ms",
-        f"  added over plain ROS 2 (setpoints; difference of percentiles)   p50 "
-        f"{num(added['p50'], '.2f')} ms   p99 {num(added['p99'], '.2f')} ms",
+        f"  added over a plain Zenoh -> rclpy relay (setpoints, suite {r.get('suite', '?')}; "
+        f"difference of percentiles)   p50 {num(added['p50'], '.2f')} ms   p99 "
+        f"{num(added['p99'], '.2f')} ms",
         f"    (skyseal setpoints p50 {num(added['setpoint_p50'], '.2f')} ms, p99 "
-        f"{num(added['setpoint_p99'], '.2f')} ms; plain rclpy publisher p50 "
-        f"{num(base['p50'], '.2f')} ms, p99 {num(base['p99'], '.2f')} ms)",
+        f"{num(added['setpoint_p99'], '.2f')} ms; plain relay, same router, p50 "
+        f"{num(relay['p50'], '.2f')} ms, p99 {num(relay['p99'], '.2f')} ms)",
+        f"  added over plain rclpy (no Zenoh hop; information)   p50 "
+        f"{num(over_rclpy['p50'], '.2f')} ms   p99 {num(over_rclpy['p99'], '.2f')} ms   "
+        f"(plain rclpy publisher p50 {num(base['p50'], '.2f')} ms, p99 "
+        f"{num(base['p99'], '.2f')} ms)",
         f"  tracking error after the climb  mean {num(trk['mean'], '.2f')} m   "
         f"max {num(trk['max'], '.2f')} m",
         f"  offboard from t = {num(fs['offboard_from_s'], '.1f')} s; after the setpoints "

@@ -83,14 +83,21 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
     assert report["failsafe"]["offboard_from_s"] is not None
     assert report["failsafe"]["left_offboard_after_stop_s"] is not None
     assert report["tracking_error_m"]["samples"] > 0
-    # added latency: the same run's plain rclpy publisher into the same monitor
-    base, added, lat = (report["baseline_latency_ms"], report["added_latency_ms"],
-                        report["latency_ms"])
+    # added latency: over the same run's plain Zenoh -> rclpy relay (same router) into the
+    # same monitor; over its plain rclpy publisher as information
+    base, relay, added, lat = (report["baseline_latency_ms"], report["relay_latency_ms"],
+                               report["added_latency_ms"], report["latency_ms"])
+    assert report["suite"] == "ed25519"
     assert base["samples"] >= 12 * 50 * 0.5
+    assert relay["samples"] >= 12 * 50 * 0.5
     for q in ("p50", "p99"):
         assert base[q] > 0  # one wall clock on one host: arrival after the stamp
+        assert relay[q] > 0
         assert 0 < added[f"setpoint_{q}"] <= lat["max"]
-        assert added[q] == pytest.approx(added[f"setpoint_{q}"] - base[q])
+        assert added[q] == pytest.approx(added[f"setpoint_{q}"] - relay[q])
+        assert report["added_over_rclpy_ms"][q] == pytest.approx(
+            added[f"setpoint_{q}"] - base[q])
+    assert (out / "logs" / "relay.log").exists()
     assert (out / "flight.png").stat().st_size > 10_000
     assert (out / "logs" / "gateway.log").exists()
     assert (out / "logs" / "baseline.log").exists()
@@ -124,6 +131,7 @@ def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
     assert report["added_latency_ms"]["p50"] is None
     assert report["added_latency_ms"]["p99"] is None
     assert not (out / "logs" / "baseline.log").exists()
+    assert not (out / "logs" / "relay.log").exists()
     log = (out / "logs" / "sim.log").read_text()
     assert "signing required" in log
     assert "FAILSAFE" in log  # the setpoints stopped: offboard loss took over
