@@ -95,6 +95,39 @@ def receiver_mac(mac_key: bytes, digest: bytes) -> bytes:
     return hmac.digest(mac_key, digest, "sha256")[:MAC_LEN]
 
 
+_FAST_STREAMS: Final = 1024  # streams whose fast-path state a receiver keeps
+
+
+@dataclass(slots=True, kw_only=True)
+class _Fast:
+    """What the last accepted DATA envelope of a stream-authenticated stream established
+    (Receiver._open_fast): the route arguments it was opened with, the header bytes that
+    stay the same under its key, and the objects its checks found."""
+
+    keyexpr: str
+    ctype: str | None
+    suites: object
+    cap_arg: int | None
+    head: bytes      # magic, version, suite, kind, flags
+    kid: bytes       # key id (also the nonce's first four bytes)
+    mid: bytes       # lengths, reserved, key expression, content type, recipients
+    aad_len: int     # where body_len starts
+    trailer: int     # bytes of MACs
+    limit: int       # the whole-envelope limit of the route
+    body_cap: int    # the largest body of the route
+    sender_id: bytes
+    epoch: int
+    key_id: int
+    peer: Peer
+    entry: _Key
+    rcount: int
+    opened: Opened   # its strings and suite, shared by the next ones
+
+    @property
+    def ke_str(self) -> str:
+        return self.opened.keyexpr
+
+
 class _Key:
     """A content key a receiver holds for (sender, epoch, key id), with what it is bound to.
 
@@ -190,7 +223,7 @@ def _encoded_keyexpr(keyexpr: object) -> bytes:
     return raw
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
+@dataclass(slots=True)
 class Opened:
     """A verified, fresh, authorized and decrypted envelope.
 
@@ -204,6 +237,10 @@ class Opened:
         seq: its sequence number in the epoch.
         timestamp_us: the sender's timestamp, µs since the Unix epoch.
         is_key: it was a stream-key announcement (KEY kind), not data.
+
+    Not frozen: a frozen dataclass costs more than a microsecond per envelope to build
+    (every field through ``object.__setattr__``), and the receive path builds one per
+    message. Treat it as read-only.
     """
 
     payload: bytes
@@ -728,6 +765,7 @@ class Receiver:
         "_clock",
         "_dkeys",
         "_family",
+        "_fast",
         "_key_cache",
         "_late",
         "_max_age",
@@ -785,6 +823,9 @@ class Receiver:
         self._max_payload = _payload_cap(max_payload, "max_payload")
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
+        # (sender id ‖ epoch) -> what the last accepted stream DATA envelope of that stream
+        # established, for the fast path of the next one (_open_fast)
+        self._fast: dict[bytes, _Fast] = {}
         try:
             # (sender, epoch, key id) -> the content key's cipher, its commitment, the
             # recipient id of the decryption key that unwrapped it and its bindings
@@ -904,6 +945,13 @@ class Receiver:
             Rejected: for anything a peer can cause, with the spec's reason.
             EnvelopeValueError: the caller's own arguments are wrong.
         """
+        if type(data) is bytes and self._fast:
+            fast = self._fast.get(data[8:32])
+            if fast is not None and fast.keyexpr == keyexpr and fast.ctype == content_type \
+                    and fast.suites is suites and fast.cap_arg == max_payload:
+                opened = self._open_fast(fast, data)
+                if opened is not None:
+                    return opened
         if not isinstance(data, bytes | bytearray | memoryview):
             raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
         if not isinstance(keyexpr, str):
@@ -1042,17 +1090,73 @@ class Receiver:
             payload = bytes(view[p.aad_end : p.sig_start])
         # 15. accept
         self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
-        return Opened(
-            payload=payload,
-            sender=peer,
-            keyexpr=keyexpr_str,
-            content_type=p.ctype.decode("ascii"),
-            suite=suite,
-            epoch=p.epoch,
-            seq=p.seq,
-            timestamp_us=ts,
-            is_key=p.kind == KIND_KEY,
-        )
+        opened = Opened(payload, peer, keyexpr_str, p.ctype.decode("ascii"), suite, p.epoch,
+                        p.seq, ts, p.kind == KIND_KEY)
+        if stream_data and isinstance(data, bytes) and view is data and entry is not None:
+            self._remember(data, p, entry, peer, opened, keyexpr=keyexpr,
+                           content_type=content_type, suites=suites, max_payload=max_payload,
+                           cap=cap)
+        return opened
+
+    def _remember(self, data: bytes, p: Parsed, entry: _Key, peer: Peer, opened: Opened, *,
+                  keyexpr: str, content_type: str | None, suites: object,
+                  max_payload: int | None, cap: int) -> None:
+        """Keep what this accepted stream DATA envelope established for its stream's next."""
+        fast = self._fast
+        if len(fast) >= _FAST_STREAMS:
+            fast.clear()  # a bound whatever the senders do; the slow path refills it
+        fast[data[8:32]] = _Fast(
+            keyexpr=keyexpr, ctype=content_type, suites=suites, cap_arg=max_payload,
+            head=data[:8], kid=data[48:52], mid=data[64 : p.aad_end - 4], aad_len=p.aad_end - 4,
+            trailer=len(data) - p.sig_start, limit=cap + self._overhead, body_cap=cap + _TAG_LEN,
+            sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, entry=entry,
+            rcount=p.rcpt_count, opened=opened)
+
+    def _open_fast(self, f: _Fast, data: bytes) -> Opened | None:  # noqa: PLR0911 - one per check group
+        """The next DATA envelope of a stream-authenticated stream whose last one this
+        receiver accepted under the same route arguments: the same checks as the
+        procedure (spec §8), against what that one established. Every header byte that
+        cannot change within the stream under one key is compared in three slices; the
+        sender's trust entry, the key and the grant are looked up again (a revocation,
+        an eviction or a policy change ends the fast path at once). Anything unexpected
+        returns ``None``, and :meth:`open` runs the whole procedure, whose reasons are the
+        only ones given."""
+        n = len(data)
+        a = f.aad_len
+        if n > f.limit or data[:8] != f.head or data[48:52] != f.kid \
+                or data[52:56] != f.kid or data[64:a] != f.mid or data[56:64] != data[32:40]:
+            return None
+        body_end = a + 4 + int.from_bytes(data[a : a + 4], "big")
+        if body_end + f.trailer != n or body_end - a - 4 < _TAG_LEN \
+                or body_end - a - 4 > f.body_cap:
+            return None
+        seq = int.from_bytes(data[32:40], "big")
+        ts = int.from_bytes(data[40:48], "big")
+        peer = self._trust.peer(f.sender_id)
+        now = self._clock()
+        if seq == 0 or peer is not f.peer or not peer.not_before_us <= now <= peer.not_after_us \
+                or ts < self.started_at_us or ts > now + self._max_skew \
+                or ts < now - self._max_age:
+            return None
+        sid, epoch = f.sender_id, f.epoch
+        if self._replay.is_replay(sid, epoch, seq, ts) or not self._authorize(peer, f.ke_str) \
+                or self._key_cache.get(sid, epoch, f.key_id) is not f.entry:
+            return None
+        entry = f.entry
+        if f.rcount > 1:
+            digest = _mac_digest(data[: a + 4], data[a + 4 : body_end])
+            at = body_end + MAC_LEN * entry.mac_index
+            if not hmac.compare_digest(receiver_mac(entry.mac_key, digest),
+                                       data[at : at + MAC_LEN]):
+                return None
+        try:
+            payload = entry.aead.decrypt(data[52:64], data[a + 4 : body_end], data[: a + 4])
+        except InvalidTag:
+            return None
+        self._replay.commit(sid, epoch, seq, ts)
+        o = f.opened
+        return Opened(payload, o.sender, o.keyexpr, o.content_type, o.suite, epoch, seq, ts,
+                      False)
 
     def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
         self,

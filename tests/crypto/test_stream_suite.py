@@ -83,7 +83,8 @@ def reason(rcv: Receiver, env: bytes, keyexpr: str = KE) -> Reason | Opened:
 
 
 def forge(holder: Receiver, template: bytes, payload: bytes, *, sender: Node,
-          keyexpr: str = KE, recipients: bytes | None = None, seq_add: int = 1) -> bytes:
+          keyexpr: str = KE, recipients: bytes | None = None, seq_add: int = 1,
+          ctype: bytes | None = None) -> bytes:
     """What a recipient can build with the stream key it holds: a DATA envelope with a valid
     AES-GCM tag under it, and (2+ recipients) the MAC of its own slot; the others random."""
     p = parse(template, {s.id: s for s in SUITES.values()})
@@ -96,7 +97,8 @@ def forge(holder: Receiver, template: bytes, payload: bytes, *, sender: Node,
     nonce = nonce_for(p.key_id, seq)
     header = pack_header(suite=p.suite, kind=KIND_DATA, flags=0, sender_id=p.sender_id,
                          epoch=p.epoch, seq=seq, timestamp=p.timestamp, key_id=p.key_id,
-                         nonce=nonce, keyexpr=keyexpr.encode(), ctype=p.ctype,
+                         nonce=nonce, keyexpr=keyexpr.encode(),
+                         ctype=p.ctype if ctype is None else ctype,
                          recipients=rcpts, rcpt_count=count, keyblock=b"",
                          body_len=len(payload) + 16)
     body = entry.aead.encrypt(nonce, payload, header)
@@ -212,6 +214,23 @@ def test_the_key_expression_is_the_one_the_key_envelope_bound(clock: FakeClock) 
     # a holder of the key re-binds it to another key the sender may also publish on
     moved = forge(rcv, data, b"land", sender=f.gcs, keyexpr=OTHER_KE)
     assert reason(rcv, moved, keyexpr=OTHER_KE) is Reason.DECRYPT_FAILED
+
+
+def test_the_content_type_is_the_one_the_key_envelope_bound(clock: FakeClock) -> None:
+    """Also on an established stream (the receiver's fast path), and on a route that takes
+    any content type: same length, valid tag under the key, other type: refused."""
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    reason(rcv, f.key())
+    data = f.seal(b"setpoint")
+    assert isinstance(rcv.open(data, keyexpr=KE), Opened)
+    assert isinstance(rcv.open(f.seal(b"again"), keyexpr=KE), Opened)
+    other = CT.replace("TrajectorySetpoint", "VehicleCommandXXXX").encode()
+    assert len(other) == len(CT)
+    forged = forge(rcv, data, b"arm", sender=f.gcs, seq_add=5, ctype=other)
+    with pytest.raises(Rejected) as info:
+        rcv.open(forged, keyexpr=KE)
+    assert info.value.reason is Reason.DECRYPT_FAILED
 
 
 def test_a_key_serves_only_the_suite_that_announced_it(clock: FakeClock) -> None:
@@ -363,3 +382,58 @@ def test_overhead_of_the_stream_suites() -> None:
         70 + 1024 + 255 + 4 + 64 + 32 + 64 * (8 + 32 + 64 + 16)
     assert {s.name for s in SUITES.values() if s.stream} == \
         {"ed25519-stream", "p256-stream", "pq-stream"}
+
+
+# --- the fast path of an established stream ------------------------------------------
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402 - grouped with its tests
+from hypothesis import strategies as st  # noqa: E402
+
+
+class _Twin:
+    """Two receivers fed alike; ``slow`` forgets the fast-path state after every open, so
+    it always runs the whole procedure: their verdicts must agree."""
+
+    def __init__(self, clock: FakeClock) -> None:
+        self.fleet = Fleet(clock, 2)
+        uav = self.fleet.uavs[0]
+        self.fast = self.fleet.receiver(uav)
+        self.slow = self.fleet.receiver(uav)
+        key = self.fleet.key()
+        self.both(key)
+
+    def both(self, env: bytes, keyexpr: str = KE) -> tuple[object, object]:
+        out = []
+        for rcv in (self.fast, self.slow):
+            got = reason(rcv, env, keyexpr)
+            out.append(got.payload if isinstance(got, Opened) else got)
+        self.slow._fast.clear()
+        return out[0], out[1]
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, 400), st.integers(1, 255),
+                          st.sampled_from(["fresh", "mutate", "replay", "age", "revoke"])),
+                min_size=1, max_size=12))
+def test_fast_path_agrees_with_the_procedure(steps: list[tuple[int, int, str]]) -> None:
+    clock = FakeClock()
+    twin = _Twin(clock)
+    f = twin.fleet
+    last = f.seal(b"first")
+    assert twin.both(last) == (b"first", b"first")
+    for at, flip, what in steps:
+        env = f.seal(b"payload %d" % at)
+        if what == "mutate":
+            b = bytearray(env)
+            b[at % len(b)] ^= flip
+            env = bytes(b)
+        elif what == "replay":
+            env = last
+        elif what == "age":
+            clock.advance(2.5)
+        elif what == "revoke":
+            f.trust = StaticTrust([f.gcs.peer(revoked=True)])
+            twin.fast._trust = twin.slow._trust = f.trust
+        fast, slow = twin.both(env)
+        assert fast == slow, (what, at, flip)
+        last = env

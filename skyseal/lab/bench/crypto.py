@@ -5,13 +5,18 @@ For every payload and suite, in one run and interleaved round by round:
 - ``skyseal``: :class:`~skyseal.crypto.Sender` ``seal`` and
   :class:`~skyseal.crypto.Receiver` ``open`` (all checks included);
 - ``raw``: the suite's bare primitives on the same payload (AES-256-GCM,
-  SHA-256, one signature or verification), i.e. the floor any envelope of this
-  suite could reach in Python;
+  SHA-256, one signature or verification; for a stream-authenticated suite,
+  one AES-256-GCM pass, and the receiver-specific MACs it would carry with
+  more than one recipient: none here, one recipient), i.e. the floor any
+  envelope of this suite could reach in Python;
 - ``legacy``: the earlier research scheme (RSA-2048 + AES-CBC, base64 fields;
   :mod:`skyseal.lab.bench._legacy`).
 
 Times are CPU time per message (``time.process_time_ns``), the median over
-rounds. Ratios are computed from numbers of the same run.
+rounds. Ratios are computed from numbers of the same run. A stream-authenticated
+suite's KEY envelopes (one signature per ``key_repeat_seconds``, 0.25 s, on the
+sender; one dictionary lookup on a receiver that holds the key) are not in its
+per-message figures: at 50 Hz they add a signature per 12.5 messages to the sender.
 """
 
 from __future__ import annotations
@@ -152,13 +157,17 @@ class _Case:
                                  decryption_key=self.uav_dk, suites=[self.suite],
                                  max_age_seconds=600, max_payload=2 * 1024 * 1024,
                                  started_at_us=_clock())  # one process: no start guard
+        if self.suite.stream:  # the stream key reaches the receiver in a KEY envelope
+            key = self.feed.announce(keyexpr=KE, first=True)
+            assert key is not None
+            self.receiver.open(key, keyexpr=KE)
         self.aead = AESGCM(b"\x01" * 32)
         self.nonce = b"\x00" * 12
         self.aad = b"\x00" * 120
         self.vk = self.gcs_sk.public()
         self.legacy_gcs, self.legacy_uav = legacy
         self.openssl_vk: ed25519.Ed25519PublicKey | None = None
-        if fam.value == "ed25519":
+        if fam.value == "ed25519" and not self.suite.stream:  # stream DATA: no signature
             pk = self.vk.crypto_key
             assert isinstance(pk, ed25519.Ed25519PublicKey)
             self.openssl_vk = pk
@@ -170,6 +179,8 @@ class _Case:
     def raw_seal(self, _: object) -> bytes:
         body = self.aead.encrypt(self.nonce, self.payload, self.aad) if self.suite.encrypted \
             else self.payload
+        if self.suite.stream:
+            return body
         digest = hashlib.sha256(self.aad)
         digest.update(body)
         return self.gcs_sk.sign(SIG_LABEL + digest.digest())
@@ -190,6 +201,9 @@ class _Case:
         for _ in range(n):
             body = self.aead.encrypt(self.nonce, self.payload, self.aad) \
                 if self.suite.encrypted else self.payload
+            if self.suite.stream:
+                out.append((body, b"", self.aad))
+                continue
             digest = hashlib.sha256(self.aad)
             digest.update(body)
             out.append((body, self.gcs_sk.sign(SIG_LABEL + digest.digest()), self.aad))
@@ -197,6 +211,8 @@ class _Case:
 
     def raw_open(self, item: object) -> object:
         body, sig, aad = _raw_item(item)
+        if self.suite.stream:
+            return self.aead.decrypt(self.nonce, body, aad)
         digest = hashlib.sha256(aad)
         digest.update(body)
         if not self.vk.verify(sig, SIG_LABEL + digest.digest()):
@@ -229,7 +245,7 @@ def _batch(size: int) -> int:
 
 def run(
     *,
-    suites: Sequence[str] = ("ed25519", "p256", "pq", "ed25519-signed"),
+    suites: Sequence[str] = ("ed25519", "p256", "pq", "ed25519-signed", "ed25519-stream"),
     payloads: Sequence[str] = tuple(PAYLOADS),
     rounds: int = 7,
     batch_scale: float = 1.0,
@@ -265,7 +281,8 @@ def run(
             med = {k: statistics.median(v) for k, v in samples.items() if v}
             rows.append(Row(
                 payload=pname, size=len(payload), suite=sname,
-                envelope_bytes=len(case.feed.seal(payload, keyexpr=KE, include_key=False)),
+                envelope_bytes=len(case.feed.seal(
+                    payload, keyexpr=KE, include_key=None if case.suite.stream else False)),
                 sender_us=med["seal"], receiver_us=med["open"],
                 raw_sender_us=med["raw_seal"], raw_receiver_us=med["raw_open"],
                 legacy_sender_us=med["legacy_seal"], legacy_receiver_us=med["legacy_open"],
@@ -312,4 +329,7 @@ def targets(rows: Sequence[Row]) -> list[tuple[str, bool, str]]:
                         f"{r.overhead_sender:.2f}×"))
             out.append(("receiver ≤1.3× raw primitives", r.overhead_receiver <= 1.3,
                         f"{r.overhead_receiver:.2f}×"))
+        if r.payload == "setpoint" and r.suite == "ed25519-stream":
+            out.append(("stream-authenticated receiver ≤1.3× raw primitives (AES-GCM open)",
+                        r.overhead_receiver <= 1.3, f"{r.overhead_receiver:.2f}×"))
     return out
