@@ -1,25 +1,40 @@
-"""The gateway bench (``skyseal bench gateway``): Zenoh in → ROS 2 out through the gateway vs
-plain rclpy, side by side.
+"""The gateway bench (``skyseal bench gateway``): Zenoh in → ROS 2 out through the gateway,
+beside the same bytes through a plain Zenoh → ROS 2 relay and a plain rclpy publisher.
 
-Three processes on this host; the bench ends both children by pid (SIGTERM to
-the gateway, B's stdin closed; SIGKILL by pid for either still running 10 s later):
+Four processes on this host; the bench ends every child by pid (SIGTERM to
+the gateway and the relay, B's stdin closed; SIGKILL by pid for any still
+running 10 s later):
 
-- **A**, the bench process itself (the *driver*): both senders. An rclpy
-  publisher on ``/skyseal_bench/baseline/trajectory_setpoint``, and a ground
+- **A**, the bench process itself (the *driver*): every sender. An rclpy
+  publisher on ``/skyseal_bench/baseline/trajectory_setpoint``; a ground
   :class:`~skyseal.transport.SecureNode` (``gcs1``) sealing onto
-  ``fleet/uav1/cmd/trajectory_setpoint`` over a Zenoh peer session
-  (``tcp/127.0.0.1`` on a free port, multicast scouting and gossip off,
-  **shared memory off**).
+  ``fleet/uav1/cmd/trajectory_setpoint`` (one publisher per ``--suite``) over a
+  Zenoh peer session that connects to C; and a plain Zenoh peer session that
+  connects to R and puts the same CDR bytes unsealed on
+  ``bench/relay/uav1/trajectory_setpoint`` (express, congestion drop,
+  ``real_time`` priority: the ground publisher's options). Every Zenoh session
+  is ``tcp/127.0.0.1`` on a free port, multicast scouting and gossip off,
+  **shared memory off**.
 - **C**, the drone gateway exactly as deployed: ``skyseal gateway --config``
-  on a temporary keystore and TOML (one inbound setpoint route with its safety
-  filter, the offboard heartbeat on, metrics every 0.5 s); it verifies, filters
-  and publishes on ``/fmu/in/trajectory_setpoint``.
+  on a temporary keystore and TOML (the setpoint route with its safety filter
+  on the first suite, one more route per further suite, the offboard heartbeat
+  on, metrics every 0.5 s); it verifies, filters and publishes on
+  ``/fmu/in/trajectory_setpoint`` (further suites: a ``/fmu/in``-like topic of
+  their own).
+- **R**, the plain relay (``python -m skyseal.lab._plain_relay``): a Zenoh
+  peer listening like C, whose subscriber callback publishes each payload as
+  it came on ``/skyseal_bench/relay/fmu/in/trajectory_setpoint`` with PX4's
+  ``/fmu/in`` QoS; it stands in for ``zenoh-bridge-ros2dds``: no envelope, no
+  check. Same topology as the secured path (driver peer → one Zenoh link →
+  the process that publishes on ROS 2 from the Zenoh thread), so the relay
+  minus nothing is the Zenoh hop plus the DDS hop, and gateway minus relay
+  is what skyseal adds.
 - **B**, the PX4 stand-in (``python -m skyseal.lab.bench.gateway``): one
-  rclpy node, one ``SingleThreadedExecutor``, one subscription per path, PX4's
-  ``/fmu/in`` reader QoS (best effort, volatile, depth 1). It records, first
-  thing in each callback, ``time.time_ns()``.
+  rclpy node, one ``SingleThreadedExecutor``, one subscription per candidate's
+  topic, PX4's ``/fmu/in`` reader QoS (best effort, volatile, depth 1). It
+  records, first thing in each callback, ``time.time_ns()``.
 
-Both paths carry the same message, a ``px4_msgs/TrajectorySetpoint``
+Every path carries the same message, a ``px4_msgs/TrajectorySetpoint``
 published with the same QoS (best effort, volatile, depth 1): ``timestamp`` is
 the sender's ``time.time_ns()`` in µs taken just before it serialises (one
 clock for every process of the host, so arrival minus timestamp is a one-way
@@ -30,13 +45,21 @@ ignores jerk in offboard position control and the gateway bounds it at 1e4),
 and B ignores anything else on the topics. The gateway keeps a non-zero
 ``timestamp`` as sent. DDS is whatever rmw the
 environment selects (Jazzy: Fast DDS), discovery confined to localhost, on a
-random domain id; both paths end with the same DDS hop.
+random domain id; every path ends with the same DDS hop.
 
-Measurements, both candidates in every round, the order alternating:
+The candidates (:func:`candidates`): ``baseline`` (plain rclpy, no Zenoh
+hop: information), ``relay`` (plain Zenoh → rclpy), ``skyseal`` (the first
+suite) and ``skyseal:<suite>`` for each further suite. The headline
+(:meth:`Report.headline`) is the first candidate on a stream-authenticated
+suite, else ``skyseal``; its added latency is stated over the relay.
+
+Measurements, every candidate in every round, the order rotating by one each
+round:
 
 - **latency**: 50 Hz for ``latency_seconds`` per candidate in
   ``latency_rounds`` rounds; p50/p90/p99/max pooled over the rounds; added =
-  skyseal minus baseline at p50 and at p99 (same run).
+  a secured candidate minus the relay at p50 and at p99 (same run), and
+  minus plain rclpy for information.
 - **sustained rate**: steps of ``rates``; at each, every candidate sends for
   ``rate_seconds`` at the step's rate (absolute schedule, catching up in
   bursts when late), ``rate_rounds`` times; after a ``drain_s`` drain B's
@@ -44,17 +67,22 @@ Measurements, both candidates in every round, the order alternating:
   candidate passes a step when no round lost anything and the sender reached
   95 % of the rate; its zero-loss rate is the highest step passed with every
   lower one passed. It keeps stepping up while it loses at most 1 % (to show
-  the trend) and the sender keeps up. For skyseal the gateway's
+  the trend) and the sender keeps up. For the secured candidates the gateway's
   metrics document tells where the missing ones went (node rejections and
   queue overflow, the route's decisions), and each process's CPU is read
   from ``/proc/<pid>/stat``.
 - **per-step CPU** (after the children are stopped, in process A, no
-  network): thread CPU of each per-message step of both paths, back to back
-  and one call every 20 ms, to tell how much of the added latency is the
-  extra work on a CPU that idled between setpoints (:func:`_pacing`).
+  network): thread CPU of each per-message step of the paths (the headline's
+  suite), back to back and one call every 20 ms, to tell how much of the
+  added latency is the extra work on a CPU that idled between setpoints
+  (:func:`_pacing`).
 
-The gateway's route has ``rate_limit_hz`` = 100000 and ``rate_limit_burst`` =
-25000, so that its token bucket never decides at any step.
+Targets (:func:`targets`, issue 11): the headline over the relay ≤ +250 µs
+at p50 and ≤ +500 µs at p99, zero loss at every step the relay held without
+loss; then the first gateway issue's p99 ≤ 1 ms over plain rclpy.
+
+The gateway's routes have ``rate_limit_hz`` = 100000 and ``rate_limit_burst`` =
+25000, so that their token buckets never decide at any step.
 """
 
 from __future__ import annotations
