@@ -157,18 +157,34 @@ def _payload(args: argparse.Namespace) -> tuple[bytes, str]:
     return mtype.serialize(msg), mtype.content_type
 
 
+def _suite_arg(name: str | None) -> str | None:
+    """``pub --suite``: a known encrypting suite's name, or ``None`` for the node's default."""
+    if name is None:
+        return None
+    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415 - light CLI start
+
+    try:
+        suite = suite_by_name(name)
+    except EnvelopeValueError as exc:
+        raise CliError(f"--suite: {exc}") from None
+    if not suite.encrypted:
+        raise CliError(f"--suite: {name} does not encrypt; pub seals for the policy's readers")
+    return suite.name
+
+
 def _pub(args: argparse.Namespace) -> int:
     if args.rate is not None and args.rate <= 0:
         raise CliError("--rate must be positive")
     if args.count is not None and args.count < 1:
         raise CliError("--count must be at least 1")
     payload, ctype = _payload(args)
+    suite = _suite_arg(args.suite)
     count = args.count if args.count is not None else (None if args.rate else 1)
     signal.signal(signal.SIGTERM, _on_sigterm)
     sent = 0
     try:
         with _open_node(args) as n:
-            pub = n.node.publisher(args.keyexpr, content_type=ctype)
+            pub = n.node.publisher(args.keyexpr, content_type=ctype, suite=suite)
             time.sleep(max(0.0, args.wait))  # let routes to subscribers form
             period = 1.0 / args.rate if args.rate else 0.0
             next_at = time.monotonic()
@@ -275,6 +291,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="publish N samples (default: 1, or forever with --rate)")
     p.add_argument("--wait", type=float, default=0.5, metavar="S",
                    help="seconds to wait for routes before the first sample (default 0.5)")
+    p.add_argument("--suite", metavar="NAME",
+                   help="sealing suite: default the node's per-message-signed one (ed25519, "
+                        "p256 or pq); ed25519-stream (p256-stream, pq-stream) signs only the "
+                        "stream's key announcement (docs/envelope-v1.md §3.3); the receiving "
+                        "route must accept it")
     _common(p)
     p.set_defaults(func=_pub)
 
