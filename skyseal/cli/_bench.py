@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "by side with the suite's raw primitives and the earlier RSA+AES-CBC "
                     "scheme.", epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    c.add_argument("--suites", default="ed25519,p256,pq,ed25519-signed",
+    c.add_argument("--suites", default="ed25519,p256,pq,ed25519-signed,ed25519-stream",
                    help="comma-separated suite names (default: %(default)s)")
     c.add_argument("--payloads", default="text-27B,setpoint,text-3888B,64KiB,1MiB",
                    help="comma-separated payload names (default: %(default)s)")
