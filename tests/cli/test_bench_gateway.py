@@ -33,7 +33,8 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     env = dict(os.environ, TMPDIR=str(tmp_path))
     out = subprocess.run(
         [sys.executable, "-m", "skyseal", "bench", "gateway", "--json", "--quick", "--check",
-         "--rounds", "1", "--seconds", "0.2", "--rates", "100,50"],
+         "--rounds", "1", "--seconds", "0.2", "--rates", "100,50",
+         "--suite", "ed25519,ed25519-stream"],
         capture_output=True, text=True, timeout=240, check=False, env=env)
     assert out.returncode in (0, 1), out.stderr
     assert "bench gateway: latency, 50 Hz" in out.stderr  # progress goes to stderr
@@ -46,7 +47,9 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     assert len(cfg["load_before"]) == len(cfg["load_after"]) == 3
 
     rows = {r["candidate"]: r for r in report["latency"]}
-    assert set(rows) == {"baseline", "relay", "skyseal"}
+    assert set(rows) == {"baseline", "relay", "skyseal", "skyseal:ed25519-stream"}
+    assert report["headline_candidate"] == "skyseal:ed25519-stream"
+    assert [c["suite"] for c in cfg["candidates"]] == ["ed25519", "ed25519-stream"]
     for r in rows.values():
         assert r["sent"] == 10  # 0.2 s at 50 Hz, one round
         assert 0 <= r["received"] <= r["sent"]
@@ -58,8 +61,8 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
 
     steps = report["steps"]
     assert {(s["candidate"], s["rate_hz"]) for s in steps} <= {
-        (c, hz) for c in bg.CANDIDATES for hz in (50, 100)}
-    assert {s["candidate"] for s in steps if s["rate_hz"] == 50} == set(bg.CANDIDATES)
+        (c, hz) for c in set(rows) for hz in (50, 100)}
+    assert {s["candidate"] for s in steps if s["rate_hz"] == 50} == set(rows)
     for s in steps:
         assert s["rounds"] == 1
         assert s["lost"] == s["sent"] - s["received"]
@@ -67,14 +70,14 @@ def test_bench_gateway_json_has_both_paths(tmp_path: Path) -> None:
     sky = [s for s in steps if s["candidate"] == "skyseal"]
     assert sky
     assert all(s["gateway"] is None or "node_delivered" in s["gateway"] for s in sky)
-    assert set(report["sustained"]) == set(bg.CANDIDATES)
+    assert set(report["sustained"]) == set(rows)
 
     assert [p["item"] for p in report["pacing"]] == list(bg.PACING_ITEMS)
     assert all(p["warm_us"] > 0 and p["paced_us"] > 0 for p in report["pacing"])
 
     targets = report["targets"]
     assert len(targets) == 4  # over the relay: p50, p99, zero-loss rate; over rclpy: p99
-    assert "over the plain relay" in targets[0]["target"]
+    assert "(ed25519-stream) p50 added over the plain relay" in targets[0]["target"]
     assert "p99 added latency over plain rclpy" in targets[3]["target"]
     assert out.returncode == (0 if all(t["met"] for t in targets) else 1)  # --check
     assert _processes_of(tmp_path) == []  # the gateway and the PX4 stand-in were killed
