@@ -38,15 +38,19 @@ def _main(args: argparse.Namespace) -> int:
     from skyseal.lab._attack_runner import (  # noqa: PLC0415 - loads rclpy
         CLASSES,
         AttackOptions,
+        classes_for,
         format_attack_report,
         run_attacks,
     )
 
     classes = tuple(c.strip() for c in args.classes.split(",") if c.strip()) \
-        if args.classes else tuple(CLASSES)
+        if args.classes else classes_for(args.suite)
     unknown = [c for c in classes if c not in CLASSES]
     if unknown:
         raise CliError(f"unknown attack class {unknown[0]!r}; see skyseal attack --help")
+    plain = [c for c in classes if CLASSES[c].stream_only and c not in classes_for(args.suite)]
+    if plain:
+        raise CliError(f"attack class {plain[0]!r} needs --suite ed25519-stream")
     if args.rate is not None:
         rate = args.rate
     elif args.seconds_per_class is not None:
@@ -55,7 +59,7 @@ def _main(args: argparse.Namespace) -> int:
         rate = 200.0
     opts = AttackOptions(classes=classes, attempts=args.attempts, rate=rate,
                          allow_forced=tuple(args.allow_forced or ()),
-                         open_updates=args.open_updates,
+                         open_updates=args.open_updates, suite=args.suite,
                          out=Path(args.out) if args.out else None,
                          progress=lambda m: print(m, file=sys.stderr, flush=True))
     try:
@@ -72,9 +76,10 @@ def _main(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from skyseal.lab._attack_runner import CLASSES  # noqa: PLC0415 - no rclpy at import
+    from skyseal.lab._attack_runner import CLASSES, SUITES  # noqa: PLC0415 - no rclpy at import
 
-    listing = "\n".join(f"  {c.name:<22} {c.sends}" for c in CLASSES.values())
+    listing = "\n".join(f"  {c.name:<22} {'(stream suites only) ' if c.stream_only else ''}"
+                        f"{c.sends}" for c in CLASSES.values())
     p = sub.add_parser(
         "attack", help="run every attack class against a live router, gateway and vehicle",
         description="Provision a temporary fleet; start a Zenoh router, the key service, the "
@@ -87,7 +92,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         epilog=f"classes (default: all, in this order):\n{listing}\n\nexamples:\n"
                "  skyseal attack\n"
                "  skyseal attack --classes replay_immediate,forced_disarm --attempts 50\n"
-               "  skyseal attack --json attack.json --out /tmp/attack\n",
+               "  skyseal attack --json attack.json --out /tmp/attack\n"
+               "  skyseal attack --suite ed25519-stream\n",
         formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--classes", metavar="A,B,...", help="the classes to run, comma-separated")
     p.add_argument("--attempts", type=_positive_int, default=1000, metavar="N",
@@ -107,4 +113,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                    help="let the compromised-router link put on @skyseal/ks/updates/** too "
                         "(the router's ACL without its key-service restriction): the "
                         "rollback classes then meet every node's trust sync, not the router")
+    p.add_argument("--suite", choices=SUITES, default="ed25519",
+                   help="the setpoint route's suite and gcs1's ground publisher's (default "
+                        "ed25519; ed25519-stream adds the stream classes); the command route "
+                        "stays on ed25519")
     p.set_defaults(func=_main)

@@ -34,8 +34,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
-from skyseal.lab._flight import SETPOINT_KE
-
 if TYPE_CHECKING:
     from skyseal.lab._fleet import KeystoreFleet
     from skyseal.lab._procs import ProcessGroup
@@ -195,8 +193,9 @@ class SideAttacks:
                 self.ground.add_grace(ts)
             else:
                 after_grace += 1
-            self.put(SETPOINT_KE, self.arsenal.seal(stream, self.arsenal.setpoint(timestamp=ts)))
-            res.puts += 1
+            for keyexpr, data in self.arsenal.puts(stream, self.arsenal.setpoint(timestamp=ts)):
+                self.put(keyexpr, data)  # a stream suite's KEY envelopes too
+                res.puts += 1
         res.seconds = time.monotonic() - t_change
         time.sleep(1.0)
         arrived = self.ground.grace_arrived(probes)
@@ -226,7 +225,8 @@ class SideAttacks:
             ts = self.arsenal.odd_stamp()
             self.ground.add_grace(ts)
             sent.append(ts)
-            self.put(SETPOINT_KE, self.arsenal.seal(stream, self.arsenal.setpoint(timestamp=ts)))
+            for keyexpr, data in self.arsenal.puts(stream, self.arsenal.setpoint(timestamp=ts)):
+                self.put(keyexpr, data)
             wait = time.monotonic() + 0.3
             while time.monotonic() < wait:
                 if self.ground.grace_arrived(sent):
