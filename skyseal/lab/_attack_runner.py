@@ -41,6 +41,13 @@ that expired one second after it was issued), ``mallory`` (nobody certified her 
 
 The classes of :data:`SIDE_CLASSES` (policy/CRL rollback, enrollment, MAVLink) drive
 their own targets: :mod:`skyseal.lab._attack_side`.
+
+With ``suite="ed25519-stream"`` (``skyseal attack --suite``) the setpoint route and
+gcs1's ground publisher use the stream-authenticated suite (docs/envelope-v1.md
+§3.3); every attacker-held stream on that route announces its KEY envelopes as a
+publisher does, some classes change meaning, and three more run
+(``unknown_key_flood``, ``key_replay``, ``recipient_forgery``; docs/attack-runner.md
+§3.2). The command route stays on ``ed25519``.
 """
 
 from __future__ import annotations
