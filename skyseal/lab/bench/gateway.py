@@ -1118,8 +1118,10 @@ def format_report(rep: Report) -> str:
                                       f"LOSS {100 * st.lost / max(1, st.sent):.2f} %")
         if st.gateway and (st.lost or not st.passed):
             g = st.gateway
-            why += (f" (gateway: {g['node_delivered']} verified, {g['node_overflow']} queue "
-                    f"overflow, {g['node_rejected']} rejected, {g['published']} published)")
+            node = "gateway" if len(rep.secured()) < 2 else "gateway node, every route"
+            why += (f" ({node}: {g['node_delivered']} verified, {g['node_overflow']} queue "
+                    f"overflow, {g['node_rejected']} rejected; route: {g['published']} "
+                    "published)")
         lines.append(f"{st.rate_hz:>8} {st.candidate:<{width}}{st.achieved_hz:>9.0f}"
                      f"{st.lost:>7}{_f(pct(st.latencies_us, 50)):>9}"
                      f"{_f(pct(st.latencies_us, 99)):>9}{_f(st.cpupct('A')):>6}"
