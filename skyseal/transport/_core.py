@@ -52,7 +52,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Final
 
-from skyseal.crypto import Opened, Reason, Receiver, Rejected, Suite, TrustStore
+from skyseal.crypto import SUITES, Opened, Reason, Receiver, Rejected, Suite, TrustStore
 from skyseal.crypto._codec import KIND_KEY
 from skyseal.keyring import KeyringValueError, matches
 from skyseal.transport._fanout import FanOut
@@ -83,6 +83,11 @@ _EVICT_SCAN: Final = 8  # streams looked at, oldest first, for one to evict
 _SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond their samples
 
 _FIXED_LEN: Final = 70  # envelope-v1 fixed header
+_SUITE_AT: Final = 5  # offset of the suite id
+# stream-authenticated suites (envelope-v1 §3.3): a DATA envelope costs an AES-GCM pass to
+# authenticate, so a stream's rate budget is spent after that, by what authenticated; and
+# their UNKNOWN_KEY comes before any authentication, so it proves no stream
+_STREAM_SUITES: Final = frozenset(s.id for s in SUITES.values() if s.stream)
 # what Receiver.open decides before its hash (the precheck's reasons); the others need one
 _CHEAP: Final = frozenset(Reason) - {Reason.BAD_SIGNATURE, Reason.UNKNOWN_KEY,
                                      Reason.DECRYPT_FAILED, Reason.LATE}
@@ -445,12 +450,13 @@ class ReceiveCore:
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
-            if not self._rate_take(route, verified, now):
+            charged = data[_SUITE_AT] not in _STREAM_SUITES
+            if charged and not self._rate_take(route, verified, now):
                 return []
             out = self._process(route, keyexpr, data, now, source=source)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
-                if verified.rate is not None:
+                if charged and verified.rate is not None:
                     verified.rate.give_back()  # a replay or a moved copy spends no budget
             return out
         # a key several subscriptions match arrives once per subscription: the copies
@@ -460,7 +466,8 @@ class ReceiveCore:
                                          replay=single)
         if reason is not None:
             return self._filtered(route, keyexpr, data, now, reason)
-        if verified is not None and not self._rate_take(route, verified, now):
+        if verified is not None and data[_SUITE_AT] not in _STREAM_SUITES \
+                and not self._rate_take(route, verified, now):
             return []
         key = _stream_of(data)
         stream = self._streams.get(key)
@@ -770,8 +777,8 @@ class ReceiveCore:
                 return self._copy(route, copy, since, source)
         result = self._open(route, keyexpr, data)
         if isinstance(result, Reason):
-            if result is Reason.UNKNOWN_KEY:  # its signature verified: a genuine stream
-                self._promote(_stream_of(data))
+            if result is Reason.UNKNOWN_KEY and data[_SUITE_AT] not in _STREAM_SUITES:
+                self._promote(_stream_of(data))  # its signature verified: a genuine stream
             return self._rejected(route, keyexpr, data, since, result)
         self._promote((result.sender.sender_id, result.epoch))
         if digest is not None:
@@ -786,6 +793,12 @@ class ReceiveCore:
         if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):
             out += self._release_key(sender_id, keyexpr)  # older samples first
         if not result.is_key:
+            if route.max_rate is not None and result.suite.stream:
+                # authenticated first (cheap for these suites), then the stream's budget:
+                # forgeries under the stream's id cannot spend it (envelope-v1 §3.3)
+                stream = self._streams.get((sender_id, result.epoch))
+                if stream is not None and not self._rate_take(route, stream, self._now):
+                    return out
             out.append(Deliver(route.id, result, since, self._now, source))
         return out
 
