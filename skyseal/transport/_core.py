@@ -84,9 +84,8 @@ _SEEN: Final = 1024  # unverified streams whose arrivals are remembered beyond t
 
 _FIXED_LEN: Final = 70  # envelope-v1 fixed header
 _SUITE_AT: Final = 5  # offset of the suite id
-# stream-authenticated suites (envelope-v1 §3.3): a DATA envelope costs an AES-GCM pass to
-# authenticate, so a stream's rate budget is spent after that, by what authenticated; and
-# their UNKNOWN_KEY comes before any authentication, so it proves no stream
+# stream-authenticated suites (envelope-v1 §3.3): their UNKNOWN_KEY comes before any
+# authentication, so it proves no stream
 _STREAM_SUITES: Final = frozenset(s.id for s in SUITES.values() if s.stream)
 # what Receiver.open decides before its hash (the precheck's reasons); the others need one
 _CHEAP: Final = frozenset(Reason) - {Reason.BAD_SIGNATURE, Reason.UNKNOWN_KEY,
@@ -183,7 +182,7 @@ class Route:
     max_payload: int | None = None  # the route's payload cap (None: the receiver's)
     overflow: int = 0  # samples of this subscription dropped from a full stream queue
     suite_ids: frozenset[int] = frozenset()  # of ``suites`` (set from them)
-    max_rate: float | None = None  # samples/s of one stream opened at most (None: no cap)
+    max_rate: float | None = None  # samples/s of one stream delivered at most (None: no cap)
     max_burst: float = 1.0
 
     def __post_init__(self) -> None:
@@ -209,7 +208,7 @@ class _Stream:
     queue: deque[_Sample] = field(default_factory=deque)
     ready: bool = False  # verified: in the round-robin of streams with queued samples
     inline: _Bucket | None = None  # verified: its samples opened on Zenoh's thread, at most
-    rate: _Bucket | None = None  # verified, on a route with max_rate: its samples opened
+    rate: _Bucket | None = None  # verified, on a route with max_rate: its samples delivered
 
 
 @dataclass(frozen=True, slots=True)
@@ -244,10 +243,6 @@ class _Bucket:
             self.tokens -= 1.0
             return True
         return False
-
-    def give_back(self) -> None:
-        """Return a token :meth:`take` gave (the sample turned out not to need it)."""
-        self.tokens = min(self.burst, self.tokens + 1.0)
 
     def ready_at(self, now: float) -> float:
         """When a token will be there (``now`` if one is)."""
@@ -412,7 +407,7 @@ class ReceiveCore:
 
     # --- the Zenoh side -------------------------------------------------------------
 
-    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - per verdict
+    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,
              source: float = math.nan) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
@@ -450,14 +445,9 @@ class ReceiveCore:
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
-            charged = data[_SUITE_AT] not in _STREAM_SUITES
-            if charged and not self._rate_take(route, verified, now):
-                return []
             out = self._process(route, keyexpr, data, now, source=source)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
-                if charged and verified.rate is not None:
-                    verified.rate.give_back()  # a replay or a moved copy spends no budget
             return out
         # a key several subscriptions match arrives once per subscription: the copies
         # after the first are judged by the fan-out, not by the window (replay=False)
@@ -466,9 +456,6 @@ class ReceiveCore:
                                          replay=single)
         if reason is not None:
             return self._filtered(route, keyexpr, data, now, reason)
-        if verified is not None and data[_SUITE_AT] not in _STREAM_SUITES \
-                and not self._rate_take(route, verified, now):
-            return []
         key = _stream_of(data)
         stream = self._streams.get(key)
         if stream is None:
@@ -479,9 +466,13 @@ class ReceiveCore:
 
     def _rate_take(self, route: Route, verified: _Stream, now: float) -> bool:
         """A token of ``verified``'s bucket on ``route`` (a stream faster than its route
-        takes, an insider's genuine flood: what the route would refuse after the signature
-        check goes before it). Only samples that passed the cheap checks spend one: copies
-        of the stream's own envelopes (replays, moved, stale) cannot use its budget up."""
+        takes, an insider's genuine flood), spent by envelopes that were accepted, and
+        only by them: copies of the stream's envelopes (replays, moved, stale) and
+        envelopes forged under its id from its header on the link (a bad signature, a
+        key it never announced) cannot use its budget up and starve the genuine stream.
+        The price: an insider's genuine flood is verified before it is dropped; its
+        samples wait in its own stream's bounded queue and take their turn with the
+        other streams', so it costs CPU, not another stream's delivery."""
         if route.max_rate is None:
             return True
         if verified.rate is None:
@@ -793,9 +784,8 @@ class ReceiveCore:
         if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):
             out += self._release_key(sender_id, keyexpr)  # older samples first
         if not result.is_key:
-            if route.max_rate is not None and result.suite.stream:
-                # authenticated first (cheap for these suites), then the stream's budget:
-                # forgeries under the stream's id cannot spend it (envelope-v1 §3.3)
+            if route.max_rate is not None:
+                # authenticated first, then the stream's budget (_rate_take)
                 stream = self._streams.get((sender_id, result.epoch))
                 if stream is not None and not self._rate_take(route, stream, self._now):
                     return out

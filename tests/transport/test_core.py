@@ -768,7 +768,7 @@ def test_copies_of_a_streams_envelopes_do_not_spend_its_rate_budget(rig: Rig,
     assert rig.metrics.get("rate_dropped") == 0
 
 
-def test_a_verified_stream_over_its_routes_max_rate_is_dropped_before_any_open(
+def test_a_verified_stream_over_its_routes_max_rate_is_dropped_once_verified(
         rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
     route = Route(id=next(rig.ids), keyexpr=CMD, content_type=None,
                   suites=(suite_by_name("ed25519"),), queue_size=256, inline=True,
@@ -787,5 +787,42 @@ def test_a_verified_stream_over_its_routes_max_rate_is_dropped_before_any_open(
     got += rig.drain()
     delivered = payloads(got)
     assert 20 <= len(delivered) <= 40  # the burst and 0.2 s at 100/s
-    assert len(opened) == len(delivered)  # the rest never reached a signature check
+    # every one was verified before its excess was dropped: only what is accepted spends
+    # the budget (forgeries under the stream's id cannot, the test below)
+    assert len(opened) == 200
     assert rig.metrics.get("rate_dropped") == 200 - len(delivered)
+
+
+def _forged_at(env: bytes, seq: int) -> bytes:
+    """A live envelope's header with another (fresh) sequence number and nonce, and a
+    signature that does not verify: what anyone on the link can make of a capture."""
+    b = bytearray(env)
+    b[32:40] = seq.to_bytes(8, "big")
+    b[52:64] = env[48:52] + seq.to_bytes(8, "big")  # nonce = key_id ‖ seq
+    b[-1] ^= 0x01
+    return bytes(b)
+
+
+@pytest.mark.parametrize("inline", [True, False], ids=["inline", "worker"])
+def test_forgeries_under_a_live_streams_id_do_not_spend_its_rate_budget(rig: Rig,
+                                                                        inline: bool) -> None:
+    """1000/s of envelopes forged on gcs1's live stream id (its header from the link, fresh
+    sequence numbers, a bad signature) against a 100/s budget: each costs a signature
+    check, none a token, and every genuine setpoint is delivered."""
+    route = Route(id=next(rig.ids), keyexpr=CMD, content_type=None,
+                  suites=(suite_by_name("ed25519"),), queue_size=256, inline=inline,
+                  max_rate=100.0, max_burst=10.0)
+    rig.core.add(route)
+    gcs = rig.sender()
+    rig.feed(route.id, gcs.seal(b"first", keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"first"]
+    got: list[Action] = []
+    for i in range(40):  # ~48 genuine/s, 20 forgeries between each two
+        genuine = gcs.seal(b"g %d" % i, keyexpr=CMD)
+        for k in range(20):
+            got += rig.feed(route.id, _forged_at(genuine, gcs.seq + 1000 + 20 * i + k))
+        got += rig.feed(route.id, genuine)
+        got += rig.drain()
+    assert payloads(got) == [b"g %d" % i for i in range(40)]
+    assert reasons(got).count(Reason.BAD_SIGNATURE) == 800
+    assert rig.metrics.get("rate_dropped") == 0
