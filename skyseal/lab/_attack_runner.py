@@ -242,7 +242,8 @@ CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
        stream_only=True),
     _c("key_replay", "a genuine KEY envelope again: by turns the newest one the link "
        "carried, one 3 s or more old, and one of a key its stream has rotated away from",
-       "replay window and freshness on KEY envelopes (§6)", "replayed", "late", "stale",
+       "replay window and freshness on KEY envelopes (§6); a KEY envelope for a key held "
+       "already is dropped unopened (key_known)", "replayed", "late", "stale", "key_known",
        stream_only=True),
     _c("recipient_forgery", "a DATA envelope of a genuine gcs1 stream to uav1 and uav2, "
        "forged by uav2 with the stream key and its own MAC key (uav1's MAC guessed)",
@@ -497,12 +498,13 @@ class _Ground:
 
 
 def _counters(doc: dict[str, Any]) -> dict[str, int]:
-    """Rejections in a gateway metrics document: node reasons, node drops, route decisions."""
+    """Rejections in a gateway metrics document: node reasons, node drops (``key_known``:
+    a KEY envelope for a key held already, dropped unopened), route decisions."""
     out: dict[str, int] = {}
     transport = doc.get("transport", {})
     for reason, n in transport.get("rejected", {}).items():
         out[reason] = out.get(reason, 0) + int(n)
-    for name in ("rate_dropped", "unverified_dropped", "overflow"):
+    for name in ("rate_dropped", "unverified_dropped", "overflow", "key_known"):
         if isinstance(transport.get(name), int):
             out[name] = int(transport[name])
     for route in doc.get("routes", {}).values():

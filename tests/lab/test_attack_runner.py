@@ -123,7 +123,9 @@ def test_a_stream_suite_slice_is_all_rejected_and_the_stream_all_delivered(
         assert set(row["reasons"]) & expected, row
     # the attackers' streams announced their keys, so the crafted DATA met the tag, the
     # MACs and the window, not a missing key
-    assert rows["forged_signature"]["reasons"] == {"decrypt_failed": 40}, rows
+    forged = rows["forged_signature"]["reasons"]
+    assert forged.get("decrypt_failed") == 40, rows
+    assert set(forged) <= {"decrypt_failed", "key_known"}, rows  # key_known: repeated KEYs
     assert rows["recipient_forgery"]["reasons"].get("decrypt_failed", 0) >= 40, rows
     assert "unknown_key" not in rows["key_replay"]["reasons"], rows
     # the genuine envelopes of the two-recipient stream did arrive (the observable works)
