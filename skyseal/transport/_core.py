@@ -47,6 +47,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+import struct
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -110,24 +111,34 @@ def sender_id_of(data: bytes) -> bytes | None:
     return bytes(data[8:24])
 
 
+_STREAM_AT: Final = struct.Struct(">16sQ")  # sender id, epoch at offset 8 (§2.1)
+_KEY_AT: Final = struct.Struct(">16sQ16xI")  # sender id, epoch, (seq, timestamp), key id
+_KEY_KIND: Final = bytes([KIND_KEY])
+
+
 def _stream_of(data: bytes) -> StreamKey:
     """The stream of an envelope the ingress filter passed (its fixed header is whole)."""
-    return bytes(data[8:24]), int.from_bytes(data[24:32], "big")
+    sid, epoch = _STREAM_AT.unpack_from(data, 8)  # one call, on every sample's path
+    return sid, epoch
 
 
 def _claimed_stream(data: bytes) -> StreamKey | None:
     """The stream a v1 header claims, or ``None`` (nothing in it is checked yet)."""
-    if len(data) < _FIXED_LEN or data[:4] != _MAGIC or data[4] != 1:
+    if len(data) < _FIXED_LEN or data[4] != 1 or data[:4] != _MAGIC:
         return None
-    return _stream_of(data)
+    sid, epoch = _STREAM_AT.unpack_from(data, 8)
+    return sid, epoch
 
 
 # --- actions --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Deliver:
     """Hand ``opened`` to subscription ``sub``.
+
+    A value, never changed once made; not ``frozen`` only because a frozen
+    dataclass's ``__init__`` costs a microsecond more, on every delivery.
 
     ``received`` is when Zenoh handed the sample to the core and ``taken`` when
     its opening began (the ``now`` of :meth:`ReceiveCore.feed` or
@@ -407,7 +418,7 @@ class ReceiveCore:
 
     # --- the Zenoh side -------------------------------------------------------------
 
-    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,
+    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - per verdict
              source: float = math.nan) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
@@ -433,10 +444,17 @@ class ReceiveCore:
         route = self._routes.get(sub)
         if route is None:
             return []
-        single = len(self.matching(keyexpr)) == 1
+        if data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
+            return []
+        matching = self._match_cache.get(keyexpr)
+        if matching is None:
+            matching = self.matching(keyexpr)
+        single = len(matching) == 1
         claimed = _claimed_stream(data) if single else None
         verified = self._streams.get(claimed) if claimed is not None else None
-        early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=verified)
+        ident = _identity(data) if verified is not None else None
+        early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=verified,
+                              ident=ident)
         if early is not None:
             return early
         if route.inline and verified is not None \
@@ -445,7 +463,8 @@ class ReceiveCore:
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
-            out = self._process(route, keyexpr, data, now, source=source)
+            out = self._process(route, keyexpr, data, now, source=source, matching=matching,
+                                ident=ident)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
             return out
@@ -463,6 +482,20 @@ class ReceiveCore:
             return []
         self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
         return []
+
+    def _known_key(self, data: bytes) -> bool:
+        """A stream-authenticated KEY envelope whose key the receiver holds already: a
+        repeat (the publisher's burst and periodic announcements) that opening would
+        not change; counted ``key_known`` and dropped for one cache lookup, before its
+        signature check. Other suites' KEY envelopes are left to the receiver."""
+        if len(data) < _FIXED_LEN or data[_SUITE_AT] not in _STREAM_SUITES \
+                or data[4] != 1 or data[:4] != _MAGIC:
+            return False
+        sid, epoch, key_id = _KEY_AT.unpack_from(data, 8)
+        if not self._receiver.has_key(sid, epoch, key_id):
+            return False
+        self._metrics.add("key_known")
+        return True
 
     def _rate_take(self, route: Route, verified: _Stream, now: float) -> bool:
         """A token of ``verified``'s bucket on ``route`` (a stream faster than its route
@@ -483,15 +516,17 @@ class ReceiveCore:
         return False
 
     def _pregate(self, route: Route, keyexpr: str, data: bytes, now: float, *,
-                 claimed: StreamKey | None, verified: _Stream | None) -> list[Action] | None:
+                 claimed: StreamKey | None, verified: _Stream | None,
+                 ident: bytes | None = None) -> list[Action] | None:
         """The verdicts one lookup at the header's fixed offsets reaches, before the
-        receiver's steps parse anything; ``None`` when none applies."""
+        receiver's steps parse anything; ``None`` when none applies. ``ident`` is
+        ``_identity(data)`` when the caller has it."""
         sub = route.id
         if verified is not None:
             # a copy of an envelope accepted on this key moments ago is a replay (the
             # window would say so, after parsing it): one dict lookup instead of the
             # receiver's steps, for a replay flood (:func:`_identity`)
-            seen = self._recent.get(_identity(data))
+            seen = self._recent.get(_identity(data) if ident is None else ident)
             if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                 self._metrics.add("filtered")
                 return [Reject(sub, keyexpr, Reason.REPLAYED)]
@@ -536,10 +571,15 @@ class ReceiveCore:
 
     def _stream_busy(self, key: StreamKey, keyexpr: str) -> bool:
         """Whether the worker has samples of the stream: queued, in hand or held."""
-        if self._pending[key] or key in self._in_hand:
+        # _pending keeps no zero counts (_unpend deletes them): membership is the test,
+        # without Counter's __missing__ call for the common absent key
+        if key in self._pending or key in self._in_hand:
             return True
+        holds = self._holds
+        if holds.empty:
+            return False
         sid = key[0]
-        return self._holds.waiting_for_key(sid, keyexpr) or self._holds.waiting_for_sender(sid)
+        return holds.waiting_for_key(sid, keyexpr) or holds.waiting_for_sender(sid)
 
     def _queue_verified(self, stream: _Stream, route: Route, sample: _Sample) -> None:
         self.wakeups += 1
@@ -716,8 +756,7 @@ class ReceiveCore:
 
     def _promote(self, key: StreamKey) -> None:
         """Stream ``key`` verified: serve it first from now on (and what it has waiting)."""
-        stream = self._streams.get(key)
-        if stream is not None:
+        if key in self._streams:
             self._streams.move_to_end(key)
             return
         stream = self._streams[key] = _Stream(key)
@@ -755,9 +794,17 @@ class ReceiveCore:
             self._count_unwraps()
 
     def _process(self, route: Route, keyexpr: str, data: bytes, since: float, *,
-                 releasing: bool = False, source: float = math.nan) -> list[Action]:
-        """Open one sample for ``route`` (fan-out first) and say what follows."""
-        matching = self.matching(keyexpr)
+                 releasing: bool = False, source: float = math.nan,
+                 matching: tuple[int, ...] | None = None,
+                 ident: bytes | None = None) -> list[Action]:
+        """Open one sample for ``route`` (fan-out first) and say what follows.
+
+        ``matching`` (the live subscriptions matching ``keyexpr``) and ``ident``
+        (``_identity(data)``) when the caller has them already."""
+        if matching is None:
+            matching = self.matching(keyexpr)
+        if data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
+            return []  # queued before its key was cached by an earlier copy
         digest = None
         if len(matching) > 1:
             digest = hashlib.sha256(data).digest()
@@ -771,17 +818,19 @@ class ReceiveCore:
             if result is Reason.UNKNOWN_KEY and data[_SUITE_AT] not in _STREAM_SUITES:
                 self._promote(_stream_of(data))  # its signature verified: a genuine stream
             return self._rejected(route, keyexpr, data, since, result)
-        self._promote((result.sender.sender_id, result.epoch))
+        sender_id = result.sender.sender_id
+        self._promote((sender_id, result.epoch))
         if digest is not None:
             self._fanout.add(digest, result, set(self.matching(keyexpr)) - {route.id})
         else:  # one subscription: remember it, so that a copy is rejected for one hash
             recent = self._recent
-            recent[_identity(data)] = (keyexpr, self._now + self._recent_ttl)
+            recent[_identity(data) if ident is None else ident] = (
+                keyexpr, self._now + self._recent_ttl)
             if len(recent) > _RECENT:
                 recent.popitem(last=False)
         out: list[Action] = []
-        sender_id = result.sender.sender_id
-        if not releasing and self._holds.waiting_for_key(sender_id, keyexpr):
+        if not releasing and not self._holds.empty \
+                and self._holds.waiting_for_key(sender_id, keyexpr):
             out += self._release_key(sender_id, keyexpr)  # older samples first
         if not result.is_key:
             if route.max_rate is not None:

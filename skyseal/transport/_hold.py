@@ -238,6 +238,11 @@ class HoldBook:
         while len(self._queried) > _REMEMBERED_IDS:
             self._queried.popitem(last=False)
 
+    @property
+    def empty(self) -> bool:
+        """Nothing is waiting: no sample held, no key or sender being looked up (O(1))."""
+        return not self._keys and not self._senders
+
     def waiting_for_key(self, sender_id: bytes, keyexpr: str) -> bool:
         """Whether samples of ``sender_id`` on ``keyexpr`` are held for a key."""
         return (sender_id, keyexpr) in self._keys

@@ -34,7 +34,9 @@ COUNTERS: Final = (
     "unwraps",         # HPKE unwraps (at most one per sender key rotation)
     "hook_calls",      # on_unknown_sender calls
     "hook_errors",     # on_unknown_sender raised
-    "published",       # envelopes put by this node's publishers
+    "published",       # DATA envelopes put by this node's publishers (one per put)
+    "key_announced",   # KEY envelopes put in band by stream-authenticated publishers
+    "key_known",       # stream KEY envelopes dropped unopened: their key is cached already
     "alerts",          # alert envelopes published
     "kem_rotations",   # epoch KEM keys made by this node (docs/envelope-v1.md §5.1)
     "kem_destroyed",   # epoch KEM keys destroyed after their grace
@@ -46,15 +48,33 @@ COUNTERS: Final = (
 
 
 class Metrics:
-    """Counters of one node: one per name in :data:`COUNTERS` plus one per reject reason."""
+    """Counters of one node: one per name in :data:`COUNTERS` plus one per reject reason.
 
-    __slots__ = ("_counts", "_lock", "_rejected")
+    No lock per count: every thread that counts has counters of its own (made
+    the first time it counts, under a lock, and kept for the node's life), so
+    each is written by one thread only and no increment can be lost, however
+    the interpreter switches threads (the GIL's ``d[k] += n`` is not atomic as
+    a whole, and free-threaded builds have no GIL at all). A read sums every
+    thread's counters: a count in progress on another thread may be missed by
+    that read, never lost. Reads and snapshots take the registration lock only.
+    """
+
+    __slots__ = ("_local", "_lock", "_mine")
 
     def __init__(self) -> None:
         """All counters at zero."""
         self._lock = threading.Lock()
-        self._counts: dict[str, int] = dict.fromkeys(COUNTERS, 0)
-        self._rejected: dict[Reason, int] = dict.fromkeys(Reason, 0)
+        self._local = threading.local()
+        # every thread's (counters, rejections), in the order the threads first counted
+        self._mine: list[tuple[dict[str, int], dict[Reason, int]]] = []
+
+    def _own(self) -> tuple[dict[str, int], dict[Reason, int]]:
+        """This thread's counters, made on its first count."""
+        own = (dict.fromkeys(COUNTERS, 0), dict.fromkeys(Reason, 0))
+        with self._lock:
+            self._mine.append(own)
+        self._local.own = own
+        return own
 
     def add(self, name: str, n: int = 1) -> None:
         """Add ``n`` to the counter ``name``.
@@ -62,38 +82,53 @@ class Metrics:
         Raises:
             KeyError: ``name`` is not one of :data:`COUNTERS`.
         """
-        with self._lock:
-            if name not in self._counts:
-                raise KeyError(name)
-            self._counts[name] += n
+        try:
+            counts = self._local.own[0]
+        except AttributeError:
+            counts = self._own()[0]
+        counts[name] += n  # KeyError for an unknown name: every known one is there
 
     def reject(self, reason: Reason, n: int = 1) -> None:
         """Count ``n`` envelopes rejected for ``reason``."""
+        try:
+            rejected = self._local.own[1]
+        except AttributeError:
+            rejected = self._own()[1]
+        rejected[reason] += n
+
+    def _all(self) -> list[tuple[dict[str, int], dict[Reason, int]]]:
         with self._lock:
-            self._rejected[reason] += n
+            return list(self._mine)
 
     def get(self, name: str) -> int:
-        """The current value of the counter ``name``."""
-        with self._lock:
-            return self._counts[name]
+        """The current value of the counter ``name``.
+
+        Raises:
+            KeyError: ``name`` is not one of :data:`COUNTERS`.
+        """
+        if name not in _KNOWN:
+            raise KeyError(name)
+        return sum(counts[name] for counts, _ in self._all())
 
     def rejected(self, reason: Reason) -> int:
         """How many envelopes were rejected for ``reason``."""
-        with self._lock:
-            return self._rejected[reason]
+        return sum(rejected[reason] for _, rejected in self._all())
 
     def snapshot(self) -> dict[str, Any]:
-        """A consistent copy of every counter.
+        """A copy of every counter (each thread's summed; see the class docstring).
 
         Returns:
             ``{"accepted": n, ..., "rejected": {"malformed": n, ...}}``: each
             name of :data:`COUNTERS`, and under ``rejected`` every
             :class:`~skyseal.crypto.Reason` value. JSON-serialisable.
         """
-        with self._lock:
-            out: dict[str, Any] = dict(self._counts)
-            out["rejected"] = {r.value: n for r, n in self._rejected.items()}
+        mine = self._all()
+        out: dict[str, Any] = {name: sum(c[name] for c, _ in mine) for name in COUNTERS}
+        out["rejected"] = {r.value: sum(rj[r] for _, rj in mine) for r in Reason}
         return out
+
+
+_KNOWN: Final = frozenset(COUNTERS)
 
 
 @dataclass(frozen=True, slots=True)

@@ -187,9 +187,41 @@ class Stamps:
     handed_ns: int = 0
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
+@dataclass(frozen=True, slots=True)
+class _Who:
+    """A message's sender when the message is built by hand (what :class:`Peer` says)."""
+
+    name: str
+    role: str
+    sender_id: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class _SuiteName:
+    name: str
+
+
+@dataclass(frozen=True, slots=True)
+class _Given:
+    """The fields of a message built by hand, shaped as the :class:`Opened` it wraps."""
+
+    payload: bytes = field(repr=False)
+    keyexpr: str
+    sender: _Who
+    seq: int
+    epoch: int
+    timestamp_us: int
+    content_type: str
+    suite: _SuiteName
+
+
 class Message:
-    """A verified, fresh, authorized and decrypted sample.
+    """A verified, fresh, authorized and decrypted sample (immutable).
+
+    Delivery builds nothing: a message wraps the receiver's
+    :class:`~skyseal.crypto.Opened` as it is, and each attribute reads it.
+    ``Message(payload=..., keyexpr=..., ...)`` (keyword-only, every attribute
+    but ``stamps`` required) builds one by hand, for tests and benches.
 
     Attributes:
         payload: the plaintext (never in ``repr``).
@@ -205,24 +237,105 @@ class Message:
         stamps: where it was when, with ``NodeOptions(stage_stamps=True)``; else ``None``.
     """
 
-    payload: bytes = field(repr=False)
-    keyexpr: str
-    sender: str
-    role: str
-    sender_id: bytes
-    seq: int
-    epoch: int
-    timestamp_us: int
-    content_type: str
-    suite: str
-    stamps: Stamps | None = None
+    __slots__ = ("_o", "_stamps")
+    _o: Opened | _Given
+    _stamps: Stamps | None
+
+    def __init__(self, *, payload: bytes, keyexpr: str, sender: str, role: str,
+                 sender_id: bytes, seq: int, epoch: int, timestamp_us: int,
+                 content_type: str, suite: str, stamps: Stamps | None = None) -> None:
+        _setattr(self, "_o", _Given(payload, keyexpr, _Who(sender, role, sender_id), seq,
+                                    epoch, timestamp_us, content_type, _SuiteName(suite)))
+        _setattr(self, "_stamps", stamps)
 
     @classmethod
     def _from(cls, opened: Opened, stamps: Stamps | None = None) -> Message:
-        return cls(payload=opened.payload, keyexpr=opened.keyexpr, sender=opened.sender.name,
-                   role=opened.sender.role, sender_id=opened.sender.sender_id, seq=opened.seq,
-                   epoch=opened.epoch, timestamp_us=opened.timestamp_us,
-                   content_type=opened.content_type, suite=opened.suite.name, stamps=stamps)
+        m = object.__new__(cls)
+        _setattr(m, "_o", opened)
+        _setattr(m, "_stamps", stamps)
+        return m
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError(f"Message is immutable: cannot set {name!r}")
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"Message is immutable: cannot delete {name!r}")
+
+    @property
+    def payload(self) -> bytes:
+        """The plaintext."""
+        return self._o.payload
+
+    @property
+    def keyexpr(self) -> str:
+        """The key expression it was published on."""
+        return self._o.keyexpr
+
+    @property
+    def sender(self) -> str:
+        """The sender's node name."""
+        return self._o.sender.name
+
+    @property
+    def role(self) -> str:
+        """The sender's role."""
+        return self._o.sender.role
+
+    @property
+    def sender_id(self) -> bytes:
+        """The sender's 16-byte id."""
+        return self._o.sender.sender_id
+
+    @property
+    def seq(self) -> int:
+        """Sequence number in the sender's stream epoch."""
+        return self._o.seq
+
+    @property
+    def epoch(self) -> int:
+        """The sender's stream epoch."""
+        return self._o.epoch
+
+    @property
+    def timestamp_us(self) -> int:
+        """The sender's timestamp, µs since the Unix epoch."""
+        return self._o.timestamp_us
+
+    @property
+    def content_type(self) -> str:
+        """The content type bound into the envelope."""
+        return self._o.content_type
+
+    @property
+    def suite(self) -> str:
+        """The suite name."""
+        return self._o.suite.name
+
+    @property
+    def stamps(self) -> Stamps | None:
+        """Where it was when (``NodeOptions(stage_stamps=True)``), else ``None``."""
+        return self._stamps
+
+    def _key(self) -> tuple[object, ...]:
+        return (self.payload, self.keyexpr, self.sender, self.role, self.sender_id, self.seq,
+                self.epoch, self.timestamp_us, self.content_type, self.suite, self._stamps)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Message):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    def __repr__(self) -> str:
+        return (f"Message(keyexpr={self.keyexpr!r}, sender={self.sender!r}, role={self.role!r}, "
+                f"sender_id={self.sender_id!r}, seq={self.seq!r}, epoch={self.epoch!r}, "
+                f"timestamp_us={self.timestamp_us!r}, content_type={self.content_type!r}, "
+                f"suite={self.suite!r}, stamps={self._stamps!r})")
+
+
+_setattr: Final = object.__setattr__  # past Message's own __setattr__, which refuses
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -538,9 +651,10 @@ class SecureNode:
             publishers resolve their recipients from it.
         clock: µs since the Unix epoch; default a :class:`SteadyClock` (the wall
             clock at the start, advanced by the monotonic clock: no steps).
-        suites: suites the node's receiver accepts at all; default both suites
-            of the identity's family (encrypting and signed-only).
-            Subscriptions accept only the encrypting ones unless given ``suites=``.
+        suites: suites the node's receiver accepts at all; default the three
+            suites of the identity's family (encrypting per-message-signed,
+            signed-only, stream-authenticated). Subscriptions accept only the
+            per-message-signed encrypting one unless given ``suites=``.
         on_unknown_sender: called (on the node's recovery thread, one call at a
             time) with the sender id of an envelope from an unknown sender;
             returns ``True`` once the trust store knows it. Held samples are
@@ -589,7 +703,8 @@ class SecureNode:
         self._hook = on_unknown_sender
         family = identity.family
         try:
-            names = (family.value, f"{family.value}-signed") if suites is None else suites
+            names = (family.value, f"{family.value}-signed", f"{family.value}-stream") \
+                if suites is None else suites
             accepted = tuple(s if isinstance(s, Suite) else suite_by_name(s) for s in names)
             receiver = Receiver(
                 trust=trust, authorize=authorize, clock=self.clock,
@@ -602,11 +717,19 @@ class SecureNode:
             raise TransportConfigError(f"node {identity.name!r}: {exc}") from exc
         self.suites: tuple[Suite, ...] = tuple(dict.fromkeys(accepted))
         encrypting = tuple(s for s in self.suites if s.encrypted)
-        self._route_default = encrypting or self.suites
+        # a route's default: the per-message-signed encrypting suites; signed-only and
+        # stream-authenticated data only where a route names them (suites=[...])
+        signed = tuple(s for s in encrypting if not s.stream)
+        self._route_default = signed or encrypting or self.suites
         self._in_handler = threading.local()  # a thread running one of our handlers
         self._wall_offset = time.time() - time.monotonic()  # Stamps are wall seconds
-        # the node's one lock: every call into the core, and the worker's wake-ups
-        self._cond = threading.Condition()
+        # the node's one lock: every call into the core, and the worker's wake-ups (never
+        # taken twice by one thread: a plain lock, cheaper than Condition's default RLock)
+        self._cond = threading.Condition(threading.Lock())
+        self._stamped = opts.stage_stamps
+        # what _trust_version reads, looked up once
+        self._crls = trust.revocations if isinstance(trust, FleetTrust) else None
+        self._sized: Sized | None = trust if isinstance(trust, Sized) else None
         self._closed = False
         self._stopping = False
         self._subs: dict[int, _Sub] = {}
@@ -854,17 +977,17 @@ class SecureNode:
 
     def _trust_version(self) -> tuple[int, ...]:
         """Cheap per-put check: policy serial, number of peers, CRL number, epoch
-        documents learned (a recipient's new KEM key re-keys the stream)."""
-        policy = self._policies.current if self._policies is not None else None
-        trust = self._trust
-        crl = trust.revocations.current if isinstance(trust, FleetTrust) else None
-        kem = 0 if self._kem is None else self._kem.directory.version
-        return (0 if policy is None else policy.serial, self._peer_count(),
-                0 if crl is None else crl.number, kem)
+        documents learned (a recipient's new KEM key re-keys the stream); the stores
+        it reads are looked up once, at the node's start."""
+        policies, crls, sized, kem = self._policies, self._crls, self._sized, self._kem
+        policy = None if policies is None else policies.current
+        crl = None if crls is None else crls.current
+        return (0 if policy is None else policy.serial, -1 if sized is None else len(sized),
+                0 if crl is None else crl.number, 0 if kem is None else kem.directory.version)
 
     def _peer_count(self) -> int:
-        trust = self._trust
-        return len(trust) if isinstance(trust, Sized) else -1
+        sized = self._sized
+        return -1 if sized is None else len(sized)
 
     def _unrevoked(self, keys: tuple[EncryptionKey, ...]) -> tuple[EncryptionKey, ...]:
         """Fixed recipients minus those of peers the trust store lists as revoked."""
@@ -929,8 +1052,9 @@ class SecureNode:
                 ``None``: read with ``recv()``.
             content_type: required content type, or ``None`` for any.
             suites: suites accepted here (a subset of the node's); default the
-                node's encrypting suites, so signed-only data is accepted only
-                where a route asks for it (no downgrade).
+                node's per-message-signed encrypting suites, so signed-only and
+                stream-authenticated data are accepted only where a route asks
+                for them (no downgrade).
             queue_size: bound of the sample queue and of the message channel;
                 default :attr:`NodeOptions.queue_size`.
             inline: open each sample and run ``handler`` on the Zenoh callback
@@ -1103,7 +1227,7 @@ class SecureNode:
         if st.closed:
             return
         stamps = None
-        if action is not None and self.options.stage_stamps:
+        if action is not None and self._stamped:
             off = self._wall_offset
             handed = time.monotonic_ns()
             stamps = Stamps(action.source, action.received + off, action.taken + off,

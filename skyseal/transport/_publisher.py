@@ -165,8 +165,8 @@ class SecurePublisher:
 
     __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
                  "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
-                 "_sender_options", "_stamped", "_wire", "express", "keyexpr", "priority",
-                 "stamps", "suite")
+                 "_sender_options", "_stamped", "_stream", "_wire", "express", "keyexpr",
+                 "priority", "stamps", "suite")
 
     def __init__(self, node: SecureNode, keyexpr: str, *, content_type: str, suite: Suite,
                  recipients: tuple[EncryptionKey, ...] | None,
@@ -184,18 +184,21 @@ class SecurePublisher:
         self._fixed = recipients
         self._sender_options = sender_options
         # _lock guards the Sender (shared with the key-query callback on a Zenoh
-        # thread); _wire keeps envelopes on the wire in seal order and may wait on
-        # Zenoh (block=True), so the Zenoh thread never waits behind a blocked put.
+        # thread). With block=True, _wire keeps envelopes on the wire in seal order
+        # and may wait on Zenoh, so the Zenoh thread never waits behind a blocked
+        # put. Without it (DROP: Zenoh's put never waits for room) the put runs under
+        # _lock, which then keeps the order too: one lock per put, not two.
         self._lock = threading.Lock()
-        self._wire = threading.Lock()
+        self._wire = threading.Lock() if block else None
         self._closed = False
         self._sender: Sender | None = None
         self._empty = False
         self._fingerprint: tuple[int, ...] | None = None
         self._refresh_at = 0.0
         self._key_cache: tuple[int, tuple[int, ...], float, tuple[bytes, ...]] | None = None
-        self._buffer = bytearray()  # large envelopes are built here, under _wire
+        self._buffer = bytearray()  # large envelopes are built here (until they are put)
         self._stamped = node.options.stage_stamps
+        self._stream = suite.stream  # KEY envelopes around the DATA (see put)
         self.stamps: tuple[int, int] | None = None
         """With ``NodeOptions(stage_stamps=True)``: ``(sealed, put)`` of the last
         :meth:`put`, ``CLOCK_MONOTONIC`` ns (:func:`time.monotonic_ns`) when the
@@ -290,32 +293,91 @@ class SecurePublisher:
             ClosedError: the publisher, node or session is closed.
             TransportError: Zenoh refused the put.
         """
-        with self._wire:
+        wire = self._wire
+        if self._stream:
+            return self._put_stream(payload, wire)
+        if wire is None:  # a DROP publisher: its put never waits, one lock for all
             with self._lock:
-                if self._closed:
-                    raise ClosedError("publisher is closed")
-                self._node._check_open()
-                sender = self._current_sender()
-                envelope: bytes | bytearray
-                if isinstance(payload, bytes | bytearray | memoryview) \
-                        and len(payload) >= _IN_PLACE:
-                    # Built in this publisher's buffer: no intermediate copies, and no
-                    # fresh pages to fault in for every frame of a large stream. Zenoh
-                    # copies a bytearray before put() returns, so it can be reused.
-                    envelope = sender.seal_into(self._buffer, payload, keyexpr=self.keyexpr,
-                                                content_type=self._content_type)
-                else:
-                    envelope = sender.seal(payload, keyexpr=self.keyexpr,
-                                           content_type=self._content_type)
-                seq = sender.seq
-            if self._stamped:
-                sealed = time.monotonic_ns()
-                self._pub.put(envelope)
-                self.stamps = (sealed, time.monotonic_ns())
-            else:
-                self._pub.put(envelope)
+                envelope, seq, _ = self._seal(payload)
+                self._send(envelope)
+        else:
+            with wire:
+                with self._lock:
+                    envelope, seq, _ = self._seal(payload)
+                self._send(envelope)
         self._node.metrics.add("published")
         return seq
+
+    def _put_stream(self, payload: bytes, wire: threading.Lock | None) -> int:
+        """A stream-authenticated suite's put: pre-KEY, DATA, post-KEY, in seal order.
+
+        Its DATA never carries the key block, so the KEY envelope of a key not yet
+        announced (after a rotation) goes out just before the first DATA under it,
+        and repeats (the rotation's burst, then every ``key_repeat_seconds``) are
+        sealed after the DATA is on the wire, so they never delay it. All of it
+        under the lock that keeps this publisher's envelopes in order.
+        """
+        ke, ctype = self.keyexpr, self._content_type
+        if wire is None:
+            with self._lock:
+                envelope, seq, pre = self._seal(payload, announce=True)
+                if pre is not None:
+                    self._pub.put(pre)
+                self._send(envelope)
+                post = self._sender.announce(keyexpr=ke, content_type=ctype, first=False) \
+                    if self._sender is not None else None
+                if post is not None:
+                    self._pub.put(post)
+        else:
+            with wire:
+                with self._lock:
+                    envelope, seq, pre = self._seal(payload, announce=True)
+                if pre is not None:
+                    self._pub.put(pre)
+                self._send(envelope)
+                with self._lock:
+                    post = None if self._closed or self._sender is None else \
+                        self._sender.announce(keyexpr=ke, content_type=ctype, first=False)
+                if post is not None:
+                    self._pub.put(post)
+        metrics = self._node.metrics
+        metrics.add("published")
+        if pre is not None or post is not None:
+            metrics.add("key_announced", (pre is not None) + (post is not None))
+        return seq
+
+    def _seal(self, payload: bytes, *, announce: bool = False
+              ) -> tuple[bytes | bytearray, int, bytes | None]:
+        """The envelope of ``payload``, its sequence number and, with ``announce`` (a
+        stream-authenticated suite), the KEY envelope due before it (``_lock`` held)."""
+        if self._closed:
+            raise ClosedError("publisher is closed")
+        if self._node._closed:
+            raise ClosedError(f"node {self._node.name!r} is closed")
+        sender = self._current_sender()
+        pre = sender.announce(keyexpr=self.keyexpr, content_type=self._content_type,
+                              first=True) if announce else None
+        envelope: bytes | bytearray
+        if isinstance(payload, bytes | bytearray | memoryview) and len(payload) >= _IN_PLACE:
+            # Built in this publisher's buffer: no intermediate copies, and no fresh
+            # pages to fault in for every frame of a large stream. Zenoh copies a
+            # bytearray before put() returns, so it can be reused (the buffer is
+            # used until then: under _lock, or _wire for a blocking publisher).
+            envelope = sender.seal_into(self._buffer, payload, keyexpr=self.keyexpr,
+                                        content_type=self._content_type)
+        else:
+            envelope = sender.seal(payload, keyexpr=self.keyexpr,
+                                   content_type=self._content_type)
+        return envelope, sender.seq, pre
+
+    def _send(self, envelope: bytes | bytearray) -> None:
+        """Put a sealed DATA envelope (under ``_lock`` or ``_wire``)."""
+        if self._stamped:
+            at = time.monotonic_ns()
+            self._pub.put(envelope)
+            self.stamps = (at, time.monotonic_ns())
+        else:
+            self._pub.put(envelope)
 
     def _key_envelopes(self) -> tuple[bytes, ...]:
         """KEY envelopes for a key query: the previous content key while the sender

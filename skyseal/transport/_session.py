@@ -16,7 +16,7 @@ from types import TracebackType
 from typing import Any, Final
 
 from skyseal.transport._config import SessionConfig
-from skyseal.transport._zenoh import translating, zenoh
+from skyseal.transport._zenoh import translate, translating, zenoh
 from skyseal.transport.errors import ClosedError, TransportConfigError, TransportError
 
 __all__ = ["PRIORITIES", "Query", "Reply", "Session"]
@@ -106,10 +106,13 @@ class Publisher(_Handle):
         Raises:
             ClosedError: the publisher or session is closed.
         """
-        if self._obj is None:
+        obj = self._obj
+        if obj is None:
             raise ClosedError("publisher is closed")
-        with translating():
-            self._obj.put(payload)
+        try:  # translating()'s work without its context manager (~1 µs a put)
+            obj.put(payload)
+        except (zenoh.ZError, TypeError, ValueError) as exc:
+            raise translate(exc) from exc
 
 
 class Session:

@@ -3,6 +3,7 @@ on one clock (no timing asserted; the figures come from docs/performance.md runs
 
 from __future__ import annotations
 
+import itertools
 import math
 
 from skyseal.lab.bench import transport as bt
@@ -28,7 +29,7 @@ def test_oneway_rows_and_stages_are_in_path_order() -> None:
         assert set(st) == set(bt.STAGES)
         # p50s of the same samples: each stage is reached after the one before it
         p50 = [st[k][0] for k in bt.STAGES]
-        assert all(0 < a <= b for a, b in zip(p50, p50[1:], strict=False)), p50
+        assert all(0 < a <= b for a, b in itertools.pairwise(p50)), p50
         assert st["deliver"][0] == rows[name].p50_us
     table = bt.format_report(rep)
     assert "one-way latency" in table
