@@ -23,9 +23,9 @@ thin and calls into it).
   the same in one process.
 - :func:`run_flight_demo` (:class:`FlightDemo`, :func:`format_flight_report`):
   the sealed flight under attack that ``skyseal demo`` runs; its baselines
-  are ``python -m skyseal.lab._baseline`` (plain rclpy, and the same setpoints
-  unsealed on Zenoh) and ``python -m skyseal.lab._plain_relay`` (a plain
-  Zenoh → rclpy relay, also the gateway bench's).
+  are ``python -m skyseal.lab._baseline`` (plain rclpy) and
+  ``python -m skyseal.lab._plain_relay`` (a plain Zenoh → rclpy relay, also
+  the gateway bench's).
 - :mod:`skyseal.lab.bench`: the benchmarks behind ``skyseal bench``.
 - :mod:`skyseal.lab.errors`: :class:`LabError` and its subclasses.
 

@@ -10,10 +10,9 @@ Processes: a Zenoh router (``skyseal router``), the fleet's key service
 (``skyseal keyservice``: certificates, policy and revocations, which every
 node follows), the drone's gateway (``skyseal gateway``) and the simulated
 PX4 vehicle (``skyseal sim``), each its own OS process, and the two baselines
-of the added latency (:mod:`skyseal.lab._baseline`: a plain rclpy publisher,
-which also puts the same setpoints unsealed on Zenoh through the router, and
-:mod:`skyseal.lab._plain_relay`, a plain Zenoh → rclpy relay behind the router
-as the gateway is; the headline difference is over the relay); the ground station,
+of the added latency (:mod:`skyseal.lab._baseline`, a plain rclpy publisher,
+and :mod:`skyseal.lab._plain_relay`, a plain Zenoh → rclpy relay behind the
+router as the gateway is; the headline difference is over the relay); the ground station,
 the attackers (:mod:`skyseal.lab._attacks`) and a ROS 2 monitor of the drone's
 ``/fmu/in`` topics run in this one. The report's evaluation and the plot are
 :mod:`skyseal.lab._flight_report`.
@@ -30,7 +29,12 @@ can), so every attack reaches the gateway and meets the envelope's checks.
 The ground station arms the vehicle, switches it to offboard and flies a
 square at 50 Hz while the attackers inject forged, replayed (at once and 3 s
 late), tampered, re-addressed, mis-addressed, unauthorized and malformed
-samples. Every setpoint the ground station sends carries a unique timestamp,
+samples. Half a period after each sealed setpoint it puts the same setpoint
+unsealed, stamped just before the put, on ``demo/plain/uav1/...`` over a link
+of its own to the same router (mutual TLS; the router's access control lets
+that link put and read ``demo/plain/**`` only), which the plain relay turns
+into ROS 2 on a ``/fmu/in``-like topic the monitor also watches. Every
+setpoint the ground station sends carries a unique timestamp,
 so the monitor can tell each message that reached ``/fmu/in`` as legitimate
 or not: an attack *accepted* is any message there that the ground station did
 not send.
@@ -158,6 +162,7 @@ class _Flight:
         self.arrived: dict[int, float] = {}  # legit timestamp -> arrival at /fmu/in (wall s)
         self.baseline_ms: list[float] = []  # plain rclpy setpoints: stamp -> monitor, ms
         self.relay_ms: list[float] = []  # plain Zenoh -> relay setpoints: stamp -> monitor, ms
+        self.plain_put: Callable[[bytes], None] | None = None  # the plain relay's source
         self.flying_window = (math.inf, -math.inf)  # wall s: the mission's setpoint stream
         self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
         self.attempts: dict[str, int] = dict.fromkeys(ATTACKS, 0)
@@ -253,8 +258,7 @@ class _Flight:
                     ready=r"^ready$", log=logs / "relay.log", env=env)
                 procs.start("baseline", [
                     sys.executable, "-m", "skyseal.lab._baseline",
-                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz),
-                    "--zenoh-session", plain, "--zenoh-keyexpr", RELAY_KEYEXPR],
+                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
                     ready=r"ready", log=logs / "baseline.log", env=env)
                 self.say("demo: baselines up (for the added latency): a plain Zenoh -> rclpy "
                          "relay through the same router, and a plain rclpy publisher")
@@ -270,7 +274,14 @@ class _Flight:
         self.try_outsider_link()
         ground_link = SessionConfig.from_file(self.zenoh_dir / "gcs1.toml")
         self.relay_link = SessionConfig.from_file(self.zenoh_dir / f"{RELAY}.toml")
-        with monitor, Session(ground_link) as sess, Session(self.relay_link) as relay:
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(monitor)
+            sess = stack.enter_context(Session(ground_link))
+            relay = stack.enter_context(Session(self.relay_link))
+            # the plain relay's source: this process, its own link of the same router
+            self.plain_put = None if self.opts.mavlink else stack.enter_context(Session(
+                SessionConfig.from_file(self.zenoh_dir / f"{PLAIN}.toml"))).publisher(
+                    RELAY_KEYEXPR, block=True, priority="real_time").put
             trust, policies = self.keystore.trust(), self.keystore.policies()
             from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
 
@@ -354,6 +365,14 @@ class _Flight:
                 if t - last_progress >= 5.0:
                     last_progress = t
                     self.say(self.progress_line(t))
+                if self.plain_put is not None:
+                    # half a period later, the same setpoint unsealed to the plain relay (the
+                    # same process, put and router as the sealed one; module docstring)
+                    time.sleep(max(0.0, next_at + period / 2 - time.monotonic()))
+                    self.plain_put(sp_type.serialize(from_data(sp_type, {
+                        "timestamp": _now_us(), "position": [x, y, z],
+                        "velocity": [math.nan] * 3, "acceleration": [math.nan] * 3,
+                        "jerk": [math.nan] * 3, "yaw": 0.0, "yawspeed": math.nan})))
                 next_at += period
                 time.sleep(max(0.0, next_at - time.monotonic()))
         self.say("demo: setpoints stopped; the vehicle's offboard-loss failsafe takes over")
