@@ -27,10 +27,10 @@ examples:
 
 _EPILOG_GATEWAY = """\
 examples:
-  skyseal bench gateway                     full run (about 1.5 minutes on 2 cores)
-  skyseal bench gateway --quick --json      shorter rounds (about 30 s)
+  skyseal bench gateway                     full run
+  skyseal bench gateway --quick --json      shorter rounds (46 s here on 2 cores)
   skyseal bench gateway --rates 50,500 --check
-  skyseal bench gateway --quick --suite ed25519,ed25519-stream
+  skyseal bench gateway --quick --suite ed25519,ed25519-stream   both suites (59 s)
 """
 
 _EPILOG_FLOOD = """\
@@ -72,7 +72,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "loopback TCP (shared memory off).", epilog=_EPILOG_TRANSPORT,
         formatter_class=argparse.RawDescriptionHelpFormatter)
     t.add_argument("--candidates",
-                   default="zenoh,zenoh-mtls,ed25519,ed25519+inline,p256,pq,ed25519-signed",
+                   default="zenoh,zenoh-mtls,ed25519,ed25519+inline,ed25519-stream,"
+                           "ed25519-stream+inline,p256,pq,ed25519-signed",
                    help="comma-separated: zenoh (always run: the baseline), zenoh-mtls, "
                         "suite names (SecureNode subscriptions on the node's worker), a suite "
                         "name + '+inline' (subscriptions opened on Zenoh's thread) "
