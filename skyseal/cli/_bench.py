@@ -119,7 +119,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "(one gateway route each)")
     g.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     g.add_argument("--check", action="store_true",
-                   help="exit 1 when the gateway issue's latency target is missed")
+                   help="exit 1 when a target is missed (issue 11's over the plain relay, "
+                        "the first gateway issue's over rclpy)")
     g.set_defaults(func=_gateway)
     f = bsub.add_parser(
         "flood", help="a 50 Hz setpoint stream through router -> gateway -> ROS 2 under flood",
