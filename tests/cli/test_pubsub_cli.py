@@ -198,3 +198,39 @@ def test_symlinked_node_directory_is_refused_by_echo(
     assert _refusal(capsys, "echo", "fleet/uav1/cmd/**", "--keystore", str(keystore), "--node",
                     "uav1", "--static-trust", "--listen", f"tcp/127.0.0.1:{free_port()}") == (
         f"skyseal: {d} is a symbolic link; a directory must be a real directory")
+
+
+def test_pub_and_echo_on_the_stream_suite(keystore: Path) -> None:
+    """Per route: echo takes ed25519-stream only when asked; by default the per-message
+    suite, so a stream-suite sample is refused (unsupported_suite), not quietly taken."""
+    for suites, want in (("ed25519-stream", "3 verified"), (None, "unsupported_suite")):
+        port = free_port()
+        extra = ("--suites", suites) if suites else ()
+        echo = start_echo(keystore, port, "--count", "3", *extra)
+        try:
+            pub = subprocess.run(
+                skyseal("pub", "fleet/uav1/cmd/land", "land now", "--count", "5", "--rate",
+                        "20", "--suite", "ed25519-stream", "--keystore", str(keystore),
+                        "--node", "gcs1", "--connect", f"tcp/127.0.0.1:{port}", "--mode",
+                        "peer", "--static-trust"),
+                capture_output=True, text=True, timeout=60, env=env(), check=False)
+            assert pub.returncode == 0, pub.stderr
+            if suites is None:
+                time.sleep(0.5)  # let the last sample arrive before stopping the subscriber
+                echo.send_signal(signal.SIGINT)
+            out, err = echo.communicate(timeout=30)
+        finally:
+            if echo.poll() is None:
+                echo.kill()
+                echo.communicate()  # reaps it and closes its pipes
+        assert want in err, err
+        assert ("land now" in out) == (suites is not None)
+
+
+def test_pub_refuses_a_suite_that_does_not_encrypt(keystore: Path) -> None:
+    got = subprocess.run(skyseal("pub", "fleet/uav1/cmd/land", "x", "--suite", "ed25519-signed",
+                                 "--keystore", str(keystore), "--node", "gcs1"),
+                         capture_output=True, text=True, timeout=60, env=env(), check=False)
+    assert got.returncode != 0
+    assert "does not encrypt" in got.stderr
+    assert "Traceback" not in got.stderr
