@@ -74,7 +74,7 @@ __all__ = ["CANDIDATES", "PAYLOADS", "Report", "format_report", "run", "targets"
 
 PAYLOADS: Final = ("setpoint", "text-3888B", "64KiB", "1MiB")
 """Payload names, as in ``skyseal bench crypto``."""
-SUITES: Final = ("ed25519", "p256", "pq", "ed25519-signed")
+SUITES: Final = ("ed25519", "p256", "pq", "ed25519-signed", "ed25519-stream")
 INLINE: Final = "+inline"
 """Candidate suffix: the SecureNode subscriptions at both ends are ``inline``."""
 BASELINE: Final = "zenoh"
@@ -1042,7 +1042,7 @@ def run(
             each (0: skip it); it needs the default suite and the setpoint.
         oneway: one-way samples per candidate at 50 Hz (as many again back to
             back), on the setpoint (else the first payload); default twice the
-            setpoint's pings; 0 skips the one-way series.
+            setpoint's pings, at least 200; 0 skips the one-way series.
         progress: called with progress lines.
 
     Raises:
@@ -1067,7 +1067,7 @@ def run(
     pacing: list[PacingRow] = []
     ow_rows: list[OneWayRow] = []
     ow_payload = "setpoint" if "setpoint" in bodies else next(iter(bodies), None)
-    ow_count = 2 * counts.get("setpoint", 300) if oneway is None else oneway
+    ow_count = max(200, 2 * counts.get("setpoint", 300)) if oneway is None else oneway
     try:
         say(f"bench transport: keys and link certificates for {', '.join(cands)}")
         fleet, mine, doc = _material(cands, tmp / "tls", ports)
