@@ -574,14 +574,9 @@ class Gateway:
                 TrustSync(session, trust, policies, keystore=ks))
             options = nc.options if trace is None else dataclasses.replace(
                 nc.options, stage_stamps=True)
-            # the node's receiver: its family's default suites plus those the routes name
-            # (a route on ed25519-stream needs it; the routes still choose per subscription)
-            family = identity.family.value
-            named = [name for r in config.routes for name in (r.suites or ())]
             node = stack.enter_context(SecureNode(
                 session, identity, trust, PolicyAuthorizer(policies), policies=policies,
-                trust_sync=sync, options=options,
-                suites=(family, f"{family}-signed", *named) if named else None))
+                trust_sync=sync, options=options))
             context = ros_context(config.ros.domain_id)
             stack.callback(context.try_shutdown)
             gateway = cls(node, config, context=context, sink_factory=sink_factory,

@@ -1015,9 +1015,8 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
                                           ros_qos("px4_in"))
         sess = stack.enter_context(Session(SessionConfig(mode="peer", zenoh=dict(_ZENOH))))
         policies = keystore.policies()
-        gw_node = stack.enter_context(SecureNode(  # the suites as `skyseal gateway` gives them
+        gw_node = stack.enter_context(SecureNode(  # the suites as `skyseal gateway` has them
             sess, uav, keystore.trust(), PolicyAuthorizer(policies), policies=policies,
-            suites=("ed25519", "ed25519-signed", suite),
             options=NodeOptions(alerts=False, metrics_period=0, static_trust=True)))
         gw = stack.enter_context(Gateway(gw_node, config, context=ctx))
         # the handler the gateway's node calls with each verified message (private API:
