@@ -725,7 +725,8 @@ class SecureNode:
         self._wall_offset = time.time() - time.monotonic()  # Stamps are wall seconds
         # the node's one lock: every call into the core, and the worker's wake-ups (never
         # taken twice by one thread: a plain lock, cheaper than Condition's default RLock)
-        self._cond = threading.Condition(threading.Lock())
+        self._mutex = threading.Lock()
+        self._cond = threading.Condition(self._mutex)
         self._stamped = opts.stage_stamps
         # what _trust_version reads, looked up once
         self._crls = trust.revocations if isinstance(trust, FleetTrust) else None
@@ -1141,15 +1142,20 @@ class SecureNode:
         """Zenoh callback: feed the core, run what it says. Never blocks on the network."""
         try:
             now = time.monotonic_ns() / 1e9
-            with self._cond:
+            core = self._core
+            with self._mutex:  # the condition's own lock, without its Python-level __enter__
                 if st.closed:
                     return
-                before = self._core.wakeups
-                actions = self._core.feed(st.id, keyexpr, data, now, source)
-                if self._core.wakeups != before:  # queued or held: the worker has work
+                before = core.wakeups
+                actions = core.feed(st.id, keyexpr, data, now, source)
+                if core.wakeups != before:  # queued or held: the worker has work
                     self._cond.notify()
             if actions:
-                self._run(actions)
+                first = actions[0]
+                if len(actions) == 1 and type(first) is Deliver and first.sub == st.id:
+                    self._deliver(st, first.opened, first)  # an inline route's one delivery
+                else:
+                    self._run(actions)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
             self.metrics.add("internal_error")
             _log.error("node %r: receive error %s", self.name, type(exc).__name__)
