@@ -23,7 +23,7 @@ def test_oneway_rows_and_stages_are_in_path_order() -> None:
         assert not math.isnan(r.b2b_p50_us)
     assert rows["zenoh"].added_p50_us == 0
     assert set(rows["zenoh"].stages) == {"put", "deliver"}
-    assert set(rows["zenoh+sign"].stages) == {"put", "callback", "open", "deliver"}
+    assert set(rows["zenoh+sign"].stages) == {"seal", "put", "callback", "open", "deliver"}
     for name in ("ed25519", "ed25519+inline"):
         st = rows[name].stages
         assert set(st) == set(bt.STAGES)

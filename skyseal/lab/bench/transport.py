@@ -598,8 +598,9 @@ class OneWayRow:
     at 50 Hz and back to back; added = minus zenoh's, same payload, same run.
 
     ``stages``: per :data:`STAGES` name, ``(p50, p99)`` µs after the same stamp at
-    50 Hz; ``stages_b2b`` back to back (SecureNode candidates; the floors have
-    ``put``, ``callback``, ``open`` and ``deliver``, plain zenoh ``put`` and ``deliver``).
+    50 Hz; ``stages_b2b`` back to back (SecureNode candidates; the floors have all but
+    ``taken`` (``seal``: signed or encrypted; ``open``: verified or decrypted), plain
+    zenoh ``put`` and ``deliver``).
     """
 
     payload: str
@@ -798,8 +799,8 @@ def _oneway(p: str, base: bytes, drivers: Sequence[_Cand], oneway: dict[str, str
 
     def stages(rows: list[tuple[int, ...]], secure: bool, floor: bool
                ) -> dict[str, tuple[float, float]]:
-        names = STAGES if secure else (("put", "callback", "open", "deliver") if floor
-                                       else ("put", "deliver"))
+        names = STAGES if secure else (("seal", "put", "callback", "open", "deliver")
+                                       if floor else ("put", "deliver"))
         out = {}
         for name in names:
             i = STAGES.index(name) + 1
