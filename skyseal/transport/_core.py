@@ -458,7 +458,8 @@ class ReceiveCore:
         if early is not None:
             return early
         if route.inline and verified is not None \
-                and not self._stream_busy(verified.key, keyexpr) \
+                and not self._stream_busy(verified.key, keyexpr,
+                                          stream_suite=data[_SUITE_AT] in _STREAM_SUITES) \
                 and self._inline_turn(verified, now):
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
@@ -569,8 +570,14 @@ class ReceiveCore:
         self._metrics.add("filtered")
         return [Reject(route.id, keyexpr, reason)]
 
-    def _stream_busy(self, key: StreamKey, keyexpr: str) -> bool:
-        """Whether the worker has samples of the stream: queued, in hand or held."""
+    def _stream_busy(self, key: StreamKey, keyexpr: str, *, stream_suite: bool = False) -> bool:
+        """Whether the worker has samples of the stream: queued, in hand or held.
+
+        ``stream_suite``: the sample is of a stream-authenticated suite, whose samples
+        held for a key proved nothing (their UNKNOWN_KEY comes before any check), so
+        they do not hold the verified stream's next sample back from the inline path
+        (a flood of them under its id would; a genuine new key comes in a KEY envelope,
+        and the samples under it are held too)."""
         # _pending keeps no zero counts (_unpend deletes them): membership is the test,
         # without Counter's __missing__ call for the common absent key
         if key in self._pending or key in self._in_hand:
@@ -579,7 +586,8 @@ class ReceiveCore:
         if holds.empty:
             return False
         sid = key[0]
-        return holds.waiting_for_key(sid, keyexpr) or holds.waiting_for_sender(sid)
+        return (not stream_suite and holds.waiting_for_key(sid, keyexpr)) \
+            or holds.waiting_for_sender(sid)
 
     def _queue_verified(self, stream: _Stream, route: Route, sample: _Sample) -> None:
         self.wakeups += 1
@@ -829,9 +837,14 @@ class ReceiveCore:
             if len(recent) > _RECENT:
                 recent.popitem(last=False)
         out: list[Action] = []
+        # older samples first, when this one may have brought their key: any envelope of a
+        # signed suite (a key block), a stream suite's KEY only (its DATA never carries a
+        # key, and reopening what waits, forged or not, for each of them would make a
+        # flood of held forgeries cost every genuine sample)
         if not releasing and not self._holds.empty \
+                and (result.is_key or not result.suite.stream) \
                 and self._holds.waiting_for_key(sender_id, keyexpr):
-            out += self._release_key(sender_id, keyexpr)  # older samples first
+            out += self._release_key(sender_id, keyexpr)
         if not result.is_key:
             if route.max_rate is not None:
                 # authenticated first, then the stream's budget (_rate_take)

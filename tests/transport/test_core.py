@@ -102,13 +102,14 @@ class Rig:
 
 
 def make_rig(members: Members, *, look_up: bool = False,
-             trust: FleetTrust | None = None) -> Rig:
+             trust: FleetTrust | None = None,
+             suites: tuple[str, ...] = ("ed25519", "ed25519-signed")) -> Rig:
     wall = WallClock()
     fleet = members.fleet
     store = trust if trust is not None else fleet.trust
     receiver = Receiver(trust=store, authorize=fleet.authorizer, clock=wall, started_at_us=wall(),
                         decryption_key=members.uav.decryption_key,
-                        suites=("ed25519", "ed25519-signed"))
+                        suites=suites)
     metrics = Metrics()
     core = ReceiveCore(receiver, store, metrics=metrics, hold_seconds=1.0,
                        key_query_interval=0.25, fanout_seconds=2.5,
@@ -826,3 +827,36 @@ def test_forgeries_under_a_live_streams_id_do_not_spend_its_rate_budget(rig: Rig
     assert payloads(got) == [b"g %d" % i for i in range(40)]
     assert reasons(got).count(Reason.BAD_SIGNATURE) == 800
     assert rig.metrics.get("rate_dropped") == 0
+
+
+def test_held_forgeries_under_a_stream_suite_id_do_not_hold_the_genuine_stream_back(
+        members: Members) -> None:
+    """The attack runner's unknown_key_flood on ed25519-stream: DATA under gcs1's live
+    stream id with key ids it never announced is held for a key (nothing about it is
+    authenticated), and while it waited, gcs1's genuine setpoints left the inline path and
+    every one of them reopened all that waited: p99 14 ms instead of 3 ms. Held samples of
+    a stream suite hold nothing back, and only a KEY envelope releases them."""
+    rig = make_rig(members, suites=("ed25519-stream",))
+    route = Route(id=next(rig.ids), keyexpr=CMD, content_type=None,
+                  suites=(suite_by_name("ed25519-stream"),), queue_size=256, inline=True)
+    rig.core.add(route)
+    gcs = Sender(members.gcs.signing_key, clock=rig.wall, suite="ed25519-stream",
+                 recipients=[members.uav.decryption_key.public()])
+    key = gcs.announce(keyexpr=CMD, first=True)
+    assert key is not None
+    rig.feed(route.id, key)
+    rig.feed(route.id, gcs.seal(b"first", keyexpr=CMD))
+    assert payloads(rig.drain()) == [b"first"]
+    for i in range(40):  # 50 Hz, two forgeries between each two (within the inline rate)
+        rig.now += 0.017
+        genuine = gcs.seal(b"g %d" % i, keyexpr=CMD)
+        for k in range(2):  # same sender and epoch, a key id never announced
+            b = bytearray(_forged_at(genuine, gcs.seq + 1000 + 4 * i + k))
+            b[48:52] = (7 + k).to_bytes(4, "big")
+            b[52:56] = b[48:52]
+            got = rig.feed(route.id, bytes(b))  # held (or dropped), never delivered
+            assert payloads(got) == []
+        # the genuine sample is opened where it arrived, not queued behind the held ones
+        assert payloads(rig.feed(route.id, genuine)) == [b"g %d" % i]
+    assert rig.metrics.get("held") > 0
+    assert payloads(rig.drain()) == []
