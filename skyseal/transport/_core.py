@@ -249,7 +249,10 @@ class _Bucket:
             self.last = now
 
     def take(self, now: float) -> bool:
-        self._fill(now)
+        if now > self.last:  # _fill, inline: a call less per sample of an inline stream
+            tokens = self.tokens + (now - self.last) * self.rate
+            self.tokens = tokens if tokens < self.burst else self.burst
+            self.last = now
         if self.tokens >= 1.0:
             self.tokens -= 1.0
             return True
@@ -452,11 +455,18 @@ class ReceiveCore:
         single = len(matching) == 1
         claimed = _claimed_stream(data) if single else None
         verified = self._streams.get(claimed) if claimed is not None else None
-        ident = _identity(data) if verified is not None else None
-        early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=verified,
-                              ident=ident)
-        if early is not None:
-            return early
+        if verified is not None:
+            # the pre-gate's verified case, inline (every sample of a verified stream)
+            ident = _identity(data)
+            seen = self._recent.get(ident)
+            if seen is not None and seen[0] == keyexpr and seen[1] >= now:
+                self._metrics.add("filtered")
+                return [Reject(sub, keyexpr, Reason.REPLAYED)]
+        else:
+            ident = None
+            early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=None)
+            if early is not None:
+                return early
         if route.inline and verified is not None \
                 and not self._stream_busy(verified.key, keyexpr,
                                           stream_suite=data[_SUITE_AT] in _STREAM_SUITES) \
@@ -793,13 +803,15 @@ class ReceiveCore:
             self._unwraps_seen = now
 
     def _open(self, route: Route, keyexpr: str, data: bytes) -> Opened | Reason:
+        receiver = self._receiver
         try:
-            return self._receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
-                                       suites=route.suites, max_payload=route.max_payload)
+            return receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
+                                 suites=route.suites, max_payload=route.max_payload)
         except Rejected as exc:
             return exc.reason
         finally:
-            self._count_unwraps()
+            if receiver.unwraps != self._unwraps_seen:
+                self._count_unwraps()
 
     def _process(self, route: Route, keyexpr: str, data: bytes, since: float, *,
                  releasing: bool = False, source: float = math.nan,
