@@ -116,20 +116,26 @@ class Setpoint:
     yaw: float
     yawspeed: float
 
+    # Unrolled, as the helpers below: the filter runs on every setpoint, at 50 Hz on a
+    # CPU that idled in between, where each generator and all()/any() call costs a lot
+
     @property
     def controls_position(self) -> bool:
         """Any position component controlled."""
-        return any(math.isfinite(v) for v in self.position)
+        x, y, z = self.position
+        return math.isfinite(x) or math.isfinite(y) or math.isfinite(z)
 
     @property
     def controls_velocity(self) -> bool:
         """Any velocity component controlled."""
-        return any(math.isfinite(v) for v in self.velocity)
+        x, y, z = self.velocity
+        return math.isfinite(x) or math.isfinite(y) or math.isfinite(z)
 
     @property
     def controls_acceleration(self) -> bool:
         """Any acceleration component controlled."""
-        return any(math.isfinite(v) for v in self.acceleration)
+        x, y, z = self.acceleration
+        return math.isfinite(x) or math.isfinite(y) or math.isfinite(z)
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,23 +146,34 @@ class Verdict:
     setpoint: Setpoint | None = None
 
 
-def _finite_or_nan(values: Iterable[float]) -> bool:
-    return all(math.isfinite(v) or math.isnan(v) for v in values)
+_INF: Final = math.inf
 
 
-def _within(values: Iterable[float], bound: float) -> bool:
-    """Every value NaN or at most ``bound`` in magnitude."""
-    return all(not abs(v) > bound for v in values)  # NaN compares false: in
+def _finite_or_nan(values: Sequence[float]) -> bool:
+    """No infinity among ``values`` (a finite value or NaN each): one containment test in
+    C (``inf == inf``; NaN equals nothing)."""
+    return _INF not in values and -_INF not in values
+
+
+def _within(values: Sequence[float], bound: float) -> bool:
+    """Every value NaN or at most ``bound`` in magnitude (NaN compares false: in)."""
+    for v in values:  # noqa: SIM110 - a loop: no generator per call on the per-setpoint path
+        if abs(v) > bound:
+            return False
+    return True
 
 
 def _in_range(sp: Setpoint) -> bool:
     return (_within(sp.position, POSITION_BOUND_M) and _within(sp.velocity, VELOCITY_BOUND)
             and _within(sp.acceleration, ACCELERATION_BOUND) and _within(sp.jerk, JERK_BOUND)
-            and _within((sp.yaw,), YAW_BOUND) and _within((sp.yawspeed,), YAWSPEED_BOUND))
+            and not abs(sp.yaw) > YAW_BOUND and not abs(sp.yawspeed) > YAWSPEED_BOUND)
 
 
 def _norm(v: Vec3) -> float:
-    return math.sqrt(sum(c * c for c in v if math.isfinite(c)))
+    """The norm of the finite components (NaN: not controlled, left out)."""
+    x, y, z = v
+    return math.sqrt((x * x if math.isfinite(x) else 0.0) + (y * y if math.isfinite(y) else 0.0)
+                     + (z * z if math.isfinite(z) else 0.0))
 
 
 def _scaled(v: Vec3, limit: float) -> Vec3:
@@ -219,10 +236,12 @@ class SetpointFilter:
         out = sp
         changed = False
         if s.geofence_min is not None and s.geofence_max is not None:
-            box = tuple(zip(s.geofence_min, s.geofence_max, strict=True))
-            inside = all(not math.isfinite(p) or lo <= p <= hi
-                         for p, (lo, hi) in zip(sp.position, box, strict=True))
+            (x0, y0, z0), (x1, y1, z1) = s.geofence_min, s.geofence_max
+            px, py, pz = sp.position
+            # a NaN component is not controlled: inside whatever the box (NaN compares false)
+            inside = not (px < x0 or px > x1 or py < y0 or py > y1 or pz < z0 or pz > z1)
             if not inside:
+                box = tuple(zip(s.geofence_min, s.geofence_max, strict=True))
                 if not clamp:
                     return Verdict(Decision.REJECTED_GEOFENCE)
                 x, y, z = (min(max(p, lo), hi) if math.isfinite(p) else p
