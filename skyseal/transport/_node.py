@@ -258,6 +258,12 @@ class Message:
     def __setattr__(self, name: str, value: object) -> None:
         raise AttributeError(f"Message is immutable: cannot set {name!r}")
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # pickle and copy rebuild it by hand (its __setattr__ refuses the default way)
+        return (_rebuilt, (self.payload, self.keyexpr, self.sender, self.role, self.sender_id,
+                           self.seq, self.epoch, self.timestamp_us, self.content_type,
+                           self.suite, self._stamps))
+
     def __delattr__(self, name: str) -> None:
         raise AttributeError(f"Message is immutable: cannot delete {name!r}")
 
@@ -336,6 +342,13 @@ class Message:
 
 
 _setattr: Final = object.__setattr__  # past Message's own __setattr__, which refuses
+
+
+def _rebuilt(*fields: Any) -> Message:
+    """A pickled :class:`Message` again (its fields in ``__reduce__``'s order)."""
+    names = ("payload", "keyexpr", "sender", "role", "sender_id", "seq", "epoch",
+             "timestamp_us", "content_type", "suite", "stamps")
+    return Message(**dict(zip(names, fields, strict=True)))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
