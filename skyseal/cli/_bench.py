@@ -20,8 +20,8 @@ examples:
 
 _EPILOG_TRANSPORT = """\
 examples:
-  skyseal bench transport                   full run (about 2.5 minutes on 2 cores)
-  skyseal bench transport --quick --json    fewer pings and shorter rounds (about 30 s)
+  skyseal bench transport                   full run (a few minutes on 2 cores)
+  skyseal bench transport --quick --json    fewer pings and shorter rounds (about 90 s)
   skyseal bench transport --candidates zenoh,ed25519 --payloads setpoint --check
 """
 

@@ -1042,8 +1042,8 @@ def run(
         recipient_rounds: rounds of the receiver-cost series, ``seconds / 2``
             each (0: skip it); it needs the default suite and the setpoint.
         oneway: one-way samples per candidate at 50 Hz (as many again back to
-            back), on the setpoint (else the first payload); default twice the
-            setpoint's pings, at least 200; 0 skips the one-way series.
+            back), on the setpoint (else the first payload); default 200; 0
+            skips the one-way series.
         progress: called with progress lines.
 
     Raises:
@@ -1068,7 +1068,7 @@ def run(
     pacing: list[PacingRow] = []
     ow_rows: list[OneWayRow] = []
     ow_payload = "setpoint" if "setpoint" in bodies else next(iter(bodies), None)
-    ow_count = max(200, 2 * counts.get("setpoint", 300)) if oneway is None else oneway
+    ow_count = 200 if oneway is None else oneway
     try:
         say(f"bench transport: keys and link certificates for {', '.join(cands)}")
         fleet, mine, doc = _material(cands, tmp / "tls", ports)
