@@ -56,7 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from skyseal.lab._attacks import ATTACKS, Attackers
+from skyseal.lab._attacks import ATTACKS, Attackers, expected_reason
 from skyseal.lab._baseline import RELAY_KEYEXPR
 from skyseal.lab._baseline import RELAY_TOPIC as PLAIN_RELAY_TOPIC
 from skyseal.lab._baseline import TOPIC as BASELINE_TOPIC
@@ -322,7 +322,8 @@ class _Flight:
         # the attackers, on the compromised router's link (module docstring)
         attackers = Attackers(link=self.relay_link, identities=self.identities,
                               outsider=self.outsider, setpoint_ke=SETPOINT_KE,
-                              command_ke=COMMAND_KE, on_attempt=self.on_attempt)
+                              command_ke=COMMAND_KE, on_attempt=self.on_attempt,
+                              suite=self.opts.suite)
         spy = relay.subscribe(f"{CMD}/**", attackers.capture)  # the attacker's capture
         period = 1.0 / self.opts.rate_hz
         last_ts = self.link_check(sp_pub, sp_type, from_data)
@@ -501,7 +502,8 @@ class _Flight:
             attempts = dict(self.attempts)
         expected: dict[str, int] = {}
         for kind, n in attempts.items():
-            expected[ATTACKS[kind]] = expected.get(ATTACKS[kind], 0) + n
+            reason = expected_reason(kind, self.opts.suite)
+            expected[reason] = expected.get(reason, 0) + n
         unexpected = {r: n - expected.get(r, 0) for r, n in rejected.items()
                       if n > expected.get(r, 0)}
         face = "ros2"

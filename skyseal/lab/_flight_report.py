@@ -11,7 +11,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from skyseal.lab._attacks import ATTACKS
+from skyseal.lab._attacks import expected_reason
 
 __all__ = ["failsafe", "format_flight_report", "plot", "rejections", "tracking"]
 
@@ -132,7 +132,7 @@ def format_flight_report(r: dict[str, Any]) -> str:
         f"  {'attack':<22}{'attempts':>9}   expected reason",
     ]
     for kind, n in r["attack_attempts"].items():
-        lines.append(f"  {kind:<22}{n:>9}   {ATTACKS[kind]}")
+        lines.append(f"  {kind:<22}{n:>9}   {expected_reason(kind, r.get('suite', 'ed25519'))}")
     lines.append("")
     lines.append("  rejected at the gateway, by reason:")
     for reason, n in sorted(r["rejected_at_gateway"].items()):

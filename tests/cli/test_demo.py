@@ -111,6 +111,39 @@ def test_flight_demo_shortened(tmp_path: Path) -> None:
         assert "warning" not in (out / "logs" / log).read_text()
 
 
+def test_flight_demo_on_the_stream_suite(tmp_path: Path) -> None:
+    """--suite ed25519-stream: the setpoints fly stream-authenticated, and the attackers'
+    senders announce KEY envelopes as publishers do, so their DATA meets the route's tag
+    and binding checks (not just a missing key); nothing reaches /fmu/in."""
+    out = tmp_path / "demo"
+    r = subprocess.run([sys.executable, "-m", "skyseal", "demo", "--duration", "12", "--out",
+                        str(out), "--json", "--suite", "ed25519-stream"],
+                       capture_output=True, text=True, timeout=240, check=False)
+    report = json.loads(r.stdout)
+    assert r.returncode == 0, (report.get("legit_missing_at_s"), r.stderr[-2000:])
+    assert report["suite"] == "ed25519-stream"
+    assert report["attacks_accepted"] == 0
+    assert report["legit_rejected"] == 0
+    assert report["legit_sent"] >= 12 * 50 * 0.9
+    attempts = report["attack_attempts"]
+    assert all(n > 0 for n in attempts.values()), attempts
+    expected: dict[str, int] = {}
+    for kind, n in attempts.items():
+        reason = {"replay_immediate": "replayed", "replay_delayed": "replayed",
+                  # no signature on a stream DATA envelope: the AES-GCM tag fails
+                  "tampered": "decrypt_failed", "forged_signature": "decrypt_failed",
+                  # the command route stays on ed25519: refused by its suite first
+                  "keyexpr_swap": "unsupported_suite", "wrong_recipient": "wrong_recipient",
+                  "insider_unauthorized": "not_authorized", "outsider": "unknown_sender",
+                  "junk": "malformed"}[kind]
+        expected[reason] = expected.get(reason, 0) + n
+    rejected = report["rejected_at_gateway"]
+    assert set(rejected) == set(expected), (rejected, expected)
+    for reason, n in expected.items():
+        # + the attackers' own KEY envelopes (one per sender), refused for the same reason
+        assert n <= rejected[reason] <= n + 2, (reason, rejected, expected)
+
+
 def test_flight_demo_over_mavlink(tmp_path: Path) -> None:
     """--mavlink: the gateway's signed MAVLink 2 routes fly the vehicle's MAVLink face."""
     out = tmp_path / "demo"
