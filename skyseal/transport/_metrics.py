@@ -25,7 +25,7 @@ COUNTERS: Final = (
     "overflow",        # samples dropped: a subscriber's queue or channel was full
     "filtered",        # samples the ingress filter rejected before any queue (and rejected.*)
     "unverified_dropped",  # samples of unverified streams dropped from their shared queue
-    "rate_dropped",    # samples of a verified stream over its route's max_rate, unopened
+    "rate_dropped",    # accepted samples of a verified stream over its route's max_rate
     "handler_error",   # a subscriber's handler raised
     "held",            # samples held while a key or a sender certificate was fetched
     "key_queries",     # key-recovery queries sent

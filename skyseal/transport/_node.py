@@ -1083,12 +1083,14 @@ class SecureNode:
                 :attr:`NodeOptions.max_payload` (a larger value does not widen it).
                 Size it for the route's messages: a longer sample is rejected
                 ``too_large`` on Zenoh's thread, before it is copied or hashed.
-            max_rate: samples per second of one verified stream this route opens
-                at most (a token bucket of ``max_burst``, default a quarter
-                second's worth); beyond it they are dropped on Zenoh's thread
-                before any signature check (``rate_dropped``): a fleet member
-                flooding genuine envelopes costs the lookup, not the verification.
-                ``None``: no cap.
+            max_rate: samples per second of one verified stream this route
+                delivers at most (a token bucket of ``max_burst``, default a quarter
+                second's worth); beyond it they are dropped once they verified
+                (``rate_dropped``). Only accepted envelopes spend the budget, so
+                replays and envelopes forged under the stream's id cannot use it up
+                and starve the genuine stream; a fleet member flooding genuine
+                envelopes costs their verification in its own stream's bounded
+                queue (docs/transport.md §4). ``None``: no cap.
             max_burst: the bucket of ``max_rate``.
 
         Raises:
