@@ -235,6 +235,11 @@ CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
        "(gateway §3 step 4)", "rejected_range"),
     _c("junk", "random bytes, 1 ... 400 long", "envelope parser (§8 steps 1-4)",
        "malformed", "unknown_sender", "unsupported_version", "unsupported_suite"),
+    _c("live_stream_forgery", f"{_FLOOD} envelopes per attempt on gcs1's live stream: the "
+       "newest one the link carried with fresh sequence numbers ahead of it and a "
+       "signature (stream: a GCM tag) that does not verify", "only accepted envelopes "
+       "spend a verified stream's rate budget (transport §4): each forgery costs a check, "
+       "none a token", "bad_signature", on_stream=("decrypt_failed",)),
     _c("unknown_key_flood", f"{_FLOOD} DATA envelopes under gcs1's sender id with random "
        "bodies: half on fresh random epochs, half on the ground stream's own epoch with key "
        "ids it never announced", "nothing unauthenticated makes a stream verified or "
@@ -892,6 +897,26 @@ class _Arsenal:
 
     def _junk(self, i: int) -> tuple[str, bytes]:
         return SETPOINT_KE, os.urandom(self.rng.randrange(1, 400))
+
+    def _live_stream_forgery(self, i: int) -> list[tuple[str, bytes]] | None:
+        """The newest DATA envelope of gcs1's live stream, re-numbered ahead of it, its
+        signature (stream suites: its tag) replaced: what anyone reading the link can put
+        under the stream's id to spend its budget before the check."""
+        with self.lock:
+            newest = next((d for _, d in reversed(self.captures) if d[6] != _KIND_KEY), None)
+        if newest is None:
+            return None
+        seq0 = int.from_bytes(newest[32:40], "big")
+        trailer = _TAG_LEN if self.suite.stream else _SIG_LEN
+        out: list[tuple[str, bytes]] = []
+        for j in range(_FLOOD):
+            seq = seq0 + 100 + i * _FLOOD + j
+            b = bytearray(newest)
+            b[32:40] = seq.to_bytes(8, "big")
+            b[52:64] = newest[48:52] + seq.to_bytes(8, "big")  # the nonce rule: key id ‖ seq
+            b[-trailer:] = os.urandom(trailer)
+            out.append((SETPOINT_KE, bytes(b)))
+        return out
 
     # --- the stream suites' own classes --------------------------------------------------
 

@@ -32,9 +32,10 @@ pytestmark = pytest.mark.ros
 # one class per layer: the envelope's parser, its signature over every byte, the replay
 # window, the key-expression charset, the command route's rules, the safety filter, the
 # key service's enrollment proof, and the trust sync's CRL rules (with the router's ACL
-# opened, so that the older CRL and the replays reach every node)
+# opened, so that the older CRL and the replays reach every node), and the rate budget of
+# a live stream against forgeries under its id
 SLICE = ("truncation", "bit_flip", "replay_immediate", "wildcard_keyexpr", "forced_disarm",
-         "geofence_jump", "enroll_bruteforce", "crl_rollback")
+         "geofence_jump", "enroll_bruteforce", "crl_rollback", "live_stream_forgery")
 
 
 def test_a_slice_of_classes_is_all_rejected_and_the_stream_all_delivered(
