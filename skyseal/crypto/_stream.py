@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import os
+import struct
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Final
@@ -68,6 +69,9 @@ _KEY_LABEL: Final = b"skyseal/v1/stream-key\x00"
 _COMMIT_LABEL: Final = b"skyseal/v1/key-commitment\x00"
 _MAC_LABEL: Final = b"skyseal/v1/receiver-mac\x00"
 _TAG_LEN: Final = 16
+# a DATA header's bytes 32..64: seq, timestamp, key id, and the nonce (key id ‖ seq)
+_SEQ_TS_KID: Final = struct.Struct(">QQIIQ")
+_U32: Final = struct.Struct(">I")
 _BODY_EXTRA: Final = COMMIT_LEN + _TAG_LEN  # an encrypted body beyond its plaintext
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
@@ -284,6 +288,7 @@ class Sender:
         "_burst_left",
         "_clock",
         "_commit",
+        "_fixed",
         "_key_id",
         "_key_sent_at",
         "_key_started_at",
@@ -355,6 +360,9 @@ class Sender:
         self._aead: AESGCM | None = None
         self._commit = b""
         self._mac_keys: tuple[bytes, ...] = ()  # stream suites, 2+ recipients: one each
+        # stream suites: (keyexpr, content type) -> (epoch, key id, header bytes 0..32,
+        # header bytes 64..body_len) of the last DATA envelope sealed for them (seal())
+        self._fixed: dict[tuple[str, str], tuple[int, int, bytes, bytes]] = {}
         self._key_id = 0
         self._key_started_at = 0
         self._key_sent_at = 0
@@ -501,11 +509,35 @@ class Sender:
         Raises:
             EnvelopeValueError: bad argument types or sizes.
         """
+        if self.suite.stream and include_key is None and type(payload) is bytes \
+                and type(keyexpr) is str and type(content_type) is str:
+            fixed = self._fixed.get((keyexpr, content_type))
+            if fixed is not None and fixed[0] == self.epoch and fixed[1] == self._key_id \
+                    and len(payload) <= self._max_payload:
+                # the header bytes that stay the same under one key, built once (they were
+                # validated then); a rotation or a new epoch rebuilds them (_data_header)
+                now = self._clock()
+                if self._messages_on_key < self._rotate_messages \
+                        and now - self._key_started_at < self._rotate_us \
+                        and self._seq < _U64_MAX:  # so _next() neither rotates nor begins one
+                    seq = self._next(now)
+                    kid = self._key_id
+                    header = b"".join((fixed[2], _SEQ_TS_KID.pack(seq, now, kid, kid, seq),
+                                       fixed[3], _U32.pack(len(payload) + _TAG_LEN)))
+                    self._messages_on_key += 1
+                    assert self._aead is not None
+                    body = self._aead.encrypt(header[52:64], payload, header)
+                    return b"".join((header, body, self._macs(header, body)))
         header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
         if nonce is None:
             return self._finish(header, data)
         assert self._aead is not None
         if self.suite.stream:
+            if type(keyexpr) is str and type(content_type) is str:
+                if len(self._fixed) >= 16:
+                    self._fixed.clear()  # a few key expressions per sender; bounded whatever
+                self._fixed[(keyexpr, content_type)] = (
+                    self.epoch, self._key_id, header[:32], header[64 : len(header) - 4])
             body = self._aead.encrypt(nonce, data, header)
             return b"".join((header, body, self._macs(header, body)))
         return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))

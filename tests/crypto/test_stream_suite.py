@@ -437,3 +437,38 @@ def test_fast_path_agrees_with_the_procedure(steps: list[tuple[int, int, str]]) 
         fast, slow = twin.both(env)
         assert fast == slow, (what, at, flip)
         last = env
+
+
+def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock) -> None:
+    """A stream sender builds the header bytes that cannot change under one key once per
+    (key expression, content type) and key; every envelope is byte for byte what the whole
+    construction makes, across a rotation and a change of recipients too."""
+    seed = os.urandom(16)
+
+    def rng() -> Callable[[int], bytes]:
+        state = {"n": 0}
+
+        def draw(k: int) -> bytes:
+            out = b""
+            while len(out) < k:
+                out += hashlib.sha256(seed + state["n"].to_bytes(4, "big")).digest()
+                state["n"] += 1
+            return out[:k]
+        return draw
+
+    f = Fleet(clock, 2)
+    rcpts = [u.decryption.public() for u in f.uavs]
+    cached = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=rng())
+    whole = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=rng())
+    for i in range(12):
+        if i == 5:
+            clock.advance(601)  # rotate_after_seconds: both rotate in seal()
+        if i == 8:
+            for s in (cached, whole):
+                s.set_recipients(rcpts[:1])
+        clock.advance(0.02)
+        whole._fixed.clear()  # always the whole construction
+        a = cached.seal(b"sp %d" % i, keyexpr=KE, content_type=CT)
+        b = whole.seal(b"sp %d" % i, keyexpr=KE, content_type=CT)
+        assert a == b, i
+    assert cached.key_id == whole.key_id == 3
