@@ -1171,7 +1171,13 @@ class Receiver:
                 or ts < now - self._max_age:
             return None
         sid, epoch = f.sender_id, f.epoch
-        if self._replay.is_replay(sid, epoch, seq, ts) or not self._authorize(peer, f.ke_str) \
+        if self._replay.is_replay(sid, epoch, seq, ts):
+            if f.entry.rcpt_id in self._dkeys:
+                # every step before the window's (§8 steps 1-9) passed as the whole
+                # procedure would judge them: its verdict, without running it again
+                raise Rejected(Reason.REPLAYED)
+            return None
+        if not self._authorize(peer, f.ke_str) \
                 or self._key_cache.get(sid, epoch, f.key_id) is not f.entry:
             return None
         entry = f.entry

@@ -456,12 +456,16 @@ class ReceiveCore:
         claimed = _claimed_stream(data) if single else None
         verified = self._streams.get(claimed) if claimed is not None else None
         if verified is not None:
-            # the pre-gate's verified case, inline (every sample of a verified stream)
-            ident = _identity(data)
-            seen = self._recent.get(ident)
-            if seen is not None and seen[0] == keyexpr and seen[1] >= now:
-                self._metrics.add("filtered")
-                return [Reject(sub, keyexpr, Reason.REPLAYED)]
+            # the pre-gate's verified case, inline (every sample of a verified stream); not
+            # for a stream-authenticated suite, whose receiver refuses a replay of an
+            # established stream at about the cost of this look-up (Receiver._open_fast)
+            ident = None
+            if data[_SUITE_AT] not in _STREAM_SUITES:
+                ident = _identity(data)
+                seen = self._recent.get(ident)
+                if seen is not None and seen[0] == keyexpr and seen[1] >= now:
+                    self._metrics.add("filtered")
+                    return [Reject(sub, keyexpr, Reason.REPLAYED)]
         else:
             ident = None
             early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=None)
@@ -842,7 +846,7 @@ class ReceiveCore:
         self._promote((sender_id, result.epoch))
         if digest is not None:
             self._fanout.add(digest, result, set(self.matching(keyexpr)) - {route.id})
-        else:  # one subscription: remember it, so that a copy is rejected for one hash
+        elif not result.suite.stream:  # one subscription: remember it (a copy: one lookup)
             recent = self._recent
             recent[_identity(data) if ident is None else ident] = (
                 keyexpr, self._now + self._recent_ttl)
