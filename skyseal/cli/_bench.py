@@ -262,7 +262,7 @@ def _transport(args: argparse.Namespace) -> int:
 
 def _suites(text: str | None, default: str) -> tuple[str, ...]:
     """``--suite``: one suite name or several, comma-separated, each known and encrypting."""
-    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415
+    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415 - the CLI starts without loading the crypto stack
 
     names = tuple(dict.fromkeys(n.strip() for n in (text or default).split(",") if n.strip()))
     if not names:

@@ -61,8 +61,8 @@ def _options(args: argparse.Namespace) -> FlightDemo:
     """
     from pathlib import Path  # noqa: PLC0415
 
-    from skyseal.crypto import EnvelopeValueError, Family, suite_by_name  # noqa: PLC0415
-    from skyseal.lab import FlightDemo  # noqa: PLC0415
+    from skyseal.crypto import EnvelopeValueError, Family, suite_by_name  # noqa: PLC0415 - the CLI starts without loading the crypto and ROS stacks
+    from skyseal.lab import FlightDemo  # noqa: PLC0415 - the CLI starts without loading the crypto and ROS stacks
 
     if args.duration < 10:
         raise CliError("--duration must be at least 10 s (climb, then the square)")
@@ -80,7 +80,7 @@ def _options(args: argparse.Namespace) -> FlightDemo:
 
 
 def _flight(args: argparse.Namespace) -> int:
-    from skyseal.lab import format_flight_report, run_flight_demo  # noqa: PLC0415
+    from skyseal.lab import format_flight_report, run_flight_demo  # noqa: PLC0415 - the CLI starts without loading the crypto and ROS stacks
 
     opts = _options(args)
     report = run_flight_demo(opts)

@@ -247,7 +247,7 @@ class Attackers:
             data = caught[:i] + bytes([caught[i] ^ 0x10]) + caught[i + 1:]
         elif kind == "forged_signature" and self._stream:
             # the intercepted header, its body made under a key of the attacker's own
-            from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415
+            from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415 - only this attack needs it
 
             caught = self.intercept()
             end = _aad_end(caught)

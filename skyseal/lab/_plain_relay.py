@@ -74,7 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     from skyseal.bridge_ros2 import message_type  # noqa: PLC0415 - loads rclpy
-    from skyseal.lab._ros import ros_context, ros_node, ros_qos  # noqa: PLC0415
+    from skyseal.lab._ros import ros_context, ros_node, ros_qos  # noqa: PLC0415 - rclpy loads after the ROS environment is set
     from skyseal.transport import Session, TransportError  # noqa: PLC0415 - loads zenoh
 
     try:

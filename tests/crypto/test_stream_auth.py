@@ -15,6 +15,8 @@ import os
 from collections.abc import Callable
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from skyseal.crypto import (
     Family,
@@ -73,6 +75,20 @@ class Fleet:
 
     def seal(self, payload: bytes, keyexpr: str = KE) -> bytes:
         return self.sender.seal(payload, keyexpr=keyexpr, content_type=CT)
+
+
+def seeded(seed: bytes) -> Callable[[int], bytes]:
+    """Deterministic randomness from ``seed``: two senders made with the same seed draw the
+    same epoch, content keys and MAC keys."""
+    state = {"n": 0}
+
+    def draw(k: int) -> bytes:
+        out = b""
+        while len(out) < k:
+            out += hashlib.sha256(seed + state["n"].to_bytes(4, "big")).digest()
+            state["n"] += 1
+        return out[:k]
+    return draw
 
 
 def reason(rcv: Receiver, env: bytes, keyexpr: str = KE) -> Reason | Opened:
@@ -237,24 +253,12 @@ def test_a_key_serves_only_the_suite_that_announced_it(clock: FakeClock) -> None
     """Same sender, epoch, key id and content key, announced by the per-message-signed
     suite (no MAC keys, nothing bound): a stream DATA envelope under it is refused."""
     seed = os.urandom(32)
-
-    def rng() -> Callable[[int], bytes]:
-        state = {"n": 0}
-
-        def draw(k: int) -> bytes:
-            out = b""
-            while len(out) < k:
-                out += hashlib.sha256(seed + state["n"].to_bytes(4, "big")).digest()
-                state["n"] += 1
-            return out[:k]
-        return draw
-
     f = Fleet(clock, 1)
     uav = f.uavs[0]
     signed = Sender(f.gcs.signing, clock=clock, suite="ed25519",
-                    recipients=[uav.decryption.public()], rng=rng())
+                    recipients=[uav.decryption.public()], rng=seeded(seed))
     stream = Sender(f.gcs.signing, clock=clock, suite=f.suite,
-                    recipients=[uav.decryption.public()], rng=rng())
+                    recipients=[uav.decryption.public()], rng=seeded(seed))
     assert (signed.epoch, signed.key_id) == (stream.epoch, stream.key_id)
     rcv = f.receivers[0]
     assert isinstance(reason(rcv, signed.seal(b"a", keyexpr=KE, content_type=CT)), Opened)
@@ -386,8 +390,6 @@ def test_overhead_of_the_stream_suites() -> None:
 
 # --- the fast path of an established stream ------------------------------------------
 
-from hypothesis import HealthCheck, given, settings  # noqa: E402 - grouped with its tests
-from hypothesis import strategies as st  # noqa: E402
 
 
 class _Twin:
@@ -444,22 +446,10 @@ def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock) -> Non
     (key expression, content type) and key; every envelope is byte for byte what the whole
     construction makes, across a rotation and a change of recipients too."""
     seed = os.urandom(16)
-
-    def rng() -> Callable[[int], bytes]:
-        state = {"n": 0}
-
-        def draw(k: int) -> bytes:
-            out = b""
-            while len(out) < k:
-                out += hashlib.sha256(seed + state["n"].to_bytes(4, "big")).digest()
-                state["n"] += 1
-            return out[:k]
-        return draw
-
     f = Fleet(clock, 2)
     rcpts = [u.decryption.public() for u in f.uavs]
-    cached = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=rng())
-    whole = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=rng())
+    cached = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=seeded(seed))
+    whole = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=seeded(seed))
     for i in range(12):
         if i == 5:
             clock.advance(601)  # rotate_after_seconds: both rotate in seal()

@@ -805,7 +805,7 @@ def run(
         RuntimeError: a child process failed to start or answer; nothing got through.
         ValueError: no suite, or an unknown one.
     """
-    from skyseal.crypto import suite_by_name  # noqa: PLC0415
+    from skyseal.crypto import suite_by_name  # noqa: PLC0415 - the bench module loads without the crypto stack
 
     if not suites:
         raise ValueError("at least one suite")

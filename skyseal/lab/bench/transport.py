@@ -278,9 +278,9 @@ def _raw_oneway(session: Any, oneway: dict[str, str]) -> None:
     Each callback stamps the arrival once its work is done (the sample is then
     what a handler could use) and reports it on ``bench/zenoh/owr``.
     """
-    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415 - the responder process loads only what its candidates use
 
-    from skyseal.crypto import SigningKey  # noqa: PLC0415
+    from skyseal.crypto import SigningKey  # noqa: PLC0415 - the responder process loads only what its candidates use
 
     report = session.publisher(_ke(BASELINE, "owr"), block=True)
     vk = SigningKey.from_pem(oneway["sk"].encode()).public()
@@ -695,9 +695,9 @@ class _OneWay:
 
 def _oneway_senders(drivers: Sequence[_Cand], oneway: dict[str, str]) -> list[_OneWay]:
     """Plain zenoh, the two floors, then every SecureNode candidate, in that order."""
-    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415 - the responder process loads only what its candidates use
 
-    from skyseal.crypto import SigningKey  # noqa: PLC0415
+    from skyseal.crypto import SigningKey  # noqa: PLC0415 - the responder process loads only what its candidates use
 
     ns = time.monotonic_ns
     out: list[_OneWay] = []
@@ -1049,7 +1049,7 @@ def run(
     Raises:
         RuntimeError: the responder process failed or a candidate never answered.
     """
-    from skyseal.crypto import DecryptionKey, Family, SigningKey  # noqa: PLC0415
+    from skyseal.crypto import DecryptionKey, Family, SigningKey  # noqa: PLC0415 - the responder process loads only what its candidates use
     from skyseal.lab.bench.crypto import PAYLOADS as BODIES  # noqa: PLC0415
 
     say = progress or (lambda _m: None)
@@ -1327,7 +1327,7 @@ def targets(rep: Report) -> list[tuple[str, bool, str]]:
 
 
 def _is_stream(cand: str) -> bool:
-    from skyseal.crypto import suite_by_name  # noqa: PLC0415
+    from skyseal.crypto import suite_by_name  # noqa: PLC0415 - the responder process loads only what its candidates use
 
     suite = suite_of(cand)
     return suite is not None and bool(getattr(suite_by_name(suite), "stream", False))
