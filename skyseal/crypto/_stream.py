@@ -125,11 +125,9 @@ class _Fast:
     peer: Peer
     entry: _Key
     rcount: int
-    opened: Opened   # its strings and suite, shared by the next ones
-
-    @property
-    def ke_str(self) -> str:
-        return self.opened.keyexpr
+    ke_str: str      # the bound key expression and content type, decoded once
+    ctype_str: str
+    suite: Suite
 
 
 class _Key:
@@ -1142,7 +1140,8 @@ class Receiver:
             head=data[:8], kid=data[48:52], mid=data[64 : p.aad_end - 4], aad_len=p.aad_end - 4,
             trailer=len(data) - p.sig_start, limit=cap + self._overhead, body_cap=cap + _TAG_LEN,
             sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, entry=entry,
-            rcount=p.rcpt_count, opened=opened)
+            rcount=p.rcpt_count, ke_str=opened.keyexpr, ctype_str=opened.content_type,
+            suite=opened.suite)
 
     def _open_fast(self, f: _Fast, data: bytes) -> Opened | None:  # noqa: PLR0911 - one per check group
         """The next DATA envelope of a stream-authenticated stream whose last one this
@@ -1192,9 +1191,7 @@ class Receiver:
         except InvalidTag:
             return None
         self._replay.commit(sid, epoch, seq, ts)
-        o = f.opened
-        return Opened(payload, o.sender, o.keyexpr, o.content_type, o.suite, epoch, seq, ts,
-                      False)
+        return Opened(payload, peer, f.ke_str, f.ctype_str, f.suite, epoch, seq, ts, False)
 
     def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
         self,
