@@ -260,24 +260,6 @@ def _transport(args: argparse.Namespace) -> int:
                    heading="targets (default suite)")
 
 
-def _suites(text: str | None, default: str) -> tuple[str, ...]:
-    """``--suite``: one suite name or several, comma-separated, each known and encrypting."""
-    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415 - the CLI starts without loading the crypto stack
-
-    names = tuple(dict.fromkeys(n.strip() for n in (text or default).split(",") if n.strip()))
-    if not names:
-        raise CliError("--suite must name a suite")
-    for name in names:
-        try:
-            suite = suite_by_name(name)
-        except EnvelopeValueError:
-            raise CliError(f"--suite: unknown suite {name!r}") from None
-        if not suite.encrypted:
-            raise CliError(f"--suite: {name} does not encrypt (a gateway route's setpoints "
-                           "are sealed)")
-    return names
-
-
 def _gateway(args: argparse.Namespace) -> int:
     from skyseal.lab.bench import gateway as bg  # noqa: PLC0415 - loads zenoh, rclpy
 
@@ -294,7 +276,10 @@ def _gateway(args: argparse.Namespace) -> int:
         raise CliError("--rounds must be at least 1")
     if not seconds > 0:
         raise CliError("--seconds must be positive")
-    suites = _suites(args.suite, bg.SUITE)
+    try:
+        suites = bg.suite_names(args.suite)
+    except ValueError as exc:
+        raise CliError(f"--suite: {exc}") from None
     try:
         from skyseal.bridge_ros2 import message_type  # noqa: PLC0415
 
@@ -313,8 +298,7 @@ def _gateway(args: argparse.Namespace) -> int:
     return _finish(args, rep.as_dict(), bg.targets(rep),
                    unit="µs (one-way latency), messages/s, % of one core",
                    text=lambda: _load_line(rep.config, "four") + bg.format_report(rep),
-                   heading="targets (issue 11, over the plain relay; the first gateway "
-                           "issue's, over rclpy)")
+                   heading="targets (over the plain relay; the p99 one over plain rclpy)")
 
 
 def _flood(args: argparse.Namespace) -> int:

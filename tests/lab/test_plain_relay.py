@@ -209,3 +209,13 @@ def test_demo_suite_option() -> None:
         text = with_suite(template, "ed25519-stream")
         assert text.count('suites = ["ed25519-stream"]') == 1
         assert 'suites = ["ed25519"]' not in text
+
+
+def test_bench_gateway_suite_names() -> None:
+    suite_names = bg.suite_names
+    assert suite_names(None) == ("ed25519",)
+    assert suite_names("ed25519, ed25519-stream,ed25519") == ("ed25519", "ed25519-stream")
+    for bad, said in (("rsa", "unknown suite"), ("ed25519-signed", "does not encrypt"),
+                      (" , ", "name a suite")):
+        with pytest.raises(ValueError, match=said):
+            suite_names(bad)

@@ -171,6 +171,28 @@ class Secured:
         return suite_by_name(self.suite).stream
 
 
+def suite_names(text: str | None) -> tuple[str, ...]:
+    """``--suite``: one suite name or several, comma-separated (default :data:`SUITE`).
+
+    Raises:
+        ValueError: none named, an unknown one, or one that does not encrypt (a
+            gateway route's setpoints are sealed).
+    """
+    from skyseal.crypto import EnvelopeValueError, suite_by_name  # noqa: PLC0415 - the bench module loads without the crypto stack
+
+    names = tuple(dict.fromkeys(n.strip() for n in (text or SUITE).split(",") if n.strip()))
+    if not names:
+        raise ValueError("name a suite")
+    for name in names:
+        try:
+            suite = suite_by_name(name)
+        except EnvelopeValueError:
+            raise ValueError(f"unknown suite {name!r}") from None
+        if not suite.encrypted:
+            raise ValueError(f"{name} does not encrypt (a gateway route's setpoints are sealed)")
+    return names
+
+
 def secured(suites: Sequence[str]) -> tuple[Secured, ...]:
     """The secured candidates of ``suites``: the first is ``skyseal`` on the deployed route
     (``/fmu/in/trajectory_setpoint``), each further one ``skyseal:<suite>`` on a route,
