@@ -284,7 +284,7 @@ qos = "px4_in"
 # far above every step of the bench, so that the token bucket never decides
 rate_limit_hz = {rate}
 rate_limit_burst = {burst}
-
+{gate}
 [route.safety]
 geofence_min = [-50.0, -50.0, -30.0]
 geofence_max = [50.0, 50.0, 0.5]
@@ -295,8 +295,13 @@ action = "reject"
 
 
 def gateway_toml(*, keystore: str | Path, endpoint: str, domain: int, metrics_period: float,
-                 suites: Sequence[str] = (SUITE,)) -> str:
-    """The gateway's TOML: the deployed setpoint route, one more route per further suite."""
+                 suites: Sequence[str] = (SUITE,), at_once: bool = False) -> str:
+    """The gateway's TOML: the deployed setpoint route, one more route per further suite.
+
+    ``at_once``: the routes publish whoever listens (no wait for PX4's reader to match:
+    the per-step table's gateway, which has no reader, then times the publish itself
+    rather than the match gate holding the message)."""
+    gate = "match_settle_ms = 0\nmatch_hold_ms = 0\n" if at_once else ""
     text = _GATEWAY_HEAD.format(keystore=keystore, uav=UAV, endpoint=endpoint, domain=domain,
                                 metrics_period=metrics_period)
     for sec in secured(suites):
@@ -304,7 +309,7 @@ def gateway_toml(*, keystore: str | Path, endpoint: str, domain: int, metrics_pe
         keyexpr = sec.keyexpr.replace(f"/{UAV}/", "/${name}/", 1)
         text += _GATEWAY_ROUTE.format(name=sec.route, keyexpr=keyexpr, topic=sec.topic,
                                       setpoint=SETPOINT, gcs=GCS, suite=sec.suite,
-                                      rate=ROUTE_RATE_HZ, burst=ROUTE_BURST)
+                                      rate=ROUTE_RATE_HZ, burst=ROUTE_BURST, gate=gate)
     return text
 
 
@@ -1024,7 +1029,7 @@ def _pacing(keystore: Any, identities: dict[str, Any], domain: int, *, samples: 
     receiver.open(announced or feed.seal(payload, keyexpr=SETPOINT_KE, content_type=ctype),
                   keyexpr=SETPOINT_KE)
     text = gateway_toml(keystore="unused", endpoint="tcp/127.0.0.1:1", domain=domain,
-                        metrics_period=0, suites=(suite,))
+                        metrics_period=0, suites=(suite,), at_once=True)
     config = GatewayConfig.from_text(text, source="bench")
     with contextlib.ExitStack() as stack:
         ctx = ros_context(domain)
