@@ -25,6 +25,7 @@ from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from skyseal.crypto._budget import LateBudget
 from skyseal.crypto._codec import (
+    _U32,
     COMMIT_LEN,
     FIXED_LEN,
     FLAG_KEYBLOCK,
@@ -71,7 +72,6 @@ _MAC_LABEL: Final = b"skyseal/v1/receiver-mac\x00"
 _TAG_LEN: Final = 16
 # a DATA header's bytes 32..64: seq, timestamp, key id, and the nonce (key id ‖ seq)
 _SEQ_TS_KID: Final = struct.Struct(">QQIIQ")
-_U32: Final = struct.Struct(">I")
 _BODY_EXTRA: Final = COMMIT_LEN + _TAG_LEN  # an encrypted body beyond its plaintext
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
@@ -472,11 +472,13 @@ class Sender:
         self._burst_left = self._burst  # ... and the ones after it (spec §5, "why a burst")
         self._messages_on_key = 0
 
-    def _next(self, now: int) -> int:
-        if self.suite.encrypted and (
-            self._messages_on_key >= self._rotate_messages
+    def _rotation_due(self, now: int) -> bool:
+        """Whether the content key has served its messages or its time (spec §5)."""
+        return self._messages_on_key >= self._rotate_messages \
             or now - self._key_started_at >= self._rotate_us
-        ):
+
+    def _next(self, now: int) -> int:
+        if self.suite.encrypted and self._rotation_due(now):
             self.rotate()
         if self._seq >= _U64_MAX:
             self._new_epoch()
@@ -515,8 +517,7 @@ class Sender:
                 # the header bytes that stay the same under one key, built once (they were
                 # validated then); a rotation or a new epoch rebuilds them (_data_header)
                 now = self._clock()
-                if self._messages_on_key < self._rotate_messages \
-                        and now - self._key_started_at < self._rotate_us \
+                if not self._rotation_due(now) \
                         and self._seq < _U64_MAX:  # so _next() neither rotates nor begins one
                     seq = self._next(now)
                     kid = self._key_id
@@ -721,8 +722,7 @@ class Sender:
             return None
         now = self._clock()
         if first:
-            if self._messages_on_key >= self._rotate_messages \
-                    or now - self._key_started_at >= self._rotate_us:
+            if self._rotation_due(now):
                 self.rotate()
             if self._burst_left < self._burst:
                 return None  # announced already
