@@ -146,8 +146,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     )
     if args.mavlink:
         return _run_mavlink(args, params, out, on_change)
-    if args.insecure or args.mavlink_key_file:
-        raise CliError("--insecure and --mavlink-key-file are for --mavlink URL")
+    if args.insecure or args.mavlink_key_file or args.record:
+        raise CliError("--insecure, --mavlink-key-file and --record are for --mavlink URL")
     with _stop_on_signals() as stop:
         try:
             vehicle = SimVehicle.open(
@@ -195,6 +195,7 @@ def _run_mavlink(args: argparse.Namespace, params: object,
                  out: Callable[[str], None], on_change: Callable[[VehicleState], None]) -> int:
     """The same vehicle behind its MAVLink face instead of ROS 2."""
     from skyseal.flight import MavlinkError, MavlinkVehicle, Multirotor, VehicleParams  # noqa: PLC0415
+    from skyseal.flight._record import FlightRecorder  # noqa: PLC0415
 
     assert isinstance(params, VehicleParams)
     key = _mavlink_key(args.mavlink_key_file)
@@ -207,7 +208,9 @@ def _run_mavlink(args: argparse.Namespace, params: object,
               f"reaches {args.mavlink} can arm and fly the vehicle", file=sys.stderr, flush=True)
     with _stop_on_signals() as stop:
         try:
-            face = MavlinkVehicle(Multirotor(params), args.mavlink, signing_key=key)
+            recorder = FlightRecorder(Path(args.record)) if args.record else None
+            face = MavlinkVehicle(Multirotor(params), args.mavlink, signing_key=key,
+                                  recorder=recorder)
         except (MavlinkError, OSError, ValueError) as exc:
             raise CliError(f"cannot start the MAVLink face: {exc}") from None
         with face:
@@ -254,6 +257,10 @@ def _arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mavlink", metavar="URL",
                    help="fly the vehicle's MAVLink face instead of ROS 2, e.g. "
                         "udpin:127.0.0.1:14580")
+    p.add_argument("--record", metavar="FILE",
+                   help="with --mavlink: write the flight record to FILE (JSON lines: each "
+                        "accepted setpoint's time_boot_ms and arrival time, the vehicle's "
+                        "state 20 times a second; docs/mavlink.md)")
     signing = p.add_mutually_exclusive_group()
     signing.add_argument("--mavlink-key-file", metavar="FILE",
                          help="MAVLink 2 signing key (0600; 32 bytes or 64 hex digits, e.g. from "

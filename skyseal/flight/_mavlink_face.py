@@ -64,6 +64,7 @@ from skyseal.flight._mavlink_common import (
     wall_clock_us,
 )
 from skyseal.flight._model import Multirotor, NavState, VehicleState, px4_custom_mode
+from skyseal.flight._record import FlightRecorder
 
 __all__ = ["FACE_COUNTERS", "MavlinkVehicle"]
 
@@ -153,6 +154,7 @@ class MavlinkVehicle:
         clock: Callable[[], int] = wall_clock_us,
         telemetry_hz: float = 30.0,
         status_hz: float = 2.0,
+        recorder: FlightRecorder | None = None,
     ) -> None:
         """Open the socket and start the thread.
 
@@ -168,6 +170,9 @@ class MavlinkVehicle:
             clock: µs since the Unix epoch; drives the model and signing timestamps.
             telemetry_hz: LOCAL_POSITION_NED / ATTITUDE(_QUATERNION) rate.
             status_hz: SYS_STATUS / EXTENDED_SYS_STATE rate.
+            recorder: where to record each accepted setpoint's arrival and the
+                vehicle's state (:mod:`skyseal.flight._record`); the face
+                flushes it every second and closes it in :meth:`close`.
 
         Raises:
             MavlinkConfigError: a bad URL, id, key or rate.
@@ -196,6 +201,10 @@ class MavlinkVehicle:
         self._defaults = dict(self._intervals)
         self._due: dict[int, float] = dict.fromkeys(self._intervals, 0.0)
         self._last_clock = clock()
+        self._recorder = recorder
+        self._arrived_us = 0  # when the datagram being handled was received (clock µs)
+        self._record_due = 0.0
+        self._flush_due = 0.0
         self._stop = threading.Event()
         self._link = UdpLink(endpoint)
         self._thread = threading.Thread(target=self._run, name=f"mavlink-face-{endpoint}",
@@ -229,6 +238,8 @@ class MavlinkVehicle:
         if self._thread.is_alive() and threading.current_thread() is not self._thread:
             self._thread.join(timeout=5.0)
         self._link.close()
+        if self._recorder is not None:
+            self._recorder.close()
 
     def __enter__(self) -> MavlinkVehicle:
         """Return self."""
@@ -247,6 +258,7 @@ class MavlinkVehicle:
             due = [self._due[m] for m, iv in self._intervals.items() if iv is not None]
             wait = min([_LOOP_MAX_WAIT, *(max(0.0, d - now) for d in due)])
             got = self._link.recv(wait)
+            self._arrived_us = self._clock()
             self._advance_model()
             if got is not None:
                 data, addr = got
@@ -255,6 +267,20 @@ class MavlinkVehicle:
                 except Exception:  # noqa: BLE001  # outermost boundary: count, drop, go on
                     self._counters.add("internal_error")
             self._send_due(time.monotonic())
+            if self._recorder is not None:
+                self._record(time.monotonic())
+
+    def _record(self, now: float) -> None:
+        rec = self._recorder
+        assert rec is not None
+        if now >= self._record_due:
+            self._record_due = max(self._record_due + rec.state_interval, now)
+            with self._lock:
+                state = self._model.state
+            rec.state(self._clock(), state)
+        if now >= self._flush_due:
+            self._flush_due = now + 1.0
+            rec.flush()
 
     def _advance_model(self) -> None:
         now = self._clock()
@@ -385,6 +411,8 @@ class MavlinkVehicle:
                 self._counters.add("setpoint_invalid")
                 return
             self._counters.add("setpoints")
+            if self._recorder is not None:
+                self._recorder.setpoint(int(msg.time_boot_ms), self._arrived_us)
             self._model.offboard_heartbeat(position=flags[0], velocity=flags[1],
                                            acceleration=flags[2])
             if self._model.state.nav_state == NavState.OFFBOARD:
