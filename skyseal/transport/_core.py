@@ -447,7 +447,14 @@ class ReceiveCore:
         route = self._routes.get(sub)
         if route is None:
             return []
-        if data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
+        if route.inline and len(data) >= _FIXED_LEN and data[_SUITE_AT] in _STREAM_SUITES:
+            if data[_KIND_AT:_KIND_AT + 1] != _KEY_KIND:
+                hot = self._hot(route, keyexpr, data, now, source)
+                if hot is not None:
+                    return hot
+            elif self._known_key(data):
+                return []
+        elif data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
             return []
         matching = self._match_cache.get(keyexpr)
         if matching is None:
@@ -497,6 +504,51 @@ class ReceiveCore:
             return []
         self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
         return []
+
+    def _hot(self, route: Route, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - one per condition
+             source: float) -> list[Action] | None:
+        """The next DATA envelope of a verified stream of a stream-authenticated suite
+        on an inline route, the one subscription its key reaches: what :meth:`feed`
+        and :meth:`_process` would do, in one frame. ``None`` when any condition of
+        that case does not hold (the general path then runs, from the start).
+
+        The conditions are the general path's for opening on Zenoh's thread: one
+        subscription matches, the stream has verified, the worker has none of its
+        samples (queued, in hand or held for its sender) and its inline budget has a
+        token. Its DATA envelopes prove nothing held for a key, so those holds are
+        not looked at; such a DATA envelope never brings a key, so nothing waiting
+        is released by it (as in :meth:`_process`)."""
+        matching = self._match_cache.get(keyexpr)
+        if matching is None or len(matching) != 1:
+            return None
+        key = _STREAM_AT.unpack_from(data, 8)
+        stream = self._streams.get(key)
+        if stream is None or key in self._pending or key in self._in_hand:
+            return None
+        holds = self._holds
+        if not holds.empty and holds.waiting_for_sender(key[0]):
+            return None
+        if not self._inline_turn(stream, now):
+            return None
+        receiver = self._receiver
+        try:
+            opened = receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
+                                   suites=route.suites, max_payload=route.max_payload)
+        except Rejected as exc:
+            # as _process: a stream suite's UNKNOWN_KEY proved nothing (never promotes)
+            out = self._rejected(route, keyexpr, data, now, exc.reason)
+            if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
+                self._metrics.add("filtered")
+            return out
+        finally:
+            if receiver.unwraps != self._unwraps_seen:
+                self._count_unwraps()
+        if opened.is_key:  # pragma: no cover - the kind byte said DATA, and open checks it
+            return []
+        self._streams.move_to_end(key)  # _promote of a verified stream
+        if route.max_rate is not None and not self._rate_take(route, stream, now):
+            return []
+        return [Deliver(route.id, opened, now, now, source)]
 
     def _known_key(self, data: bytes) -> bool:
         """A stream-authenticated KEY envelope whose key the receiver holds already: a

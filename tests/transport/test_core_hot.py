@@ -1,0 +1,242 @@
+"""The receive core's one-frame path for a verified stream of a stream-authenticated
+suite on an inline route (``ReceiveCore._hot``) against the general path it shortcuts.
+
+Each case runs one random history twice over fresh, identical rigs (the same
+envelopes, the same clocks): once as the core is, once with ``_hot`` made to decline
+every sample, so that :meth:`ReceiveCore.feed` takes its general path. Every action
+and every counter must come out the same. The histories mix genuine samples,
+replays, tampered copies, rotations (a new KEY envelope), DATA under a key not
+announced yet (held), a second subscription on the same key (fan-out), worker steps,
+a revocation and a policy change, the cases where the shortcut must step aside.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from skyseal.crypto import Opened, Receiver, Sender, suite_by_name
+from skyseal.keyring import Fleet
+from skyseal.transport import Metrics
+from skyseal.transport._core import Action, AskKey, AskSender, Deliver, ReceiveCore, Reject, Route
+
+KE = "fleet/uav1/cmd/setpoint"
+STREAM = suite_by_name("ed25519-stream")
+GRANTS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/**"]
+
+[[grant]]
+role = "uav"
+subscribe = ["fleet/${name}/cmd/**"]
+"""
+NARROW = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/*/cmd/land"]
+
+[[grant]]
+role = "uav"
+subscribe = ["fleet/${name}/cmd/**"]
+"""
+
+
+class Wall:
+    """µs since the epoch, moved only by the history."""
+
+    def __init__(self, us: int) -> None:
+        self.us = us
+
+    def __call__(self) -> int:
+        return self.us
+
+
+@dataclass
+class World:
+    """One fleet, one sender and one core over uav1's receiver."""
+
+    fleet: Fleet
+    wall: Wall
+    sender: Sender
+    core: ReceiveCore
+    metrics: Metrics
+    inline: int
+    now: float = 1000.0
+
+
+def world(t0: int) -> World:
+    fleet = Fleet.create(name="hot-test")
+    gcs = fleet.enroll("gcs1", role="gcs")
+    uav = fleet.enroll("uav1", role="uav")
+    fleet.set_policy(GRANTS)
+    wall = Wall(t0)
+    receiver = Receiver(trust=fleet.trust, authorize=fleet.authorizer, clock=wall,
+                        started_at_us=wall(), decryption_key=uav.decryption_key,
+                        suites=("ed25519", "ed25519-stream"))
+    metrics = Metrics()
+    core = ReceiveCore(receiver, fleet.trust, metrics=metrics, hold_seconds=1.0,
+                       key_query_interval=0.25, fanout_seconds=2.5, look_up_senders=False,
+                       now=1000.0, inline_rate=20.0)  # a burst of 5: some histories exceed it
+    route = Route(id=1, keyexpr=KE, content_type=None, suites=(STREAM,), queue_size=64,
+                  inline=True)
+    core.add(route)
+    sender = Sender(gcs.signing_key, suite=STREAM, clock=wall,
+                    recipients=[uav.decryption_key.public()])
+    return World(fleet, wall, sender, core, metrics, route.id)
+
+
+def summary(actions: list[Action]) -> list[tuple[object, ...]]:
+    out: list[tuple[object, ...]] = []
+    for a in actions:
+        if isinstance(a, Deliver):
+            o: Opened = a.opened
+            out.append(("deliver", a.sub, o.payload, o.seq))
+        elif isinstance(a, Reject):
+            out.append(("reject", a.sub, a.reason))
+        elif isinstance(a, AskKey | AskSender):
+            out.append((type(a).__name__,))
+        else:  # pragma: no cover - the four actions are all there are
+            raise TypeError(a)
+    return out
+
+
+STEPS = st.lists(st.sampled_from([
+    "data", "data", "data", "data", "replay", "tamper", "rotate", "unannounced",
+    "step", "wait", "second_sub", "drop_second_sub", "revoke", "narrow_policy", "junk",
+]), min_size=1, max_size=40)
+
+
+def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
+        ) -> tuple[list[tuple[object, ...]], dict[str, object]]:
+    with monkeypatch.context() as m:
+        if not hot:
+            m.setattr(ReceiveCore, "_hot", lambda *args: None)
+        w = world(t0)
+        log: list[tuple[object, ...]] = []
+        sent: list[bytes] = []
+        second: int | None = None
+
+        def feed(data: bytes, sub: int | None = None) -> None:
+            w.now += 0.001
+            w.wall.us += 1000
+            subs = ([w.inline] if second is None else [w.inline, second]) \
+                if sub is None else [sub]
+            log.extend(("feed", s, *summary(w.core.feed(s, KE, data, w.now))) for s in subs)
+
+        def announce(first: bool) -> None:
+            key = w.sender.announce(keyexpr=KE, first=first)
+            if key is not None:
+                feed(key)
+
+        def drain() -> None:
+            while (got := w.core.step(w.now)) is not None:
+                log.append(("step", *summary(got)))
+                w.core.done()
+
+        actions: dict[str, Callable[[], None]] = {}
+
+        def data() -> None:
+            announce(True)
+            env = w.sender.seal(b"sp%d" % len(sent), keyexpr=KE)
+            sent.append(env)
+            feed(env)
+            announce(False)
+
+        def unannounced() -> None:
+            w.sender.rotate()
+            env = w.sender.seal(b"early", keyexpr=KE)  # its KEY envelope not put yet
+            feed(env)
+            announce(True)
+
+        def second_sub() -> None:
+            nonlocal second
+            if second is None:
+                route = Route(id=2, keyexpr="fleet/uav1/cmd/**", content_type=None,
+                              suites=(STREAM,), queue_size=64, inline=True)
+                w.core.add(route)
+                second = route.id
+
+        def drop_second_sub() -> None:
+            nonlocal second
+            if second is not None:
+                w.core.remove(second)
+                second = None
+
+        def wait() -> None:  # the inline budget refills (and samples age)
+            w.now += 0.1
+            w.wall.us += 100_000
+
+        actions.update(
+            data=data,
+            wait=wait,
+            replay=lambda: feed(sent[-1]) if sent else None,
+            tamper=lambda: feed(sent[-1][:-1] + bytes([sent[-1][-1] ^ 1])) if sent else None,
+            rotate=w.sender.rotate,
+            unannounced=unannounced,
+            step=drain,
+            second_sub=second_sub,
+            drop_second_sub=drop_second_sub,
+            revoke=lambda: w.fleet.revoke("gcs1"),
+            narrow_policy=lambda: w.fleet.set_policy(NARROW),
+            junk=lambda: feed(sent[-1][:70] + b"\x00" * 8) if sent else None,
+        )
+        for step in ["data", "step", *steps]:  # a verified stream first: the shortcut's case
+            actions[step]()
+        drain()
+        return log, w.metrics.snapshot()
+
+
+@settings(max_examples=150, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(steps=STEPS)
+def test_the_one_frame_path_gives_what_the_general_path_gives(
+        steps: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    t0 = time.time_ns() // 1000 + 1_000_000
+    fast = run(steps, t0, hot=True, monkeypatch=monkeypatch)
+    slow = run(steps, t0, hot=False, monkeypatch=monkeypatch)
+    assert fast == slow
+
+
+def test_the_one_frame_path_is_the_one_taken_for_a_verified_stream(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The comparison above would pass with a shortcut that never applies: the common
+    case, a verified stream's next sample, goes through it (and nothing else is run)."""
+    w = world(time.time_ns() // 1000 + 1_000_000)
+    taken: list[bool] = []
+    real = ReceiveCore._hot
+
+    def spy(self: ReceiveCore, *args: object) -> list[Action] | None:
+        got = real(self, *args)  # type: ignore[arg-type]  # the spy passes them through
+        taken.append(got is not None)
+        return got
+
+    monkeypatch.setattr(ReceiveCore, "_hot", spy)
+    general: list[bool] = []
+    real_precheck = Receiver.precheck
+
+    def counting(self: Receiver, *args: object, **kw: object) -> object:
+        general.append(True)
+        return real_precheck(self, *args, **kw)  # type: ignore[arg-type]  # passed through
+
+    monkeypatch.setattr(Receiver, "precheck", counting)
+    for i in range(5):
+        key = w.sender.announce(keyexpr=KE, first=True)
+        w.wall.us += 1000
+        w.now += 0.001
+        if key is not None:
+            w.core.feed(w.inline, KE, key, w.now)
+        got = w.core.feed(w.inline, KE, w.sender.seal(b"%d" % i, keyexpr=KE), w.now)
+        while (more := w.core.step(w.now)) is not None:
+            got += more
+            w.core.done()
+        assert [a.opened.payload for a in got if isinstance(a, Deliver)] == [b"%d" % i]
+    # the KEY envelope and the first sample (which verifies the stream) take the general
+    # path; every later sample is the one-frame path's
+    assert taken[-4:] == [True] * 4
+    assert len(general) == 2
