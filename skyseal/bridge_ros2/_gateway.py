@@ -44,6 +44,7 @@ from skyseal.bridge_ros2 import _setpoint_cdr as setpoint_cdr
 from skyseal.bridge_ros2._heartbeat import ControlFlags, OffboardHeartbeat
 from skyseal.bridge_ros2._matchgate import MatchGate
 from skyseal.bridge_ros2._messages import MessageError, MessageType, message_type
+from skyseal.bridge_ros2._reach import Flow, unreached
 from skyseal.bridge_ros2._routes import (
     COMMAND_TYPE,
     SETPOINT_TYPE,
@@ -63,7 +64,7 @@ from skyseal.bridge_ros2._safety import (
 )
 from skyseal.bridge_ros2._trace import StageTrace
 from skyseal.bridge_ros2.errors import GatewayConfigError, GatewayError
-from skyseal.keyring import KeystoreError
+from skyseal.keyring import FleetTrust, KeystoreError, PolicyStore
 from skyseal.keyring._files import read_passphrase, read_private
 from skyseal.transport import (
     ClosedError,
@@ -478,6 +479,14 @@ class Gateway:
         context: an initialised ``rclpy.context.Context``, whose DDS discovery
             the caller confined (:func:`confine_discovery`).
         sink_factory: makes the sink of each MAVLink route (default :func:`mavlink_sink`).
+        trust, policies: the node's trust store and policy store, which the start-up
+            check reads (:attr:`unreached`); default the node's :class:`TrustSync`'s;
+            with neither (a static node) there is no check.
+
+    At start-up every outbound route, the gateway's alerts and metrics, the node's
+    own, and every inbound route's subscription are checked against the current
+    policy: what reaches no one, or may not be sent, is logged as one warning line
+    each (``skyseal gateway: warning: ...``) and kept in :attr:`unreached`.
 
     Raises:
         GatewayError: ROS 2 refused a node, publisher or subscription; a sink failed.
@@ -487,8 +496,15 @@ class Gateway:
     """
 
     def __init__(self, node: SecureNode, config: GatewayConfig, *, context: Any,
-                 sink_factory: SinkFactory | None = None, trace: Path | None = None) -> None:
+                 sink_factory: SinkFactory | None = None, trace: Path | None = None,
+                 trust: FleetTrust | None = None, policies: PolicyStore | None = None) -> None:
         self._node = node
+        sync = node.trust_sync
+        if sync is not None:  # what the node follows, unless told otherwise
+            trust = sync.trust if trust is None else trust
+            policies = sync.policies if policies is None else policies
+        self._policy_source = (trust, policies)
+        self._unreached: tuple[str, ...] = ()
         self._trace = None if trace is None else StageTrace(trace)
         self._config = config
         self._context = context
@@ -581,7 +597,7 @@ class Gateway:
             context = ros_context(config.ros.domain_id)
             stack.callback(context.try_shutdown)
             gateway = cls(node, config, context=context, sink_factory=sink_factory,
-                          trace=trace)
+                          trace=trace, trust=trust, policies=policies)
             gateway._owned = stack.pop_all()
             return gateway
 
@@ -617,6 +633,7 @@ class Gateway:
             keys.append(gateway_metrics_keyexpr(self._node.name))
         for key in keys:  # sealed for the peers the policy lets read them, like any stream
             self._gw_pubs[key] = self._node.publisher(key, content_type=_JSON, block=True)
+        self._check_reach()
         name = self._node.name
         if self._outbound:
             self._start_spinner(name)
@@ -638,6 +655,32 @@ class Gateway:
                 # refuse after the signature check goes before it (an insider's flood)
                 max_rate=None if ib.route.rate_limit_hz is None else 2 * ib.route.rate_limit_hz,
                 max_burst=None if ib.route.rate_limit_hz is None else 2 * ib.route.burst)
+
+    def _check_reach(self) -> None:
+        """Warn, once, about every flow that reaches no one under the current policy."""
+        trust, policies = self._policy_source
+        if trust is None or policies is None:
+            return
+        node = self._node
+        family = node.identity.family
+        flows = [Flow(label=f"route {ob.route.name!r}", keyexpr=ob.route.keyexpr, outbound=True,
+                      encrypted=ob.publisher.suite.encrypted, family=family)
+                 for ob in self._outbound]
+        flows += [Flow(label=f"gateway {key.split('/')[1]}", keyexpr=key, outbound=True,
+                       encrypted=pub.suite.encrypted, family=family)
+                  for key, pub in self._gw_pubs.items()]
+        if node.options.alerts:
+            flows.append(Flow(label="node alerts", keyexpr=alerts_keyexpr(node.name),
+                              outbound=True, family=family))
+        if node.options.metrics_period > 0:
+            flows.append(Flow(label="node metrics", keyexpr=metrics_keyexpr(node.name),
+                              outbound=True, family=family))
+        flows += [Flow(label=f"route {ib.route.name!r}", keyexpr=ib.route.keyexpr,
+                       outbound=False) for ib in self._inbound]
+        self._unreached = unreached(flows, policy=policies.current, peers=trust.peers(),
+                                    me=node.identity.peer(), now_us=node.clock())
+        for line in self._unreached:
+            _log.warning("skyseal gateway: warning: %s", line)
 
     def _start_heartbeat(self) -> None:
         hb = self._config.heartbeat
@@ -735,6 +778,13 @@ class Gateway:
     def name(self) -> str:
         """The gateway node's name."""
         return self._node.name
+
+    @property
+    def unreached(self) -> tuple[str, ...]:
+        """The start-up check's findings: one line per flow that reached no one then
+        (``"route 'odometry' (fleet/uav1/telemetry/vehicle_odometry): ..."``); empty
+        when everything had a reader, or with no policy source to check against."""
+        return self._unreached
 
     @property
     def node(self) -> SecureNode:
