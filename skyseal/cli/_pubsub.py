@@ -5,6 +5,11 @@ that keystore trusts, and keep its policy and revocations current from the key
 service (``@skyseal/ks/...``); unknown senders' certificates are fetched from
 it on demand. With no key service answering they refuse to start, unless
 ``--static-trust`` says to run on the keystore's trust as it is.
+
+Nothing is dropped without a word: ``pub`` refuses a key its node may not
+publish on (``--force`` sends anyway) and warns when the router config generated
+next to ``--config`` drops it; ``echo`` warns when its node may not read the key
+expression, and says each rejection as it happens (docs/transport.md §6).
 """
 
 from __future__ import annotations
@@ -20,23 +25,25 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from skyseal.cli import CliError
 
 __all__ = ["register"]
 
 _EXAMPLES_PUB = """\
 examples:
-  skyseal pub fleet/uav1/cmd/land "land now" --keystore gcs --connect tcp/127.0.0.1:7447
-  skyseal pub fleet/uav1/cmd/trajectory_setpoint \\
+  skyseal pub fleet/uav1/cmd/land "land now" --once --keystore gcs --connect tcp/127.0.0.1:7447
+  skyseal pub fleet/uav1/cmd/trajectory_setpoint px4_msgs/TrajectorySetpoint \\
       "{position: [0, 0, -5], velocity: [.nan, .nan, .nan], yaw: 1.57}" \\
-      --type px4_msgs/msg/TrajectorySetpoint --rate 50 --keystore gcs --connect tcp/127.0.0.1:7447
+      -r 50 --keystore gcs --connect tcp/127.0.0.1:7447
+  skyseal pub fleet/uav1/cmd/vehicle_command --type px4_msgs/VehicleCommand \\
+      --file command.yaml --times 3 --keystore gcs --config zenoh/gcs1.toml
+  head -c 64 /dev/urandom | skyseal pub fleet/uav1/cmd/blob - -1 --keystore gcs \\
+      --connect tcp/127.0.0.1:7447
 """
 _EXAMPLES_ECHO = """\
 examples:
   skyseal echo 'fleet/uav1/cmd/**' --keystore uav1 --listen tcp/127.0.0.1:7447
-  skyseal echo fleet/uav1/cmd/trajectory_setpoint --type px4_msgs/msg/TrajectorySetpoint \\
+  skyseal echo fleet/uav1/cmd/trajectory_setpoint --field position \\
       --keystore uav1 --connect tcp/127.0.0.1:7447 --count 10
 """
 
@@ -50,6 +57,10 @@ class _Node:
     node: Any
     name: str
     sync: Any
+    trust: Any
+    policies: Any
+    identity: Any
+    authorizer: Any
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -67,10 +78,14 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="endpoint to listen on (repeatable)")
     z.add_argument("--mode", choices=("peer", "client"), default=None,
                    help="zenoh mode (default: client with --connect only, else peer)")
-    z.add_argument("--session", metavar="FILE", type=Path,
-                   help="session TOML (mode, endpoints, tls); overrides the flags above")
+    z.add_argument("--config", metavar="FILE", type=Path,
+                   help="session TOML (mode, endpoints, tls), e.g. one skyseal keys "
+                        "zenoh-config wrote; overrides the flags above")
+    z.add_argument("--session", dest="config", metavar="FILE", type=Path,
+                   help=argparse.SUPPRESS)  # the earlier name of --config
     p.add_argument("--type", metavar="TYPE", dest="msg_type",
-                   help="ROS 2 message type, e.g. px4_msgs/msg/TrajectorySetpoint")
+                   help="ROS 2 message type, pkg/msg/Type or pkg/Type, e.g. "
+                        "px4_msgs/TrajectorySetpoint")
     g.add_argument("--static-trust", action="store_true",
                    help="run without a key service: trust, policy and revocations stay as the "
                         "keystore has them (revocations published later are NOT followed)")
@@ -79,11 +94,11 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _session_config(args: argparse.Namespace) -> Any:
     from skyseal.transport import Mode, SessionConfig  # noqa: PLC0415
 
-    if args.session is not None:
-        return SessionConfig.from_file(args.session)
+    if args.config is not None:
+        return SessionConfig.from_file(args.config)
     mode: Mode = args.mode or ("client" if args.connect and not args.listen else "peer")
     if not args.connect and not args.listen:
-        raise CliError("give --connect EP and/or --listen EP (or --session FILE)")
+        raise CliError("give --connect EP and/or --listen EP (or --config FILE)")
     return SessionConfig(mode=mode, connect=tuple(args.connect), listen=tuple(args.listen))
 
 
@@ -93,11 +108,27 @@ def _passphrase(args: argparse.Namespace) -> bytes | None:
     return passphrase(args)
 
 
-@contextlib.contextmanager
-def _open_node(args: argparse.Namespace) -> Iterator[_Node]:
+def _pick_node(args: argparse.Namespace) -> tuple[Any, str]:
+    """The keystore and the name of the node to act as."""
     import os  # noqa: PLC0415
 
-    from skyseal.keyring import Keystore, PolicyAuthorizer, default_root  # noqa: PLC0415
+    from skyseal.keyring import Keystore, default_root  # noqa: PLC0415
+
+    root = args.keystore or default_root(os.environ)
+    ks = Keystore(root)
+    names = ks.node_names()
+    if args.node:
+        return ks, args.node
+    if len(names) == 1:
+        return ks, names[0]
+    if not names:
+        raise CliError(f"{root}: no node identity here (skyseal keys new-node, or enroll)")
+    raise CliError(f"{root} holds several nodes ({', '.join(names)}): pick one with --node")
+
+
+@contextlib.contextmanager
+def _open_node(args: argparse.Namespace, ks: Any, name: str, config: Any) -> Iterator[_Node]:
+    from skyseal.cli._pubsub_checks import NotingAuthorizer  # noqa: PLC0415
     from skyseal.transport import (  # noqa: PLC0415
         NodeOptions,
         NoTrustSourceError,
@@ -106,22 +137,11 @@ def _open_node(args: argparse.Namespace) -> Iterator[_Node]:
         TrustSync,
     )
 
-    root = args.keystore or default_root(os.environ)
-    ks = Keystore(root)
-    names = ks.node_names()
-    if args.node:
-        name = args.node
-    elif len(names) == 1:
-        name = names[0]
-    elif not names:
-        raise CliError(f"{root}: no node identity here (skyseal keys new-node, or enroll)")
-    else:
-        raise CliError(f"{root} holds several nodes ({', '.join(names)}): pick one with --node")
     identity = ks.load_node(name, passphrase=_passphrase(args))
     if identity.certificate is None:
         raise CliError(f"node {name!r} has no certificate yet (skyseal keys issue, or enroll)")
     trust, policies = ks.trust(), ks.policies()
-    config = _session_config(args)
+    authorizer = NotingAuthorizer(policies)  # the receivers' check, noting who it refused
     options = NodeOptions(static_trust=bool(args.static_trust))
     with Session(config) as session:
         # the node follows this sync (which records updates in the keystore), and refuses
@@ -129,32 +149,17 @@ def _open_node(args: argparse.Namespace) -> Iterator[_Node]:
         sync = None if options.static_trust else TrustSync(session, trust, policies, keystore=ks)
         with sync or contextlib.nullcontext():
             try:
-                node = SecureNode(session, identity, trust, PolicyAuthorizer(policies),
+                node = SecureNode(session, identity, trust, authorizer,
                                   policies=policies, trust_sync=sync, options=options)
             except NoTrustSourceError as exc:
                 raise CliError(f"{exc} (here: --static-trust)") from None
             with node:
-                yield _Node(node=node, name=name, sync=sync)
+                yield _Node(node=node, name=name, sync=sync, trust=trust, policies=policies,
+                            identity=identity, authorizer=authorizer)
 
 
 def _on_sigterm(signum: int, frame: object) -> None:
     raise _Stop
-
-
-def _payload(args: argparse.Namespace) -> tuple[bytes, str]:
-    if not args.msg_type:
-        return args.data.encode("utf-8"), "text/plain"
-    from skyseal.bridge_ros2 import MessageError, from_data, message_type  # noqa: PLC0415
-
-    try:
-        mtype = message_type(args.msg_type)
-        data = yaml.safe_load(args.data) if args.data.strip() else {}
-        msg = from_data(mtype, data)
-    except yaml.YAMLError as exc:
-        raise CliError(f"DATA is not YAML: {exc}") from exc
-    except MessageError as exc:
-        raise CliError(str(exc)) from exc
-    return mtype.serialize(msg), mtype.content_type
 
 
 def _suite_arg(name: str | None) -> str | None:
@@ -173,20 +178,36 @@ def _suite_arg(name: str | None) -> str | None:
 
 
 def _pub(args: argparse.Namespace) -> int:
-    if args.rate is not None and args.rate <= 0:
+    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415
+    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415
+
+    if not args.rate > 0:
         raise CliError("--rate must be positive")
-    if args.count is not None and args.count < 1:
-        raise CliError("--count must be at least 1")
-    payload, ctype = _payload(args)
+    if args.times is not None and args.times < 1:
+        raise CliError("--times must be at least 1")
+    type_arg, data = pd.split_data(args.data, args.msg_type)
+    mtype = pd.message_type(type_arg) if type_arg else None
+    payload, ctype = pd.pub_payload(pd.read_data(data, args.file), mtype)
     suite = _suite_arg(args.suite)
-    count = args.count if args.count is not None else (None if args.rate else 1)
+    count = 1 if args.once else args.times  # None: until stopped, like ros2 topic pub
+    ks, name = _pick_node(args)
+    config = _session_config(args)
+    if args.config is not None:
+        drop = checks.router_acl_drop(args.config, config, name, args.keyexpr)
+        if drop:
+            print(f"skyseal pub: warning: {drop}", file=sys.stderr, flush=True)
     signal.signal(signal.SIGTERM, _on_sigterm)
     sent = 0
     try:
-        with _open_node(args) as n:
+        with _open_node(args, ks, name, config) as n:
+            refusal = checks.publish_refusal(n.trust, n.policies, n.identity, args.keyexpr)
+            if refusal and not args.force:
+                raise CliError(f"{refusal}; --force sends it anyway")
+            if refusal:
+                print(f"skyseal pub: --force: {refusal}", file=sys.stderr, flush=True)
             pub = n.node.publisher(args.keyexpr, content_type=ctype, suite=suite)
             time.sleep(max(0.0, args.wait))  # let routes to subscribers form
-            period = 1.0 / args.rate if args.rate else 0.0
+            period = 1.0 / args.rate
             next_at = time.monotonic()
             while count is None or sent < count:
                 seq = pub.put(payload)
@@ -203,38 +224,18 @@ def _pub(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_message(m: Any, mtype: Any) -> None:
-    head = (f"--- {m.keyexpr}  from {m.sender} ({m.role})  seq {m.seq}  "
-            f"suite {m.suite}")
-    print(head)
-    if mtype is not None:
-        from skyseal.bridge_ros2 import MessageError, to_data  # noqa: PLC0415
-
-        try:
-            print(yaml.safe_dump(to_data(mtype.deserialize(m.payload)), sort_keys=False,
-                                 default_flow_style=None).rstrip())
-        except MessageError:
-            print(f"<{len(m.payload)} bytes that are not a {mtype.name}>")
-        return
-    try:
-        print(m.payload.decode("utf-8"))
-    except UnicodeDecodeError:
-        print(m.payload.hex())
-
-
 def _echo(args: argparse.Namespace) -> int:
+    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415
+    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415
+
     if args.count is not None and args.count < 1:
         raise CliError("--count must be at least 1")
-    mtype = None
-    ctype = None
-    if args.msg_type:
-        from skyseal.bridge_ros2 import MessageError, message_type  # noqa: PLC0415
-
-        try:
-            mtype = message_type(args.msg_type)
-        except MessageError as exc:
-            raise CliError(str(exc)) from exc
-        ctype = mtype.content_type
+    count = 1 if args.once else args.count
+    mtype = pd.message_type(args.msg_type) if args.msg_type else None
+    fmt = pd.EchoFormat(mtype, field=args.field, verbose=args.verbose)
+    fmt.check_field()
+    ks, name = _pick_node(args)
+    config = _session_config(args)
     received = 0
     done = threading.Event()
     listening = threading.Event()
@@ -250,47 +251,87 @@ def _echo(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     suites = tuple(s for s in args.suites.split(",") if s) if args.suites else None
-    rejected: dict[str, int] = {}
+    summary = "none"
+    said: set[tuple[str, str, str]] = set()
+
+    def say(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
     try:
-        with _open_node(args) as n:
-            sub = n.node.subscriber(args.keyexpr, content_type=ctype, suites=suites)
+        with _open_node(args, ks, name, config) as n:
+            warning = checks.read_warning(n.trust, n.policies, n.identity, args.keyexpr)
+            if warning:
+                say(f"skyseal echo: warning: {warning}")
+            # every content type is taken and checked here, after verification, so a
+            # wrong --type is said with the type that came (the route would only count it)
+            sub = n.node.subscriber(args.keyexpr, suites=suites)
+            watch = checks.RejectWatch(n.node, n.authorizer)
             listening.set()
-            print(f"skyseal echo: {n.name} listening on {args.keyexpr}", file=sys.stderr,
-                  flush=True)
+            say(f"skyseal echo: {n.name} listening on {args.keyexpr}")
+            polled = time.monotonic()
             try:
                 while not done.is_set():
+                    if time.monotonic() - polled >= 0.2:
+                        polled = time.monotonic()
+                        for line in watch.poll():
+                            say(line)
                     try:
                         m = sub.recv(timeout=0.2)
                     except TimeoutError:
                         continue
-                    _print_message(m, mtype)
+                    if mtype is not None and m.content_type != mtype.content_type:
+                        watch.extra["wrong_content_type"] += 1
+                        seen = (m.keyexpr, m.sender, m.content_type)
+                        if seen not in said and len(said) < 64:
+                            said.add(seen)
+                            say(f"skyseal echo: {m.keyexpr} from {m.sender}: content type "
+                                f"{m.content_type or '(none)'}, not --type's "
+                                f"{mtype.content_type}; not shown (wrong_content_type)")
+                        continue
+                    sys.stdout.write(fmt.render(m))
                     sys.stdout.flush()
                     received += 1
-                    if args.count is not None and received >= args.count:
+                    if count is not None and received >= count:
                         break
             finally:
-                rejected = dict(n.node.metrics.snapshot().get("rejected", {}))
+                for line in watch.poll():
+                    say(line)
+                summary = watch.summary()
     except (KeyboardInterrupt, _Stop):
         pass
-    shown = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()) if v) or "none"
-    print(f"skyseal echo: {received} verified, rejected: {shown}", file=sys.stderr)
+    say(f"skyseal echo: {received} verified, rejected: {summary}")
     return 0
 
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``pub`` and ``echo``."""
     p = sub.add_parser("pub", help="seal and publish samples on a key expression",
-                       description="Seal DATA as this node and publish it on KEYEXPR: text, or "
-                                   "with --type a ROS 2 message given in YAML (like ros2 topic "
-                                   "pub). Recipients are everyone the policy lets subscribe.",
+                       description="Seal DATA as this node and publish it on KEYEXPR, like ros2 "
+                                   "topic pub: every 1/RATE s until stopped, or --once, or "
+                                   "--times N. DATA is text (sent as the bytes given), or with "
+                                   "a type the message's fields in YAML (default {}); - reads "
+                                   "it from stdin. Recipients are everyone the policy lets "
+                                   "subscribe. A key this node's grants do not let it publish "
+                                   "on (or a revoked node) is refused, as receivers would.",
                        epilog=_EXAMPLES_PUB, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("keyexpr", metavar="KEYEXPR", help="exact key expression to publish on")
-    p.add_argument("data", metavar="DATA", help="text, or YAML fields with --type")
-    p.add_argument("--rate", type=float, metavar="HZ", help="publish repeatedly at this rate")
-    p.add_argument("--count", type=int, metavar="N",
-                   help="publish N samples (default: 1, or forever with --rate)")
+    p.add_argument("data", metavar="[TYPE] DATA", nargs="*",
+                   help="text, or YAML fields with a type (as ros2 topic pub: TOPIC TYPE "
+                        "VALUES, or --type TYPE); - reads stdin")
+    p.add_argument("--file", metavar="PATH", type=Path,
+                   help="read DATA from this file (any bytes; YAML with a type)")
+    p.add_argument("-r", "--rate", type=float, metavar="HZ", default=1.0,
+                   help="publishing rate (default 1, as ros2 topic pub)")
+    once = p.add_mutually_exclusive_group()
+    once.add_argument("-1", "--once", action="store_true", help="publish one sample and exit")
+    once.add_argument("-t", "--times", type=int, metavar="N",
+                      help="publish N samples and exit (default: until Ctrl-C)")
+    once.add_argument("--count", dest="times", type=int, help=argparse.SUPPRESS)  # old name
     p.add_argument("--wait", type=float, default=0.5, metavar="S",
                    help="seconds to wait for routes before the first sample (default 0.5)")
+    p.add_argument("--force", action="store_true",
+                   help="send even what the policy, a revocation or the router's access "
+                        "control will drop (e.g. to test a receiver's rejection)")
     p.add_argument("--suite", metavar="NAME",
                    help="sealing suite: default the node's per-message-signed one (ed25519, "
                         "p256 or pq); ed25519-stream (p256-stream, pq-stream) signs only the "
@@ -300,12 +341,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=_pub)
 
     e = sub.add_parser("echo", help="print verified samples of a key expression",
-                       description="Subscribe as this node, print every sample that verifies "
-                                   "(sender, sequence, and the message in YAML with --type); "
-                                   "rejections are counted and summarised on exit.",
+                       description="Subscribe as this node and print every sample that "
+                                   "verifies, like ros2 topic echo: one block-style YAML "
+                                   "document per message, each ended by a --- line, the "
+                                   "message decoded as the ROS type its content type names "
+                                   "(or --type's), the key, sender, sequence and suite in a # "
+                                   "comment before it (fields with --verbose). Each rejection "
+                                   "is said on stderr as it happens and summarised on exit.",
                        epilog=_EXAMPLES_ECHO, formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("keyexpr", metavar="KEYEXPR", help="key expression, wildcards allowed")
     e.add_argument("--count", type=int, metavar="N", help="exit after N samples")
+    e.add_argument("--once", action="store_true", help="exit after one sample")
+    e.add_argument("--field", metavar="NAME",
+                   help="print only this field of each message (dots for sub-fields and "
+                        "list items, e.g. position.2)")
+    e.add_argument("--verbose", action="store_true",
+                   help="metadata as fields (keyexpr, sender, role, seq, suite, content_type, "
+                        "timestamp_us) with the message under message:")
     e.add_argument("--suites", metavar="LIST",
                    help="accepted suites, comma-separated (default: the node's encrypting one)")
     _common(e)

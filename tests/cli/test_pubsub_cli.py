@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 
 from skyseal.lab import free_port, keystore_fleet
 
@@ -83,7 +84,8 @@ def test_setpoint_from_pub_reaches_echo(keystore: Path) -> None:
             echo.communicate()  # reaps it and closes its pipes
     assert echo.returncode == 0, err
     assert out.count("from gcs1 (gcs)") == 3
-    assert "position: [1.0, 2.0, -5.0]" in out
+    docs = [d for d in yaml.safe_load_all(out) if d is not None]
+    assert [d["position"] for d in docs] == [[1.0, 2.0, -5.0]] * 3
     assert "3 verified" in err
 
 
@@ -93,7 +95,7 @@ def test_unauthorized_publisher_is_rejected_and_summarised(keystore: Path) -> No
     try:
         pub = subprocess.run(
             skyseal("pub", "fleet/uav1/cmd/land", "land now", "--count", "3", "--rate", "20",
-                    "--keystore", str(keystore), "--node", "rogue",
+                    "--force", "--keystore", str(keystore), "--node", "rogue",
                     "--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer", "--static-trust"),
             capture_output=True, text=True, timeout=60, env=env(), check=False)
         assert pub.returncode == 0, pub.stderr
