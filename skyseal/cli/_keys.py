@@ -73,11 +73,22 @@ def _keystore(args: argparse.Namespace) -> Keystore:
 def _existing_keystore(args: argparse.Namespace) -> Keystore:
     ks = _keystore(args)
     if not ks.root.is_dir():
-        raise CliError(
-            f"no keystore at {ks.root} (create one with `skyseal keys init-authority` or "
-            "`skyseal keys new-node`, or pass --keystore DIR)"
-        )
+        raise CliError(f"no keystore at {ks.root}: the directory does not exist (check "
+                       f"--keystore; `{_hint(args, 'keys', 'init-authority')}` creates one)")
     return ks
+
+
+def _hint(args: argparse.Namespace, *words: str, secret: bool = False) -> str:
+    """``skyseal WORDS`` as a runnable line, with the ``--keystore`` this command was given
+    and, when ``secret``, its ``--passphrase-file`` (the environment is inherited anyway)."""
+    import shlex  # noqa: PLC0415
+
+    line = ["skyseal", *words]
+    if getattr(args, "keystore", None):
+        line += ["--keystore", str(args.keystore)]
+    if secret and getattr(args, "passphrase_file", None):
+        line += ["--passphrase-file", str(args.passphrase_file)]
+    return shlex.join(line)
 
 
 def _passphrase(args: argparse.Namespace) -> bytes | None:
@@ -253,7 +264,13 @@ def _cmd_new_node(args: argparse.Namespace) -> int:
     print(f"created node {identity.name!r} (role {identity.role}, {identity.family.value}) in {d}")
     print(f"  sender id  {identity.sender_id.hex()}")
     print(f"  request    {d / 'request.csr'}")
-    print(f"next: on the authority, `skyseal keys issue {d / 'request.csr'}`")
+    if ks.has_authority():
+        issue = _hint(args, "keys", "issue", str(d / "request.csr"), "--role", identity.role,
+                      secret=True)
+        print(f"next: `{issue}`")
+    else:
+        print(f"next: copy {d / 'request.csr'} to the authority's machine and run there "
+              f"`skyseal keys issue request.csr --role {identity.role}`")
     return 0
 
 
@@ -271,6 +288,12 @@ def _cmd_issue(args: argparse.Namespace) -> int:
     replaced = ks.live_certificates(request.name)
     if replaced and not args.replace:
         c = replaced[-1]
+        if c.verify_key == request.verify_key:  # the same request offered again
+            path = ks.authority_dir / "issued" / f"{c.name}-{c.serial_hex}.crt"
+            raise CliError(f"refusing to issue a second certificate for this request: "
+                           f"{request.name!r} has one (serial {c.serial_hex}, role {c.role}) "
+                           f"in {path}; give the node that file, or pass --replace to revoke "
+                           "it (superseded) and issue a new one")
         raise CliError(f"refusing to issue: {request.name!r} already has a valid certificate "
                        f"(serial {c.serial_hex}, role {c.role}); pass --replace to revoke it "
                        "(superseded) and issue this one")
@@ -305,12 +328,29 @@ def _is_local_request(ks: Keystore, request: NodeRequest) -> bool:
 
 
 def _cmd_policy(args: argparse.Namespace) -> int:
-    from skyseal.keyring import read_grants  # noqa: PLC0415
+    from skyseal.keyring import CorruptFileError, read_grants  # noqa: PLC0415
 
     ks = _existing_keystore(args)
+    ks.authority_certificate()  # a clear error when there is no authority here
     grants = read_grants(args.grants)
+    if not grants and not args.allow_empty:
+        raise CliError(f"refusing to sign: {args.grants} has no grants, and a policy without "
+                       "grants lets no node publish or subscribe anything; add [[grant]] "
+                       "tables, or pass --allow-empty to lock every node out on purpose")
+    unknown = ks.unknown_grant_targets(grants)
+    if unknown and not args.allow_unknown:
+        raise CliError(f"refusing to sign: {', '.join(unknown)} in {args.grants} matches no "
+                       f"certificate, request or enrollment token in {ks.root} (a typo grants "
+                       "nothing); fix it, or pass --allow-unknown for nodes that come later")
+    try:
+        ks.policy()
+        damaged = None
+    except CorruptFileError as exc:
+        damaged = exc
     authority = _load_authority(ks, args)
-    policy = ks.publish_policy(authority, grants)
+    policy = ks.publish_policy(authority, grants, replace_damaged=True)
+    if damaged is not None:
+        print(f"warning: replaced a damaged policy ({damaged})", file=sys.stderr)
     print(f"signed policy serial {policy.serial} with {len(policy.grants)} grant(s): "
           f"{ks.authority_dir / 'policy.bin'}")
     return 0
@@ -327,7 +367,8 @@ def _cmd_revoke(args: argparse.Namespace) -> int:
         serial = _parse_serial(args.target)
         targets = [c for c in issued if serial is not None and c.serial == serial]
     if not targets:
-        raise CliError(f"unknown node or serial {args.target!r} (see `skyseal keys list`)")
+        raise CliError(f"unknown node or serial {args.target!r} (see "
+                       f"`{_hint(args, 'keys', 'list')}`)")
     crl = ks.revocations()
     fresh = [c for c in targets if crl is None or not crl.is_revoked(c.serial)]
     if not fresh:
@@ -341,7 +382,7 @@ def _cmd_revoke(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from skyseal.keyring import KeystoreNotFoundError  # noqa: PLC0415
+    from skyseal.keyring import CorruptFileError, KeystoreNotFoundError  # noqa: PLC0415
 
     ks = _existing_keystore(args)
     now = dt.datetime.now(dt.UTC)
@@ -356,11 +397,18 @@ def _cmd_list(args: argparse.Namespace) -> int:
         where = "kept here" if ks.has_authority() else "pinned"
         print(f"authority: {authority.name} ({authority.family.value}, {where}) pin "
               f"{authority.pin}, valid until {_when(authority.not_after)}")
-    policy = ks.policy() if authority else None
+    try:
+        policy = ks.policy() if authority else None
+    except CorruptFileError as exc:  # reported, so that it can be replaced (keys policy)
+        policy = None
+        fix = (f"sign a new one with `{_hint(args, 'keys', 'policy', 'GRANTS.toml')}`"
+               if ks.has_authority() else "import a good one with `skyseal keys import`")
+        print(f"policy: DAMAGED: {exc}; {fix}")
+    else:
+        print("policy: none" if policy is None else
+              f"policy: serial {policy.serial}, {len(policy.grants)} grant(s), issued "
+              f"{_when(policy.issued_at)}")
     crl = ks.revocations() if authority else None
-    print("policy: none" if policy is None else
-          f"policy: serial {policy.serial}, {len(policy.grants)} grant(s), issued "
-          f"{_when(policy.issued_at)}")
     print("revocation list: none" if crl is None else
           f"revocation list: number {crl.number}, {len(crl.serials)} revoked, next update "
           f"{_when(crl.next_update)}")
@@ -517,7 +565,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
         _show_file(path, ks)
         return 0
     if not ks.root.is_dir():
-        raise CliError(f"no keystore at {ks.root}")
+        _existing_keystore(args)
     if target == "authority":
         try:
             _show_authority(ks.trusted_authority(), "trusted authority")
@@ -545,7 +593,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
         _show_node_cert(c, ks, ", ".join(files[fp]))
         shown += 1
     if not shown:
-        raise CliError(f"unknown node {target!r} in {ks.root} (see `skyseal keys list`)")
+        raise CliError(f"unknown node {target!r} in {ks.root} (see "
+                       f"`{_hint(args, 'keys', 'list')}`)")
     return 0
 
 
@@ -814,6 +863,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "example:\n  skyseal keys policy grants.toml\n",
              parents=[store, secret])
     p.add_argument("grants", metavar="GRANTS.toml", help="the grants file")
+    p.add_argument("--allow-empty", action="store_true",
+                   help="sign a grants file with no grants (every node is locked out)")
+    p.add_argument("--allow-unknown", action="store_true",
+                   help="sign grants for roles or names no certificate, request or token "
+                        "here has yet")
 
     p = _add(cmds, "revoke", _cmd_revoke,
              help_text="revoke a node (all its certificates) or one certificate serial",

@@ -15,6 +15,7 @@ from skyseal.cli._keys import (
     _authority_passphrase,
     _days,
     _existing_keystore,
+    _hint,
     _load_authority,
     _when,
 )
@@ -53,12 +54,13 @@ def _cmd_rotate_authority(args: argparse.Namespace) -> int:
     print(f"  old authority  {d / 'retiring'}/ (key kept until retire-authority)")
     print("  CRL and policy signed again by the new authority")
     print("next:")
-    print("  1. restart `skyseal keyservice` on this keystore: it serves the transition, and")
-    print("     nodes move over by themselves (no manual copying); new certificates are")
-    print("     issued by the new authority")
+    print(f"  1. restart the key service on this keystore (`{_hint(args, 'keyservice')}` with "
+          "its --listen/--connect):")
+    print("     it serves the transition, and nodes move over by themselves (no manual")
+    print("     copying); new certificates are issued by the new authority")
     print("  2. give new nodes the new pin (enroll-token carries it)")
-    print(f"  3. before {_when(transition.retire_at)}: `skyseal keys retire-authority` "
-          "destroys the old key")
+    print(f"  3. before {_when(transition.retire_at)}: "
+          f"`{_hint(args, 'keys', 'retire-authority', secret=True)}` destroys the old key")
     if passphrase is None:
         print(f"warning: {d / 'authority.key'} is not passphrase-protected", file=sys.stderr)
     return 0
@@ -69,7 +71,7 @@ def _cmd_retire_authority(args: argparse.Namespace) -> int:
     transition = ks.transition()
     if transition is None:
         raise CliError(f"no authority rotation in {ks.authority_dir} (see `skyseal keys "
-                       "rotate-authority`)")
+                       "rotate-authority --help`)")
     current = _load_authority(ks, args)
     crl = ks.retire_authority(current, compromised=args.compromised)
     print(f"retired authority {transition.old.name!r} (pin {transition.old.pin})")

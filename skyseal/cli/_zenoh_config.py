@@ -82,20 +82,23 @@ def _valid_certificates(ks: Keystore, now: dt.datetime) -> dict[str, NodeCertifi
 
 
 def _grants(args: argparse.Namespace, ks: Keystore) -> tuple[Grant, ...]:
+    from skyseal.cli._keys import _hint  # noqa: PLC0415 - see the module docstring
     from skyseal.keyring import read_grants  # noqa: PLC0415 - keep start-up light
 
     if args.grants:
         return read_grants(args.grants)
     policy = ks.policy()
     if policy is None:
-        raise CliError(f"no policy in {ks.root}: sign one with `skyseal keys policy "
-                       "GRANTS.toml`, or pass --grants FILE")
+        raise CliError(f"no policy in {ks.root}: sign one with "
+                       f"`{_hint(args, 'keys', 'policy', 'GRANTS.toml', secret=True)}`, or pass "
+                       "--grants FILE")
     return policy.grants
 
 
 def _cmd_zenoh_config(args: argparse.Namespace) -> int:
     from skyseal.cli._keys import (  # noqa: PLC0415 - see the module docstring
         _existing_keystore,
+        _hint,
         _load_authority,
         _read_input,
     )
@@ -119,13 +122,15 @@ def _cmd_zenoh_config(args: argparse.Namespace) -> int:
         names = sorted(valid)
         if not names:
             raise CliError(f"no node has a valid certificate from this authority in {ks.root}: "
-                           "issue some first (`skyseal keys issue`) or pass --nodes")
+                           "issue some first (see `skyseal keys issue --help`) or pass "
+                           "--nodes")
     else:
         names = args.nodes
         missing = [n for n in names if n not in valid]
         if missing:
             raise CliError(f"no valid, unrevoked certificate issued to {missing[0]!r} in "
-                           f"{ks.root} (see `skyseal keys list`); its role comes from there")
+                           f"{ks.root} (see `{_hint(args, 'keys', 'list')}`); its role comes "
+                           "from there")
     nodes = [LinkNode(name=n, role=valid[n].role) for n in names]
     grants = _grants(args, ks)
     requests = []

@@ -756,6 +756,9 @@ class Keystore:
 
         - the request's role is not ``role``, the role the operator grants;
         - its signing key is already in a valid certificate of another name;
+        - its signing key is in a certificate this authority revoked for any reason
+          but ``superseded`` (revoked keys are never certified again, even with
+          ``replace``; a ``superseded`` certificate was replaced, not distrusted);
         - its name already has a valid (unexpired, unrevoked) certificate,
           unless ``replace``: then those certificates are revoked (reason
           ``superseded``, next CRL number) in the same locked step, before the
@@ -804,6 +807,17 @@ class Keystore:
                         f"the signing key of this request for {request.name!r} is already "
                         f"certified as {c.name!r} (serial {c.serial_hex}); refusing to issue it "
                         "under a second name"
+                    )
+            revoked = {e.serial: e.reason for e in (crl.entries if crl else ())}
+            for c in issued:
+                reason = revoked.get(c.serial)
+                if reason not in (None, RevocationReason.SUPERSEDED) and \
+                        c.verify_key == request.verify_key:
+                    assert reason is not None
+                    raise IssueRefusedError(
+                        f"the keys of this request for {request.name!r} were revoked (serial "
+                        f"{c.serial_hex}, {reason.value}); refusing to certify them again: "
+                        "make new keys on the node and issue their request"
                     )
             current = [c for c in live if c.name == request.name]
             if current and not replace:
@@ -886,19 +900,72 @@ class Keystore:
             raise CorruptFileError(f"{path}: {exc}") from None
 
     def publish_policy(self, authority: Authority, grants: Iterable[Grant], *,
-                       now: dt.datetime | None = None) -> Policy:
+                       now: dt.datetime | None = None, replace_damaged: bool = False) -> Policy:
         """Sign ``grants`` with the next serial and make it the current policy.
 
+        With ``replace_damaged``, a current ``policy.bin`` that cannot be read as
+        this authority's policy (:class:`CorruptFileError`, e.g. truncated) is
+        replaced: its serial cannot be trusted, so the new serial is one above the
+        larger of the serial in the damaged file's header (when its first 16 bytes
+        are still a policy header) and the current Unix time in seconds (above any
+        serial a counter reaches), so that nodes holding the lost policy still take
+        the new one as newer.
+
         Raises:
+            CorruptFileError: the current policy is damaged and not ``replace_damaged``.
             KeystoreError: files cannot be read or written.
         """
         self.authority_certificate()
+        when = resolve_now(now)
         with locked(self.authority_dir / ".lock"):
-            current = self.policy()
-            serial = 1 if current is None else current.serial + 1
-            policy = authority.sign_policy(grants, serial=serial, now=now)
+            try:
+                current = self.policy()
+            except CorruptFileError:
+                if not replace_damaged:
+                    raise
+                serial = self._damaged_policy_serial(when) + 1
+            else:
+                serial = 1 if current is None else current.serial + 1
+            policy = authority.sign_policy(grants, serial=serial, now=when)
             replace_file(self.authority_dir / "policy.bin", policy.to_bytes())
         return policy
+
+    def _damaged_policy_serial(self, now: dt.datetime) -> int:
+        """The highest serial a damaged ``authority/policy.bin`` may have had (see above)."""
+        path = self.authority_dir / "policy.bin"
+        try:
+            head = self._public(path, "policy")[:16]
+        except KeystoreError:
+            head = b""
+        floor = int(now.timestamp())
+        if len(head) == 16 and head[:4] == b"SKSP":
+            serial = int.from_bytes(head[8:16], "big")
+            if serial < 2**64 - 1:
+                return max(serial, floor)
+        return floor
+
+    def unknown_grant_targets(self, grants: Iterable[Grant]) -> list[str]:
+        """Grant selectors (``role=R``, ``name=N``) that match nothing this keystore knows of.
+
+        A role (a name) is *known* when it is the role (the name) of a certificate
+        recorded under ``authority/issued/`` (in any state: valid, expired or
+        revoked), of a peer certificate under ``peers/``, of a node request kept
+        under ``nodes/``, or of an enrollment token record (used or not). A grant
+        for anything else grants nothing to any node the fleet has, e.g. a typo.
+
+        Raises:
+            CorruptFileError: a file cannot be read.
+        """
+        certs = [*self.issued(), *self.peer_certificates()]
+        members = [(c.name, c.role) for c in certs]
+        members += [(r.name, r.role) for r in map(self.node_request, self.node_names())]
+        if self.has_authority():
+            members += [(r.name, r.role) for r in self.tokens().records()]
+        names = {n for n, _ in members}
+        roles = {r for _, r in members}
+        return [g.selector for g in grants
+                if (g.role is not None and g.role not in roles)
+                or (g.name is not None and g.name not in names)]
 
     def revoke(self, authority: Authority, serials: Iterable[int], *,
                reason: RevocationReason = RevocationReason.UNSPECIFIED,
@@ -1048,6 +1115,17 @@ class Keystore:
             replace_file(d / "node.crt", identity.certificate.to_pem())
         return d
 
+    def _no_node(self, name: str) -> KeystoreNotFoundError:
+        """The error for a node that is not here, naming a keystore directory that is missing."""
+        if not os.path.lexists(self.root):
+            return KeystoreNotFoundError(f"no keystore at {self.root}: the directory does not "
+                                         "exist (check --keystore / $SKYSEAL_KEYSTORE)")
+        if not self.root.is_dir():
+            return KeystoreNotFoundError(f"no keystore at {self.root}: not a directory")
+        names = self.node_names()
+        held = f"it holds {', '.join(names)}" if names else "it holds no node"
+        return KeystoreNotFoundError(f"no node {name!r} in {self.root} ({held})")
+
     def node_request(self, name: str) -> NodeRequest:
         """The stored request of node ``name``.
 
@@ -1056,7 +1134,7 @@ class Keystore:
         """
         d = self.node_dir(name)
         if not self._present(d):
-            raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
+            raise self._no_node(name)
         return self._read_request(d / "request.csr")
 
     def node_certificate(self, name: str) -> NodeCertificate | None:
@@ -1067,7 +1145,7 @@ class Keystore:
         """
         d = self.node_dir(name)
         if not self._present(d):
-            raise KeystoreNotFoundError(f"no node {name!r} in {self.root}")
+            raise self._no_node(name)
         path = d / "node.crt"
         return self._read_node_cert(path) if self._present(path) else None
 
@@ -1107,6 +1185,39 @@ class Keystore:
                                 decryption_key=decryption, certificate=cert)
         except (CertificateError, KeyringValueError) as exc:
             raise ForeignFileError(f"{d}: {exc}") from None
+
+    def discard_node(self, name: str) -> Path:
+        """Delete a node identity that never got a certificate (e.g. a failed enrollment's).
+
+        Removes ``signing.key``, ``encryption.key`` and ``request.csr`` and then the
+        (now empty) node directory. Keys that were never certified sign nothing
+        anyone accepts, so nothing is overwritten first.
+
+        Returns:
+            The directory that was removed.
+
+        Raises:
+            KeystoreNotFoundError: no such node here.
+            KeystoreExistsError: the node has a certificate (``node.crt``): it is enrolled.
+            KeystoreError: the directory holds other files, or cannot be deleted.
+        """
+        d = self.node_dir(name)
+        if not self._present(d / "signing.key"):
+            raise self._no_node(name)
+        if self._present(d / "node.crt"):
+            raise KeystoreExistsError(f"node {name!r} in {d} has a certificate; refusing to "
+                                      "delete an enrolled node's keys")
+        known = {"signing.key", "encryption.key", "request.csr"}
+        others = sorted(p.name for p in d.iterdir() if p.name not in known)
+        if others:
+            raise KeystoreError(f"{d} holds other files ({', '.join(others)}); not deleting it")
+        try:
+            for file in known:
+                (d / file).unlink(missing_ok=True)
+            d.rmdir()
+        except OSError as exc:
+            raise KeystoreError(f"cannot delete {d}: {exc.strerror}") from None
+        return d
 
     def install_certificate(self, cert: NodeCertificate) -> Path:
         """Install an issued certificate for a node kept here (``nodes/<name>/node.crt``).

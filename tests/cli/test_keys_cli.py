@@ -6,6 +6,7 @@ import os
 import pty
 import re
 import select
+import shlex
 import shutil
 import subprocess
 import sys
@@ -305,9 +306,14 @@ def test_issue_refuses_impersonation(fleet: Cli, tmp_path: Path) -> None:
     err = cli.fails("issue", evil, "--role", "gcs",
                     match=r"'gcs1' already has a valid certificate \(serial [0-9a-f]+, role gcs\)")
     assert "pass --replace" in err
-    # the genuine gcs1 request offered again is a second certificate too: refused
-    cli.fails("issue", str(cli.ks / "nodes/gcs1/request.csr"), "--role", "gcs",
-              match="'gcs1' already has a valid certificate")
+    # the genuine gcs1 request offered again is a second certificate too: refused, naming
+    # the certificate it already has (the way out) and --replace
+    err = cli.fails("issue", str(cli.ks / "nodes/gcs1/request.csr"), "--role", "gcs",
+                    match="refusing to issue a second certificate for this request: 'gcs1' "
+                          r"has one \(serial [0-9a-f]+, role gcs\) in ")
+    recorded = Path(err.split(" in ", 1)[1].split(";", 1)[0])
+    assert recorded.read_bytes() == (cli.ks / "nodes/gcs1/node.crt").read_bytes()
+    assert "pass --replace" in err
     attacker("new-node", "uav5", "--role", "gcs")
     climb = str(attacker.ks / "nodes/uav5/request.csr")
     cli.fails("issue", climb, match=r"pass --role ROLE: the role you grant 'uav5' "
@@ -474,3 +480,100 @@ def test_unsafe_keystore_directories_and_inputs_are_refused(fleet: Cli, tmp_path
     cli.fails("issue", str(csr), "--role", "uav",
               match=re.escape(f"{csr} is writable by group or others (mode 0664); "
                               f"fix it with: chmod 644 {csr}"))
+
+
+def _run_hint(cli: Cli, line: str, **subst: str) -> subprocess.CompletedProcess[str]:
+    """Run the command quoted in a printed hint (`skyseal ...`) as printed, nothing added."""
+    m = re.search(r"`(skyseal [^`]+)`", line)
+    assert m is not None, line
+    argv = [subst.get(a, a) for a in shlex.split(m.group(1))]
+    return subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True,
+                          timeout=60, check=False, env=cli.env, cwd=cli.ks.parent)
+
+
+def test_printed_next_steps_run_as_printed(cli: Cli, tmp_path: Path) -> None:
+    """Issue 12: a `next:` line carries the --keystore and --passphrase-file it was given."""
+    pw = tmp_path / "pw"
+    pw.write_text("hint passphrase\n")
+    pw.chmod(0o600)
+    secret = ("--passphrase-file", str(pw))
+    cli("init-authority", *secret)
+    out = cli("new-node", "gcs1", "--role", "gcs", *secret).stdout
+    hint = out.splitlines()[-1]
+    assert hint.startswith("next: `skyseal keys issue "), out
+    done = _run_hint(cli, hint)  # no SKYSEAL_* in the environment: the line must say it all
+    assert done.returncode == 0, done.stderr
+    assert "issued certificate for 'gcs1' (role gcs" in done.stdout
+    assert (cli.ks / "nodes/gcs1/node.crt").is_file()
+    err = cli.fails("revoke", "ghost", match="unknown node or serial 'ghost'")
+    listed = _run_hint(cli, err)
+    assert listed.returncode == 0, listed.stderr
+    assert f"keystore {cli.ks}" in listed.stdout
+
+    rotated = cli("rotate-authority", *secret).stdout
+    retire = next(line for line in rotated.splitlines() if "`skyseal keys retire-authority" in line)
+    done = _run_hint(cli, retire)
+    assert done.returncode == 0, done.stderr
+    assert "retired authority" in done.stdout
+
+
+def test_policy_refuses_no_grants_and_unknown_roles(fleet: Cli, tmp_path: Path) -> None:
+    """Issue 12: an empty grants file or a role/name nobody has is refused unless asked for."""
+    cli = fleet
+    empty = tmp_path / "empty.toml"
+    empty.write_text("# nothing yet\n")
+    err = cli.fails("policy", str(empty), match="refusing to sign: .*empty.toml has no grants")
+    assert "--allow-empty" in err
+    assert "policy: serial 1," in cli("list").stdout  # nothing was signed
+    assert "with 0 grant(s)" in cli("policy", str(empty), "--allow-empty").stdout
+
+    typo = tmp_path / "typo.toml"
+    typo.write_text(GRANTS + '\n[[grant]]\nrole = "uva"\nsubscribe = ["fleet/x/**"]\n'
+                    '\n[[grant]]\nname = "gsc1"\npublish = ["fleet/x/**"]\n')
+    err = cli.fails("policy", str(typo), match=r"refusing to sign: role=uva, name=gsc1 in "
+                    r".*typo\.toml matches no certificate, request or enrollment token")
+    assert "--allow-unknown" in err
+    assert "policy: serial 2," in cli("list").stdout
+    assert "with 4 grant(s)" in cli("policy", str(typo), "--allow-unknown").stdout
+    # a role or name that an enrollment token (or a kept request) carries is known
+    later = tmp_path / "later.toml"
+    later.write_text('[[grant]]\nrole = "relay"\npublish = ["fleet/relay/**"]\n'
+                     '\n[[grant]]\nname = "uav9"\npublish = ["fleet/uav9/**"]\n')
+    cli.fails("policy", str(later), match="role=relay, name=uav9 in")
+    cli("enroll-token", "relay1", "--role", "relay")
+    cli("new-node", "uav9", "--role", "uav")
+    assert "with 2 grant(s)" in cli("policy", str(later)).stdout
+
+
+def test_a_damaged_policy_is_reported_and_replaced(fleet: Cli, tmp_path: Path) -> None:
+    """Issue 12: a truncated policy.bin does not stop `keys list`, and `keys policy` replaces it."""
+    cli = fleet
+    cli("policy", str(tmp_path / "grants.toml"))  # serial 2
+    path = cli.ks / "authority/policy.bin"
+    path.write_bytes(path.read_bytes()[:60])
+    listing = cli("list")
+    line = next(x for x in listing.stdout.splitlines() if x.startswith("policy:"))
+    assert line.startswith(f"policy: DAMAGED: {path}: ")
+    assert re.search(r"uav1\s+role uav", listing.stdout)  # the rest is still listed
+    fixed = _run_hint(cli, line, **{"GRANTS.toml": str(tmp_path / "grants.toml")})
+    assert fixed.returncode == 0, fixed.stderr
+    assert fixed.stderr.startswith(f"warning: replaced a damaged policy ({path}: ")
+    serial = int(re.search(r"signed policy serial (\d+)", fixed.stdout).group(1))  # type: ignore[union-attr]
+    assert serial > 2  # above any serial a node may hold
+    assert f"policy: serial {serial}, 2 grant(s)" in cli("list").stdout
+    path.write_bytes(b"")  # nothing left, not even the header
+    cli("policy", str(tmp_path / "grants.toml"))
+    assert "policy: serial " in cli("list").stdout
+
+
+def test_revoked_keys_are_not_certified_again(fleet: Cli) -> None:
+    """Issue 12: re-issuing the request of a revoked node minted a valid certificate."""
+    cli = fleet
+    csr = str(cli.ks / "nodes/uav1/request.csr")
+    cli("revoke", "uav1", "--reason", "key-compromise")
+    for extra in ((), ("--replace",)):
+        err = cli.fails("issue", csr, "--role", "uav", *extra,
+                        match=r"the keys of this request for 'uav1' were revoked \(serial "
+                              r"[0-9a-f]+, key-compromise\); refusing to certify them again")
+        assert "make new keys on the node" in err
+    assert len(list((cli.ks / "authority/issued").glob("uav1-*.crt"))) == 1
