@@ -119,7 +119,7 @@ class Router:
         self.warnings = _weaknesses(conf, self.endpoints)
         _init_log()
         try:
-            with translating():
+            with translating(endpoints=self.endpoints):
                 self._z: Any = zenoh.open(conf)
         except TransportError as exc:  # same class, one line, naming the configuration
             raise type(exc)(f"{source}: {_one_line(exc)}") from exc
@@ -162,7 +162,7 @@ class Router:
             raise TransportConfigError(
                 f"a router configuration needs mode \"router\", not {config.mode!r}"
             )
-        return cls(config.to_zenoh(), source="session config")
+        return cls(config.to_zenoh(), source="router")
 
     def __enter__(self) -> Router:
         return self

@@ -119,8 +119,11 @@ class Session:
     """One Zenoh session (peer, client or router). A context manager.
 
     Raises:
-        TransportConfigError: bad configuration.
-        ConnectError: a client could not reach any endpoint.
+        TransportConfigError: bad configuration (a malformed endpoint, a TLS listener
+            without certificate and key).
+        ConnectError: a client could not reach any endpoint, or a listen endpoint is
+            busy; the message is one line naming the endpoint and what to check
+            (:mod:`skyseal.transport._zenoh`).
     """
 
     __slots__ = ("_closed", "_z", "config")
@@ -128,8 +131,11 @@ class Session:
     def __init__(self, config: SessionConfig) -> None:
         _init_log()
         self.config = config
-        with translating():
-            self._z: Any = zenoh.open(config.to_zenoh())
+        conf = config.to_zenoh()
+        tls = config.tls is not None or any(
+            str(k).strip("/").startswith("transport/link/tls") for k in config.zenoh)
+        with translating(endpoints=(*config.listen, *config.connect), tls=tls):
+            self._z: Any = zenoh.open(conf)
         self._closed = False
 
     def __enter__(self) -> Session:

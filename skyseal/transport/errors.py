@@ -6,7 +6,7 @@
     └── TransportError             anything Zenoh refused, translated in one place
         ├── TransportConfigError   bad configuration or key expression (also ValueError)
         │   └── NoTrustSourceError a node that would not learn revocations (no key service)
-        ├── ConnectError           no link could be opened (endpoint down, TLS refused)
+        ├── ConnectError           no link could be opened (endpoint down, TLS refused, port busy)
         ├── ClosedError            the session or entity was already closed
         ├── NoRecipientsError      the policy leaves a publisher nobody to encrypt for
         └── KeyServiceError        a key-service exchange failed

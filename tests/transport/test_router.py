@@ -513,7 +513,7 @@ def test_router_process_serves_until_signal(deny_pki: Pki, sessions: contextlib.
 def test_router_process_errors_are_one_line(deny_pki: Pki, tmp_path: Path,
                                             sessions: contextlib.ExitStack) -> None:
     sessions.enter_context(deny_pki.router())  # the port is now busy
-    for config, match in ((deny_pki.out / "router.json5", "Address already in use"),
+    for config, match in ((deny_pki.out / "router.json5", "the port is in use"),
                           (deny_pki.out / "uav1.json5", "mode is 'client'"),
                           (tmp_path / "nope.json5", "no such configuration file")):
         result = subprocess.run(
