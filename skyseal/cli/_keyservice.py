@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import shlex
 import signal
 import sys
 import threading
@@ -28,6 +29,7 @@ from skyseal.cli import CliError
 from skyseal.errors import SkysealError
 
 if TYPE_CHECKING:
+    from skyseal.keyring import Keystore
     from skyseal.transport import KeyServiceEvent, Mode, SessionConfig
 
 __all__ = ["main", "register"]
@@ -68,13 +70,13 @@ examples:
 # --- shared plumbing ---------------------------------------------------------------------
 
 
-def _session_args(p: argparse.ArgumentParser) -> None:
+def _session_args(p: argparse.ArgumentParser, *, default_mode: str) -> None:
     p.add_argument("--listen", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--connect", action="append", default=[], metavar="EP",
                    help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--mode", choices=("peer", "client", "router"), default=None,
-                   help="Zenoh session mode (default: from --config, else see below)")
+                   help=f"Zenoh session mode (default: from --config, else {default_mode})")
     p.add_argument("--config", metavar="FILE",
                    help="session TOML file (mode, endpoints, TLS; see skyseal.transport); "
                         "--listen/--connect/--mode override it")
@@ -121,6 +123,7 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
     from skyseal.cli._keys import (  # noqa: PLC0415
         _authority_passphrase,
         _existing_keystore,
+        _hint,
         _hint_passphrase,
     )
     from skyseal.keyring import DEFAULT_NODE_VALIDITY  # noqa: PLC0415
@@ -129,7 +132,7 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
     ks = _existing_keystore(args)
     if not ks.has_authority():
         raise CliError(f"{ks.root} holds no fleet authority (create one with "
-                       "`skyseal keys init-authority`)")
+                       f"`{_hint(args, 'keys', 'init-authority', secret=True)}`)")
     config = _session_config(args, default_mode="peer")
 
     def report(event: KeyServiceEvent) -> None:
@@ -191,7 +194,6 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
     )
     from skyseal.transport import (  # noqa: PLC0415
         BadReplyError,
-        ConnectError,
         EnrollmentRefusedError,
         NoReplyError,
         PinMismatchError,
@@ -199,6 +201,7 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
         TransportError,
         enroll,
     )
+    from skyseal.transport._ksproto import EnrollStatus  # noqa: PLC0415
 
     try:
         token = EnrollmentToken.parse(_read_token(args))
@@ -212,38 +215,58 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
     if trusted is not None and not token.pins(trusted):
         raise CliError(f"pin mismatch: {ks.root} already trusts authority {trusted.name!r} "
                        f"(pin {trusted.pin}); the token pins {token.authority_pin}")
+    config = _session_config(args, default_mode="client" if not args.listen else "peer")
     passphrase = _passphrase(args)
-    if (ks.node_dir(args.name) / "signing.key").exists():
+    d = ks.node_dir(args.name)
+    made: list[Path] | None = None  # set when this run makes the keys: what to remove on failure
+    if (d / "signing.key").exists():
         with _hint_passphrase():
             identity = ks.load_node(args.name, passphrase=passphrase)
-        if identity.role != args.role:
-            raise CliError(f"node {args.name!r} in {ks.root} has role {identity.role!r}, "
-                           f"not {args.role!r}")
         if identity.certificate is not None:
             raise CliError(f"node {args.name!r} in {ks.root} is enrolled already "
-                           f"({ks.node_dir(args.name) / 'node.crt'})")
-        _say(f"using the keys of node {args.name!r} in {ks.node_dir(args.name)}")
+                           f"({d / 'node.crt'})")
+        if identity.role != args.role:
+            raise CliError(f"node {args.name!r} in {ks.root} has keys for role "
+                           f"{identity.role!r} and no certificate (left by an enrollment that "
+                           f"did not finish); if the token is for role {args.role!r}, remove "
+                           f"them and run this again: rm -r {shlex.quote(str(d))}")
+        _say(f"using the keys of node {args.name!r} in {d}")
     else:
+        made = [p for p in (ks.root, ks.nodes_dir) if not p.exists()]
         family = args.family or (trusted.family.value if trusted is not None else "ed25519")
         identity = NodeIdentity.generate(args.name, role=args.role, family=family)
-        d = ks.create_node(identity, passphrase=passphrase)
+        ks.create_node(identity, passphrase=passphrase)
         _say(f"generated {identity.family.value} keys for node {args.name!r} in {d}")
-    config = _session_config(args, default_mode="client" if not args.listen else "peer")
+
+    def failed(why: str, *, issued_maybe: bool) -> CliError:
+        """The error; a run's own keys are removed unless a certificate may exist for them."""
+        if made is None:
+            return CliError(why)
+        if issued_maybe:
+            return CliError(f"{why}; the keys in {d} are kept: run the same command again "
+                            "(a key service that issued a certificate for them sends it again)")
+        _discard(ks, args.name, made)
+        return CliError(f"{why}; the keys generated for {args.name!r} were removed")
+
     try:
-        with Session(config) as session:
+        session = Session(config)
+    except TransportError as exc:  # nothing was sent
+        raise failed(f"cannot connect: {' '.join(str(exc).split())}", issued_maybe=False
+                     ) from None
+    try:
+        with session:
             result = enroll(session, identity, token, timeout=args.timeout)
-    except ConnectError as exc:
-        raise CliError(f"cannot connect: {' '.join(str(exc).split())}") from None
     except NoReplyError as exc:
-        raise CliError(f"no reply: {exc}") from None
+        raise failed(f"no reply: {exc}", issued_maybe=True) from None
     except EnrollmentRefusedError as exc:
-        raise CliError(f"token refused: {exc}") from None
+        maybe = exc.status in (EnrollStatus.BUSY, EnrollStatus.UNAVAILABLE)
+        raise failed(f"token refused: {exc}", issued_maybe=maybe) from None
     except PinMismatchError as exc:
-        raise CliError(f"pin mismatch: {exc}") from None
+        raise failed(f"pin mismatch: {exc}", issued_maybe=True) from None
     except BadReplyError as exc:
-        raise CliError(f"bad reply: {exc}") from None
+        raise failed(f"bad reply: {exc}", issued_maybe=True) from None
     except TransportError as exc:
-        raise CliError(f"zenoh: {' '.join(str(exc).split())}") from None
+        raise failed(f"zenoh: {' '.join(str(exc).split())}", issued_maybe=True) from None
     path = result.save(ks)
     cert = result.certificate
     policy = f"policy serial {result.policy.serial}" if result.policy else "no policy yet"
@@ -253,6 +276,14 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
     _say(f"trusting authority {result.authority.name!r} (pin {result.authority.pin}); "
          f"{policy}; {crl}")
     return 0
+
+
+def _discard(ks: Keystore, name: str, made: list[Path]) -> None:
+    """Remove node ``name``'s uncertified keys and the directories ``made`` for them."""
+    ks.discard_node(name)
+    for p in reversed(made):  # nodes/ then the keystore root, if this run made them
+        with contextlib.suppress(OSError):
+            p.rmdir()  # only when empty
 
 
 # --- registration --------------------------------------------------------------------------
@@ -267,7 +298,7 @@ def _keyservice_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--passphrase-file", metavar="FILE",
                    help="file holding the authority key's passphrase (default: "
                         "$SKYSEAL_PASSPHRASE, else none)")
-    _session_args(p)
+    _session_args(p, default_mode="peer")
     p.add_argument("--interval", type=_seconds, default=1.0, metavar="S",
                    help="seconds between periodic publications of CRL and policy (default: 1)")
     p.add_argument("--validity-days", type=_days, metavar="N", default=None,
@@ -290,7 +321,7 @@ def _enroll_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--family", choices=("ed25519", "p256", "pq"), default=None,
                    help="key family for new keys (default: the trusted authority's, else "
                         "ed25519)")
-    _session_args(p)
+    _session_args(p, default_mode="client, or peer with --listen")
     p.add_argument("--timeout", type=_seconds, default=10.0, metavar="S",
                    help="give up after this many seconds (default: 10)")
     p.set_defaults(func=_cmd_enroll)

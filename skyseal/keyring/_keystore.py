@@ -1120,8 +1120,6 @@ class Keystore:
         if not os.path.lexists(self.root):
             return KeystoreNotFoundError(f"no keystore at {self.root}: the directory does not "
                                          "exist (check --keystore / $SKYSEAL_KEYSTORE)")
-        if not self.root.is_dir():
-            return KeystoreNotFoundError(f"no keystore at {self.root}: not a directory")
         names = self.node_names()
         held = f"it holds {', '.join(names)}" if names else "it holds no node"
         return KeystoreNotFoundError(f"no node {name!r} in {self.root} ({held})")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import shlex
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from typing import IO
 import pytest
 
 from skyseal.cli import _keyservice
-from skyseal.keyring import Authority, Keystore
+from skyseal.keyring import Authority, Keystore, NodeIdentity
 from skyseal.lab import free_port, keystore_fleet
 
 GRANTS = '[[grant]]\nrole = "uav"\nsubscribe = ["fleet/${name}/cmd/**"]\n'
@@ -115,7 +116,9 @@ def test_keyservice_and_enroll_processes(tmp_path: Path, ground: Keystore,
     again = run("enroll", "uav7", "--role", "uav", "--token", token.to_string(),
                 "--connect", endpoint, "--keystore", str(tmp_path / "other"), "--timeout", "20")
     assert again.returncode == 2
-    assert again.stderr.strip() == "skyseal: token refused: the enrollment token was already used"
+    assert again.stderr.strip() == ("skyseal: token refused: the enrollment token was already "
+                                    "used; the keys generated for 'uav7' were removed")
+    assert not (tmp_path / "other").exists()
     lines.wait("refused uav7")
 
     # a revocation made with the keys CLI (another process, same keystore) is announced
@@ -143,26 +146,74 @@ def test_enroll_errors_are_one_line(tmp_path: Path, ground: Keystore) -> None:
                "--connect", dead, "--keystore", str(tmp_path / "n1"))
     assert down.returncode == 2
     assert down.stderr.startswith("skyseal: cannot connect: ")
+    assert down.stderr.rstrip().endswith("; the keys generated for 'uav7' were removed")
+    assert not (tmp_path / "n1").exists()  # nothing was sent: nothing is left behind
     silent = run("enroll", "uav7", "--role", "uav", "--token", token.to_string(),
                  "--connect", dead, "--mode", "peer", "--keystore", str(tmp_path / "n1"),
                  "--timeout", "1")
     assert silent.returncode == 2
     assert silent.stderr.startswith("skyseal: no reply: no key service answered")
-    assert "using the keys of node 'uav7'" in silent.stdout  # the keys made by the first try
+    assert "the keys in" in silent.stderr  # a lost reply: kept for the retry ...
+    again = run("enroll", "uav7", "--role", "uav", "--token", token.to_string(),
+                "--connect", dead, "--mode", "peer", "--keystore", str(tmp_path / "n1"),
+                "--timeout", "1")
+    assert "using the keys of node 'uav7'" in again.stdout  # ... which reuses them
     bad = run("enroll", "uav7", "--role", "uav", "--token", "sks1-nope-00",
               "--connect", dead, "--keystore", str(tmp_path / "n2"))
     assert bad.returncode == 2
     assert bad.stderr.startswith("skyseal: enrollment token is corrupt")
 
 
+def test_a_refused_enrollment_leaves_nothing_behind(
+        tmp_path: Path, ground: Keystore,
+        keyservice: tuple[subprocess.Popen[str], Lines, str]) -> None:
+    """Issue 12: `enroll uav4 --role gcs` left keys behind and the `--role uav` retry failed."""
+    _, lines, endpoint = keyservice
+    token, _ = ground.new_token(name="uav4", role="uav")
+    node = tmp_path / "uav4-ks"
+    wrong = run("enroll", "uav4", "--role", "gcs", "--token", token.to_string(), "--connect",
+                endpoint, "--keystore", str(node), "--timeout", "20")
+    assert wrong.returncode == 2
+    err = wrong.stderr.strip()
+    assert err.startswith("skyseal: token refused: the token is for another node name or role")
+    assert err.endswith("; the keys generated for 'uav4' were removed")
+    assert "\n" not in err
+    lines.wait("refused uav4")
+    assert not node.exists()  # the keystore this run created is gone too
+    right = run("enroll", "uav4", "--role", "uav", "--token", token.to_string(), "--connect",
+                endpoint, "--keystore", str(node), "--timeout", "20")
+    assert right.returncode == 0, right.stderr
+    assert "enrolled 'uav4' (role uav)" in right.stdout
+
+    # keys an older version left behind: the error says how to recover, and that works
+    token, _ = ground.new_token(name="uav5", role="uav")
+    old = Keystore(tmp_path / "uav5-ks")
+    old.create_node(NodeIdentity.generate("uav5", role="gcs"))
+    args = ("enroll", "uav5", "--role", "uav", "--token", token.to_string(), "--connect",
+            endpoint, "--keystore", str(old.root), "--timeout", "20")
+    stuck = run(*args)
+    assert stuck.returncode == 2
+    err = stuck.stderr.strip()
+    assert err.startswith("skyseal: node 'uav5' in ")
+    assert "has keys for role 'gcs' and no certificate" in err
+    fix = shlex.split(err.rsplit(": ", 1)[1])
+    assert fix[:2] == ["rm", "-r"]
+    subprocess.run(fix, check=True, timeout=10)
+    retried = run(*args)
+    assert retried.returncode == 0, retried.stderr
+    assert "enrolled 'uav5' (role uav)" in retried.stdout
+
+
 def test_help_has_examples() -> None:
     parser = argparse.ArgumentParser(prog="skyseal")
     sub = parser.add_subparsers(dest="command")
     _keyservice.register(sub)
-    for name in ("keyservice", "enroll"):
+    for name, mode in (("keyservice", "else peer"), ("enroll", "else client, or peer with")):
         text = sub.choices[name].format_help()
         assert "examples:" in text
         assert f"skyseal {name} " in text
+        assert "see below" not in text  # issue 12: --mode pointed at nothing
+        assert mode in " ".join(text.split())
     enroll_args = parser.parse_args(["enroll", "uav7", "--role", "uav", "--token", "t",
                                      "--connect", "tcp/127.0.0.1:1"])
     assert enroll_args.func is not None

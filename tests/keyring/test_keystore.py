@@ -183,8 +183,22 @@ def test_missing_things_are_one_line_not_found(store: Keystore) -> None:
             call()
         one_line(info)
     store.root.mkdir()
-    with pytest.raises(KeystoreNotFoundError, match="no node 'uav1'"):
+    with pytest.raises(KeystoreNotFoundError, match=r"no node 'uav1' in .* \(it holds no node\)"):
         store.load_node("uav1")
+
+
+def test_a_missing_keystore_is_named_not_a_missing_node(tmp_path: Path) -> None:
+    """Issue 12: `--keystore nofleet` was reported as `no node 'uav1' in nofleet`."""
+    missing = Keystore(tmp_path / "nofleet")
+    for call in (lambda: missing.load_node("uav1"), lambda: missing.node_certificate("uav1"),
+                 lambda: missing.node_request("uav1")):
+        with pytest.raises(KeystoreNotFoundError) as info:
+            call()
+        assert str(info.value) == (f"no keystore at {missing.root}: the directory does not exist "
+                                   "(check --keystore / $SKYSEAL_KEYSTORE)")
+    (tmp_path / "afile").write_text("")
+    with pytest.raises(KeystoreError, match="afile is not a directory"):
+        Keystore(tmp_path / "afile").load_node("uav1")
 
 
 # a PEM frame around garbage (split so no scanner mistakes it for a real key)
@@ -388,7 +402,14 @@ def test_issue_refuses_a_live_name_and_a_replayed_request(with_authority: Keysto
     third, _ = with_authority.issue(authority, gcs.request(), role="gcs", now=NOW,
                                     validity=dt.timedelta(days=1))
     later = NOW + dt.timedelta(days=2)
-    fourth, _ = with_authority.issue(authority, impostor.request(), role="gcs", now=later)
+    # ... but revoked keys are never certified again (issue 12), even as a replacement;
+    # keys whose certificate was superseded (gcs's first) or expired (third) may be
+    for replace in (False, True):
+        with pytest.raises(IssueRefusedError, match=r"the keys of this request for 'gcs1' were "
+                           rf"revoked \(serial {second.serial_hex}, unspecified\)"):
+            with_authority.issue(authority, impostor.request(), role="gcs", now=later,
+                                 replace=replace)
+    fourth, _ = with_authority.issue(authority, gcs.request(), role="gcs", now=later)
     assert with_authority.live_certificates("gcs1", now=later) == [fourth]
     assert third not in with_authority.live_certificates(now=later)
 
