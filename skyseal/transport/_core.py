@@ -91,6 +91,11 @@ _STREAM_SUITES: Final = frozenset(s.id for s in SUITES.values() if s.stream)
 # what Receiver.open decides before its hash (the precheck's reasons); the others need one
 _CHEAP: Final = frozenset(Reason) - {Reason.BAD_SIGNATURE, Reason.UNKNOWN_KEY,
                                      Reason.DECRYPT_FAILED, Reason.LATE}
+# the envelope bytes a stream-authenticated DATA envelope's opening passes through
+# AES-GCM (and SHA-256 for its MACs) for one token of the inline budget: about one
+# signature check's time (bench crypto: 64 KiB costs an ed25519 receiver about 57 µs
+# more than a setpoint does, one verification about 48)
+_INLINE_AEAD_UNIT: Final = 65536.0
 
 StreamKey = tuple[bytes, int]
 """``(sender id, epoch)`` as an envelope's header says (unauthenticated until opened)."""
@@ -248,13 +253,14 @@ class _Bucket:
             self.tokens = min(self.burst, self.tokens + (now - self.last) * self.rate)
             self.last = now
 
-    def take(self, now: float) -> bool:
+    def take(self, now: float, cost: float = 1.0) -> bool:
+        """Spend ``cost`` tokens if there are that many."""
         if now > self.last:  # _fill, inline: a call less per sample of an inline stream
             tokens = self.tokens + (now - self.last) * self.rate
             self.tokens = tokens if tokens < self.burst else self.burst
             self.last = now
-        if self.tokens >= 1.0:
-            self.tokens -= 1.0
+        if self.tokens >= cost:
+            self.tokens -= cost
             return True
         return False
 
@@ -478,10 +484,13 @@ class ReceiveCore:
             early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=None)
             if early is not None:
                 return early
+        # (a verified stream's header is whole: its suite and kind bytes are there)
+        stream_suite = verified is not None and data[_SUITE_AT] in _STREAM_SUITES
         if route.inline and verified is not None \
-                and not self._stream_busy(verified.key, keyexpr,
-                                          stream_suite=data[_SUITE_AT] in _STREAM_SUITES) \
-                and self._inline_turn(verified, now):
+                and not self._stream_busy(verified.key, keyexpr, stream_suite=stream_suite) \
+                and self._inline_turn(verified, now, len(data) / _INLINE_AEAD_UNIT
+                                      if stream_suite and data[_KIND_AT:_KIND_AT + 1]
+                                      != _KEY_KIND else 1.0):
             # the common case of an inline route: a verified stream's next sample. open()
             # runs the filter's checks first, with the same verdicts (the precheck is pinned
             # to them), so the filter is not run twice; what they reject is counted alike
@@ -528,7 +537,7 @@ class ReceiveCore:
         holds = self._holds
         if not holds.empty and holds.waiting_for_sender(key[0]):
             return None
-        if not self._inline_turn(stream, now):
+        if not self._inline_turn(stream, now, len(data) / _INLINE_AEAD_UNIT):
             return None
         receiver = self._receiver
         try:
@@ -614,12 +623,21 @@ class ReceiveCore:
                 return []
         return None
 
-    def _inline_turn(self, stream: _Stream, now: float) -> bool:
-        """Whether one more of ``stream``'s samples may be opened on Zenoh's thread."""
+    def _inline_turn(self, stream: _Stream, now: float, cost: float) -> bool:
+        """Whether one more of ``stream``'s samples may be opened on Zenoh's thread.
+
+        ``cost``, in tokens of the stream's inline budget: 1 for a sample whose
+        opening checks a signature; for a stream-authenticated DATA envelope (one
+        AES-GCM pass, no signature) its size in units of ``_INLINE_AEAD_UNIT``, so a
+        setpoint costs about 1/400 of a token. The budget bounds the time Zenoh's
+        thread spends opening one stream's samples; a small stream-authenticated
+        sample costs that thread less opened than filtered and queued for the worker
+        (one warm run, one process: ``Receiver.precheck`` alone 22 µs, the whole
+        fast open 17), and queueing adds a hand-over to the worker's thread."""
         if stream.inline is None:
             rate = self._inline_rate
             stream.inline = _Bucket(rate, max(1.0, rate / 4), now)
-        return stream.inline.take(now)
+        return stream.inline.take(now, cost)
 
     def too_large(self, sub: int, keyexpr: str) -> list[Action]:
         """Zenoh's payload for ``sub`` was longer than the route allows: never copied."""

@@ -384,12 +384,14 @@ class NodeOptions:
             has work (docs/transport.md §4).
         unverified_queue: the shared queue of those samples; when full, the
             oldest is dropped (``unverified_dropped``).
-        inline_rate: samples per second of one verified stream that an
-            ``inline`` subscription opens on Zenoh's callback thread; beyond it
+        inline_rate: signature checks per second of one verified stream that an
+            ``inline`` subscription makes on Zenoh's callback thread; beyond it
             the stream's samples are queued for the worker (docs/transport.md
             §4): the thread every sample arrives on only filters and queues
             while a stream floods (an insider's genuine envelopes, replays
-            under a genuine stream's id).
+            under a genuine stream's id). A stream-authenticated DATA envelope
+            (no signature, one AES-GCM pass) counts as its size / 64 KiB of one:
+            a setpoint as 1/400.
         realtime_keyexprs: publishers on a key these expressions match send at
             Zenoh's ``real_time`` priority unless told otherwise (setpoints and
             commands); every other publisher at ``data``.

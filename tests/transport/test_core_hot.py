@@ -96,7 +96,7 @@ def summary(actions: list[Action]) -> list[tuple[object, ...]]:
     for a in actions:
         if isinstance(a, Deliver):
             o: Opened = a.opened
-            out.append(("deliver", a.sub, o.payload, o.seq))
+            out.append(("deliver", a.sub, o.payload[:8], len(o.payload), o.seq))
         elif isinstance(a, Reject):
             out.append(("reject", a.sub, a.reason))
         elif isinstance(a, AskKey | AskSender):
@@ -107,7 +107,7 @@ def summary(actions: list[Action]) -> list[tuple[object, ...]]:
 
 
 STEPS = st.lists(st.sampled_from([
-    "data", "data", "data", "data", "replay", "tamper", "rotate", "unannounced",
+    "data", "data", "data", "data", "big", "big", "replay", "tamper", "rotate", "unannounced",
     "step", "wait", "second_sub", "drop_second_sub", "revoke", "narrow_policy", "junk",
 ]), min_size=1, max_size=40)
 
@@ -141,9 +141,9 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
 
         actions: dict[str, Callable[[], None]] = {}
 
-        def data() -> None:
+        def data(size: int = 0) -> None:
             announce(True)
-            env = w.sender.seal(b"sp%d" % len(sent), keyexpr=KE)
+            env = w.sender.seal(b"sp%d" % len(sent) + bytes(size), keyexpr=KE)
             sent.append(env)
             feed(env)
             announce(False)
@@ -174,6 +174,8 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
 
         actions.update(
             data=data,
+            # 96 KiB: 1.5 tokens of the inline budget (a setpoint's cost is 1/400 of one)
+            big=lambda: data(96 * 1024),
             wait=wait,
             replay=lambda: feed(sent[-1]) if sent else None,
             tamper=lambda: feed(sent[-1][:-1] + bytes([sent[-1][-1] ^ 1])) if sent else None,
@@ -240,3 +242,39 @@ def test_the_one_frame_path_is_the_one_taken_for_a_verified_stream(
     # path; every later sample is the one-frame path's
     assert taken[-4:] == [True] * 4
     assert len(general) == 2
+
+
+def test_the_inline_budget_charges_a_stream_suite_sample_by_its_size() -> None:
+    """The inline budget (200 a second, a burst of 50) bounds the time Zenoh's thread
+    spends opening one stream. A stream-authenticated setpoint costs a fraction of a
+    signature check, so a 1 kHz stream of them is opened where it arrives; 96 KiB
+    samples at the same rate cost 1.5 tokens each and go to the worker beyond it."""
+    w = world(time.time_ns() // 1000 + 1_000_000)
+    # the core's default budget, not world()'s small one
+    w.core = ReceiveCore(w.core.receiver, w.fleet.trust, metrics=w.metrics,
+                         hold_seconds=1.0, key_query_interval=0.25, fanout_seconds=2.5,
+                         look_up_senders=False, now=w.now)
+    w.core.add(Route(id=1, keyexpr=KE, content_type=None, suites=(STREAM,),
+                     queue_size=1024, inline=True))
+
+    def send(n: int, size: int) -> tuple[int, int]:
+        inline = queued = 0
+        for i in range(n):
+            w.now += 0.001
+            w.wall.us += 1000
+            key = w.sender.announce(keyexpr=KE, first=True)
+            if key is not None:
+                w.core.feed(1, KE, key, w.now)
+            got = w.core.feed(1, KE, w.sender.seal(bytes(size) + b"%d" % i, keyexpr=KE),
+                              w.now)
+            inline += sum(isinstance(a, Deliver) for a in got)
+            while (more := w.core.step(w.now)) is not None:
+                queued += sum(isinstance(a, Deliver) for a in more)
+                w.core.done()
+        return inline, queued
+
+    send(2, 0)  # the stream verifies (its first sample is the worker's)
+    assert send(500, 60) == (500, 0)
+    inline, queued = send(200, 96 * 1024)
+    assert inline + queued == 200
+    assert 30 <= inline <= 60, (inline, queued)
