@@ -9,7 +9,7 @@ it on demand. With no key service answering they refuse to start, unless
 Nothing is dropped without a word: ``pub`` refuses a key its node may not
 publish on (``--force`` sends anyway) and warns when the router config generated
 next to ``--config`` drops it; ``echo`` warns when its node may not read the key
-expression, and says each rejection as it happens (docs/transport.md §6).
+expression, and says each rejection as it happens.
 """
 
 from __future__ import annotations

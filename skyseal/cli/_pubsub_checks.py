@@ -43,7 +43,8 @@ def publish_refusal(trust: Any, policies: PolicyStore, identity: Any, keyexpr: s
     if peer.revoked:
         return f"node {name!r} is revoked: every receiver rejects what it sends (revoked)"
     if policies.current is None:
-        return "no policy is installed: every receiver rejects everything (skyseal keys policy)"
+        return ("no policy is installed: every receiver rejects everything (see: skyseal keys "
+                "policy --help)")
     if not PolicyAuthorizer(policies)(peer, keyexpr):
         return (f"node {name!r} (role {peer.role}) has no grant to publish on {keyexpr}: "
                 "every receiver rejects it (not_authorized)")
@@ -163,7 +164,8 @@ def router_acl_drop(config_file: Path, config: Any, node: str, keyexpr: str) -> 
         cn = _link_name(config.tls, node)
         if acl_allows_put(acl, cn, keyexpr) is False:
             return (f"the router configured by {path} drops {cn}'s put on {keyexpr} (its "
-                    "access control predates the grant? regenerate it: skyseal keys zenoh-config)")
+                    "access control predates the grant? to regenerate it, see: skyseal keys "
+                    "zenoh-config --help)")
         return None
     return None
 

@@ -295,7 +295,9 @@ def test_pub_warns_when_the_generated_router_acl_drops_it(fleet: KeystoreFleet,
     first = r.stderr.splitlines()[0]
     assert first.startswith(f"skyseal pub: warning: the router configured by "
                             f"{out / 'router.json5'} drops gcs1's put on fleet/uav1/mission/x")
-    assert "regenerate it: skyseal keys zenoh-config" in first
+    assert first.endswith("see: skyseal keys zenoh-config --help)")
+    assert subprocess.run(skyseal("keys", "zenoh-config", "--help"), capture_output=True,
+                          timeout=60, env=env(), check=False).returncode == 0  # runs as printed
     r = subprocess.run(skyseal("pub", "fleet/uav1/cmd/x", "hi", *args),
                        capture_output=True, text=True, timeout=60, env=env(), check=False)
     assert "warning" not in r.stderr
@@ -314,3 +316,58 @@ def test_the_acl_reading_matches_the_grants_it_was_made_from(default_deny: bool)
     assert acl_allows_put(acl, "gcs1", "@skyseal/key/fleet/uav1/cmd/land") is True
     assert acl_allows_put({**acl, "subjects": [{"id": "x", "interfaces": ["lo"]}]},
                           "gcs1", "fleet/uav1/cmd/land") is None
+
+
+def test_pub_repeats_until_stopped_by_default_and_echo_once_takes_one(
+        fleet: KeystoreFleet) -> None:
+    """As ros2 topic pub: with no --once or --times it publishes (at 1 Hz) until Ctrl-C."""
+    echo = Echo(fleet, "fleet/uav1/cmd/**", "--once")
+    proc = subprocess.Popen(
+        skyseal("pub", "fleet/uav1/cmd/land", "land now", "--keystore",
+                str(fleet.root), "--node", "gcs1", "--connect", f"tcp/127.0.0.1:{echo.port}",
+                "--mode", "peer", "--static-trust"),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        assert proc.stdout is not None
+        for _ in range(2):  # one second apart
+            assert proc.stdout.readline().startswith("publishing #")
+        assert proc.poll() is None
+        out, err = echo.stop(exits=True)
+        proc.send_signal(signal.SIGINT)
+        _, perr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0
+    assert "skyseal pub: stopped after" in perr
+    assert [d["data"] for d in documents(out)] == ["land now"]
+    assert "1 verified" in err
+
+
+def test_field_and_type_errors_are_one_line_before_any_zenoh_io(
+        fleet: KeystoreFleet, capsys: pytest.CaptureFixture[str]) -> None:
+    from skyseal.cli import main  # noqa: PLC0415 - the command's own entry point
+
+    node = ["--keystore", str(fleet.root), "--node", "uav1", "--static-trust",
+            "--listen", f"tcp/127.0.0.1:{free_port()}"]
+    cases = {
+        ("echo", "fleet/uav1/cmd/**", "--type", "px4_msgs/TrajectorySetpoint", "--field",
+         "posit"): "skyseal: --field posit: px4_msgs/msg/TrajectorySetpoint has no field "
+                   "'posit' (fields: timestamp, position, velocity, acceleration, jerk, yaw, "
+                   "yawspeed)",
+        ("echo", "fleet/uav1/cmd/**", "--type", "nosuch_msgs/Thing"):
+            "skyseal: --type: ROS package 'nosuch_msgs' is not installed (no module "
+            "nosuch_msgs.msg)",
+        ("pub", "fleet/uav1/cmd/x", "px4_msgs/VehicleCommand", "{}", "--type",
+         "px4_msgs/VehicleCommand"): "skyseal: the type is given twice: "
+                                     "'px4_msgs/VehicleCommand' and --type px4_msgs/VehicleCommand",
+        ("pub", "fleet/uav1/cmd/x"): "skyseal: give DATA (text), - to read it from stdin, or "
+                                     "--file PATH",
+    }
+    for argv, message in cases.items():
+        capsys.readouterr()
+        assert main([*argv, *node]) == 2
+        out, err = capsys.readouterr()
+        assert out == ""
+        assert err.strip() == message
