@@ -12,6 +12,7 @@ import argparse
 import json
 import sys
 from dataclasses import asdict
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from skyseal.cli import CliError
@@ -59,8 +60,6 @@ def _options(args: argparse.Namespace) -> FlightDemo:
     Raises:
         CliError: a duration under 10 s; ``--suite`` not an encrypting ed25519 suite.
     """
-    from pathlib import Path  # noqa: PLC0415
-
     from skyseal.crypto import EnvelopeValueError, Family, suite_by_name  # noqa: PLC0415 - the CLI starts without loading the crypto and ROS stacks
     from skyseal.lab import FlightDemo  # noqa: PLC0415 - the CLI starts without loading the crypto and ROS stacks
 
@@ -73,10 +72,30 @@ def _options(args: argparse.Namespace) -> FlightDemo:
     if not suite.encrypted or suite.family is not Family.ED25519:
         # the demo's fleet has ed25519 identities; its setpoints are sealed
         raise CliError(f"--suite must be ed25519 or ed25519-stream, not {suite.name}")
-    quiet = args.json
-    return FlightDemo(duration=args.duration, out=Path(args.out) if args.out else None,
-                      mavlink=args.mavlink, suite=suite.name,
-                      progress=(lambda m: None) if quiet else (lambda m: print(m, flush=True)))
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        _check_out(out)
+    # --json: stdout is the report alone; progress goes to stderr
+    stream = sys.stderr if args.json else sys.stdout
+    return FlightDemo(duration=args.duration, out=out, mavlink=args.mavlink, suite=suite.name,
+                      progress=lambda m: print(m, file=stream, flush=True))
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a file or holds an earlier run, with what to do instead.
+
+    Raises:
+        CliError: see above.
+    """
+    import shlex  # noqa: PLC0415
+
+    from skyseal.lab._flight import earlier_run  # noqa: PLC0415 - the CLI starts light
+
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: not a directory; pass a directory (new or empty)")
+    if found := earlier_run(out):
+        raise CliError(f"--out {out} holds an earlier demo run ({', '.join(found)}): pass "
+                       f"another --out DIR, or remove it first: rm -r {shlex.quote(str(out))}")
 
 
 def _flight(args: argparse.Namespace) -> int:
@@ -88,6 +107,10 @@ def _flight(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=1))
     else:
         print(format_flight_report(report))
+    if report.get("interrupted"):
+        print(f"skyseal: demo interrupted while {report['stage']}; partial report in "
+              f"{report['out']}/report.json", file=sys.stderr)
+        return 130
     failed = report["attacks_accepted"] or report["legit_rejected"]
     if failed:
         print("skyseal demo: FAILED", file=sys.stderr)
@@ -102,9 +125,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "and the simulated PX4 vehicle as separate processes; fly a square with "
                     "50 Hz TrajectorySetpoints from the ground station while attackers inject "
                     "forged, replayed, tampered, re-addressed, unauthorized and malformed "
-                    "samples. Prints progress, then a table; writes report.json and flight.png "
-                    "to --out. Exits 1 if any attack reached /fmu/in or a legitimate command "
-                    "did not. --local runs the quick in-process round trip instead.",
+                    "samples. Prints progress (on stderr with --json), then a table; writes "
+                    "report.json and flight.png to --out. Exits 1 if any attack reached "
+                    "/fmu/in or a legitimate command did not; on Ctrl-C it stops every "
+                    "process, writes the partial report (\"interrupted\": true) and exits "
+                    "130. --local runs the quick in-process round trip instead.",
         epilog="examples:\n  skyseal demo\n  skyseal demo --duration 15 --out /tmp/demo\n"
                "  skyseal demo --suite ed25519-stream\n"
                "  skyseal demo --local --json\n",
@@ -112,8 +137,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--duration", type=float, default=30.0, metavar="S",
                    help="seconds of flight (default 30)")
     p.add_argument("--out", metavar="DIR", help="where to write report.json, flight.png, logs "
-                                                "and the temporary keystore (default: a new "
-                                                "temporary directory)")
+                                                "and the temporary keystore: a new or empty "
+                                                "directory, not one an earlier run wrote "
+                                                "(default: a new temporary directory)")
     p.add_argument("--mavlink", action="store_true",
                    help="fly the vehicle's MAVLink face through the gateway's signed MAVLink "
                         "route instead of ROS 2")

@@ -56,17 +56,27 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from skyseal.flight._record import read_flight_record
 from skyseal.lab._attacks import ATTACKS, Attackers, expected_reason
 from skyseal.lab._baseline import RELAY_KEYEXPR
 from skyseal.lab._baseline import RELAY_TOPIC as PLAIN_RELAY_TOPIC
 from skyseal.lab._baseline import TOPIC as BASELINE_TOPIC
 from skyseal.lab._fleet import keystore_fleet, link_configs, write_config
-from skyseal.lab._flight_report import failsafe, plot, rejections, tracking
+from skyseal.lab._flight_report import (
+    FlightPicture,
+    failsafe,
+    flew_offboard,
+    per_second,
+    plot,
+    rejections,
+    tracking,
+)
 from skyseal.lab._net import free_port
 from skyseal.lab._procs import ProcessGroup
 from skyseal.lab._stats import nan_to_none, pct
 
-__all__ = ["FlightDemo", "commanded", "run_flight_demo", "with_suite"]
+__all__ = ["DEMO_ENTRIES", "FlightDemo", "commanded", "earlier_run", "run_flight_demo",
+           "with_suite"]
 
 UAV = "uav1"
 CMD = f"fleet/{UAV}/cmd"
@@ -138,9 +148,31 @@ class FlightDemo:
     progress: Callable[[str], None] = field(default=lambda m: print(m, file=sys.stderr))
 
 
+DEMO_ENTRIES = ("keys", "zenoh", "logs", "gateway.toml", "report.json", "flight.png")
+"""What a demo run writes into its ``out`` directory."""
+
+
+def earlier_run(out: Path) -> list[str]:
+    """The entries of :data:`DEMO_ENTRIES` that ``out`` already holds (an earlier run's)."""
+    return [name for name in DEMO_ENTRIES if (out / name).exists()]
+
+
 def run_flight_demo(opts: FlightDemo) -> dict[str, Any]:
-    """Run the demo; returns the JSON report (also written to ``out/report.json``)."""
+    """Run the demo; returns the JSON report (also written to ``out/report.json``).
+
+    The report has ``"interrupted": true`` when Ctrl-C stopped the run: it holds
+    what was measured until then.
+
+    Raises:
+        FileExistsError: ``opts.out`` holds an earlier run (:func:`earlier_run`); a
+            run never mixes its keys, logs and report with another's.
+        NotADirectoryError: ``opts.out`` exists and is not a directory.
+    """
     out = opts.out or Path(tempfile.mkdtemp(prefix="skyseal-demo-"))
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out} is not a directory")
+    if found := earlier_run(out):
+        raise FileExistsError(f"{out} holds an earlier demo run ({', '.join(found)})")
     out.mkdir(parents=True, exist_ok=True)
     return _Flight(opts, out).run()
 
@@ -160,8 +192,10 @@ class _Flight:
         self.legit_sent: dict[int, float] = {}  # setpoint timestamp -> sent at (wall s)
         self.legit_cmds: set[int] = set()
         self.arrived: dict[int, float] = {}  # legit timestamp -> arrival at /fmu/in (wall s)
-        self.baseline_ms: list[float] = []  # plain rclpy setpoints: stamp -> monitor, ms
-        self.relay_ms: list[float] = []  # plain Zenoh -> relay setpoints: stamp -> monitor, ms
+        # (arrival wall s, ms stamp -> monitor) of the baselines' setpoints
+        self.baseline_ms: list[tuple[float, float]] = []  # plain rclpy
+        self.relay_ms: list[tuple[float, float]] = []  # plain Zenoh -> rclpy relay
+        self.probes: set[int] = set()  # the link check's setpoint stamps (not counted)
         self.plain_put: Callable[[bytes], None] | None = None  # the plain relay's source
         self.flying_window = (math.inf, -math.inf)  # wall s: the mission's setpoint stream
         self.foreign: list[dict[str, Any]] = []  # messages at /fmu/in nobody legit sent
@@ -169,7 +203,14 @@ class _Flight:
         self.attack_times: list[tuple[float, str]] = []
         self.flown: list[tuple[float, float, float, float]] = []  # wall time, x, y, z
         self.cmd_path: list[tuple[float, float, float, float]] = []
-        self.status: list[tuple[float, int, int]] = []  # wall time, nav_state, arming_state
+        # wall time, nav_state, arming_state, failsafe
+        self.status: list[tuple[float, int, int, bool]] = []
+        self.stopped_at: float | None = None  # wall s: the mission's last setpoint
+        self.sim_log = out / "logs" / "sim.log"
+        # the MAVLink face's flight record: each setpoint's arrival, the vehicle's state
+        self.record_path = out / "logs" / "vehicle-record.jsonl"
+        self.stage = "provisioning"  # where an interrupted run stopped
+        self.interrupted = False
         self.gateway_metrics: dict[str, Any] = {}
         self.t0 = 0.0
         self.warmup = 0
@@ -215,7 +256,20 @@ class _Flight:
     # --- run ----------------------------------------------------------------------
 
     def run(self) -> dict[str, Any]:
-        self.provision()
+        """Provision, start the processes, fly, report. Ctrl-C (KeyboardInterrupt) at any
+        point stops every process and still writes the report of what was measured so
+        far, marked ``"interrupted": true`` (a second Ctrl-C while it is written ends
+        the demo without one)."""
+        try:
+            self.provision()
+            self.stage = "starting processes"
+            self.start_and_fly()
+        except KeyboardInterrupt:
+            self.interrupted = True
+            self.say(f"demo: interrupted while {self.stage}; writing the partial report")
+        return self.report()
+
+    def start_and_fly(self) -> None:
         env = dict(os.environ)
         env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
         env["PYTHONUNBUFFERED"] = "1"
@@ -237,40 +291,43 @@ class _Flight:
                 self.mav_port = free_port(udp=True)
                 # as `skyseal keys mavlink-key uav1` makes it (gateway and vehicle share it)
                 self.mav_key = self.keystore.create_mavlink_key(UAV)
+                # the vehicle records each setpoint's arrival: the MAVLink face's /fmu/in
                 sim_argv = ["--mavlink", f"udpin:127.0.0.1:{self.mav_port}",
-                            "--mavlink-key-file", str(self.mav_key)]
+                            "--mavlink-key-file", str(self.mav_key),
+                            "--record", str(self.record_path)]
                 where = f"MAVLink face on udp 127.0.0.1:{self.mav_port}, signing required"
             else:
                 sim_argv = _SIM_ARGS(self.domain)
                 where = f"ROS 2 domain {self.domain}"
-            self.sim_log = logs / "sim.log"
             procs.start("sim", [*py, "sim", *sim_argv], ready=_SIM_READY, log=self.sim_log,
                         env=env)
             self.say(f"demo: simulated PX4 vehicle ({where})")
             procs.start("gateway", [*py, "gateway", "--config", str(self.gateway_toml())],
                         ready=r"ready", log=logs / "gateway.log", env=env)
-            if not self.opts.mavlink:
-                plain = str(self.zenoh_dir / f"{PLAIN}.toml")
-                procs.start("relay", [
-                    sys.executable, "-m", "skyseal.lab._plain_relay",
-                    "--domain-id", str(self.domain), "--keyexpr", RELAY_KEYEXPR,
-                    "--topic", PLAIN_RELAY_TOPIC, "--session", plain],
-                    ready=r"^ready$", log=logs / "relay.log", env=env)
-                procs.start("baseline", [
-                    sys.executable, "-m", "skyseal.lab._baseline",
-                    "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
-                    ready=r"ready", log=logs / "baseline.log", env=env)
-                self.say("demo: baselines up (for the added latency): a plain Zenoh -> rclpy "
-                         "relay through the same router, and a plain rclpy publisher")
+            # both faces: the added latency is over the same baselines (module docstring)
+            plain = str(self.zenoh_dir / f"{PLAIN}.toml")
+            procs.start("relay", [
+                sys.executable, "-m", "skyseal.lab._plain_relay",
+                "--domain-id", str(self.domain), "--keyexpr", RELAY_KEYEXPR,
+                "--topic", PLAIN_RELAY_TOPIC, "--session", plain],
+                ready=r"^ready$", log=logs / "relay.log", env=env)
+            procs.start("baseline", [
+                sys.executable, "-m", "skyseal.lab._baseline",
+                "--domain-id", str(self.domain), "--rate-hz", str(self.opts.rate_hz)],
+                ready=r"ready", log=logs / "baseline.log", env=env)
+            self.say("demo: baselines up (for the added latency): a plain Zenoh -> rclpy "
+                     "relay through the same router, and a plain rclpy publisher")
             self.say("demo: gateway up (Zenoh -> verify -> "
                      + ("signed MAVLink 2)" if self.opts.mavlink else "ROS 2 /fmu/in)"))
+            self.stage = "checking the link"
             self.fly()
-        return self.report()
+            self.stage = "stopping the processes"
+        self.stage = "done"
 
     def fly(self) -> None:
         from skyseal.transport import SecureNode, Session, SessionConfig  # noqa: PLC0415
 
-        monitor: Any = contextlib.nullcontext() if self.opts.mavlink else _Monitor(self)
+        monitor = _Monitor(self)  # /fmu/in (ROS face) and the baselines (both faces)
         self.try_outsider_link()
         ground_link = SessionConfig.from_file(self.zenoh_dir / "gcs1.toml")
         self.relay_link = SessionConfig.from_file(self.zenoh_dir / f"{RELAY}.toml")
@@ -279,7 +336,7 @@ class _Flight:
             sess = stack.enter_context(Session(ground_link))
             relay = stack.enter_context(Session(self.relay_link))
             # the plain relay's source: this process, its own link of the same router
-            self.plain_put = None if self.opts.mavlink else stack.enter_context(Session(
+            self.plain_put = stack.enter_context(Session(
                 SessionConfig.from_file(self.zenoh_dir / f"{PLAIN}.toml"))).publisher(
                     RELAY_KEYEXPR, block=True, priority="real_time").put
             trust, policies = self.keystore.trust(), self.keystore.policies()
@@ -327,6 +384,7 @@ class _Flight:
         spy = relay.subscribe(f"{CMD}/**", attackers.capture)  # the attacker's capture
         period = 1.0 / self.opts.rate_hz
         last_ts = self.link_check(sp_pub, sp_type, from_data)
+        self.stage = "flying"
         self.t0 = time.time()
         self.flying_window = (self.t0, self.t0 + self.opts.duration)
         next_at = time.monotonic()
@@ -345,7 +403,7 @@ class _Flight:
                                           "jerk": [math.nan] * 3, "yaw": 0.0,
                                           "yawspeed": math.nan})
                 with self.lock:
-                    self.legit_sent[ts] = time.time()
+                    self.legit_sent[ts] = self.stopped_at = time.time()
                     self.cmd_path.append((t, x, y, z))
                 sp_pub.put(sp_type.serialize(msg))
                 # a setpoint stream first, then offboard + arm, re-sent each second (like a
@@ -376,6 +434,7 @@ class _Flight:
                         "jerk": [math.nan] * 3, "yaw": 0.0, "yawspeed": math.nan})))
                 next_at += period
                 time.sleep(max(0.0, next_at - time.monotonic()))
+        self.stage = "watching the failsafe"
         self.say("demo: setpoints stopped; the vehicle's offboard-loss failsafe takes over")
         time.sleep(2.5)  # let in-flight samples land, the failsafe show and metrics arrive
         spy.close()
@@ -403,10 +462,10 @@ class _Flight:
         time.sleep(0.3)  # stragglers of the check land before counting starts
         with self.lock:
             self.warmup = len(probes)
-            if not self.opts.mavlink:  # over MAVLink the gateway's counters include them
-                for p in probes:
-                    self.legit_sent.pop(p, None)
-                    self.arrived.pop(p, None)
+            self.probes = probes
+            for p in probes:
+                self.legit_sent.pop(p, None)
+                self.arrived.pop(p, None)
         self.say(f"demo: link up after {len(probes)} probe setpoint(s)")
         return ts
 
@@ -431,8 +490,13 @@ class _Flight:
     def progress_line(self, t: float) -> str:
         with self.lock:
             sent = len(self.legit_sent)
-            got = len(self.arrived)
             attacks = sum(self.attempts.values())
+            if self.opts.mavlink:
+                # the vehicle's record is read after the flight; meanwhile the gateway's
+                # signed metrics say what it handed on (about a second old)
+                return (f"demo: t={t:5.1f}s legit {sent} sent, {self.gateway_sent()} "
+                        f"setpoints handed on to MAVLink by the gateway, attacks {attacks}")
+            got = len(self.arrived)
             bad = len(self.foreign)
             pos = self.flown[-1][1:] if self.flown else (math.nan, math.nan, math.nan)
         return (f"demo: t={t:5.1f}s legit {got}/{sent} delivered, attacks {attacks} "
@@ -458,7 +522,8 @@ class _Flight:
 
         st = message_type("px4_msgs/msg/VehicleStatus").deserialize(m.payload)
         with self.lock:
-            self.status.append((time.time(), int(st.nav_state), int(st.arming_state)))
+            self.status.append((time.time(), int(st.nav_state), int(st.arming_state),
+                                bool(st.failsafe)))
 
     def on_metrics(self, m: Any) -> None:
         try:
@@ -470,16 +535,56 @@ class _Flight:
 
     # --- report -------------------------------------------------------------------
 
-    def report(self) -> dict[str, Any]:
+    def read_vehicle_record(self) -> None:
+        """Over MAVLink the vehicle's flight record plays the ROS monitor's part: each
+        setpoint that reached the face, by its stamp (``time_boot_ms`` is the setpoint's
+        PX4 timestamp // 1000), with the moment its datagram arrived, and the vehicle's
+        state (track and status). A stamp the ground station did not send, or one that
+        arrived twice, is a message that reached the vehicle and is not legitimate."""
+        rec = read_flight_record(self.record_path)
         with self.lock:
+            by_ms = {(ts // 1000) & 0xFFFFFFFF: ts for ts in self.legit_sent
+                     if ts not in self.legit_cmds}
+            probes = {(ts // 1000) & 0xFFFFFFFF for ts in self.probes}
+            for ms, at_us in rec.setpoints:
+                ts = by_ms.get(ms)
+                if ts is not None and ts not in self.arrived:
+                    self.arrived[ts] = at_us / 1e6
+                elif ms not in probes:
+                    self.foreign.append({"kind": "setpoint", "time_boot_ms": ms, "x": math.nan,
+                                         "t": round(at_us / 1e6 - self.t0, 3)})
+            self.flown = [(st.at_us / 1e6, *st.position) for st in rec.states]
+            self.status = [(st.at_us / 1e6, st.nav_state, st.arming_state, st.failsafe)
+                           for st in rec.states]
+        self.record_unreadable = rec.unreadable
+
+    def report(self) -> dict[str, Any]:
+        """The JSON report (also ``out/report.json``) and the picture (``out/flight.png``)."""
+        with self.lock:
+            if not self.t0:  # interrupted before the mission: only link-check probes so far
+                self.legit_sent.clear()
+                self.arrived.clear()
+                self.t0 = time.time()
+        if self.opts.mavlink:
+            self.read_vehicle_record()
+        with self.lock:
+            sp_sent = [ts for ts in self.legit_sent if ts not in self.legit_cmds]
             sent = len(self.legit_sent)
             delivered = len(self.arrived)
             lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000 for ts in self.arrived)
             # added latency: setpoints only, like the baseline (commands are few and late)
-            sp_lat = sorted((self.arrived[ts] - self.legit_sent[ts]) * 1000
-                            for ts in self.arrived if ts not in self.legit_cmds)
-            base = sorted(self.baseline_ms)
-            relay = sorted(self.relay_ms)
+            # (mission time it was sent, ms): the per-second latency is by sending second
+            sp_rows = sorted((self.legit_sent[ts] - self.t0,
+                              (self.arrived[ts] - self.legit_sent[ts]) * 1000)
+                             for ts in self.arrived if ts not in self.legit_cmds)
+            sp_lat = sorted(ms for _, ms in sp_rows)
+            base = sorted(ms for _, ms in self.baseline_ms)
+            relay = sorted(ms for _, ms in self.relay_ms)
+            per_s = {"skyseal": per_second(sp_rows),
+                     "relay": per_second([(at - ms / 1000 - self.t0, ms)
+                                          for at, ms in self.relay_ms]),
+                     "rclpy": per_second([(at - ms / 1000 - self.t0, ms)
+                                          for at, ms in self.baseline_ms])}
             gateway_doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
             # the gateway's document (every second) carries its node's counters too; the
             # node's own metrics document comes only every 5 s
@@ -488,6 +593,8 @@ class _Flight:
             flown = self.mission_time(self.flown)
             status = self.mission_time(self.status)
             errors = tracking(self.cmd_path, flown)
+            stopped = (self.stopped_at - self.t0 if self.stopped_at is not None
+                       else self.opts.duration)
 
         def q(p: float, xs: list[float] = lat) -> float | None:
             """The report's percentile rule: a sample, never interpolated; None for none."""
@@ -498,8 +605,14 @@ class _Flight:
 
         with self.lock:
             missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
-                             if ts not in self.arrived)
+                             if ts not in self.arrived and ts not in self.legit_cmds)
+            if not self.opts.mavlink:  # over MAVLink commands are counted by the gateway
+                missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
+                                 if ts not in self.arrived)
             attempts = dict(self.attempts)
+            accepted_attacks = len(self.foreign)
+            foreign = list(self.foreign)
+            attack_times = list(self.attack_times)
         expected: dict[str, int] = {}
         for kind, n in attempts.items():
             reason = expected_reason(kind, self.opts.suite)
@@ -507,42 +620,48 @@ class _Flight:
         unexpected = {r: n - expected.get(r, 0) for r, n in rejected.items()
                       if n > expected.get(r, 0)}
         face = "ros2"
-        accepted_attacks = len(self.foreign)
-        flew: bool | None = None
+        source = "vehicle_status_v1 over the gateway's status route"
         if self.opts.mavlink:
             face = "mavlink"
-            with self.lock:
-                routes = gateway_doc.get("routes", {})
-                handed = sum(int(routes.get(n, {}).get(k, 0)) for n in ("setpoint", "command")
-                             for k in ("accepted", "clamped"))
-                # every envelope the gateway let through to MAVLink; more than we sent
-                # would be an attack that got through
-                delivered = min(handed, sent)
-                accepted_attacks = max(0, handed - sent)
-                missing = []
-            text = self.sim_log.read_text(encoding="utf-8", errors="replace")
-            flew = " armed OFFBOARD" in text
-            errors = {"mean": None, "max": None, "samples": 0}
-            status = []
+            source = f"the vehicle's flight record ({self.record_path.name})"
+            # setpoints are counted at the vehicle (its record); the commands by the
+            # gateway's command route (MAVLink commands carry no stamp of ours): more
+            # handed on than sent would be an attack that got through
+            command = gateway_doc.get("routes", {}).get("command", {})
+            handed = int(command.get("accepted", 0)) + int(command.get("clamped", 0))
+            cmds_sent = len(self.legit_cmds)
+            delivered += min(handed, cmds_sent)
+            accepted_attacks += max(0, handed - cmds_sent)
+        flew, flew_by = flew_offboard(status, source)
+        fs = failsafe(status, stopped)
         report: dict[str, Any] = {
             "face": face,
             "duration_s": self.opts.duration,
+            "interrupted": self.interrupted,
+            "stage": self.stage,
             "link_check_setpoints": self.warmup,
             "legit_sent": sent,
+            "legit_setpoints_sent": len(sp_sent),
             "legit_delivered": delivered,
             "legit_rejected": sent - delivered,
             "legit_missing_at_s": missing[:20],
             "rejections_beyond_attacks": unexpected,
-            "attack_attempts": dict(self.attempts),
-            "attacks_total": sum(self.attempts.values()),
+            "attack_attempts": attempts,
+            "attacks_total": sum(attempts.values()),
             "attacks_accepted": accepted_attacks,
             # an outsider without a link certificate, refused by mutual TLS (of 3 tries)
             "outsider_links_refused": self.link_refused,
             "vehicle_flew_offboard": flew,
-            "accepted_attack_samples": self.foreign[:10],
+            "vehicle_flew_offboard_by": flew_by,
+            "accepted_attack_samples": [nan_free(f) for f in foreign[:10]],
             "rejected_at_gateway": rejected,
             "gateway_decisions": gateway_doc,
-            "latency_ms": {"p50": q(50), "p99": q(99), "max": lat[-1] if lat else None},
+            # ground station's stamp -> arrival at /fmu/in (ROS face: the monitor) or at the
+            # vehicle's MAVLink face (its flight record): commands included on ROS, setpoints
+            # only over MAVLink
+            "latency_ms": {"p50": q(50), "p99": q(99), "max": lat[-1] if lat else None,
+                           "samples": len(lat)},
+            "latency_per_s": per_s,
             "suite": self.opts.suite,
             # the same Zenoh topology (a router link in, a client out to ROS 2) into the same
             # monitor, unsealed and unchecked: a plain Zenoh -> rclpy relay, same run
@@ -562,17 +681,32 @@ class _Flight:
             "added_over_rclpy_ms": {"p50": minus(q(50, sp_lat), q(50, base)),
                                     "p99": minus(q(99, sp_lat), q(99, base))},
             "tracking_error_m": errors,
-            "failsafe": failsafe(status, self.opts.duration),
-            "vehicle_log": str(getattr(self, "sim_log", "")),
+            "failsafe": fs,
+            "vehicle_log": str(self.sim_log),
             "out": str(self.out),
         }
+        if self.opts.mavlink:
+            report["vehicle_record"] = str(self.record_path)
+            report["vehicle_record_unreadable_lines"] = getattr(self, "record_unreadable", 0)
         with self.lock:
-            cmd_path, attack_times = list(self.cmd_path), list(self.attack_times)
-            flown_plot = [f for f in self.mission_time(self.flown) if f[0] >= 0]
-        plot(self.out / "flight.png", cmd_path, flown_plot, attack_times)
+            cmd_path = list(self.cmd_path)
+            flown_plot = [f for f in flown if f[0] >= 0]
+        pic = FlightPicture(
+            cmd=cmd_path, flown=flown_plot, attacks=attack_times,
+            reasons={k: expected_reason(k, self.opts.suite) for k in attempts},
+            rejected=rejected, accepted=[(f["t"], str(f["kind"])) for f in foreign],
+            latency=per_s, stopped_at=fs["setpoints_stopped_at_s"] if self.stopped_at else None,
+            failsafe_at=fs["failsafe_at_s"],
+            to="the vehicle's MAVLink face" if self.opts.mavlink else "/fmu/in")
+        plot(self.out / "flight.png", pic)
         report["plot"] = str(self.out / "flight.png")
         (self.out / "report.json").write_text(json.dumps(report, indent=1), encoding="utf-8")
         return report
+
+
+def nan_free(doc: dict[str, Any]) -> dict[str, Any]:
+    """``doc`` with float NaN values as ``None`` (strict JSON has no NaN)."""
+    return {k: nan_to_none(v) for k, v in doc.items()}
 
 
 # --- the monitor: what reaches the vehicle's /fmu/in topics --------------------------
@@ -613,14 +747,14 @@ class _Monitor:
         if self._ros is not None:
             self._ros.close()
 
-    def _baseline(self, into: list[float], msg: Any) -> None:
+    def _baseline(self, into: list[tuple[float, float]], msg: Any) -> None:
         """A baseline's setpoint (plain rclpy, or the plain relay): its one-way latency,
         while the mission flies."""
         now = time.time()
         start, end = self.f.flying_window
         if start <= now <= end:
             with self.f.lock:
-                into.append((now - int(msg.timestamp) / 1e6) * 1000)
+                into.append((now, (now - int(msg.timestamp) / 1e6) * 1000))
 
     def _seen(self, kind: str, msg: Any) -> None:
         ts = int(msg.timestamp)
