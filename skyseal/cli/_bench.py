@@ -62,7 +62,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     c.add_argument("--quick", action="store_true", help="3 rounds, smaller batches")
     c.add_argument("--json", action="store_true", help="print JSON instead of the table")
     c.add_argument("--check", action="store_true",
-                   help="exit 1 when a target of the foundation issue is missed")
+                   help="exit 1 when a target is missed (setpoint, ed25519: >= 5x faster than "
+                        "the earlier scheme, <= 1.3x the raw primitives; ed25519-stream "
+                        "receiver <= 1.3x its AES-GCM open)")
     c.set_defaults(func=_crypto)
     t = bsub.add_parser(
         "transport", help="latency and throughput of SecureNode vs plain Zenoh, two processes",
@@ -91,7 +93,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     t.add_argument("--quick", action="store_true", help="fewer pings, shorter and fewer rounds")
     t.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     t.add_argument("--check", action="store_true",
-                   help="exit 1 when a target of the transport issue is missed")
+                   help="exit 1 when a target is missed (ed25519, worker and inline: setpoint "
+                        "p99 <= +250 us over zenoh at 50 Hz; >= 10,000 setpoints/s and 1 MiB "
+                        "frames >= 0.5x zenoh's rate, no loss)")
     t.set_defaults(func=_transport)
     g = bsub.add_parser(
         "gateway", help="Zenoh → gateway → ROS 2 latency and zero-loss rate vs a plain "
@@ -119,8 +123,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "(one gateway route each)")
     g.add_argument("--json", action="store_true", help="print JSON instead of the tables")
     g.add_argument("--check", action="store_true",
-                   help="exit 1 when a target is missed (issue 11's over the plain relay, "
-                        "the first gateway issue's over rclpy)")
+                   help="exit 1 when a target is missed (at 50 Hz, added over the plain "
+                        "relay: p50 <= +250 us, p99 <= +500 us; zero loss up to the relay's "
+                        "highest zero-loss rate; p99 added over plain rclpy <= 1 ms)")
     g.set_defaults(func=_gateway)
     f = bsub.add_parser(
         "flood", help="a 50 Hz setpoint stream through router -> gateway -> ROS 2 under flood",

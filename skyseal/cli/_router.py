@@ -36,6 +36,12 @@ def _cmd_router(args: argparse.Namespace) -> int:
     from skyseal.transport import SessionConfig, TransportError  # noqa: PLC0415
     from skyseal.transport._router import Router, run_router  # noqa: PLC0415
 
+    tls = [ep for ep in args.listen or () if ep.partition("/")[0] in ("tls", "quic")]
+    if tls:
+        raise CliError(f"--listen {tls[0]}: a tls/ or quic/ listener needs certificates, which "
+                       "--listen cannot give: use --config FILE (router.json5 from `skyseal keys "
+                       "zenoh-config --help`)")
+
     def factory() -> Router:
         if args.config:
             return Router.from_file(args.config)

@@ -1,0 +1,248 @@
+"""What every ``skyseal`` command shares, run as the installed console script.
+
+Connect and listen failures are one line naming the endpoint (never Zenoh's
+Rust source locations); Ctrl-C while the command modules are still being
+imported is ``skyseal: interrupted`` and status 130; ``--version``; help text
+that speaks of the product.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+from skyseal.cli import _parser
+from skyseal.lab import free_port, keystore_fleet
+
+SKYSEAL = str(Path(sys.executable).with_name("skyseal"))
+"""The console script pip made from ``[project.scripts]`` (what a user runs)."""
+
+GRANTS = """
+[[grant]]
+role = "gcs"
+publish = ["fleet/**"]
+
+[[grant]]
+role = "uav"
+subscribe = ["fleet/**"]
+"""
+
+
+def env(**extra: str) -> dict[str, str]:
+    e = {k: v for k, v in os.environ.items()
+         if k not in ("SKYSEAL_KEYSTORE", "SKYSEAL_PASSPHRASE")}
+    e.update(PYTHONUNBUFFERED="1", **extra)
+    return e
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([SKYSEAL, *args], capture_output=True, text=True, timeout=90,
+                          env=env(), check=False)
+
+
+def one_line_error(r: subprocess.CompletedProcess[str], *needles: str) -> str:
+    """The single stderr line of a failed command, holding every needle."""
+    err = r.stderr.strip()
+    assert r.returncode == 2, (r.returncode, r.stdout, r.stderr)
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith("skyseal: "), err
+    for raw in (".rs:", "Traceback", "Unable to connect"):
+        assert raw not in err, err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("global") / "fleet"
+    return keystore_fleet(root, (("gcs1", "gcs"), ("uav1", "uav")), grants=GRANTS).root
+
+
+@pytest.fixture
+def busy() -> Iterator[str]:
+    """A loopback TCP endpoint that is bound and listening (its port is in use)."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    yield f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    s.close()
+
+
+def node(fleet: Path, name: str) -> tuple[str, ...]:
+    return ("--keystore", str(fleet), "--node", name, "--static-trust")
+
+
+# --- connect and listen failures ---------------------------------------------------------
+
+
+def test_nothing_listening(fleet: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = run("echo", "fleet/**", *node(fleet, "uav1"), "--connect", ep)
+    assert one_line_error(r) == (f"skyseal: cannot connect to {ep}: nothing is listening there "
+                                 "(is the router running? is this its address?)")
+    r = run("pub", "fleet/uav1/cmd/x", "hi", *node(fleet, "gcs1"), "--connect", ep)
+    one_line_error(r, f"cannot connect to {ep}: nothing is listening there")
+
+
+def test_tls_endpoint_without_certificates(fleet: Path) -> None:
+    ep = f"tls/127.0.0.1:{free_port()}"
+    r = run("pub", "fleet/uav1/cmd/x", "hi", *node(fleet, "gcs1"), "--connect", ep)
+    one_line_error(r, f"cannot connect to {ep}: no TLS configured")
+    r = run("echo", "fleet/**", *node(fleet, "uav1"), "--listen", ep)
+    one_line_error(r, f"cannot listen on {ep}: no TLS certificate and private key")
+    ep = f"quic/127.0.0.1:{free_port()}"
+    r = run("echo", "fleet/**", *node(fleet, "uav1"), "--listen", ep)
+    one_line_error(r, f"cannot listen on {ep}: no TLS certificate and private key")
+
+
+def test_busy_listen_port(fleet: Path, busy: str) -> None:
+    r = run("echo", "fleet/**", *node(fleet, "uav1"), "--listen", busy)
+    one_line_error(r, f"cannot listen on {busy}: the port is in use")
+    r = run("router", "--listen", busy)
+    one_line_error(r, f"cannot listen on {busy}: the port is in use")
+
+
+def test_malformed_endpoints(fleet: Path) -> None:
+    r = run("pub", "fleet/uav1/cmd/x", "hi", *node(fleet, "gcs1"), "--connect", "tcp/127.0.0.1")
+    one_line_error(r, "tcp/127.0.0.1: no port")
+    r = run("echo", "fleet/**", *node(fleet, "uav1"), "--listen", "bogus/127.0.0.1:1")
+    one_line_error(r, "bogus/127.0.0.1:1: unknown protocol 'bogus'")
+    r = run("router", "--listen", "tcp/127.0.0.1:70000")
+    one_line_error(r, "tcp/127.0.0.1:70000: '70000' is not a port")
+
+
+def test_router_tls_listen_needs_a_config() -> None:
+    ep = f"tls/127.0.0.1:{free_port()}"
+    err = one_line_error(run("router", "--listen", ep), f"--listen {ep}", "--config FILE")
+    hint = re.search(r"`(skyseal [^`]+)`", err)
+    assert hint is not None, err
+    assert run(*hint.group(1).split()[1:]).returncode == 0  # the hint runs as printed
+
+
+def test_keyservice_client_with_nothing_listening(fleet: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    r = run("keyservice", "--keystore", str(fleet), "--mode", "client", "--connect", ep)
+    one_line_error(r, f"cannot connect to {ep}: nothing is listening there")
+
+
+def test_gateway_with_nothing_listening(fleet: Path, tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    config = tmp_path / "gateway.toml"
+    config.write_text(f"""
+[node]
+keystore = "{fleet}"
+name = "uav1"
+[session]
+mode = "client"
+connect = ["{ep}"]
+[ros]
+domain_id = 0
+[[route]]
+name = "cmd"
+direction = "inbound"
+keyexpr = "fleet/${{name}}/cmd/vehicle_command"
+topic = "/fmu/in/vehicle_command"
+type = "px4_msgs/msg/VehicleCommand"
+roles = ["gcs"]
+[route.allowed_commands]
+gcs = ["VEHICLE_CMD_NAV_LAND"]
+""")
+    r = run("gateway", "--config", str(config))
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert all(line.startswith("skyseal gateway: warning: ") for line in err[:-1]), err
+    assert err[-1] == (f"skyseal: cannot connect to {ep}: nothing is listening there "
+                       "(is the router running? is this its address?)"), err
+
+
+# --- early Ctrl-C ------------------------------------------------------------------------
+
+
+def _interrupt_after(lines_after_main: int | None, delay: float) -> tuple[int, list[str]]:
+    """Start ``skyseal keys list`` on a missing keystore (status 2 once it ran), send
+    SIGINT once ``lines_after_main`` modules have been imported after ``main`` began
+    importing the command modules (``None``: after the first), then ``delay`` seconds more.
+
+    ``PYTHONPROFILEIMPORTTIME`` makes Python print one stderr line per import as it
+    finishes: the command modules are imported by ``main`` only, so the first
+    ``skyseal.cli._`` line says main is running. Returns the status and the stderr lines
+    that are not import-time lines."""
+    proc = subprocess.Popen([SKYSEAL, "keys", "list", "--keystore", "/nonexistent/skyseal"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env(PYTHONPROFILEIMPORTTIME="1"))
+    assert proc.stderr is not None
+    seen: list[str] = []
+    counted = -1  # imports since main began; -1: not yet
+    while True:
+        line = proc.stderr.readline()
+        if not line:
+            break
+        seen.append(line)
+        if counted < 0 and re.search(r"\|\s+skyseal\.cli\._", line):
+            counted = 0
+        elif counted >= 0:
+            counted += 1
+        if counted >= (lines_after_main or 0):
+            time.sleep(delay)
+            proc.send_signal(signal.SIGINT)
+            break
+    out, rest = proc.communicate(timeout=90)
+    del out
+    lines = [ln for ln in (*seen, *rest.splitlines()) if ln.strip()
+             and not ln.startswith("import time:")]
+    return proc.returncode, [ln.rstrip("\n") for ln in lines]
+
+
+@pytest.mark.parametrize(("after", "delay"), [(None, 0.0), (20, 0.0), (100, 0.0),
+                                              (None, 0.05), (None, 0.15)])
+def test_ctrl_c_while_the_command_modules_import(after: int | None, delay: float) -> None:
+    """The first case lands while ``main`` imports the command modules (they take a few
+    hundred ms), so it is an interruption; a later one may find the command done
+    (status 2, its own one-line error): never a traceback."""
+    rc, lines = _interrupt_after(after, delay)
+    assert not any("Traceback" in ln or "KeyboardInterrupt" in ln for ln in lines), lines
+    if after is None and delay == 0.0:
+        assert (rc, lines) == (130, ["skyseal: interrupted"])
+    else:
+        assert (rc, lines) == (130, ["skyseal: interrupted"]) or (
+            rc == 2 and len(lines) == 1 and lines[0].startswith("skyseal: ")), (rc, lines)
+
+
+# --- version and help ----------------------------------------------------------------------
+
+
+def test_version_is_the_installed_distributions() -> None:
+    r = run("--version")
+    assert (r.returncode, r.stdout, r.stderr) == (0, f"skyseal {metadata.version('skyseal')}\n",
+                                                  "")
+
+
+def _helps(parser: argparse.ArgumentParser, path: str) -> Iterator[tuple[str, str]]:
+    yield path, parser.format_help()
+    for action in parser._actions:  # argparse keeps its sub-parsers only here
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _helps(sub, f"{path} {name}")
+
+
+def test_help_speaks_of_the_product_not_of_issues() -> None:
+    """Every ``--help`` of every command and sub-command: no "issue 11", "the transport
+    issue", "issue's" (``keys issue`` and "issues certificates" are the product)."""
+    issue = re.compile(r"\bissue\s+\d+|\bissue's|\b(?:the|first|foundation|transport|gateway)"
+                       r"\s+issue\b(?!\s+(?:a|certificates?)\b)", re.IGNORECASE)
+    found = [(path, m.group(0)) for path, text in _helps(_parser(), "skyseal")
+             if (m := issue.search(" ".join(text.split()))) is not None]
+    assert found == []
+    assert issue.search("exit 1 when a target of the foundation issue is missed")  # can fail
