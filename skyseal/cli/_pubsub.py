@@ -185,7 +185,8 @@ def _pub(args: argparse.Namespace) -> int:
         raise CliError("--rate must be positive")
     if args.times is not None and args.times < 1:
         raise CliError("--times must be at least 1")
-    type_arg, data = pd.split_data(args.data, args.msg_type)
+    positionals = [a for a in (args.data, args.data2) if a is not None]
+    type_arg, data = pd.split_data(positionals, args.msg_type)
     mtype = pd.message_type(type_arg) if type_arg else None
     payload, ctype = pd.pub_payload(pd.read_data(data, args.file), mtype)
     suite = _suite_arg(args.suite)
@@ -315,9 +316,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                                    "on (or a revoked node) is refused, as receivers would.",
                        epilog=_EXAMPLES_PUB, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("keyexpr", metavar="KEYEXPR", help="exact key expression to publish on")
-    p.add_argument("data", metavar="[TYPE] DATA", nargs="*",
-                   help="text, or YAML fields with a type (as ros2 topic pub: TOPIC TYPE "
-                        "VALUES, or --type TYPE); - reads stdin")
+    p.add_argument("data", metavar="TYPE", nargs="?",
+                   help="ROS 2 message type, as ros2 topic pub's TOPIC TYPE VALUES (or --type); "
+                        "given alone, it is DATA unless it reads as a type name")
+    p.add_argument("data2", metavar="DATA", nargs="?",
+                   help="text, or the message's fields in YAML; - reads stdin")
     p.add_argument("--file", metavar="PATH", type=Path,
                    help="read DATA from this file (any bytes; YAML with a type)")
     p.add_argument("-r", "--rate", type=float, metavar="HZ", default=1.0,
@@ -330,8 +333,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--wait", type=float, default=0.5, metavar="S",
                    help="seconds to wait for routes before the first sample (default 0.5)")
     p.add_argument("--force", action="store_true",
-                   help="send even what the policy, a revocation or the router's access "
-                        "control will drop (e.g. to test a receiver's rejection)")
+                   help="send even what receivers reject under the policy or a revocation "
+                        "(e.g. to test a receiver's rejection)")
     p.add_argument("--suite", metavar="NAME",
                    help="sealing suite: default the node's per-message-signed one (ed25519, "
                         "p256 or pq); ed25519-stream (p256-stream, pq-stream) signs only the "

@@ -43,11 +43,8 @@ def split_data(args: list[str], type_option: str | None) -> tuple[str | None, st
     (``pkg/msg/Type`` or ``pkg/Type``) and ``--type`` is not given, else DATA.
 
     Raises:
-        CliError: more than two, or a TYPE positional as well as ``--type``.
+        CliError: a TYPE positional as well as ``--type``.
     """
-    if len(args) > 2:
-        raise CliError(f"pub takes KEYEXPR [TYPE] [DATA]; got {len(args) + 1} arguments "
-                       "(quote DATA that has spaces)")
     if len(args) == 2:
         if type_option is not None:
             raise CliError(f"the type is given twice: {args[0]!r} and --type {type_option}")

@@ -127,7 +127,8 @@ def test_pub_errors_are_one_line(keystore: Path) -> None:
                                "--connect", f"tcp/127.0.0.1:{free_port()}"),
                        capture_output=True, text=True, timeout=60, env=env(), check=False)
     assert r.returncode == 2
-    assert "Unable to connect" in r.stderr
+    assert r.stderr.startswith("skyseal: cannot connect to tcp/127.0.0.1:"), r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
     # no key service answers: refused in one line, unless --static-trust (the tests above)
     r = subprocess.run(skyseal("echo", "x/**", "--keystore", str(keystore), "--node", "uav1",
                                "--listen", f"tcp/127.0.0.1:{free_port()}"),
