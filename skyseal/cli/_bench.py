@@ -30,7 +30,7 @@ examples:
   skyseal bench gateway                     full run
   skyseal bench gateway --quick --json      shorter rounds (46 s here on 2 cores)
   skyseal bench gateway --rates 50,500 --check
-  skyseal bench gateway --quick --suite ed25519,ed25519-stream   both suites (59 s)
+  skyseal bench gateway --quick --suites ed25519,ed25519-stream  both suites (59 s)
 """
 
 _EPILOG_FLOOD = """\
@@ -117,7 +117,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "2000,5000,10000)")
     g.add_argument("--quick", action="store_true",
                    help="shorter latency rounds, one 0.5 s round per rate step")
-    g.add_argument("--suite", default=None, metavar="NAME[,NAME]",
+    g.add_argument("--suites", "--suite", dest="suite", default=None, metavar="NAME[,NAME]",
                    help="the secured path's suite (default ed25519), e.g. ed25519-stream; "
                         "several, comma-separated, are measured side by side in one run "
                         "(one gateway route each)")

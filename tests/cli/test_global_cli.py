@@ -246,3 +246,12 @@ def test_help_speaks_of_the_product_not_of_issues() -> None:
              if (m := issue.search(" ".join(text.split()))) is not None]
     assert found == []
     assert issue.search("exit 1 when a target of the foundation issue is missed")  # can fail
+
+
+def test_a_list_of_suites_is_suites_everywhere() -> None:
+    """``echo --suites`` and ``bench crypto --suites`` take lists; so does ``bench gateway``
+    (its old ``--suite`` spelling, in earlier docs, still works)."""
+    parser = _parser()
+    for flag in ("--suites", "--suite"):
+        args = parser.parse_args(["bench", "gateway", flag, "ed25519,ed25519-stream"])
+        assert args.suite == "ed25519,ed25519-stream"
