@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
+
+from skyseal.keyring import parse_grants
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -17,19 +19,16 @@ def test_quickstart() -> None:
     assert "rejected (replayed)" in out.stdout
 
 
-def test_readme_walkthrough_keys_part(tmp_path: Path) -> None:
-    """README "Using it": the commands up to the policy run as printed (the rest needs a router)."""
+def test_the_docs_show_the_example_grants() -> None:
+    """README's walk-through and docs/gateway.md grant what examples/grants.toml does.
+
+    (The walk-through itself runs in tests/test_doc_commands.py; examples/grants.toml
+    against examples/gateway.toml's routes in tests/bridge_ros2/test_reach.py.)
+    """
+    expected = parse_grants((EXAMPLES / "grants.toml").read_text(encoding="utf-8"))
     readme = (EXAMPLES.parent / "README.md").read_text(encoding="utf-8")
-    block = readme.split("## Using it", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
-    lines = block.splitlines()
-    last = max(i for i, line in enumerate(lines) if line.startswith("$S keys policy"))
-    script = "\n".join(["set -eu", f"S='{sys.executable} -m skyseal'", *lines[:last + 1]])
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SKYSEAL_")}
-    env["HOME"] = str(tmp_path)
-    run = subprocess.run(["bash", "-c", script], cwd=tmp_path, capture_output=True, text=True,
-                         timeout=120, check=False, env=env)
-    assert run.returncode == 0, run.stderr
-    key = (tmp_path / "fleet/authority/authority.key").read_bytes()
-    assert b"ENCRYPTED PRIVATE KEY" in key  # the walk-through protects the authority key
-    assert "signed policy serial 1" in run.stdout
-    assert run.stdout.count("issued certificate for") == 2
+    walk = readme.split("cat > grants.toml <<'EOF'", 1)[1].split("\n", 1)[1].split("\nEOF\n")[0]
+    assert parse_grants(walk) == expected
+    gateway = (EXAMPLES.parent / "docs/gateway.md").read_text(encoding="utf-8")
+    shown = gateway.split("examples/grants.toml:\n\n  ```text\n", 1)[1].split("  ```", 1)[0]
+    assert parse_grants(textwrap.dedent(shown)) == expected
