@@ -860,6 +860,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                     "  role = \"uav\"              # ${name} is each node's own name\n"
                     "  publish = [\"fleet/${name}/telemetry/**\"]\n"
                     "  subscribe = [\"fleet/${name}/cmd/**\"]\n\n"
+                    "Refused: a file with no grants (unless --allow-empty), and a role or name\n"
+                    "that no certificate issued here, peer certificate, node request or\n"
+                    "enrollment token has (unless --allow-unknown): a typo grants nothing.\n"
+                    "A damaged current policy.bin is replaced (with a warning).\n\n"
                     "example:\n  skyseal keys policy grants.toml\n",
              parents=[store, secret])
     p.add_argument("grants", metavar="GRANTS.toml", help="the grants file")

@@ -52,8 +52,10 @@ _ENROLL_HELP = "enroll this node with the fleet's key service using a one-time t
 _ENROLL_EPILOG = """\
 The node's keys are generated here (or reused from <keystore>/nodes/NAME) and
 never leave it. On success the keystore holds nodes/NAME/node.crt, the pinned
-peers/authority.crt, and the fleet's policy and CRL. A token on the command line
-is visible to other local users (ps); prefer --token-file.
+peers/authority.crt, and the fleet's policy and CRL. A refused enrollment (or
+one that cannot connect) removes the keys it generated; after a lost reply they
+are kept, and the same command run again gets the certificate. A token on the
+command line is visible to other local users (ps); prefer --token-file (0600).
 
 exit status: 0 enrolled; 2 with one line on stderr otherwise, e.g.
   skyseal: no reply: no key service answered ... within 10 s

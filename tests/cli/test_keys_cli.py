@@ -385,7 +385,7 @@ def test_authority_key_needs_a_passphrase(cli: Cli, tmp_path: Path) -> None:
     assert "--passphrase-file FILE or set SKYSEAL_PASSPHRASE" in err
     cli("issue", csr, "--role", "uav", env={"SKYSEAL_PASSPHRASE": "from the environment"})
     (tmp_path / "g.toml").write_text(GRANTS)
-    for args in (("policy", str(tmp_path / "g.toml")), ("revoke", "uav1"),
+    for args in (("policy", str(tmp_path / "g.toml"), "--allow-unknown"), ("revoke", "uav1"),
                  ("enroll-token", "uav1", "--role", "uav", "--replace"),
                  ("zenoh-config", "--out", str(tmp_path / "z"), "--router-listen",
                   "tls/127.0.0.1:7447", "--nodes", "uav1", "--grants", str(tmp_path / "g.toml"))):
