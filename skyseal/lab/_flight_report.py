@@ -144,8 +144,8 @@ def figure(pic: FlightPicture) -> Any:
     path.set_xlabel("east (m)")
     path.set_ylabel("north (m)")
     path.set_title("path from above\n(attackers' setpoints aim at (666, 666): never flown)")
-    path.set_aspect("equal", adjustable="datalim")
-    path.legend(loc="upper center", bbox_to_anchor=(0.5, -0.08), ncol=2)
+    path.set_aspect("equal", adjustable="box", anchor="N")  # square, at the top
+    path.legend(loc="upper center", bbox_to_anchor=(0.5, -0.14), ncol=2)  # below the label
 
     if pic.cmd:
         alt.plot([c[0] for c in pic.cmd], [-c[3] for c in pic.cmd], "--", label="commanded")
