@@ -86,11 +86,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     one line too.
     """
     try:
-        args = _parser().parse_args(argv)
-        status: int = args.func(args)
+        try:
+            args = _parser().parse_args(argv)
+            status: int = args.func(args)
+        finally:  # what is still buffered goes out here, where a closed pipe is handled
+            sys.stdout.flush()
     except KeyboardInterrupt:
         print("skyseal: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader went away (`skyseal keys list | head -1`): stop quietly, as a
+        # pipeline expects; stdout goes to /dev/null so the flush at exit is silent too
+        import os  # noqa: PLC0415 - only on this path
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell reports a command a pipe closed on
     except (CliError, SkysealError, OSError) as exc:
         print(f"skyseal: {exc}", file=sys.stderr)
         return 2

@@ -232,8 +232,9 @@ class SessionConfig:
         weak = self.weaknesses()
         if weak and not self.allow_insecure:
             raise TransportConfigError(
-                f"{weak[0]}: this weakens the session; set allow_insecure = true to accept "
-                "it (it is then warned about at start-up)")
+                f"{weak[0]}: this weakens the session; to accept it, set allow_insecure = "
+                "true in a session TOML and pass it with --config FILE (it is then warned "
+                "about at start-up)")
 
     def weaknesses(self) -> tuple[str, ...]:
         """What in this configuration weakens the session (module docstring), one line each."""

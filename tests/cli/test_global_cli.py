@@ -255,3 +255,25 @@ def test_a_list_of_suites_is_suites_everywhere() -> None:
     for flag in ("--suites", "--suite"):
         args = parser.parse_args(["bench", "gateway", flag, "ed25519,ed25519-stream"])
         assert args.suite == "ed25519,ed25519-stream"
+
+
+# --- pipes and insecure endpoints --------------------------------------------------------
+
+
+def test_a_reader_that_went_away_ends_the_command_quietly(fleet: Path) -> None:
+    """`skyseal keys list | head -0`: no `[Errno 32] Broken pipe` line, no traceback,
+    the status a shell gives a command its pipe closed on."""
+    p = subprocess.Popen([SKYSEAL, "keys", "list", "--keystore", str(fleet)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env())
+    assert p.stdout is not None
+    assert p.stderr is not None
+    p.stdout.close()  # the reader is gone before the first write
+    with p.stderr:
+        err = p.stderr.read().decode()
+    assert p.wait(timeout=90) == 141, err
+    assert err == ""
+
+
+def test_an_insecure_listen_says_where_allow_insecure_goes(fleet: Path) -> None:
+    r = run("keyservice", "--keystore", str(fleet), "--listen", "tcp/0.0.0.0:7447")
+    one_line_error(r, "allow_insecure = true", "--config FILE")
