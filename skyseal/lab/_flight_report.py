@@ -187,9 +187,10 @@ def figure(pic: FlightPicture) -> Any:
             continue
         ts = [r["t"] + 0.5 for r in rows_]
         col = styles.get(name, "C3")
-        lat.plot(ts, [r["p50"] for r in rows_], "-", color=col,
+        dots = "." if len(rows_) < 3 else ""  # a line of one or two seconds is hard to see
+        lat.plot(ts, [r["p50"] for r in rows_], dots + "-", color=col,
                  label=f"{LATENCY_SERIES.get(name, name)} p50")
-        lat.plot(ts, [r["p99"] for r in rows_], ":", color=col,
+        lat.plot(ts, [r["p99"] for r in rows_], dots + ":", color=col,
                  label=f"{LATENCY_SERIES.get(name, name)} p99")
     lat.set_ylabel("one-way latency (ms)")
     lat.set_xlabel("mission time (s)")
