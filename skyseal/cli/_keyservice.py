@@ -147,8 +147,7 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
         try:
             session = Session(config)
         except TransportError as exc:
-            raise CliError(f"cannot open the Zenoh session: {' '.join(str(exc).split())}"
-                           ) from None
+            raise CliError(' '.join(str(exc).split())) from None  # one line, endpoint named
         with session:
             service = KeyService.from_keystore(
                 session, ks, passphrase=passphrase, publish_interval=args.interval,
@@ -156,8 +155,13 @@ def _cmd_keyservice(args: argparse.Namespace) -> int:
             )
             with service:
                 auth = service.authority
+                # a client fails to open unless it connected; a peer retries in the
+                # background, so it cannot say it is connected
                 where = (f"listening on {', '.join(config.listen)}" if config.listen
-                         else f"connected to {', '.join(config.connect)}")
+                         else f"connected to {', '.join(config.connect)}"
+                         if config.mode == "client"
+                         else f"connecting to {', '.join(config.connect)} (retried until "
+                              "it answers)")
                 _say(f"ready: authority {auth.name!r} (pin {auth.pin}), "
                      f"{len(service.certificates())} certificates, enrollment on, {where}")
                 while not stop.wait(0.5):

@@ -277,3 +277,27 @@ def test_a_reader_that_went_away_ends_the_command_quietly(fleet: Path) -> None:
 def test_an_insecure_listen_says_where_allow_insecure_goes(fleet: Path) -> None:
     r = run("keyservice", "--keystore", str(fleet), "--listen", "tcp/0.0.0.0:7447")
     one_line_error(r, "allow_insecure = true", "--config FILE")
+
+
+def test_a_peer_key_service_does_not_claim_a_connection_it_lacks(fleet: Path) -> None:
+    """A Zenoh peer opens whether or not its connect endpoint answers (it retries in the
+    background): its ready line says it is connecting, not that it is connected."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    p = subprocess.Popen([SKYSEAL, "keyservice", "--keystore", str(fleet), "--connect", ep],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env())
+    try:
+        assert p.stdout is not None
+        ready = ""
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and "ready:" not in ready:
+            ready = p.stdout.readline()
+            assert ready or p.poll() is None, "the key service ended before it was ready"
+        assert f"connecting to {ep}" in ready, ready
+        assert "connected to" not in ready, ready
+    finally:
+        p.send_signal(signal.SIGINT)
+        try:
+            p.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.communicate()
