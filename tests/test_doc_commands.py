@@ -17,7 +17,7 @@ The convention (README.md, "Contributing"):
   directory inside the temporary one.
 - A line ending in ``&`` (before an optional comment) is a server: its output
   goes to a log, and the block goes on once the log has a line with the word
-  ``listening`` or ``ready`` (what ``skyseal router``, ``keyservice``,
+  ``listening``, ``ready`` or ``running`` (what ``skyseal router``, ``keyservice``,
   ``echo`` and ``gateway`` print when they are up); one that exits first
   fails the block. After the block each server must still be running; it is
   sent SIGINT by its pid, then SIGKILL if it has not stopped.
@@ -55,10 +55,7 @@ STOP_S = 10.0
 BLOCK_S = 90.0
 PASSPHRASE = "doc-commands test passphrase"
 
-NOT_YET: dict[str, str] = {
-    "docs/mavlink.md": "§1's block runs `skyseal sim --mavlink ...` twice in the foreground "
-                       "(each serves until a signal): the second line never starts",
-}
+NOT_YET: dict[str, str] = {}
 """Files of other areas whose sh blocks do not run yet, and why (not run here)."""
 
 
@@ -179,7 +176,7 @@ set -m
 doc_ready() {{  # PID LOG: wait until the server says it is up; fail if it exits first
   echo "$1 $2" >> "$DOC_SERVERS/pids"
   local deadline=$((SECONDS + {int(READY_S)}))
-  until grep -qwiE 'listening|ready' "$2" 2>/dev/null; do
+  until grep -qwiE 'listening|ready|running' "$2" 2>/dev/null; do
     if ! kill -0 "$1" 2>/dev/null; then
       echo "doc test: a server exited before it was ready:" >&2; cat "$2" >&2; return 1
     fi
