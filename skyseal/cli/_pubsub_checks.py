@@ -107,49 +107,12 @@ def _link_name(tls: Any, default: str) -> str:
     return str(cns[0].value) if cns else default
 
 
-def _verbatim_split(expr: str) -> tuple[tuple[str, ...], list[list[str]]]:
-    """The verbatim chunks of ``expr`` and the runs of other chunks around them."""
-    verbatim: list[str] = []
-    runs: list[list[str]] = [[]]
-    for chunk in expr.split("/"):
-        if chunk.startswith("@"):
-            verbatim.append(chunk)
-            runs.append([])
-        else:
-            runs[-1].append(chunk)
-    return tuple(verbatim), runs
-
-
-def _run_includes(rule: list[str], run: list[str]) -> bool:
-    if not run:
-        return all(c == "**" for c in rule)  # only ** chunks match no chunk at all
-    return bool(rule) and includes("/".join(rule), "/".join(run))
-
-
-def _router_includes(rule: str, keyexpr: str) -> bool:
-    """Whether ``rule`` includes ``keyexpr`` as Zenoh's router decides it.
-
-    Unlike :func:`~skyseal.keyring.includes`, a *verbatim* chunk (one that starts
-    with ``@``, such as ``@skyseal``) is matched only by the same chunk, never by
-    ``*`` or ``**``: the rule ``**`` does not include ``@skyseal/alerts/uav1``. So
-    both sides must have the same verbatim chunks in the same order, and each run
-    of other chunks between them is compared on its own.
-
-    Raises:
-        KeyExprError: an invalid key expression.
-    """
-    rule_verbatim, rule_runs = _verbatim_split(rule)
-    verbatim, runs = _verbatim_split(keyexpr)
-    return rule_verbatim == verbatim and all(
-        _run_includes(r, k) for r, k in zip(rule_runs, runs, strict=True))
-
-
 def acl_allows_put(acl: Mapping[str, Any], cn: str, keyexpr: str) -> bool | None:
     """Whether Zenoh's access control ``acl`` lets a link with certificate CN ``cn``
     put on ``keyexpr`` (ingress), as skyseal's generated configs are checked
     (docs/zenoh-hardening.md): a rule applies when one of its key expressions
-    includes ``keyexpr`` (:func:`_router_includes`: no wildcard matches an ``@``
-    chunk); within one subject a deny wins, then an allow, else the default
+    includes ``keyexpr`` (:func:`~skyseal.keyring.includes`: no wildcard matches an
+    ``@`` chunk, as in Zenoh); within one subject a deny wins, then an allow, else the default
     permission; across the subjects the link matches, any allow wins.
 
     Returns ``None`` when the ACL uses what this does not evaluate (subjects by
@@ -175,7 +138,7 @@ def acl_allows_put(acl: Mapping[str, Any], cn: str, keyexpr: str) -> bool | None
                 for rid in pol.get("rules", []):
                     r = rules[rid]
                     if "put" in r["messages"] and "ingress" in r["flows"] \
-                            and any(_router_includes(e, keyexpr) for e in r["key_exprs"]):
+                            and any(includes(e, keyexpr) for e in r["key_exprs"]):
                         said.add(r["permission"])
             verdicts.append("deny" not in said and ("allow" in said or default))
     except (KeyError, TypeError, AttributeError, KeyExprError):

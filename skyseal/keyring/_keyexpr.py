@@ -6,6 +6,11 @@ chunks are understood, with Zenoh's meaning:
 - ``*`` matches exactly one chunk;
 - ``**`` matches zero or more chunks (``a/**`` matches ``a``, ``a/b``, ``a/b/c``).
 
+A chunk that starts with ``@`` is *verbatim*, as in Zenoh: neither wildcard
+matches it, only the same chunk does, so ``**`` does not match
+``@skyseal/alerts/uav1`` and ``fleet/**`` does not match ``fleet/@x``
+(``zenoh.KeyExpr("**").includes("@skyseal/key/x")`` is false).
+
 A key (a key expression without wildcards) always has at least one chunk.
 Zenoh's sub-chunk wildcard ``$*`` is deliberately not supported in grants: any
 ``$`` is refused, so a grant never means more than its author can read off it.
@@ -157,14 +162,22 @@ def _close(p: Chunks, states: set[int]) -> _States:
 
 
 def _step(p: Chunks, states: _States, symbol: str | None) -> _States:
+    # a verbatim chunk (starting with "@") is consumed by its own literal only; the
+    # symbol for unnamed chunks stands for ordinary ones (an unnamed verbatim chunk
+    # is matched by neither expression, so it can tell nothing apart)
+    verbatim = symbol is not None and symbol.startswith("@")
     nxt: set[int] = set()
     for i in states:
         if i == len(p):
             continue
         chunk = p[i]
-        if chunk == _DSTAR:
+        if chunk == symbol:
+            nxt.add(i + 1)
+        elif verbatim:
+            continue
+        elif chunk == _DSTAR:
             nxt.add(i)
-        elif chunk in (_STAR, symbol):
+        elif chunk == _STAR:
             nxt.add(i + 1)
     return _close(p, nxt)
 

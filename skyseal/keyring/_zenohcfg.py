@@ -35,8 +35,9 @@ be parsed as an envelope :class:`~skyseal.keyring.NodeCertificate`.
 Access control (``access_control`` of ``router.json5``), one subject per node
 keyed by its certificate CN, rules derived from the grants with ``${name}``
 expanded per node. What Zenoh checks (tested, zenoh 1.10): a rule *includes*
-the key expression of the message; within one subject a deny wins; across the
-subjects a link matches, any allow wins.
+the key expression of the message (no wildcard matches a chunk that starts with
+``@``: ``**`` does not include ``@skyseal/alerts/uav1``); within one subject a
+deny wins; across the subjects a link matches, any allow wins.
 
 - publish on P: ``put`` ingress on P, and ``declare_subscriber`` egress on P
   plus every subscribe expression of the policy that intersects P (a client

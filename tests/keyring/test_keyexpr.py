@@ -184,3 +184,59 @@ def test_any_text_validates_or_raises_keyexprerror(text: str) -> None:
     except KeyExprError:
         return
     assert includes(text, text)
+
+
+# --- verbatim chunks ------------------------------------------------------------------
+
+VERBATIM_KEYS = ["/".join(k) for n in range(1, 5)
+                 for k in itertools.product(("a", "c", "@v", "@w", "@x"), repeat=n)]
+"""Keys over ordinary and verbatim chunks ("c" and "@x" never appear in patterns)."""
+
+
+def ref_match_verbatim(p: tuple[str, ...], k: tuple[str, ...]) -> bool:
+    """The brute-force matcher with Zenoh's rule: a wildcard never takes an @ chunk."""
+    if not p:
+        return not k
+    if p[0] == "**":
+        return ref_match_verbatim(p[1:], k) or (
+            bool(k) and not k[0].startswith("@") and ref_match_verbatim(p, k[1:]))
+    if not k:
+        return False
+    ok = p[0] == k[0] or (p[0] == "*" and not k[0].startswith("@"))
+    return ok and ref_match_verbatim(p[1:], k[1:])
+
+
+verbatim_patterns = st.lists(st.sampled_from(["a", "@v", "@w", "*", "**"]),
+                             min_size=1, max_size=3).map("/".join)
+
+
+@settings(max_examples=200, deadline=None)
+@given(verbatim_patterns, verbatim_patterns)
+def test_verbatim_chunks_against_brute_force_and_zenoh(p: str, q: str) -> None:
+    """A chunk starting with ``@`` is matched by no wildcard, only by itself (``**`` is
+    not a grant on skyseal's own ``@skyseal/...`` keys, as the router's ACL has it): the
+    brute-force matcher decides includes/intersects, and zenoh-python's ``KeyExpr``
+    decides every concrete key (its ``includes`` of two wildcard expressions is not
+    exact, e.g. ``*/**`` vs ``**``, so it is asked about keys only)."""
+    import zenoh  # noqa: PLC0415 - the reference, only here
+
+    pc, qc = tuple(p.split("/")), tuple(q.split("/"))
+    in_p = {k for k in VERBATIM_KEYS if ref_match_verbatim(pc, tuple(k.split("/")))}
+    in_q = {k for k in VERBATIM_KEYS if ref_match_verbatim(qc, tuple(k.split("/")))}
+    assert intersects(p, q) == bool(in_p & in_q), (p, q)
+    assert includes(p, q) == in_q.issubset(in_p), (p, q)
+    zp = zenoh.KeyExpr.autocanonize(p)
+    for k in VERBATIM_KEYS:
+        assert matches(p, k) == (k in in_p) == zp.includes(zenoh.KeyExpr(k)), (p, k)
+
+
+@pytest.mark.parametrize(("pattern", "key", "expected"), [
+    ("**", "@skyseal/alerts/uav1", False),
+    ("*/alerts/uav1", "@skyseal/alerts/uav1", False),
+    ("@skyseal/**", "@skyseal/alerts/uav1", True),
+    ("@skyseal/alerts/*", "@skyseal/alerts/uav1", True),
+    ("fleet/**", "fleet/@x/y", False),
+    ("fleet/@x/**", "fleet/@x/y", True),
+])
+def test_verbatim_table(pattern: str, key: str, expected: bool) -> None:
+    assert matches(pattern, key) is expected

@@ -636,3 +636,14 @@ def test_each_node_speaks_only_on_its_own_epoch_kem_key() -> None:
             assert KEM_KEYEXPR in _allowed(acl, n.name, "query", "ingress")
             assert KEM_KEYEXPR in _allowed(acl, n.name, "put", "egress")
     assert KEM_KEYEXPR in _denied(allow, "unlisted", "put", "ingress")
+
+
+def test_a_wildcard_grant_does_not_swallow_skyseals_own_keys() -> None:
+    """``**`` never matches a chunk that starts with ``@`` (Zenoh's verbatim chunks), so
+    a grant of both ``**`` and ``@skyseal/**`` keeps both in the router's rules: folding
+    the second into the first left the node without its ``@skyseal`` keys at the router."""
+    from skyseal.keyring._zenohcfg import _minimal  # noqa: PLC0415 - the folding rule itself
+
+    assert _minimal(["**", "@skyseal/**"]) == ["**", "@skyseal/**"]
+    assert _minimal(["@skyseal/**", "@skyseal/alerts/uav1"]) == ["@skyseal/**"]
+    assert _minimal(["fleet/**", "fleet/uav1/cmd/land"]) == ["fleet/**"]

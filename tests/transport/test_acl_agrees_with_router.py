@@ -32,8 +32,8 @@ from typing import Any
 import pytest
 import zenoh
 
-from skyseal.cli._pubsub_checks import _acl_of, _router_includes, acl_allows_put
-from skyseal.keyring import Fleet, LinkNode, parse_grants, write_zenoh_configs
+from skyseal.cli._pubsub_checks import _acl_of, acl_allows_put
+from skyseal.keyring import Fleet, LinkNode, includes, parse_grants, write_zenoh_configs
 from skyseal.lab import free_port
 from skyseal.transport import Router
 
@@ -208,4 +208,4 @@ def test_the_inclusion_is_zenohs(rig: Rig) -> None:
     for rule in [*rules, *extra]:
         for key in keys:
             zenohs = zenoh.KeyExpr(rule).includes(zenoh.KeyExpr(key))
-            assert _router_includes(rule, key) is zenohs, (rule, key)
+            assert includes(rule, key) is zenohs, (rule, key)
