@@ -128,7 +128,7 @@ def _pick_node(args: argparse.Namespace) -> tuple[Any, str]:
 
 @contextlib.contextmanager
 def _open_node(args: argparse.Namespace, ks: Any, name: str, config: Any) -> Iterator[_Node]:
-    from skyseal.cli._pubsub_checks import NotingAuthorizer  # noqa: PLC0415
+    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
     from skyseal.transport import (  # noqa: PLC0415
         NodeOptions,
         NoTrustSourceError,
@@ -141,7 +141,7 @@ def _open_node(args: argparse.Namespace, ks: Any, name: str, config: Any) -> Ite
     if identity.certificate is None:
         raise CliError(f"node {name!r} has no certificate yet (skyseal keys issue, or enroll)")
     trust, policies = ks.trust(), ks.policies()
-    authorizer = NotingAuthorizer(policies)  # the receivers' check, noting who it refused
+    authorizer = PolicyAuthorizer(policies)
     options = NodeOptions(static_trust=bool(args.static_trust))
     with Session(config) as session:
         # the node follows this sync (which records updates in the keystore), and refuses
@@ -266,7 +266,7 @@ def _echo(args: argparse.Namespace) -> int:
             # every content type is taken and checked here, after verification, so a
             # wrong --type is said with the type that came (the route would only count it)
             sub = n.node.subscriber(args.keyexpr, suites=suites)
-            watch = checks.RejectWatch(n.node, n.authorizer)
+            watch = checks.RejectWatch(n.node, n.trust)
             listening.set()
             say(f"skyseal echo: {n.name} listening on {args.keyexpr}")
             polled = time.monotonic()

@@ -8,8 +8,8 @@
   :meth:`~skyseal.keyring.Policy.subscribers_of` for a partial grant).
 - :func:`router_acl_drop`: whether the router config generated next to the session
   config (``skyseal keys zenoh-config``'s ``router.json5``) drops the node's ``put``.
-- :class:`RejectWatch`: the node's rejections as they happen, with the sender a
-  ``not_authorized`` envelope names.
+- :class:`RejectWatch`: the node's rejections as they happen, with the sender each
+  rejected envelope names.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 from skyseal.keyring import KeyExprError, KeyringError, PolicyAuthorizer, PolicyStore, includes
 
-__all__ = ["NotingAuthorizer", "RejectWatch", "publish_refusal", "read_warning",
+__all__ = ["RejectWatch", "publish_refusal", "read_warning",
            "router_acl_drop"]
 
 
@@ -174,58 +174,64 @@ def router_acl_drop(config_file: Path, config: Any, node: str, keyexpr: str) -> 
 # --- rejections as they happen ----------------------------------------------------------
 
 
-class NotingAuthorizer(PolicyAuthorizer):
-    """The receivers' :class:`PolicyAuthorizer`, noting who it refused (name, role, key).
-
-    The receive procedure authorizes before it checks the signature, so the sender
-    noted is the one the envelope names, not a proven one.
-    """
-
-    __slots__ = ("refused",)
-
-    def __init__(self, policies: PolicyStore) -> None:
-        super().__init__(policies)
-        self.refused: collections.deque[tuple[str, str, str]] = collections.deque(maxlen=32)
-
-    def __call__(self, peer: Any, keyexpr: str) -> bool:
-        ok = super().__call__(peer, keyexpr)
-        if not ok:
-            self.refused.append((peer.name, peer.role, keyexpr))  # deque: thread-safe
-        return ok
-
-
 class RejectWatch:
-    """Turns a node's rejection counters into lines, as soon as they grow.
+    """Turns a node's rejections into lines, as soon as they happen: one line per reason
+    per poll, with whom the envelopes named as their sender.
+
+    The node reports each rejection with the sender id its header gives
+    (:meth:`~skyseal.transport.SecureNode.watch_rejections`); an envelope that failed
+    its checks proves nothing, so that sender is a claim, and is printed as one.
 
     Args:
-        node: the :class:`~skyseal.transport.SecureNode` (its ``metrics``).
-        authorizer: the node's :class:`NotingAuthorizer`, for the sender of a
-            ``not_authorized`` rejection.
+        node: the :class:`~skyseal.transport.SecureNode`.
+        trust: its trust store, to name the sender ids (an unknown one by its id).
     """
 
-    def __init__(self, node: Any, authorizer: NotingAuthorizer) -> None:
+    _SHOWN = 3  # senders named per line; more are counted
+
+    def __init__(self, node: Any, trust: Any) -> None:
         self._node = node
-        self._auth = authorizer
+        self._trust = trust
+        self._noted: collections.deque[tuple[str, str, bytes | None]] = \
+            collections.deque(maxlen=1024)  # appended on the node's threads: thread-safe
         self.counts: dict[str, int] = {}
         self.extra: collections.Counter[str] = collections.Counter()
         self.poll()  # what happened before the subscription is not this echo's to report
+        node.watch_rejections(self._note)
+
+    def _note(self, reason: Any, keyexpr: str, sender_id: bytes | None) -> None:
+        self._noted.append((str(reason.value), keyexpr, sender_id))
+
+    def _who(self, sender_id: bytes | None) -> str:
+        if sender_id is None:
+            return "no readable sender"
+        try:
+            peer = self._trust.peer(sender_id)
+        except Exception:  # noqa: BLE001 - a name for a line; any store, any failure
+            peer = None
+        if peer is None:
+            return f"unknown sender id {sender_id.hex()[:16]}"
+        return f"{peer.name} ({peer.role})"
 
     def poll(self) -> list[str]:
         """Lines for the rejections since the last poll (one per reason)."""
         now = dict(self._node.metrics.snapshot().get("rejected", {}))
+        named: dict[str, dict[str, None]] = collections.defaultdict(dict)
+        while self._noted:
+            reason, keyexpr, sid = self._noted.popleft()
+            named[reason][f"{self._who(sid)} on {keyexpr}"] = None
         lines = []
-        refused = []
-        while self._auth.refused:
-            refused.append(self._auth.refused.popleft())
         for reason, n in sorted(now.items()):
             grown = n - self.counts.get(reason, 0)
             if grown <= 0:
                 continue
             line = f"skyseal echo: rejected {grown} {reason}"
-            if reason == "not_authorized" and refused:
-                who = ", ".join(f"{name} ({role}) on {ke}"
-                                for name, role, ke in dict.fromkeys(refused))
-                line += f": sent as {who}, which may not publish there"
+            who = list(named.get(reason, ()))
+            if who:
+                more = f" and {len(who) - self._SHOWN} more" if len(who) > self._SHOWN else ""
+                line += f": sent as {', '.join(who[:self._SHOWN])}{more}"
+                if reason == "not_authorized":
+                    line += ", which may not publish there"
             lines.append(line)
         self.counts = now
         return lines

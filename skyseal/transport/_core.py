@@ -160,11 +160,16 @@ class Deliver:
 
 @dataclass(frozen=True, slots=True)
 class Reject:
-    """A final rejection on ``keyexpr`` (``sub`` is ``None`` for a key reply)."""
+    """A final rejection on ``keyexpr`` (``sub`` is ``None`` for a key reply).
+
+    ``sender_id``: who the envelope says sent it, when its header was read (not
+    proven unless it opened: a fan-out copy's), else ``None``. Information for
+    whoever watches rejections: not part of the verdict, so not compared."""
 
     sub: int | None
     keyexpr: str
     reason: Reason
+    sender_id: bytes | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -478,7 +483,7 @@ class ReceiveCore:
                 seen = self._recent.get(ident)
                 if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                     self._metrics.add("filtered")
-                    return [Reject(sub, keyexpr, Reason.REPLAYED)]
+                    return [Reject(sub, keyexpr, Reason.REPLAYED, data[8:24])]
         else:
             ident = None
             early = self._pregate(route, keyexpr, data, now, claimed=claimed, verified=None)
@@ -605,7 +610,7 @@ class ReceiveCore:
             seen = self._recent.get(_identity(data) if ident is None else ident)
             if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                 self._metrics.add("filtered")
-                return [Reject(sub, keyexpr, Reason.REPLAYED)]
+                return [Reject(sub, keyexpr, Reason.REPLAYED, data[8:24])]
         elif claimed is not None and self._trust.peer(claimed[0]) is None \
                 and data[5] in route.suite_ids:
             # nobody the trust store knows, in a suite the route takes: one lookup at the
@@ -652,7 +657,7 @@ class ReceiveCore:
                 self._metrics.add("filtered")
             return out
         self._metrics.add("filtered")
-        return [Reject(route.id, keyexpr, reason)]
+        return [Reject(route.id, keyexpr, reason, sender_id_of(data))]
 
     def _stream_busy(self, key: StreamKey, keyexpr: str, *, stream_suite: bool = False) -> bool:
         """Whether the worker has samples of the stream: queued, in hand or held.
@@ -840,7 +845,8 @@ class ReceiveCore:
         if deadline is None or self._now < deadline:
             return []
         out: list[Action] = [Reject(h.sub if h.sub in self._routes else None, h.keyexpr,
-                                    h.reason) for h in self._holds.expired()]
+                                    h.reason, sender_id_of(h.data))
+                             for h in self._holds.expired()]
         out += [AskKey(sid, keyexpr) for sid, keyexpr in self._holds.requery()]
         return out
 
@@ -905,7 +911,7 @@ class ReceiveCore:
             known, copy = self._fanout.claim(digest, route.id)
             if known:
                 if copy is None:
-                    return [Reject(route.id, keyexpr, Reason.REPLAYED)]
+                    return [Reject(route.id, keyexpr, Reason.REPLAYED, sender_id_of(data))]
                 return self._copy(route, copy, since, source)
         result = self._open(route, keyexpr, data)
         if isinstance(result, Reason):
@@ -943,14 +949,15 @@ class ReceiveCore:
     def _copy(self, route: Route, opened: Opened, since: float,
               source: float) -> list[Action]:
         """An envelope opened for another subscription, under this one's rules."""
+        sid = opened.sender.sender_id
         if route.content_type is not None and opened.content_type != route.content_type:
-            return [Reject(route.id, opened.keyexpr, Reason.WRONG_CONTENT_TYPE)]
+            return [Reject(route.id, opened.keyexpr, Reason.WRONG_CONTENT_TYPE, sid)]
         if opened.suite not in route.suites:
-            return [Reject(route.id, opened.keyexpr, Reason.UNSUPPORTED_SUITE)]
-        current = self._trust.peer(opened.sender.sender_id)
+            return [Reject(route.id, opened.keyexpr, Reason.UNSUPPORTED_SUITE, sid)]
+        current = self._trust.peer(sid)
         if current is None or current.revoked:
             return [Reject(route.id, opened.keyexpr,
-                           Reason.UNKNOWN_SENDER if current is None else Reason.REVOKED)]
+                           Reason.UNKNOWN_SENDER if current is None else Reason.REVOKED, sid)]
         return [] if opened.is_key else [Deliver(route.id, opened, since, self._now, source)]
 
     def _rejected(self, route: Route, keyexpr: str, data: bytes, since: float,
@@ -972,7 +979,7 @@ class ReceiveCore:
                 self._metrics.add("held")
                 self.wakeups += 1  # a new deadline for the worker
                 return [AskSender(sender_id)] if ask else []
-        return [Reject(route.id, keyexpr, reason)]
+        return [Reject(route.id, keyexpr, reason, sender_id)]
 
     def _reopen(self, held: Iterable[Held]) -> list[Action]:
         out: list[Action] = []
@@ -1006,5 +1013,5 @@ class ReceiveCore:
         held = self._holds.take_sender(result.sender_id, known=result.known)
         if result.known:
             return self._reopen(held)
-        return [Reject(h.sub if h.sub in self._routes else None, h.keyexpr, h.reason)
-                for h in held]
+        return [Reject(h.sub if h.sub in self._routes else None, h.keyexpr, h.reason,
+                       sender_id_of(h.data)) for h in held]

@@ -117,6 +117,9 @@ UnknownSenderHook = Callable[[bytes], bool]
 """``on_unknown_sender(sender_id) -> bool``: make the trust store know ``sender_id``
 (e.g. fetch its certificate); ``True`` if it now does."""
 
+RejectionHook = Callable[[Reason, str, bytes | None], None]
+"""``callback(reason, keyexpr, sender_id)`` of :meth:`SecureNode.watch_rejections`."""
+
 Handler = Callable[["Message"], None]
 """A subscription callback; runs on the node's worker thread, or for an ``inline``
 subscription on Zenoh's callback thread; never on two threads at once."""
@@ -716,6 +719,7 @@ class SecureNode:
         self._policies = policies
         self._authorize = authorize
         self._hook = on_unknown_sender
+        self._on_reject: RejectionHook | None = None
         family = identity.family
         try:
             names = (family.value, f"{family.value}-signed", f"{family.value}-stream") \
@@ -1223,7 +1227,7 @@ class SecureNode:
                     self._deliver(st, action.opened, action)
             elif isinstance(action, Reject):
                 self._reject(self._subs.get(action.sub) if action.sub is not None else None,
-                             action.keyexpr, action.reason)
+                             action.keyexpr, action.reason, action.sender_id)
             elif isinstance(action, AskKey):
                 self._ask(_KeyTask(action.sender_id, action.keyexpr))
             elif isinstance(action, AskSender):
@@ -1239,8 +1243,29 @@ class SecureNode:
         self._recovery.put(task)
         return True
 
-    def _reject(self, st: _Sub | None, keyexpr: str, reason: Reason) -> None:
+    def watch_rejections(self, callback: RejectionHook | None) -> None:
+        """Call ``callback(reason, keyexpr, sender_id)`` for every envelope this node
+        rejects from now on (``None``: stop), after it was counted.
+
+        ``sender_id`` is who the envelope says sent it when its header could be read,
+        else ``None``: not proven (an envelope that failed its checks proves nothing),
+        so name it as a claim. Called on the thread that rejected it (Zenoh's, or the
+        node's worker), outside the node's lock; keep it short. What it raises is
+        counted as ``handler_error`` and logged by type, never passed on.
+        """
+        self._on_reject = callback
+
+    def _reject(self, st: _Sub | None, keyexpr: str, reason: Reason,
+                sender_id: bytes | None = None) -> None:
         self.metrics.reject(reason)
+        hook = self._on_reject
+        if hook is not None:
+            try:
+                hook(reason, keyexpr, sender_id)
+            except Exception as exc:  # noqa: BLE001 - outermost boundary of user code
+                self.metrics.add("handler_error")
+                _log.warning("node %r: rejection watcher raised %s", self.name,
+                             type(exc).__name__)
         _log.debug("node %r rejected an envelope on %r: %s", self.name, keyexpr, reason.value)
         if self._alert_out is not None and not keyexpr.startswith("@skyseal/"):
             # rejections on skyseal's own keys are counted, not alerted: no alert loops

@@ -985,3 +985,45 @@ def test_junk_from_unknown_senders_cannot_push_a_stream_off_the_inline_path(
     assert wait_for(lambda: rejected(uav, Reason.UNKNOWN_SENDER) >= 1)
     assert uav.metrics.get("held") >= 1  # the junk did wait on the worker
     assert uav.metrics.get("internal_error") == 0
+
+
+def test_every_rejection_is_reported_with_the_sender_its_envelope_names(
+        members: Members, net: Net, nodes: Nodes, inline: bool) -> None:
+    """``watch_rejections``: each rejected envelope, with its reason and the sender id its
+    header claims (``None`` when it has no readable header); a watcher that raises is
+    counted and changes nothing for the samples after it."""
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    sub = uav.subscriber("fleet/uav1/cmd/**", inline=inline)
+    pub = gcs.publisher(CMD, block=True)
+    prime(pub, sub)
+    seen: list[tuple[Reason, str, bytes | None]] = []
+    uav.watch_rejections(lambda reason, ke, sid: seen.append((reason, ke, sid)))
+    known = members.gcs.sender_id
+    s = Sender(members.gcs.signing_key, clock=gcs.clock,
+               recipients=[members.uav.decryption_key.public()])
+    genuine = s.seal(b"once", keyexpr=CMD)
+    inject(a, CMD, genuine)
+    assert recv_payloads(sub, 1) == [b"once"]
+    tampered = bytearray(s.seal(b"tampered", keyexpr=CMD))
+    tampered[-1] ^= 1
+    for data in (b"junk", genuine, bytes(tampered),
+                 s.seal(b"moved", keyexpr="fleet/uav1/cmd/arm"),
+                 b"SKSL\x01\x01\x07\x00" + bytes(16) + bytes(200)):
+        inject(a, CMD, data)
+    expected = [(Reason.MALFORMED, CMD, None), (Reason.REPLAYED, CMD, known),
+                (Reason.BAD_SIGNATURE, CMD, known), (Reason.WRONG_KEYEXPR, CMD, known),
+                (Reason.UNKNOWN_SENDER, CMD, bytes(16))]
+    assert wait_for(lambda: len(seen) >= len(expected)), seen
+    assert sorted(seen, key=repr) == sorted(expected, key=repr)
+
+    def broken(reason: Reason, ke: str, sid: bytes | None) -> None:
+        raise RuntimeError("a watcher's bug")
+
+    uav.watch_rejections(broken)
+    inject(a, CMD, b"junk again")
+    assert wait_for(lambda: uav.metrics.get("handler_error") == 1)
+    pub.put(b"still delivered")
+    assert recv_payloads(sub, 1) == [b"still delivered"]
+    assert uav.metrics.get("internal_error") == 0
