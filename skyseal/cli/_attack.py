@@ -103,7 +103,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--seconds-per-class", type=_positive, metavar="S",
                    help="spread each class's attempts over S seconds (rate = N / S; "
                         "--rate wins)")
-    p.add_argument("--json", metavar="FILE", help="also write the report as JSON to FILE")
+    p.add_argument("--report", metavar="FILE", dest="json",
+                   help="also write the report as JSON to FILE (--json FILE: the same)")
+    # the old name: every other command's --json prints JSON instead of the table
+    p.add_argument("--json", metavar="FILE", dest="json", help=argparse.SUPPRESS)
     p.add_argument("--out", metavar="DIR", help="logs, configs, the temporary keystore and "
                                                 "report.json (default: a new temp directory)")
     p.add_argument("--allow-forced", action="append", metavar="ROLE",

@@ -846,8 +846,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
                         "this one")
     p.add_argument("--validity-days", type=_days, default=dt.timedelta(days=365), metavar="N",
                    help="certificate lifetime in days (default: 365)")
-    p.add_argument("-o", "--output", metavar="FILE", help="also write the certificate here "
-                   "('-' for stdout)")
+    p.add_argument("-o", "--out", "--output", dest="output", metavar="FILE",
+                   help="also write the certificate here ('-' for stdout)")
 
     p = _add(cmds, "policy", _cmd_policy,
              help_text="compile a TOML grants file into the next signed policy",
@@ -911,7 +911,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
              parents=[store])
     p.add_argument("name", metavar="NAME", nargs="?", default=None,
                    help="only this node's certificates (default: all)")
-    p.add_argument("-o", "--output", metavar="FILE", default="-",
+    p.add_argument("-o", "--out", "--output", dest="output", metavar="FILE", default="-",
                    help="output file (default: stdout)")
 
     p = _add(cmds, "enroll-token", _cmd_enroll_token,

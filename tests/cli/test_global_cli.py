@@ -257,6 +257,32 @@ def test_a_list_of_suites_is_suites_everywhere() -> None:
         assert args.suite == "ed25519,ed25519-stream"
 
 
+def _actions(parser: argparse.ArgumentParser, path: str) -> Iterator[tuple[str, argparse.Action]]:
+    for action in parser._actions:  # argparse has no public walk
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _actions(sub, f"{path} {name}")
+        else:
+            yield path, action
+
+
+def test_one_flag_name_per_idea() -> None:
+    """A shown ``--json`` is a switch that prints JSON (no argument) in every command;
+    a file a command writes is ``--out`` (``keys issue -o`` and ``--output`` too)."""
+    shown = [(path, a) for path, a in _actions(_parser(), "skyseal")
+             if a.help != argparse.SUPPRESS]
+    json_flags = [(path, a.nargs) for path, a in shown if "--json" in a.option_strings]
+    assert json_flags
+    assert all(nargs == 0 for _, nargs in json_flags), json_flags
+    outputs = [(path, a.option_strings) for path, a in shown
+               if {"--output", "-o"} & set(a.option_strings)]
+    assert outputs
+    assert all("--out" in opts for _, opts in outputs), outputs
+    # the old spelling of attack's report file still parses
+    args = _parser().parse_args(["attack", "--json", "r.json"])
+    assert args.json == "r.json"
+
+
 # --- pipes and insecure endpoints --------------------------------------------------------
 
 

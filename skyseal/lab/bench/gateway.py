@@ -1212,7 +1212,7 @@ def targets(rep: Report) -> list[tuple[str, bool, str]]:
     _, b99 = rep.added_us(cand, over="baseline")
     if not math.isnan(b99):
         out.append((f"p99 added latency over plain rclpy ≤ {TARGET_P99_ADDED_US / 1000:g} ms "
-                    f"at 50 Hz ({suite}; the first gateway issue's)",
+                    f"at 50 Hz ({suite}; the gateway's first target, no Zenoh hop in the baseline)",
                     b99 <= TARGET_P99_ADDED_US, f"{b99 / 1000:.3f} ms"))
     return out
 
