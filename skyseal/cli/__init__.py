@@ -36,7 +36,7 @@ def _version() -> str:
     try:
         return metadata.version("skyseal")
     except metadata.PackageNotFoundError:  # run from a source tree that is not installed
-        from skyseal import __version__  # noqa: PLC0415
+        from skyseal import __version__  # noqa: PLC0415 - lazy: keep start-up light
 
         return __version__
 

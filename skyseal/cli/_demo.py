@@ -87,7 +87,7 @@ def _check_out(out: Path) -> None:
     Raises:
         CliError: see above.
     """
-    import shlex  # noqa: PLC0415
+    import shlex  # noqa: PLC0415 - lazy: keep start-up light
 
     from skyseal.lab._flight import earlier_run  # noqa: PLC0415 - the CLI starts light
 

@@ -81,7 +81,7 @@ def _existing_keystore(args: argparse.Namespace) -> Keystore:
 def _hint(args: argparse.Namespace, *words: str, secret: bool = False) -> str:
     """``skyseal WORDS`` as a runnable line, with the ``--keystore`` this command was given
     and, when ``secret``, its ``--passphrase-file`` (the environment is inherited anyway)."""
-    import shlex  # noqa: PLC0415
+    import shlex  # noqa: PLC0415 - lazy: keep start-up light
 
     line = ["skyseal", *words]
     if getattr(args, "keystore", None):
@@ -104,7 +104,7 @@ def _passphrase(args: argparse.Namespace) -> bytes | None:
 
 @contextmanager
 def _hint_passphrase() -> Iterator[None]:
-    from skyseal.keyring import PassphraseError  # noqa: PLC0415
+    from skyseal.keyring import PassphraseError  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         yield
@@ -115,7 +115,7 @@ def _hint_passphrase() -> Iterator[None]:
 
 def _ask(prompt: str, *, confirm: bool = False) -> bytes | None:
     """A passphrase typed on the terminal, or ``None`` when stdin is not a terminal."""
-    import getpass  # noqa: PLC0415
+    import getpass  # noqa: PLC0415 - lazy: keep start-up light
 
     if not sys.stdin.isatty():
         return None
@@ -180,7 +180,7 @@ def _days(value: str) -> dt.timedelta:
 
 
 def _ttl(value: str) -> dt.timedelta:
-    from skyseal.keyring import KeyringValueError, parse_duration  # noqa: PLC0415
+    from skyseal.keyring import KeyringValueError, parse_duration  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         ttl = parse_duration(value)
@@ -213,7 +213,7 @@ def _status(cert: NodeCertificate, crl: RevocationList | None, now: dt.datetime)
 
 
 def _cmd_init_authority(args: argparse.Namespace) -> int:
-    from skyseal.keyring import Authority, KeystoreExistsError  # noqa: PLC0415
+    from skyseal.keyring import Authority, KeystoreExistsError  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _keystore(args)
     if ks.has_authority() or (ks.authority_dir / "authority.key").exists():
@@ -249,7 +249,7 @@ def _cmd_init_authority(args: argparse.Namespace) -> int:
 
 
 def _cmd_new_node(args: argparse.Namespace) -> int:
-    from skyseal.keyring import KeystoreNotFoundError, NodeIdentity  # noqa: PLC0415
+    from skyseal.keyring import KeystoreNotFoundError, NodeIdentity  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _keystore(args)
     family = args.family
@@ -275,7 +275,7 @@ def _cmd_new_node(args: argparse.Namespace) -> int:
 
 
 def _cmd_issue(args: argparse.Namespace) -> int:
-    from skyseal.keyring import NodeRequest  # noqa: PLC0415
+    from skyseal.keyring import NodeRequest  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _existing_keystore(args)
     request = NodeRequest.from_pem(_read_input(args.request, "certificate request"))
@@ -318,7 +318,7 @@ def _cmd_issue(args: argparse.Namespace) -> int:
 
 
 def _is_local_request(ks: Keystore, request: NodeRequest) -> bool:
-    from skyseal.keyring import KeystoreNotFoundError  # noqa: PLC0415
+    from skyseal.keyring import KeystoreNotFoundError  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         local = ks.node_request(request.name)
@@ -328,7 +328,7 @@ def _is_local_request(ks: Keystore, request: NodeRequest) -> bool:
 
 
 def _cmd_policy(args: argparse.Namespace) -> int:
-    from skyseal.keyring import CorruptFileError, read_grants  # noqa: PLC0415
+    from skyseal.keyring import CorruptFileError, read_grants  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _existing_keystore(args)
     ks.authority_certificate()  # a clear error when there is no authority here
@@ -357,7 +357,7 @@ def _cmd_policy(args: argparse.Namespace) -> int:
 
 
 def _cmd_revoke(args: argparse.Namespace) -> int:
-    from skyseal.keyring import RevocationReason  # noqa: PLC0415
+    from skyseal.keyring import RevocationReason  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _existing_keystore(args)
     ks.authority_certificate()  # a clear error when there is no authority here
@@ -382,7 +382,7 @@ def _cmd_revoke(args: argparse.Namespace) -> int:
 
 
 def _cmd_list(args: argparse.Namespace) -> int:
-    from skyseal.keyring import CorruptFileError, KeystoreNotFoundError  # noqa: PLC0415
+    from skyseal.keyring import CorruptFileError, KeystoreNotFoundError  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _existing_keystore(args)
     now = dt.datetime.now(dt.UTC)
@@ -445,7 +445,7 @@ def _cmd_list(args: argparse.Namespace) -> int:
 
 
 def _show_node_cert(cert: NodeCertificate, ks: Keystore | None, source: str) -> None:
-    from skyseal.keyring import CertificateError, KeystoreError  # noqa: PLC0415
+    from skyseal.keyring import CertificateError, KeystoreError  # noqa: PLC0415 - lazy: keep start-up light
 
     print(f"node certificate ({source})")
     print(f"  name          {cert.name}")
@@ -512,7 +512,7 @@ def _show_crl(crl: RevocationList, source: str) -> None:
 
 
 def _show_file(path: Path, ks: Keystore) -> None:
-    from skyseal.keyring import (  # noqa: PLC0415
+    from skyseal.keyring import (  # noqa: PLC0415 - lazy: keep start-up light
         AuthorityCertificate,
         CertificateError,
         KeystoreError,
@@ -556,7 +556,7 @@ def _show_file(path: Path, ks: Keystore) -> None:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from skyseal.keyring import KeystoreNotFoundError, validate_name  # noqa: PLC0415
+    from skyseal.keyring import KeystoreNotFoundError, validate_name  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _keystore(args)
     target = args.target
@@ -646,7 +646,7 @@ def _cmd_enroll_token(args: argparse.Namespace) -> int:
 
 
 def _cmd_mavlink_key(args: argparse.Namespace) -> int:
-    from skyseal.keyring import KeystoreExistsError  # noqa: PLC0415
+    from skyseal.keyring import KeystoreExistsError  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _keystore(args)
     path = ks.mavlink_key_path(args.name)
@@ -672,7 +672,7 @@ def _split_pem(data: bytes) -> list[bytes]:
 
 
 def _cmd_import(args: argparse.Namespace) -> int:
-    from skyseal.keyring import (  # noqa: PLC0415
+    from skyseal.keyring import (  # noqa: PLC0415 - lazy: keep start-up light
         AuthorityCertificate,
         CertificateError,
         KeystoreNotFoundError,

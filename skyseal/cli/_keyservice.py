@@ -122,14 +122,14 @@ def _say(line: str) -> None:
 
 
 def _cmd_keyservice(args: argparse.Namespace) -> int:
-    from skyseal.cli._keys import (  # noqa: PLC0415
+    from skyseal.cli._keys import (  # noqa: PLC0415 - lazy: keep start-up light
         _authority_passphrase,
         _existing_keystore,
         _hint,
         _hint_passphrase,
     )
-    from skyseal.keyring import DEFAULT_NODE_VALIDITY  # noqa: PLC0415
-    from skyseal.transport import KeyService, Session, TransportError  # noqa: PLC0415
+    from skyseal.keyring import DEFAULT_NODE_VALIDITY  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.transport import KeyService, Session, TransportError  # noqa: PLC0415 - lazy: keep start-up light
 
     ks = _existing_keystore(args)
     if not ks.has_authority():
@@ -191,14 +191,14 @@ def _read_token(args: argparse.Namespace) -> str:
 
 
 def _cmd_enroll(args: argparse.Namespace) -> int:
-    from skyseal.cli._keys import _hint_passphrase, _keystore, _passphrase  # noqa: PLC0415
-    from skyseal.keyring import (  # noqa: PLC0415
+    from skyseal.cli._keys import _hint_passphrase, _keystore, _passphrase  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.keyring import (  # noqa: PLC0415 - lazy: keep start-up light
         EnrollmentError,
         EnrollmentToken,
         KeystoreNotFoundError,
         NodeIdentity,
     )
-    from skyseal.transport import (  # noqa: PLC0415
+    from skyseal.transport import (  # noqa: PLC0415 - lazy: keep start-up light
         BadReplyError,
         EnrollmentRefusedError,
         NoReplyError,
@@ -207,7 +207,7 @@ def _cmd_enroll(args: argparse.Namespace) -> int:
         TransportError,
         enroll,
     )
-    from skyseal.transport._ksproto import EnrollStatus  # noqa: PLC0415
+    from skyseal.transport._ksproto import EnrollStatus  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         token = EnrollmentToken.parse(_read_token(args))
@@ -296,7 +296,7 @@ def _discard(ks: Keystore, name: str, made: list[Path]) -> None:
 
 
 def _keyservice_args(p: argparse.ArgumentParser) -> None:
-    from skyseal.cli._keys import _days  # noqa: PLC0415
+    from skyseal.cli._keys import _days  # noqa: PLC0415 - lazy: keep start-up light
 
     p.add_argument("--keystore", metavar="DIR",
                    help="the authority's keystore (default: $SKYSEAL_KEYSTORE, else "

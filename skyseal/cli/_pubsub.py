@@ -92,7 +92,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _session_config(args: argparse.Namespace) -> Any:
-    from skyseal.transport import Mode, SessionConfig  # noqa: PLC0415
+    from skyseal.transport import Mode, SessionConfig  # noqa: PLC0415 - lazy: keep start-up light
 
     if args.config is not None:
         return SessionConfig.from_file(args.config)
@@ -110,9 +110,9 @@ def _passphrase(args: argparse.Namespace) -> bytes | None:
 
 def _pick_node(args: argparse.Namespace) -> tuple[Any, str]:
     """The keystore and the name of the node to act as."""
-    import os  # noqa: PLC0415
+    import os  # noqa: PLC0415 - lazy: keep start-up light
 
-    from skyseal.keyring import Keystore, default_root  # noqa: PLC0415
+    from skyseal.keyring import Keystore, default_root  # noqa: PLC0415 - lazy: keep start-up light
 
     root = args.keystore or default_root(os.environ)
     ks = Keystore(root)
@@ -128,8 +128,8 @@ def _pick_node(args: argparse.Namespace) -> tuple[Any, str]:
 
 @contextlib.contextmanager
 def _open_node(args: argparse.Namespace, ks: Any, name: str, config: Any) -> Iterator[_Node]:
-    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415
-    from skyseal.transport import (  # noqa: PLC0415
+    from skyseal.keyring import PolicyAuthorizer  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.transport import (  # noqa: PLC0415 - lazy: keep start-up light
         NodeOptions,
         NoTrustSourceError,
         SecureNode,
@@ -178,8 +178,8 @@ def _suite_arg(name: str | None) -> str | None:
 
 
 def _pub(args: argparse.Namespace) -> int:
-    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415
-    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415
+    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415 - lazy: keep start-up light
 
     if not args.rate > 0:
         raise CliError("--rate must be positive")
@@ -226,8 +226,8 @@ def _pub(args: argparse.Namespace) -> int:
 
 
 def _echo(args: argparse.Namespace) -> int:
-    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415
-    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415
+    from skyseal.cli import _pubsub_checks as checks  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.cli import _pubsub_data as pd  # noqa: PLC0415 - lazy: keep start-up light
 
     if args.count is not None and args.count < 1:
         raise CliError("--count must be at least 1")

@@ -79,7 +79,7 @@ def read_warning(trust: Any, policies: PolicyStore, identity: Any, keyexpr: str)
 
 def _acl_of(path: Path) -> Mapping[str, Any] | None:
     """``access_control`` of a generated ``router.json5`` (JSON after ``//`` lines)."""
-    from skyseal.keyring import KeystoreError  # noqa: PLC0415
+    from skyseal.keyring import KeystoreError  # noqa: PLC0415 - lazy: keep start-up light
     from skyseal.keyring._files import read_public  # noqa: PLC0415 - the file rule
 
     try:
@@ -96,8 +96,8 @@ def _link_name(tls: Any, default: str) -> str:
     """The CN of the session's link certificate (what the router's ACL keys on)."""
     if tls is None or tls.certificate is None:
         return default
-    from cryptography import x509  # noqa: PLC0415
-    from cryptography.x509.oid import NameOID  # noqa: PLC0415
+    from cryptography import x509  # noqa: PLC0415 - lazy: keep start-up light
+    from cryptography.x509.oid import NameOID  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         cert = x509.load_pem_x509_certificate(Path(tls.certificate).read_bytes())
@@ -205,10 +205,7 @@ class RejectWatch:
     def _who(self, sender_id: bytes | None) -> str:
         if sender_id is None:
             return "no readable sender"
-        try:
-            peer = self._trust.peer(sender_id)
-        except Exception:  # noqa: BLE001 - a name for a line; any store, any failure
-            peer = None
+        peer = self._trust.peer(sender_id)
         if peer is None:
             return f"unknown sender id {sender_id.hex()[:16]}"
         return f"{peer.name} ({peer.role})"

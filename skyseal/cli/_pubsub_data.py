@@ -68,7 +68,7 @@ def message_type(name: str) -> Any:
         CliError: malformed name, or the package or message is not installed here.
     """
     from skyseal.bridge_ros2 import MessageError  # noqa: PLC0415 - rclpy is a heavy import
-    from skyseal.bridge_ros2 import message_type as resolve  # noqa: PLC0415
+    from skyseal.bridge_ros2 import message_type as resolve  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         return resolve(type_name(name))
@@ -117,7 +117,7 @@ def pub_payload(raw: bytes | None, mtype: Any) -> tuple[bytes, str]:
         except UnicodeDecodeError:
             return raw, BINARY
         return raw, TEXT
-    from skyseal.bridge_ros2 import MessageError, from_data  # noqa: PLC0415
+    from skyseal.bridge_ros2 import MessageError, from_data  # noqa: PLC0415 - lazy: keep start-up light
 
     try:
         text = (raw or b"").decode("utf-8")
@@ -183,7 +183,7 @@ class EchoFormat:
         """
         if self._field is None or not self._fixed:
             return
-        from skyseal.bridge_ros2 import to_data  # noqa: PLC0415
+        from skyseal.bridge_ros2 import to_data  # noqa: PLC0415 - lazy: keep start-up light
 
         (mtype,) = self._types.values()
         _pick(to_data(mtype.cls()), self._field, mtype.name)
@@ -211,7 +211,7 @@ class EchoFormat:
         """The message as plain data: its fields, or ``{"data": text or bytes}``."""
         mtype = self._type_of(content_type)
         if mtype is not None:
-            from skyseal.bridge_ros2 import MessageError, to_data  # noqa: PLC0415
+            from skyseal.bridge_ros2 import MessageError, to_data  # noqa: PLC0415 - lazy: keep start-up light
 
             try:
                 return to_data(mtype.deserialize(payload))

@@ -120,7 +120,7 @@ def _status_line(state: VehicleState, *, as_json: bool) -> str:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from skyseal.flight import OffboardLossAction, VehicleParams  # noqa: PLC0415
+    from skyseal.flight import OffboardLossAction, VehicleParams  # noqa: PLC0415 - lazy: keep start-up light
     from skyseal.flight._ros_vehicle import Px4Topics, SimVehicle  # noqa: PLC0415 - rclpy
 
     try:
@@ -171,7 +171,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 def _mavlink_key(path: str | None) -> bytes | None:
     """A MAVLink 2 signing key file (0600): 32 raw bytes or 64 hex digits."""
-    from skyseal.keyring import KeystoreError  # noqa: PLC0415
+    from skyseal.keyring import KeystoreError  # noqa: PLC0415 - lazy: keep start-up light
     from skyseal.keyring._files import read_private  # noqa: PLC0415 - the keystore's checks
 
     if path is None:
@@ -194,8 +194,8 @@ def _mavlink_key(path: str | None) -> bytes | None:
 def _run_mavlink(args: argparse.Namespace, params: object,
                  out: Callable[[str], None], on_change: Callable[[VehicleState], None]) -> int:
     """The same vehicle behind its MAVLink face instead of ROS 2."""
-    from skyseal.flight import MavlinkError, MavlinkVehicle, Multirotor, VehicleParams  # noqa: PLC0415
-    from skyseal.flight._record import FlightRecorder  # noqa: PLC0415
+    from skyseal.flight import MavlinkError, MavlinkVehicle, Multirotor, VehicleParams  # noqa: PLC0415 - lazy: keep start-up light
+    from skyseal.flight._record import FlightRecorder  # noqa: PLC0415 - lazy: keep start-up light
 
     assert isinstance(params, VehicleParams)
     key = _mavlink_key(args.mavlink_key_file)

@@ -125,8 +125,8 @@ def figure(pic: FlightPicture) -> Any:
     on each time panel. Every legend is outside its panel's data area.
     """
     # no pyplot: no global figure state, no GUI backend; drawn by Agg
-    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415
-    from matplotlib.figure import Figure  # noqa: PLC0415
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: PLC0415 - lazy: keep start-up light
+    from matplotlib.figure import Figure  # noqa: PLC0415 - lazy: keep start-up light
 
     fig = Figure(figsize=(16, 10), layout="constrained")
     FigureCanvasAgg(fig)

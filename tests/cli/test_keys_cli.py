@@ -558,7 +558,9 @@ def test_a_damaged_policy_is_reported_and_replaced(fleet: Cli, tmp_path: Path) -
     fixed = _run_hint(cli, line, **{"GRANTS.toml": str(tmp_path / "grants.toml")})
     assert fixed.returncode == 0, fixed.stderr
     assert fixed.stderr.startswith(f"warning: replaced a damaged policy ({path}: ")
-    serial = int(re.search(r"signed policy serial (\d+)", fixed.stdout).group(1))  # type: ignore[union-attr]
+    signed = re.search(r"signed policy serial (\d+)", fixed.stdout)
+    assert signed is not None, fixed.stdout
+    serial = int(signed.group(1))
     assert serial > 2  # above any serial a node may hold
     assert f"policy: serial {serial}, 2 grant(s)" in cli("list").stdout
     path.write_bytes(b"")  # nothing left, not even the header
