@@ -194,8 +194,9 @@ CLASSES: Final[dict[str, AttackClass]] = {c.name: c for c in (
        "commits it, the route rejects it), then released", "replay window's lower "
        "bound (seq ≤ highest - 1024)", "replayed", "rate_dropped"),
     _c("keyexpr_swap", "the newest legitimate setpoint envelope put on the vehicle-command "
-       "key", "key expression bound in the signature (§8 step 5; stream: the arrival key "
-       "is checked before the route's suites)", "wrong_keyexpr"),
+       "key", "key expression bound in the signature (§8 step 5); a stream-authenticated "
+       "envelope meets the command route's suites first (§8 step 3: that route takes "
+       "ed25519 only)", "wrong_keyexpr", on_stream=("unsupported_suite",)),
     _c("wildcard_keyexpr", "a setpoint sealed by rogue1 (granted fleet/*/cmd/**) for uav1 "
        "naming and put on fleet/*/cmd/..., fleet/**/... or fleet/uav1/*/...",
        "key-expression charset on every envelope (§2.2)", "malformed"),
