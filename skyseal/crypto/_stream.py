@@ -749,6 +749,27 @@ class Sender:
         return b"".join((header, body, signature))
 
 
+class SignatureCheck:
+    """The outcome of :meth:`Receiver.check_ahead`: one envelope's signature, checked
+    before :meth:`Receiver.open` runs (on another thread, outside the caller's lock).
+
+    Opaque: only the receiver that made it uses it, for the very ``bytes`` object it
+    was made from and the very verify key it was checked with; anything else makes
+    :meth:`Receiver.open` check the signature itself.
+    """
+
+    __slots__ = ("_data", "_key", "_owner", "valid")
+
+    def __init__(self, owner: Receiver, data: bytes, key: object, valid: bool) -> None:
+        self._owner = owner
+        self._data = data
+        self._key = key
+        self.valid = valid
+
+    def __repr__(self) -> str:
+        return f"SignatureCheck(valid={self.valid})"
+
+
 class Receiver:
     """Opens envelopes for one node, across all its routes.
 
@@ -949,6 +970,7 @@ class Receiver:
         content_type: str | None = None,
         suites: Iterable[Suite | str] | None = None,
         max_payload: int | None = None,
+        signature: SignatureCheck | None = None,
     ) -> Opened:
         """Run the receive procedure (spec §8) on ``data``.
 
@@ -967,6 +989,10 @@ class Receiver:
                 ``max_payload`` when ``None``; a larger value does not widen it).
                 The whole envelope is checked against it, plus the header
                 allowance of §7, before anything is parsed or hashed.
+            signature: what :meth:`check_ahead` of this receiver found for these
+                very bytes: step 12 uses it instead of checking again when it was
+                checked with the verify key the sender has now (every other step
+                runs as always, in order). Anything else is ignored.
 
         Returns:
             The verified envelope.
@@ -1081,8 +1107,13 @@ class Receiver:
             raise Rejected(Reason.STALE)  # no signature spent on it
         # 12. signature over the whole envelope (a stream DATA envelope has none: step 14)
         if not stream_data:
-            digest = hashlib.sha256(view[: p.sig_start]).digest()
-            if not peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest):
+            if signature is not None and signature._owner is self \
+                    and signature._data is data and signature._key is peer.verify_key:
+                valid = signature.valid  # checked ahead, on these bytes, with this key
+            else:
+                digest = hashlib.sha256(view[: p.sig_start]).digest()
+                valid = peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest)
+            if not valid:
                 raise Rejected(Reason.BAD_SIGNATURE)
         if over_age:
             # authentic, first copy, too old or from the future: recorded so a second
@@ -1192,6 +1223,44 @@ class Receiver:
             return None
         self._replay.commit(sid, epoch, seq, ts)
         return Opened(payload, peer, f.ke_str, f.ctype_str, f.suite, epoch, seq, ts, False)
+
+    def check_ahead(self, data: bytes) -> SignatureCheck | None:
+        """Check ``data``'s signature now, for an :meth:`open` of it that follows.
+
+        For a caller that serialises :meth:`open` under a lock: the signature check,
+        the one step of the procedure that costs a public-key operation (and that
+        releases the GIL while it runs), can run before, outside the lock, while
+        another thread feeds the receiver. Safe to call concurrently with any
+        method of this receiver: it only reads the trust store and the replay
+        window and changes nothing.
+
+        Meant for envelopes that passed :meth:`precheck` (an ingress filter): it
+        checks nothing else first but the replay window, so that a copy of an
+        envelope accepted meanwhile costs no signature check. :meth:`open` still
+        runs every step, in order, on whatever this finds.
+
+        Returns:
+            The check, to pass as :meth:`open`'s ``signature``; ``None`` when there
+            is nothing to check ahead (not a well-formed envelope of a signing
+            suite this receiver takes, no stream-authenticated DATA envelope, an
+            unknown sender, or a replay by the window as it is now).
+        """
+        if type(data) is not bytes:
+            return None
+        try:
+            p = parse(data, self._suites)
+        except Rejected:
+            return None
+        if p.suite.stream and p.kind == KIND_DATA:
+            return None  # no signature: one AES-GCM pass authenticates it
+        peer = self._trust.peer(p.sender_id)
+        if peer is None or peer.family is not p.suite.family \
+                or self._replay.is_replay(p.sender_id, p.epoch, p.seq, p.timestamp):
+            return None
+        key = peer.verify_key
+        digest = hashlib.sha256(data[: p.sig_start]).digest()
+        return SignatureCheck(self, data, key, key.verify(data[p.sig_start :],
+                                                          SIG_LABEL + digest))
 
     def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
         self,

@@ -55,6 +55,7 @@ from typing import Final
 
 from skyseal.crypto import SUITES, Opened, Reason, Receiver, Rejected, Suite, TrustStore
 from skyseal.crypto._codec import KIND_KEY
+from skyseal.crypto._stream import SignatureCheck
 from skyseal.keyring import KeyringValueError, matches
 from skyseal.transport._fanout import FanOut
 from skyseal.transport._hold import Held, HoldBook
@@ -218,6 +219,13 @@ class _Sample:
     since: float
     stream: StreamKey
     source: float = math.nan  # the router's timestamp (wall s), if the node was given it
+
+
+@dataclass(frozen=True, slots=True)
+class Pending:
+    """A sample :meth:`ReceiveCore.take` handed out for :meth:`ReceiveCore.finish`."""
+
+    sample: _Sample
 
 
 @dataclass(slots=True)
@@ -791,6 +799,17 @@ class ReceiveCore:
             The actions it led to (possibly none), or ``None`` when there was
             nothing to do now. Call :meth:`done` once the actions ran.
         """
+        work = self.take(now)
+        if isinstance(work, Pending):
+            return self.finish(work, self.check_ahead(work), now)
+        return work
+
+    def take(self, now: float) -> list[Action] | Pending | None:
+        """:meth:`step` in two halves, for a caller that checks signatures outside
+        its lock: what :meth:`step` returns, or a :class:`Pending` sample whose
+        signature :meth:`check_ahead` may check (outside the lock, on any thread)
+        before :meth:`finish` opens it. Until then its stream counts as in hand
+        (no sample of it is opened inline)."""
         self._now = now
         out: list[Action] | None = None
         if self._control:
@@ -802,11 +821,36 @@ class ReceiveCore:
             if sample is not None:
                 route = self._routes.get(sample.sub)
                 self._in_hand.add(sample.stream)
+                if route is not None and len(sample.data) > _SUITE_AT \
+                        and sample.data[_SUITE_AT] not in _STREAM_SUITES:
+                    return Pending(sample)
                 out = [] if route is None else self._process(
                     route, sample.keyexpr, sample.data, sample.since, source=sample.source)
         due = self._housekeeping()
         if due:
             out = [*(out or []), *due]
+        return out
+
+    def check_ahead(self, pending: Pending) -> SignatureCheck | None:
+        """The pending sample's signature, checked (thread-safe; changes nothing):
+        :meth:`~skyseal.crypto.Receiver.check_ahead`."""
+        return self._receiver.check_ahead(pending.sample.data)
+
+    def finish(self, pending: Pending, signature: SignatureCheck | None,
+               now: float) -> list[Action]:
+        """Open a sample :meth:`take` handed out, with what :meth:`check_ahead` found
+        (``None``: the receiver checks the signature itself). Every step of the
+        receive procedure runs again, in order, on the state of now; then
+        :meth:`done` as after :meth:`step`."""
+        self._now = now
+        sample = pending.sample
+        route = self._routes.get(sample.sub)  # the subscription may have gone meanwhile
+        out: list[Action] = [] if route is None else self._process(
+            route, sample.keyexpr, sample.data, sample.since, source=sample.source,
+            signature=signature)
+        due = self._housekeeping()
+        if due:
+            out += due
         return out
 
     def done(self) -> None:
@@ -882,11 +926,13 @@ class ReceiveCore:
             self._metrics.add("unwraps", now - self._unwraps_seen)
             self._unwraps_seen = now
 
-    def _open(self, route: Route, keyexpr: str, data: bytes) -> Opened | Reason:
+    def _open(self, route: Route, keyexpr: str, data: bytes,
+              signature: SignatureCheck | None = None) -> Opened | Reason:
         receiver = self._receiver
         try:
             return receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
-                                 suites=route.suites, max_payload=route.max_payload)
+                                 suites=route.suites, max_payload=route.max_payload,
+                                 signature=signature)
         except Rejected as exc:
             return exc.reason
         finally:
@@ -896,11 +942,13 @@ class ReceiveCore:
     def _process(self, route: Route, keyexpr: str, data: bytes, since: float, *,
                  releasing: bool = False, source: float = math.nan,
                  matching: tuple[int, ...] | None = None,
-                 ident: bytes | None = None) -> list[Action]:
+                 ident: bytes | None = None,
+                 signature: SignatureCheck | None = None) -> list[Action]:
         """Open one sample for ``route`` (fan-out first) and say what follows.
 
         ``matching`` (the live subscriptions matching ``keyexpr``) and ``ident``
-        (``_identity(data)``) when the caller has them already."""
+        (``_identity(data)``) when the caller has them already; ``signature`` when
+        :meth:`check_ahead` checked it."""
         if matching is None:
             matching = self.matching(keyexpr)
         if data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
@@ -913,7 +961,7 @@ class ReceiveCore:
                 if copy is None:
                     return [Reject(route.id, keyexpr, Reason.REPLAYED, sender_id_of(data))]
                 return self._copy(route, copy, since, source)
-        result = self._open(route, keyexpr, data)
+        result = self._open(route, keyexpr, data, signature)
         if isinstance(result, Reason):
             if result is Reason.UNKNOWN_KEY and data[_SUITE_AT] not in _STREAM_SUITES:
                 self._promote(_stream_of(data))  # its signature verified: a genuine stream

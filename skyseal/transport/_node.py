@@ -70,6 +70,7 @@ from skyseal.transport._core import (
     AskKey,
     AskSender,
     Deliver,
+    Pending,
     ReceiveCore,
     Reject,
     Route,
@@ -1309,19 +1310,26 @@ class SecureNode:
     # --- the worker thread ------------------------------------------------------
 
     def _work(self) -> None:
+        core = self._core
         while True:
-            actions: list[Action] | None = None
+            work: list[Action] | Pending | None = None
             try:
                 with self._cond:
-                    while actions is None:
+                    while work is None:
                         if self._stopping:
                             return
-                        actions = self._core.step(time.monotonic())
-                        if actions is None:
-                            deadline = self._core.next_deadline()
+                        work = core.take(time.monotonic())
+                        if work is None:
+                            deadline = core.next_deadline()
                             self._cond.wait(None if deadline is None else
                                             max(0.005, deadline - time.monotonic()))
-                self._run(actions)
+                if isinstance(work, Pending):
+                    # the signature outside the lock: Zenoh's thread feeds the core (and
+                    # opens inline routes) while libsodium checks it without the GIL
+                    check = core.check_ahead(work)
+                    with self._mutex:
+                        work = core.finish(work, check, time.monotonic())
+                self._run(work)
             except Exception as exc:  # noqa: BLE001 - outermost boundary of the worker
                 self.metrics.add("internal_error")
                 _log.error("node %r: worker error %s", self.name, type(exc).__name__)

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 import pytest
 
 from skyseal.crypto import Reason, Receiver, Rejected, Sender, _stream
+from skyseal.crypto._stream import SignatureCheck
 from skyseal.keyring import Fleet, FleetTrust, NodeIdentity
 from skyseal.transport import (
     ClosedError,
@@ -29,6 +30,7 @@ from skyseal.transport import (
     key_keyexpr,
     metrics_keyexpr,
 )
+from skyseal.transport._core import Pending, ReceiveCore
 from skyseal.transport._ksproto import iter_replies
 
 if TYPE_CHECKING:
@@ -902,6 +904,33 @@ def test_inline_handlers_run_on_zenohs_thread_and_others_on_the_worker(
         land.put(b"x")
     assert wait_for(lambda: len(threads["inline"]) >= 1)
     assert not any(name.startswith("skyseal-") for name in threads["inline"]), threads
+
+
+def test_the_worker_checks_signatures_outside_the_nodes_lock(
+        members: Members, net: Net, nodes: Nodes, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The worker's public-key operation runs without the node's lock (and, in
+    libsodium, without the GIL): Zenoh's thread feeds the core meanwhile instead of
+    waiting on the lock for each signature the worker checks."""
+    a, b = net.pair()
+    gcs = nodes.node(a, members.gcs)
+    uav = nodes.node(b, members.uav)
+    held_lock: list[bool] = []
+    real = ReceiveCore.check_ahead
+
+    def spy(core: ReceiveCore, pending: Pending) -> SignatureCheck | None:
+        held_lock.append(uav._mutex.locked())
+        return real(core, pending)
+
+    monkeypatch.setattr(ReceiveCore, "check_ahead", spy)
+    sub = uav.subscriber(CMD)  # on the worker
+    pub = gcs.publisher(CMD)
+    prime(pub, sub)
+    for i in range(10):
+        pub.put(b"%d" % i)
+    assert recv_payloads(sub, 10) == [b"%d" % i for i in range(10)]
+    assert held_lock
+    assert not any(held_lock), held_lock
+    assert uav.metrics.get("internal_error") == 0
 
 
 def test_inline_sample_never_overtakes_an_older_one_of_its_stream(

@@ -1,0 +1,186 @@
+"""``Receiver.check_ahead``: the signature checked before ``open``, outside a lock.
+
+A node's worker checks a queued envelope's signature without holding the node's
+lock (libsodium runs without the GIL meanwhile) and hands the result to
+``open``. That must change no verdict: ``open`` runs every step in order, and a
+check counts only for the very bytes and the very verify key it was made with,
+by the receiver that made it.
+"""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from skyseal.crypto import Opened, Peer, Reason, Receiver, Rejected, Sender, StaticTrust
+from skyseal.crypto._keys import VerifyKey
+from skyseal.crypto._stream import SignatureCheck
+from tests.conftest import FakeClock, make_node
+
+KE = "fleet/uav1/cmd/setpoint"
+
+
+def _allow(peer: Peer, keyexpr: str) -> bool:
+    return True
+
+
+class Pair:
+    """Two receivers of one node over one trust store and clock: one opens with
+    checks made ahead, the other without."""
+
+    def __init__(self, clock: FakeClock, suites: tuple[str, ...] = ("ed25519",)) -> None:
+        self.clock = clock
+        gcs, self.uav = make_node("gcs1", "gcs"), make_node("uav1", "uav")
+        self.gcs_peer = gcs.peer()
+        self.trust = StaticTrust([self.gcs_peer])
+        self.ahead, self.plain = (
+            Receiver(trust=self.trust, authorize=_allow, clock=clock,
+                     decryption_key=self.uav.decryption, suites=suites,
+                     started_at_us=clock())
+            for _ in range(2))
+        clock.now += 1_000
+        self.sender = {s: Sender(gcs.signing, clock=clock, suite=s,
+                                 recipients=[self.uav.decryption.public()])
+                       for s in suites}
+
+
+def _verdict(rx: Receiver, data: bytes, check: SignatureCheck | None = None) -> object:
+    try:
+        opened = rx.open(data, keyexpr=KE, signature=check)
+    except Rejected as exc:
+        return exc.reason
+    assert isinstance(opened, Opened)
+    return (opened.payload, opened.seq)
+
+
+def _count_verifies(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    calls = [0]
+    real = VerifyKey.verify
+
+    def counting(self: VerifyKey, signature: bytes, data: bytes) -> bool:
+        calls[0] += 1
+        return real(self, signature, data)
+
+    monkeypatch.setattr(VerifyKey, "verify", counting)
+    return calls
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(ops=st.lists(st.tuples(
+    st.sampled_from(["ed25519", "ed25519-stream"]),
+    st.sampled_from(["new", "new", "announce", "replay", "flip-sig", "flip-body",
+                     "truncate"]),
+    st.integers(0, 2**16), st.integers(0, 3_000_000)), min_size=1, max_size=30))
+def test_opening_with_a_check_made_ahead_gives_the_same_verdicts(
+        ops: list[tuple[str, str, int, int]]) -> None:
+    p = Pair(FakeClock(), ("ed25519", "ed25519-stream"))
+    sent: list[bytes] = []
+    for suite, kind, n, dt in ops:
+        p.clock.now += dt
+        if kind == "replay" and sent:
+            data = sent[n % len(sent)]
+        elif kind == "announce":
+            key = p.sender[suite].announce(keyexpr=KE, first=True)
+            if key is None:  # a signed suite's key travels in its DATA envelopes
+                continue
+            data = key
+            sent.append(data)
+        else:
+            env = bytearray(p.sender[suite].seal(b"%d" % n, keyexpr=KE))
+            if kind == "flip-sig":
+                env[-1 - n % 32] ^= 1
+            elif kind == "flip-body":
+                env[len(env) // 2] ^= 1 << (n % 8)
+            elif kind == "truncate":
+                del env[n % len(env):]
+            data = bytes(env)
+            sent.append(data)
+        check = p.ahead.check_ahead(data)
+        assert _verdict(p.ahead, data, check) == _verdict(p.plain, data)
+
+
+def test_a_valid_check_spares_the_second_verification(
+        clock: FakeClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = Pair(clock)
+    data = p.sender["ed25519"].seal(b"sp", keyexpr=KE)
+    calls = _count_verifies(monkeypatch)
+    check = p.ahead.check_ahead(data)
+    assert check is not None
+    assert check.valid
+    assert calls[0] == 1
+    assert p.ahead.open(data, keyexpr=KE, signature=check).payload == b"sp"
+    assert calls[0] == 1  # open used the check
+    flipped = bytearray(p.sender["ed25519"].seal(b"sq", keyexpr=KE))
+    flipped[-1] ^= 1
+    forged = bytes(flipped)
+    bad = p.ahead.check_ahead(forged)
+    assert bad is not None
+    assert not bad.valid
+    assert calls[0] == 2
+    with pytest.raises(Rejected) as info:
+        p.ahead.open(forged, keyexpr=KE, signature=bad)
+    assert info.value.reason is Reason.BAD_SIGNATURE
+    assert calls[0] == 2  # a forgery costs one check, not two
+
+
+def test_a_check_counts_only_for_its_bytes_its_key_and_its_receiver(
+        clock: FakeClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = Pair(clock)
+    good = p.sender["ed25519"].seal(b"ok", keyexpr=KE)
+    forged = bytearray(p.sender["ed25519"].seal(b"no", keyexpr=KE))
+    forged[-5] ^= 0x10
+    check = p.ahead.check_ahead(good)
+    assert check is not None
+    assert check.valid
+    calls = _count_verifies(monkeypatch)
+    # the check of other bytes: open verifies these itself, and refuses them
+    with pytest.raises(Rejected) as info:
+        p.ahead.open(bytes(forged), keyexpr=KE, signature=check)
+    assert info.value.reason is Reason.BAD_SIGNATURE
+    assert calls[0] == 1
+    # equal bytes but another object: checked again (identity, not equality)
+    assert p.ahead.open(bytes(bytearray(good)), keyexpr=KE, signature=check).payload == b"ok"
+    assert calls[0] == 2
+    # made by another receiver: ignored
+    again = p.sender["ed25519"].seal(b"2", keyexpr=KE)
+    foreign = p.plain.check_ahead(again)
+    assert foreign is not None
+    assert foreign.valid
+    calls[0] = 0
+    p.ahead.open(again, keyexpr=KE, signature=foreign)
+    assert calls[0] == 1
+
+
+def test_a_check_made_with_a_key_the_sender_no_longer_has_is_ignored(
+        clock: FakeClock) -> None:
+    p = Pair(clock)
+    data = p.sender["ed25519"].seal(b"x", keyexpr=KE)
+    check = SignatureCheck(p.ahead, data, make_node("old", "gcs").peer().verify_key, True)
+    forged = bytearray(data)
+    forged[-1] ^= 1
+    lie = SignatureCheck(p.ahead, bytes(forged), make_node("old", "gcs").peer().verify_key,
+                         True)
+    with pytest.raises(Rejected) as info:  # "valid" under another key proves nothing
+        p.ahead.open(lie._data, keyexpr=KE, signature=lie)
+    assert info.value.reason is Reason.BAD_SIGNATURE
+    assert p.ahead.open(data, keyexpr=KE, signature=check).payload == b"x"
+
+
+def test_nothing_to_check_ahead(clock: FakeClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    p = Pair(clock, ("ed25519", "ed25519-stream"))
+    data = p.sender["ed25519"].seal(b"a", keyexpr=KE)
+    stranger = Sender(make_node("x", "gcs").signing, clock=clock,
+                      recipients=[p.uav.decryption.public()]).seal(b"s", keyexpr=KE)
+    key = p.sender["ed25519-stream"].announce(keyexpr=KE, first=True)
+    assert key is not None
+    p.ahead.open(key, keyexpr=KE)
+    stream_data = p.sender["ed25519-stream"].seal(b"d", keyexpr=KE)
+    p.ahead.open(data, keyexpr=KE)
+    calls = _count_verifies(monkeypatch)
+    assert p.ahead.check_ahead(data) is None           # a replay by the window now
+    assert p.ahead.check_ahead(stranger) is None       # an unknown sender
+    assert p.ahead.check_ahead(b"SKSL\x01junk") is None
+    assert p.ahead.check_ahead(bytearray(data)) is None  # type: ignore[arg-type]  # not bytes on purpose
+    assert p.ahead.check_ahead(stream_data) is None     # stream DATA: no signature
+    assert calls[0] == 0
