@@ -271,6 +271,75 @@ class SetpointFilter:
             self._last = (out.position, sent_us, arrived_us)
         return Verdict(_CLAMPED if changed else _ACCEPTED, out)
 
+    def passes(self, f: Sequence[float], sent_us: int,  # noqa: PLR0911 - check()'s checks, in one frame
+               arrived_us: int) -> bool:
+        """Whether :meth:`check` would accept the setpoint of fields ``f`` as it is
+        (``accepted``, nothing clamped), judged in one frame without building a
+        :class:`Setpoint`; changes nothing. ``False`` says only "ask :meth:`check`".
+
+        ``f``: position, velocity, acceleration, jerk (three each), yaw, yawspeed, as
+        a TrajectorySetpoint's CDR holds them. When it says ``True``, call
+        :meth:`accept` to record it as :meth:`check` would have.
+        """
+        if _INF in f or -_INF in f:
+            return False
+        px, py, pz, vx, vy, vz, ax, ay, az, jx, jy, jz, yaw, yawspeed = f
+        fin = math.isfinite  # NaN: not controlled (the infinities are out above)
+        if not (fin(px) or fin(py) or fin(pz) or fin(vx) or fin(vy) or fin(vz)
+                or fin(ax) or fin(ay) or fin(az)):
+            return False
+        if (abs(px) > POSITION_BOUND_M or abs(py) > POSITION_BOUND_M
+                or abs(pz) > POSITION_BOUND_M or abs(vx) > VELOCITY_BOUND
+                or abs(vy) > VELOCITY_BOUND or abs(vz) > VELOCITY_BOUND
+                or abs(ax) > ACCELERATION_BOUND or abs(ay) > ACCELERATION_BOUND
+                or abs(az) > ACCELERATION_BOUND or abs(jx) > JERK_BOUND
+                or abs(jy) > JERK_BOUND or abs(jz) > JERK_BOUND
+                or abs(yaw) > YAW_BOUND or abs(yawspeed) > YAWSPEED_BOUND):
+            return False
+        s = self._safety
+        lo, hi = s.geofence_min, s.geofence_max
+        if lo is not None and hi is not None and (
+                px < lo[0] or px > hi[0] or py < lo[1] or py > hi[1]
+                or pz < lo[2] or pz > hi[2]):
+            return False
+        limit = s.max_speed
+        if limit is not None and math.sqrt(
+                (vx * vx if fin(vx) else 0.0) + (vy * vy if fin(vy) else 0.0)
+                + (vz * vz if fin(vz) else 0.0)) > limit:
+            return False
+        limit = s.max_acceleration
+        if limit is not None and math.sqrt(
+                (ax * ax if fin(ax) else 0.0) + (ay * ay if fin(ay) else 0.0)
+                + (az * az if fin(az) else 0.0)) > limit:
+            return False
+        if s.max_yawspeed is not None and abs(yawspeed) > s.max_yawspeed:
+            return False
+        limit = s.max_implied_speed
+        last = self._last
+        if limit is not None and last is not None:
+            (lx, ly, lz), last_sent, last_arrived = last
+            dist2 = 0.0
+            common = False
+            for p, q in ((px, lx), (py, ly), (pz, lz)):
+                if fin(p) and fin(q):
+                    d = p - q
+                    dist2 += d * d
+                    common = True
+            if common:
+                dt = max(min((sent_us - last_sent) / 1e6,
+                             (arrived_us - last_arrived) / 1e6 + JITTER_S), _MIN_DT_S)
+                if math.sqrt(dist2) > limit * dt:
+                    return False
+        return True
+
+    def accept(self, position: Vec3, sent_us: int, arrived_us: int) -> None:
+        """Record a setpoint :meth:`passes` let through, as :meth:`check` records one it
+        accepts (the implied speed's last position, when it controls a position)."""
+        x, y, z = position
+        fin = math.isfinite
+        if fin(x) or fin(y) or fin(z):
+            self._last = (position, sent_us, arrived_us)
+
     def _limit_jump(self, sp: Setpoint, sent_us: int, arrived_us: int,
                     limit: float) -> Setpoint:
         """``sp`` itself if its position is within ``limit`` m/s of the last, else shortened."""
