@@ -31,6 +31,7 @@ import functools
 import importlib
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -108,6 +109,11 @@ _ALERTED: Final = frozenset(d for d in Decision if d.rejected) | {
     Decision.WRONG_SENDER, Decision.RATE_LIMITED}
 _MAX_PENDING_ALERTS: Final = 256
 _CLAMPED: Final = Decision.CLAMPED  # bound once: a member lookup costs ~0.2 µs on 3.11
+_ACCEPTED: Final = Decision.ACCEPTED
+# what a setpoint controls (position, velocity, acceleration) -> the heartbeat's flags,
+# built once: the per-setpoint fast path feeds one of these eight
+_FLAGS: Final = {(p, v, a): ControlFlags(position=p, velocity=v, acceleration=a)
+                 for p in (False, True) for v in (False, True) for a in (False, True)}
 COMMAND_QUEUE: Final = 16
 """Commands a MAVLink sink's worker holds while it waits for an acknowledgement; one
 more is dropped (``queue_full``)."""
@@ -433,6 +439,7 @@ class _Inbound:
     subscriber: SecureSubscriber | None = None
     gate: MatchGate | None = None        # kind ros: publish once PX4's reader has matched
     heartbeat: OffboardHeartbeat | None = None  # kind ros, setpoints: what the emit step feeds
+    hot: bool = False  # kind ros, TrajectorySetpoint with a safety filter: Gateway._hot_setpoint
 
     def admits(self, m: Message) -> bool:
         r = self.route
@@ -737,6 +744,7 @@ class Gateway:
             ib.publisher = pub
             if r.type == SETPOINT_TYPE:
                 ib.heartbeat = self._heartbeat
+                ib.hot = ib.setpoints is not None
             if r.match_settle_ms > 0 or r.match_hold_ms > 0:
                 # PX4 reads /fmu/in with KEEP_LAST 1: of a burst released at once it keeps
                 # the last, so a setpoint route holds only its newest setpoint (the others
@@ -831,18 +839,88 @@ class Gateway:
         for a ROS route, the node's worker for a MAVLink one or a sample it had to hold):
         :meth:`_decide`, then :meth:`_emit` what it let through, then count."""
         try:
+            if ib.hot and self._hot_setpoint(ib, m):
+                return
             verdict = self._decide(ib, m)
             decision = verdict if isinstance(verdict, Decision) else self._emit(ib, verdict, m)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of the handler
             decision = Decision.ERROR
             _log.error("route %r: %s while forwarding", ib.route.name, type(exc).__name__)
-        if decision is None:
-            return
+        if decision is not None:
+            self._count(ib, m, decision)
+
+    def _count(self, ib: _Inbound, m: Message, decision: Decision) -> None:
         self._counters.add(ib.route.name, decision)
         if decision in _ALERTED:
             _log.debug("route %r: %s from %s", ib.route.name, decision, m.sender)
             if self._alerts is not None:
                 self._alerts.add(decision, m.keyexpr, fold=ib.route.keyexpr)
+
+    def _hot_setpoint(self, ib: _Inbound, m: Message) -> bool:  # noqa: PLR0911 - one per condition
+        """The common setpoint in one frame: what :meth:`_decide`, :meth:`_emit` and the
+        count would do with a TrajectorySetpoint of rclpy's CDR layout that its route
+        admits, fresh, with a timestamp in range (or 0) and that the safety filter
+        accepts unchanged (:meth:`SetpointFilter.passes`). ``False`` (nothing done,
+        nothing changed) for anything else: the general path then decides it.
+
+        Read-only until every such condition held; then the general path's steps
+        with their outcomes, in its order: the sender's rate bucket, the filter's
+        record, the publish (through the match gate, when the route has one) with
+        the timestamp filled in when it is 0, the heartbeat, the count."""
+        r = ib.route
+        if (r.senders and m.sender not in r.senders) or (r.roles and m.role not in r.roles):
+            return False
+        payload = m.payload
+        if len(payload) != setpoint_cdr.SIZE:
+            return False
+        header, stamp, *f = setpoint_cdr.LAYOUT.unpack(payload)
+        if header != setpoint_cdr.HEADER:
+            return False
+        sent = m.timestamp_us
+        assert r.safety is not None  # a setpoint filter has its safety config
+        max_age = r.safety.max_age_ms
+        if max_age is not None and self._clock() - sent > max_age * 1000.0:
+            return False
+        if stamp and ib.stamp and not timestamp_ok(stamp, self._ros_now_us()):
+            return False
+        filt = ib.setpoints
+        assert filt is not None  # ib.hot
+        arrived = time.monotonic_ns() // 1000
+        if not filt.passes(f, sent, arrived):
+            return False
+        if ib.bucket is not None and not ib.bucket.allow(m.sender_id):
+            self._count(ib, m, Decision.RATE_LIMITED)
+            return True
+        px, py, pz, vx, vy, vz, ax, ay, az = f[:9]
+        filt.accept((px, py, pz), sent, arrived)
+        fin = math.isfinite
+        flags = _FLAGS[fin(px) or fin(py) or fin(pz), fin(vx) or fin(vy) or fin(vz),
+                       fin(ax) or fin(ay) or fin(az)]
+        if ib.gate is None:
+            decision = self._hot_publish(ib, m, f, stamp, flags)
+        else:
+            *ended, decision = ib.gate.submit(functools.partial(
+                self._hot_publish, ib, m, f, stamp, flags))
+            self._count_ended(ib, ended)
+        if decision is not None:
+            self._count(ib, m, decision)
+        return True
+
+    def _hot_publish(self, ib: _Inbound, m: Message, f: list[float], stamp: int,
+                     flags: ControlFlags) -> Decision | None:
+        """:meth:`_publish` of a setpoint :meth:`_hot_setpoint` let through: its own
+        bytes, or with the timestamp filled in when it is 0 (as it is published)."""
+        data = setpoint_cdr.LAYOUT.pack(setpoint_cdr.HEADER, self._ros_now_us(), *f) \
+            if ib.stamp and stamp == 0 else m.payload
+        with self._lock:
+            if self._closing:
+                return None
+            ib.publisher.publish(data)
+        if self._trace is not None:
+            self._trace.row(ib.route.name, stamp, m, time.time())
+        if ib.heartbeat is not None:
+            ib.heartbeat.feed(flags)
+        return _ACCEPTED
 
     def _decide(  # noqa: PLR0911 - one return per decision, in check order
             self, ib: _Inbound, m: Message) -> Decision | _Emit:

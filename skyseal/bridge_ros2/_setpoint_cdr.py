@@ -20,19 +20,20 @@ from typing import Final
 
 from skyseal.bridge_ros2._safety import Setpoint
 
-__all__ = ["SIZE", "decode", "encode"]
+__all__ = ["HEADER", "LAYOUT", "SIZE", "decode", "encode"]
 
-_LAYOUT: Final = struct.Struct("<4sQ14f")
-_HEADER: Final = b"\x00\x01\x00\x00"  # CDR_LE, no options
-SIZE: Final = _LAYOUT.size  # 68
+LAYOUT: Final = struct.Struct("<4sQ14f")
+"""The encapsulation header, the timestamp, the fourteen floats."""
+HEADER: Final = b"\x00\x01\x00\x00"  # CDR_LE, no options
+SIZE: Final = LAYOUT.size  # 68
 
 
 def decode(data: bytes) -> tuple[int, Setpoint] | None:
     """``(timestamp_us, setpoint)`` from rclpy's 68-byte CDR, or ``None`` for another encoding."""
     if len(data) != SIZE:
         return None
-    header, stamp, *f = _LAYOUT.unpack(data)
-    if header != _HEADER:
+    header, stamp, *f = LAYOUT.unpack(data)
+    if header != HEADER:
         return None
     return stamp, Setpoint(position=(f[0], f[1], f[2]), velocity=(f[3], f[4], f[5]),
                            acceleration=(f[6], f[7], f[8]), jerk=(f[9], f[10], f[11]),
@@ -41,5 +42,5 @@ def decode(data: bytes) -> tuple[int, Setpoint] | None:
 
 def encode(timestamp_us: int, sp: Setpoint) -> bytes:
     """The 68-byte CDR rclpy would produce for this setpoint (values rounded to float32)."""
-    return _LAYOUT.pack(_HEADER, timestamp_us, *sp.position, *sp.velocity, *sp.acceleration,
+    return LAYOUT.pack(HEADER, timestamp_us, *sp.position, *sp.velocity, *sp.acceleration,
                         *sp.jerk, sp.yaw, sp.yawspeed)
