@@ -21,7 +21,8 @@ supersedes the held one instead of following it. A reader that goes away closes 
 again. Each message ends in exactly one decision besides ``held``: its own
 (``accepted``, ``clamped``) when it is published, ``not_matched`` when it is
 dropped. No ROS here: the gateway passes ``matched() -> bool`` (the
-writer's ``get_subscription_count() > 0``, about 1 µs) and ``send()``
+writer's ``get_subscription_count() > 0``, about 2 µs: asked at most every
+``recheck_s`` while the gate is open) and ``send()``
 callables (``send`` publishes and returns the decision to count). Thread-safe;
 ``send`` runs under the gate's lock, so releases and new messages reach ROS in
 arrival order.
@@ -29,6 +30,7 @@ arrival order.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import deque
@@ -52,20 +54,25 @@ class MatchGate:
         capacity: messages held at most; the oldest is dropped beyond it.
         latest_only: hold only the newest message; one sent through an open gate
             supersedes what is held (both dropped ones count ``not_matched``).
+        recheck_s: while the gate is open, ``matched()`` is asked at most this often
+            (0: on every message); a reader that goes away closes the gate within it.
+            While the gate is closed it is asked on every message.
         clock: monotonic seconds.
 
     Raises:
         ValueError: a negative time or a capacity below 1.
     """
 
-    __slots__ = ("_capacity", "_clock", "_held", "_hold", "_latest", "_lock", "_matched",
-                 "_settle", "_since", "held_total")
+    __slots__ = ("_asked", "_capacity", "_clock", "_held", "_hold", "_latest", "_lock",
+                 "_matched", "_recheck", "_settle", "_since", "held_total")
 
     def __init__(self, matched: Callable[[], bool], *, hold_s: float, settle_s: float,
-                 capacity: int = 256, latest_only: bool = False,
+                 capacity: int = 256, latest_only: bool = False, recheck_s: float = 0.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        if hold_s < 0 or settle_s < 0 or capacity < 1:
-            raise ValueError("hold_s and settle_s must be >= 0 and capacity >= 1")
+        if hold_s < 0 or settle_s < 0 or capacity < 1 or not recheck_s >= 0:
+            raise ValueError("hold_s, settle_s and recheck_s must be >= 0 and capacity >= 1")
+        self._recheck = recheck_s
+        self._asked = -math.inf  # when matched() last said true with the gate open
         self._matched = matched
         self._hold = hold_s
         self._settle = settle_s
@@ -91,12 +98,18 @@ class MatchGate:
             return self._is_open(self._clock())
 
     def _is_open(self, now: float) -> bool:
+        if now - self._asked < self._recheck:
+            return True  # open when matched() was last asked, less than recheck_s ago
         if not self._matched():
             self._since = None
+            self._asked = -math.inf
             return False
         if self._since is None:
             self._since = now
-        return now - self._since >= self._settle
+        if now - self._since >= self._settle:
+            self._asked = now
+            return True
+        return False
 
     def submit(self, send: Send) -> list[Decision | None]:
         """Send now (after whatever is held) if the gate is open, else hold.

@@ -185,3 +185,57 @@ def test_route_keys_are_checked_on_their_line(extra: str, message: str) -> None:
     with pytest.raises(GatewayConfigError, match=message) as info:
         route(extra)
     assert "gw.toml:8:" in str(info.value)  # the line of the key
+
+
+def test_an_open_gate_asks_for_the_reader_count_at_most_every_recheck() -> None:
+    """The reader count costs an rclpy call: an open gate asks at most every
+    ``recheck_s``; a reader that goes away closes it within that, and a closed gate
+    asks on every message (a reader that appears starts its settle time at once)."""
+    now = [100.0]
+    asked = [0]
+    reader = [True]
+
+    def matched() -> bool:
+        asked[0] += 1
+        return reader[0]
+
+    gate = MatchGate(matched, hold_s=0.5, settle_s=0.0, latest_only=True, recheck_s=0.1,
+                     clock=lambda: now[0])
+    sent: list[int] = []
+
+    def send(i: int) -> list[Decision | None]:
+        def publish() -> Decision:
+            sent.append(i)
+            return Decision.ACCEPTED
+        return gate.submit(publish)
+
+    for i in range(5):  # 50 Hz for 80 ms: one question
+        assert send(i) == [Decision.ACCEPTED]
+        now[0] += 0.02
+    assert asked[0] == 1
+    now[0] += 0.02  # 100 ms since it was asked
+    assert send(5) == [Decision.ACCEPTED]
+    assert asked[0] == 2
+    reader[0] = False  # PX4 restarts: within recheck_s the gate still sends
+    now[0] += 0.05
+    assert send(6) == [Decision.ACCEPTED]
+    now[0] += 0.06
+    assert send(7) == [Decision.HELD]  # then it closes
+    assert send(8) == [Decision.NOT_MATCHED, Decision.HELD]  # asked again: still none
+    assert asked[0] == 4
+    assert sent == [0, 1, 2, 3, 4, 5, 6]
+
+
+def test_recheck_zero_asks_on_every_message() -> None:
+    asked = [0]
+
+    def matched() -> bool:
+        asked[0] += 1
+        return True
+
+    gate = MatchGate(matched, hold_s=0.5, settle_s=0.0, clock=lambda: 100.0)
+    for _ in range(4):
+        gate.submit(lambda: Decision.ACCEPTED)
+    assert asked[0] == 4
+    with pytest.raises(ValueError, match="recheck_s"):
+        MatchGate(matched, hold_s=0.5, settle_s=0.0, recheck_s=-1.0)
