@@ -110,8 +110,10 @@ _ALERTED: Final = frozenset(d for d in Decision if d.rejected) | {
 _MAX_PENDING_ALERTS: Final = 256
 _CLAMPED: Final = Decision.CLAMPED  # bound once: a member lookup costs ~0.2 µs on 3.11
 _ACCEPTED: Final = Decision.ACCEPTED
-# an open match gate reads its writer's reader count (rclpy, ~2 µs warm, ~10x that on a
-# CPU that idled 20 ms) at most this often; a reader that goes away closes it within this
+# an open match gate of a setpoint route reads its writer's reader count (rclpy, ~2 µs
+# warm, ~10x that on a CPU that idled 20 ms) at most this often: a reader that goes away
+# closes it within this, unless another has matched by then (docs/gateway.md §10); other
+# routes (commands: rare, and each one counts) ask on every message
 _MATCH_RECHECK_S: Final = 0.1
 # what a setpoint controls (position, velocity, acceleration) -> the heartbeat's flags,
 # built once: the per-setpoint fast path feeds one of these eight
@@ -757,7 +759,8 @@ class Gateway:
                                     hold_s=r.match_hold_ms / 1000.0,
                                     settle_s=r.match_settle_ms / 1000.0,
                                     latest_only=r.type == SETPOINT_TYPE,
-                                    recheck_s=_MATCH_RECHECK_S)
+                                    recheck_s=_MATCH_RECHECK_S if r.type == SETPOINT_TYPE
+                                    else 0.0)
         return ib
 
     def _make_outbound(self, r: Route) -> _Outbound:

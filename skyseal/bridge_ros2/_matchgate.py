@@ -21,8 +21,8 @@ supersedes the held one instead of following it. A reader that goes away closes 
 again. Each message ends in exactly one decision besides ``held``: its own
 (``accepted``, ``clamped``) when it is published, ``not_matched`` when it is
 dropped. No ROS here: the gateway passes ``matched() -> bool`` (the
-writer's ``get_subscription_count() > 0``, about 2 µs: asked at most every
-``recheck_s`` while the gate is open) and ``send()``
+writer's ``get_subscription_count() >= match_readers``, about 2 µs: asked at
+most every ``recheck_s`` while the gate is open) and ``send()``
 callables (``send`` publishes and returns the decision to count). Thread-safe;
 ``send`` runs under the gate's lock, so releases and new messages reach ROS in
 arrival order.
@@ -55,8 +55,10 @@ class MatchGate:
         latest_only: hold only the newest message; one sent through an open gate
             supersedes what is held (both dropped ones count ``not_matched``).
         recheck_s: while the gate is open, ``matched()`` is asked at most this often
-            (0: on every message); a reader that goes away closes the gate within it.
-            While the gate is closed it is asked on every message.
+            (0: on every message); a reader that goes away closes the gate within it,
+            unless a new reader has matched by then (the gate then stays open: that
+            reader's settle time is skipped). While the gate is closed it is asked on
+            every message.
         clock: monotonic seconds.
 
     Raises:

@@ -349,7 +349,10 @@ class SetpointFilter:
         if not axes:
             return sp
         diff = [sp.position[i] - last[i] for i in axes]
-        dist = math.sqrt(sum(d * d for d in diff))
+        dist2 = 0.0
+        for d in diff:  # added in order, as passes() does (sum() compensates from 3.12)
+            dist2 += d * d
+        dist = math.sqrt(dist2)
         arrival_s = (arrived_us - last_arrived) / 1e6
         dt = max(min((sent_us - last_sent) / 1e6, arrival_s + JITTER_S), _MIN_DT_S)
         step = limit * dt

@@ -1224,26 +1224,31 @@ class Receiver:
         self._replay.commit(sid, epoch, seq, ts)
         return Opened(payload, peer, f.ke_str, f.ctype_str, f.suite, epoch, seq, ts, False)
 
-    def check_ahead(self, data: bytes) -> SignatureCheck | None:
+    def check_ahead(self, data: bytes) -> SignatureCheck | None:  # noqa: PLR0911 - one per step
         """Check ``data``'s signature now, for an :meth:`open` of it that follows.
 
         For a caller that serialises :meth:`open` under a lock: the signature check,
         the one step of the procedure that costs a public-key operation (and that
         releases the GIL while it runs), can run before, outside the lock, while
         another thread feeds the receiver. Safe to call concurrently with any
-        method of this receiver: it only reads the trust store and the replay
-        window and changes nothing.
+        method of this receiver: it changes no state of the receiver (the trust
+        store may rebuild its own view, under its own lock).
 
-        Meant for envelopes that passed :meth:`precheck` (an ingress filter): it
-        checks nothing else first but the replay window, so that a copy of an
-        envelope accepted meanwhile costs no signature check. :meth:`open` still
-        runs every step, in order, on whatever this finds.
+        Meant for envelopes that passed :meth:`precheck` (an ingress filter), whose
+        structure, key expression and content type it does not check again. It
+        spends a signature check only where :meth:`open` would reach its own, as
+        the receiver's state is now: the sender known, unrevoked, within its
+        validity and of the suite's family; the timestamp after the receiver's
+        start and neither over age nor from the future (those :meth:`open` judges
+        within its late budget, spec §6.1); not a replay by the window; granted.
+        :meth:`open` still runs every step, in order, on whatever this finds.
 
         Returns:
             The check, to pass as :meth:`open`'s ``signature``; ``None`` when there
             is nothing to check ahead (not a well-formed envelope of a signing
-            suite this receiver takes, no stream-authenticated DATA envelope, an
-            unknown sender, or a replay by the window as it is now).
+            suite this receiver takes, a stream-authenticated DATA envelope, or one
+            that a step before the signature's would refuse or leave to the late
+            budget).
         """
         if type(data) is not bytes:
             return None
@@ -1251,11 +1256,19 @@ class Receiver:
             p = parse(data, self._suites)
         except Rejected:
             return None
-        if p.suite.stream and p.kind == KIND_DATA:
+        suite = p.suite
+        if suite.stream and p.kind == KIND_DATA:
             return None  # no signature: one AES-GCM pass authenticates it
         peer = self._trust.peer(p.sender_id)
-        if peer is None or peer.family is not p.suite.family \
-                or self._replay.is_replay(p.sender_id, p.epoch, p.seq, p.timestamp):
+        if peer is None or peer.revoked or peer.family is not suite.family:
+            return None
+        now = self._clock()
+        ts = p.timestamp
+        if not peer.not_before_us <= now <= peer.not_after_us or ts < self.started_at_us \
+                or ts > now + self._max_skew or ts < now - self._max_age:
+            return None
+        if self._replay.is_replay(p.sender_id, p.epoch, p.seq, ts) \
+                or not self._authorize(peer, p.keyexpr.decode("utf-8")):
             return None
         key = peer.verify_key
         digest = hashlib.sha256(data[: p.sig_start]).digest()

@@ -14,7 +14,8 @@ The core owns the node's one :class:`~skyseal.crypto.Receiver`, the
 :class:`~skyseal.transport._hold.HoldBook` (whose states are one transition
 table), the :class:`~skyseal.transport._fanout.FanOut` and the sample queues.
 It is not thread-safe: the node calls it under one lock and runs the actions
-outside it.
+outside it; only :meth:`ReceiveCore.check_ahead`, which changes nothing, runs
+outside that lock.
 
 The receive pipeline (docs/transport.md §4):
 
@@ -808,8 +809,8 @@ class ReceiveCore:
         """:meth:`step` in two halves, for a caller that checks signatures outside
         its lock: what :meth:`step` returns, or a :class:`Pending` sample whose
         signature :meth:`check_ahead` may check (outside the lock, on any thread)
-        before :meth:`finish` opens it. Until then its stream counts as in hand
-        (no sample of it is opened inline)."""
+        before :meth:`finish` opens it. Its stream counts as in hand (no sample of
+        it is opened inline) until :meth:`done`."""
         self._now = now
         out: list[Action] | None = None
         if self._control:
@@ -840,8 +841,8 @@ class ReceiveCore:
                now: float) -> list[Action]:
         """Open a sample :meth:`take` handed out, with what :meth:`check_ahead` found
         (``None``: the receiver checks the signature itself). Every step of the
-        receive procedure runs again, in order, on the state of now; then
-        :meth:`done` as after :meth:`step`."""
+        receive procedure runs again, in order, on the state of now. Call
+        :meth:`done` once the actions ran, as after :meth:`step`."""
         self._now = now
         sample = pending.sample
         route = self._routes.get(sample.sub)  # the subscription may have gone meanwhile

@@ -734,6 +734,14 @@ def test_gateway_threads_are_named(rig: Rig) -> None:
     assert f"skyseal-gw-ticker-{UAV}" in names
 
 
+def test_only_setpoint_routes_ask_for_the_reader_count_at_intervals(rig: Rig) -> None:
+    """A setpoint route's open gate reads the reader count at most every 100 ms (each
+    setpoint supersedes the last); a command route asks on every command."""
+    gates = {ib.route.type: ib.gate for ib in rig.gateway._inbound if ib.gate is not None}
+    assert gates[SETPOINT]._recheck == pytest.approx(0.1)
+    assert gates[COMMAND]._recheck == 0.0
+
+
 def test_rig_config_paths_are_relative_to_the_file(rig: Rig, tmp_path: Path) -> None:
     route = next(r for r in rig.gateway.routes if r.name == "mavlink")
     assert route.signing_key_file is not None

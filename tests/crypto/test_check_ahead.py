@@ -184,3 +184,34 @@ def test_nothing_to_check_ahead(clock: FakeClock, monkeypatch: pytest.MonkeyPatc
     assert p.ahead.check_ahead(bytearray(data)) is None  # type: ignore[arg-type]  # not bytes on purpose
     assert p.ahead.check_ahead(stream_data) is None     # stream DATA: no signature
     assert calls[0] == 0
+
+
+def test_no_check_ahead_where_open_would_not_reach_the_signature(
+        clock: FakeClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Over age or from the future (``open`` spends a signature on those only within
+    its late budget), revoked, expired or not granted: nothing is checked ahead, so
+    a flood of such envelopes costs the worker no public-key operation."""
+    p = Pair(clock)
+    sender = p.sender["ed25519"]
+    old = sender.seal(b"old", keyexpr=KE)
+    clock.now += 4_000_000
+    ahead = sender.seal(b"ahead", keyexpr=KE)
+    clock.now -= 1_000_000  # "old" 3 s old (max_age 2 s), "ahead" 1 s in the future
+    calls = _count_verifies(monkeypatch)
+    assert p.ahead.check_ahead(old) is None
+    assert p.ahead.check_ahead(ahead) is None
+    assert calls[0] == 0
+    clock.now += 1_000_000
+    fresh = sender.seal(b"fresh", keyexpr=KE)
+    denied = Receiver(trust=p.trust, authorize=lambda peer, ke: False, clock=clock,
+                      decryption_key=p.uav.decryption, suites=["ed25519"], started_at_us=0)
+    assert denied.check_ahead(fresh) is None
+    p.trust.add(Peer(name="gcs1", role="gcs", verify_key=p.gcs_peer.verify_key, revoked=True))
+    assert p.ahead.check_ahead(fresh) is None
+    p.trust.add(Peer(name="gcs1", role="gcs", verify_key=p.gcs_peer.verify_key,
+                     not_after_us=clock.now - 1))
+    assert p.ahead.check_ahead(fresh) is None
+    assert calls[0] == 0
+    p.trust.add(p.gcs_peer)
+    assert p.ahead.check_ahead(fresh) is not None
+    assert calls[0] == 1
