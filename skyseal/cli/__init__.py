@@ -17,6 +17,7 @@ from skyseal.errors import SkysealError
 if TYPE_CHECKING:
     import argparse
     from collections.abc import Sequence
+    from typing import Any
 
 __all__ = ["CliError", "main"]
 
@@ -78,19 +79,74 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Interrupts:
+    """Ctrl-C while :func:`main` runs, noted rather than raised where a raise could be
+    lost: while the command modules import (a KeyboardInterrupt raised inside one of
+    importlib's callbacks is printed as "Exception ignored" and dropped, and the
+    command then runs on), and wherever Python reports one as unraisable.
+
+    In the main thread only (elsewhere nothing changes); :meth:`close` restores the
+    signal handler and the unraisable hook it replaced."""
+
+    def __init__(self) -> None:
+        import signal  # noqa: PLC0415 - lazy: keep start-up light
+        import threading  # noqa: PLC0415 - lazy: keep start-up light
+
+        self.noted = False
+        self._signal = signal
+        self._old_hook = sys.unraisablehook
+        self._old_handler: object = None
+        self._active = threading.current_thread() is threading.main_thread() \
+            and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        if self._active:
+            sys.unraisablehook = self._unraisable
+            self._old_handler = signal.signal(signal.SIGINT, self._note)
+
+    def _note(self, _signum: int, _frame: object) -> None:
+        self.noted = True
+
+    def _unraisable(self, info: Any) -> None:
+        if isinstance(info.exc_value, KeyboardInterrupt):
+            self.noted = True  # reported once main ends, as an interruption
+            return
+        self._old_hook(info)
+
+    def raise_from_now_on(self) -> None:
+        """The imports are done: Ctrl-C raises KeyboardInterrupt again (at once, if one
+        was noted meanwhile)."""
+        if self._active:
+            self._signal.signal(self._signal.SIGINT, self._signal.default_int_handler)
+        if self.noted:
+            raise KeyboardInterrupt
+
+    def close(self) -> None:
+        if self._active:
+            self._signal.signal(self._signal.SIGINT, self._old_handler)  # type: ignore[arg-type]  # what getsignal returned
+            sys.unraisablehook = self._old_hook
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit status.
 
-    Building the parser imports every command module (a few hundred ms): that, the
-    parsing and the command all run inside the handlers below, so an early Ctrl-C is
-    one line too.
+    Building the parser imports every command module (a few hundred ms): a Ctrl-C
+    meanwhile is noted and ends the command once they are imported; from then on
+    it raises, and the parsing and the command run inside the handlers below, so
+    an early Ctrl-C is one line too.
     """
+    interrupts: _Interrupts | None = None
     try:
         try:
-            args = _parser().parse_args(argv)
+            interrupts = _Interrupts()
+            parser = _parser()
+            interrupts.raise_from_now_on()
+            args = parser.parse_args(argv)
             status: int = args.func(args)
+            if interrupts.noted:  # one Python could only report as unraisable
+                raise KeyboardInterrupt
         finally:  # what is still buffered goes out here, where a closed pipe is handled
             sys.stdout.flush()
+            if interrupts is not None:
+                interrupts.close()
     except KeyboardInterrupt:
         print("skyseal: interrupted", file=sys.stderr)
         return 130

@@ -16,6 +16,7 @@ import socket
 import subprocess
 import sys
 import time
+import weakref
 from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
@@ -218,6 +219,33 @@ def test_ctrl_c_while_the_command_modules_import(after: int | None, delay: float
     else:
         assert (rc, lines) == (130, ["skyseal: interrupted"]) or (
             rc == 2 and len(lines) == 1 and lines[0].startswith("skyseal: ")), (rc, lines)
+
+
+def test_ctrl_c_inside_an_import_callback_still_interrupts(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A Ctrl-C that lands inside one of importlib's callbacks while the command modules
+    import (a weakref callback here, as CI once caught it): raised there, Python prints
+    it as "Exception ignored" and drops it, and the command runs on. Noted instead, it
+    ends the command as an interruption once the imports are done."""
+    from skyseal import cli  # noqa: PLC0415 - the module under test, patched below
+
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    real = cli._parser
+
+    class Token:
+        pass
+
+    def parser_hit_in_a_callback() -> argparse.ArgumentParser:
+        token = Token()
+        ref = weakref.ref(token, lambda _r: signal.raise_signal(signal.SIGINT))
+        del token  # the callback runs now, and Ctrl-C arrives inside it
+        assert ref() is None
+        return real()
+
+    monkeypatch.setattr(cli, "_parser", parser_hit_in_a_callback)
+    assert cli.main(["keys", "list", "--keystore", "/nonexistent/skyseal"]) == 130
+    assert capsys.readouterr().err == "skyseal: interrupted\n"
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
 
 
 # --- version and help ----------------------------------------------------------------------
