@@ -293,8 +293,7 @@ def _setpoint_of(msg: Any) -> Setpoint:
 
 def _flags_of(sp: Setpoint) -> ControlFlags:
     """What a forwarded setpoint controls: the offboard heartbeat announces the same."""
-    return ControlFlags(position=sp.controls_position, velocity=sp.controls_velocity,
-                        acceleration=sp.controls_acceleration)
+    return _FLAGS[sp.controls_position, sp.controls_velocity, sp.controls_acceleration]
 
 
 def _store_setpoint(msg: Any, sp: Setpoint) -> None:
@@ -919,15 +918,7 @@ class Gateway:
         bytes, or with the timestamp filled in when it is 0 (as it is published)."""
         data = setpoint_cdr.LAYOUT.pack(setpoint_cdr.HEADER, self._ros_now_us(), *f) \
             if ib.stamp and stamp == 0 else m.payload
-        with self._lock:
-            if self._closing:
-                return None
-            ib.publisher.publish(data)
-        if self._trace is not None:
-            self._trace.row(ib.route.name, stamp, m, time.time())
-        if ib.heartbeat is not None:
-            ib.heartbeat.feed(flags)
-        return _ACCEPTED
+        return self._to_ros(ib, m, data, stamp, flags, decision=_ACCEPTED)
 
     def _decide(  # noqa: PLR0911 - one return per decision, in check order
             self, ib: _Inbound, m: Message) -> Decision | _Emit:
@@ -1024,15 +1015,23 @@ class Gateway:
 
     def _publish(self, ib: _Inbound, e: _Emit, m: Message) -> Decision | None:
         data = e.out if e.make is None else e.make()
+        return self._to_ros(ib, m, data, e.stamp,
+                            None if e.setpoint is None else _flags_of(e.setpoint),
+                            decision=e.decision)
+
+    def _to_ros(self, ib: _Inbound, m: Message, data: Any, stamp: int,
+                flags: ControlFlags | None, *, decision: Decision) -> Decision | None:
+        """Publish ``data`` on the route's topic (``None``: the gateway is closing), trace
+        it, and feed the heartbeat with what the setpoint controls (``flags``)."""
         with self._lock:
             if self._closing:
                 return None
             ib.publisher.publish(data)
         if self._trace is not None:
-            self._trace.row(ib.route.name, e.stamp, m, time.time())
-        if ib.heartbeat is not None and e.setpoint is not None:
-            ib.heartbeat.feed(_flags_of(e.setpoint))
-        return e.decision
+            self._trace.row(ib.route.name, stamp, m, time.time())
+        if ib.heartbeat is not None and flags is not None:
+            ib.heartbeat.feed(flags)
+        return decision
 
     def _to_sink(self, ib: _Inbound, e: _Emit) -> Decision | None:
         sink = ib.sink

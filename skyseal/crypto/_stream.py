@@ -46,7 +46,7 @@ from skyseal.crypto._codec import (
     parse,
 )
 from skyseal.crypto._keycache import KeyCache
-from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey
+from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey, VerifyKey
 from skyseal.crypto._peer import Authorizer, Peer, TrustStore
 from skyseal.crypto._replay import ReplayGuard
 from skyseal.crypto._suites import DEFAULT_SUITE, MAC_LEN, Suite, suite_by_name
@@ -749,6 +749,12 @@ class Sender:
         return b"".join((header, body, signature))
 
 
+def _signature_valid(key: VerifyKey, view: bytes | memoryview, sig_start: int) -> bool:
+    """Step 12: the trailer is ``key``'s signature over the envelope before it."""
+    digest = hashlib.sha256(view[:sig_start]).digest()
+    return key.verify(bytes(view[sig_start:]), SIG_LABEL + digest)
+
+
 class SignatureCheck:
     """The outcome of :meth:`Receiver.check_ahead`: one envelope's signature, checked
     before :meth:`Receiver.open` runs (on another thread, outside the caller's lock).
@@ -760,7 +766,7 @@ class SignatureCheck:
 
     __slots__ = ("_data", "_key", "_owner", "valid")
 
-    def __init__(self, owner: Receiver, data: bytes, key: object, valid: bool) -> None:
+    def __init__(self, owner: Receiver, data: bytes, key: VerifyKey, valid: bool) -> None:
         self._owner = owner
         self._data = data
         self._key = key
@@ -1111,8 +1117,7 @@ class Receiver:
                     and signature._data is data and signature._key is peer.verify_key:
                 valid = signature.valid  # checked ahead, on these bytes, with this key
             else:
-                digest = hashlib.sha256(view[: p.sig_start]).digest()
-                valid = peer.verify_key.verify(bytes(view[p.sig_start :]), SIG_LABEL + digest)
+                valid = _signature_valid(peer.verify_key, view, p.sig_start)
             if not valid:
                 raise Rejected(Reason.BAD_SIGNATURE)
         if over_age:
@@ -1271,9 +1276,7 @@ class Receiver:
                 or not self._authorize(peer, p.keyexpr.decode("utf-8")):
             return None
         key = peer.verify_key
-        digest = hashlib.sha256(data[: p.sig_start]).digest()
-        return SignatureCheck(self, data, key, key.verify(data[p.sig_start :],
-                                                          SIG_LABEL + digest))
+        return SignatureCheck(self, data, key, _signature_valid(key, data, p.sig_start))
 
     def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
         self,
