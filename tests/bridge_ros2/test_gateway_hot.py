@@ -20,6 +20,7 @@ from typing import Any
 
 import pytest
 from test_gateway_support import (
+    GRANTS,
     SETPOINT,
     domain_id,
     listener,
@@ -39,15 +40,6 @@ pytestmark = pytest.mark.ros
 
 UAV = "uav1"
 KEY = f"fleet/{UAV}/cmd/trajectory_setpoint"
-GRANTS = """
-[[grant]]
-role = "gcs"
-publish = ["fleet/*/cmd/**"]
-
-[[grant]]
-role = "uav"
-subscribe = ["fleet/${name}/cmd/**"]
-"""
 CONFIG = f"""
 [ros]
 domain_id = 1
