@@ -52,7 +52,12 @@ from skyseal.flight._mavlink_common import (
     wall_clock_us,
 )
 
-__all__ = ["SINK_COUNTERS", "MavlinkSetpointSink", "VehicleHeartbeat"]
+__all__ = ["SINK_COUNTERS", "MavlinkSetpointSink", "VehicleHeartbeat", "time_boot_ms"]
+
+def time_boot_ms(timestamp_us: int) -> int:
+    """The ``time_boot_ms`` a setpoint stamped ``timestamp_us`` goes out with (it wraps)."""
+    return (timestamp_us // 1000) & 0xFFFFFFFF
+
 
 SINK_COUNTERS: Final = (
     *VERDICT_COUNTERS,   # received: accepted, unsigned/bad_signature/reflected/...(_refused)
@@ -227,7 +232,7 @@ class MavlinkSetpointSink:
         if not isinstance(timestamp_us, int) or timestamp_us < 0:
             raise MavlinkConfigError("timestamp_us must be a non-negative int")
         msg = mavlink.MAVLink_set_position_target_local_ned_message(
-            (timestamp_us // 1000) & 0xFFFFFFFF, *self._target, _MAV_FRAME_LOCAL_NED, mask,
+            time_boot_ms(timestamp_us), *self._target, _MAV_FRAME_LOCAL_NED, mask,
             *pos, *vel, *acc, yaw_w, rate_w)
         sent = self._send(msg)
         if sent:

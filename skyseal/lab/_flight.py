@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from skyseal.flight._mavlink_sink import time_boot_ms
 from skyseal.flight._record import read_flight_record
 from skyseal.lab._attacks import ATTACKS, Attackers, expected_reason
 from skyseal.lab._baseline import RELAY_KEYEXPR
@@ -213,7 +214,7 @@ class _Flight:
         self.interrupted = False
         self.gateway_metrics: dict[str, Any] = {}
         self.t0 = 0.0
-        self.warmup = 0
+        self.record_unreadable = 0  # lines of the MAVLink face's flight record not read
 
     # --- provisioning -------------------------------------------------------------
 
@@ -461,7 +462,6 @@ class _Flight:
             raise RuntimeError("no setpoint reached the vehicle's /fmu/in within 30 s")
         time.sleep(0.3)  # stragglers of the check land before counting starts
         with self.lock:
-            self.warmup = len(probes)
             self.probes = probes
             for p in probes:
                 self.legit_sent.pop(p, None)
@@ -469,11 +469,12 @@ class _Flight:
         self.say(f"demo: link up after {len(probes)} probe setpoint(s)")
         return ts
 
-    def gateway_sent(self) -> int:
-        """Setpoints the gateway accepted and handed on (from its signed metrics). Lock held."""
+    def gateway_sent(self, route: str = "setpoint") -> int:
+        """What the gateway accepted and handed on on ``route`` (from its signed metrics).
+        Lock held."""
         doc = self.gateway_metrics.get(f"@skyseal/metrics/{UAV}/gateway", {})
-        route = doc.get("routes", {}).get("setpoint", {})
-        return int(route.get("accepted", 0)) + int(route.get("clamped", 0))
+        counts = doc.get("routes", {}).get(route, {})
+        return int(counts.get("accepted", 0)) + int(counts.get("clamped", 0))
 
     def mission_time(self, rows: list[Any]) -> list[Any]:
         """Rows with wall time turned into seconds since the mission started."""
@@ -543,9 +544,8 @@ class _Flight:
         arrived twice, is a message that reached the vehicle and is not legitimate."""
         rec = read_flight_record(self.record_path)
         with self.lock:
-            by_ms = {(ts // 1000) & 0xFFFFFFFF: ts for ts in self.legit_sent
-                     if ts not in self.legit_cmds}
-            probes = {(ts // 1000) & 0xFFFFFFFF for ts in self.probes}
+            by_ms = {time_boot_ms(ts): ts for ts in self.legit_sent if ts not in self.legit_cmds}
+            probes = {time_boot_ms(ts) for ts in self.probes}
             for ms, at_us in rec.setpoints:
                 ts = by_ms.get(ms)
                 if ts is not None and ts not in self.arrived:
@@ -604,11 +604,10 @@ class _Flight:
             return None if a is None or b is None else a - b
 
         with self.lock:
+            # over MAVLink commands are counted by the gateway, not by arrival
             missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
-                             if ts not in self.arrived and ts not in self.legit_cmds)
-            if not self.opts.mavlink:  # over MAVLink commands are counted by the gateway
-                missing = sorted(round(at - self.t0, 3) for ts, at in self.legit_sent.items()
-                                 if ts not in self.arrived)
+                             if ts not in self.arrived
+                             and not (self.opts.mavlink and ts in self.legit_cmds))
             attempts = dict(self.attempts)
             accepted_attacks = len(self.foreign)
             foreign = list(self.foreign)
@@ -627,8 +626,8 @@ class _Flight:
             # setpoints are counted at the vehicle (its record); the commands by the
             # gateway's command route (MAVLink commands carry no stamp of ours): more
             # handed on than sent would be an attack that got through
-            command = gateway_doc.get("routes", {}).get("command", {})
-            handed = int(command.get("accepted", 0)) + int(command.get("clamped", 0))
+            with self.lock:
+                handed = self.gateway_sent("command")
             cmds_sent = len(self.legit_cmds)
             delivered += min(handed, cmds_sent)
             accepted_attacks += max(0, handed - cmds_sent)
@@ -639,7 +638,7 @@ class _Flight:
             "duration_s": self.opts.duration,
             "interrupted": self.interrupted,
             "stage": self.stage,
-            "link_check_setpoints": self.warmup,
+            "link_check_setpoints": len(self.probes),
             "legit_sent": sent,
             "legit_setpoints_sent": len(sp_sent),
             "legit_delivered": delivered,
@@ -687,7 +686,7 @@ class _Flight:
         }
         if self.opts.mavlink:
             report["vehicle_record"] = str(self.record_path)
-            report["vehicle_record_unreadable_lines"] = getattr(self, "record_unreadable", 0)
+            report["vehicle_record_unreadable_lines"] = self.record_unreadable
         with self.lock:
             cmd_path = list(self.cmd_path)
             flown_plot = [f for f in flown if f[0] >= 0]
