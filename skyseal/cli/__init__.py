@@ -45,6 +45,15 @@ def _version() -> str:
 def _parser() -> argparse.ArgumentParser:
     import argparse  # noqa: PLC0415 - lazy: inside main's Ctrl-C handling
 
+    class _Version(argparse.Action):
+        """``--version``: the installed version, looked up only when asked for (reading
+        the distribution's metadata costs every other command 10-15 ms)."""
+
+        def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace,
+                     values: object, option_string: str | None = None) -> None:
+            print(f"skyseal {_version()}")  # on stdout, as argparse's version action
+            parser.exit()
+
     from . import (  # noqa: PLC0415 - lazy: keep start-up light
         _attack,
         _bench,
@@ -63,7 +72,8 @@ def _parser() -> argparse.ArgumentParser:
         prog="skyseal",
         description="Signed and encrypted UAV command, control and telemetry over Zenoh.",
     )
-    parser.add_argument("--version", action="version", version=f"skyseal {_version()}")
+    parser.add_argument("--version", action=_Version, nargs=0,
+                        help="show the installed version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _keys.register(sub)
     _router.register(sub)
@@ -95,12 +105,13 @@ class _Interrupts:
         self.noted = False
         self._signal = signal
         self._old_hook = sys.unraisablehook
-        self._old_handler: object = None
+        # only where Ctrl-C raises KeyboardInterrupt (Python's default), which close()
+        # puts back
         self._active = threading.current_thread() is threading.main_thread() \
             and signal.getsignal(signal.SIGINT) is signal.default_int_handler
         if self._active:
             sys.unraisablehook = self._unraisable
-            self._old_handler = signal.signal(signal.SIGINT, self._note)
+            signal.signal(signal.SIGINT, self._note)
 
     def _note(self, _signum: int, _frame: object) -> None:
         self.noted = True
@@ -121,7 +132,7 @@ class _Interrupts:
 
     def close(self) -> None:
         if self._active:
-            self._signal.signal(self._signal.SIGINT, self._old_handler)  # type: ignore[arg-type]  # what getsignal returned
+            self._signal.signal(self._signal.SIGINT, self._signal.default_int_handler)
             sys.unraisablehook = self._old_hook
 
 

@@ -56,11 +56,9 @@ class _Stop(Exception):
 class _Node:
     node: Any
     name: str
-    sync: Any
     trust: Any
     policies: Any
     identity: Any
-    authorizer: Any
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -154,8 +152,8 @@ def _open_node(args: argparse.Namespace, ks: Any, name: str, config: Any) -> Ite
             except NoTrustSourceError as exc:
                 raise CliError(f"{exc} (here: --static-trust)") from None
             with node:
-                yield _Node(node=node, name=name, sync=sync, trust=trust, policies=policies,
-                            identity=identity, authorizer=authorizer)
+                yield _Node(node=node, name=name, trust=trust, policies=policies,
+                            identity=identity)
 
 
 def _on_sigterm(signum: int, frame: object) -> None:

@@ -15,7 +15,7 @@ import os
 import re
 import sys
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import yaml
 
@@ -76,8 +76,7 @@ def message_type(name: str) -> Any:
         raise CliError(f"--type: {exc}") from None
 
 
-def read_data(data: str | None, file: Path | None, *, stdin: BinaryIO | None = None
-              ) -> bytes | None:
+def read_data(data: str | None, file: Path | None) -> bytes | None:
     """The bytes to publish: DATA as given on the command line, ``-`` for stdin, or a file.
 
     A command-line argument is taken as the bytes the shell passed (``os.fsencode``),
@@ -94,7 +93,7 @@ def read_data(data: str | None, file: Path | None, *, stdin: BinaryIO | None = N
         except OSError as exc:
             raise CliError(f"--file: {file}: {exc.strerror or exc}") from None
     if data == "-":
-        return (stdin or sys.stdin.buffer).read()
+        return sys.stdin.buffer.read()
     return None if data is None else os.fsencode(data)
 
 
@@ -154,6 +153,10 @@ def _document(value: object) -> str:
     return text.removesuffix("...\n")
 
 
+def _note(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 class EchoFormat:
     """Turns verified messages into YAML documents, resolving ROS types once per content type.
 
@@ -164,16 +167,16 @@ class EchoFormat:
         field: ``--field``: print only this dotted field of each message.
         verbose: the metadata as fields (``keyexpr``, ``sender``, ...) around the
             message (``message:``) instead of a comment line.
-        note: where to say, once per content type, why one is shown as bytes.
+
+    Why a content type is shown as bytes is said once per type, on stderr.
     """
 
-    def __init__(self, mtype: Any = None, *, field: str | None = None, verbose: bool = False,
-                 note: Any = None) -> None:
+    def __init__(self, mtype: Any = None, *, field: str | None = None,
+                 verbose: bool = False) -> None:
         self._types: dict[str, Any] = {} if mtype is None else {mtype.content_type: mtype}
         self._fixed = mtype is not None
         self._field = field
         self._verbose = verbose
-        self._note = note or (lambda line: print(line, file=sys.stderr, flush=True))
 
     def check_field(self) -> None:
         """With a fixed type, refuse at once a ``--field`` it does not have.
@@ -197,11 +200,11 @@ class EchoFormat:
             try:
                 mtype = message_type(name)
             except CliError as exc:
-                self._note(f"skyseal echo: {content_type}: {str(exc).removeprefix('--type: ')}; "
+                _note(f"skyseal echo: {content_type}: {str(exc).removeprefix('--type: ')}; "
                            "shown as bytes")
             else:
                 if mtype.content_type != content_type:
-                    self._note(f"skyseal echo: {content_type}: another definition of {name} "
+                    _note(f"skyseal echo: {content_type}: another definition of {name} "
                                f"than this host's ({mtype.content_type}); shown as bytes")
                     mtype = None
         self._types[content_type] = mtype
@@ -216,7 +219,7 @@ class EchoFormat:
             try:
                 return to_data(mtype.deserialize(payload))
             except MessageError:
-                self._note(f"skyseal echo: {len(payload)} bytes that are not a {mtype.name}; "
+                _note(f"skyseal echo: {len(payload)} bytes that are not a {mtype.name}; "
                            "shown as bytes")
         if content_type != BINARY:
             try:
