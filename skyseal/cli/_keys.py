@@ -289,7 +289,7 @@ def _cmd_issue(args: argparse.Namespace) -> int:
     if replaced and not args.replace:
         c = replaced[-1]
         if c.verify_key == request.verify_key:  # the same request offered again
-            path = ks.authority_dir / "issued" / f"{c.name}-{c.serial_hex}.crt"
+            path = ks.issued_path(c)
             raise CliError(f"refusing to issue a second certificate for this request: "
                            f"{request.name!r} has one (serial {c.serial_hex}, role {c.role}) "
                            f"in {path}; give the node that file, or pass --replace to revoke "

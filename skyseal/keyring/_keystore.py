@@ -729,6 +729,10 @@ class Keystore:
         except CertificateError as exc:
             raise ForeignFileError(f"{path}: {exc}") from None
 
+    def issued_path(self, cert: NodeCertificate) -> Path:
+        """Where :meth:`save_issued` records ``cert`` (under ``authority/issued``)."""
+        return self.authority_dir / "issued" / _cert_file_name(cert)
+
     def save_issued(self, cert: NodeCertificate) -> Path:
         """Record an issued certificate under ``authority/issued``.
 
@@ -738,7 +742,7 @@ class Keystore:
                 (the same one, or another: a serial names one certificate).
         """
         authority = self.authority_certificate()
-        path = self.authority_dir / "issued" / _cert_file_name(cert)
+        path = self.issued_path(cert)
         self._verify(authority, cert, path)
         if any(c.serial == cert.serial for c in self.issued()):
             raise KeystoreExistsError(str(serial_reused(cert.serial, authority.name)))
