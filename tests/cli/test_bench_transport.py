@@ -77,7 +77,8 @@ def test_bench_transport_json_has_every_comparison() -> None:
     assert len(targets) == 10
     assert sum("ed25519+inline" in t for t in targets) == 4
     assert {r["candidate"] for r in report["oneway"]} == {
-        "zenoh", "zenoh+sign", "zenoh+aead", "ed25519", "ed25519+inline", "ed25519-signed"}
+        "zenoh", "zenoh+sign", "zenoh+aead", "zenoh+lean", "ed25519", "ed25519+inline",
+        "ed25519-signed"}
     assert any("latency" in t for t in targets)
     assert any("recipients" in t for t in targets)
     assert all(isinstance(t["met"], bool) for t in report["targets"])
@@ -121,3 +122,31 @@ def test_bench_transport_rejects_unknown_names() -> None:
                          check=False)
     assert out.returncode == 2
     assert "unknown payload 'text-27B'" in out.stderr
+
+
+def test_lean_floor_checks_what_it_claims() -> None:
+    """The ``zenoh+lean`` floor is only a floor if it does the checks it is said to do:
+    fixed bytes, key expression, freshness, the replay window, the ciphertext."""
+    now = [10_000_000]
+    key = os.urandom(32)
+    seal, open_ = bt._lean_pair(key, "bench/zenoh/ow-lean", lambda: now[0])
+    _, elsewhere = bt._lean_pair(key, "bench/zenoh/other", lambda: now[0])
+    envs = [seal(b"sample %d" % i) for i in range(70)]
+    assert elsewhere(envs[0]) is None  # moved to another key expression
+    assert open_(envs[1]) == b"sample 1"
+    assert open_(envs[1]) is None  # a replay
+    assert open_(envs[0]) == b"sample 0"  # late, within the window, once
+    assert open_(envs[0]) is None
+    assert open_(envs[69]) == b"sample 69"
+    assert open_(envs[5]) is None  # 64 or more behind the highest: outside the window
+    assert open_(envs[6]) == b"sample 6"
+    tampered = bytearray(envs[68])
+    tampered[-1] ^= 1
+    assert open_(bytes(tampered)) is None
+    assert open_(b"X" + envs[68][1:]) is None  # not the fixed header
+    now[0] += 2_000_001
+    assert open_(envs[68]) is None  # over age
+    now[0] -= 3_000_002
+    assert open_(envs[67]) is None  # from over 1 s ahead
+    now[0] += 1_000_001
+    assert open_(envs[67]) == b"sample 67"

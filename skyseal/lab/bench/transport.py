@@ -94,9 +94,15 @@ _WINDOW_BYTES: Final = 8 * 1024 * 1024
 _MAX_WINDOW: Final = 192            # < NodeOptions.queue_size (256): no drop at the receiver
 _OW: Final = struct.Struct("<QQQQQ")  # one-way report: seq, deliver, callback, taken, opened
 _SIGNED_LEN: Final = 53             # the bare-signature floor signs this many bytes
-FLOORS: Final = ("zenoh+sign", "zenoh+aead")
+FLOORS: Final = ("zenoh+sign", "zenoh+aead", "zenoh+lean")
 """One-way floors on the baseline's sessions: a bare Ed25519 signature (driver) and
-verification (responder callback) of 53 bytes; AES-256-GCM with a key set once."""
+verification (responder callback) of 53 bytes; AES-256-GCM with a key set once; and
+the leanest Python AEAD envelope this bench could write (:func:`_lean_pair`): the
+checks a stream-authenticated DATA envelope cannot do without, in one function at
+each end, with no trust store, grant, key cache, node or object around them."""
+_LEAN_HEAD: Final = b"SKLEAN\x01\x00"   # the lean floor's fixed header bytes
+_LEAN_SEQ_TS: Final = struct.Struct(">QQ")
+_LEAN_WINDOW: Final = 64
 STAGES: Final = ("seal", "put", "callback", "taken", "open", "deliver")
 """One-way stages, ns after the driver's stamp just before ``put()``: sealed, Zenoh's
 put returned (driver); the node's callback entered, its opening began (after any
@@ -272,8 +278,64 @@ def _responder_node(cand: str, session: Any, ident: Any, *, trust: Any, store: A
     return node
 
 
+def _lean_pair(key: bytes, keyexpr: str, clock_us: Callable[[], int]
+               ) -> tuple[Callable[[bytes], bytes], Callable[[bytes], bytes | None]]:
+    """The lean floor's sealer and opener (``zenoh+lean``), each one Python function.
+
+    The envelope: 8 fixed header bytes, the sequence number and the sender's
+    timestamp (µs), the AES-256-GCM ciphertext; the associated data is the header
+    and the key expression (so an envelope moved to another key fails), the nonce
+    the sequence number and the timestamp's high bytes. The opener checks the fixed
+    bytes, freshness (1 s ahead, 2 s old), a 64-wide replay window, then decrypts
+    and commits the window: what a stream-authenticated DATA envelope's receiver
+    cannot skip, and nothing else (no sender look-up, revocation, grant, key
+    cache, route or node). ``None`` for anything refused.
+    """
+    from cryptography.exceptions import InvalidTag  # noqa: PLC0415 - only the processes measuring the floors load it
+    from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415 - only the processes measuring the floors load it
+
+    aead = AESGCM(key)
+    raw_ke = keyexpr.encode()
+    head, pack, unpack = _LEAN_HEAD, _LEAN_SEQ_TS.pack, _LEAN_SEQ_TS.unpack_from
+    mask_all = (1 << _LEAN_WINDOW) - 1
+    sent = [0]
+    window = [0, 0]  # highest sequence number accepted, bit i: top - i accepted
+
+    def seal(data: bytes) -> bytes:
+        sent[0] = seq = sent[0] + 1
+        header = head + pack(seq, clock_us())
+        return header + aead.encrypt(header[8:20], data, header + raw_ke)
+
+    def open_(env: bytes) -> bytes | None:
+        if env[:8] != head:
+            return None
+        seq, ts = unpack(env, 8)
+        now = clock_us()
+        if ts > now + 1_000_000 or ts < now - 2_000_000:
+            return None
+        top, mask = window
+        if seq <= top and (top - seq >= _LEAN_WINDOW or mask >> (top - seq) & 1):
+            return None
+        try:
+            body = aead.decrypt(env[8:20], env[24:], env[:24] + raw_ke)
+        except InvalidTag:
+            return None
+        if seq > top:
+            window[0], window[1] = seq, (mask << (seq - top) | 1) & mask_all
+        else:
+            window[1] = mask | 1 << (top - seq)
+        return body
+
+    return seal, open_
+
+
+def _lean_clock() -> int:
+    return time.monotonic_ns() // 1000  # one CLOCK_MONOTONIC for both processes
+
+
 def _raw_oneway(session: Any, oneway: dict[str, str]) -> None:
-    """The one-way floors on the baseline session: plain, bare verify, AES-GCM open.
+    """The one-way floors on the baseline session: plain, bare verify, AES-GCM open, the
+    lean envelope's open.
 
     Each callback stamps the arrival once its work is done (the sample is then
     what a handler could use) and reports it on ``bench/zenoh/owr``.
@@ -303,9 +365,20 @@ def _raw_oneway(session: Any, oneway: dict[str, str]) -> None:
         t = time.monotonic_ns()
         report.put(_OW.pack(_seq_of(body), t, t0, t0, t))
 
+    _, lean_open = _lean_pair(bytes.fromhex(oneway["lean"]), _ke(BASELINE, "ow-lean"),
+                              _lean_clock)
+
+    def lean(_k: str, data: bytes) -> None:
+        t0 = time.monotonic_ns()
+        body = lean_open(data)
+        if body is not None:
+            t = time.monotonic_ns()
+            report.put(_OW.pack(_seq_of(body), t, t0, t0, t))
+
     session.subscribe(_ke(BASELINE, "ow"), plain)
     session.subscribe(_ke(BASELINE, "ow-sign"), signed)
     session.subscribe(_ke(BASELINE, "ow-aead"), sealed)
+    session.subscribe(_ke(BASELINE, "ow-lean"), lean)
 
 
 def _raw_echo(pong: Any) -> Callable[[str, bytes], None]:
@@ -505,7 +578,7 @@ def _declare_driver(c: _Cand, ident: Any, fleet: Any, dummies: Sequence[Any]) ->
         session.subscribe(_ke(cand, "pong"), lambda _k, d: c.pongs.on_pong(d))
         if cand == BASELINE:
             for name, leaf in ((BASELINE, "ow"), (FLOORS[0], "ow-sign"),
-                               (FLOORS[1], "ow-aead")):
+                               (FLOORS[1], "ow-aead"), (FLOORS[2], "ow-lean")):
                 c.ow[name] = session.publisher(_ke(cand, leaf))
         return
     # no key service; stage stamps for the one-way table (both ends)
@@ -694,7 +767,7 @@ class _OneWay:
 
 
 def _oneway_senders(drivers: Sequence[_Cand], oneway: dict[str, str]) -> list[_OneWay]:
-    """Plain zenoh, the two floors, then every SecureNode candidate, in that order."""
+    """Plain zenoh, the three floors, then every SecureNode candidate, in that order."""
     from cryptography.hazmat.primitives.ciphers.aead import AESGCM  # noqa: PLC0415 - the responder process loads only what its candidates use
 
     from skyseal.crypto import SigningKey  # noqa: PLC0415 - the responder process loads only what its candidates use
@@ -733,6 +806,18 @@ def _oneway_senders(drivers: Sequence[_Cand], oneway: dict[str, str]) -> list[_O
             return t0, t1, ns()
         return send
 
+    lean_seal, _ = _lean_pair(bytes.fromhex(oneway["lean"]), _ke(BASELINE, "ow-lean"),
+                              _lean_clock)
+
+    def lean(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
+        def send(data: bytes) -> tuple[int, int, int]:
+            t0 = ns()
+            env = lean_seal(data)
+            t1 = ns()
+            pub.put(env)
+            return t0, t1, ns()
+        return send
+
     def secure(pub: Any) -> Callable[[bytes], tuple[int, int, int]]:
         def send(data: bytes) -> tuple[int, int, int]:
             t0 = ns()
@@ -744,6 +829,7 @@ def _oneway_senders(drivers: Sequence[_Cand], oneway: dict[str, str]) -> list[_O
     out.append(_OneWay(BASELINE, base, plain(base.ow[BASELINE])))
     out.append(_OneWay(FLOORS[0], base, signed(base.ow[FLOORS[0]])))
     out.append(_OneWay(FLOORS[1], base, sealed(base.ow[FLOORS[1]])))
+    out.append(_OneWay(FLOORS[2], base, lean(base.ow[FLOORS[2]])))
     out.extend(_OneWay(d.name, d, secure(d.ow[d.name])) for d in drivers if d.node is not None)
     return out
 
@@ -1075,7 +1161,7 @@ def run(
         doc["ports"] = ports
         # the floors' throwaway keys (the responder verifies and decrypts with them)
         doc["oneway"] = {"sk": SigningKey.generate(Family.ED25519).to_pem().decode(),
-                         "aead": os.urandom(32).hex()}
+                         "aead": os.urandom(32).hex(), "lean": os.urandom(32).hex()}
         dummies = [DecryptionKey.generate(Family.ED25519).public()
                    for _ in range(max(RECIPIENTS) - 1)]
         responder = _start_responder(doc)
