@@ -305,6 +305,7 @@ class Sender:
         "_sender_id",
         "_seq",
         "_signing_key",
+        "_stream",
         "epoch",
         "suite",
     )
@@ -327,6 +328,7 @@ class Sender:
         if not isinstance(signing_key, SigningKey):
             raise EnvelopeValueError("signing_key must be a SigningKey")
         self.suite = _suite(suite)
+        self._stream = self.suite.stream  # read on every seal
         if signing_key.family is not self.suite.family:
             raise EnvelopeValueError(
                 f"a {signing_key.family.value} key cannot sign suite {self.suite.name}"
@@ -509,24 +511,10 @@ class Sender:
         Raises:
             EnvelopeValueError: bad argument types or sizes.
         """
-        if self.suite.stream and include_key is None and type(payload) is bytes \
-                and type(keyexpr) is str and type(content_type) is str:
-            fixed = self._fixed.get((keyexpr, content_type))
-            if fixed is not None and fixed[0] == self.epoch and fixed[1] == self._key_id \
-                    and len(payload) <= self._max_payload:
-                # the header bytes that stay the same under one key, built once (they were
-                # validated then); a rotation or a new epoch rebuilds them (_data_header)
-                now = self._clock()
-                if not self._rotation_due(now) \
-                        and self._seq < _U64_MAX:  # so _next() neither rotates nor begins one
-                    seq = self._next(now)
-                    kid = self._key_id
-                    header = b"".join((fixed[2], _SEQ_TS_KID.pack(seq, now, kid, kid, seq),
-                                       fixed[3], _U32.pack(len(payload) + _TAG_LEN)))
-                    self._messages_on_key += 1
-                    assert self._aead is not None
-                    body = self._aead.encrypt(header[52:64], payload, header)
-                    return b"".join((header, body, self._macs(header, body)))
+        if self._stream and include_key is None:
+            envelope = self.seal_next(payload, keyexpr, content_type, False)
+            if envelope is not None:
+                return envelope
         header, data, nonce = self._data_header(payload, keyexpr, content_type, include_key)
         if nonce is None:
             return self._finish(header, data)
@@ -540,6 +528,53 @@ class Sender:
             body = self._aead.encrypt(nonce, data, header)
             return b"".join((header, body, self._macs(header, body)))
         return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))
+
+    def seal_next(self, payload: bytes, keyexpr: str, content_type: str = "",
+                  unless_key_due: bool = True) -> bytes | None:
+        """A stream-authenticated suite's next DATA envelope, in one frame, or ``None``.
+
+        :meth:`seal`'s fast path, for a publisher's hot loop: the envelope of a
+        ``bytes`` payload on a key expression and content type this sender sealed
+        for already under its current key, when neither the key's rotation nor a new
+        epoch is due. With ``unless_key_due`` (the default) also only when no KEY
+        envelope is due around it: :meth:`announce` would return ``None`` both
+        before it and after it at this instant (the key announced, its burst
+        complete, no repeat due), so a publisher that gets an envelope here skips
+        both calls. The repeat is judged when the envelope is sealed rather than
+        once it is on the wire, so one that falls due in between goes out with
+        the next envelope.
+
+        ``None`` (nothing changed): another case; use :meth:`announce`,
+        :meth:`seal`, :meth:`announce`. Never raises for a peer's reasons; the
+        envelope is the one :meth:`seal` returns in this state.
+        """
+        if not self._stream or type(payload) is not bytes or type(keyexpr) is not str \
+                or type(content_type) is not str:
+            return None
+        fixed = self._fixed.get((keyexpr, content_type))
+        if fixed is None or fixed[0] != self.epoch or fixed[1] != self._key_id \
+                or len(payload) > self._max_payload:
+            return None
+        # the header bytes that stay the same under one key, built once (they were
+        # validated then); a rotation or a new epoch rebuilds them (_data_header)
+        now = self._clock()
+        if self._messages_on_key >= self._rotate_messages \
+                or now - self._key_started_at >= self._rotate_us \
+                or self._seq >= _U64_MAX:  # _rotation_due, or a new epoch: the general way
+            return None
+        if unless_key_due and (self._burst_left > 0
+                               or now - self._key_sent_at >= self._repeat_us):
+            return None  # announce(first=False) would have a KEY envelope after this one
+        self._seq = seq = self._seq + 1
+        kid = self._key_id
+        header = b"".join((fixed[2], _SEQ_TS_KID.pack(seq, now, kid, kid, seq),
+                           fixed[3], _U32.pack(len(payload) + _TAG_LEN)))
+        self._messages_on_key += 1
+        assert self._aead is not None
+        body = self._aead.encrypt(header[52:64], payload, header)
+        if len(self._mac_keys) < 2:
+            return header + body
+        return b"".join((header, body, self._macs(header, body)))
 
     def _macs(self, header: bytes | memoryview, body: bytes | memoryview) -> bytes:
         """A stream DATA envelope's trailer: nothing for one recipient (the stream key is

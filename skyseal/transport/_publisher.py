@@ -298,12 +298,12 @@ class SecurePublisher:
             return self._put_stream(payload, wire)
         if wire is None:  # a DROP publisher: its put never waits, one lock for all
             with self._lock:
-                envelope, seq, _ = self._seal(payload)
+                envelope, seq, _, _ = self._seal(payload)
                 self._send(envelope)
         else:
             with wire:
                 with self._lock:
-                    envelope, seq, _ = self._seal(payload)
+                    envelope, seq, _, _ = self._seal(payload)
                 self._send(envelope)
         self._node.metrics.add("published")
         return seq
@@ -320,24 +320,26 @@ class SecurePublisher:
         ke, ctype = self.keyexpr, self._content_type
         if wire is None:
             with self._lock:
-                envelope, seq, pre = self._seal(payload, announce=True)
+                envelope, seq, pre, due = self._seal(payload, announce=True)
                 if pre is not None:
                     self._pub.put(pre)
                 self._send(envelope)
                 post = self._sender.announce(keyexpr=ke, content_type=ctype, first=False) \
-                    if self._sender is not None else None
+                    if due and self._sender is not None else None
                 if post is not None:
                     self._pub.put(post)
         else:
             with wire:
                 with self._lock:
-                    envelope, seq, pre = self._seal(payload, announce=True)
+                    envelope, seq, pre, due = self._seal(payload, announce=True)
                 if pre is not None:
                     self._pub.put(pre)
                 self._send(envelope)
-                with self._lock:
-                    post = None if self._closed or self._sender is None else \
-                        self._sender.announce(keyexpr=ke, content_type=ctype, first=False)
+                post = None
+                if due:
+                    with self._lock:
+                        post = None if self._closed or self._sender is None else \
+                            self._sender.announce(keyexpr=ke, content_type=ctype, first=False)
                 if post is not None:
                     self._pub.put(post)
         metrics = self._node.metrics
@@ -347,14 +349,20 @@ class SecurePublisher:
         return seq
 
     def _seal(self, payload: bytes, *, announce: bool = False
-              ) -> tuple[bytes | bytearray, int, bytes | None]:
+              ) -> tuple[bytes | bytearray, int, bytes | None, bool]:
         """The envelope of ``payload``, its sequence number and, with ``announce`` (a
-        stream-authenticated suite), the KEY envelope due before it (``_lock`` held)."""
+        stream-authenticated suite), the KEY envelope due before it and whether one
+        may be due after it (``_lock`` held)."""
         if self._closed:
             raise ClosedError("publisher is closed")
         if self._node._closed:
             raise ClosedError(f"node {self._node.name!r} is closed")
         sender = self._current_sender()
+        if announce and type(payload) is bytes and len(payload) < _IN_PLACE:
+            # the common case in one call: no KEY envelope due before or after it
+            quiet = sender.seal_next(payload, self.keyexpr, self._content_type)
+            if quiet is not None:
+                return quiet, sender.seq, None, False
         pre = sender.announce(keyexpr=self.keyexpr, content_type=self._content_type,
                               first=True) if announce else None
         envelope: bytes | bytearray
@@ -368,7 +376,7 @@ class SecurePublisher:
         else:
             envelope = sender.seal(payload, keyexpr=self.keyexpr,
                                    content_type=self._content_type)
-        return envelope, sender.seq, pre
+        return envelope, sender.seq, pre, announce
 
     def _send(self, envelope: bytes | bytearray) -> None:
         """Put a sealed DATA envelope (under ``_lock`` or ``_wire``)."""

@@ -462,3 +462,66 @@ def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock) -> Non
         b = whole.seal(b"sp %d" % i, keyexpr=KE, content_type=CT)
         assert a == b, i
     assert cached.key_id == whole.key_id == 3
+
+
+@pytest.mark.parametrize("n", [1, 3])
+def test_seal_next_is_announce_seal_announce_in_one_call(clock: FakeClock, n: int) -> None:
+    """A publisher calls ``seal_next`` and, only when it says ``None``, announce / seal /
+    announce. Against a sender that always makes the three calls (same seed, same clock),
+    every step gives the same DATA bytes and a KEY envelope at the same places: through
+    the burst, the repeats, rotations by count and by time and a change of recipients."""
+    seed = os.urandom(16)
+    f = Fleet(clock, n)
+    rcpts = [u.decryption.public() for u in f.uavs]
+
+    def sender() -> Sender:
+        return Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts,
+                      rng=seeded(seed), rotate_after_messages=23)
+
+    fused, three = sender(), sender()
+    kw = {"keyexpr": KE, "content_type": CT}
+    quiet = 0
+    for i in range(240):
+        if i == 100:
+            clock.advance(601)  # rotate_after_seconds
+        if i == 150:
+            for s in (fused, three):
+                s.set_recipients(rcpts[:1])
+        clock.advance(0.017 if i % 11 else 0.19)
+        payload = b"sp %d" % i
+        env = fused.seal_next(payload, KE, CT)
+        if env is None:
+            got = (fused.announce(first=True, **kw) is not None,
+                   fused.seal(payload, **kw), fused.announce(first=False, **kw) is not None)
+        else:
+            quiet += 1
+            got = (False, env, False)
+        want = (three.announce(first=True, **kw) is not None, three.seal(payload, **kw),
+                three.announce(first=False, **kw) is not None)
+        assert got == want, i
+        assert (fused.key_id, fused.seq) == (three.key_id, three.seq)
+    assert 150 < quiet < 240  # most steps are quiet; the rest went the general way
+    assert three.key_id > 5
+
+
+def test_seal_next_declines_what_it_does_not_cover(clock: FakeClock) -> None:
+    f = Fleet(clock, 1)
+    s = Sender(f.gcs.signing, clock=clock, suite=f.suite, max_payload=64,
+               recipients=[f.uavs[0].decryption.public()])
+    assert s.seal_next(b"x", KE, CT) is None  # nothing sealed yet: no cached header
+    assert s.announce(first=True, keyexpr=KE, content_type=CT) is not None
+    s.seal(b"x", keyexpr=KE, content_type=CT)
+    assert s.seal_next(b"x", KE, CT) is None  # the burst is not complete
+    assert s.seal_next(b"x", KE, CT, False) is not None  # seal()'s own use: no KEY asked
+    for _ in range(3):
+        s.announce(first=False, keyexpr=KE, content_type=CT)
+    seq = s.seq
+    assert s.seal_next(b"x", KE, CT) is not None
+    assert s.seal_next(bytearray(b"x"), KE, CT) is None
+    assert s.seal_next(b"x", OTHER_KE, CT) is None
+    assert s.seal_next(b"x" * 65, KE, CT) is None  # over max_payload: seal() refuses it
+    assert s.seq == seq + 1  # only the one that returned an envelope moved on
+    signed = Sender(f.gcs.signing, clock=clock, suite="ed25519",
+                    recipients=[f.uavs[0].decryption.public()])
+    signed.seal(b"x", keyexpr=KE, content_type=CT)
+    assert signed.seal_next(b"x", KE, CT) is None
