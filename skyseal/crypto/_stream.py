@@ -529,8 +529,8 @@ class Sender:
             return b"".join((header, body, self._macs(header, body)))
         return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))
 
-    def seal_next(self, payload: bytes, keyexpr: str, content_type: str = "",
-                  unless_key_due: bool = True) -> bytes | None:
+    def seal_next(self, payload: bytes | bytearray | memoryview, keyexpr: str,
+                  content_type: str = "", unless_key_due: bool = True) -> bytes | None:
         """A stream-authenticated suite's next DATA envelope, in one frame, or ``None``.
 
         :meth:`seal`'s fast path, for a publisher's hot loop: the envelope of a

@@ -492,11 +492,13 @@ def test_seal_next_is_announce_seal_announce_in_one_call(clock: FakeClock, n: in
         env = fused.seal_next(payload, KE, CT)
         if env is None:
             got = (fused.announce(first=True, **kw) is not None,
-                   fused.seal(payload, **kw), fused.announce(first=False, **kw) is not None)
+                   fused.seal(payload, keyexpr=KE, content_type=CT),
+                   fused.announce(first=False, **kw) is not None)
         else:
             quiet += 1
             got = (False, env, False)
-        want = (three.announce(first=True, **kw) is not None, three.seal(payload, **kw),
+        want = (three.announce(first=True, **kw) is not None,
+                three.seal(payload, keyexpr=KE, content_type=CT),
                 three.announce(first=False, **kw) is not None)
         assert got == want, i
         assert (fused.key_id, fused.seq) == (three.key_id, three.seq)
