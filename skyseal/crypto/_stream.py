@@ -72,6 +72,7 @@ _MAC_LABEL: Final = b"skyseal/v1/receiver-mac\x00"
 _TAG_LEN: Final = 16
 # a DATA header's bytes 32..64: seq, timestamp, key id, and the nonce (key id ‖ seq)
 _SEQ_TS_KID: Final = struct.Struct(">QQIIQ")
+_U64X2: Final = struct.Struct(">QQ")  # a DATA header's sequence number and timestamp
 _BODY_EXTRA: Final = COMMIT_LEN + _TAG_LEN  # an encrypted body beyond its plaintext
 _U64_MAX: Final = 2**64 - 1
 _U32_MAX: Final = 2**32 - 1
@@ -105,7 +106,7 @@ _FAST_STREAMS: Final = 1024  # streams whose fast-path state a receiver keeps
 @dataclass(slots=True, kw_only=True)
 class _Fast:
     """What the last accepted DATA envelope of a stream-authenticated stream established
-    (Receiver._open_fast): the route arguments it was opened with, the header bytes that
+    (Receiver.open_next): the route arguments it was opened with, the header bytes that
     stay the same under its key, and the objects its checks found."""
 
     keyexpr: str
@@ -916,7 +917,7 @@ class Receiver:
         # whole-envelope bound beyond the payload, over every suite this receiver accepts
         self._overhead = max(envelope_overhead(s) for s in self._suites.values())
         # (sender id ‖ epoch) -> what the last accepted stream DATA envelope of that stream
-        # established, for the fast path of the next one (_open_fast)
+        # established, for the fast path of the next one (open_next)
         self._fast: dict[bytes, _Fast] = {}
         try:
             # (sender, epoch, key id) -> the content key's cipher, its commitment, the
@@ -1042,13 +1043,10 @@ class Receiver:
             Rejected: for anything a peer can cause, with the spec's reason.
             EnvelopeValueError: the caller's own arguments are wrong.
         """
-        if type(data) is bytes and self._fast:
-            fast = self._fast.get(data[8:32])
-            if fast is not None and fast.keyexpr == keyexpr and fast.ctype == content_type \
-                    and fast.suites is suites and fast.cap_arg == max_payload:
-                opened = self._open_fast(fast, data)
-                if opened is not None:
-                    return opened
+        if self._fast and type(data) is bytes:
+            opened = self.open_next(data, keyexpr, content_type, suites, max_payload)
+            if opened is not None:
+                return opened
         if not isinstance(data, bytes | bytearray | memoryview):
             raise EnvelopeValueError(f"data must be bytes-like, not {type(data).__name__}")
         if not isinstance(keyexpr, str):
@@ -1214,26 +1212,44 @@ class Receiver:
             rcount=p.rcpt_count, ke_str=opened.keyexpr, ctype_str=opened.content_type,
             suite=opened.suite)
 
-    def _open_fast(self, f: _Fast, data: bytes) -> Opened | None:  # noqa: PLR0911 - one per check group
-        """The next DATA envelope of a stream-authenticated stream whose last one this
-        receiver accepted under the same route arguments: the same checks as the
-        procedure (spec §8), against what that one established. Every header byte that
-        cannot change within the stream under one key is compared in three slices; the
-        sender's trust entry, the key and the grant are looked up again (a revocation,
-        an eviction or a policy change ends the fast path at once). Anything unexpected
-        returns ``None``, and :meth:`open` runs the whole procedure, whose reasons are the
-        only ones given."""
+    def open_next(self, data: bytes, keyexpr: str, content_type: str | None = None,  # noqa: PLR0911 - one per check group
+                  suites: Iterable[Suite | str] | None = None,
+                  max_payload: int | None = None) -> Opened | None:
+        """:meth:`open`'s fast path, in one frame: the next DATA envelope of a
+        stream-authenticated stream whose last one this receiver accepted under the
+        same route arguments (the same objects: ``suites`` is compared by identity).
+
+        The same checks as the procedure (spec §8), against what that one
+        established. Every header byte that cannot change within the stream under one
+        key is compared in slices; the sender's trust entry, the key and the grant are
+        looked up again (a revocation, an eviction or a policy change ends the fast
+        path at once).
+
+        Returns:
+            The verified envelope; ``None`` for anything else (another case, or
+            anything unexpected), with nothing changed: call :meth:`open`, whose
+            procedure gives the only reasons.
+
+        Raises:
+            Rejected: ``REPLAYED`` only, where every step before the replay window's
+                passed as the procedure would judge them.
+        """
+        if type(data) is not bytes:
+            return None
+        f = self._fast.get(data[8:32])
+        if f is None or f.keyexpr != keyexpr or f.ctype != content_type \
+                or f.suites is not suites or f.cap_arg != max_payload:
+            return None
         n = len(data)
         a = f.aad_len
         if n > f.limit or data[:8] != f.head or data[48:52] != f.kid \
                 or data[52:56] != f.kid or data[64:a] != f.mid or data[56:64] != data[32:40]:
             return None
-        body_end = a + 4 + int.from_bytes(data[a : a + 4], "big")
+        body_end = a + 4 + _U32.unpack_from(data, a)[0]
         if body_end + f.trailer != n or body_end - a - 4 < _TAG_LEN \
                 or body_end - a - 4 > f.body_cap:
             return None
-        seq = int.from_bytes(data[32:40], "big")
-        ts = int.from_bytes(data[40:48], "big")
+        seq, ts = _U64X2.unpack_from(data, 32)
         peer = self._trust.peer(f.sender_id)
         now = self._clock()
         if seq == 0 or peer is not f.peer or not peer.not_before_us <= now <= peer.not_after_us \

@@ -485,7 +485,7 @@ class ReceiveCore:
         if verified is not None:
             # the pre-gate's verified case, inline (every sample of a verified stream); not
             # for a stream-authenticated suite, whose receiver refuses a replay of an
-            # established stream at about the cost of this look-up (Receiver._open_fast)
+            # established stream at about the cost of this look-up (Receiver.open_next)
             ident = None
             if data[_SUITE_AT] not in _STREAM_SUITES:
                 ident = _identity(data)
@@ -555,8 +555,11 @@ class ReceiveCore:
             return None
         receiver = self._receiver
         try:
-            opened = receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
-                                   suites=route.suites, max_payload=route.max_payload)
+            opened = receiver.open_next(data, keyexpr, route.content_type, route.suites,
+                                        route.max_payload)
+            if opened is None:  # not the next of its stream: the whole procedure
+                opened = receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
+                                       suites=route.suites, max_payload=route.max_payload)
         except Rejected as exc:
             # as _process: a stream suite's UNKNOWN_KEY proved nothing (never promotes)
             out = self._rejected(route, keyexpr, data, now, exc.reason)

@@ -527,3 +527,29 @@ def test_seal_next_declines_what_it_does_not_cover(clock: FakeClock) -> None:
                     recipients=[f.uavs[0].decryption.public()])
     signed.seal(b"x", keyexpr=KE, content_type=CT)
     assert signed.seal_next(b"x", KE, CT) is None
+
+
+def test_open_next_is_the_fast_path_or_none(clock: FakeClock) -> None:
+    """``open_next`` opens only the next envelope of a stream this receiver accepted under
+    the same route arguments; anything else is ``None`` with nothing changed, for
+    :meth:`Receiver.open` to judge."""
+    f = Fleet(clock, 1)
+    rcv = f.receivers[0]
+    rcv.open(f.key(), keyexpr=KE)
+    first = f.seal(b"first")
+    assert rcv.open_next(first, KE, CT) is None  # nothing established yet
+    assert rcv.open(first, keyexpr=KE, content_type=CT).payload == b"first"
+    env = f.seal(b"second")
+    for other in ((bytearray(env), KE, CT, None), (env, OTHER_KE, CT, None),
+                  (env, KE, None, None), (env, KE, CT, [f.suite]), (env, KE, CT, None, 1024)):
+        assert rcv.open_next(*other) is None
+    opened = rcv.open_next(env, KE, CT)
+    assert opened is not None
+    assert (opened.payload, opened.seq) == (b"second", 3)
+    with pytest.raises(Rejected) as exc:
+        rcv.open_next(env, KE, CT)
+    assert exc.value.reason is Reason.REPLAYED
+    b = bytearray(f.seal(b"third"))
+    b[-1] ^= 1
+    assert rcv.open_next(bytes(b), KE, CT) is None  # the tag: the procedure names it
+    assert reason(rcv, bytes(b)) is Reason.DECRYPT_FAILED
