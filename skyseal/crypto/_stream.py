@@ -105,9 +105,10 @@ _FAST_STREAMS: Final = 1024  # streams whose fast-path state a receiver keeps
 
 @dataclass(slots=True, kw_only=True)
 class _Fast:
-    """What the last accepted DATA envelope of a stream-authenticated stream established
-    (Receiver.open_next): the route arguments it was opened with, the header bytes that
-    stay the same under its key, and the objects its checks found."""
+    """What the last accepted DATA envelope of a stream established (Receiver.open_next):
+    the route arguments it was opened with, the header bytes that stay the same under its
+    key, and the objects its checks found. A stream-authenticated suite's, or a
+    per-message-signed encrypting suite's without a key block."""
 
     keyexpr: str
     ctype: str | None
@@ -117,9 +118,11 @@ class _Fast:
     kid: bytes       # key id (also the nonce's first four bytes)
     mid: bytes       # lengths, reserved, key expression, content type, recipients
     aad_len: int     # where body_len starts
-    trailer: int     # bytes of MACs
+    trailer: int     # bytes of MACs, or of the signature
     limit: int       # the whole-envelope limit of the route
+    body_min: int    # the smallest body of the suite (the tag, and a signed suite's commitment)
     body_cap: int    # the largest body of the route
+    signed: bool     # a signature over the envelope and a key commitment before the ciphertext
     sender_id: bytes
     epoch: int
     key_id: int
@@ -512,7 +515,7 @@ class Sender:
         Raises:
             EnvelopeValueError: bad argument types or sizes.
         """
-        if self._stream and include_key is None:
+        if include_key is None and self._fixed:
             envelope = self.seal_next(payload, keyexpr, content_type, False)
             if envelope is not None:
                 return envelope
@@ -520,36 +523,40 @@ class Sender:
         if nonce is None:
             return self._finish(header, data)
         assert self._aead is not None
-        if self.suite.stream:
-            if type(keyexpr) is str and type(content_type) is str:
-                if len(self._fixed) >= 16:
-                    self._fixed.clear()  # a few key expressions per sender; bounded whatever
-                self._fixed[(keyexpr, content_type)] = (
-                    self.epoch, self._key_id, header[:32], header[64 : len(header) - 4])
+        if type(keyexpr) is str and type(content_type) is str \
+                and (self._stream or header[7] == 0):  # no key block: what seal_next builds
+            if len(self._fixed) >= 16:
+                self._fixed.clear()  # a few key expressions per sender; bounded whatever
+            self._fixed[(keyexpr, content_type)] = (
+                self.epoch, self._key_id, header[:32], header[64 : len(header) - 4])
+        if self._stream:
             body = self._aead.encrypt(nonce, data, header)
             return b"".join((header, body, self._macs(header, body)))
         return self._finish(header, self._commit + self._aead.encrypt(nonce, data, header))
 
-    def seal_next(self, payload: bytes | bytearray | memoryview, keyexpr: str,
+    def seal_next(self, payload: bytes | bytearray | memoryview, keyexpr: str,  # noqa: PLR0911 - one per case it declines
                   content_type: str = "", unless_key_due: bool = True) -> bytes | None:
-        """A stream-authenticated suite's next DATA envelope, in one frame, or ``None``.
+        """An encrypting suite's next DATA envelope, in one frame, or ``None``.
 
         :meth:`seal`'s fast path, for a publisher's hot loop: the envelope of a
         ``bytes`` payload on a key expression and content type this sender sealed
         for already under its current key, when neither the key's rotation nor a new
-        epoch is due. With ``unless_key_due`` (the default) also only when no KEY
-        envelope is due around it: :meth:`announce` would return ``None`` both
-        before it and after it at this instant (the key announced, its burst
-        complete, no repeat due), so a publisher that gets an envelope here skips
-        both calls. The repeat is judged when the envelope is sealed rather than
-        once it is on the wire, so one that falls due in between goes out with
-        the next envelope.
+        epoch is due, built from the header bytes that cannot change under one key.
+        For a per-message-signed suite, only when the envelope carries no key block
+        (none due by the burst or the repeat schedule); the signature is made as
+        always. For a stream-authenticated suite, with ``unless_key_due`` (the
+        default), only when no KEY envelope is due around it: :meth:`announce`
+        would return ``None`` both before it and after it at this instant (the key
+        announced, its burst complete, no repeat due), so a publisher that gets an
+        envelope here skips both calls. The repeat is judged when the envelope is
+        sealed rather than once it is on the wire, so one that falls due in between
+        goes out with the next envelope.
 
-        ``None`` (nothing changed): another case; use :meth:`announce`,
-        :meth:`seal`, :meth:`announce`. Never raises for a peer's reasons; the
-        envelope is the one :meth:`seal` returns in this state.
+        ``None`` (nothing changed): another case; use :meth:`seal` (and, for a
+        stream-authenticated suite, :meth:`announce` around it). Never raises for a
+        peer's reasons; the envelope is the one :meth:`seal` returns in this state.
         """
-        if not self._stream or type(payload) is not bytes or type(keyexpr) is not str \
+        if type(payload) is not bytes or type(keyexpr) is not str \
                 or type(content_type) is not str:
             return None
         fixed = self._fixed.get((keyexpr, content_type))
@@ -563,15 +570,21 @@ class Sender:
                 or now - self._key_started_at >= self._rotate_us \
                 or self._seq >= _U64_MAX:  # _rotation_due, or a new epoch: the general way
             return None
-        if unless_key_due and (self._burst_left > 0
-                               or now - self._key_sent_at >= self._repeat_us):
-            return None  # announce(first=False) would have a KEY envelope after this one
+        stream = self._stream
+        if (unless_key_due or not stream) and (self._burst_left > 0
+                                                or now - self._key_sent_at >= self._repeat_us):
+            # a stream: announce(first=False) would have a KEY envelope after this one;
+            # a signed suite: this one carries the key block
+            return None
         self._seq = seq = self._seq + 1
         kid = self._key_id
-        header = b"".join((fixed[2], _SEQ_TS_KID.pack(seq, now, kid, kid, seq),
-                           fixed[3], _U32.pack(len(payload) + _TAG_LEN)))
+        header = b"".join((fixed[2], _SEQ_TS_KID.pack(seq, now, kid, kid, seq), fixed[3],
+                           _U32.pack(len(payload) + (_TAG_LEN if stream else _BODY_EXTRA))))
         self._messages_on_key += 1
         assert self._aead is not None
+        if not stream:
+            return self._finish(header, self._commit + self._aead.encrypt(
+                header[52:64], payload, header))
         body = self._aead.encrypt(header[52:64], payload, header)
         if len(self._mac_keys) < 2:
             return header + body
@@ -1044,7 +1057,8 @@ class Receiver:
             EnvelopeValueError: the caller's own arguments are wrong.
         """
         if self._fast and type(data) is bytes:
-            opened = self.open_next(data, keyexpr, content_type, suites, max_payload)
+            opened = self.open_next(data, keyexpr, content_type, suites, max_payload,
+                                    signature=signature)
             if opened is not None:
                 return opened
         if not isinstance(data, bytes | bytearray | memoryview):
@@ -1191,7 +1205,8 @@ class Receiver:
         self._replay.commit(p.sender_id, p.epoch, p.seq, ts)
         opened = Opened(payload, peer, keyexpr_str, p.ctype.decode("ascii"), suite, p.epoch,
                         p.seq, ts, p.kind == KIND_KEY)
-        if stream_data and isinstance(data, bytes) and view is data and entry is not None:
+        if (stream_data or (suite.encrypted and p.kind == KIND_DATA and p.keyblock_start < 0)) \
+                and isinstance(data, bytes) and view is data and entry is not None:
             self._remember(data, p, entry, peer, opened, keyexpr=keyexpr,
                            content_type=content_type, suites=suites, max_payload=max_payload,
                            cap=cap)
@@ -1200,30 +1215,37 @@ class Receiver:
     def _remember(self, data: bytes, p: Parsed, entry: _Key, peer: Peer, opened: Opened, *,
                   keyexpr: str, content_type: str | None, suites: object,
                   max_payload: int | None, cap: int) -> None:
-        """Keep what this accepted stream DATA envelope established for its stream's next."""
+        """Keep what this accepted DATA envelope (a stream-authenticated suite's, or an
+        encrypting signed suite's without a key block) established for its stream's next."""
         fast = self._fast
+        signed = not p.suite.stream
         if len(fast) >= _FAST_STREAMS:
             fast.clear()  # a bound whatever the senders do; the slow path refills it
         fast[data[8:32]] = _Fast(
             keyexpr=keyexpr, ctype=content_type, suites=suites, cap_arg=max_payload,
             head=data[:8], kid=data[48:52], mid=data[64 : p.aad_end - 4], aad_len=p.aad_end - 4,
-            trailer=len(data) - p.sig_start, limit=cap + self._overhead, body_cap=cap + _TAG_LEN,
+            trailer=len(data) - p.sig_start, limit=cap + self._overhead,
+            body_min=_TAG_LEN if signed is False else _BODY_EXTRA,
+            body_cap=cap + (_TAG_LEN if signed is False else _BODY_EXTRA), signed=signed,
             sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, entry=entry,
             rcount=p.rcpt_count, ke_str=opened.keyexpr, ctype_str=opened.content_type,
             suite=opened.suite)
 
     def open_next(self, data: bytes, keyexpr: str, content_type: str | None = None,  # noqa: PLR0911 - one per check group
                   suites: Iterable[Suite | str] | None = None,
-                  max_payload: int | None = None) -> Opened | None:
-        """:meth:`open`'s fast path, in one frame: the next DATA envelope of a
-        stream-authenticated stream whose last one this receiver accepted under the
-        same route arguments (the same objects: ``suites`` is compared by identity).
+                  max_payload: int | None = None, *,
+                  signature: SignatureCheck | None = None) -> Opened | None:
+        """:meth:`open`'s fast path, in one frame: the next DATA envelope of a stream
+        whose last one this receiver accepted under the same route arguments (the
+        same objects: ``suites`` is compared by identity), of a stream-authenticated
+        suite, or of a per-message-signed encrypting suite without a key block.
 
-        The same checks as the procedure (spec §8), against what that one
-        established. Every header byte that cannot change within the stream under one
-        key is compared in slices; the sender's trust entry, the key and the grant are
-        looked up again (a revocation, an eviction or a policy change ends the fast
-        path at once).
+        The same checks as the procedure (spec §8), in its order, against what that
+        one established. Every header byte that cannot change within the stream
+        under one key is compared in slices; the sender's trust entry, the key and
+        the grant are looked up again (a revocation, an eviction or a policy change
+        ends the fast path at once). A signed suite's signature is checked as the
+        procedure's step 12 does (``signature`` as :meth:`open` takes it).
 
         Returns:
             The verified envelope; ``None`` for anything else (another case, or
@@ -1231,8 +1253,10 @@ class Receiver:
             procedure gives the only reasons.
 
         Raises:
-            Rejected: ``REPLAYED`` only, where every step before the replay window's
-                passed as the procedure would judge them.
+            Rejected: the procedure's verdict where every step before it passed as
+                the procedure would judge them: ``REPLAYED``; for a signed suite also
+                ``BAD_SIGNATURE`` and ``DECRYPT_FAILED`` (so no forged envelope costs a
+                second signature check).
         """
         if type(data) is not bytes:
             return None
@@ -1246,7 +1270,7 @@ class Receiver:
                 or data[52:56] != f.kid or data[64:a] != f.mid or data[56:64] != data[32:40]:
             return None
         body_end = a + 4 + _U32.unpack_from(data, a)[0]
-        if body_end + f.trailer != n or body_end - a - 4 < _TAG_LEN \
+        if body_end + f.trailer != n or body_end - a - 4 < f.body_min \
                 or body_end - a - 4 > f.body_cap:
             return None
         seq, ts = _U64X2.unpack_from(data, 32)
@@ -1267,6 +1291,25 @@ class Receiver:
                 or self._key_cache.get(sid, epoch, f.key_id) is not f.entry:
             return None
         entry = f.entry
+        if f.signed:
+            # 12: the signature (steps 1-11 passed as the procedure judges them)
+            if signature is not None and signature._owner is self \
+                    and signature._data is data and signature._key is peer.verify_key:
+                valid = signature.valid
+            else:
+                valid = _signature_valid(peer.verify_key, data, body_end)
+            if not valid:
+                raise Rejected(Reason.BAD_SIGNATURE)
+            # 13-14: the key held (above), its commitment, then AES-GCM
+            body = a + 4 + COMMIT_LEN
+            if data[a + 4 : body] != entry.commit:
+                raise Rejected(Reason.DECRYPT_FAILED)
+            try:
+                payload = entry.aead.decrypt(data[52:64], data[body:body_end], data[: a + 4])
+            except InvalidTag:
+                raise Rejected(Reason.DECRYPT_FAILED) from None
+            self._replay.commit(sid, epoch, seq, ts)
+            return Opened(payload, peer, f.ke_str, f.ctype_str, f.suite, epoch, seq, ts, False)
         if f.rcount > 1:
             digest = _mac_digest(data[: a + 4], data[a + 4 : body_end])
             at = body_end + MAC_LEN * entry.mac_index

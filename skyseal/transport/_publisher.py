@@ -358,8 +358,8 @@ class SecurePublisher:
         if self._node._closed:
             raise ClosedError(f"node {self._node.name!r} is closed")
         sender = self._current_sender()
-        if announce and type(payload) is bytes and len(payload) < _IN_PLACE:
-            # the common case in one call: no KEY envelope due before or after it
+        if type(payload) is bytes and len(payload) < _IN_PLACE:
+            # the common case in one call (a stream: no KEY envelope due before or after)
             quiet = sender.seal_next(payload, self.keyexpr, self._content_type)
             if quiet is not None:
                 return quiet, sender.seq, None, False

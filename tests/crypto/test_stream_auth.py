@@ -396,13 +396,17 @@ class _Twin:
     """Two receivers fed alike; ``slow`` forgets the fast-path state after every open, so
     it always runs the whole procedure: their verdicts must agree."""
 
-    def __init__(self, clock: FakeClock) -> None:
-        self.fleet = Fleet(clock, 2)
-        uav = self.fleet.uavs[0]
-        self.fast = self.fleet.receiver(uav)
-        self.slow = self.fleet.receiver(uav)
-        key = self.fleet.key()
-        self.both(key)
+    def __init__(self, clock: FakeClock, suite: str = "ed25519-stream") -> None:
+        self.fleet = f = Fleet(clock, 2)
+        if suite != f.suite.name:  # a per-message-signed suite: its key block in DATA
+            f.suite = suite_by_name(suite)
+            f.sender = Sender(f.gcs.signing, clock=clock, suite=f.suite,
+                              recipients=[u.decryption.public() for u in f.uavs])
+        uav = f.uavs[0]
+        self.fast = f.receiver(uav)
+        self.slow = f.receiver(uav)
+        if f.suite.stream:
+            self.both(f.key())
 
     def both(self, env: bytes, keyexpr: str = KE) -> tuple[object, object]:
         out = []
@@ -418,14 +422,43 @@ class _Twin:
                           st.sampled_from(["fresh", "mutate", "replay", "age", "revoke"])),
                 min_size=1, max_size=12))
 def test_fast_path_agrees_with_the_procedure(steps: list[tuple[int, int, str]]) -> None:
+    _agree(steps, "ed25519-stream")
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.tuples(st.integers(0, 400), st.integers(1, 255),
+                          st.sampled_from(["fresh", "mutate", "replay", "age", "revoke",
+                                           "signature", "commitment", "keyblock"])),
+                min_size=1, max_size=12))
+def test_signed_fast_path_agrees_with_the_procedure(steps: list[tuple[int, int, str]]) -> None:
+    """The same for a per-message-signed suite, whose fast path checks the signature and
+    the key commitment itself and names their verdicts."""
+    _agree(steps, "ed25519")
+
+
+def _agree(steps: list[tuple[int, int, str]], suite: str) -> None:
     clock = FakeClock()
-    twin = _Twin(clock)
+    twin = _Twin(clock, suite)
     f = twin.fleet
     last = f.seal(b"first")
     assert twin.both(last) == (b"first", b"first")
+    for _ in range(3):  # past the key block's burst: the next DATA envelopes carry none
+        clock.advance(0.01)
+        assert twin.both(f.seal(b"burst")) == (b"burst", b"burst")
+    assert twin.fast._fast  # the fast path is what the steps below compare
     for at, flip, what in steps:
+        clock.advance(0.01)
+        if what == "keyblock":
+            clock.advance(0.25)  # key_repeat_seconds: this one carries the key block
         env = f.seal(b"payload %d" % at)
-        if what == "mutate":
+        if what == "signature":
+            b = bytearray(env)
+            b[len(b) - 1 - at % 64] ^= flip
+            env = bytes(b)
+        elif what == "commitment":
+            # a commitment the sender signed but that does not name the key it used
+            env = _resigned(f, env, parse(env, {f.suite.id: f.suite}).aad_end + at % 32, flip)
+        elif what == "mutate":
             b = bytearray(env)
             b[at % len(b)] ^= flip
             env = bytes(b)
@@ -441,16 +474,28 @@ def test_fast_path_agrees_with_the_procedure(steps: list[tuple[int, int, str]]) 
         last = env
 
 
-def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock) -> None:
-    """A stream sender builds the header bytes that cannot change under one key once per
-    (key expression, content type) and key; every envelope is byte for byte what the whole
-    construction makes, across a rotation and a change of recipients too."""
+def _resigned(f: Fleet, env: bytes, at: int, flip: int) -> bytes:
+    """``env`` with byte ``at`` flipped and signed again by its sender (an insider's
+    envelope: validly signed, its content wrong)."""
+    b = bytearray(env[:-64])
+    b[at] ^= flip
+    digest = hashlib.sha256(bytes(b)).digest()
+    return bytes(b) + f.gcs.signing.sign(SIG_LABEL + digest)
+
+
+@pytest.mark.parametrize("suite", ["ed25519-stream", "ed25519"])
+def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock, suite: str) -> None:
+    """A sender of an encrypting suite builds the header bytes that cannot change under
+    one key once per (key expression, content type) and key; every envelope is byte for
+    byte what the whole construction makes (a signed suite's key blocks included: those
+    go the whole way), across a rotation and a change of recipients too."""
     seed = os.urandom(16)
     f = Fleet(clock, 2)
     rcpts = [u.decryption.public() for u in f.uavs]
-    cached = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=seeded(seed))
-    whole = Sender(f.gcs.signing, clock=clock, suite=f.suite, recipients=rcpts, rng=seeded(seed))
-    for i in range(12):
+    cached = Sender(f.gcs.signing, clock=clock, suite=suite, recipients=rcpts, rng=seeded(seed))
+    whole = Sender(f.gcs.signing, clock=clock, suite=suite, recipients=rcpts, rng=seeded(seed))
+    plain = 0
+    for i in range(40):
         if i == 5:
             clock.advance(601)  # rotate_after_seconds: both rotate in seal()
         if i == 8:
@@ -460,8 +505,13 @@ def test_the_senders_cached_header_makes_the_same_bytes(clock: FakeClock) -> Non
         whole._fixed.clear()  # always the whole construction
         a = cached.seal(b"sp %d" % i, keyexpr=KE, content_type=CT)
         b = whole.seal(b"sp %d" % i, keyexpr=KE, content_type=CT)
-        assert a == b, i
+        if a[7] == b[7] == 0:  # flags: no key block (whose HPKE wraps differ between the two)
+            plain += 1
+            assert a == b, i
+        else:
+            assert (a[7], len(a)) == (b[7], len(b)), i
     assert cached.key_id == whole.key_id == 3
+    assert plain > 20
 
 
 @pytest.mark.parametrize("n", [1, 3])
@@ -553,3 +603,32 @@ def test_open_next_is_the_fast_path_or_none(clock: FakeClock) -> None:
     b[-1] ^= 1
     assert rcv.open_next(bytes(b), KE, CT) is None  # the tag: the procedure names it
     assert reason(rcv, bytes(b)) is Reason.DECRYPT_FAILED
+
+
+@pytest.mark.parametrize("suite", ["ed25519-stream", "ed25519"])
+def test_fast_path_lengths_agree_with_the_procedure(clock: FakeClock, suite: str) -> None:
+    """Envelopes one byte short or long, and body lengths one off either way (signed again
+    by the sender, so only the structure is wrong): the fast path's verdict is the
+    procedure's, every one."""
+    twin = _Twin(clock, suite)
+    f = twin.fleet
+    for _ in range(4):
+        clock.advance(0.01)
+        twin.both(f.seal(b"warm"))
+    assert twin.fast._fast
+    for change in ("short", "long", "len+1", "len-1", "len+64"):
+        clock.advance(0.01)
+        env = f.seal(b"payload")
+        if change == "short":
+            env = env[:-1]
+        elif change == "long":
+            env += b"\x00"
+        else:
+            at = parse(env, {f.suite.id: f.suite}).aad_end - 4
+            n = int.from_bytes(env[at : at + 4], "big") + int(change[3:])
+            body = env[:at] + n.to_bytes(4, "big") + env[at + 4 :]
+            env = _resigned(f, body, 0, 0) if not f.suite.stream else body
+        fast, slow = twin.both(env)
+        assert fast == slow, change
+        assert not isinstance(fast, bytes), change
+        assert twin.both(f.seal(b"next")) == (b"next", b"next")  # the stream goes on
