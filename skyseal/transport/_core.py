@@ -467,12 +467,13 @@ class ReceiveCore:
         route = self._routes.get(sub)
         if route is None:
             return []
-        if route.inline and len(data) >= _FIXED_LEN and data[_SUITE_AT] in _STREAM_SUITES:
+        if route.inline and len(data) >= _FIXED_LEN:
+            stream_suite = data[_SUITE_AT] in _STREAM_SUITES
             if data[_KIND_AT:_KIND_AT + 1] != _KEY_KIND:
-                hot = self._hot(route, keyexpr, data, now, source)
+                hot = self._hot(route, keyexpr, data, now, source, stream_suite=stream_suite)
                 if hot is not None:
                     return hot
-            elif self._known_key(data):
+            elif stream_suite and self._known_key(data):
                 return []
         elif data[_KIND_AT:_KIND_AT + 1] == _KEY_KIND and self._known_key(data):
             return []
@@ -529,29 +530,43 @@ class ReceiveCore:
         return []
 
     def _hot(self, route: Route, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - one per condition
-             source: float) -> list[Action] | None:
-        """The next DATA envelope of a verified stream of a stream-authenticated suite
-        on an inline route, the one subscription its key reaches: what :meth:`feed`
-        and :meth:`_process` would do, in one frame. ``None`` when any condition of
-        that case does not hold (the general path then runs, from the start).
+             source: float, *, stream_suite: bool) -> list[Action] | None:
+        """The next DATA envelope of a verified stream on an inline route, the one
+        subscription its key reaches: what :meth:`feed` and :meth:`_process` would do,
+        in one frame. ``None`` when any condition of that case does not hold (the
+        general path then runs, from the start).
 
         The conditions are the general path's for opening on Zenoh's thread: one
-        subscription matches, the stream has verified, the worker has none of its
-        samples (queued, in hand or held for its sender) and its inline budget has a
-        token. Its DATA envelopes prove nothing held for a key, so those holds are
-        not looked at; such a DATA envelope never brings a key, so nothing waiting
-        is released by it (as in :meth:`_process`)."""
+        subscription matches, the header is v1's, the stream has verified, the worker
+        has none of its samples (queued, in hand or held for its sender, and for a
+        signed suite held for its key) and its inline budget has a token. A stream
+        suite's DATA envelopes prove nothing held for a key, so those holds are not
+        looked at, and never bring a key. A signed suite's samples held for a key
+        send this one the general way (it may bring the key and release them); a
+        copy of one opened moments ago is refused by the same look-up as
+        :meth:`feed`'s, and an opened one is remembered there, as
+        :meth:`_process` does."""
         matching = self._match_cache.get(keyexpr)
-        if matching is None or len(matching) != 1:
+        if matching is None or len(matching) != 1 or data[4] != 1 or data[:4] != _MAGIC:
             return None
         key = _STREAM_AT.unpack_from(data, 8)
         stream = self._streams.get(key)
         if stream is None or key in self._pending or key in self._in_hand:
             return None
         holds = self._holds
-        if not holds.empty and holds.waiting_for_sender(key[0]):
+        if not holds.empty and (holds.waiting_for_sender(key[0]) or (
+                not stream_suite and holds.waiting_for_key(key[0], keyexpr))):
             return None
-        if not self._inline_turn(stream, now, len(data) / _INLINE_AEAD_UNIT):
+        ident = None
+        if not stream_suite:
+            # feed's pre-gate for a verified stream: a copy of a sample opened moments ago
+            ident = _identity(data)
+            seen = self._recent.get(ident)
+            if seen is not None and seen[0] == keyexpr and seen[1] >= now:
+                self._metrics.add("filtered")
+                return [Reject(route.id, keyexpr, Reason.REPLAYED, data[8:24])]
+        if not self._inline_turn(stream, now, len(data) / _INLINE_AEAD_UNIT
+                                 if stream_suite else 1.0):
             return None
         receiver = self._receiver
         try:
@@ -561,7 +576,10 @@ class ReceiveCore:
                 opened = receiver.open(data, keyexpr=keyexpr, content_type=route.content_type,
                                        suites=route.suites, max_payload=route.max_payload)
         except Rejected as exc:
-            # as _process: a stream suite's UNKNOWN_KEY proved nothing (never promotes)
+            # as _process: a stream suite's UNKNOWN_KEY proved nothing (never promotes);
+            # a signed suite's came after its signature verified (the stream is genuine)
+            if not stream_suite and exc.reason is Reason.UNKNOWN_KEY:
+                self._streams.move_to_end(key)
             out = self._rejected(route, keyexpr, data, now, exc.reason)
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
@@ -572,6 +590,11 @@ class ReceiveCore:
         if opened.is_key:  # pragma: no cover - the kind byte said DATA, and open checks it
             return []
         self._streams.move_to_end(key)  # _promote of a verified stream
+        if ident is not None:  # one subscription: remember it (a copy: one lookup)
+            recent = self._recent
+            recent[ident] = (keyexpr, self._now + self._recent_ttl)
+            if len(recent) > _RECENT:
+                recent.popitem(last=False)
         if route.max_rate is not None and not self._rate_take(route, stream, now):
             return []
         return [Deliver(route.id, opened, now, now, source)]

@@ -778,10 +778,12 @@ def test_a_verified_stream_over_its_routes_max_rate_is_dropped_once_verified(
     insider = rig.sender()
     rig.feed(route.id, insider.seal(b"first", keyexpr=CMD))
     assert payloads(rig.drain()) == [b"first"]
-    opened: list[int] = []
-    real_open = Receiver.open
+    opened: set[bytes] = set()  # the envelopes the receiver was asked to open
+    real_open, real_next = Receiver.open, Receiver.open_next
     monkeypatch.setattr(Receiver, "open",
-                        lambda *a, **k: opened.append(1) or real_open(*a, **k))
+                        lambda *a, **k: opened.add(a[1]) or real_open(*a, **k))
+    monkeypatch.setattr(Receiver, "open_next",
+                        lambda *a, **k: opened.add(a[1]) or real_next(*a, **k))
     got: list[Action] = []
     for i in range(200):  # 200 in 0.2 s: 1000/s against 100/s, burst 10
         got += rig.feed(route.id, insider.seal(b"f %d" % i, keyexpr=CMD))

@@ -1,5 +1,6 @@
-"""The receive core's one-frame path for a verified stream of a stream-authenticated
-suite on an inline route (``ReceiveCore._hot``) against the general path it shortcuts.
+"""The receive core's one-frame path for a verified stream on an inline route
+(``ReceiveCore._hot``), of a stream-authenticated suite and of a per-message-signed one,
+against the general path it shortcuts.
 
 Each case runs one random history twice over fresh, identical rigs (the same
 envelopes, the same clocks): once as the core is, once with ``_hot`` made to decline
@@ -20,13 +21,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from skyseal.crypto import Opened, Receiver, Sender, suite_by_name
+from skyseal.crypto import Opened, Receiver, Sender, Suite, suite_by_name
 from skyseal.keyring import Fleet
 from skyseal.transport import Metrics
 from skyseal.transport._core import Action, AskKey, AskSender, Deliver, ReceiveCore, Reject, Route
 
 KE = "fleet/uav1/cmd/setpoint"
 STREAM = suite_by_name("ed25519-stream")
+SIGNED = suite_by_name("ed25519")
 GRANTS = """
 [[grant]]
 role = "gcs"
@@ -70,7 +72,7 @@ class World:
     now: float = 1000.0
 
 
-def world(t0: int) -> World:
+def world(t0: int, suite: Suite = STREAM) -> World:
     fleet = Fleet.create(name="hot-test")
     gcs = fleet.enroll("gcs1", role="gcs")
     uav = fleet.enroll("uav1", role="uav")
@@ -83,10 +85,10 @@ def world(t0: int) -> World:
     core = ReceiveCore(receiver, fleet.trust, metrics=metrics, hold_seconds=1.0,
                        key_query_interval=0.25, fanout_seconds=2.5, look_up_senders=False,
                        now=1000.0, inline_rate=20.0)  # a burst of 5: some histories exceed it
-    route = Route(id=1, keyexpr=KE, content_type=None, suites=(STREAM,), queue_size=64,
+    route = Route(id=1, keyexpr=KE, content_type=None, suites=(suite,), queue_size=64,
                   inline=True)
     core.add(route)
-    sender = Sender(gcs.signing_key, suite=STREAM, clock=wall,
+    sender = Sender(gcs.signing_key, suite=suite, clock=wall,
                     recipients=[uav.decryption_key.public()])
     return World(fleet, wall, sender, core, metrics, route.id)
 
@@ -109,15 +111,16 @@ def summary(actions: list[Action]) -> list[tuple[object, ...]]:
 STEPS = st.lists(st.sampled_from([
     "data", "data", "data", "data", "big", "big", "replay", "tamper", "rotate", "unannounced",
     "step", "wait", "second_sub", "drop_second_sub", "revoke", "narrow_policy", "junk",
+    "keyless", "magic",
 ]), min_size=1, max_size=40)
 
 
-def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
-        ) -> tuple[list[tuple[object, ...]], dict[str, object]]:
+def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch,
+        suite: Suite = STREAM) -> tuple[list[tuple[object, ...]], dict[str, object]]:
     with monkeypatch.context() as m:
         if not hot:
-            m.setattr(ReceiveCore, "_hot", lambda *args: None)
-        w = world(t0)
+            m.setattr(ReceiveCore, "_hot", lambda *args, **kw: None)
+        w = world(t0, suite)
         log: list[tuple[object, ...]] = []
         sent: list[bytes] = []
         second: int | None = None
@@ -154,11 +157,17 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
             feed(env)
             announce(True)
 
+        def keyless() -> None:  # a new key whose envelopes carry no key block (held)
+            w.sender.rotate()
+            env = w.sender.seal(b"keyless", keyexpr=KE, include_key=False)
+            sent.append(env)
+            feed(env)
+
         def second_sub() -> None:
             nonlocal second
             if second is None:
                 route = Route(id=2, keyexpr="fleet/uav1/cmd/**", content_type=None,
-                              suites=(STREAM,), queue_size=64, inline=True)
+                              suites=(suite,), queue_size=64, inline=True)
                 w.core.add(route)
                 second = route.id
 
@@ -187,6 +196,8 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
             revoke=lambda: w.fleet.revoke("gcs1"),
             narrow_policy=lambda: w.fleet.set_policy(NARROW),
             junk=lambda: feed(sent[-1][:70] + b"\x00" * 8) if sent else None,
+            keyless=keyless,
+            magic=lambda: feed(b"SKSM" + sent[-1][4:]) if sent else None,
         )
         for step in ["data", "step", *steps]:  # a verified stream first: the shortcut's case
             actions[step]()
@@ -200,21 +211,23 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
 def test_the_one_frame_path_gives_what_the_general_path_gives(
         steps: list[str], monkeypatch: pytest.MonkeyPatch) -> None:
     t0 = time.time_ns() // 1000 + 1_000_000
-    fast = run(steps, t0, hot=True, monkeypatch=monkeypatch)
-    slow = run(steps, t0, hot=False, monkeypatch=monkeypatch)
-    assert fast == slow
+    for suite in (STREAM, SIGNED):
+        fast = run(steps, t0, hot=True, monkeypatch=monkeypatch, suite=suite)
+        slow = run(steps, t0, hot=False, monkeypatch=monkeypatch, suite=suite)
+        assert fast == slow, suite.name
 
 
+@pytest.mark.parametrize("suite", [STREAM, SIGNED], ids=lambda s: s.name)
 def test_the_one_frame_path_is_the_one_taken_for_a_verified_stream(
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        monkeypatch: pytest.MonkeyPatch, suite: Suite) -> None:
     """The comparison above would pass with a shortcut that never applies: the common
     case, a verified stream's next sample, goes through it (and nothing else is run)."""
-    w = world(time.time_ns() // 1000 + 1_000_000)
+    w = world(time.time_ns() // 1000 + 1_000_000, suite)
     taken: list[bool] = []
     real = ReceiveCore._hot
 
-    def spy(self: ReceiveCore, *args: object) -> list[Action] | None:
-        got = real(self, *args)  # type: ignore[arg-type]  # the spy passes them through
+    def spy(self: ReceiveCore, *args: object, **kw: object) -> list[Action] | None:
+        got = real(self, *args, **kw)  # type: ignore[arg-type]  # the spy passes them through
         taken.append(got is not None)
         return got
 
@@ -238,10 +251,10 @@ def test_the_one_frame_path_is_the_one_taken_for_a_verified_stream(
             got += more
             w.core.done()
         assert [a.opened.payload for a in got if isinstance(a, Deliver)] == [b"%d" % i]
-    # the KEY envelope and the first sample (which verifies the stream) take the general
-    # path; every later sample is the one-frame path's
+    # the KEY envelope (a stream suite's) and the first sample (which verifies the
+    # stream) take the general path; every later sample is the one-frame path's
     assert taken[-4:] == [True] * 4
-    assert len(general) == 2
+    assert len(general) == (2 if suite.stream else 1)
 
 
 def test_the_inline_budget_charges_a_stream_suite_sample_by_its_size() -> None:
@@ -278,3 +291,20 @@ def test_the_inline_budget_charges_a_stream_suite_sample_by_its_size() -> None:
     inline, queued = send(200, 96 * 1024)
     assert inline + queued == 200
     assert 30 <= inline <= 60, (inline, queued)
+
+
+@pytest.mark.parametrize("suite", [STREAM, SIGNED], ids=lambda s: s.name)
+def test_copies_cost_the_one_frame_path_what_they_cost_the_general_path(
+        monkeypatch: pytest.MonkeyPatch, suite: Suite) -> None:
+    """A burst of copies of the last sample, then genuine samples: a signed suite's copies
+    are refused by one look-up before the inline budget (feed's pre-gate), so the genuine
+    samples after them are still opened inline; the one-frame path must spend what the
+    general path spends (a stream suite's copies meet the window in both)."""
+    steps = ["data", *(["replay"] * 12), "data", "data", "data"]
+    t0 = time.time_ns() // 1000 + 1_000_000
+    fast = run(steps, t0, hot=True, monkeypatch=monkeypatch, suite=suite)
+    slow = run(steps, t0, hot=False, monkeypatch=monkeypatch, suite=suite)
+    assert fast == slow
+    delivered_inline = [e for e in fast[0] if e[0] == "feed" and len(e) > 2
+                        and e[2][0] == "deliver"]
+    assert len(delivered_inline) == 4  # every genuine sample after the first, inline
