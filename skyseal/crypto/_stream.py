@@ -524,7 +524,7 @@ class Sender:
             return self._finish(header, data)
         assert self._aead is not None
         if type(keyexpr) is str and type(content_type) is str \
-                and (self._stream or header[7] == 0):  # no key block: what seal_next builds
+                and (self._stream or not header[7] & FLAG_KEYBLOCK):  # what seal_next builds
             if len(self._fixed) >= 16:
                 self._fixed.clear()  # a few key expressions per sender; bounded whatever
             self._fixed[(keyexpr, content_type)] = (
@@ -1159,14 +1159,9 @@ class Receiver:
         if over_age and not self._late.take(p.sender_id, now):
             raise Rejected(Reason.STALE)  # no signature spent on it
         # 12. signature over the whole envelope (a stream DATA envelope has none: step 14)
-        if not stream_data:
-            if signature is not None and signature._owner is self \
-                    and signature._data is data and signature._key is peer.verify_key:
-                valid = signature.valid  # checked ahead, on these bytes, with this key
-            else:
-                valid = _signature_valid(peer.verify_key, view, p.sig_start)
-            if not valid:
-                raise Rejected(Reason.BAD_SIGNATURE)
+        if not stream_data \
+                and not self._signed_by(peer.verify_key, data, view, p.sig_start, signature):
+            raise Rejected(Reason.BAD_SIGNATURE)
         if over_age:
             # authentic, first copy, too old or from the future: recorded so a second
             # copy is REPLAYED (and costs no second check) whatever the clocks do later;
@@ -1212,6 +1207,16 @@ class Receiver:
                            cap=cap)
         return opened
 
+    def _signed_by(self, key: VerifyKey, data: object, view: bytes | memoryview, sig_start: int,
+                   signature: SignatureCheck | None) -> bool:
+        """Step 12: the trailer is ``key``'s signature over the envelope before it. A
+        :meth:`check_ahead` of this receiver, made for these very bytes with this key,
+        answers instead of checking again."""
+        if signature is not None and signature._owner is self and signature._data is data \
+                and signature._key is key:
+            return signature.valid
+        return _signature_valid(key, view, sig_start)
+
     def _remember(self, data: bytes, p: Parsed, entry: _Key, peer: Peer, opened: Opened, *,
                   keyexpr: str, content_type: str | None, suites: object,
                   max_payload: int | None, cap: int) -> None:
@@ -1219,14 +1224,14 @@ class Receiver:
         encrypting signed suite's without a key block) established for its stream's next."""
         fast = self._fast
         signed = not p.suite.stream
+        extra = _BODY_EXTRA if signed else _TAG_LEN  # a body beyond its plaintext
         if len(fast) >= _FAST_STREAMS:
             fast.clear()  # a bound whatever the senders do; the slow path refills it
         fast[data[8:32]] = _Fast(
             keyexpr=keyexpr, ctype=content_type, suites=suites, cap_arg=max_payload,
             head=data[:8], kid=data[48:52], mid=data[64 : p.aad_end - 4], aad_len=p.aad_end - 4,
             trailer=len(data) - p.sig_start, limit=cap + self._overhead,
-            body_min=_TAG_LEN if signed is False else _BODY_EXTRA,
-            body_cap=cap + (_TAG_LEN if signed is False else _BODY_EXTRA), signed=signed,
+            body_min=extra, body_cap=cap + extra, signed=signed,
             sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, entry=entry,
             rcount=p.rcpt_count, ke_str=opened.keyexpr, ctype_str=opened.content_type,
             suite=opened.suite)
@@ -1266,7 +1271,7 @@ class Receiver:
             return None
         n = len(data)
         a = f.aad_len
-        if n > f.limit or data[:8] != f.head or data[48:52] != f.kid \
+        if n > f.limit or n < a + 4 or data[:8] != f.head or data[48:52] != f.kid \
                 or data[52:56] != f.kid or data[64:a] != f.mid or data[56:64] != data[32:40]:
             return None
         body_end = a + 4 + _U32.unpack_from(data, a)[0]
@@ -1293,12 +1298,7 @@ class Receiver:
         entry = f.entry
         if f.signed:
             # 12: the signature (steps 1-11 passed as the procedure judges them)
-            if signature is not None and signature._owner is self \
-                    and signature._data is data and signature._key is peer.verify_key:
-                valid = signature.valid
-            else:
-                valid = _signature_valid(peer.verify_key, data, body_end)
-            if not valid:
+            if not self._signed_by(peer.verify_key, data, data, body_end, signature):
                 raise Rejected(Reason.BAD_SIGNATURE)
             # 13-14: the key held (above), its commitment, then AES-GCM
             body = a + 4 + COMMIT_LEN

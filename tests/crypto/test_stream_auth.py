@@ -607,19 +607,21 @@ def test_open_next_is_the_fast_path_or_none(clock: FakeClock) -> None:
 
 @pytest.mark.parametrize("suite", ["ed25519-stream", "ed25519"])
 def test_fast_path_lengths_agree_with_the_procedure(clock: FakeClock, suite: str) -> None:
-    """Envelopes one byte short or long, and body lengths one off either way (signed again
-    by the sender, so only the structure is wrong): the fast path's verdict is the
-    procedure's, every one."""
+    """Envelopes one byte short or long, cut inside the body length, and body lengths one
+    off either way (signed again by the sender, so only the structure is wrong): the fast
+    path's verdict is the procedure's, every one."""
     twin = _Twin(clock, suite)
     f = twin.fleet
     for _ in range(4):
         clock.advance(0.01)
         twin.both(f.seal(b"warm"))
     assert twin.fast._fast
-    for change in ("short", "long", "len+1", "len-1", "len+64"):
+    for change in ("short", "long", "len+1", "len-1", "len+64", "cut0", "cut1", "cut3"):
         clock.advance(0.01)
         env = f.seal(b"payload")
-        if change == "short":
+        if change.startswith("cut"):  # ends inside the body length: nothing to read there
+            env = env[: parse(env, {f.suite.id: f.suite}).aad_end - 4 + int(change[3:])]
+        elif change == "short":
             env = env[:-1]
         elif change == "long":
             env += b"\x00"
