@@ -514,6 +514,12 @@ class ReceiveCore:
             if out and isinstance(out[-1], Reject) and out[-1].reason in _CHEAP:
                 self._metrics.add("filtered")
             return out
+        return self._filter_or_queue(route, keyexpr, data, now, source, single=single)
+
+    def _filter_or_queue(self, route: Route, keyexpr: str, data: bytes, now: float,
+                         source: float, *, single: bool) -> list[Action]:
+        """The ingress filter, then the worker's queue: what :meth:`feed` does with a
+        sample it does not open on Zenoh's thread."""
         # a key several subscriptions match arrives once per subscription: the copies
         # after the first are judged by the fan-out, not by the window (replay=False)
         reason = self._receiver.precheck(data, keyexpr=keyexpr, content_type=route.content_type,
@@ -524,9 +530,9 @@ class ReceiveCore:
         key = _stream_of(data)
         stream = self._streams.get(key)
         if stream is None:
-            self._queue_unverified(_Sample(sub, keyexpr, data, now, key, source))
+            self._queue_unverified(_Sample(route.id, keyexpr, data, now, key, source))
             return []
-        self._queue_verified(stream, route, _Sample(sub, keyexpr, data, now, key, source))
+        self._queue_verified(stream, route, _Sample(route.id, keyexpr, data, now, key, source))
         return []
 
     def _hot(self, route: Route, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - one per condition
@@ -534,7 +540,8 @@ class ReceiveCore:
         """The next DATA envelope of a verified stream on an inline route, the one
         subscription its key reaches: what :meth:`feed` and :meth:`_process` would do,
         in one frame. ``None`` when any condition of that case does not hold (the
-        general path then runs, from the start).
+        general path then runs, from the start); once the inline budget is spent, the
+        general path's outcome for it directly (the filter, then the worker's queue).
 
         The conditions are the general path's for opening on Zenoh's thread: one
         subscription matches, the header is v1's, the stream has verified, the worker
@@ -567,7 +574,10 @@ class ReceiveCore:
                 return [Reject(route.id, keyexpr, Reason.REPLAYED, data[8:24])]
         if not self._inline_turn(stream, now, len(data) / _INLINE_AEAD_UNIT
                                  if stream_suite else 1.0):
-            return None
+            # what feed's general path would come to, its conditions being the same: the
+            # filter and the worker, without looking everything up again (a flood of
+            # copies older than the look-up's memory lands here, once the budget is spent)
+            return self._filter_or_queue(route, keyexpr, data, now, source, single=True)
         receiver = self._receiver
         try:
             opened = receiver.open_next(data, keyexpr, route.content_type, route.suites,

@@ -198,6 +198,7 @@ def run(steps: list[str], t0: int, *, hot: bool, monkeypatch: pytest.MonkeyPatch
             junk=lambda: feed(sent[-1][:70] + b"\x00" * 8) if sent else None,
             keyless=keyless,
             magic=lambda: feed(b"SKSM" + sent[-1][4:]) if sent else None,
+            first_again=lambda: feed(sent[0]) if sent else None,
         )
         for step in ["data", "step", *steps]:  # a verified stream first: the shortcut's case
             actions[step]()
@@ -308,3 +309,20 @@ def test_copies_cost_the_one_frame_path_what_they_cost_the_general_path(
     delivered_inline = [e for e in fast[0] if e[0] == "feed" and len(e) > 2
                         and e[2][0] == "deliver"]
     assert len(delivered_inline) == 4  # every genuine sample after the first, inline
+
+
+@pytest.mark.parametrize("suite", [STREAM, SIGNED], ids=lambda s: s.name)
+def test_old_copies_past_the_budget_meet_the_filter_as_in_the_general_path(
+        monkeypatch: pytest.MonkeyPatch, suite: Suite) -> None:
+    """Copies the copy look-up no longer remembers (a flood of older captures), once the
+    inline budget is spent: the one-frame path hands them to the filter as the general
+    path does, whose replay window refuses them there, none queued for the worker."""
+    monkeypatch.setattr("skyseal.transport._core._RECENT", 2)
+    steps = [*(["data"] * 6), "step", *(["first_again"] * 12), "data", "step"]
+    t0 = time.time_ns() // 1000 + 1_000_000
+    fast = run(steps, t0, hot=True, monkeypatch=monkeypatch, suite=suite)
+    slow = run(steps, t0, hot=False, monkeypatch=monkeypatch, suite=suite)
+    assert fast == slow
+    refused = [e for e in fast[0] if e[0] == "feed" and len(e) > 2
+               and e[2][0] == "reject" and getattr(e[2][2], "value", None) == "replayed"]
+    assert len(refused) == 12  # every copy, where it arrived
