@@ -243,7 +243,9 @@ class Message:
 
     __slots__ = ("_o", "_stamps")
     _o: Opened | _Given
-    _stamps: Stamps | None
+    # Stamps, None, or what they are built from on first read: (the Deliver action,
+    # handed in monotonic ns, the wall offset), so delivery does not build them
+    _stamps: Stamps | tuple[Deliver, int, float] | None
 
     def __init__(self, *, payload: bytes, keyexpr: str, sender: str, role: str,
                  sender_id: bytes, seq: int, epoch: int, timestamp_us: int,
@@ -253,7 +255,8 @@ class Message:
         _setattr(self, "_stamps", stamps)
 
     @classmethod
-    def _from(cls, opened: Opened, stamps: Stamps | None = None) -> Message:
+    def _from(cls, opened: Opened,
+              stamps: Stamps | tuple[Deliver, int, float] | None = None) -> Message:
         m = object.__new__(cls)
         _setattr(m, "_o", opened)
         _setattr(m, "_stamps", stamps)
@@ -266,7 +269,7 @@ class Message:
         # pickle and copy rebuild it by hand (its __setattr__ refuses the default way)
         return (_rebuilt, (self.payload, self.keyexpr, self.sender, self.role, self.sender_id,
                            self.seq, self.epoch, self.timestamp_us, self.content_type,
-                           self.suite, self._stamps))
+                           self.suite, self.stamps))
 
     def __delattr__(self, name: str) -> None:
         raise AttributeError(f"Message is immutable: cannot delete {name!r}")
@@ -324,11 +327,19 @@ class Message:
     @property
     def stamps(self) -> Stamps | None:
         """Where it was when (``NodeOptions(stage_stamps=True)``), else ``None``."""
-        return self._stamps
+        raw = self._stamps
+        if not isinstance(raw, tuple):
+            return raw
+        action, handed, off = raw
+        built = Stamps(action.source, action.received + off, action.taken + off,
+                       handed / 1e9 + off, round(action.received * 1e9),
+                       round(action.taken * 1e9), handed)
+        _setattr(self, "_stamps", built)  # the same answer from any thread: no lock
+        return built
 
     def _key(self) -> tuple[object, ...]:
         return (self.payload, self.keyexpr, self.sender, self.role, self.sender_id, self.seq,
-                self.epoch, self.timestamp_us, self.content_type, self.suite, self._stamps)
+                self.epoch, self.timestamp_us, self.content_type, self.suite, self.stamps)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Message):
@@ -342,7 +353,7 @@ class Message:
         return (f"Message(keyexpr={self.keyexpr!r}, sender={self.sender!r}, role={self.role!r}, "
                 f"sender_id={self.sender_id!r}, seq={self.seq!r}, epoch={self.epoch!r}, "
                 f"timestamp_us={self.timestamp_us!r}, content_type={self.content_type!r}, "
-                f"suite={self.suite!r}, stamps={self._stamps!r})")
+                f"suite={self.suite!r}, stamps={self.stamps!r})")
 
 
 _setattr: Final = object.__setattr__  # past Message's own __setattr__, which refuses
@@ -1275,13 +1286,9 @@ class SecureNode:
     def _deliver(self, st: _Sub, opened: Opened, action: Deliver | None = None) -> None:
         if st.closed:
             return
-        stamps = None
-        if action is not None and self._stamped:
-            off = self._wall_offset
-            handed = time.monotonic_ns()
-            stamps = Stamps(action.source, action.received + off, action.taken + off,
-                            handed / 1e9 + off, round(action.received * 1e9),
-                            round(action.taken * 1e9), handed)
+        # the stamps are built when read (Message.stamps), not on the way to the handler
+        stamps = (action, time.monotonic_ns(), self._wall_offset) \
+            if action is not None and self._stamped else None
         message = Message._from(opened, stamps)
         if st.handler is not None:
             with st.delivering:

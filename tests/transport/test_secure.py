@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -275,6 +276,11 @@ def test_stage_stamps_through_a_router_are_in_path_order(members: Members, net: 
         m = sub.recv(timeout=2.0)
     st = m.stamps
     assert st is not None
+    # built on first read, then the same object; a copy carries them as they were read
+    assert m.stamps is st
+    assert pickle.loads(pickle.dumps(m)) == m
+    assert st.received_ns <= st.taken_ns <= st.handed_ns <= time.monotonic_ns()
+    assert abs(st.received - (st.received_ns / 1e9 + (time.time() - time.monotonic()))) < 0.1
     sealed = m.timestamp_us / 1e6
     # the sender's µs stamp and Zenoh's NTP64 round differently: a few µs of slack
     assert sealed - 1e-5 <= st.source <= st.received + 1e-5
