@@ -14,15 +14,26 @@ from skyseal.crypto._keys import (
     recipient_id,
     sender_id,
 )
-from skyseal.crypto._peer import Authorizer, Peer, StaticTrust, TrustStore, allow_all
+from skyseal.crypto._peer import (
+    CHANGES,
+    Authorizer,
+    Changes,
+    Peer,
+    StaticTrust,
+    TrustStore,
+    allow_all,
+    follows_changes,
+)
 from skyseal.crypto._stream import Clock, Opened, Receiver, Sender, envelope_overhead
 from skyseal.crypto._suites import DEFAULT_SUITE, SUITES, Family, Suite, suite_by_id, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, KeyFormatError, Reason, Rejected
 
 __all__ = [
+    "CHANGES",
     "DEFAULT_SUITE",
     "SUITES",
     "Authorizer",
+    "Changes",
     "Clock",
     "DecryptionKey",
     "EncryptionKey",
@@ -43,6 +54,7 @@ __all__ = [
     "VerifyKey",
     "allow_all",
     "envelope_overhead",
+    "follows_changes",
     "recipient_id",
     "sender_id",
     "suite_by_id",

@@ -4,19 +4,61 @@ The crypto core does not parse certificates or policies: :mod:`skyseal.keyring`
 turns those into :class:`Peer` values and answers :class:`TrustStore` and
 :data:`Authorizer` calls. Look-ups happen per envelope, so a revocation or a
 policy change takes effect on the next envelope.
+
+A store or authorizer whose class sets ``follows_changes = True`` promises more:
+its answers change only by a change of its state that bumps :data:`CHANGES`
+once it is visible (never by time alone: a peer's validity is the caller's to
+check). Then an answer found while ``CHANGES.count`` read ``n`` still stands
+while it reads ``n``, and a receiver need not ask again for each envelope of a
+stream (:meth:`~skyseal.crypto.Receiver.open_next`). Every store of
+:mod:`skyseal.keyring`, :class:`StaticTrust` and :func:`allow_all` make it; a
+subclass that answers otherwise must set it ``False``.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Final, Protocol
 
 from skyseal.crypto._keys import EncryptionKey, VerifyKey
 from skyseal.crypto._suites import Family
 from skyseal.crypto.errors import EnvelopeValueError
 
-__all__ = ["Authorizer", "Peer", "StaticTrust", "TrustStore", "allow_all"]
+__all__ = ["CHANGES", "Authorizer", "Changes", "Peer", "StaticTrust", "TrustStore", "allow_all",
+           "follows_changes"]
+
+
+class Changes:
+    """A count of the changes made to what the stores that follow it answer.
+
+    ``count`` is read without a lock (an int attribute: one atomic read); a bump
+    takes a lock, so no two bumps make one step. Bump after the change is visible:
+    whoever read the count before it sees another count after it.
+    """
+
+    __slots__ = ("_lock", "count")
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._lock = threading.Lock()
+
+    def bump(self) -> None:
+        """Count a change (call once it is visible to every reader)."""
+        with self._lock:
+            self.count += 1
+
+
+CHANGES: Final = Changes()
+"""The process's one count: the stores of :mod:`skyseal.keyring` and :class:`StaticTrust`
+bump it (see the module's text)."""
+
+
+def follows_changes(store: object) -> bool:
+    """Whether ``store`` (a trust store or an authorizer) changes its answers only with a
+    bump of :data:`CHANGES` (its class, or itself, sets ``follows_changes = True``)."""
+    return getattr(store, "follows_changes", False) is True
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -74,10 +116,14 @@ def allow_all(peer: Peer, keyexpr: str) -> bool:
     return True
 
 
+allow_all.follows_changes = True  # type: ignore[attr-defined]  # a function's own attribute: mypy types none
+
+
 class StaticTrust:
     """A fixed set of peers in memory: enough for tests and single-process tools."""
 
     __slots__ = ("_by_id",)
+    follows_changes: Final = True  # add() bumps CHANGES
 
     def __init__(self, peers: Iterable[Peer] = ()) -> None:
         self._by_id: dict[bytes, Peer] = {}
@@ -87,6 +133,7 @@ class StaticTrust:
     def add(self, peer: Peer) -> None:
         """Trust ``peer`` (replacing an entry with the same sender id)."""
         self._by_id[peer.sender_id] = peer
+        CHANGES.bump()
 
     def peer(self, sender_id: bytes, /) -> Peer | None:
         """The peer with this sender id, or ``None``."""

@@ -47,7 +47,7 @@ from skyseal.crypto._codec import (
 )
 from skyseal.crypto._keycache import KeyCache
 from skyseal.crypto._keys import DecryptionKey, EncryptionKey, Random, SigningKey, VerifyKey
-from skyseal.crypto._peer import Authorizer, Peer, TrustStore
+from skyseal.crypto._peer import CHANGES, Authorizer, Peer, TrustStore, follows_changes
 from skyseal.crypto._replay import ReplayGuard
 from skyseal.crypto._suites import DEFAULT_SUITE, MAC_LEN, Suite, suite_by_name
 from skyseal.crypto.errors import EnvelopeValueError, Reason, Rejected
@@ -127,6 +127,7 @@ class _Fast:
     epoch: int
     key_id: int
     peer: Peer
+    changes: int     # CHANGES.count before peer and the grant were found; -1: ask again
     entry: _Key
     rcount: int
     ke_str: str      # the bound key expression and content type, decoded once
@@ -877,6 +878,7 @@ class Receiver:
         "_max_age",
         "_max_payload",
         "_max_skew",
+        "_memo",
         "_overhead",
         "_replay",
         "_suites",
@@ -904,6 +906,8 @@ class Receiver:
     ) -> None:
         self._trust = trust
         self._authorize = authorize
+        # both answer the same while CHANGES reads the same: open_next asks neither again
+        self._memo = follows_changes(trust) and follows_changes(authorize)
         self._clock = clock
         # rcpt_id -> key: the certificate key and any epoch keys (add/remove_decryption_key);
         # replaced, never changed in place, so a reader holds one consistent set
@@ -1111,7 +1115,8 @@ class Receiver:
             )
         if raw_ctype is None and not ctype_is_valid(p.ctype):
             raise Rejected(Reason.MALFORMED)
-        # 7. sender
+        # 7. sender (what open_next may keep while CHANGES reads this: read before asking)
+        changes = CHANGES.count if self._memo else -1
         peer = self._trust.peer(p.sender_id)
         if peer is None:
             raise Rejected(Reason.UNKNOWN_SENDER)
@@ -1204,7 +1209,7 @@ class Receiver:
                 and isinstance(data, bytes) and view is data and entry is not None:
             self._remember(data, p, entry, peer, opened, keyexpr=keyexpr,
                            content_type=content_type, suites=suites, max_payload=max_payload,
-                           cap=cap)
+                           cap=cap, changes=changes)
         return opened
 
     def _signed_by(self, key: VerifyKey, data: object, view: bytes | memoryview, sig_start: int,
@@ -1219,7 +1224,7 @@ class Receiver:
 
     def _remember(self, data: bytes, p: Parsed, entry: _Key, peer: Peer, opened: Opened, *,
                   keyexpr: str, content_type: str | None, suites: object,
-                  max_payload: int | None, cap: int) -> None:
+                  max_payload: int | None, cap: int, changes: int) -> None:
         """Keep what this accepted DATA envelope (a stream-authenticated suite's, or an
         encrypting signed suite's without a key block) established for its stream's next."""
         fast = self._fast
@@ -1232,7 +1237,8 @@ class Receiver:
             head=data[:8], kid=data[48:52], mid=data[64 : p.aad_end - 4], aad_len=p.aad_end - 4,
             trailer=len(data) - p.sig_start, limit=cap + self._overhead,
             body_min=extra, body_cap=cap + extra, signed=signed,
-            sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, entry=entry,
+            sender_id=p.sender_id, epoch=p.epoch, key_id=p.key_id, peer=peer, changes=changes,
+            entry=entry,
             rcount=p.rcpt_count, ke_str=opened.keyexpr, ctype_str=opened.content_type,
             suite=opened.suite)
 
@@ -1279,7 +1285,11 @@ class Receiver:
                 or body_end - a - 4 > f.body_cap:
             return None
         seq, ts = _U64X2.unpack_from(data, 32)
-        peer = self._trust.peer(f.sender_id)
+        # the sender's trust entry and the grant as they were found, while nothing that
+        # answers them changed since (CHANGES); else asked again, as the procedure does
+        changes = CHANGES.count
+        kept = f.changes == changes
+        peer = f.peer if kept else self._trust.peer(f.sender_id)
         now = self._clock()
         if seq == 0 or peer is not f.peer or not peer.not_before_us <= now <= peer.not_after_us \
                 or ts < self.started_at_us or ts > now + self._max_skew \
@@ -1292,8 +1302,12 @@ class Receiver:
                 # procedure would judge them: its verdict, without running it again
                 raise Rejected(Reason.REPLAYED)
             return None
-        if not self._authorize(peer, f.ke_str) \
-                or self._key_cache.get(sid, epoch, f.key_id) is not f.entry:
+        if not kept:
+            if not self._authorize(peer, f.ke_str):
+                return None
+            if self._memo:
+                f.changes = changes  # both asked again, after reading the count
+        if self._key_cache.get(sid, epoch, f.key_id) is not f.entry:
             return None
         entry = f.entry
         if f.signed:

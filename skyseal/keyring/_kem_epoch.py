@@ -33,6 +33,7 @@ from collections.abc import Iterable
 from typing import Final
 
 from skyseal.crypto import (
+    CHANGES,
     DecryptionKey,
     EncryptionKey,
     Family,
@@ -235,7 +236,8 @@ class EpochDirectory:
             kept = sorted((*held, doc), key=lambda d: d.epoch)[-_PER_SENDER:]
             self._by_sender = {**self._by_sender, doc.sender_id: tuple(kept)}
             self.version += 1
-            return True
+        CHANGES.bump()
+        return True
 
     def _prune(self, now_us: int) -> None:
         self._by_sender = {
@@ -264,6 +266,7 @@ class EpochDirectory:
             if gone & self._by_sender.keys():
                 self._by_sender = {k: v for k, v in self._by_sender.items() if k not in gone}
                 self.version += 1
+                CHANGES.bump()
 
     def __len__(self) -> int:
         return len(self._by_sender)

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
-from skyseal.crypto import Family, Peer, SigningKey, suite_by_name
+from skyseal.crypto import CHANGES, Family, Peer, SigningKey, suite_by_name
 from skyseal.keyring._certs import AuthorityCertificate
 from skyseal.keyring._common import (
     from_us,
@@ -522,10 +522,11 @@ class PolicyStore:
     """The current policy of one authority; only ever moves forward.
 
     Reads take no lock and see either the old or the new policy; updates are
-    serialised.
+    serialised, and each bumps :data:`skyseal.crypto.CHANGES`.
     """
 
     __slots__ = ("_authority", "_current", "_lock")
+    follows_changes: Final = True  # update() bumps CHANGES
 
     def __init__(self, authority: AuthorityCertificate, current: Policy | None = None) -> None:
         """Hold policies of ``authority``, starting from ``current``.
@@ -570,4 +571,5 @@ class PolicyStore:
                                  None if current is None else (current.serial, current.digest)):
                 return False
             self._current = policy
-            return True
+        CHANGES.bump()
+        return True

@@ -22,7 +22,7 @@ from typing import Final
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 
-from skyseal.crypto import SigningKey
+from skyseal.crypto import CHANGES, SigningKey
 from skyseal.keyring._certs import AuthorityCertificate, hash_for
 from skyseal.keyring._common import moves_forward
 from skyseal.keyring.errors import KeyringValueError, RevocationError
@@ -241,10 +241,12 @@ class RevocationStore:
     """The current revocation list of one authority; only ever moves forward.
 
     Reads (:attr:`current`, :meth:`is_revoked`) take no lock and see either the
-    old or the new list; :meth:`update` is serialised.
+    old or the new list; :meth:`update` is serialised, and bumps
+    :data:`skyseal.crypto.CHANGES`.
     """
 
     __slots__ = ("_authority", "_current", "_lock")
+    follows_changes: Final = True  # update() bumps CHANGES
 
     def __init__(self, authority: AuthorityCertificate, current: RevocationList | None = None
                  ) -> None:
@@ -295,4 +297,5 @@ class RevocationStore:
                                  None if current is None else (current.number, current.digest)):
                 return False
             self._current = crl
-            return True
+        CHANGES.bump()
+        return True

@@ -43,7 +43,7 @@ from cryptography import x509
 from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
 from cryptography.hazmat.primitives import serialization
 
-from skyseal.crypto import Peer, SigningKey
+from skyseal.crypto import CHANGES, Peer, SigningKey
 from skyseal.keyring._certs import (
     AuthorityCertificate,
     NodeCertificate,
@@ -294,6 +294,7 @@ class TrustAnchors:
     def bind_revocations(self, is_revoked: Callable[[int], bool]) -> None:
         """Consult ``is_revoked(serial)`` (the current CRL) for the early retirement of old."""
         self._revoked = is_revoked
+        CHANGES.bump()
 
     def learn(self, transition: AuthorityTransition) -> bool:
         """Learn a rotation that starts or ends at the authority trusted now.
@@ -335,11 +336,13 @@ class TrustAnchors:
             self._transition = transition
             self._retired = False
             self._generation += 1
-            return True
+        CHANGES.bump()  # the trust stores' peers change with the generation
+        return True
 
     def retire(self) -> None:
         """Stop accepting the old authority now (the operator's decision on this node)."""
         self._retired = True
+        CHANGES.bump()
 
     def old_retired(self) -> bool:
         """Whether the old authority was retired early (:meth:`retire`, or by the CRL)."""
@@ -512,7 +515,8 @@ class AnchoredPolicyStore(PolicyStore):
                                  None if current is None else (current.serial, current.digest)):
                 return False
             self._current = policy
-            return True
+        CHANGES.bump()
+        return True
 
 
 class AnchoredRevocationStore(RevocationStore):
@@ -567,4 +571,5 @@ class AnchoredRevocationStore(RevocationStore):
                                  None if current is None else (current.number, current.digest)):
                 return False
             self._current = crl
-            return True
+        CHANGES.bump()
+        return True

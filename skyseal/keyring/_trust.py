@@ -13,7 +13,7 @@ import datetime as dt
 import threading
 from collections.abc import Iterable
 
-from skyseal.crypto import Peer
+from skyseal.crypto import CHANGES, Peer, follows_changes
 from skyseal.keyring._certs import AuthorityCertificate, NodeCertificate
 from skyseal.keyring._policy import PolicyStore
 from skyseal.keyring._revocation import RevocationList, RevocationStore
@@ -47,6 +47,13 @@ class FleetTrust:
     """
 
     __slots__ = ("_anchors", "_by_id", "_generation", "_lock", "_revocations")
+
+    @property
+    def follows_changes(self) -> bool:
+        """Its answers change only with a bump of :data:`skyseal.crypto.CHANGES` (adding a
+        certificate, a rotation learned or retired, its revocation store's update) when
+        its revocation store's do."""
+        return follows_changes(self._revocations)
 
     def __init__(
         self,
@@ -146,6 +153,7 @@ class FleetTrust:
                     continue  # its authority is no longer known here
             self._by_id = fresh
             self._generation = generation
+        CHANGES.bump()
 
     def _entry(self, cert: NodeCertificate, *, check_retired: bool,
                now: dt.datetime | None = None) -> _Entry:
@@ -181,6 +189,7 @@ class FleetTrust:
             old = self._by_id.get(entry.peer.sender_id)
             if old is None or old.cert.not_before <= cert.not_before:
                 self._by_id = {**self._by_id, entry.peer.sender_id: entry}
+        CHANGES.bump()
         return self._view(entry)
 
     def peer(self, sender_id: bytes, /) -> Peer | None:
@@ -225,6 +234,12 @@ class PolicyAuthorizer:
     """
 
     __slots__ = ("_policies",)
+
+    @property
+    def follows_changes(self) -> bool:
+        """Its answers change only with a bump of :data:`skyseal.crypto.CHANGES` when its
+        policy store's do (a :class:`PolicyStore`'s update bumps it)."""
+        return follows_changes(self._policies)
 
     def __init__(self, policies: PolicyStore) -> None:
         """Answer from ``policies.current`` on every call."""

@@ -53,6 +53,7 @@ from skyseal.crypto import (
     Suite,
     TrustStore,
     envelope_overhead,
+    follows_changes,
     suite_by_name,
 )
 from skyseal.keyring import (
@@ -762,6 +763,10 @@ class SecureNode:
         # what _trust_version reads, looked up once
         self._crls = trust.revocations if isinstance(trust, FleetTrust) else None
         self._sized: Sized | None = trust if isinstance(trust, Sized) else None
+        # every store _trust_version reads bumps CHANGES when what it reads changes (a
+        # KEM directory always does): a publisher reads it only after a bump
+        self._counted = all(s is None or follows_changes(s)
+                            for s in (policies, self._crls, self._sized))
         self._closed = False
         self._stopping = False
         self._subs: dict[int, _Sub] = {}

@@ -23,6 +23,7 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, Final, Protocol, runtime_checkable
 
 from skyseal.crypto import (
+    CHANGES,
     EncryptionKey,
     EnvelopeValueError,
     Peer,
@@ -163,7 +164,8 @@ class SecurePublisher:
     publisher and the key-recovery queryable.
     """
 
-    __slots__ = ("_buffer", "_closed", "_content_type", "_empty", "_fingerprint", "_fixed",
+    __slots__ = ("_buffer", "_changes", "_closed", "_content_type", "_empty", "_fingerprint",
+                 "_fixed",
                  "_key_cache", "_lock", "_node", "_pub", "_queryable", "_refresh_at", "_sender",
                  "_sender_options", "_stamped", "_stream", "_wire", "express", "keyexpr",
                  "priority", "stamps", "suite")
@@ -194,6 +196,7 @@ class SecurePublisher:
         self._sender: Sender | None = None
         self._empty = False
         self._fingerprint: tuple[int, ...] | None = None
+        self._changes = -1  # CHANGES.count when _fingerprint was taken (-1: take it again)
         self._refresh_at = 0.0
         self._key_cache: tuple[int, tuple[int, ...], float, tuple[bytes, ...]] | None = None
         self._buffer = bytearray()  # large envelopes are built here (until they are put)
@@ -251,7 +254,12 @@ class SecurePublisher:
             assert self._sender is not None
             return self._sender
         now = time.monotonic()
-        fingerprint = self._node._trust_version()
+        node = self._node
+        changes = CHANGES.count  # before the stores are read
+        if changes == self._changes and self._sender is not None and now < self._refresh_at:
+            fingerprint = self._fingerprint  # no store _trust_version reads changed since
+        else:
+            fingerprint = node._trust_version()
         if self._sender is None or fingerprint != self._fingerprint or now >= self._refresh_at:
             if self._fixed is not None:
                 keys = self._node._unrevoked(self._fixed)
@@ -266,6 +274,7 @@ class SecurePublisher:
                     self._sender.set_recipients(keys)  # rotates the content key
                     _log.info("publisher %r: recipients changed (%d), key rotated",
                               self.keyexpr, len(keys))
+        self._changes = changes if node._counted else -1  # what the fingerprint stands for
         if self._empty or self._sender is None:
             raise NoRecipientsError(f"no authorized recipient for {self.keyexpr!r}")
         return self._sender

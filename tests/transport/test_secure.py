@@ -278,7 +278,7 @@ def test_stage_stamps_through_a_router_are_in_path_order(members: Members, net: 
     assert st is not None
     # built on first read, then the same object; a copy carries them as they were read
     assert m.stamps is st
-    assert pickle.loads(pickle.dumps(m)) == m
+    assert pickle.loads(pickle.dumps(m)) == m  # noqa: S301 - our own bytes
     assert st.received_ns <= st.taken_ns <= st.handed_ns <= time.monotonic_ns()
     assert abs(st.received - (st.received_ns / 1e9 + (time.time() - time.monotonic()))) < 0.1
     sealed = m.timestamp_us / 1e6
