@@ -1253,9 +1253,12 @@ class Receiver:
 
         The same checks as the procedure (spec §8), in its order, against what that
         one established. Every header byte that cannot change within the stream
-        under one key is compared in slices; the sender's trust entry, the key and
-        the grant are looked up again (a revocation, an eviction or a policy change
-        ends the fast path at once). A signed suite's signature is checked as the
+        under one key is compared in slices; the key is looked up again (an eviction
+        ends the fast path at once), and so are the sender's trust entry and the grant
+        unless both the trust store and the authorizer follow
+        :data:`~skyseal.crypto.CHANGES` and it has not moved since they were found (a
+        revocation or a policy change moves it: the fast path asks again on the next
+        envelope). A signed suite's signature is checked as the
         procedure's step 12 does (``signature`` as :meth:`open` takes it).
 
         Returns:

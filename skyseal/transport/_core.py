@@ -441,7 +441,7 @@ class ReceiveCore:
 
     # --- the Zenoh side -------------------------------------------------------------
 
-    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - per verdict
+    def feed(self, sub: int, keyexpr: str, data: bytes, now: float,
              source: float = math.nan) -> list[Action]:
         """A sample Zenoh delivered to subscription ``sub`` at ``now`` (monotonic seconds).
 
@@ -463,6 +463,14 @@ class ReceiveCore:
         ``source`` (the router's timestamp of the sample, wall seconds) is only
         carried to its :class:`Deliver`, for latency accounting.
         """
+        out = self.feed_one(sub, keyexpr, data, now, source)
+        return [Deliver(sub, out, now, now, source)] if isinstance(out, Opened) else out
+
+    def feed_one(self, sub: int, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - per verdict
+                 source: float = math.nan) -> Opened | list[Action]:
+        """:meth:`feed`, where an inline route's sample opened at once for ``sub`` alone is
+        the :class:`~skyseal.crypto.Opened` itself (to deliver to ``sub``, received and
+        taken at ``now``), not a :class:`Deliver` in a list: the node's callback."""
         self._now = now
         route = self._routes.get(sub)
         if route is None:
@@ -536,10 +544,11 @@ class ReceiveCore:
         return []
 
     def _hot(self, route: Route, keyexpr: str, data: bytes, now: float,  # noqa: PLR0911 - one per condition
-             source: float, *, stream_suite: bool) -> list[Action] | None:
+             source: float, *, stream_suite: bool) -> Opened | list[Action] | None:
         """The next DATA envelope of a verified stream on an inline route, the one
         subscription its key reaches: what :meth:`feed` and :meth:`_process` would do,
-        in one frame. ``None`` when any condition of that case does not hold (the
+        in one frame, its delivery the opened envelope itself (:meth:`feed_one`).
+        ``None`` when any condition of that case does not hold (the
         general path then runs, from the start); once the inline budget is spent, the
         general path's outcome for it directly (the filter, then the worker's queue).
 
@@ -572,8 +581,9 @@ class ReceiveCore:
             if seen is not None and seen[0] == keyexpr and seen[1] >= now:
                 self._metrics.add("filtered")
                 return [Reject(route.id, keyexpr, Reason.REPLAYED, data[8:24])]
-        if not self._inline_turn(stream, now, len(data) / _INLINE_AEAD_UNIT
-                                 if stream_suite else 1.0):
+        bucket, cost = stream.inline, len(data) / _INLINE_AEAD_UNIT if stream_suite else 1.0
+        if not (bucket.take(now, cost) if bucket is not None
+                else self._inline_turn(stream, now, cost)):
             # what feed's general path would come to, its conditions being the same: the
             # filter and the worker, without looking everything up again (a flood of
             # copies older than the look-up's memory lands here, once the budget is spent)
@@ -607,7 +617,7 @@ class ReceiveCore:
                 recent.popitem(last=False)
         if route.max_rate is not None and not self._rate_take(route, stream, now):
             return []
-        return [Deliver(route.id, opened, now, now, source)]
+        return opened
 
     def _known_key(self, data: bytes) -> bool:
         """A stream-authenticated KEY envelope whose key the receiver holds already: a

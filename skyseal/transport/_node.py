@@ -244,9 +244,10 @@ class Message:
 
     __slots__ = ("_o", "_stamps")
     _o: Opened | _Given
-    # Stamps, None, or what they are built from on first read: (the Deliver action,
-    # handed in monotonic ns, the wall offset), so delivery does not build them
-    _stamps: Stamps | tuple[Deliver, int, float] | None
+    # Stamps, None, or what they are built from on first read: (source, received and
+    # taken in monotonic seconds, handed in monotonic ns, the wall offset), so delivery
+    # does not build them
+    _stamps: Stamps | tuple[float, float, float, int, float] | None
 
     def __init__(self, *, payload: bytes, keyexpr: str, sender: str, role: str,
                  sender_id: bytes, seq: int, epoch: int, timestamp_us: int,
@@ -257,7 +258,8 @@ class Message:
 
     @classmethod
     def _from(cls, opened: Opened,
-              stamps: Stamps | tuple[Deliver, int, float] | None = None) -> Message:
+              stamps: Stamps | tuple[float, float, float, int, float] | None = None
+              ) -> Message:
         m = object.__new__(cls)
         _setattr(m, "_o", opened)
         _setattr(m, "_stamps", stamps)
@@ -331,10 +333,9 @@ class Message:
         raw = self._stamps
         if not isinstance(raw, tuple):
             return raw
-        action, handed, off = raw
-        built = Stamps(action.source, action.received + off, action.taken + off,
-                       handed / 1e9 + off, round(action.received * 1e9),
-                       round(action.taken * 1e9), handed)
+        source, received, taken, handed, off = raw
+        built = Stamps(source, received + off, taken + off, handed / 1e9 + off,
+                       round(received * 1e9), round(taken * 1e9), handed)
         _setattr(self, "_stamps", built)  # the same answer from any thread: no lock
         return built
 
@@ -1185,15 +1186,13 @@ class SecureNode:
                 if st.closed:
                     return
                 before = core.wakeups
-                actions = core.feed(st.id, keyexpr, data, now, source)
+                out = core.feed_one(st.id, keyexpr, data, now, source)
                 if core.wakeups != before:  # queued or held: the worker has work
                     self._cond.notify()
-            if actions:
-                first = actions[0]
-                if len(actions) == 1 and type(first) is Deliver and first.sub == st.id:
-                    self._deliver(st, first.opened, first)  # an inline route's one delivery
-                else:
-                    self._run(actions)
+            if isinstance(out, Opened):  # an inline route's one delivery
+                self._deliver(st, out, now, now, source)
+            elif out:
+                self._run(out)
         except Exception as exc:  # noqa: BLE001 - outermost boundary of a Zenoh callback
             self.metrics.add("internal_error")
             _log.error("node %r: receive error %s", self.name, type(exc).__name__)
@@ -1241,7 +1240,8 @@ class SecureNode:
             if isinstance(action, Deliver):
                 st = self._subs.get(action.sub)
                 if st is not None:
-                    self._deliver(st, action.opened, action)
+                    self._deliver(st, action.opened, action.received, action.taken,
+                                  action.source)
             elif isinstance(action, Reject):
                 self._reject(self._subs.get(action.sub) if action.sub is not None else None,
                              action.keyexpr, action.reason, action.sender_id)
@@ -1288,12 +1288,15 @@ class SecureNode:
             # rejections on skyseal's own keys are counted, not alerted: no alert loops
             self._alerts.add(reason.value, keyexpr, fold=st.keyexpr if st else keyexpr)
 
-    def _deliver(self, st: _Sub, opened: Opened, action: Deliver | None = None) -> None:
+    def _deliver(self, st: _Sub, opened: Opened, received: float, taken: float,
+                 source: float) -> None:
+        """Hand ``opened`` to ``st`` (received and taken: the core's monotonic seconds;
+        source: the router's stamp, wall seconds, or NaN)."""
         if st.closed:
             return
         # the stamps are built when read (Message.stamps), not on the way to the handler
-        stamps = (action, time.monotonic_ns(), self._wall_offset) \
-            if action is not None and self._stamped else None
+        stamps = (source, received, taken, time.monotonic_ns(), self._wall_offset) \
+            if self._stamped else None
         message = Message._from(opened, stamps)
         if st.handler is not None:
             with st.delivering:

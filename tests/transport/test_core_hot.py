@@ -21,7 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from skyseal.crypto import Opened, Receiver, Sender, Suite, suite_by_name
+from skyseal.crypto import Opened, Reason, Receiver, Sender, Suite, suite_by_name
 from skyseal.keyring import Fleet
 from skyseal.transport import Metrics
 from skyseal.transport._core import Action, AskKey, AskSender, Deliver, ReceiveCore, Reject, Route
@@ -326,3 +326,35 @@ def test_old_copies_past_the_budget_meet_the_filter_as_in_the_general_path(
     refused = [e for e in fast[0] if e[0] == "feed" and len(e) > 2
                and e[2][0] == "reject" and getattr(e[2][2], "value", None) == "replayed"]
     assert len(refused) == 12  # every copy, where it arrived
+
+
+@pytest.mark.parametrize("suite", [STREAM, SIGNED], ids=lambda s: s.name)
+def test_feed_one_gives_the_opened_envelope_for_the_one_frame_delivery(suite: Suite) -> None:
+    """The node's entry: a delivery on the one-frame path is the opened envelope itself;
+    everything else is feed's list (feed wraps the former in a Deliver stamped ``now``)."""
+    w = world(time.time_ns() // 1000 + 1_000_000, suite)
+    outs: list[object] = []
+    for i in range(3):
+        key = w.sender.announce(keyexpr=KE, first=True)
+        w.wall.us += 1000
+        w.now += 0.001
+        if key is not None:
+            assert w.core.feed_one(w.inline, KE, key, w.now) == []
+        env = w.sender.seal(b"%d" % i, keyexpr=KE)
+        outs.append(w.core.feed_one(w.inline, KE, env, w.now, 123.0))
+        while (more := w.core.step(w.now)) is not None:  # the first: the worker's
+            outs[-1] = more
+            w.core.done()
+    first, *later = outs
+    assert isinstance(first, list)  # the stream's first sample: the general path's actions
+    assert [a.opened.payload for a in first if isinstance(a, Deliver)] == [b"0"]
+    assert [o.payload for o in later if isinstance(o, Opened)] == [b"1", b"2"]
+    replayed = w.core.feed_one(w.inline, KE, env, w.now)
+    assert isinstance(replayed, list)
+    assert [(type(a), a.reason) for a in replayed if isinstance(a, Reject)] == \
+        [(Reject, Reason.REPLAYED)]
+    w.wall.us += 1000
+    w.now += 0.001
+    via_feed = w.core.feed(w.inline, KE, w.sender.seal(b"3", keyexpr=KE), w.now, 7.0)
+    assert [(a.opened.payload, a.received, a.taken, a.source) for a in via_feed
+            if isinstance(a, Deliver)] == [(b"3", w.now, w.now, 7.0)]
