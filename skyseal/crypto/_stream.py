@@ -1365,9 +1365,23 @@ class Receiver:
             suite this receiver takes, a stream-authenticated DATA envelope, or one
             that a step before the signature's would refuse or leave to the late
             budget).
+
+        The next envelope of an established stream of a signed suite (the case
+        :meth:`open_next` opens) is recognised by the header bytes that stream's
+        last accepted envelope fixed, as :meth:`open_next` does, without parsing it.
         """
         if type(data) is not bytes:
             return None
+        f = self._fast.get(data[8:32])
+        if f is not None and f.signed:
+            # open_next's header test, as it has it (kept inline there: its one-way path)
+            n, a = len(data), f.aad_len
+            if a + 4 <= n <= f.limit and data[:8] == f.head and data[48:52] == f.kid \
+                    and data[52:56] == f.kid and data[64:a] == f.mid \
+                    and data[56:64] == data[32:40]:
+                sig_start = a + 4 + _U32.unpack_from(data, a)[0]
+                if sig_start + f.trailer == n and f.body_min <= sig_start - a - 4 <= f.body_cap:
+                    return self._ahead_next(f, data, sig_start)
         try:
             p = parse(data, self._suites)
         except Rejected:
@@ -1388,6 +1402,23 @@ class Receiver:
             return None
         key = peer.verify_key
         return SignatureCheck(self, data, key, _signature_valid(key, data, p.sig_start))
+
+    def _ahead_next(self, f: _Fast, data: bytes, sig_start: int) -> SignatureCheck | None:
+        """:meth:`check_ahead` for the next envelope of ``f``'s stream (its structure
+        and bindings as established): the same gates before the signature, the trust
+        entry and grant kept as :meth:`open_next` keeps them."""
+        seq, ts = _U64X2.unpack_from(data, 32)
+        kept = f.changes == CHANGES.count
+        peer = f.peer if kept else self._trust.peer(f.sender_id)
+        now = self._clock()
+        if seq == 0 or peer is not f.peer or not peer.not_before_us <= now <= peer.not_after_us \
+                or ts < self.started_at_us or ts > now + self._max_skew \
+                or ts < now - self._max_age \
+                or self._replay.is_replay(f.sender_id, f.epoch, seq, ts) \
+                or (not kept and not self._authorize(peer, f.ke_str)):
+            return None
+        key = peer.verify_key
+        return SignatureCheck(self, data, key, _signature_valid(key, data, sig_start))
 
     def precheck(  # noqa: PLR0911 - one return per spec step, as open() has one raise each
         self,

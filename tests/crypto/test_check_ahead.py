@@ -13,7 +13,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from skyseal.crypto import Opened, Peer, Reason, Receiver, Rejected, Sender, StaticTrust
+from skyseal.crypto import Opened, Peer, Reason, Receiver, Rejected, Sender, StaticTrust, _stream
 from skyseal.crypto._keys import VerifyKey
 from skyseal.crypto._stream import SignatureCheck
 from tests.conftest import FakeClock, make_node
@@ -215,3 +215,48 @@ def test_no_check_ahead_where_open_would_not_reach_the_signature(
     p.trust.add(p.gcs_peer)
     assert p.ahead.check_ahead(fresh) is not None
     assert calls[0] == 1
+
+
+def test_an_established_streams_next_envelope_is_checked_ahead_without_parsing(
+        clock: FakeClock, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The next envelope of a stream ``open_next`` would open is recognised by its
+    header: checked ahead without a parse, with the same gates before the signature."""
+    p = Pair(clock)
+    sender = p.sender["ed25519"]
+    for i in range(5):  # past the key block's burst: the next ones carry none
+        clock.now += 1_000
+        data = sender.seal(b"%d" % i, keyexpr=KE)
+        assert p.ahead.open(data, keyexpr=KE).payload == b"%d" % i
+    assert p.ahead._fast
+    parses = [0]
+    real_parse = _stream.parse
+
+    def counting_parse(*args: object, **kw: object) -> object:
+        parses[0] += 1
+        return real_parse(*args, **kw)  # type: ignore[arg-type]  # passed through
+
+    monkeypatch.setattr(_stream, "parse", counting_parse)
+    calls = _count_verifies(monkeypatch)
+    clock.now += 1_000
+    nxt = sender.seal(b"next", keyexpr=KE)
+    check = p.ahead.check_ahead(nxt)
+    assert check is not None
+    assert check.valid
+    assert (parses[0], calls[0]) == (0, 1)
+    assert p.ahead.open(nxt, keyexpr=KE, signature=check).payload == b"next"
+    assert calls[0] == 1
+    flipped = bytearray(sender.seal(b"forged", keyexpr=KE))
+    flipped[-1] ^= 1
+    bad = p.ahead.check_ahead(bytes(flipped))
+    assert bad is not None
+    assert not bad.valid
+    assert p.ahead.check_ahead(nxt) is None  # a replay: nothing to check
+    old = sender.seal(b"old", keyexpr=KE)
+    clock.now += 3_000_000  # over age
+    assert p.ahead.check_ahead(old) is None
+    assert (parses[0], calls[0]) == (0, 2)
+    clock.now -= 3_000_000
+    fresh = sender.seal(b"fresh", keyexpr=KE)
+    p.trust.add(Peer(name="gcs1", role="gcs", verify_key=p.gcs_peer.verify_key, revoked=True))
+    assert p.ahead.check_ahead(fresh) is None
+    assert calls[0] == 2
