@@ -92,7 +92,9 @@ class UdpEcho:
 
 
 class UdpClient:
-    """A UDP client that records what comes back, with the time it came."""
+    """A UDP client that records what comes back from the address it sends to, with the
+    time it came. A datagram from anywhere else (a late one of an earlier test, sent to
+    the port this socket now has) is only counted in ``strays``."""
 
     def __init__(self, address: tuple[str, int]) -> None:
         self.address = address
@@ -100,6 +102,7 @@ class UdpClient:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
         self.sock.bind((HOST, 0))
         self.replies: list[tuple[float, bytes]] = []
+        self.strays = 0
         self._stop_r, self._stop_w = socket.socketpair()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -112,7 +115,10 @@ class UdpClient:
                 for key, _ in sel.select():
                     if key.fileobj is self._stop_r:
                         return
-                    data = self.sock.recv(65535)
+                    data, source = self.sock.recvfrom(65535)
+                    if source != self.address:
+                        self.strays += 1
+                        continue
                     self.replies.append((time.monotonic(), data))
 
     def send(self, data: bytes) -> None:
