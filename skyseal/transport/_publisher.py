@@ -256,25 +256,27 @@ class SecurePublisher:
         now = time.monotonic()
         node = self._node
         changes = CHANGES.count  # before the stores are read
-        if changes == self._changes and self._sender is not None and now < self._refresh_at:
-            fingerprint = self._fingerprint  # no store _trust_version reads changed since
-        else:
+        # unchanged since the fingerprint was taken (no store it reads bumped the count):
+        # the recipients stand, until the periodic refresh
+        if changes != self._changes or self._sender is None or now >= self._refresh_at:
             fingerprint = node._trust_version()
-        if self._sender is None or fingerprint != self._fingerprint or now >= self._refresh_at:
-            if self._fixed is not None:
-                keys = self._node._unrevoked(self._fixed)
-            else:
-                keys = self._node._resolve_recipients(self.keyexpr, self.suite)
-            self._fingerprint, self._refresh_at = fingerprint, now + _RECIPIENTS_REFRESH_S
-            self._empty = not keys
-            if keys:
-                if self._sender is None:
-                    self._sender = self._new_sender(keys)
-                elif {k.rcpt_id for k in keys} != {k.rcpt_id for k in self._sender.recipients}:
-                    self._sender.set_recipients(keys)  # rotates the content key
-                    _log.info("publisher %r: recipients changed (%d), key rotated",
-                              self.keyexpr, len(keys))
-        self._changes = changes if node._counted else -1  # what the fingerprint stands for
+            if self._sender is None or fingerprint != self._fingerprint \
+                    or now >= self._refresh_at:
+                if self._fixed is not None:
+                    keys = node._unrevoked(self._fixed)
+                else:
+                    keys = node._resolve_recipients(self.keyexpr, self.suite)
+                self._fingerprint, self._refresh_at = fingerprint, now + _RECIPIENTS_REFRESH_S
+                self._empty = not keys
+                if keys:
+                    if self._sender is None:
+                        self._sender = self._new_sender(keys)
+                    elif {k.rcpt_id for k in keys} \
+                            != {k.rcpt_id for k in self._sender.recipients}:
+                        self._sender.set_recipients(keys)  # rotates the content key
+                        _log.info("publisher %r: recipients changed (%d), key rotated",
+                                  self.keyexpr, len(keys))
+            self._changes = changes if node._counted else -1  # what the fingerprint stands for
         if self._empty or self._sender is None:
             raise NoRecipientsError(f"no authorized recipient for {self.keyexpr!r}")
         return self._sender
